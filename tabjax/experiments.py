@@ -1,0 +1,166 @@
+"""The paper's section-5 experiments and the settings each controller runs them at.
+
+``build(experiment, controller)`` returns the (LoopConfig, Params) pair of one rollout, validated.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Optional
+
+from tabjax import controllers, frictions, references
+from tabjax.metrics import MetricSettings
+from tabjax.plant import PlantParams
+from tabjax.references import SineParams, StepParams, TriangleParams
+from tabjax.rollout import InitialState, Limits, LoopConfig, Params, Pulse, Timing, startup_duration
+from tabjax.sensors import SensorParams
+from tabjax.validation import require, validate_params
+
+DEG = math.pi / 180.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    """A reference, a friction profile (and optional disturbance pulse), a horizon and alpha(0)."""
+
+    name: str
+    description: str
+    reference: str
+    reference_params: Any
+    friction: str = "sinusoid"
+    friction_params: Any = None
+    disturbance: bool = False
+    disturbance_params: Pulse = Pulse()
+    final_time_s: float = 20.0
+    initial: InitialState = InitialState()
+    figure: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """How a controller runs an experiment: control period T [s], plant step [s] (must divide T),
+    integrator, loop kind (sampled or continuous), dtype, acceleration measurement and, for
+    continuous loops, the number of graded start-up steps (see rollout.sample_time)."""
+
+    control_period_s: float
+    plant_step_s: float
+    integrator: str = "semi_implicit_euler"
+    loop: str = "sampled"
+    dtype: str = "float64"
+    accel_measurement: str = "ideal"
+    startup_steps: int = 0
+
+    def as_dict(self) -> dict:
+        """The fields as a plain dict (for manifests)."""
+        return dataclasses.asdict(self)
+
+
+_triangle = TriangleParams()
+EXPERIMENTS: dict[str, Experiment] = {
+    e.name: e
+    for e in (
+        Experiment("tracking_step", "20 deg step from 5 deg, F_f = sin t", "step", StepParams(),
+                   figure="fig4_step.png"),
+        Experiment("tracking_sine", "5 sin(t) + 15 deg, F_f = sin t", "sine", SineParams(),
+                   figure="fig5_sine.png"),
+        Experiment("tracking_triangle", "0.1 Hz triangle 10..25 deg, F_f = sin t", "triangle", _triangle,
+                   figure="fig6_triangle.png"),
+        Experiment("varying_friction", "triangle reference, friction of eq. 37", "triangle", _triangle,
+                   friction="piecewise_sinusoid", figure="fig7_varying_friction.png"),
+        Experiment("disturbance", "20 deg step, F_f = sin t + 1 N on [10, 11) s", "step", StepParams(),
+                   disturbance=True, figure="fig8_disturbance.png"),
+    )
+}
+
+# Converged settings (tests/test_convergence.py halves T and the plant step and compares every
+# metric): the proposed controller is sampled-data; the comparators, continuous-time laws whose
+# fast poles (M/Kd ~ 3e-6 s for PID) make sampled versions unstable at realistic rates, are
+# integrated with the plant by the L-stable ROS2 method, with a graded start that resolves the
+# initial input transient.
+_CONTINUOUS = dict(integrator="rosenbrock2", loop="continuous", startup_steps=72)
+PAPER_SETTINGS: dict[str, Settings] = {
+    "afsmc": Settings(control_period_s=1e-5, plant_step_s=1e-5),
+    "pid": Settings(control_period_s=1e-4, plant_step_s=1e-4, **_CONTINUOUS),
+    "smpi": Settings(control_period_s=1e-4, plant_step_s=1e-4, **_CONTINUOUS),
+    "lqr": Settings(control_period_s=1e-4, plant_step_s=1e-4, **_CONTINUOUS),
+}
+
+
+def get(name: str) -> Experiment:
+    """The experiment called ``name``; ValueError listing the known ones otherwise."""
+    try:
+        return EXPERIMENTS[name]
+    except KeyError:
+        raise ValueError(f"experiment: unknown experiment {name!r}; known: {', '.join(EXPERIMENTS)}") from None
+
+
+def reference_centre_rad(reference: str, params) -> float:
+    """The reference's operating point: the step target, or the sine/triangle offset [rad]."""
+    return params.target_rad if references.get(reference).is_step else params.offset_rad
+
+
+def default_gains(controller: str, experiment: Optional[Experiment] = None):
+    """The paper's gains; LQR is linearised about the experiment's reference centre."""
+    ctrl = controllers.get(controller)
+    gains = ctrl.gains_type()
+    if controller == "lqr" and experiment is not None:
+        gains = gains._replace(linearization_angle_rad=reference_centre_rad(experiment.reference,
+                                                                            experiment.reference_params))
+    return gains
+
+
+def substeps_for(control_period_s: float, plant_step_s: float) -> int:
+    """Number of plant steps per control period; ValueError unless the plant step divides T."""
+    require("control_period_s", control_period_s, gt=0.0, unit="s")
+    require("plant_step_s", plant_step_s, gt=0.0, unit="s")
+    ratio = control_period_s / plant_step_s
+    n = round(ratio)
+    if n < 1 or abs(ratio - n) > 1e-9 * max(1.0, ratio):
+        raise ValueError(f"plant_step_s: must divide control_period_s = {control_period_s:g} s "
+                         f"(T / step must be an integer >= 1), got {plant_step_s:g} s")
+    return n
+
+
+def steps_for(final_time_s: float, control_period_s: float, startup_steps: int = 0) -> int:
+    """Number of samples covering [0, tf), including a graded start of ``startup_steps``."""
+    require("final_time_s", final_time_s, gt=0.0, unit="s")
+    rest = final_time_s - float(startup_duration(startup_steps, control_period_s))
+    return max(1, startup_steps + math.ceil(rest / control_period_s - 1e-9))
+
+
+def build(experiment: str | Experiment, controller: str, settings: Optional[Settings] = None, *,
+          plant: Optional[PlantParams] = None, nominal: Optional[PlantParams] = None, gains=None,
+          friction_params=None, sensor: SensorParams = SensorParams(), sensor_noise: bool = False,
+          limits: Limits = Limits(), metric_settings: MetricSettings = MetricSettings(),
+          initial: Optional[InitialState] = None, final_time_s: Optional[float] = None,
+          record_every: int = 0) -> tuple[LoopConfig, Params]:
+    """(LoopConfig, Params) of ``controller`` on ``experiment``; defaults are the paper's values
+    (eq. 33-35 and the converged PAPER_SETTINGS). Raises ValueError on invalid input."""
+    exp = get(experiment) if isinstance(experiment, str) else experiment
+    settings = settings or PAPER_SETTINGS[controller]
+    tf = exp.final_time_s if final_time_s is None else final_time_s
+    substeps = substeps_for(settings.control_period_s, settings.plant_step_s)
+    n_steps = steps_for(tf, settings.control_period_s, settings.startup_steps)
+    fmodel = frictions.get(exp.friction)
+    cfg = LoopConfig(
+        controller=controller, n_steps=n_steps, reference=exp.reference, friction=exp.friction,
+        loop=settings.loop, substeps=substeps, integrator=settings.integrator,
+        accel_measurement=settings.accel_measurement, sensor_noise=sensor_noise,
+        disturbance=exp.disturbance, record_every=record_every, dtype=settings.dtype,
+        startup_steps=settings.startup_steps,
+    )
+    params = Params(
+        plant=plant or PlantParams(),
+        nominal=nominal or PlantParams(),
+        friction=friction_params or exp.friction_params or fmodel.params_type(),
+        disturbance=exp.disturbance_params,
+        reference=exp.reference_params,
+        gains=gains if gains is not None else default_gains(controller, exp),
+        sensor=sensor,
+        initial=initial or exp.initial,
+        timing=Timing(settings.control_period_s, tf),
+        limits=limits,
+        metrics=metric_settings,
+    )
+    validate_params(params)
+    return cfg, params

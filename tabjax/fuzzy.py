@@ -1,0 +1,76 @@
+"""Normalised Gaussian fuzzy basis of the proposed controller (paper eq. 15 and 35).
+
+Inputs are alpha and alpha_dot in degrees and deg/s (SPEC section 3): 5 Gaussian sets per input,
+exp(-(x - centre)^2 / (2 sigma^2)), 25 product rules normalised by their sum. Because the
+normaliser of a product of per-input memberships factorises,
+
+    phi_ij = mu_i(alpha) nu_j(alpha_dot) / (sum_i mu_i  sum_j nu_j) = softmax(log mu)_i softmax(log nu)_j,
+
+the basis is computed from 10 log-memberships with two softmaxes (log-sum-exp). It never
+underflows to 0/0: alpha(0) = 5 deg lies about 7 sigma outside the alpha sets, where the direct
+formula of textbook codes returns NaN for moderate rates.
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+RAD_TO_DEG = 180.0 / math.pi
+
+PAPER_ALPHA_CENTRES_DEG = (
+    5 * (9 - math.pi) / 2,
+    5 * (18 - math.pi) / 4,
+    22.5,
+    5 * (18 + math.pi) / 4,
+    5 * (9 + math.pi) / 2,
+)
+PAPER_RATE_CENTRES_DEG_S = (5 * math.pi / 3, 5 * math.pi / 6, 0.0, -5 * math.pi / 6, -5 * math.pi / 3)
+
+
+class FuzzySets(NamedTuple):
+    """Gaussian membership functions (eq. 35). Centres and widths in deg and deg/s.
+
+    denominator_regulariser: the small constant some textbook codes add to the sum of rule
+    products [dimensionless]; 0 (the default) is the exact normalised basis.
+    """
+
+    alpha_centres_deg: tuple = PAPER_ALPHA_CENTRES_DEG
+    alpha_sigma_deg: float = 1.39
+    rate_centres_deg_s: tuple = PAPER_RATE_CENTRES_DEG_S
+    rate_sigma_deg_s: float = 0.93
+    denominator_regulariser: float = 0.0
+
+
+def log_memberships(sets: FuzzySets, alpha_rad, alpha_dot_rad_s):
+    """Log of the 5 + 5 Gaussian memberships of alpha [rad] and alpha_dot [rad/s]."""
+    x = alpha_rad * RAD_TO_DEG
+    v = alpha_dot_rad_s * RAD_TO_DEG
+    log_mu = -0.5 * ((x - jnp.asarray(sets.alpha_centres_deg)) / sets.alpha_sigma_deg) ** 2
+    log_nu = -0.5 * ((v - jnp.asarray(sets.rate_centres_deg_s)) / sets.rate_sigma_deg_s) ** 2
+    return log_mu, log_nu
+
+
+def basis_factors(sets: FuzzySets, alpha_rad, alpha_dot_rad_s):
+    """(phi_alpha, phi_rate), each of shape (5,), with phi = outer(phi_alpha, phi_rate) (eq. 15).
+
+    With a positive denominator_regulariser r, phi_alpha carries the extra factor S / (S + r),
+    S being the sum of the raw rule products, evaluated in log space.
+    """
+    log_mu, log_nu = log_memberships(sets, alpha_rad, alpha_dot_rad_s)
+    lse_mu, lse_nu = jax.nn.logsumexp(log_mu), jax.nn.logsumexp(log_nu)
+    phi_alpha = jnp.exp(log_mu - lse_mu)
+    phi_rate = jnp.exp(log_nu - lse_nu)
+    r = sets.denominator_regulariser
+    log_sum = lse_mu + lse_nu
+    safe_r = jnp.where(r > 0, r, 1.0)
+    shrink = jnp.where(r > 0, jax.nn.sigmoid(log_sum - jnp.log(safe_r)), 1.0)
+    return phi_alpha * shrink, phi_rate
+
+
+def basis(sets: FuzzySets, alpha_rad, alpha_dot_rad_s):
+    """The 5 x 5 matrix of normalised rule strengths phi[i, j] (alpha set i, rate set j)."""
+    phi_alpha, phi_rate = basis_factors(sets, alpha_rad, alpha_dot_rad_s)
+    return jnp.outer(phi_alpha, phi_rate)

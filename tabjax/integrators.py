@@ -1,0 +1,136 @@
+"""Fixed-step integrators for y' = f(t, y) on a :class:`Flow` pytree.
+
+Each integrator returns the increment y(t + h) - y(t) (a Flow of increments), so that the
+caller can add it with compensated summation: in float32 the angle's per-step increment
+(~1e-8 rad near convergence) is below half an ulp of alpha (~0.35 rad) and would be lost.
+
+A Flow holds the mechanical coordinates (alpha [rad], alpha_dot [rad/s]) and any other
+continuous state (friction state, controller state in continuous loops) in ``extra``.
+
+- ``semi_implicit_euler``: velocity first, then position with the new velocity (symplectic);
+  other states by forward Euler. Cheapest; for non-stiff loops.
+- ``rk4``: classical fourth order.
+- ``linearly_implicit_euler``: one Newton step of backward Euler with the exact Jacobian
+  (Rosenbrock-Euler, first order, L-stable).
+- ``rosenbrock2``: the two-stage ROS2 Rosenbrock method (second order, L-stable). For stiff loops
+  such as the paper's comparators, whose fast poles (M / Kd ~ 3e-6 s for the PID at 20 deg)
+  would force tiny steps on an explicit method.
+
+Jacobians come from forward-mode autodiff of f; the small linear systems are solved by an
+unrolled elimination that stays vectorised under vmap.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
+
+
+class Flow(NamedTuple):
+    """alpha [rad], alpha_dot [rad/s], extra: any pytree of further continuous states."""
+
+    alpha: Any
+    alpha_dot: Any
+    extra: Any = ()
+
+
+def _axpy(h, dy, y):
+    return jax.tree_util.tree_map(lambda yi, di: yi + h * di, y, dy)
+
+
+def _scale(h, dy):
+    return jax.tree_util.tree_map(lambda di: h * di, dy)
+
+
+def add(y: Flow, dy: Flow, alpha_compensation=None):
+    """y + dy. With ``alpha_compensation`` (the running Kahan term of alpha) returns
+    (y + dy, new compensation) with alpha summed by compensated (Kahan) summation."""
+    if alpha_compensation is None:
+        return jax.tree_util.tree_map(jnp.add, y, dy)
+    corrected = dy.alpha + alpha_compensation
+    alpha = y.alpha + corrected
+    rest = jax.tree_util.tree_map(jnp.add, y, dy)
+    return rest._replace(alpha=alpha), corrected - (alpha - y.alpha)
+
+
+def semi_implicit_euler(f: Callable, t, y: Flow, h) -> Flow:
+    """Increment of: alpha_dot += h a(t, y); alpha += h alpha_dot(new); extra += h extra'."""
+    dy = f(t, y)
+    d_rate = h * dy.alpha_dot
+    return Flow(h * (y.alpha_dot + d_rate), d_rate, _scale(h, dy.extra))
+
+
+def rk4(f: Callable, t, y: Flow, h) -> Flow:
+    """Increment of classical Runge-Kutta 4."""
+    k1 = f(t, y)
+    k2 = f(t + h / 2, _axpy(h / 2, k1, y))
+    k3 = f(t + h / 2, _axpy(h / 2, k2, y))
+    k4 = f(t + h, _axpy(h, k3, y))
+    return jax.tree_util.tree_map(lambda a, b, c, d: h * (a + 2 * b + 2 * c + d) / 6, k1, k2, k3, k4)
+
+
+def solve_small(a, b):
+    """Solve a x = b (b of shape (n,) or (n, m)) for a small dense a by Gauss-Jordan elimination
+    with partial pivoting, unrolled in plain array ops so that vmap keeps it vectorised
+    (per-member LAPACK calls are slow for millions of 3 x 3 systems)."""
+    n = a.shape[-1]
+    vector = b.ndim == 1
+    m = jnp.concatenate([a, b[:, None] if vector else b], axis=1)
+    rows = jnp.arange(n)
+    for k in range(n):
+        pivot = jnp.argmax(jnp.where(rows >= k, jnp.abs(m[:, k]), -1.0))
+        perm = rows.at[k].set(pivot).at[pivot].set(k)
+        m = m[perm]
+        m = m.at[k].set(m[k] / m[k, k])
+        m = m - jnp.where(rows != k, m[:, k], 0.0)[:, None] * m[k][None, :]
+    x = m[:, n:]
+    return x[:, 0] if vector else x
+
+
+def _value_and_jacobians(f, t, y):
+    """(flat y, unravel, f(t, y), df/dy, df/dt) on the flattened state, from one linearisation in (y, t)."""
+    flat, unravel = ravel_pytree(y)
+    n = flat.size
+    g = lambda w: ravel_pytree(f(w[n], unravel(w[:n])))[0]
+    w = jnp.concatenate([flat, jnp.reshape(t, (1,)).astype(flat.dtype)])
+    value, jvp = jax.linearize(g, w)
+    jac = jax.vmap(jvp, out_axes=1)(jnp.eye(n + 1, dtype=flat.dtype))
+    return flat, unravel, value, jac[:, :n], jac[:, n]
+
+
+def linearly_implicit_euler(f: Callable, t, y: Flow, h) -> Flow:
+    """Increment (I - h J)^{-1} h f(t, y), J = df/dy at (t, y) by forward-mode autodiff (first order)."""
+    flat, unravel, fy, jac, _ = _value_and_jacobians(f, t, y)
+    matrix = jnp.eye(flat.size, dtype=flat.dtype) - h * jac
+    return unravel(solve_small(matrix, h * fy))
+
+
+ROS2_GAMMA = 1.0 + 1.0 / math.sqrt(2.0)
+
+
+def rosenbrock2(f: Callable, t, y: Flow, h) -> Flow:
+    """ROS2 (Verwer, Spee, Blom, Hundsdorfer 1999): second order, L-stable, two stages sharing
+    one matrix (I - gamma h J); df/dt enters as for the autonomised system (t as a state).
+
+        (I - g h J) k1 = f(t, y) + g h f_t
+        (I - g h J) k2 = f(t + h, y + h k1) - 2 k1 - g h f_t
+        y+ = y + 3/2 h k1 + 1/2 h k2        (the increment is returned)
+    """
+    flat, unravel, fy, jac, ft = _value_and_jacobians(f, t, y)
+    g = ROS2_GAMMA
+    inverse = solve_small(jnp.eye(flat.size, dtype=flat.dtype) - g * h * jac, jnp.eye(flat.size, dtype=flat.dtype))
+    k1 = inverse @ (fy + g * h * ft)
+    f2 = ravel_pytree(f(t + h, unravel(flat + h * k1)))[0]
+    k2 = inverse @ (f2 - 2.0 * k1 - g * h * ft)
+    return unravel(1.5 * h * k1 + 0.5 * h * k2)
+
+
+INTEGRATORS = {
+    "semi_implicit_euler": semi_implicit_euler,
+    "rk4": rk4,
+    "linearly_implicit_euler": linearly_implicit_euler,
+    "rosenbrock2": rosenbrock2,
+}

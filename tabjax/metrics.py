@@ -1,0 +1,137 @@
+"""Metrics of SPEC section 7, accumulated online in the scan carry (memory O(1) per rollout).
+
+Every sample k (time t_k = k T, k = 0 .. n-1, T the control period, or the integration step of
+continuous loops) contributes with weight T (left rectangle rule; exact for the zero-order-held
+input). Angles are reported in degrees and times in seconds:
+
+- iae = int |e| dt [deg s], ise = int e^2 dt [deg^2 s], itae = int t |e| dt [deg s^2];
+- overshoot_deg (step references): max(0, max_t (alpha - target) sign(target - alpha(0)));
+- settling_time_s: the time after which |e| stays within the band (0.3 deg): the last sample
+  outside plus T; 0 if never outside; tf if outside at the last sample;
+- final_error_deg: mean |e| over the last 2 s; max_error_after_3s_deg: max |e| for t >= 3 s;
+- disturbance_peak_deg: max |e| on [t_d, t_d + 5 s]; disturbance_recovery_s: from t_d until
+  |e| stays below 0.1 deg (0 if it never exceeds it, tf - t_d if it never recovers);
+- effort = int mu^2 dt [N^2 s], max_abs_u [N], tv_u = sum_k |mu_k - mu_{k-1}| [N];
+- max_tde_error = max |F_f - F_hat| [N] (controllers that estimate friction).
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+
+DEG = math.pi / 180.0
+RAD_TO_DEG = 180.0 / math.pi
+
+METRIC_NAMES = (
+    "iae", "ise", "itae", "overshoot_deg", "settling_time_s", "final_error_deg",
+    "max_error_after_3s_deg", "disturbance_peak_deg", "disturbance_recovery_s",
+    "effort", "max_abs_u", "tv_u", "max_tde_error",
+)
+STATUS_NAMES = ("ok", "diverged", "left_model", "nonfinite")
+
+
+class MetricSettings(NamedTuple):
+    """settling_band_rad (0.3 deg), final_window_s (2 s), late_error_after_s (3 s),
+    disturbance_window_s (5 s), recovery_band_rad (0.1 deg)."""
+
+    settling_band_rad: float = 0.3 * DEG
+    final_window_s: float = 2.0
+    late_error_after_s: float = 3.0
+    disturbance_window_s: float = 5.0
+    recovery_band_rad: float = 0.1 * DEG
+
+
+class Accumulator(NamedTuple):
+    """Running sums and extrema (SI units: rad, s, N)."""
+
+    iae: Any
+    ise: Any
+    itae: Any
+    signed_peak: Any
+    last_outside_end: Any
+    outside_now: Any
+    final_abs_sum: Any
+    final_count: Any
+    max_error_late: Any
+    disturbance_peak: Any
+    last_above_end: Any
+    above_now: Any
+    effort: Any
+    max_abs_u: Any
+    tv_u: Any
+    mu_last: Any
+    max_tde_error: Any
+
+
+ACCUMULATOR_DTYPE = jnp.float64
+
+
+def init() -> Accumulator:
+    """All zeros (signed_peak starts at -inf so that any sample replaces it). Accumulators are
+    float64 whatever the rollout's dtype: a float32 sum of 2e6 small terms drifts."""
+    dtype = ACCUMULATOR_DTYPE
+    z = jnp.zeros((), dtype)
+    fields = {name: z for name in Accumulator._fields}
+    fields["signed_peak"] = jnp.full((), -jnp.inf, dtype)
+    fields["outside_now"] = jnp.zeros((), bool)
+    fields["above_now"] = jnp.zeros((), bool)
+    return Accumulator(**fields)
+
+
+def update(acc: Accumulator, s: MetricSettings, active, t, dt, tf, e, overshoot_sign, alpha, target,
+           mu, friction_error, disturbance_start) -> Accumulator:
+    """Add sample (t, e [rad], alpha [rad], mu [N], F_f - F_hat [N]) if ``active``; weight dt [s]."""
+    f64 = lambda x: jnp.asarray(x, ACCUMULATOR_DTYPE)
+    t, dt, tf, e, alpha, target, mu, friction_error = map(f64, (t, dt, tf, e, alpha, target, mu, friction_error))
+    w = jnp.where(active, dt, 0.0)
+    abs_e = jnp.abs(e)
+    pick = lambda new, old: jnp.where(active, new, old)
+    outside = abs_e > s.settling_band_rad
+    in_final = t >= tf - s.final_window_s
+    late = t >= s.late_error_after_s
+    in_dist = (t >= disturbance_start) & (t <= disturbance_start + s.disturbance_window_s)
+    above = (abs_e >= s.recovery_band_rad) & (t >= disturbance_start)
+    first = acc.signed_peak == -jnp.inf  # first sample: no previous mu for tv_u
+    return Accumulator(
+        iae=acc.iae + w * abs_e,
+        ise=acc.ise + w * e**2,
+        itae=acc.itae + w * t * abs_e,
+        signed_peak=pick(jnp.maximum(acc.signed_peak, (alpha - target) * overshoot_sign), acc.signed_peak),
+        last_outside_end=pick(jnp.where(outside, t + dt, acc.last_outside_end), acc.last_outside_end),
+        outside_now=pick(outside, acc.outside_now),
+        final_abs_sum=acc.final_abs_sum + jnp.where(active & in_final, abs_e, 0.0),
+        final_count=acc.final_count + jnp.where(active & in_final, 1.0, 0.0),
+        max_error_late=pick(jnp.where(late, jnp.maximum(acc.max_error_late, abs_e), acc.max_error_late), acc.max_error_late),
+        disturbance_peak=pick(jnp.where(in_dist, jnp.maximum(acc.disturbance_peak, abs_e), acc.disturbance_peak), acc.disturbance_peak),
+        last_above_end=pick(jnp.where(above, t + dt, acc.last_above_end), acc.last_above_end),
+        above_now=pick(above, acc.above_now),
+        effort=acc.effort + w * mu**2,
+        max_abs_u=pick(jnp.maximum(acc.max_abs_u, jnp.abs(mu)), acc.max_abs_u),
+        tv_u=acc.tv_u + jnp.where(active & ~first, jnp.abs(mu - acc.mu_last), 0.0),
+        mu_last=pick(mu, acc.mu_last),
+        max_tde_error=pick(jnp.maximum(acc.max_tde_error, jnp.abs(friction_error)), acc.max_tde_error),
+    )
+
+
+def finalize(acc: Accumulator, tf, disturbance_start, names) -> dict:
+    """The metrics in reporting units (deg, s, N), restricted to ``names``."""
+    settling = jnp.where(acc.outside_now, tf, acc.last_outside_end)
+    recovery_end = jnp.where(acc.above_now, tf, acc.last_above_end)
+    out = {
+        "iae": acc.iae * RAD_TO_DEG,
+        "ise": acc.ise * RAD_TO_DEG**2,
+        "itae": acc.itae * RAD_TO_DEG,
+        "overshoot_deg": jnp.maximum(acc.signed_peak, 0.0) * RAD_TO_DEG,
+        "settling_time_s": jnp.minimum(settling, tf),
+        "final_error_deg": acc.final_abs_sum / jnp.maximum(acc.final_count, 1.0) * RAD_TO_DEG,
+        "max_error_after_3s_deg": acc.max_error_late * RAD_TO_DEG,
+        "disturbance_peak_deg": acc.disturbance_peak * RAD_TO_DEG,
+        "disturbance_recovery_s": jnp.clip(recovery_end - disturbance_start, 0.0, None),
+        "effort": acc.effort,
+        "max_abs_u": acc.max_abs_u,
+        "tv_u": acc.tv_u,
+        "max_tde_error": acc.max_tde_error,
+    }
+    return {name: out[name] for name in names}

@@ -1,0 +1,110 @@
+"""``python -m tabjax.paper``: the paper's section-5 experiments for the four controllers.
+
+Writes metrics.json, the figures fig4..fig8 and claims.md into results/paper/ (or --out DIR).
+Each controller runs at its converged settings (tabjax.experiments.PAPER_SETTINGS).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import tabjax  # noqa: F401  (enables float64)
+from tabjax import claims as claims_mod
+from tabjax import cli, experiments, metrics, plots
+from tabjax.controllers import PAPER_ORDER
+from tabjax.rollout import rollout
+
+RAD_TO_DEG = 180.0 / math.pi
+TRAJECTORY_POINTS = 2000
+QUICK_FINAL_TIME_S = 4.0
+
+
+def run_experiment(experiment: str, controller: str, final_time_s=None):
+    """One rollout with a decimated trajectory: (metrics dict of floats, status name, trajectory
+    dict of numpy arrays in deg/s, settings dict)."""
+    settings = experiments.PAPER_SETTINGS[controller]
+    cfg, params = experiments.build(experiment, controller, final_time_s=final_time_s, record_every=1)
+    record_every = max(1, cfg.n_steps // TRAJECTORY_POINTS)
+    cfg, params = experiments.build(experiment, controller, final_time_s=final_time_s, record_every=record_every)
+    result = rollout(cfg, params)
+    values = {name: float(v) for name, v in result.metrics.items()}
+    tr = result.trajectory
+    traj = {
+        "t": np.asarray(tr.t),
+        "alpha_deg": np.asarray(tr.alpha) * RAD_TO_DEG,
+        "alpha_ref_deg": np.asarray(tr.alpha_ref) * RAD_TO_DEG,
+        "error_deg": (np.asarray(tr.alpha_ref) - np.asarray(tr.alpha)) * RAD_TO_DEG,
+        "mu": np.asarray(tr.mu),
+    }
+    info = settings.as_dict()
+    gains = params.gains
+    info = {
+        "control_period_s": info["control_period_s"],
+        "plant_step_s": info["plant_step_s"],
+        "integrator": info["integrator"],
+        "dtype": info["dtype"],
+        "accel_measurement": info["accel_measurement"] if controller == "afsmc" else None,
+        "boundary_layer": float(gains.boundary_layer) if hasattr(gains, "boundary_layer") else None,
+        "loop": info["loop"],
+        "startup_steps": info["startup_steps"],
+    }
+    return values, metrics.STATUS_NAMES[int(result.status)], traj, info
+
+
+def run_all(final_time_s=None, progress=True):
+    """All experiments x controllers: (metrics, settings, trajectories) nested dicts."""
+    names = list(experiments.EXPERIMENTS)
+    bar = cli.Progress(len(names) * len(PAPER_ORDER), "paper: ") if progress else None
+    all_metrics, all_settings, all_traj = {}, {}, {}
+    for exp in names:
+        all_metrics[exp], all_settings[exp], all_traj[exp] = {}, {}, {}
+        for ctrl in PAPER_ORDER:
+            values, status, traj, info = run_experiment(exp, ctrl, final_time_s)
+            values["status"] = status
+            all_metrics[exp][ctrl], all_settings[exp][ctrl], all_traj[exp][ctrl] = values, info, traj
+            if bar:
+                bar.step(f"{exp} / {ctrl}: {status}, iae {values['iae']:.4g} deg s")
+    return all_metrics, all_settings, all_traj
+
+
+def write_outputs(out_dir: Path, all_metrics, all_settings, all_traj, final_time_s, quick, wall_s):
+    """metrics.json, figures and claims.md (staged, then moved into out_dir)."""
+    with cli.staged_output(out_dir) as stage:
+        cli.write_json(stage / "metrics.json", {"experiments": all_metrics, "settings": all_settings,
+                                                 "final_time_s": final_time_s, "quick": quick})
+        for name, exp in experiments.EXPERIMENTS.items():
+            events = {"varying_friction": claims_mod.SWITCH_TIMES_S, "disturbance": (10.0, 11.0)}.get(name, ())
+            plots.response_figure(stage / exp.figure, f"{name}: {exp.description}", all_traj[name],
+                                  events=[e for e in events if e < final_time_s])
+        judged = claims_mod.evaluate(all_metrics, all_traj, final_time_s)
+        header = (f"Measured by `python -m tabjax.paper` in {wall_s:.0f} s (tf = {final_time_s:g} s"
+                  + (", quick run" if quick else "") + "). Settings per controller are in metrics.json.")
+        cli.write_text(stage / "claims.md", claims_mod.to_markdown(judged, header))
+    return judged
+
+
+def main(argv=None):
+    """Entry point of ``python -m tabjax.paper``."""
+    parser = argparse.ArgumentParser(prog="python -m tabjax.paper", description=__doc__.splitlines()[0])
+    cli.add_common(parser, "results/paper")
+    args = parser.parse_args(argv)
+    quick = args.quick or cli.quick_from_env()
+    out_dir = Path(args.out or "results/paper")
+    cli.check_writable(out_dir)
+    tf = QUICK_FINAL_TIME_S if quick else 20.0
+    start = time.perf_counter()
+    all_metrics, all_settings, all_traj = run_all(final_time_s=tf)
+    wall = time.perf_counter() - start
+    judged = write_outputs(out_dir, all_metrics, all_settings, all_traj, tf, quick, wall)
+    for c in judged:
+        print(f"claim {c.number}: {c.verdict}")
+    print(f"wrote {out_dir}/metrics.json, figures and claims.md in {time.perf_counter() - start:.1f} s")
+
+
+if __name__ == "__main__":
+    sys.exit(cli.main_wrapper(main))

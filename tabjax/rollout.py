@@ -1,0 +1,439 @@
+"""The sampled-data closed loop under ``lax.scan``: one jitted program serves any parameter values.
+
+Static structure lives in :class:`LoopConfig` (which controller, friction family, reference
+family, loop kind, integrator, number of steps, acceleration measurement, dtype...). Every
+number lives in the :class:`Params` pytree, so new values never retrace and ``jax.vmap`` can
+batch any leaf (``simulate_batch``).
+
+Loops:
+- ``sampled``: the controller runs every T = ``timing.control_period_s`` and its input is held
+  (zero-order hold) while the plant (and any friction state) is integrated with ``substeps``
+  steps of T / substeps.
+- ``continuous``: a continuous-time controller (the comparators) is integrated together with the
+  plant as one ODE, ``substeps`` integrator steps per sample; metrics are sampled every T.
+
+Each rollout carries a status (ok, diverged, left_model, nonfinite). A rollout whose state
+leaves the valid range (alpha <= alpha_min or >= alpha_max), whose rate exceeds max_rate or
+whose state is non-finite is flagged at the first sample where that happens and frozen there:
+its metrics stop accumulating and never produce NaN.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from tabjax import controllers, frictions, integrators, metrics, plant, references, sensors
+from tabjax.controllers import Measurement
+from tabjax.integrators import Flow
+from tabjax.metrics import MetricSettings
+from tabjax.plant import PlantParams
+from tabjax.sensors import SensorParams
+
+DEG = math.pi / 180.0
+STATUS_CODES = {name: code for code, name in enumerate(metrics.STATUS_NAMES)}
+
+
+class Pulse(NamedTuple):
+    """An extra constant force ``magnitude`` [N] added to F_f on [start_s, start_s + duration_s) [s]."""
+
+    start_s: float = 10.0
+    duration_s: float = 1.0
+    magnitude: float = 1.0
+
+
+class InitialState(NamedTuple):
+    """alpha(0) [rad] and alpha_dot(0) [rad/s] (paper: 5 deg at rest)."""
+
+    alpha_rad: float = 5.0 * DEG
+    alpha_dot_rad_s: float = 0.0
+
+
+class Timing(NamedTuple):
+    """control_period_s: T [s] (the sample interval of metrics in continuous loops);
+    final_time_s: tf [s]; metrics integrate over [0, tf)."""
+
+    control_period_s: float = 1e-5
+    final_time_s: float = 20.0
+
+
+class Limits(NamedTuple):
+    """Validity range: alpha_min_rad (0.5 deg) < alpha < alpha_max_rad (180 deg) keeps the rollout
+    in the constant-curvature model; |alpha_dot| > max_rate_rad_s (1e4 deg/s) counts as diverged."""
+
+    alpha_min_rad: float = 0.5 * DEG
+    alpha_max_rad: float = 180.0 * DEG
+    max_rate_rad_s: float = 1e4 * DEG
+
+
+class Params(NamedTuple):
+    """Every number of a rollout. ``plant`` is the true plant, ``nominal`` the controller's model."""
+
+    plant: PlantParams
+    nominal: PlantParams
+    friction: Any
+    disturbance: Pulse
+    reference: Any
+    gains: Any
+    sensor: SensorParams
+    initial: InitialState
+    timing: Timing
+    limits: Limits
+    metrics: MetricSettings
+
+
+LOOPS = ("sampled", "continuous")
+DTYPES = ("float32", "float64")
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    """The static structure of a rollout (hashable; a new config compiles a new program).
+
+    n_steps: number of samples (tf / T); substeps: plant steps per sample; record_every: keep
+    every n-th sample in the trajectory (0: metrics only; samples 0, n, 2n, ...); unroll: lax.scan unroll factor;
+    startup_steps: continuous loops only, K first steps that grow geometrically by
+    STARTUP_GROWTH from about T / 1.1^K up to T, so that fast initial transients (the PID's
+    M / Kd = 5e-5 s at 5 deg) are resolved; see :func:`sample_time`.
+    """
+
+    controller: str
+    n_steps: int
+    reference: str = "step"
+    friction: str = "sinusoid"
+    loop: str = "sampled"
+    substeps: int = 1
+    integrator: str = "semi_implicit_euler"
+    accel_measurement: str = "ideal"
+    sensor_noise: bool = False
+    disturbance: bool = False
+    record_every: int = 0
+    dtype: str = "float64"
+    unroll: int = 1
+    startup_steps: int = 0
+
+    def __post_init__(self):
+        controllers.get(self.controller)
+        frictions.get(self.friction)
+        references.get(self.reference)
+        _check_choice("loop", self.loop, LOOPS)
+        _check_choice("integrator", self.integrator, tuple(integrators.INTEGRATORS))
+        _check_choice("accel_measurement", self.accel_measurement, sensors.ACCEL_MODES)
+        _check_choice("dtype", self.dtype, DTYPES)
+        for name in ("n_steps", "substeps", "unroll"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
+        if not isinstance(self.record_every, int) or self.record_every < 0:
+            raise ValueError(f"record_every: must be an integer >= 0, got {self.record_every!r}")
+        if not isinstance(self.startup_steps, int) or self.startup_steps < 0:
+            raise ValueError(f"startup_steps: must be an integer >= 0, got {self.startup_steps!r}")
+        if self.startup_steps and self.loop != "continuous":
+            raise ValueError("startup_steps: only continuous loops take a graded start")
+        if self.loop == "continuous":
+            if not controllers.get(self.controller).continuous:
+                raise ValueError(f"loop: controller {self.controller!r} has no continuous-time form; use 'sampled'")
+            if self.sensor_noise:
+                raise ValueError("sensor_noise: only sampled loops take sensor noise")
+
+    @property
+    def metric_names(self) -> tuple:
+        """The SPEC section 7 metrics that apply to this structure."""
+        skip = set()
+        if not references.get(self.reference).is_step:
+            skip.add("overshoot_deg")
+        if not self.disturbance:
+            skip |= {"disturbance_peak_deg", "disturbance_recovery_s"}
+        if not (controllers.get(self.controller).estimates_friction and self.loop == "sampled"):
+            skip.add("max_tde_error")
+        return tuple(name for name in metrics.METRIC_NAMES if name not in skip)
+
+
+STARTUP_GROWTH = 1.1
+
+
+def _startup_periods(startup_steps: int) -> int:
+    """m: the graded start replaces the first m uniform periods (m = 10 for K = 72)."""
+    r = STARTUP_GROWTH
+    return max(1, round((1.0 - r ** (-startup_steps)) / (r - 1.0)))
+
+
+def startup_duration(startup_steps: int, period_s):
+    """Time covered by the graded start [s]: exactly m T, so later samples lie on the grid j T."""
+    return _startup_periods(startup_steps) * period_s if startup_steps else 0.0 * period_s
+
+
+def sample_time(startup_steps: int, k, period_s):
+    """(t_k, h_k): time [s] of sample k and the step that follows it. Uniform (k T, T) without a
+    graded start. With one of K steps, h_k = c T 1.1^(k-K) for k < K (c ~ 1 scales their sum to
+    m T), then T, and t_k = (k - K + m) T, so that the samples after the start lie on the same
+    grid as without it (reference corners at multiples of T stay sampled)."""
+    kk = k.astype(jnp.result_type(period_s))
+    if not startup_steps:
+        return kk * period_s, period_s
+    r, K, m = STARTUP_GROWTH, startup_steps, _startup_periods(startup_steps)
+    scale = m * (r - 1.0) / (1.0 - r ** (-K))
+    early = kk < K
+    h = jnp.where(early, scale * period_s * r ** jnp.minimum(kk - K, 0.0), period_s)
+    t_early = scale * period_s * r ** (-K) * (r**kk - 1.0) / (r - 1.0)
+    t = jnp.where(early, t_early, (kk - K + m) * period_s)
+    return t, h
+
+
+def _check_choice(field, value, allowed):
+    if value not in allowed:
+        raise ValueError(f"{field}: must be one of {', '.join(allowed)}; got {value!r}")
+
+
+class Trajectory(NamedTuple):
+    """Decimated samples (SI): t [s], alpha, alpha_ref [rad], alpha_dot [rad/s], mu, friction,
+    friction_estimate [N]."""
+
+    t: Any
+    alpha: Any
+    alpha_ref: Any
+    alpha_dot: Any
+    mu: Any
+    friction: Any
+    friction_estimate: Any
+
+
+class RolloutResult(NamedTuple):
+    """metrics: {name: value} in reporting units (deg, s, N); status: code of STATUS_NAMES;
+    trajectory: a Trajectory or None; final_flow: the last valid plant state."""
+
+    metrics: dict
+    status: Any
+    trajectory: Optional[Trajectory]
+    final_flow: Flow
+
+
+class _Carry(NamedTuple):
+    k: Any
+    flow: Flow
+    alpha_compensation: Any
+    controller: Any
+    mu: Any
+    rate_prev: Any
+    status: Any
+    acc: metrics.Accumulator
+
+
+def _total_friction(cfg, model, params, fstate, t, alpha, alpha_dot):
+    force = model.force(params.friction, fstate, t, alpha, alpha_dot)
+    if cfg.disturbance:
+        d = params.disturbance
+        force = force + jnp.where((t >= d.start_s) & (t < d.start_s + d.duration_s), d.magnitude, 0.0)
+    return force
+
+
+def _status(params, flow, mu):
+    leaves = jax.tree_util.tree_leaves((flow, mu))
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    lim = params.limits
+    left = (flow.alpha <= lim.alpha_min_rad) | (flow.alpha >= lim.alpha_max_rad)
+    diverged = jnp.abs(flow.alpha_dot) > lim.max_rate_rad_s
+    code = jnp.where(diverged, STATUS_CODES["diverged"], STATUS_CODES["ok"])
+    code = jnp.where(left, STATUS_CODES["left_model"], code)
+    return jnp.where(finite, code, STATUS_CODES["nonfinite"]).astype(jnp.int32)
+
+
+def _where_tree(cond, new, old):
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(cond, a, b), new, old)
+
+
+def _advance(cfg, f, t, flow, compensation, period):
+    """Integrate over one sample: ``substeps`` steps of period / substeps. alpha is summed with
+    Kahan compensation in float32 (``compensation`` is its running term)."""
+    increment = integrators.INTEGRATORS[cfg.integrator]
+    h = period / cfg.substeps
+    compensated = cfg.dtype == "float32"
+
+    def one(i, state):
+        y, comp = state
+        dy = increment(f, t + i * h, y, h)
+        if compensated:
+            return integrators.add(y, dy, comp)
+        return integrators.add(y, dy), comp
+
+    if cfg.substeps == 1:
+        return one(0, (flow, compensation))
+    return lax.fori_loop(0, cfg.substeps, one, (flow, compensation))
+
+
+def _make_body(cfg: LoopConfig, params: Params, prepared):
+    ctrl = controllers.get(cfg.controller)
+    fmodel = frictions.get(cfg.friction)
+    rmodel = references.get(cfg.reference)
+    dtype = jnp.dtype(cfg.dtype)
+    T = params.timing.control_period_s
+    tf = params.timing.final_time_s
+    target = params.reference.target_rad if rmodel.is_step else jnp.zeros((), dtype)
+    overshoot_sign = jnp.sign(target - params.initial.alpha_rad)
+    friction = lambda fstate, t, a, v: _total_friction(cfg, fmodel, params, fstate, t, a, v)
+
+    def body(c: _Carry):
+        t, dt = sample_time(cfg.startup_steps, c.k, T)
+        alive = c.status == STATUS_CODES["ok"]
+        ref = rmodel.evaluate(params.reference, t)
+        y = c.flow
+        if cfg.loop == "sampled":
+            fstate = y.extra
+            force = friction(fstate, t, y.alpha, y.alpha_dot)
+            alpha_m, rate_m = sensors.measure(params.sensor, c.k, y.alpha, y.alpha_dot, cfg.sensor_noise)
+            if cfg.accel_measurement == "ideal":
+                accel = plant.acceleration(params.plant, y.alpha, y.alpha_dot, c.mu, force)
+            else:
+                accel = jnp.where(c.k > 0, (rate_m - c.rate_prev) / T, 0.0)
+            meas = Measurement(t, alpha_m, rate_m, accel)
+            cstate, mu, f_hat = ctrl.step(prepared, params.nominal, c.controller, meas, ref, T)
+
+            def f(tt, z):
+                a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, mu, friction(z.extra, tt, z.alpha, z.alpha_dot))
+                return Flow(z.alpha_dot, a, fmodel.rate(params.friction, z.extra, tt, z.alpha, z.alpha_dot))
+
+            new_flow, new_comp = _advance(cfg, f, t, y, c.alpha_compensation, T)
+            new_cstate = cstate
+        else:
+            fstate, cstate0 = y.extra
+            force = friction(fstate, t, y.alpha, y.alpha_dot)
+            rate_m = y.alpha_dot
+            meas = Measurement(t, y.alpha, y.alpha_dot, jnp.zeros_like(t))
+            mu = ctrl.output(prepared, params.nominal, cstate0, meas, ref)
+            f_hat = force
+
+            def f(tt, z):
+                fs, cs = z.extra
+                r = rmodel.evaluate(params.reference, tt)
+                m = Measurement(tt, z.alpha, z.alpha_dot, jnp.zeros_like(tt))
+                u = ctrl.output(prepared, params.nominal, cs, m, r)
+                a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, u, friction(fs, tt, z.alpha, z.alpha_dot))
+                extra = (fmodel.rate(params.friction, fs, tt, z.alpha, z.alpha_dot),
+                         ctrl.rate(prepared, params.nominal, cs, m, r))
+                return Flow(z.alpha_dot, a, extra)
+
+            new_flow, new_comp = _advance(cfg, f, t, y, c.alpha_compensation, dt)
+            new_cstate = c.controller
+
+        e = ref.alpha - y.alpha
+        active = alive & (t < tf)
+        acc = metrics.update(c.acc, params.metrics, active, t, dt, tf, e, overshoot_sign, y.alpha, target,
+                             mu, force - f_hat, params.disturbance.start_s)
+        new_status = _status(params, new_flow, mu)
+        keep = alive & (new_status == STATUS_CODES["ok"])
+        record = Trajectory(t, y.alpha, ref.alpha, y.alpha_dot, mu, force, f_hat)
+        carry = _Carry(
+            k=c.k + 1,
+            flow=_where_tree(keep, new_flow, y),
+            alpha_compensation=jnp.where(keep, new_comp, c.alpha_compensation),
+            controller=_where_tree(keep, new_cstate, c.controller),
+            mu=jnp.where(keep, mu, c.mu),
+            rate_prev=rate_m,
+            status=jnp.where(alive, new_status, c.status),
+            acc=acc,
+        )
+        return carry, record
+
+    return body
+
+
+def _cast(tree, dtype):
+    return jax.tree_util.tree_map(
+        lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.result_type(x), jnp.floating) else x, tree)
+
+
+def _initial_carry(cfg, params, prepared):
+    ctrl = controllers.get(cfg.controller)
+    fmodel = frictions.get(cfg.friction)
+    dtype = jnp.dtype(cfg.dtype)
+    fstate = _cast(fmodel.init(params.friction), dtype)
+    cstate = _cast(ctrl.init(prepared, params.nominal), dtype)
+    extra = fstate if cfg.loop == "sampled" else (fstate, cstate)
+    zero = jnp.zeros((), dtype)
+    flow = Flow(params.initial.alpha_rad, params.initial.alpha_dot_rad_s, extra)
+    return _Carry(k=jnp.zeros((), jnp.int32), flow=flow, alpha_compensation=zero, controller=cstate, mu=zero,
+                  rate_prev=zero, status=jnp.zeros((), jnp.int32), acc=metrics.init())
+
+
+def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
+    params = _cast(params, jnp.dtype(cfg.dtype))
+    ctrl = controllers.get(cfg.controller)
+    prepared = ctrl.prepare(params.gains, params.nominal)
+    body = _make_body(cfg, params, prepared)
+    carry = _initial_carry(cfg, params, prepared)
+
+    def plain(c, _):
+        return body(c)[0], None
+
+    if cfg.record_every:
+        def chunk(c, _):
+            c, record = body(c)
+            c, _ = lax.scan(plain, c, None, length=cfg.record_every - 1, unroll=cfg.unroll)
+            return c, record
+
+        carry, trajectory = lax.scan(chunk, carry, None, length=cfg.n_steps // cfg.record_every)
+        tail = cfg.n_steps % cfg.record_every
+        if tail:
+            carry, _ = lax.scan(plain, carry, None, length=tail, unroll=cfg.unroll)
+    else:
+        carry, _ = lax.scan(plain, carry, None, length=cfg.n_steps, unroll=cfg.unroll)
+        trajectory = None
+    values = metrics.finalize(carry.acc, params.timing.final_time_s, params.disturbance.start_s, cfg.metric_names)
+    flow = carry.flow
+    return RolloutResult(values, carry.status, trajectory, Flow(flow.alpha, flow.alpha_dot))
+
+
+rollout = jax.jit(_rollout, static_argnums=0)
+rollout.__doc__ = """Jitted rollout(config, params) -> RolloutResult; config static, params any pytree of values."""
+
+
+def simulate(cfg: LoopConfig, params: Params) -> RolloutResult:
+    """One rollout with input validation (ValueError naming the field and its range)."""
+    from tabjax.validation import validate_params
+
+    validate_params(params)
+    return rollout(cfg, params)
+
+
+def get_leaf(tree, path: str):
+    """The leaf (or sub-tree) of ``tree`` at a dotted path such as ``"gains.a"`` or ``"plant.m"``."""
+    node = tree
+    for part in path.split("."):
+        if not hasattr(node, "_fields") or part not in node._fields:
+            known = ", ".join(getattr(node, "_fields", ()))
+            raise ValueError(f"{path}: no field {part!r} here; known: {known}")
+        node = getattr(node, part)
+    return node
+
+
+def set_leaf(tree, path: str, value):
+    """A copy of ``tree`` with the leaf at dotted ``path`` replaced by ``value``."""
+    get_leaf(tree, path)  # names the whole path if it does not exist
+
+    def replace(node, parts):
+        head = parts[0]
+        new = value if len(parts) == 1 else replace(getattr(node, head), parts[1:])
+        return node._replace(**{head: new})
+
+    return replace(tree, path.split("."))
+
+
+def simulate_batch(cfg: LoopConfig, params: Params, batched: dict) -> RolloutResult:
+    """Rollouts over a batch: ``batched`` maps dotted leaf paths to 1-D arrays of equal length;
+    every other leaf is shared. Returns a RolloutResult whose arrays have a leading batch axis."""
+    from tabjax.validation import validate_params
+
+    sizes = {path: len(values) for path, values in batched.items()}
+    if len(set(sizes.values())) > 1:
+        raise ValueError(f"batched: all arrays must have the same length, got {sizes}")
+    for path, values in batched.items():
+        params = set_leaf(params, path, jnp.asarray(values))
+    validate_params(params)
+    axes = jax.tree_util.tree_map(lambda _: None, params)
+    for path in batched:
+        axes = set_leaf(axes, path, 0)
+    return jax.vmap(lambda p: rollout(cfg, p), in_axes=(axes,))(params)

@@ -1,0 +1,47 @@
+"""What the controller measures: angle and rate with optional noise and quantisation, and the
+acceleration alpha_ddot_meas used by the time-delay friction estimate (paper eq. 16).
+
+Acceleration measurement modes (a static choice of the rollout config):
+
+- ``ideal``: the plant's true acceleration at the sampling instant t_k, under the input held over
+  the last period (the left limit t_k^-). With an exact nominal model the estimate then equals
+  the true friction F_f(t_k) (the ideal time-delay estimate).
+- ``backward_difference``: (alpha_dot_meas[k] - alpha_dot_meas[k-1]) / T, the average
+  acceleration over the last period seen through the (noisy, quantised) rate sensor, as a real
+  implementation would compute it. At k = 0 there is no previous sample and it is 0.
+"""
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+ACCEL_MODES = ("ideal", "backward_difference")
+
+
+class SensorParams(NamedTuple):
+    """Gaussian noise std of alpha [rad] and alpha_dot [rad/s] (used when the config enables
+    sensor noise), quantisation steps [rad], [rad/s] (0 = none), and the PRNG key of the noise."""
+
+    alpha_noise_std_rad: float = 0.0
+    rate_noise_std_rad_s: float = 0.0
+    alpha_quantum_rad: float = 0.0
+    rate_quantum_rad_s: float = 0.0
+    key: Any = (0, 0)
+
+
+def quantize(x, quantum):
+    """Round x to the nearest multiple of quantum (no rounding where quantum <= 0)."""
+    safe = jnp.where(quantum > 0, quantum, 1.0)
+    return jnp.where(quantum > 0, jnp.round(x / safe) * safe, x)
+
+
+def measure(p: SensorParams, k, alpha, alpha_dot, noisy: bool):
+    """Measured (alpha [rad], alpha_dot [rad/s]) at sample k; noise from fold_in(key, k)."""
+    if noisy:
+        key = jax.random.fold_in(jnp.asarray(p.key, jnp.uint32), k)
+        n_alpha, n_rate = jax.random.normal(key, (2,), dtype=jnp.result_type(alpha))
+        alpha = alpha + p.alpha_noise_std_rad * n_alpha
+        alpha_dot = alpha_dot + p.rate_noise_std_rad_s * n_rate
+    return quantize(alpha, p.alpha_quantum_rad), quantize(alpha_dot, p.rate_quantum_rad_s)

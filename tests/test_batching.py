@@ -1,0 +1,66 @@
+"""One compiled program serves any parameter values; vmap over a leaf equals separate runs."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import tabjax as tj
+from tabjax.experiments import Settings
+from tabjax.rollout import rollout
+
+SETTINGS = Settings(2e-5, 2e-5)
+
+
+def _short(controller="afsmc", settings=SETTINGS):
+    return tj.build("tracking_step", controller, settings, final_time_s=0.05)
+
+
+def test_new_values_never_retrace():
+    cfg, p = _short()
+    first = rollout(cfg, p)
+    jax.block_until_ready(first.metrics)
+    size = rollout._cache_size()
+    variants = [
+        tj.set_leaf(p, "gains.a", 7.0),
+        tj.set_leaf(p, "plant.m", 0.02),
+        tj.set_leaf(p, "nominal.E", 1e6),
+        tj.set_leaf(p, "friction.amplitude", 3.0),
+        tj.set_leaf(p, "gains.fuzzy.alpha_sigma_deg", 2.0),
+        tj.set_leaf(p, "timing.control_period_s", 1.9e-5),
+        tj.set_leaf(p, "initial.alpha_rad", 0.1),
+    ]
+    iaes = set()
+    for q in variants:
+        iaes.add(float(rollout(cfg, q).metrics["iae"]))
+    assert rollout._cache_size() == size
+    assert len(iaes) == len(variants)  # every new value was used
+
+
+def test_vmap_over_a_gain_equals_separate_runs():
+    cfg, p = _short()
+    values = np.array([2.0, 5.0, 8.0, 11.0])
+    batch = tj.simulate_batch(cfg, p, {"gains.a": values})
+    for i, a in enumerate(values):
+        single = tj.simulate(cfg, tj.set_leaf(p, "gains.a", float(a)))
+        for name, v in single.metrics.items():
+            np.testing.assert_allclose(float(batch.metrics[name][i]), float(v), rtol=1e-12, atol=1e-12)
+        assert int(batch.status[i]) == int(single.status)
+
+
+def test_vmap_over_a_plant_parameter_equals_separate_runs():
+    cfg, p = _short("pid", tj.PAPER_SETTINGS["pid"])
+    values = np.array([0.005, 0.01, 0.02])
+    batch = tj.simulate_batch(cfg, p, {"plant.m": values})
+    for i, m in enumerate(values):
+        single = tj.simulate(cfg, tj.set_leaf(p, "plant.m", float(m)))
+        for name, v in single.metrics.items():
+            np.testing.assert_allclose(float(batch.metrics[name][i]), float(v), rtol=1e-12, atol=1e-12)
+
+
+def test_nested_vmap_over_two_leaves():
+    cfg, p = _short()
+    amps = jnp.array([0.5, 1.0, 2.0])
+    masses = jnp.array([0.008, 0.012])
+    run = lambda a, m: rollout(cfg, tj.set_leaf(tj.set_leaf(p, "friction.amplitude", a), "plant.m", m)).metrics["iae"]
+    grid = jax.vmap(jax.vmap(run, (None, 0)), (0, None))(amps, masses)
+    assert grid.shape == (3, 2)
+    np.testing.assert_allclose(float(grid[2, 1]), float(run(2.0, 0.012)), rtol=1e-12)

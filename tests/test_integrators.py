@@ -1,0 +1,71 @@
+"""Integrators: convergence orders on an oscillator, stability on a stiff problem, small solves."""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tabjax import integrators
+from tabjax.integrators import Flow
+
+
+def oscillator(t, y):
+    return Flow(y.alpha_dot, -y.alpha, ())
+
+
+def integrate(name, f, y0, h, n):
+    step = integrators.INTEGRATORS[name]
+
+    def body(y, i):
+        return integrators.add(y, step(f, i * h, y, h)), None
+
+    return jax.lax.scan(body, y0, jnp.arange(n))[0]
+
+
+@pytest.mark.parametrize("name,order", [("semi_implicit_euler", 1), ("rk4", 4), ("linearly_implicit_euler", 1),
+                                        ("rosenbrock2", 2)])
+def test_convergence_order_on_harmonic_oscillator(name, order):
+    y0 = Flow(jnp.asarray(1.0), jnp.asarray(0.0), ())
+    errors = []
+    for n in (200, 400, 800):
+        y = integrate(name, oscillator, y0, 2.0 / n, n)
+        errors.append(abs(float(y.alpha) - math.cos(2.0)))
+    observed = math.log2(errors[1] / errors[2])
+    assert abs(observed - order) < 0.25, (name, errors, observed)
+
+
+@pytest.mark.parametrize("name,tol", [("linearly_implicit_euler", 2e-2), ("rosenbrock2", 1e-4)])
+def test_l_stable_methods_handle_stiff_relaxation(name, tol):
+    # y' = -1e6 (y - cos t) with h = 0.01: explicit methods blow up, L-stable ones track cos t
+    # (linearly implicit Euler freezes t within a step: first-order lag h sin t ~ 8e-3)
+    def f(t, y):
+        return Flow(-1e6 * (y.alpha - jnp.cos(t)), jnp.zeros_like(y.alpha_dot), ())
+
+    y = integrate(name, f, Flow(jnp.asarray(0.0), jnp.asarray(0.0), ()), 0.01, 100)
+    assert abs(float(y.alpha) - math.cos(1.0)) < tol
+
+
+def test_solve_small_matches_numpy_with_pivoting():
+    rng = np.random.default_rng(1)
+    for n in (2, 3, 4, 5):
+        for _ in range(20):
+            a = rng.normal(size=(n, n))
+            a[0, 0] = 0.0  # forces a row exchange
+            b = rng.normal(size=n)
+            np.testing.assert_allclose(np.asarray(integrators.solve_small(jnp.asarray(a), jnp.asarray(b))),
+                                       np.linalg.solve(a, b), rtol=1e-9, atol=1e-9)
+    a = rng.normal(size=(3, 3))
+    np.testing.assert_allclose(np.asarray(integrators.solve_small(jnp.asarray(a), jnp.eye(3))), np.linalg.inv(a), rtol=1e-9)
+
+
+def test_kahan_addition_keeps_tiny_increments_in_float32():
+    y = Flow(jnp.float32(0.35), jnp.float32(0.0), ())
+    comp = jnp.float32(0.0)
+    plain = y
+    dy = Flow(jnp.float32(1e-8), jnp.float32(0.0), ())
+    for _ in range(1000):
+        y, comp = integrators.add(y, dy, comp)
+        plain = integrators.add(plain, dy)
+    assert float(plain.alpha) == float(np.float32(0.35))  # every increment lost
+    assert abs((float(y.alpha) + float(comp)) - (0.35 + 1e-5)) < 1e-7

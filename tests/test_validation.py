@@ -1,0 +1,78 @@
+"""Bad input raises ValueError naming the field and its allowed range, before any compilation."""
+import math
+
+import pytest
+
+import tabjax as tj
+from tabjax.experiments import Settings
+from tabjax.plant import PlantParams
+from tabjax.rollout import InitialState, LoopConfig
+
+DEG = math.pi / 180
+
+
+@pytest.mark.parametrize("field", ["m", "E", "D", "L"])
+@pytest.mark.parametrize("which", ["plant", "nominal"])
+@pytest.mark.parametrize("value", [0.0, -1.0])
+def test_nonpositive_physical_parameters(field, which, value):
+    params = PlantParams()._replace(**{field: value})
+    with pytest.raises(ValueError, match=rf"{which}\.{field}: must be > 0"):
+        tj.build("tracking_step", "afsmc", **{which: params})
+
+
+def test_initial_angle_at_or_below_alpha_min():
+    with pytest.raises(ValueError, match=r"initial\.alpha_rad: must be > 0\.00872665"):
+        tj.build("tracking_step", "afsmc", initial=InitialState(alpha_rad=0.5 * DEG))
+    with pytest.raises(ValueError, match=r"initial\.alpha_rad"):
+        tj.build("tracking_step", "afsmc", initial=InitialState(alpha_rad=-0.1))
+
+
+@pytest.mark.parametrize("period", [0.0, -1e-5])
+def test_nonpositive_period(period):
+    with pytest.raises(ValueError, match=r"control_period_s: must be > 0"):
+        tj.build("tracking_step", "afsmc", Settings(period, 1e-5))
+
+
+def test_plant_step_must_divide_the_period():
+    with pytest.raises(ValueError, match=r"plant_step_s: must divide control_period_s"):
+        tj.build("tracking_step", "afsmc", Settings(1e-4, 3e-5))
+    cfg, _ = tj.build("tracking_step", "afsmc", Settings(1e-4, 2.5e-5), final_time_s=0.01)
+    assert cfg.substeps == 4
+
+
+@pytest.mark.parametrize("tf", [0.0, -2.0])
+def test_nonpositive_final_time(tf):
+    with pytest.raises(ValueError, match=r"final_time_s: must be > 0"):
+        tj.build("tracking_step", "afsmc", final_time_s=tf)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_non_finite_values(bad):
+    with pytest.raises(ValueError, match=r"plant\.m: must be finite"):
+        tj.build("tracking_step", "afsmc", plant=PlantParams(m=bad))
+    with pytest.raises(ValueError, match=r"gains\.a: must be finite"):
+        gains = tj.experiments.default_gains("afsmc")._replace(a=bad)
+        tj.build("tracking_step", "afsmc", gains=gains)
+    with pytest.raises(ValueError, match=r"control_period_s: must be finite"):
+        tj.build("tracking_step", "afsmc", Settings(bad, 1e-5))
+
+
+def test_simulate_validates_modified_params():
+    cfg, p = tj.build("tracking_step", "afsmc", final_time_s=0.01)
+    with pytest.raises(ValueError, match=r"nominal\.L: must be > 0"):
+        tj.simulate(cfg, tj.set_leaf(p, "nominal.L", -0.1))
+    with pytest.raises(ValueError, match=r"plant\.D"):
+        tj.simulate_batch(cfg, p, {"plant.D": [0.003, 0.0]})
+
+
+def test_bad_structure_choices():
+    with pytest.raises(ValueError, match=r"controller: unknown controller 'foo'; known: "):
+        LoopConfig(controller="foo", n_steps=10)
+    with pytest.raises(ValueError, match=r"integrator: must be one of"):
+        LoopConfig(controller="afsmc", n_steps=10, integrator="euler")
+    with pytest.raises(ValueError, match=r"loop: controller 'afsmc' has no continuous-time form"):
+        LoopConfig(controller="afsmc", n_steps=10, loop="continuous")
+    with pytest.raises(ValueError, match=r"unknown experiment"):
+        tj.build("nope", "afsmc")
+    with pytest.raises(ValueError, match=r"gains.a.zz: no field 'zz'"):
+        tj.set_leaf(tj.build("tracking_step", "afsmc", final_time_s=0.01)[1], "gains.a.zz", 1.0)
