@@ -10,7 +10,7 @@ jax.config.update("jax_enable_x64", True)
 
 from tabjax.experiments import EXPERIMENTS, PAPER_SETTINGS, Experiment, Settings, build  # noqa: E402
 from tabjax.plant import PlantParams  # noqa: E402
-from tabjax.rollout import (  # noqa: E402
+from tabjax.loop import (  # noqa: E402
     LoopConfig, Params, RolloutResult, get_leaf, rollout, set_leaf, simulate, simulate_batch,
 )
 

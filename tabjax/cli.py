@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 
-class UsageError(Exception):
+class UsageError(ValueError):
     """Bad input from the command line or a definition file: reported as one line, exit 2."""
 
 
@@ -30,10 +30,10 @@ def add_common(parser: argparse.ArgumentParser, default_out: str) -> None:
 
 
 def main_wrapper(run, argv=None) -> int:
-    """Run ``run(argv)``; a UsageError or ValueError becomes one line on stderr and exit status 2."""
+    """Run ``run(argv)``; a UsageError becomes one line on stderr and exit status 2."""
     try:
         run(argv)
-    except (UsageError, ValueError) as exc:
+    except UsageError as exc:
         prog = Path(sys.argv[0]).stem if sys.argv and sys.argv[0] else "tabjax"
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2

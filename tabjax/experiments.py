@@ -8,11 +8,11 @@ import dataclasses
 import math
 from typing import Any, Optional
 
-from tabjax import controllers, frictions, references
+from tabjax import controllers, frictions, references, sensors
 from tabjax.metrics import MetricSettings
 from tabjax.plant import PlantParams
 from tabjax.references import SineParams, StepParams, TriangleParams
-from tabjax.rollout import InitialState, Limits, LoopConfig, Params, Pulse, Timing, startup_duration
+from tabjax.loop import InitialState, Limits, LoopConfig, Params, Pulse, Timing, startup_duration
 from tabjax.sensors import SensorParams
 from tabjax.validation import require, validate_params
 
@@ -40,7 +40,7 @@ class Experiment:
 class Settings:
     """How a controller runs an experiment: control period T [s], plant step [s] (must divide T),
     integrator, loop kind (sampled or continuous), dtype, acceleration measurement and, for
-    continuous loops, the number of graded start-up steps (see rollout.sample_time)."""
+    continuous loops, the number of graded start-up steps (see loop.sample_time)."""
 
     control_period_s: float
     plant_step_s: float
@@ -96,6 +96,9 @@ def get(name: str) -> Experiment:
 
 def reference_centre_rad(reference: str, params) -> float:
     """The reference's operating point: the step target, or the sine/triangle offset [rad]."""
+    if reference == "mixture":
+        name = references.KINDS[int(params.kind)]
+        return reference_centre_rad(name, getattr(params, name))
     return params.target_rad if references.get(reference).is_step else params.offset_rad
 
 
@@ -145,7 +148,7 @@ def build(experiment: str | Experiment, controller: str, settings: Optional[Sett
     cfg = LoopConfig(
         controller=controller, n_steps=n_steps, reference=exp.reference, friction=exp.friction,
         loop=settings.loop, substeps=substeps, integrator=settings.integrator,
-        accel_measurement=settings.accel_measurement, sensor_noise=sensor_noise,
+        sensor_noise=sensor_noise,
         disturbance=exp.disturbance, record_every=record_every, dtype=settings.dtype,
         startup_steps=settings.startup_steps,
     )
@@ -156,7 +159,7 @@ def build(experiment: str | Experiment, controller: str, settings: Optional[Sett
         disturbance=exp.disturbance_params,
         reference=exp.reference_params,
         gains=gains if gains is not None else default_gains(controller, exp),
-        sensor=sensor,
+        sensor=sensor._replace(accel_measurement=sensors.accel_mode_index(settings.accel_measurement)),
         initial=initial or exp.initial,
         timing=Timing(settings.control_period_s, tf),
         limits=limits,

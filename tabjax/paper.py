@@ -17,7 +17,7 @@ import tabjax  # noqa: F401  (enables float64)
 from tabjax import claims as claims_mod
 from tabjax import cli, experiments, metrics, plots
 from tabjax.controllers import PAPER_ORDER
-from tabjax.rollout import rollout
+from tabjax.loop import rollout
 
 RAD_TO_DEG = 180.0 / math.pi
 TRAJECTORY_POINTS = 2000

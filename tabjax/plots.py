@@ -44,3 +44,241 @@ def response_figure(path: Path, title: str, trajectories: dict, events=()) -> No
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+STATUS_COLORS = {"ok": "#4daf4a", "diverged": "#e41a1c", "left_model": "#984ea3", "nonfinite": "#000000"}
+DEFAULT_SWEEP_METRICS = ("iae", "settling_time_s", "final_error_deg", "status")
+METRIC_LABELS = {
+    "iae": "IAE [deg s]", "ise": "ISE [deg² s]", "itae": "ITAE [deg s²]", "overshoot_deg": "overshoot [deg]",
+    "settling_time_s": "settling time [s]", "final_error_deg": "final error [deg]",
+    "max_error_after_3s_deg": "max |e| after 3 s [deg]", "disturbance_peak_deg": "disturbance peak [deg]",
+    "disturbance_recovery_s": "disturbance recovery [s]", "effort": "effort ∫μ² [N² s]", "max_abs_u": "max |μ| [N]",
+    "tv_u": "TV(μ) [N]", "max_tde_error": "max |F − F̂| [N]", "status": "status",
+}
+
+
+def _floats(values):
+    return np.array([np.nan if v is None else float(v) for v in values], float)
+
+
+def _grid(columns, mask, x, y, metric):
+    """(xs, ys, Z, failed) on the grid of columns x, y; the median over any other coordinate."""
+    xs = np.array(sorted(set(_floats(columns[x][mask]))))
+    ys = np.array(sorted(set(_floats(columns[y][mask]))))
+    cx, cy = _floats(columns[x][mask]), _floats(columns[y][mask])
+    status = columns["status"][mask]
+    values = None if metric == "status" else _floats(columns[metric][mask])
+    z = np.full((len(ys), len(xs)), np.nan)
+    failed = np.zeros((len(ys), len(xs)), bool)
+    codes = {name: i for i, name in enumerate(STATUS_COLORS)}
+    for i, yv in enumerate(ys):
+        for j, xv in enumerate(xs):
+            cell = (cx == xv) & (cy == yv)
+            if not cell.any():
+                continue
+            bad = status[cell] != "ok"
+            failed[i, j] = bad.any()
+            if metric == "status":
+                worst = [s for s in status[cell] if s != "ok"]
+                z[i, j] = codes[worst[0]] if worst else 0
+            else:
+                ok_values = values[cell][~bad]
+                z[i, j] = np.nanmedian(ok_values) if np.isfinite(ok_values).any() else np.nan
+    return xs, ys, z, failed
+
+
+def _edges(v, log):
+    if len(v) == 1:
+        return np.array([v[0] * 0.9, v[0] * 1.1]) if log else np.array([v[0] - 0.5, v[0] + 0.5])
+    w = np.log(v) if log else v
+    mid = (w[1:] + w[:-1]) / 2
+    e = np.concatenate([[w[0] - (mid[0] - w[0])], mid, [w[-1] + (w[-1] - mid[-1])]])
+    return np.exp(e) if log else e
+
+
+def heatmaps(path: Path, columns, mask, controllers, x, y, metric, x_log=False, y_log=False, title="") -> None:
+    """One panel per controller: the metric over the (x, y) grid (median over ok rollouts);
+    cells with any failed rollout are hatched grey (the failure region)."""
+    from matplotlib.colors import BoundaryNorm, ListedColormap, LogNorm, Normalize
+
+    n = len(controllers)
+    fig, axes = plt.subplots(1, n, figsize=(4.2 * n + 0.8, 3.9), squeeze=False, sharey=True)
+    grids = {c: _grid(columns, mask & (columns["controller"] == c), x, y, metric) for c in controllers}
+    if metric == "status":
+        cmap = ListedColormap(list(STATUS_COLORS.values()))
+        norm = BoundaryNorm(np.arange(len(STATUS_COLORS) + 1) - 0.5, cmap.N)
+    else:
+        finite = np.concatenate([g[2][np.isfinite(g[2])] for g in grids.values()] + [np.array([])])
+        positive = finite[finite > 0]
+        cmap = plt.get_cmap("viridis").copy()
+        if positive.size and positive.max() / max(positive.min(), 1e-300) > 100 and finite.min() > 0:
+            norm = LogNorm(positive.min(), positive.max())
+        else:
+            lo, hi = (finite.min(), finite.max()) if finite.size else (0.0, 1.0)
+            norm = Normalize(lo, hi if hi > lo else lo + 1)
+    mesh = None
+    for ax, c in zip(axes[0], controllers):
+        xs, ys, z, failed = grids[c]
+        mesh = ax.pcolormesh(_edges(xs, x_log), _edges(ys, y_log), np.ma.masked_invalid(z), cmap=cmap, norm=norm)
+        if failed.any() and metric != "status":
+            ax.pcolor(_edges(xs, x_log), _edges(ys, y_log), np.ma.masked_where(~failed, failed.astype(float)),
+                      hatch="xx", alpha=0.0, shading="flat")
+            ax.pcolormesh(_edges(xs, x_log), _edges(ys, y_log), np.ma.masked_where(~failed, np.ones_like(z)),
+                          cmap=ListedColormap(["0.55"]), alpha=0.85)
+        ax.set_xscale("log" if x_log else "linear")
+        ax.set_yscale("log" if y_log else "linear")
+        label = CONTROLLER_STYLE.get(c, {}).get("label", c)
+        ax.set_title(f"{label}" + (f"  ({int(failed.sum())} failed cells)" if failed.any() else ""), fontsize=10)
+        ax.set_xlabel(x)
+    axes[0][0].set_ylabel(y)
+    if metric == "status":
+        bar = fig.colorbar(mesh, ax=axes[0].tolist(), ticks=range(len(STATUS_COLORS)))
+        bar.ax.set_yticklabels(list(STATUS_COLORS))
+    else:
+        bar = fig.colorbar(mesh, ax=axes[0].tolist())
+        bar.set_label(METRIC_LABELS.get(metric, metric) + " (grey: failed)")
+    fig.suptitle(title or METRIC_LABELS.get(metric, metric), fontsize=11)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def lines(path: Path, columns, mask, controllers, x, metric, x_log=False, title="") -> None:
+    """The metric against one swept coordinate, a line per controller; failures marked x."""
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for c in controllers:
+        sel = mask & (columns["controller"] == c)
+        xs, vals = _floats(columns[x][sel]), _floats(columns[metric][sel])
+        order = np.argsort(xs)
+        style = CONTROLLER_STYLE.get(c, dict(label=c))
+        ax.plot(xs[order], vals[order], marker="o", ms=3, **style)
+        bad = columns["status"][sel] != "ok"
+        if bad.any():
+            ax.plot(xs[bad], np.zeros(bad.sum()) if np.isnan(vals[bad]).all() else vals[bad], "x",
+                    color=style.get("color", "k"), ms=8, label=f"{c}: failed")
+    ax.set_xscale("log" if x_log else "linear")
+    ax.set_xlabel(x)
+    ax.set_ylabel(METRIC_LABELS.get(metric, metric))
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def cdfs(path: Path, columns, mask, controllers, metric, title="") -> None:
+    """Empirical CDFs of a metric over the ok rollouts, one curve per controller (log x when the
+    values span decades); the legend gives each controller's success rate."""
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    spans_decades = False
+    for c in controllers:
+        sel = mask & (columns["controller"] == c)
+        ok = columns["status"][sel] == "ok"
+        vals = np.sort(_floats(columns[metric][sel])[ok])
+        vals = vals[np.isfinite(vals)]
+        if vals.size == 0:
+            continue
+        positive = vals[vals > 0]
+        spans_decades |= bool(positive.size and positive.max() / positive.min() > 1e3)
+        style = dict(CONTROLLER_STYLE.get(c, dict(label=c)))
+        style["label"] = f"{style.get('label', c)} ({ok.mean():.0%} ok)"
+        ax.step(vals, np.arange(1, vals.size + 1) / sel.sum(), where="post", **style)
+    if spans_decades:
+        ax.set_xscale("log")
+    ax.set_xlabel(METRIC_LABELS.get(metric, metric))
+    ax.set_ylabel("fraction of all rollouts")
+    ax.set_ylim(0, 1.02)
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def comparison(path: Path, columns, controllers, metric_names, title="") -> None:
+    """Per-controller comparison: success rate with its 95 % Wilson interval, and the median and
+    p95 of each metric over the ok rollouts."""
+    from tabjax.stats import wilson_interval
+
+    panels = 1 + len(metric_names)
+    fig, axes = plt.subplots(1, panels, figsize=(3.3 * panels, 3.6), squeeze=False)
+    axes = axes[0]
+    xs = np.arange(len(controllers))
+    colors = [CONTROLLER_STYLE.get(c, {}).get("color", "0.4") for c in controllers]
+    rates, errs = [], [[], []]
+    for c in controllers:
+        st = columns["status"][columns["controller"] == c]
+        k, n = int((st == "ok").sum()), len(st)
+        lo, hi = wilson_interval(k, n)
+        rates.append(k / n)
+        errs[0].append(max(0.0, k / n - lo))
+        errs[1].append(max(0.0, hi - k / n))
+    axes[0].bar(xs, rates, yerr=errs, color=colors, capsize=4)
+    axes[0].set_ylim(0, 1.05)
+    axes[0].set_title("success rate (95 % CI)", fontsize=10)
+    for ax, m in zip(axes[1:], metric_names):
+        med, p95 = [], []
+        for c in controllers:
+            sel = (columns["controller"] == c) & (columns["status"] == "ok")
+            v = _floats(columns[m][sel])
+            v = v[np.isfinite(v)]
+            med.append(np.median(v) if v.size else np.nan)
+            p95.append(np.percentile(v, 95) if v.size else np.nan)
+        ax.bar(xs - 0.2, med, 0.4, color=colors, label="median")
+        ax.bar(xs + 0.2, p95, 0.4, color=colors, alpha=0.45, label="p95")
+        ax.set_title(METRIC_LABELS.get(m, m), fontsize=10)
+        positive = [v for v in med + p95 if np.isfinite(v) and v > 0]
+        if positive and max(positive) / min(positive) > 100:
+            ax.set_yscale("log")
+    for ax in axes:
+        ax.set_xticks(xs, controllers)
+        ax.grid(True, axis="y", alpha=0.3)
+    axes[1 if len(axes) > 1 else 0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def sweep_figures(stage: Path, plan, columns) -> list[str]:
+    """The figures of a sweep: heatmaps for 2-D grids (failure region marked), lines for 1-D
+    grids, CDFs for random sweeps, and a per-controller comparison. Returns file names."""
+    names = []
+    wanted = list(plan.figures.get("metrics", DEFAULT_SWEEP_METRICS))
+    wanted = [m for m in wanted if m == "status" or m in columns]
+    controllers = list(dict.fromkeys(columns["controller"]))
+    parts = list(dict.fromkeys(columns["part"])) if "part" in columns else [""]
+    for part in parts:
+        mask = (columns["part"] == part) if "part" in columns else np.ones(len(columns["status"]), bool)
+        job = next(j for j in plan.jobs if j.part == part)
+        grid_axes = [a for a in job.axes if not a.random and a.categorical is None]
+        random = any(a.random for a in job.axes)
+        prefix = f"{part}_" if part else ""
+        pairs = plan.figures.get("heatmaps") or ([[grid_axes[0].column, grid_axes[1].column]]
+                                                 if len(grid_axes) >= 2 and not random else [])
+        log = {a.column: a.sampler == "logspace" for a in job.axes}
+        for x, y in pairs:
+            if x not in columns or y not in columns:
+                continue
+            for m in wanted:
+                name = f"heatmap_{prefix}{m}.png"
+                heatmaps(stage / name, columns, mask, controllers, x, y, m, log.get(x, False), log.get(y, False),
+                         title=f"{plan.name}{' / ' + part if part else ''}: {METRIC_LABELS.get(m, m)}")
+                names.append(name)
+        if len(grid_axes) == 1 and not random:
+            x = grid_axes[0].column
+            for m in [m for m in wanted if m != "status"]:
+                name = f"line_{prefix}{m}.png"
+                lines(stage / name, columns, mask, controllers, x, m, log.get(x, False),
+                      title=f"{plan.name}{' / ' + part if part else ''}")
+                names.append(name)
+        if random:
+            for m in [m for m in wanted if m != "status"]:
+                name = f"cdf_{prefix}{m}.png"
+                cdfs(stage / name, columns, mask, controllers, m, title=f"{plan.name}{' / ' + part if part else ''}")
+                names.append(name)
+    comparison(stage / "comparison.png", columns, controllers,
+               [m for m in wanted if m != "status"][:3], title=f"{plan.name}: per-controller comparison")
+    names.append("comparison.png")
+    return names

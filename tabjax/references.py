@@ -23,13 +23,19 @@ class ReferenceSample(NamedTuple):
 
 
 class ReferenceModel(NamedTuple):
-    """A reference family: ``evaluate(params, t) -> ReferenceSample``; ``is_step`` marks set-points."""
+    """A reference family: ``evaluate(params, t) -> ReferenceSample``. ``set_point(params)`` gives
+    the target angle [rad] of set-point references (overshoot is measured against it), or is None."""
 
     name: str
     description: str
     params_type: type
     evaluate: Callable[[Any, Any], ReferenceSample]
-    is_step: bool = False
+    set_point: Any = None
+
+    @property
+    def is_step(self) -> bool:
+        """True for set-point references (overshoot applies)."""
+        return self.set_point is not None
 
 
 class StepParams(NamedTuple):
@@ -83,10 +89,41 @@ def triangle(p: TriangleParams, t) -> ReferenceSample:
     return ReferenceSample(p.offset_rad + p.amplitude_rad * shape, slope, jnp.zeros_like(slope))
 
 
-MODELS: dict[str, ReferenceModel] = {
-    "step": ReferenceModel("step", "constant set-point from t = 0", StepParams, step, is_step=True),
+_FAMILIES = {
+    "step": ReferenceModel("step", "constant set-point from t = 0", StepParams, step,
+                           set_point=lambda p: p.target_rad),
     "sine": ReferenceModel("sine", "A sin(w t + phase) + offset", SineParams, sine),
     "triangle": ReferenceModel("triangle", "triangle wave starting at its minimum", TriangleParams, triangle),
+}
+KINDS = tuple(_FAMILIES)
+
+
+class MixtureParams(NamedTuple):
+    """kind: index into KINDS (step, sine, triangle) of the active family; one params per family."""
+
+    kind: int = 0
+    step: StepParams = StepParams()
+    sine: SineParams = SineParams()
+    triangle: TriangleParams = TriangleParams()
+
+
+def mixture(p: MixtureParams, t) -> ReferenceSample:
+    """The active family's sample (all are evaluated, the active one is selected)."""
+    samples = [_FAMILIES[name].evaluate(getattr(p, name), t) for name in KINDS]
+    return ReferenceSample(*(jnp.stack(parts)[p.kind] for parts in zip(*samples)))
+
+
+def kind_index(name: str) -> int:
+    """Index of a reference family in KINDS; ValueError listing them otherwise."""
+    if name not in KINDS:
+        raise ValueError(f"reference.kind: unknown family {name!r}; known: {', '.join(KINDS)}")
+    return KINDS.index(name)
+
+
+MODELS: dict[str, ReferenceModel] = {
+    **_FAMILIES,
+    "mixture": ReferenceModel("mixture", "any of the families, chosen per rollout by reference.kind",
+                              MixtureParams, mixture, set_point=lambda p: p.step.target_rad),
 }
 
 

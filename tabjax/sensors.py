@@ -1,7 +1,8 @@
 """What the controller measures: angle and rate with optional noise and quantisation, and the
 acceleration alpha_ddot_meas used by the time-delay friction estimate (paper eq. 16).
 
-Acceleration measurement modes (a static choice of the rollout config):
+Acceleration measurement modes (the leaf ``sensor.accel_measurement``: 0 ideal, 1 backward
+difference; both are computed and one is selected, so a batch can mix them):
 
 - ``ideal``: the plant's true acceleration at the sampling instant t_k, under the input held over
   the last period (the left limit t_k^-). With an exact nominal model the estimate then equals
@@ -18,12 +19,22 @@ import jax
 import jax.numpy as jnp
 
 ACCEL_MODES = ("ideal", "backward_difference")
+IDEAL, BACKWARD_DIFFERENCE = 0, 1
+
+
+def accel_mode_index(name: str) -> int:
+    """Index of an acceleration measurement mode; ValueError listing them otherwise."""
+    if name not in ACCEL_MODES:
+        raise ValueError(f"accel_measurement: must be one of {', '.join(ACCEL_MODES)}; got {name!r}")
+    return ACCEL_MODES.index(name)
 
 
 class SensorParams(NamedTuple):
-    """Gaussian noise std of alpha [rad] and alpha_dot [rad/s] (used when the config enables
-    sensor noise), quantisation steps [rad], [rad/s] (0 = none), and the PRNG key of the noise."""
+    """accel_measurement: index into ACCEL_MODES; Gaussian noise std of alpha [rad] and
+    alpha_dot [rad/s] (used when the config enables sensor noise), quantisation steps [rad],
+    [rad/s] (0 = none), and the PRNG key of the noise."""
 
+    accel_measurement: int = IDEAL
     alpha_noise_std_rad: float = 0.0
     rate_noise_std_rad_s: float = 0.0
     alpha_quantum_rad: float = 0.0

@@ -51,7 +51,7 @@ def validate_params(params) -> None:
     """Check a Params pytree: positive physical parameters, alpha(0) inside the valid range,
     positive period and horizon, finite values everywhere (only concrete values are checked)."""
     for path, leaf in _paths(params):
-        if path.endswith("key"):
+        if path.endswith("key") or leaf is None:
             continue
         require(path, leaf)
     units = {"m": "kg", "E": "Pa", "D": "m", "L": "m"}
@@ -67,6 +67,9 @@ def validate_params(params) -> None:
                 unit=f"rad (alpha_min = {np.degrees(amin):g} deg)")
     require("timing.control_period_s", params.timing.control_period_s, gt=0.0, unit="s")
     require("timing.final_time_s", params.timing.final_time_s, gt=0.0, unit="s")
+    acc = params.sensor.accel_measurement
+    if _is_concrete(acc) and not np.all(np.isin(_values(acc), (0, 1))):
+        raise ValueError("sensor.accel_measurement: must be 0 (ideal) or 1 (backward_difference)")
     if hasattr(params.gains, "boundary_layer"):
         require("gains.boundary_layer", params.gains.boundary_layer, gt=0.0, unit="rad/s")
     if hasattr(params.gains, "r"):

@@ -5,7 +5,7 @@ import numpy as np
 
 import tabjax as tj
 from tabjax.experiments import Settings
-from tabjax.rollout import rollout
+from tabjax.loop import rollout
 
 SETTINGS = Settings(2e-5, 2e-5)
 

@@ -6,7 +6,7 @@ import pytest
 import tabjax as tj
 from tabjax.experiments import Settings
 from tabjax.plant import PlantParams
-from tabjax.rollout import InitialState, LoopConfig
+from tabjax.loop import InitialState, LoopConfig
 
 DEG = math.pi / 180
 

@@ -1,7 +1,8 @@
 """Friction models: the unknown force F_f [N] that enters the plant as ``mu - F_f``.
 
-A friction model is a :class:`FrictionModel`: a params pytree type plus three pure functions,
+A friction model is a :class:`FrictionModel`: a params pytree type plus pure functions,
 
+    prepare(params) -> params                              # once per rollout (default: identity)
     init(params) -> state                                  # () for static friction
     force(params, state, t, alpha, alpha_dot) -> F_f [N]
     rate(params, state, t, alpha, alpha_dot) -> d state / dt
@@ -26,6 +27,7 @@ class FrictionModel(NamedTuple):
     init: Callable[[Any], Any]
     force: Callable[..., Any]
     rate: Callable[..., Any]
+    prepare: Callable[[Any], Any] = lambda params: params
 
 
 def no_state(params):

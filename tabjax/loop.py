@@ -1,7 +1,7 @@
 """The sampled-data closed loop under ``lax.scan``: one jitted program serves any parameter values.
 
 Static structure lives in :class:`LoopConfig` (which controller, friction family, reference
-family, loop kind, integrator, number of steps, acceleration measurement, dtype...). Every
+family, loop kind, integrator, number of steps, dtype...). Every
 number lives in the :class:`Params` pytree, so new values never retrace and ``jax.vmap`` can
 batch any leaf (``simulate_batch``).
 
@@ -108,7 +108,6 @@ class LoopConfig:
     loop: str = "sampled"
     substeps: int = 1
     integrator: str = "semi_implicit_euler"
-    accel_measurement: str = "ideal"
     sensor_noise: bool = False
     disturbance: bool = False
     record_every: int = 0
@@ -122,7 +121,6 @@ class LoopConfig:
         references.get(self.reference)
         _check_choice("loop", self.loop, LOOPS)
         _check_choice("integrator", self.integrator, tuple(integrators.INTEGRATORS))
-        _check_choice("accel_measurement", self.accel_measurement, sensors.ACCEL_MODES)
         _check_choice("dtype", self.dtype, DTYPES)
         for name in ("n_steps", "substeps", "unroll"):
             value = getattr(self, name)
@@ -272,7 +270,7 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
     dtype = jnp.dtype(cfg.dtype)
     T = params.timing.control_period_s
     tf = params.timing.final_time_s
-    target = params.reference.target_rad if rmodel.is_step else jnp.zeros((), dtype)
+    target = rmodel.set_point(params.reference) if rmodel.is_step else jnp.zeros((), dtype)
     overshoot_sign = jnp.sign(target - params.initial.alpha_rad)
     friction = lambda fstate, t, a, v: _total_friction(cfg, fmodel, params, fstate, t, a, v)
 
@@ -285,10 +283,11 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
             fstate = y.extra
             force = friction(fstate, t, y.alpha, y.alpha_dot)
             alpha_m, rate_m = sensors.measure(params.sensor, c.k, y.alpha, y.alpha_dot, cfg.sensor_noise)
-            if cfg.accel_measurement == "ideal":
-                accel = plant.acceleration(params.plant, y.alpha, y.alpha_dot, c.mu, force)
-            else:
-                accel = jnp.where(c.k > 0, (rate_m - c.rate_prev) / T, 0.0)
+            accel = jnp.where(
+                params.sensor.accel_measurement == sensors.BACKWARD_DIFFERENCE,
+                jnp.where(c.k > 0, (rate_m - c.rate_prev) / T, 0.0),
+                plant.acceleration(params.plant, y.alpha, y.alpha_dot, c.mu, force),
+            )
             meas = Measurement(t, alpha_m, rate_m, accel)
             cstate, mu, f_hat = ctrl.step(prepared, params.nominal, c.controller, meas, ref, T)
 
@@ -330,7 +329,10 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
             k=c.k + 1,
             flow=_where_tree(keep, new_flow, y),
             alpha_compensation=jnp.where(keep, new_comp, c.alpha_compensation),
-            controller=_where_tree(keep, new_cstate, c.controller),
+            # gated by the status before the step: the controller's update at the failing sample is
+            # computed from a valid state and harmless, and a predicate that needs this step's
+            # plant update would be fused (recomputed) into every element of the 5 x 5 weights
+            controller=_where_tree(alive, new_cstate, c.controller),
             mu=jnp.where(keep, mu, c.mu),
             rate_prev=rate_m,
             status=jnp.where(alive, new_status, c.status),
@@ -361,6 +363,7 @@ def _initial_carry(cfg, params, prepared):
 
 def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
     params = _cast(params, jnp.dtype(cfg.dtype))
+    params = params._replace(friction=frictions.get(cfg.friction).prepare(params.friction))
     ctrl = controllers.get(cfg.controller)
     prepared = ctrl.prepare(params.gains, params.nominal)
     body = _make_body(cfg, params, prepared)

@@ -1,0 +1,446 @@
+"""``python -m tabjax.sweep [NAME]``: thousands of rollouts of a named sweep, with statistics.
+
+NAME is a shipped sweep (``--list``) or the path of a TOML file; the default is friction_grid.
+Writes metrics.csv, summary.json, manifest.json and figures into results/<NAME>/ (or --out DIR).
+
+Execution: one compiled program per (part, controller), vmapped over a chunk of rollouts and
+sharded over the local devices; chunks are persisted as they finish (a killed run resumes);
+several processes of a jax.distributed job share the chunks and process 0 merges.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import io
+import json
+import math
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+import tabjax
+from tabjax import cli, metrics, plots, references, stats, sweepdef
+from tabjax.loop import rollout, set_leaf
+
+DEFAULT_SWEEP = "friction_grid"
+DEFAULT_CHUNK = 512
+STATE_DIR = ".chunks"
+MERGE_TIMEOUT_S = 3600.0
+
+
+MIN_ROWS_PER_DEVICE = 8
+
+
+def chunk_size_for(plan, requested: int, n_devices: int) -> int:
+    """The chunk size used: no larger than the largest job, a multiple of the device count, and
+    at least MIN_ROWS_PER_DEVICE rows per device: XLA compiles batches of fewer than 4 rows
+    differently (last-bit differences), so padding small chunks keeps results identical for
+    any chunk size and device count."""
+    chunk = min(requested, max(job.size for job in plan.jobs))
+    per_device = max(MIN_ROWS_PER_DEVICE, math.ceil(chunk / n_devices))
+    return per_device * n_devices
+
+
+def _runner(job, sharding):
+    """jit(vmap(rollout)) over the swept leaves of one job (shapes fixed by the chunk size)."""
+    import jax
+
+    paths = [leaf for leaf, _ in job.assignments]
+    cfg, base = job.cfg, job.params
+
+    def one(values):
+        p = base
+        for path, value in zip(paths, values):
+            p = set_leaf(p, path, value)
+        result = rollout(cfg, p)
+        return result.metrics, result.status
+
+    if sharding is None:
+        return jax.jit(jax.vmap(one))
+    return jax.jit(jax.vmap(one), in_shardings=(sharding,), out_shardings=sharding)
+
+
+def _chunk_values(job, lo: int, hi: int, chunk: int):
+    """The swept leaves' values of rollouts lo..hi, padded to ``chunk`` by repeating the last."""
+    import jax
+
+    idx = np.arange(lo, lo + chunk)
+    idx = np.minimum(idx, hi - 1)
+    return [jax.tree_util.tree_map(lambda a: np.asarray(a)[idx], values) for _, values in job.assignments]
+
+
+def _mesh_sharding(n_devices: int):
+    import jax
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = jax.local_devices()
+    if n_devices > len(devices):
+        raise cli.UsageError(f"--devices: {n_devices} requested but only {len(devices)} local devices "
+                             f"({devices[0].platform}); set XLA_FLAGS=--xla_force_host_platform_device_count=N on CPU")
+    mesh = Mesh(np.array(devices[:n_devices]), ("batch",))
+    return NamedSharding(mesh, PartitionSpec("batch"))
+
+
+def _save_npz(path: Path, arrays: dict) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".npz", dir=path.parent)
+    with os.fdopen(fd, "wb") as handle:
+        np.savez(handle, **arrays)
+    os.replace(tmp, path)
+
+
+def _chunk_path(state: Path, job_index: int, chunk_index: int) -> Path:
+    return state / f"job{job_index:03d}_chunk{chunk_index:05d}.npz"
+
+
+def _chunks(plan, chunk: int):
+    """Every (job, chunk index, lo, hi) in a fixed global order."""
+    for job in plan.jobs:
+        for c in range(math.ceil(job.size / chunk)):
+            yield job, c, c * chunk, min(job.size, (c + 1) * chunk)
+
+
+def prepare_state(plan, out_dir: Path, chunk: int, fresh: bool) -> Path:
+    """The chunk directory of this run: reused when an interrupted run of the same definition
+    and chunk size left it; refused (UsageError) when the definition changed, unless fresh."""
+    state = out_dir / STATE_DIR
+    marker = state / "state.json"
+    if fresh and state.exists():
+        shutil.rmtree(state)
+    if marker.exists():
+        previous = json.loads(marker.read_text())
+        if previous.get("digest") != plan.digest:
+            raise cli.UsageError(f"{out_dir}: holds chunks of a different definition of {plan.name!r} "
+                                 f"(hash {previous.get('digest')} vs {plan.digest}); rerun with --fresh to discard them")
+        if previous.get("chunk_size") != chunk:
+            raise cli.UsageError(f"{out_dir}: the interrupted run used --chunk-size {previous.get('chunk_size')}; "
+                                 f"resume with that size or rerun with --fresh")
+        return state
+    state.mkdir(parents=True, exist_ok=True)
+    cli.write_json(marker, {"name": plan.name, "digest": plan.digest, "chunk_size": chunk})
+    return state
+
+
+def run_chunks(plan, state: Path, chunk: int, n_devices: int, process_id: int = 0, num_processes: int = 1,
+               progress: bool = True) -> dict:
+    """Compute this process's missing chunks. Returns timing: compile_s per job, run_s, rollouts."""
+    import jax
+
+    sharding = _mesh_sharding(n_devices) if n_devices > 1 else None
+    timing = {"compile_s": {}, "run_s": 0.0, "rollouts": 0, "rollout_steps": 0, "chunks_run": 0, "chunks_reused": 0}
+    all_chunks = list(_chunks(plan, chunk))
+    mine = [item for g, item in enumerate(all_chunks) if g % num_processes == process_id]
+    compiled = {}
+    for n_done, (job, c, lo, hi) in enumerate(mine, start=1):
+        path = _chunk_path(state, job.index, c)
+        if path.exists():
+            timing["chunks_reused"] += 1
+            continue
+        values = _chunk_values(job, lo, hi, chunk)
+        if sharding is not None:
+            values = jax.device_put(values, sharding)
+        if job.index not in compiled:
+            start = time.perf_counter()
+            compiled[job.index] = _runner(job, sharding).lower(values).compile()
+            timing["compile_s"][f"{job.part or 'all'}/{job.controller}"] = time.perf_counter() - start
+        start = time.perf_counter()
+        out_metrics, status = compiled[job.index](values)
+        out = {name: np.asarray(v)[: hi - lo] for name, v in out_metrics.items()}
+        out["status"] = np.asarray(status)[: hi - lo]
+        elapsed = time.perf_counter() - start
+        _save_npz(path, out)
+        timing["run_s"] += elapsed
+        timing["rollouts"] += hi - lo
+        timing["rollout_steps"] += (hi - lo) * job.cfg.n_steps
+        timing["chunks_run"] += 1
+        if progress:
+            label = f"{job.part + '/' if job.part else ''}{job.controller}"
+            fails = int(np.count_nonzero(out["status"]))
+            print(f"[{n_done}/{len(mine)}] {plan.name} {label} rollouts {lo}-{hi - 1} of {job.size}: "
+                  f"{elapsed:.1f} s, {(hi - lo) / elapsed:.0f} rollouts/s, "
+                  f"{(hi - lo) * job.cfg.n_steps / elapsed:.3g} rollout-steps/s"
+                  + (f", {fails} failed" if fails else ""), file=sys.stderr, flush=True)
+    return timing
+
+
+def wait_for_chunks(plan, state: Path, chunk: int, timeout_s: float = MERGE_TIMEOUT_S) -> None:
+    """Block until every chunk file exists (other processes write theirs)."""
+    needed = [_chunk_path(state, job.index, c) for job, c, _, _ in _chunks(plan, chunk)]
+    start = time.perf_counter()
+    while True:
+        missing = [p for p in needed if not p.exists()]
+        if not missing:
+            return
+        if time.perf_counter() - start > timeout_s:
+            raise cli.UsageError(f"{state}: {len(missing)} chunks still missing after {timeout_s:.0f} s")
+        time.sleep(0.2)
+
+
+def _applicable(job, name: str) -> np.ndarray:
+    """Per-rollout applicability of a metric for mixture structures (overshoot needs a step
+    reference, disturbance metrics a non-zero disturbance)."""
+    mask = np.ones(job.size, bool)
+    values = dict(job.assignments)
+    if name == "overshoot_deg" and job.cfg.reference == "mixture":
+        kind = values.get("reference")
+        kinds = np.asarray(kind.kind) if kind is not None else np.full(job.size, int(job.params.reference.kind))
+        mask &= kinds == references.kind_index("step")
+    if name in ("disturbance_peak_deg", "disturbance_recovery_s"):
+        magnitude = values.get("disturbance.magnitude", np.full(job.size, float(job.params.disturbance.magnitude)))
+        mask &= np.asarray(magnitude, float) != 0
+    return mask
+
+
+def collect(plan, state: Path, chunk: int) -> dict:
+    """All rows of the sweep from the chunk files: columns -> arrays (in plan order)."""
+    per_job = []
+    for job in plan.jobs:
+        pieces = [np.load(_chunk_path(state, job.index, c)) for c in range(math.ceil(job.size / chunk))]
+        data = {key: np.concatenate([p[key] for p in pieces]) for key in pieces[0].files}
+        per_job.append(data)
+    coord_cols = []
+    for job in plan.jobs:
+        coord_cols += [c for c in job.coords if c not in coord_cols]
+    metric_cols = [m for m in metrics.METRIC_NAMES if any(m in job.cfg.metric_names for job in plan.jobs)]
+    has_parts = any(job.part for job in plan.jobs)
+    columns = {"index": [], "controller": []}
+    if has_parts:
+        columns["part"] = []
+    for c in coord_cols:
+        columns[c] = []
+    for m in metric_cols:
+        columns[m] = []
+    columns["status"] = []
+    for job, data in zip(plan.jobs, per_job):
+        n = job.size
+        columns["index"].append(np.arange(n))
+        columns["controller"].append(np.full(n, job.controller, dtype=object))
+        if has_parts:
+            columns["part"].append(np.full(n, job.part, dtype=object))
+        for c in coord_cols:
+            columns[c].append(np.asarray(job.coords[c], dtype=object) if c in job.coords else np.full(n, None, dtype=object))
+        for m in metric_cols:
+            if m in data:
+                values = data[m].astype(float).astype(object)
+                values[~_applicable(job, m)] = None
+            else:
+                values = np.full(n, None, dtype=object)
+            columns[m].append(values)
+        columns["status"].append(np.array([metrics.STATUS_NAMES[int(s)] for s in data["status"]], dtype=object))
+    return {k: np.concatenate(v) for k, v in columns.items()}
+
+
+def _format(value) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, (float, np.floating)):
+        return format(float(value), ".17g")
+    return str(value)
+
+
+def to_csv(columns: dict) -> str:
+    """metrics.csv text: one row per rollout; empty cells for metrics that do not apply."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    names = list(columns)
+    writer.writerow(names)
+    n = len(columns[names[0]])
+    for i in range(n):
+        writer.writerow([_format(columns[name][i]) for name in names])
+    return buffer.getvalue()
+
+
+def summary(plan, columns: dict) -> dict:
+    """summary.json: per controller, per part and per declared group."""
+    metric_cols = [m for m in metrics.METRIC_NAMES if m in columns]
+
+    def block(mask):
+        out = {}
+        for ctrl in dict.fromkeys(columns["controller"]):
+            sel = mask & (columns["controller"] == ctrl)
+            if not sel.any():
+                continue
+            values = {m: np.array([np.nan if v is None else v for v in columns[m][sel]], float) for m in metric_cols}
+            values = {m: v for m, v in values.items() if np.isfinite(v).any() or not np.isnan(v).all()}
+            out[ctrl] = stats.summarize(columns["status"][sel], values)
+        return out
+
+    everything = np.ones(len(columns["controller"]), bool)
+    result = {"sweep": plan.name, "digest": plan.digest, "by_controller": block(everything)}
+    if "part" in columns:
+        result["by_part"] = {p: block(columns["part"] == p) for p in dict.fromkeys(columns["part"])}
+    if plan.groups:
+        result["by_group"] = {}
+        for g in plan.groups:
+            col = columns[g]
+            result["by_group"][g] = {_format(v): block(col == v) for v in dict.fromkeys(col.tolist())}
+    return result
+
+
+def _git_commit() -> str | None:
+    try:
+        root = Path(__file__).resolve().parent.parent
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=5)
+        return out.stdout.strip() or None if out.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def manifest(plan, timing: dict, wall_s: float, chunk: int, n_devices: int, num_processes: int) -> dict:
+    """manifest.json: definition and hash, seed, versions, devices, timings and throughput."""
+    import jax
+    import jaxlib
+
+    run_s = timing["run_s"] or float("nan")
+    return {
+        "sweep": plan.name,
+        "source": plan.source,
+        "digest": plan.digest,
+        "definition": plan.definition,
+        "quick": plan.quick,
+        "seed": plan.seed,
+        "rollouts": plan.total,
+        "jobs": [{"part": j.part, "controller": j.controller, "rollouts": j.size, "n_steps": j.cfg.n_steps,
+                  "loop": j.cfg.loop, "settings": j.settings} for j in plan.jobs],
+        "versions": {"tabjax": tabjax.__version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__,
+                     "numpy": np.__version__, "python": platform.python_version()},
+        "git_commit": _git_commit(),
+        "devices": [str(d) for d in jax.local_devices()[:n_devices]],
+        "processes": num_processes,
+        "chunk_size": chunk,
+        "dtype": sorted({j.settings["dtype"] for j in plan.jobs}),
+        "wall_time_s": wall_s,
+        "compile_time_s": sum(timing["compile_s"].values()),
+        "compile_time_per_job_s": timing["compile_s"],
+        "run_time_s": timing["run_s"],
+        "chunks_run": timing["chunks_run"],
+        "chunks_reused": timing["chunks_reused"],
+        "rollouts_per_s": timing["rollouts"] / run_s if timing["rollouts"] else None,
+        "rollout_steps_per_s": timing["rollout_steps"] / run_s if timing["rollouts"] else None,
+    }
+
+
+def write_results(plan, out_dir: Path, columns: dict, info: dict) -> list[str]:
+    """metrics.csv, summary.json, manifest.json and figures, staged then moved into out_dir."""
+    with cli.staged_output(out_dir) as stage:
+        cli.write_text(stage / "metrics.csv", to_csv(columns))
+        cli.write_json(stage / "summary.json", _jsonable(summary(plan, columns)))
+        figures = plots.sweep_figures(stage, plan, columns)
+        info["figures"] = figures
+        cli.write_json(stage / "manifest.json", _jsonable(info))
+    return figures
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    return obj
+
+
+def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None = None, fresh: bool = False,
+        process_id: int = 0, num_processes: int = 1, progress: bool = True) -> dict | None:
+    """Run a resolved plan end to end; returns the manifest (None on processes other than 0)."""
+    import jax
+
+    start = time.perf_counter()
+    n_devices = n_devices or len(jax.local_devices())
+    if n_devices > 1:
+        _mesh_sharding(n_devices)  # fails before anything is written
+    chunk = chunk_size_for(plan, chunk, n_devices)
+    cli.check_writable(out_dir)
+    state = prepare_state(plan, out_dir, chunk, fresh) if process_id == 0 else out_dir / STATE_DIR
+    if process_id != 0:
+        wait_for_path(state / "state.json")
+    if progress:
+        print(f"{plan.name}: {plan.total} rollouts in {len(plan.jobs)} jobs, chunks of {chunk} on {n_devices} "
+              f"device(s){f', process {process_id + 1}/{num_processes}' if num_processes > 1 else ''}",
+              file=sys.stderr, flush=True)
+    timing = run_chunks(plan, state, chunk, n_devices, process_id, num_processes, progress)
+    if process_id != 0:
+        return None
+    wait_for_chunks(plan, state, chunk)
+    columns = collect(plan, state, chunk)
+    info = manifest(plan, timing, time.perf_counter() - start, chunk, n_devices, num_processes)
+    write_results(plan, out_dir, columns, info)
+    shutil.rmtree(state, ignore_errors=True)
+    return info
+
+
+def wait_for_path(path: Path, timeout_s: float = 600.0) -> None:
+    """Wait until another process has created ``path``."""
+    start = time.perf_counter()
+    while not path.exists():
+        if time.perf_counter() - start > timeout_s:
+            raise cli.UsageError(f"{path}: not created by process 0 within {timeout_s:.0f} s")
+        time.sleep(0.1)
+
+
+def list_sweeps() -> str:
+    """The shipped sweeps, one per line with its description."""
+    table = sweepdef.shipped()
+    width = max(map(len, table)) if table else 0
+    return "\n".join(f"{name:<{width}}  {sweepdef.describe(path)}" for name, path in table.items())
+
+
+def main(argv=None):
+    """Entry point of ``python -m tabjax.sweep``."""
+    parser = argparse.ArgumentParser(prog="python -m tabjax.sweep", description=__doc__.splitlines()[0],
+                                     epilog="Sweep files are documented in README.md (Sweep definition files).")
+    parser.add_argument("name", nargs="?", default=DEFAULT_SWEEP,
+                        help=f"a shipped sweep (see --list) or a TOML file (default: {DEFAULT_SWEEP})")
+    cli.add_common(parser, "results/<NAME>")
+    parser.add_argument("--list", action="store_true", help="list the shipped sweeps and exit")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a key of the definition, e.g. base.final_time_s=5 or axis.friction.amplitude.linspace=[0,2,8]")
+    parser.add_argument("--chunk-size", type=int, default=DEFAULT_CHUNK, metavar="N",
+                        help=f"rollouts per compiled call (default {DEFAULT_CHUNK}); memory grows with it, not with the sweep")
+    parser.add_argument("--dtype", choices=("float32", "float64"), default=None, help="override base.dtype")
+    parser.add_argument("--devices", type=int, default=None, metavar="N", help="local devices to shard over (default: all)")
+    parser.add_argument("--fresh", action="store_true", help="discard chunks of an interrupted run")
+    parser.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                        help="jax.distributed coordinator: run as one process of a multi-process job")
+    parser.add_argument("--num-processes", type=int, default=1, metavar="N", help="processes in the job")
+    parser.add_argument("--process-id", type=int, default=0, metavar="I", help="this process's index")
+    args = parser.parse_args(argv)
+    if args.list:
+        print(list_sweeps())
+        return
+    if args.chunk_size < 1:
+        raise cli.UsageError(f"--chunk-size: must be an integer >= 1, got {args.chunk_size}")
+    if args.devices is not None and args.devices < 1:
+        raise cli.UsageError(f"--devices: must be an integer >= 1, got {args.devices}")
+    if not 0 <= args.process_id < max(args.num_processes, 1):
+        raise cli.UsageError(f"--process-id: must be in [0, {args.num_processes - 1}], got {args.process_id}")
+    quick = args.quick or cli.quick_from_env()
+    plan = sweepdef.resolve(args.name, quick=quick, overrides=sweepdef.parse_set(args.set), dtype=args.dtype)
+    out_dir = Path(args.out or Path("results") / plan.name)
+    cli.check_writable(out_dir)
+    if args.num_processes > 1:
+        if not args.coordinator:
+            raise cli.UsageError("--num-processes > 1 needs --coordinator HOST:PORT")
+        import jax
+
+        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
+    info = run(plan, out_dir, args.chunk_size, args.devices, args.fresh, args.process_id, args.num_processes)
+    if info is not None:
+        print(f"wrote {out_dir}/metrics.csv, summary.json, manifest.json and {len(info['figures'])} figures: "
+              f"{plan.total} rollouts in {info['wall_time_s']:.1f} s (compile {info['compile_time_s']:.1f} s, "
+              f"{info['rollout_steps_per_s'] or 0:.3g} rollout-steps/s)")
+
+
+if __name__ == "__main__":
+    sys.exit(cli.main_wrapper(main))

@@ -1,0 +1,89 @@
+"""Each friction family against an independent formula or limit."""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tabjax import frictions
+from tabjax.frictions import mixture
+
+
+def test_stribeck_formula():
+    model = frictions.get("stribeck")
+    p = model.params_type()
+    for v in [-2.0, -0.1, -0.01, 0.0, 0.003, 0.05, 0.4, 3.0]:
+        g = p.coulomb_N + (p.static_N - p.coulomb_N) * math.exp(-((v / p.stribeck_velocity_rad_s) ** 2))
+        expected = g * math.tanh(v / p.smoothing_velocity_rad_s) + p.viscous_N_s_rad * v
+        assert math.isclose(float(model.force(p, (), 0.0, 0.3, v)), expected, rel_tol=1e-12, abs_tol=1e-15)
+
+
+def _relax(model, p, v, t_end=2.0, dt=1e-5):
+    """Integrate the friction state at constant velocity v (independent RK4 in NumPy-free JAX)."""
+    state = model.init(p)
+
+    def body(s, _):
+        k1 = model.rate(p, s, 0.0, 0.3, v)
+        k2 = model.rate(p, jax.tree_util.tree_map(lambda a, b: a + dt / 2 * b, s, k1), 0.0, 0.3, v)
+        k3 = model.rate(p, jax.tree_util.tree_map(lambda a, b: a + dt / 2 * b, s, k2), 0.0, 0.3, v)
+        k4 = model.rate(p, jax.tree_util.tree_map(lambda a, b: a + dt * b, s, k3), 0.0, 0.3, v)
+        return jax.tree_util.tree_map(lambda a, b, c, d, e: a + dt / 6 * (b + 2 * c + 2 * d + e), s, k1, k2, k3, k4), None
+
+    state, _ = jax.lax.scan(body, state, None, length=int(t_end / dt))
+    return state
+
+
+@pytest.mark.parametrize("v", [-1.0, -0.05, 0.02, 0.1, 0.7])
+def test_lugre_steady_state_is_the_stribeck_curve(v):
+    model = frictions.get("lugre")
+    p = model.params_type()
+    state = _relax(model, p, v)
+    g = p.coulomb_N + (p.static_N - p.coulomb_N) * math.exp(-((v / p.stribeck_velocity_rad_s) ** 2))
+    expected = g * math.copysign(1.0, v) + p.sigma2_N_s_rad * v
+    assert math.isclose(float(model.force(p, state, 0.0, 0.3, v)), expected, rel_tol=1e-6)
+
+
+@pytest.mark.parametrize("v", [-0.5, 0.05, 0.3])
+def test_dahl_saturates_at_the_coulomb_level(v):
+    model = frictions.get("dahl")
+    p = model.params_type()
+    state = _relax(model, p, v, t_end=1.0)
+    assert math.isclose(float(model.force(p, state, 0.0, 0.3, v)), p.coulomb_N * math.copysign(1.0, v), rel_tol=1e-6)
+    # exact solution at constant v > 0 from F(0) = 0: F = F_c (1 - exp(-sigma0 v t / F_c))
+    if v > 0:
+        t = 2e-3
+        early = _relax(model, p, v, t_end=t)
+        exact = p.coulomb_N * (1 - math.exp(-p.sigma0_N_rad * v * t / p.coulomb_N))
+        assert math.isclose(float(early.force), exact, rel_tol=1e-6)
+
+
+def test_random_smooth_is_bounded_smooth_and_keyed():
+    model = frictions.get("random_smooth")
+    t = jnp.linspace(0.0, 20.0, 20001)
+    profiles = []
+    for key in [(0, 1), (0, 2), (7, 3)]:
+        p = model.prepare(model.params_type(amplitude=2.0, bandwidth_rad_s=5.0, offset=0.5, key=key))
+        f = np.asarray(jax.vmap(lambda tt: model.force(p, (), tt, 0.3, 0.0))(t))
+        assert np.all(np.abs(f - 0.5) <= 2.0 + 1e-12)
+        slope = np.abs(np.diff(f)) / float(t[1] - t[0])
+        assert slope.max() <= 2.0 * 5.0 * (1 + 1e-6)
+        profiles.append(f)
+    assert not np.allclose(profiles[0], profiles[1]) and not np.allclose(profiles[1], profiles[2])
+    again = model.prepare(model.params_type(amplitude=2.0, bandwidth_rad_s=5.0, offset=0.5, key=(0, 1)))
+    assert math.isclose(float(model.force(again, (), 3.3, 0.3, 0.0)), float(profiles[0][3300]), rel_tol=1e-12)
+
+
+@pytest.mark.parametrize("family", mixture.FAMILIES)
+def test_mixture_selects_each_family_exactly(family):
+    model = frictions.get("mixture")
+    component = frictions.get(family)
+    p = model.prepare(model.params_type(family=mixture.family_index(family), scale=1.0))
+    state = model.init(p)
+    own_p = component.prepare(component.params_type())
+    own_state = component.init(own_p)
+    for t, v in [(0.3, 0.2), (7.0, -0.4), (13.0, 0.05)]:
+        assert float(model.force(p, state, t, 0.3, v)) == float(component.force(own_p, own_state, t, 0.3, v))
+    scaled = p._replace(scale=2.5)
+    assert math.isclose(float(model.force(scaled, state, 7.0, 0.3, -0.4)),
+                        2.5 * float(component.force(own_p, own_state, 7.0, 0.3, -0.4)), rel_tol=1e-15)

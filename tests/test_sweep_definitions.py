@@ -1,0 +1,140 @@
+"""Sweep definitions: parsing, shipped sweeps, and every bad-input case of the CLI."""
+import json
+
+import numpy as np
+import pytest
+
+from tabjax import sweepdef
+from tabjax.sweepdef import DefinitionError
+
+from sweep_helpers import TINY, files, run_cli, write
+
+
+def test_shipped_sweeps_resolve_with_the_promised_sizes():
+    names = set(sweepdef.shipped())
+    assert {"friction_grid", "mass_modulus", "gains", "monte_carlo", "paper"} <= names
+    sizes = {name: {j.controller: 0 for j in sweepdef.resolve(name).jobs} for name in names}
+    for name in names:
+        for job in sweepdef.resolve(name).jobs:
+            sizes[name][job.controller] += job.size
+    assert all(n >= 1024 for n in sizes["friction_grid"].values()) and len(sizes["friction_grid"]) == 4
+    assert all(n >= 4096 for n in sizes["monte_carlo"].values()) and len(sizes["monte_carlo"]) == 4
+    assert sizes["paper"] == {c: 5 for c in ("afsmc", "pid", "smpi", "lqr")}
+    assert set(sizes["gains"]) == {"afsmc"}
+    mm = sweepdef.resolve("mass_modulus")
+    ratios = mm.jobs[0].coords["plant.m_ratio"]
+    assert ratios.min() <= 0.1 + 1e-12 and ratios.max() >= 4 - 1e-12
+    assert mm.jobs[0].coords["plant.E"].max() == pytest.approx(1e9)
+
+
+def test_grid_product_and_units(tmp_path):
+    plan = sweepdef.resolve(str(write(tmp_path)))
+    job = plan.jobs[0]
+    assert job.size == 24
+    amps = job.coords["friction.amplitude"]
+    freqs = job.coords["friction.frequency_rad_s"]
+    assert sorted(set(amps)) == [0.0, 1.0, 2.0, 3.0]
+    np.testing.assert_allclose(sorted(set(freqs)), np.geomspace(0.5, 50, 6))
+
+
+def test_random_axes_are_seeded_and_zipped(tmp_path):
+    text = """
+description = "random"
+controllers = ["afsmc"]
+seed = 11
+combine = "zip"
+count = 50
+[base]
+final_time_s = 0.1
+[[axis]]
+leaf = "plant.m"
+relative = true
+lhs = [0.5, 1.5]
+[[axis]]
+leaf = "nominal.E"
+loguniform = [100.0, 1e6]
+[[axis]]
+name = "measurement"
+choice = [{ "sensor.accel_measurement" = "ideal" }, { "sensor.accel_measurement" = "backward_difference", "sensor.rate_noise_std_rad_s" = 0.01 }]
+labels = ["ideal", "bd"]
+"""
+    path = write(tmp_path, text, "r.toml")
+    a, b = sweepdef.resolve(str(path)), sweepdef.resolve(str(path))
+    np.testing.assert_array_equal(a.jobs[0].coords["plant.m_ratio"], b.jobs[0].coords["plant.m_ratio"])
+    other = sweepdef.resolve(str(path), overrides=[("seed", 12)])
+    assert not np.array_equal(a.jobs[0].coords["plant.m_ratio"], other.jobs[0].coords["plant.m_ratio"])
+    ratio = a.jobs[0].coords["plant.m_ratio"]
+    # Latin hypercube: exactly one draw in each of the 50 strata of [0.5, 1.5]
+    assert sorted(np.floor((ratio - 0.5) * 50).astype(int)) == list(range(50))
+    assignments = dict(a.jobs[0].assignments)
+    np.testing.assert_allclose(assignments["plant.m"], 0.01 * ratio)
+    bd = a.jobs[0].coords["measurement"] == "bd"
+    assert 0 < bd.sum() < 50
+    np.testing.assert_array_equal(assignments["sensor.accel_measurement"], bd.astype(int))
+    np.testing.assert_allclose(assignments["sensor.rate_noise_std_rad_s"], np.where(bd, 0.01, 0.0))
+
+
+def test_set_overrides_and_quick(tmp_path):
+    path = write(tmp_path)
+    plan = sweepdef.resolve(str(path), overrides=sweepdef.parse_set(
+        ["axis.friction.amplitude.linspace=[0, 1, 2]", "base.final_time_s=0.2", "seed=5"]))
+    assert plan.jobs[0].size == 12 and plan.seed == 5
+    assert plan.jobs[0].params.timing.final_time_s == 0.2
+    quick = sweepdef.resolve(str(path), quick=True)
+    assert quick.jobs[0].size == 16  # at most 4 points per grid axis
+    assert quick.digest != sweepdef.resolve(str(path)).digest
+
+
+BAD = [
+    ("unknown key with a hint", TINY.replace('seed = 3', 'sed = 3'), "unknown key 'sed' (did you mean 'seed'?)"),
+    ("wrong type", TINY.replace('seed = 3', 'seed = "three"'), "seed: must be int"),
+    ("empty axis", TINY.replace('linspace = [0.0, 3.0, 4]', 'values = []'), "values: must be a non-empty list"),
+    ("non-positive mass", TINY.replace('leaf = "friction.amplitude"\nlinspace = [0.0, 3.0, 4]',
+                                       'leaf = "plant.m"\nlinspace = [-0.01, 0.02, 4]'), "plant.m: must be > 0"),
+    ("low > high", TINY.replace('linspace = [0.0, 3.0, 4]', 'linspace = [3.0, 0.0, 4]'), "low 3 > high 0"),
+    ("unknown leaf", TINY.replace('leaf = "friction.amplitude"', 'leaf = "friction.amplitud"'), "no field 'amplitud'"),
+    ("unknown controller", TINY.replace('["afsmc", "pid"]', '["afsmc", "pdi"]'), "did you mean 'pid'?"),
+    ("bad TOML", TINY + "\n[[axis\n", "not valid TOML"),
+    ("logspace exponents", TINY.replace('logspace = [0.5, 50.0, 6]', 'logspace = [-1.0, 2.0, 6]'), "values, not exponents"),
+]
+
+
+@pytest.mark.parametrize("label,text,message", BAD, ids=[b[0] for b in BAD])
+def test_bad_definitions_are_one_line_errors(tmp_path, label, text, message):
+    path = write(tmp_path, text, "bad.toml")
+    with pytest.raises(DefinitionError) as info:
+        sweepdef.resolve(str(path))
+    assert message in str(info.value) and str(path) in str(info.value) and "\n" not in str(info.value)
+
+
+def test_cli_bad_input_exit_2_one_line_nothing_written(tmp_path):
+    out = tmp_path / "out"
+    bad = write(tmp_path, TINY.replace('seed = 3', 'sed = 3'), "bad.toml")
+    cases = [
+        (bad, "--out", out),
+        ("no_such_sweep", "--out", out),
+        ("friction_grid", "--set", "seed", "--out", out),
+        ("friction_grid", "--chunk-size", "0", "--out", out),
+    ]
+    for args in cases:
+        proc = run_cli(*args)
+        assert proc.returncode == 2, (args, proc.stderr)
+        assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr, proc.stderr
+        assert not out.exists()
+    assert "did you mean 'seed'" in run_cli(bad, "--out", out).stderr
+    assert "unknown sweep 'no_such_sweep'" in run_cli("no_such_sweep").stderr
+    # an unwritable output directory (a file in the way): nothing overwritten
+    blocker = tmp_path / "blocker"
+    blocker.write_text("keep")
+    proc = run_cli(write(tmp_path), "--out", blocker / "x")
+    assert proc.returncode == 2 and "not a directory" in proc.stderr and blocker.read_text() == "keep"
+
+
+def test_cli_list_and_help():
+    proc = run_cli("--list")
+    assert proc.returncode == 0
+    for name in ("friction_grid", "mass_modulus", "gains", "monte_carlo", "paper"):
+        assert name in proc.stdout
+    proc = run_cli("--help")
+    for flag in ("--out", "--quick", "--set", "--chunk-size", "--dtype", "--devices", "--fresh", "--list"):
+        assert flag in proc.stdout

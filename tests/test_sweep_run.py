@@ -1,0 +1,172 @@
+"""Sweep execution: determinism, chunk-size and device invariance, resume after kill -9,
+several processes, NaN isolation, output schema, and the paper sweep against tabjax.paper."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tabjax import results, stats, sweep, sweepdef
+from tabjax.metrics import METRIC_NAMES
+
+from sweep_helpers import ROOT, TINY, files, run_cli, write
+
+TWO_DEVICES = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+
+
+def _run(path, out, **kw):
+    plan = sweepdef.resolve(str(path), **{k: v for k, v in kw.items() if k in ("quick", "overrides")})
+    return sweep.run(plan, Path(out), chunk=kw.get("chunk", 512), progress=False), plan
+
+
+def test_output_schema(tmp_path):
+    info, plan = _run(write(tmp_path), tmp_path / "out")
+    out = tmp_path / "out"
+    header = (out / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert header[:4] == ["index", "controller", "friction.amplitude", "friction.frequency_rad_s"]
+    assert header[-1] == "status" and set(header[4:-1]) <= set(METRIC_NAMES)
+    loaded = results.load(out)
+    assert len(loaded) == 48 and set(loaded.columns["controller"]) == {"afsmc", "pid"}
+    summary = json.loads((out / "summary.json").read_text())
+    for ctrl in ("afsmc", "pid"):
+        block = summary["by_controller"][ctrl]
+        assert block["count"] == 24 and 0 <= block["success_rate_ci95"][0] <= block["success_rate_ci95"][1] <= 1
+        for values in block["metrics"].values():
+            assert set(values) == {"mean", "std", "p5", "p50", "p95", "cvar95"}
+    manifest = json.loads((out / "manifest.json").read_text())
+    for key in ("definition", "digest", "seed", "versions", "git_commit", "devices", "dtype", "wall_time_s",
+                "compile_time_s", "rollouts_per_s", "rollout_steps_per_s"):
+        assert key in manifest
+    assert manifest["versions"]["jax"] and manifest["seed"] == 3
+    assert {"heatmap_iae.png", "heatmap_status.png", "comparison.png"} <= set(manifest["figures"])
+    assert not (out / sweep.STATE_DIR).exists()
+
+
+def test_same_seed_identical_files_and_chunk_size_invariance(tmp_path):
+    path = write(tmp_path)
+    _run(path, tmp_path / "a", chunk=512)
+    _run(path, tmp_path / "b", chunk=512)
+    _run(path, tmp_path / "c", chunk=5)
+    assert files(tmp_path / "a") == files(tmp_path / "b")
+    assert files(tmp_path / "a") == files(tmp_path / "c")
+
+
+@pytest.mark.slow
+def test_one_and_two_devices_give_identical_files(tmp_path):
+    path = write(tmp_path)
+    one = run_cli(path, "--out", tmp_path / "one", "--devices", "1", env=TWO_DEVICES)
+    two = run_cli(path, "--out", tmp_path / "two", "--devices", "2", "--chunk-size", "16", env=TWO_DEVICES)
+    assert one.returncode == 0 and two.returncode == 0, (one.stderr, two.stderr)
+    assert json.loads((tmp_path / "two" / "manifest.json").read_text())["devices"] == ["cpu:0", "cpu:1"] or \
+        len(json.loads((tmp_path / "two" / "manifest.json").read_text())["devices"]) == 2
+    assert files(tmp_path / "one") == files(tmp_path / "two")
+
+
+@pytest.mark.slow
+def test_two_processes_merge_to_the_single_process_files(tmp_path):
+    path = write(tmp_path)
+    single = run_cli(path, "--out", tmp_path / "single")
+    assert single.returncode == 0, single.stderr
+    port = 29000 + os.getpid() % 1000
+    common = [sys.executable, "-m", "tabjax.sweep", str(path), "--out", str(tmp_path / "multi"),
+              "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--chunk-size", "8"]
+    procs = [subprocess.Popen(common + ["--process-id", str(i)], cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for i in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert all(p.returncode == 0 for p in procs), outs
+    assert "process 1/2" in outs[0][1] and "process 2/2" in outs[1][1]
+    assert files(tmp_path / "single") == files(tmp_path / "multi")
+
+
+@pytest.mark.slow
+def test_resume_after_kill_equals_an_uninterrupted_run(tmp_path):
+    text = TINY.replace("final_time_s = 0.4", "final_time_s = 1.5").replace("[0.0, 3.0, 4]", "[0.0, 3.0, 8]")
+    path = write(tmp_path, text)
+    reference = run_cli(path, "--out", tmp_path / "ref", "--chunk-size", "8")
+    assert reference.returncode == 0, reference.stderr
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "tabjax.sweep", str(path), "--out", str(out), "--chunk-size", "8"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    state = out / sweep.STATE_DIR
+    deadline = time.time() + 300
+    while time.time() < deadline and len(list(state.glob("job*_chunk*.npz"))) < 3:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = len(list(state.glob("job*_chunk*.npz")))
+    assert 3 <= done < 12 and not (out / "metrics.csv").exists()
+    # a changed definition is refused (exit 2), and nothing is lost
+    changed = write(tmp_path, text.replace("seed = 3", "seed = 4"), "changed.toml")
+    refused = run_cli(changed, "--out", out, "--chunk-size", "8")
+    assert refused.returncode == 2 and "--fresh" in refused.stderr
+    assert len(list(state.glob("job*_chunk*.npz"))) == done
+    resumed = run_cli(path, "--out", out, "--chunk-size", "8")
+    assert resumed.returncode == 0, resumed.stderr
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["chunks_reused"] == done and manifest["chunks_run"] == 12 - done
+    assert files(tmp_path / "ref") == files(out)
+    rows = (out / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 * 48 and len(set(rows)) == len(rows)  # no row lost or repeated
+    # --fresh discards the old chunks and accepts the changed definition
+    fresh = run_cli(changed, "--out", out, "--chunk-size", "8", "--fresh")
+    assert fresh.returncode == 0 and json.loads((out / "manifest.json").read_text())["seed"] == 4
+
+
+def test_diverging_members_are_counted_and_do_not_poison_statistics(tmp_path):
+    text = """
+description = "some members diverge"
+controllers = ["afsmc"]
+[base]
+final_time_s = 0.5
+dtype = "float64"
+[base.settings.afsmc]
+control_period_s = 2e-5
+plant_step_s = 2e-5
+[[axis]]
+leaf = "gains.a"
+values = [3.0, 5.0, 300.0, 8.0, 2000.0]
+"""
+    _run(write(tmp_path, text, "div.toml"), tmp_path / "out")
+    loaded = results.load(tmp_path / "out")
+    status = loaded.columns["status"]
+    assert list(status == "ok") == [True, True, False, True, False]
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())["by_controller"]["afsmc"]
+    assert summary["count"] == 5 and summary["ok"] == 3 and sum(summary["failures"].values()) == 2
+    ok_iae = loaded.columns["iae"][status == "ok"]
+    assert np.all(np.isfinite(loaded.columns["iae"]))
+    assert summary["metrics"]["iae"]["mean"] == pytest.approx(ok_iae.mean(), rel=1e-12)
+    assert summary["metrics"]["iae"]["p95"] == pytest.approx(np.percentile(ok_iae, 95), rel=1e-12)
+    lo, hi = stats.wilson_interval(3, 5)
+    assert summary["success_rate_ci95"] == pytest.approx([lo, hi])
+
+
+@pytest.mark.slow
+def test_paper_sweep_equals_the_paper_cli(tmp_path, paper_results):
+    info, plan = _run("paper", tmp_path / "out")
+    loaded = results.load(tmp_path / "out")
+    metrics = paper_results[0]
+    for i in range(len(loaded)):
+        exp, ctrl = loaded.columns["experiment"][i], loaded.columns["controller"][i]
+        assert loaded.columns["status"][i] == "ok"
+        for name, expected in metrics[exp][ctrl].items():
+            if name == "status":
+                continue
+            assert loaded.columns[name][i] == pytest.approx(expected, rel=1e-9, abs=1e-12), (exp, ctrl, name)
+        for name in METRIC_NAMES:
+            if name not in metrics[exp][ctrl]:
+                assert np.isnan(loaded.columns[name][i]), (exp, ctrl, name)  # not applicable: empty
+
+
+def test_monte_carlo_quick_runs_every_family(tmp_path):
+    info, plan = _run("monte_carlo", tmp_path / "out", quick=True, overrides=[("count", 24)])
+    loaded = results.load(tmp_path / "out")
+    assert len(loaded) == 4 * 16
+    assert set(loaded.columns["measurement"]) == {"ideal", "backward_difference+noise"}
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert set(summary["by_group"]) == {"friction.family", "measurement"}
+    assert any(name.startswith("cdf_") for name in info["figures"])
