@@ -3,8 +3,40 @@ sliding-mode control (Ren, Wang, Yu, Han, Front. Neurosci. 18:1330634, 2024) and
 
 float64 is the reference precision, so importing tabjax enables JAX's 64-bit mode; every rollout
 still runs in the dtype of its config (float32 or float64).
+
+On the CPU, importing tabjax before JAX starts its backend also sets XLA flags measured to be
+faster for this loop (see README, "Performance"): one host device per core, so that sweeps
+shard over all cores, and, for the jaxlib versions where they were measured, no XNNPACK/YNNPACK
+fusions (2x slower here). Flags already in XLA_FLAGS win; TABJAX_XLA_FLAGS=0 disables this.
 """
-import jax
+import os
+
+
+def _configure_xla() -> None:
+    if os.environ.get("TABJAX_XLA_FLAGS", "1") == "0":
+        return
+    try:
+        from importlib.metadata import version
+
+        jaxlib_version = version("jaxlib")
+    except Exception:  # noqa: BLE001 - metadata missing: add nothing version-specific
+        jaxlib_version = ""
+    flags = os.environ.get("XLA_FLAGS", "")
+    extra = []
+    if "xla_force_host_platform_device_count" not in flags:
+        extra.append(f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
+    if jaxlib_version.startswith("0.10."):  # unknown flags abort XLA: only where measured
+        for flag in ("--xla_cpu_experimental_ynn_fusion_type=", "--xla_cpu_use_xnnpack=false",
+                     "--xla_cpu_experimental_xnn_fusion_type="):
+            if flag.split("=")[0] not in flags:
+                extra.append(flag)
+    if extra:
+        os.environ["XLA_FLAGS"] = " ".join([flags, *extra]).strip()
+
+
+_configure_xla()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
