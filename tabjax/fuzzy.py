@@ -57,17 +57,20 @@ def basis_factors(sets: FuzzySets, alpha_rad, alpha_dot_rad_s):
     """(phi_alpha, phi_rate), each of shape (5,), with phi = outer(phi_alpha, phi_rate) (eq. 15).
 
     With a positive denominator_regulariser r, phi_alpha carries the extra factor S / (S + r),
-    S being the sum of the raw rule products, evaluated in log space.
+    S being the sum of the raw rule products. Ten exponentials in all: each softmax shifts by
+    its largest log-membership, which also gives S = sum_mu sum_nu exp(top_mu + top_nu).
     """
     log_mu, log_nu = log_memberships(sets, alpha_rad, alpha_dot_rad_s)
-    lse_mu, lse_nu = jax.nn.logsumexp(log_mu), jax.nn.logsumexp(log_nu)
-    phi_alpha = jnp.exp(log_mu - lse_mu)
-    phi_rate = jnp.exp(log_nu - lse_nu)
+    top_mu, top_nu = jnp.max(log_mu), jnp.max(log_nu)
+    e_mu = jnp.exp(log_mu - jax.lax.stop_gradient(top_mu))
+    e_nu = jnp.exp(log_nu - jax.lax.stop_gradient(top_nu))
+    sum_mu, sum_nu = jnp.sum(e_mu), jnp.sum(e_nu)
     r = sets.denominator_regulariser
-    log_sum = lse_mu + lse_nu
-    safe_r = jnp.where(r > 0, r, 1.0)
-    shrink = jnp.where(r > 0, jax.nn.sigmoid(log_sum - jnp.log(safe_r)), 1.0)
-    return phi_alpha * shrink, phi_rate
+    # r / S = r exp(-(top_mu + top_nu)) / (sum_mu sum_nu); the exponent is clipped so that it stays
+    # finite (and so do gradients) where S underflows and the factor is 0 anyway
+    r_over_s = jnp.where(r > 0, r, 0.0) * jnp.exp(jnp.minimum(-(top_mu + top_nu), 60.0)) / (sum_mu * sum_nu)
+    shrink = jnp.where(r > 0, 1.0 / (1.0 + r_over_s), 1.0)
+    return e_mu * (shrink / sum_mu), e_nu / sum_nu
 
 
 def basis(sets: FuzzySets, alpha_rad, alpha_dot_rad_s):
