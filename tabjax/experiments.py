@@ -40,7 +40,8 @@ class Experiment:
 class Settings:
     """How a controller runs an experiment: control period T [s], plant step [s] (must divide T),
     integrator, loop kind (sampled or continuous), dtype, acceleration measurement and, for
-    continuous loops, the number of graded start-up steps (see loop.sample_time)."""
+    continuous loops, the number of graded start-up steps and their growth factor (see
+    loop.sample_time)."""
 
     control_period_s: float
     plant_step_s: float
@@ -49,6 +50,7 @@ class Settings:
     dtype: str = "float64"
     accel_measurement: str = "ideal"
     startup_steps: int = 0
+    startup_growth: float = 1.1
 
     def as_dict(self) -> dict:
         """The fields as a plain dict (for manifests)."""
@@ -124,10 +126,10 @@ def substeps_for(control_period_s: float, plant_step_s: float) -> int:
     return n
 
 
-def steps_for(final_time_s: float, control_period_s: float, startup_steps: int = 0) -> int:
+def steps_for(final_time_s: float, control_period_s: float, startup_steps: int = 0, startup_growth: float = 1.1) -> int:
     """Number of samples covering [0, tf), including a graded start of ``startup_steps``."""
     require("final_time_s", final_time_s, gt=0.0, unit="s")
-    rest = final_time_s - float(startup_duration(startup_steps, control_period_s))
+    rest = final_time_s - float(startup_duration(startup_steps, startup_growth, control_period_s))
     return max(1, startup_steps + math.ceil(rest / control_period_s - 1e-9))
 
 
@@ -143,14 +145,14 @@ def build(experiment: str | Experiment, controller: str, settings: Optional[Sett
     settings = settings or PAPER_SETTINGS[controller]
     tf = exp.final_time_s if final_time_s is None else final_time_s
     substeps = substeps_for(settings.control_period_s, settings.plant_step_s)
-    n_steps = steps_for(tf, settings.control_period_s, settings.startup_steps)
+    n_steps = steps_for(tf, settings.control_period_s, settings.startup_steps, settings.startup_growth)
     fmodel = frictions.get(exp.friction)
     cfg = LoopConfig(
         controller=controller, n_steps=n_steps, reference=exp.reference, friction=exp.friction,
         loop=settings.loop, substeps=substeps, integrator=settings.integrator,
         sensor_noise=sensor_noise,
         disturbance=exp.disturbance, record_every=record_every, dtype=settings.dtype,
-        startup_steps=settings.startup_steps,
+        startup_steps=settings.startup_steps, startup_growth=float(settings.startup_growth),
     )
     params = Params(
         plant=plant or PlantParams(),

@@ -37,6 +37,15 @@ class Flow(NamedTuple):
     extra: Any = ()
 
 
+def materialize(tree):
+    """The same values, computed once: XLA's CPU fusion duplicates cheap-looking producers (a
+    sine, the whole control law) into every consumer fusion, and the loop body has dozens of
+    consumers (one per carried value). A reduction ends a fusion, so x -> sum([x, 0]) (exact:
+    x + 0 = x) makes XLA write x once and read it back. Measured: 4x on a sine feeding six
+    outputs, see README "Performance"."""
+    return jax.tree_util.tree_map(lambda x: jnp.sum(jnp.stack([x, jnp.zeros_like(x)]), axis=0, dtype=x.dtype), tree)
+
+
 def _axpy(h, dy, y):
     return jax.tree_util.tree_map(lambda yi, di: yi + h * di, y, dy)
 
@@ -74,19 +83,25 @@ def rk4(f: Callable, t, y: Flow, h) -> Flow:
 
 def solve_small(a, b):
     """Solve a x = b (b of shape (n,) or (n, m)) for a small dense a by Gauss-Jordan elimination
-    with partial pivoting, unrolled in plain array ops so that vmap keeps it vectorised
-    (per-member LAPACK calls are slow for millions of 3 x 3 systems)."""
+    with partial pivoting, unrolled into scalar operations: pivoting is a chain of pairwise
+    row swaps by comparison and select, so under vmap every operation is elementwise over the
+    batch (per-member LAPACK calls, or gathers, are slow for millions of 3 x 3 systems)."""
     n = a.shape[-1]
     vector = b.ndim == 1
-    m = jnp.concatenate([a, b[:, None] if vector else b], axis=1)
-    rows = jnp.arange(n)
+    rhs = b[:, None] if vector else b
+    m = [[a[i, j] for j in range(n)] + [rhs[i, j] for j in range(rhs.shape[1])] for i in range(n)]
     for k in range(n):
-        pivot = jnp.argmax(jnp.where(rows >= k, jnp.abs(m[:, k]), -1.0))
-        perm = rows.at[k].set(pivot).at[pivot].set(k)
-        m = m[perm]
-        m = m.at[k].set(m[k] / m[k, k])
-        m = m - jnp.where(rows != k, m[:, k], 0.0)[:, None] * m[k][None, :]
-    x = m[:, n:]
+        for i in range(k + 1, n):  # after these swaps row k holds the largest |m[.][k]| of rows k..n-1
+            swap = jnp.abs(m[i][k]) > jnp.abs(m[k][k])
+            m[k], m[i] = ([jnp.where(swap, x, y) for x, y in zip(m[i], m[k])],
+                          [jnp.where(swap, y, x) for x, y in zip(m[i], m[k])])
+        inverse_pivot = 1.0 / m[k][k]
+        m[k] = [x * inverse_pivot for x in m[k]]
+        for i in range(n):
+            if i != k:
+                factor = m[i][k]
+                m[i] = [x - factor * y for x, y in zip(m[i], m[k])]
+    x = jnp.stack([jnp.stack(row[n:]) for row in m])
     return x[:, 0] if vector else x
 
 

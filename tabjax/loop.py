@@ -29,7 +29,7 @@ from jax import lax
 
 from tabjax import controllers, frictions, integrators, metrics, plant, references, sensors
 from tabjax.controllers import Measurement
-from tabjax.integrators import Flow
+from tabjax.integrators import Flow, materialize
 from tabjax.metrics import MetricSettings
 from tabjax.plant import PlantParams
 from tabjax.sensors import SensorParams
@@ -96,9 +96,9 @@ class LoopConfig:
 
     n_steps: number of samples (tf / T); substeps: plant steps per sample; record_every: keep
     every n-th sample in the trajectory (0: metrics only; samples 0, n, 2n, ...); unroll: lax.scan unroll factor;
-    startup_steps: continuous loops only, K first steps that grow geometrically by
-    STARTUP_GROWTH from about T / 1.1^K up to T, so that fast initial transients (the PID's
-    M / Kd = 5e-5 s at 5 deg) are resolved; see :func:`sample_time`.
+    startup_steps, startup_growth: continuous loops only, K first steps that grow geometrically
+    by the factor r from about T / r^K up to T, so that fast initial transients (the PID's
+    M / Kd = 5e-5 s at 5 deg, SMPI's 84 Hz ringing) are resolved; see :func:`sample_time`.
     """
 
     controller: str
@@ -114,6 +114,7 @@ class LoopConfig:
     dtype: str = "float64"
     unroll: int = 1
     startup_steps: int = 0
+    startup_growth: float = 1.1
 
     def __post_init__(self):
         controllers.get(self.controller)
@@ -132,6 +133,8 @@ class LoopConfig:
             raise ValueError(f"startup_steps: must be an integer >= 0, got {self.startup_steps!r}")
         if self.startup_steps and self.loop != "continuous":
             raise ValueError("startup_steps: only continuous loops take a graded start")
+        if not isinstance(self.startup_growth, float) or not 1.0 < self.startup_growth <= 2.0:
+            raise ValueError(f"startup_growth: must be a float in (1, 2], got {self.startup_growth!r}")
         if self.loop == "continuous":
             if not controllers.get(self.controller).continuous:
                 raise ValueError(f"loop: controller {self.controller!r} has no continuous-time form; use 'sampled'")
@@ -151,29 +154,25 @@ class LoopConfig:
         return tuple(name for name in metrics.METRIC_NAMES if name not in skip)
 
 
-STARTUP_GROWTH = 1.1
+def _startup_periods(startup_steps: int, growth: float) -> int:
+    """m: the graded start replaces the first m uniform periods (m = 10 for K = 72, r = 1.1)."""
+    return max(1, round((1.0 - growth ** (-startup_steps)) / (growth - 1.0)))
 
 
-def _startup_periods(startup_steps: int) -> int:
-    """m: the graded start replaces the first m uniform periods (m = 10 for K = 72)."""
-    r = STARTUP_GROWTH
-    return max(1, round((1.0 - r ** (-startup_steps)) / (r - 1.0)))
-
-
-def startup_duration(startup_steps: int, period_s):
+def startup_duration(startup_steps: int, growth: float, period_s):
     """Time covered by the graded start [s]: exactly m T, so later samples lie on the grid j T."""
-    return _startup_periods(startup_steps) * period_s if startup_steps else 0.0 * period_s
+    return _startup_periods(startup_steps, growth) * period_s if startup_steps else 0.0 * period_s
 
 
-def sample_time(startup_steps: int, k, period_s):
+def sample_time(startup_steps: int, growth: float, k, period_s):
     """(t_k, h_k): time [s] of sample k and the step that follows it. Uniform (k T, T) without a
-    graded start. With one of K steps, h_k = c T 1.1^(k-K) for k < K (c ~ 1 scales their sum to
-    m T), then T, and t_k = (k - K + m) T, so that the samples after the start lie on the same
-    grid as without it (reference corners at multiples of T stay sampled)."""
+    graded start. With one of K steps and growth r, h_k = c T r^(k-K) for k < K (c ~ 1 scales
+    their sum to m T), then T, and t_k = (k - K + m) T, so that the samples after the start lie
+    on the same grid as without it (reference corners at multiples of T stay sampled)."""
     kk = k.astype(jnp.result_type(period_s))
     if not startup_steps:
         return kk * period_s, period_s
-    r, K, m = STARTUP_GROWTH, startup_steps, _startup_periods(startup_steps)
+    r, K, m = growth, startup_steps, _startup_periods(startup_steps, growth)
     scale = m * (r - 1.0) / (1.0 - r ** (-K))
     early = kk < K
     h = jnp.where(early, scale * period_s * r ** jnp.minimum(kk - K, 0.0), period_s)
@@ -218,7 +217,7 @@ class _Carry(NamedTuple):
     mu: Any
     rate_prev: Any
     status: Any
-    acc: metrics.Accumulator
+    acc: Any  # the metrics.Accumulator packed into one vector (see _pack)
 
 
 def _total_friction(cfg, model, params, fstate, t, alpha, alpha_dot):
@@ -238,6 +237,18 @@ def _status(params, flow, mu):
     code = jnp.where(diverged, STATUS_CODES["diverged"], STATUS_CODES["ok"])
     code = jnp.where(left, STATUS_CODES["left_model"], code)
     return jnp.where(finite, code, STATUS_CODES["nonfinite"]).astype(jnp.int32)
+
+
+def _pack(acc: metrics.Accumulator, dtype):
+    """The accumulator as one vector: XLA's CPU backend writes every carried array with its own
+    kernel, so 23 scalar accumulators cost 23 kernel launches per step; one vector costs one."""
+    return jnp.stack([jnp.asarray(x, dtype) for x in jax.tree_util.tree_leaves(acc)])
+
+
+def _unpack(vector, dtype) -> metrics.Accumulator:
+    template = metrics.init(dtype)
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    return jax.tree_util.tree_unflatten(treedef, [vector[i].astype(x.dtype) for i, x in enumerate(leaves)])
 
 
 def _where_tree(cond, new, old):
@@ -275,7 +286,7 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
     friction = lambda fstate, t, a, v: _total_friction(cfg, fmodel, params, fstate, t, a, v)
 
     def body(c: _Carry):
-        t, dt = sample_time(cfg.startup_steps, c.k, T)
+        t, dt = sample_time(cfg.startup_steps, cfg.startup_growth, c.k, T)
         alive = c.status == STATUS_CODES["ok"]
         ref = rmodel.evaluate(params.reference, t)
         y = c.flow
@@ -290,12 +301,13 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
             )
             meas = Measurement(t, alpha_m, rate_m, accel)
             cstate, mu, f_hat = ctrl.step(prepared, params.nominal, c.controller, meas, ref, T)
+            mu, f_hat, force = materialize((mu, f_hat, force))
 
             def f(tt, z):
                 a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, mu, friction(z.extra, tt, z.alpha, z.alpha_dot))
                 return Flow(z.alpha_dot, a, fmodel.rate(params.friction, z.extra, tt, z.alpha, z.alpha_dot))
 
-            new_flow, new_comp = _advance(cfg, f, t, y, c.alpha_compensation, T)
+            new_flow, new_comp = materialize(_advance(cfg, f, t, y, c.alpha_compensation, T))
             new_cstate = cstate
         else:
             fstate, cstate0 = y.extra
@@ -303,6 +315,7 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
             rate_m = y.alpha_dot
             meas = Measurement(t, y.alpha, y.alpha_dot, jnp.zeros_like(t))
             mu = ctrl.output(prepared, params.nominal, cstate0, meas, ref)
+            mu, force = materialize((mu, force))
             f_hat = force
 
             def f(tt, z):
@@ -315,14 +328,15 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
                          ctrl.rate(prepared, params.nominal, cs, m, r))
                 return Flow(z.alpha_dot, a, extra)
 
-            new_flow, new_comp = _advance(cfg, f, t, y, c.alpha_compensation, dt)
+            new_flow, new_comp = materialize(_advance(cfg, f, t, y, c.alpha_compensation, dt))
             new_cstate = c.controller
 
-        e = ref.alpha - y.alpha
+        e = materialize(ref.alpha - y.alpha)
         active = alive & (t < tf)
         acc = metrics.update(c.acc, params.metrics, active, t, dt, tf, e, overshoot_sign, y.alpha, target,
-                             mu, force - f_hat, params.disturbance.start_s)
+                             mu, force - f_hat, params.disturbance.start_s, compensated=cfg.dtype == "float32")
         new_status = _status(params, new_flow, mu)
+        new_status = materialize(new_status)
         keep = alive & (new_status == STATUS_CODES["ok"])
         record = Trajectory(t, y.alpha, ref.alpha, y.alpha_dot, mu, force, f_hat)
         carry = _Carry(
@@ -358,7 +372,7 @@ def _initial_carry(cfg, params, prepared):
     zero = jnp.zeros((), dtype)
     flow = Flow(params.initial.alpha_rad, params.initial.alpha_dot_rad_s, extra)
     return _Carry(k=jnp.zeros((), jnp.int32), flow=flow, alpha_compensation=zero, controller=cstate, mu=zero,
-                  rate_prev=zero, status=jnp.zeros((), jnp.int32), acc=metrics.init())
+                  rate_prev=zero, status=jnp.zeros((), jnp.int32), acc=metrics.init(dtype))
 
 
 def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
@@ -385,7 +399,8 @@ def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
     else:
         carry, _ = lax.scan(plain, carry, None, length=cfg.n_steps, unroll=cfg.unroll)
         trajectory = None
-    values = metrics.finalize(carry.acc, params.timing.final_time_s, params.disturbance.start_s, cfg.metric_names)
+    values = metrics.finalize(carry.acc, params.timing.final_time_s,
+                              params.disturbance.start_s, cfg.metric_names)
     flow = carry.flow
     return RolloutResult(values, carry.status, trajectory, Flow(flow.alpha, flow.alpha_dot))
 

@@ -43,8 +43,12 @@ class MetricSettings(NamedTuple):
     recovery_band_rad: float = 0.1 * DEG
 
 
+SUMS = ("iae", "ise", "itae", "final_abs_sum", "effort", "tv_u")
+
+
 class Accumulator(NamedTuple):
-    """Running sums and extrema (SI units: rad, s, N)."""
+    """Running sums and extrema (SI units: rad, s, N); ``compensation`` holds the Kahan terms of
+    the sums in float32 rollouts."""
 
     iae: Any
     ise: Any
@@ -63,28 +67,25 @@ class Accumulator(NamedTuple):
     tv_u: Any
     mu_last: Any
     max_tde_error: Any
+    compensation: Any
 
 
-ACCUMULATOR_DTYPE = jnp.float64
-
-
-def init() -> Accumulator:
-    """All zeros (signed_peak starts at -inf so that any sample replaces it). Accumulators are
-    float64 whatever the rollout's dtype: a float32 sum of 2e6 small terms drifts."""
-    dtype = ACCUMULATOR_DTYPE
+def init(dtype) -> Accumulator:
+    """All zeros (signed_peak starts at -inf so that any sample replaces it), in the rollout's dtype."""
     z = jnp.zeros((), dtype)
     fields = {name: z for name in Accumulator._fields}
     fields["signed_peak"] = jnp.full((), -jnp.inf, dtype)
     fields["outside_now"] = jnp.zeros((), bool)
     fields["above_now"] = jnp.zeros((), bool)
+    fields["compensation"] = {name: z for name in SUMS}
     return Accumulator(**fields)
 
 
 def update(acc: Accumulator, s: MetricSettings, active, t, dt, tf, e, overshoot_sign, alpha, target,
-           mu, friction_error, disturbance_start) -> Accumulator:
-    """Add sample (t, e [rad], alpha [rad], mu [N], F_f - F_hat [N]) if ``active``; weight dt [s]."""
-    f64 = lambda x: jnp.asarray(x, ACCUMULATOR_DTYPE)
-    t, dt, tf, e, alpha, target, mu, friction_error = map(f64, (t, dt, tf, e, alpha, target, mu, friction_error))
+           mu, friction_error, disturbance_start, compensated: bool = False) -> Accumulator:
+    """Add sample (t, e [rad], alpha [rad], mu [N], F_f - F_hat [N]) if ``active``; weight dt [s].
+    With ``compensated`` (float32 rollouts) the sums use Kahan summation: a float32 sum of 1e6
+    small terms would otherwise drift by up to ~1e-2 relative."""
     w = jnp.where(active, dt, 0.0)
     abs_e = jnp.abs(e)
     pick = lambda new, old: jnp.where(active, new, old)
@@ -94,24 +95,37 @@ def update(acc: Accumulator, s: MetricSettings, active, t, dt, tf, e, overshoot_
     in_dist = (t >= disturbance_start) & (t <= disturbance_start + s.disturbance_window_s)
     above = (abs_e >= s.recovery_band_rad) & (t >= disturbance_start)
     first = acc.signed_peak == -jnp.inf  # first sample: no previous mu for tv_u
+    terms = {
+        "iae": w * abs_e,
+        "ise": w * e**2,
+        "itae": w * t * abs_e,
+        "final_abs_sum": jnp.where(active & in_final, abs_e, 0.0),
+        "effort": w * mu**2,
+        "tv_u": jnp.where(active & ~first, jnp.abs(mu - acc.mu_last), 0.0),
+    }
+    sums, comp = {}, {}
+    for name, term in terms.items():
+        if compensated:
+            y = term - acc.compensation[name]
+            total = getattr(acc, name) + y
+            comp[name] = (total - getattr(acc, name)) - y
+            sums[name] = total
+        else:
+            sums[name], comp[name] = getattr(acc, name) + term, acc.compensation[name]
     return Accumulator(
-        iae=acc.iae + w * abs_e,
-        ise=acc.ise + w * e**2,
-        itae=acc.itae + w * t * abs_e,
         signed_peak=pick(jnp.maximum(acc.signed_peak, (alpha - target) * overshoot_sign), acc.signed_peak),
         last_outside_end=pick(jnp.where(outside, t + dt, acc.last_outside_end), acc.last_outside_end),
         outside_now=pick(outside, acc.outside_now),
-        final_abs_sum=acc.final_abs_sum + jnp.where(active & in_final, abs_e, 0.0),
         final_count=acc.final_count + jnp.where(active & in_final, 1.0, 0.0),
         max_error_late=pick(jnp.where(late, jnp.maximum(acc.max_error_late, abs_e), acc.max_error_late), acc.max_error_late),
         disturbance_peak=pick(jnp.where(in_dist, jnp.maximum(acc.disturbance_peak, abs_e), acc.disturbance_peak), acc.disturbance_peak),
         last_above_end=pick(jnp.where(above, t + dt, acc.last_above_end), acc.last_above_end),
         above_now=pick(above, acc.above_now),
-        effort=acc.effort + w * mu**2,
         max_abs_u=pick(jnp.maximum(acc.max_abs_u, jnp.abs(mu)), acc.max_abs_u),
-        tv_u=acc.tv_u + jnp.where(active & ~first, jnp.abs(mu - acc.mu_last), 0.0),
         mu_last=pick(mu, acc.mu_last),
         max_tde_error=pick(jnp.maximum(acc.max_tde_error, jnp.abs(friction_error)), acc.max_tde_error),
+        compensation=comp,
+        **sums,
     )
 
 

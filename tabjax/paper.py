@@ -52,6 +52,7 @@ def run_experiment(experiment: str, controller: str, final_time_s=None):
         "boundary_layer": float(gains.boundary_layer) if hasattr(gains, "boundary_layer") else None,
         "loop": info["loop"],
         "startup_steps": info["startup_steps"],
+        "startup_growth": info["startup_growth"],
     }
     return values, metrics.STATUS_NAMES[int(result.status)], traj, info
 

@@ -36,7 +36,7 @@ BASE_KEYS = {"experiment": str, "final_time_s": (int, float), "dtype": str, "acc
              "reference": str, "friction": str, "sensor_noise": bool, "disturbance": bool, "settings": dict,
              "set": dict}
 SETTINGS_KEYS = {"control_period_s": (int, float), "plant_step_s": (int, float), "integrator": str, "loop": str,
-                 "startup_steps": int}
+                 "startup_steps": int, "startup_growth": float}
 AXIS_KEYS = {"leaf": (str, list), "name": str, "relative": bool, "values": list, "linspace": list, "logspace": list,
              "uniform": list, "loguniform": list, "normal": list, "lognormal": list, "lhs": list, "choice": list,
              "keys": bool, "labels": list, "count": int}
