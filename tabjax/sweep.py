@@ -31,7 +31,7 @@ from tabjax import cli, metrics, plots, references, stats, sweepdef
 from tabjax.loop import rollout, set_leaf
 
 DEFAULT_SWEEP = "friction_grid"
-DEFAULT_CHUNK = 512
+DEFAULT_CHUNK = 2048
 STATE_DIR = ".chunks"
 MERGE_TIMEOUT_S = 3600.0
 

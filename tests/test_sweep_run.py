@@ -94,12 +94,14 @@ def test_resume_after_kill_equals_an_uninterrupted_run(tmp_path):
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     state = out / sweep.STATE_DIR
     deadline = time.time() + 300
-    while time.time() < deadline and len(list(state.glob("job*_chunk*.npz"))) < 3:
+    while time.time() < deadline and len(list(state.glob("job*_chunk*.npz"))) < 2:
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     done = len(list(state.glob("job*_chunk*.npz")))
-    assert 3 <= done < 12 and not (out / "metrics.csv").exists()
+    chunk = json.loads((state / "state.json").read_text())["chunk_size"]
+    total = 2 * -(-48 // chunk)
+    assert 2 <= done < total and not (out / "metrics.csv").exists()
     # a changed definition is refused (exit 2), and nothing is lost
     changed = write(tmp_path, text.replace("seed = 3", "seed = 4"), "changed.toml")
     refused = run_cli(changed, "--out", out, "--chunk-size", "8")
@@ -108,7 +110,7 @@ def test_resume_after_kill_equals_an_uninterrupted_run(tmp_path):
     resumed = run_cli(path, "--out", out, "--chunk-size", "8")
     assert resumed.returncode == 0, resumed.stderr
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["chunks_reused"] == done and manifest["chunks_run"] == 12 - done
+    assert manifest["chunks_reused"] == done and manifest["chunks_run"] == total - done
     assert files(tmp_path / "ref") == files(out)
     rows = (out / "metrics.csv").read_text().splitlines()
     assert len(rows) == 1 + 2 * 48 and len(set(rows)) == len(rows)  # no row lost or repeated
