@@ -96,47 +96,52 @@ def _edges(v, log):
     return np.exp(e) if log else e
 
 
+def _norm(values):
+    """Log colour scale when positive values span more than two decades, else linear."""
+    from matplotlib.colors import LogNorm, Normalize
+
+    finite = values[np.isfinite(values)]
+    if finite.size == 0:
+        return Normalize(0.0, 1.0)
+    lo, hi = float(finite.min()), float(finite.max())
+    if lo > 0 and hi / lo > 100:
+        return LogNorm(lo, hi)
+    spread = max(abs(lo), abs(hi), 1e-12) * 1e-3
+    if hi - lo < spread:  # constant up to round-off: do not colour the noise
+        return Normalize(lo - spread, hi + spread)
+    return Normalize(lo, hi)
+
+
 def heatmaps(path: Path, columns, mask, controllers, x, y, metric, x_log=False, y_log=False, title="") -> None:
-    """One panel per controller: the metric over the (x, y) grid (median over ok rollouts);
-    cells with any failed rollout are hatched grey (the failure region)."""
-    from matplotlib.colors import BoundaryNorm, ListedColormap, LogNorm, Normalize
+    """One panel per controller, each with its own colour scale: the metric over the (x, y) grid
+    (median over ok rollouts); cells with any failed rollout are grey (the failure region)."""
+    from matplotlib.colors import BoundaryNorm, ListedColormap
 
     n = len(controllers)
-    fig, axes = plt.subplots(1, n, figsize=(4.2 * n + 0.8, 3.9), squeeze=False, sharey=True)
-    grids = {c: _grid(columns, mask & (columns["controller"] == c), x, y, metric) for c in controllers}
-    if metric == "status":
-        cmap = ListedColormap(list(STATUS_COLORS.values()))
-        norm = BoundaryNorm(np.arange(len(STATUS_COLORS) + 1) - 0.5, cmap.N)
-    else:
-        finite = np.concatenate([g[2][np.isfinite(g[2])] for g in grids.values()] + [np.array([])])
-        positive = finite[finite > 0]
-        cmap = plt.get_cmap("viridis").copy()
-        if positive.size and positive.max() / max(positive.min(), 1e-300) > 100 and finite.min() > 0:
-            norm = LogNorm(positive.min(), positive.max())
-        else:
-            lo, hi = (finite.min(), finite.max()) if finite.size else (0.0, 1.0)
-            norm = Normalize(lo, hi if hi > lo else lo + 1)
-    mesh = None
+    fig, axes = plt.subplots(1, n, figsize=(4.4 * n, 3.9), squeeze=False, sharey=True, layout="constrained")
     for ax, c in zip(axes[0], controllers):
-        xs, ys, z, failed = grids[c]
-        mesh = ax.pcolormesh(_edges(xs, x_log), _edges(ys, y_log), np.ma.masked_invalid(z), cmap=cmap, norm=norm)
-        if failed.any() and metric != "status":
-            ax.pcolor(_edges(xs, x_log), _edges(ys, y_log), np.ma.masked_where(~failed, failed.astype(float)),
-                      hatch="xx", alpha=0.0, shading="flat")
-            ax.pcolormesh(_edges(xs, x_log), _edges(ys, y_log), np.ma.masked_where(~failed, np.ones_like(z)),
-                          cmap=ListedColormap(["0.55"]), alpha=0.85)
+        xs, ys, z, failed = _grid(columns, mask & (columns["controller"] == c), x, y, metric)
+        ex, ey = _edges(xs, x_log), _edges(ys, y_log)
+        if metric == "status":
+            cmap = ListedColormap(list(STATUS_COLORS.values()))
+            mesh = ax.pcolormesh(ex, ey, z, cmap=cmap, norm=BoundaryNorm(np.arange(len(STATUS_COLORS) + 1) - 0.5, cmap.N))
+        else:
+            mesh = ax.pcolormesh(ex, ey, np.ma.masked_invalid(z), cmap="viridis", norm=_norm(z))
+            if failed.any():
+                ax.pcolormesh(ex, ey, np.ma.masked_where(~failed, np.ones_like(z)), cmap=ListedColormap(["0.55"]))
+            bar = fig.colorbar(mesh, ax=ax, pad=0.02)
+            bar.set_label(METRIC_LABELS.get(metric, metric), fontsize=8)
+            if hasattr(bar.formatter, "set_useOffset"):
+                bar.formatter.set_useOffset(False)
         ax.set_xscale("log" if x_log else "linear")
         ax.set_yscale("log" if y_log else "linear")
         label = CONTROLLER_STYLE.get(c, {}).get("label", c)
-        ax.set_title(f"{label}" + (f"  ({int(failed.sum())} failed cells)" if failed.any() else ""), fontsize=10)
+        ax.set_title(label + (f"  ({int(failed.sum())} failed cells, grey)" if failed.any() else ""), fontsize=10)
         ax.set_xlabel(x)
     axes[0][0].set_ylabel(y)
     if metric == "status":
         bar = fig.colorbar(mesh, ax=axes[0].tolist(), ticks=range(len(STATUS_COLORS)))
         bar.ax.set_yticklabels(list(STATUS_COLORS))
-    else:
-        bar = fig.colorbar(mesh, ax=axes[0].tolist())
-        bar.set_label(METRIC_LABELS.get(metric, metric) + " (grey: failed)")
     fig.suptitle(title or METRIC_LABELS.get(metric, metric), fontsize=11)
     fig.savefig(path, dpi=100)
     plt.close(fig)
