@@ -96,6 +96,9 @@ class LoopConfig:
 
     n_steps: number of samples (tf / T); substeps: plant steps per sample; record_every: keep
     every n-th sample in the trajectory (0: metrics only; samples 0, n, 2n, ...); unroll: lax.scan unroll factor;
+    checkpoint_every: for gradients, rematerialise the scan in chunks of this many steps
+    (jax.checkpoint): reverse mode then stores one carry per chunk and recomputes inside it, so
+    memory grows like n / C + C (sqrt(n) at C ~ sqrt(n)) instead of n; 0 = off.
     startup_steps, startup_growth: continuous loops only, K first steps that grow geometrically
     by the factor r from about T / r^K up to T, so that fast initial transients (the PID's
     M / Kd = 5e-5 s at 5 deg, SMPI's 84 Hz ringing) are resolved; see :func:`sample_time`.
@@ -115,6 +118,7 @@ class LoopConfig:
     unroll: int = 1
     startup_steps: int = 0
     startup_growth: float = 1.1
+    checkpoint_every: int = 0
 
     def __post_init__(self):
         controllers.get(self.controller)
@@ -127,6 +131,8 @@ class LoopConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
+        if not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 0:
+            raise ValueError(f"checkpoint_every: must be an integer >= 0, got {self.checkpoint_every!r}")
         if not isinstance(self.record_every, int) or self.record_every < 0:
             raise ValueError(f"record_every: must be an integer >= 0, got {self.record_every!r}")
         if not isinstance(self.startup_steps, int) or self.startup_steps < 0:
@@ -201,12 +207,14 @@ class Trajectory(NamedTuple):
 
 class RolloutResult(NamedTuple):
     """metrics: {name: value} in reporting units (deg, s, N); status: code of STATUS_NAMES;
-    trajectory: a Trajectory or None; final_flow: the last valid plant state."""
+    trajectory: a Trajectory or None; final_flow: the last valid plant state; diagnostics:
+    {name: value} beyond SPEC section 7 (``max_abs_rate_deg_s``: the peak |alpha_dot|)."""
 
     metrics: dict
     status: Any
     trajectory: Optional[Trajectory]
     final_flow: Flow
+    diagnostics: dict
 
 
 class _Carry(NamedTuple):
@@ -334,7 +342,8 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
         e = materialize(ref.alpha - y.alpha)
         active = alive & (t < tf)
         acc = metrics.update(c.acc, params.metrics, active, t, dt, tf, e, overshoot_sign, y.alpha, target,
-                             mu, force - f_hat, params.disturbance.start_s, compensated=cfg.dtype == "float32")
+                             mu, force - f_hat, params.disturbance.start_s, y.alpha_dot,
+                             compensated=cfg.dtype == "float32")
         new_status = _status(params, new_flow, mu)
         new_status = materialize(new_status)
         keep = alive & (new_status == STATUS_CODES["ok"])
@@ -386,23 +395,29 @@ def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
     def plain(c, _):
         return body(c)[0], None
 
-    if cfg.record_every:
-        def chunk(c, _):
-            c, record = body(c)
-            c, _ = lax.scan(plain, c, None, length=cfg.record_every - 1, unroll=cfg.unroll)
-            return c, record
+    def steps(c, n):
+        every = cfg.checkpoint_every
+        if not every or n <= every:
+            return lax.scan(plain, c, None, length=n, unroll=cfg.unroll)[0]
+        chunk = jax.checkpoint(lambda cc: lax.scan(plain, cc, None, length=every, unroll=cfg.unroll)[0])
+        c = lax.scan(lambda cc, _: (chunk(cc), None), c, None, length=n // every)[0]
+        return lax.scan(plain, c, None, length=n % every)[0] if n % every else c
 
-        carry, trajectory = lax.scan(chunk, carry, None, length=cfg.n_steps // cfg.record_every)
-        tail = cfg.n_steps % cfg.record_every
-        if tail:
-            carry, _ = lax.scan(plain, carry, None, length=tail, unroll=cfg.unroll)
+    if cfg.record_every:
+        def record_chunk(c, _):
+            c, record = body(c)
+            return steps(c, cfg.record_every - 1), record
+
+        carry, trajectory = lax.scan(record_chunk, carry, None, length=cfg.n_steps // cfg.record_every)
+        if cfg.n_steps % cfg.record_every:
+            carry = steps(carry, cfg.n_steps % cfg.record_every)
     else:
-        carry, _ = lax.scan(plain, carry, None, length=cfg.n_steps, unroll=cfg.unroll)
-        trajectory = None
+        carry, trajectory = steps(carry, cfg.n_steps), None
     values = metrics.finalize(carry.acc, params.timing.final_time_s,
                               params.disturbance.start_s, cfg.metric_names)
     flow = carry.flow
-    return RolloutResult(values, carry.status, trajectory, Flow(flow.alpha, flow.alpha_dot))
+    diagnostics = {"max_abs_rate_deg_s": carry.acc.max_abs_rate * metrics.RAD_TO_DEG}
+    return RolloutResult(values, carry.status, trajectory, Flow(flow.alpha, flow.alpha_dot), diagnostics)
 
 
 rollout = jax.jit(_rollout, static_argnums=0)

@@ -67,6 +67,7 @@ class Accumulator(NamedTuple):
     tv_u: Any
     mu_last: Any
     max_tde_error: Any
+    max_abs_rate: Any
     compensation: Any
 
 
@@ -82,8 +83,9 @@ def init(dtype) -> Accumulator:
 
 
 def update(acc: Accumulator, s: MetricSettings, active, t, dt, tf, e, overshoot_sign, alpha, target,
-           mu, friction_error, disturbance_start, compensated: bool = False) -> Accumulator:
-    """Add sample (t, e [rad], alpha [rad], mu [N], F_f - F_hat [N]) if ``active``; weight dt [s].
+           mu, friction_error, disturbance_start, alpha_dot=0.0, compensated: bool = False) -> Accumulator:
+    """Add sample (t, e [rad], alpha [rad], mu [N], F_f - F_hat [N], alpha_dot [rad/s]) if
+    ``active``; weight dt [s].
     With ``compensated`` (float32 rollouts) the sums use Kahan summation: a float32 sum of 1e6
     small terms would otherwise drift by up to ~1e-2 relative."""
     w = jnp.where(active, dt, 0.0)
@@ -124,6 +126,7 @@ def update(acc: Accumulator, s: MetricSettings, active, t, dt, tf, e, overshoot_
         max_abs_u=pick(jnp.maximum(acc.max_abs_u, jnp.abs(mu)), acc.max_abs_u),
         mu_last=pick(mu, acc.mu_last),
         max_tde_error=pick(jnp.maximum(acc.max_tde_error, jnp.abs(friction_error)), acc.max_tde_error),
+        max_abs_rate=pick(jnp.maximum(acc.max_abs_rate, jnp.abs(alpha_dot)), acc.max_abs_rate),
         compensation=comp,
         **sums,
     )

@@ -10,6 +10,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 CONTROLLER_STYLE = {
+    "initial": dict(color="0.35", ls="-", lw=1.6, label="initial (paper) gains"),
+    "refined": dict(color="tab:red", ls="--", lw=2.0, label="refined gains"),
     "afsmc": dict(color="tab:orange", ls="--", lw=2.0, label="proposed (AFSMC)"),
     "pid": dict(color="goldenrod", ls=":", lw=1.8, label="PID"),
     "smpi": dict(color="tab:green", ls="-.", lw=1.5, label="SMPI"),
@@ -287,3 +289,22 @@ def sweep_figures(stage: Path, plan, columns) -> list[str]:
                [m for m in wanted if m != "status"][:3], title=f"{plan.name}: per-controller comparison")
     names.append("comparison.png")
     return names
+
+
+def loss_curve(path: Path, losses, random_best, title="") -> None:
+    """Training loss per Adam step, and the best random-search loss per candidate (same budget)."""
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    ax.plot(np.arange(len(losses)), losses, marker="o", ms=3, color="tab:orange", label="gradient (Adam)")
+    if len(random_best):
+        ax.plot(np.arange(1, len(random_best) + 1), random_best, color="0.4", ls="--", label="random search (best so far)")
+    ax.set_xlabel("step / candidate (one training-set evaluation each)")
+    ax.set_ylabel("training loss")
+    positive = [v for v in list(losses) + list(random_best) if v > 0]
+    if positive and max(positive) / min(positive) > 30:
+        ax.set_yscale("log")
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -1,0 +1,170 @@
+"""Gain refinement: gradients against finite differences, descent, held-out improvement, resume,
+and finite gradients when training members diverge."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from tabjax import tune
+
+from sweep_helpers import ROOT, write
+
+SMALL = """
+description = "small smooth tuning problem"
+controller = "{controller}"
+seed = 2
+[base]
+experiment = "tracking_step"
+final_time_s = {tf}
+dtype = "float64"
+{settings}
+[train]
+count = 3
+[[train.axis]]
+leaf = "friction.amplitude"
+uniform = [0.0, 2.0]
+[[train.axis]]
+leaf = "plant.m"
+relative = true
+uniform = [{m_lo}, 1.3]
+[heldout]
+count = 8
+seed = 9
+[objective]
+metric = "itae"
+cvar_weight = 0.5
+cvar_level = 0.6
+overshoot_weight = {overshoot}
+chattering_weight = 1e-3
+effort_weight = 1e-3
+invalid_weight = 10.0
+[params]
+tune = {tune}
+fuzzy = {fuzzy}
+[optimizer]
+steps = 3
+learning_rate = 0.05
+"""
+AFSMC_SETTINGS = "[base.settings.afsmc]\ncontrol_period_s = 2e-5\nplant_step_s = 2e-5\n"
+
+
+def small(tmp_path, controller="afsmc", tune_leaves='["gains.a", "gains.b", "gains.c", "gains.L", "gains.boundary_layer"]',
+          fuzzy="false", tf=0.3, m_lo=0.8, overshoot=1.0, name="small.toml"):
+    settings = AFSMC_SETTINGS if controller == "afsmc" else ""
+    text = SMALL.format(controller=controller, tf=tf, settings=settings, tune=tune_leaves, fuzzy=fuzzy, m_lo=m_lo,
+                        overshoot=overshoot)
+    return write(tmp_path, text, name)
+
+
+def _fd_check(problem, rel_tol):
+    loss = jax.jit(lambda th: tune.make_loss(problem)(th)[0])
+    grad = jax.jit(jax.grad(lambda th: tune.make_loss(problem)(th)[0]))
+    theta = {k: np.asarray(v, float) for k, v in tune.initial_theta(problem).items()}
+    g = grad(theta)
+    for leaf, value in theta.items():
+        flat = np.atleast_1d(value)
+        for i in range(flat.size):
+            eps = 1e-5 * max(1.0, abs(flat[i]))
+            plus, minus = [dict(theta) for _ in range(2)]
+            for d, sign in ((plus, 1), (minus, -1)):
+                arr = np.array(flat, copy=True)
+                arr[i] += sign * eps
+                d[leaf] = arr.reshape(np.shape(value))
+            fd = (float(loss(plus)) - float(loss(minus))) / (2 * eps)
+            analytic = float(np.atleast_1d(np.asarray(g[leaf]))[i])
+            assert np.isfinite(analytic)
+            assert abs(analytic - fd) <= rel_tol * max(abs(fd), 1e-6), (leaf, i, analytic, fd)
+
+
+@pytest.mark.slow
+def test_gradient_matches_central_differences_for_every_afsmc_gain(tmp_path):
+    _fd_check(tune.resolve(str(small(tmp_path))), rel_tol=1e-4)
+
+
+@pytest.mark.slow
+def test_gradient_matches_central_differences_for_the_fuzzy_sets(tmp_path):
+    problem = tune.resolve(str(small(tmp_path, tune_leaves='["gains.a"]', fuzzy="true")))
+    assert len(problem.leaves) == 5
+    _fd_check(problem, rel_tol=1e-4)
+
+
+@pytest.mark.slow
+def test_gradient_matches_central_differences_for_a_comparator(tmp_path):
+    problem = tune.resolve(str(small(tmp_path, controller="pid", tune_leaves='["gains.kp", "gains.ki", "gains.kd"]')))
+    _fd_check(problem, rel_tol=1e-4)
+
+
+def test_gradients_are_finite_when_training_members_diverge(tmp_path):
+    # true mass down to 0.2 x nominal: the time-delay estimate is unstable (needs m / m_nom > 1/2)
+    problem = tune.resolve(str(small(tmp_path, m_lo=0.2, tf=0.3)))
+    loss = tune.make_loss(problem)
+    (value, aux), grads = jax.jit(jax.value_and_grad(loss, has_aux=True))(tune.initial_theta(problem))
+    status = np.asarray(aux["status"])
+    assert (status != 0).any() and (status == 0).any(), status
+    assert np.isfinite(float(value))
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in grads.values()), grads
+
+
+def test_loss_decreases_and_refined_gains_beat_the_initial_on_heldout(tmp_path):
+    problem = tune.resolve("afsmc", quick=True, steps=4)
+    result = tune.run(problem, tmp_path / "out", progress=False)
+    losses = [row["loss"] for row in result["history"]]
+    assert losses[-1] < losses[0]
+    assert result["heldout"]["refined"]["objective"] < result["heldout"]["initial"]["objective"]
+    out = tmp_path / "out"
+    for name in ("gains.json", "history.csv", "report.md", "loss_curve.png", "response.png"):
+        assert (out / name).stat().st_size > 0
+    header = (out / "history.csv").read_text().splitlines()[0].split(",")
+    assert header[:3] == ["step", "loss", "grad_norm"] and "gains.boundary_layer" in header
+    gains = json.loads((out / "gains.json").read_text())
+    assert set(gains["initial"]) == set(problem.leaves) and "random_search" in gains
+    assert "peak memory" in (out / "report.md").read_text()
+    assert not (out / tune.STATE_FILE).exists()
+
+
+def _cli(*args, **kw):
+    return subprocess.Popen([sys.executable, "-m", "tabjax.tune", *map(str, args)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+@pytest.mark.slow
+def test_resume_gives_the_same_final_parameters(tmp_path):
+    ref = _cli("afsmc", "--quick", "--steps", "6", "--out", tmp_path / "ref")
+    assert ref.wait(timeout=600) == 0, ref.stderr.read()
+    out = tmp_path / "killed"
+    proc = _cli("afsmc", "--quick", "--steps", "6", "--out", out)
+    state = out / tune.STATE_FILE
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        if state.exists() and int(np.load(state)["step"]) >= 2:
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    stopped_at = int(np.load(state)["step"])
+    assert 2 <= stopped_at < 6 and not (out / "gains.json").exists()
+    resumed = _cli("afsmc", "--quick", "--steps", "6", "--out", out, "--resume")
+    assert resumed.wait(timeout=600) == 0, resumed.stderr.read()
+    a = json.loads((tmp_path / "ref" / "gains.json").read_text())
+    b = json.loads((out / "gains.json").read_text())
+    assert a["refined"] == b["refined"]
+    assert (tmp_path / "ref" / "history.csv").read_text() == (out / "history.csv").read_text()
+
+
+def test_cli_bad_input(tmp_path):
+    for args, message in [(["no_such"], "unknown tuning problem"), (["afsmc", "--steps", "0"], "--steps"),
+                          (["afsmc", "--lr", "-1"], "--lr"), (["afsmc", "--set", "objective.metric=\"foo\""], "objective.metric")]:
+        proc = _cli(*args, "--out", tmp_path / "o")
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 2 and message in err and err.count("\n") == 1, err
+        assert not (tmp_path / "o").exists()
+    proc = _cli("--list")
+    out, _ = proc.communicate(timeout=120)
+    assert "afsmc" in out
