@@ -169,3 +169,51 @@ def build(experiment: str | Experiment, controller: str, settings: Optional[Sett
     )
     validate_params(params)
     return cfg, params
+
+
+def batch_structure(names) -> Experiment:
+    """One Experiment whose static families can run every experiment in ``names`` side by side:
+    the shared reference and friction families, or the data-selected mixtures where they differ,
+    and the disturbance pulse if any of them has one (its magnitude is 0 for the others)."""
+    from tabjax.frictions import mixture as friction_mixture
+
+    exps = [get(n) for n in names]
+    first = exps[0]
+    reference = first.reference if len({e.reference for e in exps}) == 1 else "mixture"
+    friction = first.friction if len({e.friction for e in exps}) == 1 else "mixture"
+    ref_params = first.reference_params if reference != "mixture" else references.MixtureParams(
+        kind=references.kind_index(first.reference), **{first.reference: first.reference_params})
+    fric_params = first.friction_params if friction != "mixture" else friction_mixture.MixtureParams(
+        family=friction_mixture.family_index(first.friction),
+        **({first.friction: first.friction_params} if first.friction_params is not None else {}))
+    return dataclasses.replace(first, name="+".join(names), reference=reference, friction=friction,
+                               disturbance=any(e.disturbance for e in exps), reference_params=ref_params,
+                               friction_params=fric_params)
+
+
+def batch_rows(names, structure: Experiment, controller: str) -> dict:
+    """Per-experiment leaf values (leading axis: the experiments in ``names``) that make each row
+    of a batch built on ``structure`` one of the experiments."""
+    import jax
+    import numpy as np
+    from tabjax.frictions import mixture as friction_mixture
+
+    rows = []
+    for name in names:
+        exp = get(name)
+        row = {}
+        if structure.reference == "mixture":
+            row["reference"] = references.MixtureParams(kind=references.kind_index(exp.reference),
+                                                        **{exp.reference: exp.reference_params})
+        else:
+            row["reference"] = exp.reference_params
+        if structure.friction == "mixture":
+            row["friction"] = friction_mixture.MixtureParams(
+                family=friction_mixture.family_index(exp.friction),
+                **({exp.friction: exp.friction_params} if exp.friction_params is not None else {}))
+        if structure.disturbance:
+            row["disturbance.magnitude"] = float(exp.disturbance_params.magnitude) if exp.disturbance else 0.0
+        if controller == "lqr":
+            row["gains.linearization_angle_rad"] = reference_centre_rad(exp.reference, exp.reference_params)
+        rows.append(row)
+    return {k: jax.tree_util.tree_map(lambda *xs: np.asarray(xs), *[r[k] for r in rows]) for k in rows[0]}

@@ -70,6 +70,15 @@ class Limits(NamedTuple):
     max_rate_rad_s: float = 1e4 * DEG
 
 
+class Actuator(NamedTuple):
+    """gain: the plant receives gain * mu while the controller (and its friction estimate) uses
+    mu [dimensionless]; delay_steps: the plant receives the command of delay_steps samples ago
+    (sampled loops; at most LoopConfig.max_delay_steps)."""
+
+    gain: float = 1.0
+    delay_steps: int = 0
+
+
 class Params(NamedTuple):
     """Every number of a rollout. ``plant`` is the true plant, ``nominal`` the controller's model."""
 
@@ -84,6 +93,7 @@ class Params(NamedTuple):
     timing: Timing
     limits: Limits
     metrics: MetricSettings
+    actuator: Actuator = Actuator()
 
 
 LOOPS = ("sampled", "continuous")
@@ -96,6 +106,9 @@ class LoopConfig:
 
     n_steps: number of samples (tf / T); substeps: plant steps per sample; record_every: keep
     every n-th sample in the trajectory (0: metrics only; samples 0, n, 2n, ...); unroll: lax.scan unroll factor;
+    max_delay_steps: sampled loops, the length of the actuator delay line (actuator.delay_steps
+    may be up to this); lyapunov: also accumulate the Lyapunov diagnostics of controllers that
+    expose them (reaching condition, fuzzy residual, the sufficient condition's slack).
     checkpoint_every: for gradients, rematerialise the scan in chunks of this many steps
     (jax.checkpoint): reverse mode then stores one carry per chunk and recomputes inside it, so
     memory grows like n / C + C (sqrt(n) at C ~ sqrt(n)) instead of n; 0 = off.
@@ -119,6 +132,8 @@ class LoopConfig:
     startup_steps: int = 0
     startup_growth: float = 1.1
     checkpoint_every: int = 0
+    max_delay_steps: int = 0
+    lyapunov: bool = False
 
     def __post_init__(self):
         controllers.get(self.controller)
@@ -131,6 +146,10 @@ class LoopConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
+        if not isinstance(self.max_delay_steps, int) or self.max_delay_steps < 0:
+            raise ValueError(f"max_delay_steps: must be an integer >= 0, got {self.max_delay_steps!r}")
+        if self.max_delay_steps and self.loop != "sampled":
+            raise ValueError("max_delay_steps: only sampled loops take an actuator delay")
         if not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 0:
             raise ValueError(f"checkpoint_every: must be an integer >= 0, got {self.checkpoint_every!r}")
         if not isinstance(self.record_every, int) or self.record_every < 0:
@@ -217,15 +236,26 @@ class RolloutResult(NamedTuple):
     diagnostics: dict
 
 
+class _Lyapunov(NamedTuple):
+    s_prev: Any
+    outside: Any
+    violations: Any
+    max_residual: Any
+    max_tde_error: Any
+    robust_gain: Any
+
+
 class _Carry(NamedTuple):
     k: Any
     flow: Flow
     alpha_compensation: Any
     controller: Any
-    mu: Any
+    mu: Any          # the input the plant received over the last period [N]
     rate_prev: Any
     status: Any
-    acc: Any  # the metrics.Accumulator packed into one vector (see _pack)
+    acc: metrics.Accumulator
+    delay_line: Any  # ring buffer of the last max_delay_steps + 1 commands (slot k mod length)
+    lyapunov: Any
 
 
 def _total_friction(cfg, model, params, fstate, t, alpha, alpha_dot):
@@ -245,18 +275,6 @@ def _status(params, flow, mu):
     code = jnp.where(diverged, STATUS_CODES["diverged"], STATUS_CODES["ok"])
     code = jnp.where(left, STATUS_CODES["left_model"], code)
     return jnp.where(finite, code, STATUS_CODES["nonfinite"]).astype(jnp.int32)
-
-
-def _pack(acc: metrics.Accumulator, dtype):
-    """The accumulator as one vector: XLA's CPU backend writes every carried array with its own
-    kernel, so 23 scalar accumulators cost 23 kernel launches per step; one vector costs one."""
-    return jnp.stack([jnp.asarray(x, dtype) for x in jax.tree_util.tree_leaves(acc)])
-
-
-def _unpack(vector, dtype) -> metrics.Accumulator:
-    template = metrics.init(dtype)
-    leaves, treedef = jax.tree_util.tree_flatten(template)
-    return jax.tree_util.tree_unflatten(treedef, [vector[i].astype(x.dtype) for i, x in enumerate(leaves)])
 
 
 def _where_tree(cond, new, old):
@@ -310,9 +328,17 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
             meas = Measurement(t, alpha_m, rate_m, accel)
             cstate, mu, f_hat = ctrl.step(prepared, params.nominal, c.controller, meas, ref, T)
             mu, f_hat, force = materialize((mu, f_hat, force))
+            if cfg.max_delay_steps:  # a ring buffer: O(1) per step whatever its length
+                size = cfg.max_delay_steps + 1
+                delay_line = c.delay_line.at[c.k % size].set(mu)
+                lag = jnp.clip(params.actuator.delay_steps, 0, cfg.max_delay_steps)
+                # before the first command, the plant receives 0 (zero-initialised slots)
+                applied = params.actuator.gain * delay_line[(c.k - lag) % size]
+            else:
+                applied, delay_line = params.actuator.gain * mu, c.delay_line
 
             def f(tt, z):
-                a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, mu, friction(z.extra, tt, z.alpha, z.alpha_dot))
+                a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, applied, friction(z.extra, tt, z.alpha, z.alpha_dot))
                 return Flow(z.alpha_dot, a, fmodel.rate(params.friction, z.extra, tt, z.alpha, z.alpha_dot))
 
             new_flow, new_comp = materialize(_advance(cfg, f, t, y, c.alpha_compensation, T))
@@ -330,7 +356,7 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
                 fs, cs = z.extra
                 r = rmodel.evaluate(params.reference, tt)
                 m = Measurement(tt, z.alpha, z.alpha_dot, jnp.zeros_like(tt))
-                u = ctrl.output(prepared, params.nominal, cs, m, r)
+                u = params.actuator.gain * ctrl.output(prepared, params.nominal, cs, m, r)
                 a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, u, friction(fs, tt, z.alpha, z.alpha_dot))
                 extra = (fmodel.rate(params.friction, fs, tt, z.alpha, z.alpha_dot),
                          ctrl.rate(prepared, params.nominal, cs, m, r))
@@ -338,12 +364,17 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
 
             new_flow, new_comp = materialize(_advance(cfg, f, t, y, c.alpha_compensation, dt))
             new_cstate = c.controller
+            applied, delay_line = params.actuator.gain * mu, c.delay_line
 
         e = materialize(ref.alpha - y.alpha)
         active = alive & (t < tf)
         acc = metrics.update(c.acc, params.metrics, active, t, dt, tf, e, overshoot_sign, y.alpha, target,
                              mu, force - f_hat, params.disturbance.start_s, y.alpha_dot,
                              compensated=cfg.dtype == "float32")
+        lyap = c.lyapunov
+        if cfg.lyapunov and ctrl.diagnostics is not None and cfg.loop == "sampled":
+            lyap = _lyapunov_update(c.lyapunov, ctrl.diagnostics(prepared, params.nominal, c.controller, meas, ref),
+                                    params, y, ref, force - f_hat, T, t, active)
         new_status = _status(params, new_flow, mu)
         new_status = materialize(new_status)
         keep = alive & (new_status == STATUS_CODES["ok"])
@@ -356,14 +387,38 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
             # computed from a valid state and harmless, and a predicate that needs this step's
             # plant update would be fused (recomputed) into every element of the 5 x 5 weights
             controller=_where_tree(alive, new_cstate, c.controller),
-            mu=jnp.where(keep, mu, c.mu),
+            mu=jnp.where(keep, applied, c.mu),
             rate_prev=rate_m,
             status=jnp.where(alive, new_status, c.status),
             acc=acc,
+            delay_line=_where_tree(alive, delay_line, c.delay_line),
+            lyapunov=lyap,
         )
         return carry, record
 
     return body
+
+
+def _lyapunov_update(lyap: _Lyapunov, d: dict, params: Params, y, ref, friction_error, T, t, active):
+    """Reaching condition s s_dot <= -eta |s| outside the boundary layer (s_dot by backward
+    difference), and from t >= lyapunov_after_s the largest fuzzy residual |P - theta^T phi| with
+    P = M a_dd + C a_d + G of the true plant, and the largest |F_f - F_hat|."""
+    s_now = d["sliding_surface"]
+    s_dot = (s_now - lyap.s_prev) / T
+    outside = (jnp.abs(s_now) > d["boundary_layer"]) & active
+    settings = params.metrics
+    violated = outside & (s_now * s_dot > -settings.reaching_rate_eta * jnp.abs(s_now))
+    p_true = (plant.inertia(params.plant, y.alpha) * d["alpha_ddot_a"]
+              + plant.coriolis(params.plant, y.alpha, y.alpha_dot) * d["alpha_dot_a"] + plant.elastic(params.plant, y.alpha))
+    late = active & (t >= settings.lyapunov_after_s)
+    return _Lyapunov(
+        s_prev=s_now,
+        outside=lyap.outside + jnp.where(outside, 1.0, 0.0),
+        violations=lyap.violations + jnp.where(violated, 1.0, 0.0),
+        max_residual=jnp.where(late, jnp.maximum(lyap.max_residual, jnp.abs(p_true - d["fuzzy_term"])), lyap.max_residual),
+        max_tde_error=jnp.where(late, jnp.maximum(lyap.max_tde_error, jnp.abs(friction_error)), lyap.max_tde_error),
+        robust_gain=d["robust_gain"],
+    )
 
 
 def _cast(tree, dtype):
@@ -380,8 +435,11 @@ def _initial_carry(cfg, params, prepared):
     extra = fstate if cfg.loop == "sampled" else (fstate, cstate)
     zero = jnp.zeros((), dtype)
     flow = Flow(params.initial.alpha_rad, params.initial.alpha_dot_rad_s, extra)
+    lyap = _Lyapunov(*([zero] * len(_Lyapunov._fields))) if cfg.lyapunov else ()
     return _Carry(k=jnp.zeros((), jnp.int32), flow=flow, alpha_compensation=zero, controller=cstate, mu=zero,
-                  rate_prev=zero, status=jnp.zeros((), jnp.int32), acc=metrics.init(dtype))
+                  rate_prev=zero, status=jnp.zeros((), jnp.int32), acc=metrics.init(dtype),
+                  delay_line=jnp.zeros((cfg.max_delay_steps + 1 if cfg.max_delay_steps else 0,), dtype),
+                  lyapunov=lyap)
 
 
 def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
@@ -417,6 +475,15 @@ def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
                               params.disturbance.start_s, cfg.metric_names)
     flow = carry.flow
     diagnostics = {"max_abs_rate_deg_s": carry.acc.max_abs_rate * metrics.RAD_TO_DEG}
+    if cfg.lyapunov and ctrl.diagnostics is not None and cfg.loop == "sampled":
+        lyap = carry.lyapunov
+        diagnostics.update({
+            "outside_layer_fraction": lyap.outside / cfg.n_steps,
+            "reaching_violation_fraction": lyap.violations / jnp.maximum(lyap.outside, 1.0),
+            "max_fuzzy_residual_N": lyap.max_residual,
+            "max_tde_error_after_N": lyap.max_tde_error,
+            "sufficient_condition_slack_N": lyap.robust_gain - (lyap.max_residual + lyap.max_tde_error),
+        })
     return RolloutResult(values, carry.status, trajectory, Flow(flow.alpha, flow.alpha_dot), diagnostics)
 
 

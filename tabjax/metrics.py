@@ -34,13 +34,17 @@ STATUS_NAMES = ("ok", "diverged", "left_model", "nonfinite")
 
 class MetricSettings(NamedTuple):
     """settling_band_rad (0.3 deg), final_window_s (2 s), late_error_after_s (3 s),
-    disturbance_window_s (5 s), recovery_band_rad (0.1 deg)."""
+    disturbance_window_s (5 s), recovery_band_rad (0.1 deg); for the Lyapunov diagnostics the
+    reaching rate eta [rad/s^2] of s s_dot <= -eta |s| and the time after which the fuzzy
+    residual and estimate error are taken (theta has converged), lyapunov_after_s [s]."""
 
     settling_band_rad: float = 0.3 * DEG
     final_window_s: float = 2.0
     late_error_after_s: float = 3.0
     disturbance_window_s: float = 5.0
     recovery_band_rad: float = 0.1 * DEG
+    reaching_rate_eta: float = 0.01
+    lyapunov_after_s: float = 1.0
 
 
 SUMS = ("iae", "ise", "itae", "final_abs_sum", "effort", "tv_u")

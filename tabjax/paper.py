@@ -6,6 +6,7 @@ Each controller runs at its converged settings (tabjax.experiments.PAPER_SETTING
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -17,33 +18,16 @@ import tabjax  # noqa: F401  (enables float64)
 from tabjax import claims as claims_mod
 from tabjax import cli, experiments, metrics, plots
 from tabjax.controllers import PAPER_ORDER
-from tabjax.loop import rollout
+from tabjax.loop import rollout, set_leaf
 
 RAD_TO_DEG = 180.0 / math.pi
 TRAJECTORY_POINTS = 2000
 QUICK_FINAL_TIME_S = 4.0
 
 
-def run_experiment(experiment: str, controller: str, final_time_s=None):
-    """One rollout with a decimated trajectory: (metrics dict of floats, status name, trajectory
-    dict of numpy arrays in deg/s, settings dict)."""
-    settings = experiments.PAPER_SETTINGS[controller]
-    cfg, params = experiments.build(experiment, controller, final_time_s=final_time_s, record_every=1)
-    record_every = max(1, cfg.n_steps // TRAJECTORY_POINTS)
-    cfg, params = experiments.build(experiment, controller, final_time_s=final_time_s, record_every=record_every)
-    result = rollout(cfg, params)
-    values = {name: float(v) for name, v in result.metrics.items()}
-    tr = result.trajectory
-    traj = {
-        "t": np.asarray(tr.t),
-        "alpha_deg": np.asarray(tr.alpha) * RAD_TO_DEG,
-        "alpha_ref_deg": np.asarray(tr.alpha_ref) * RAD_TO_DEG,
-        "error_deg": (np.asarray(tr.alpha_ref) - np.asarray(tr.alpha)) * RAD_TO_DEG,
-        "mu": np.asarray(tr.mu),
-    }
-    info = settings.as_dict()
-    gains = params.gains
-    info = {
+def _settings_info(controller: str, gains) -> dict:
+    info = experiments.PAPER_SETTINGS[controller].as_dict()
+    return {
         "control_period_s": info["control_period_s"],
         "plant_step_s": info["plant_step_s"],
         "integrator": info["integrator"],
@@ -54,23 +38,67 @@ def run_experiment(experiment: str, controller: str, final_time_s=None):
         "startup_steps": info["startup_steps"],
         "startup_growth": info["startup_growth"],
     }
-    return values, metrics.STATUS_NAMES[int(result.status)], traj, info
+
+
+def groups(names) -> list[list[str]]:
+    """Experiments that share a friction family run side by side in one compiled program."""
+    by_family = {}
+    for name in names:
+        by_family.setdefault(experiments.get(name).friction, []).append(name)
+    return list(by_family.values())
+
+
+def run_group(names: list, controller: str, final_time_s=None):
+    """The experiments ``names`` for one controller in one vmapped rollout with decimated
+    trajectories: {experiment: (metrics, status name, trajectory [deg], settings)}."""
+    import jax
+
+    structure = experiments.batch_structure(names)
+    cfg, params = experiments.build(structure, controller, final_time_s=final_time_s)
+    cfg = dataclasses.replace(cfg, record_every=max(1, cfg.n_steps // TRAJECTORY_POINTS))
+    rows = experiments.batch_rows(names, structure, controller)
+
+    def one(vals):
+        p = params
+        for path in sorted(vals):
+            p = set_leaf(p, path, vals[path])
+        return rollout(cfg, p)
+
+    result = jax.jit(jax.vmap(one))(rows)
+    out = {}
+    for i, name in enumerate(names):
+        applicable = experiments.build(name, controller, final_time_s=final_time_s)[0].metric_names
+        values = {k: float(result.metrics[k][i]) for k in applicable}
+        tr = jax.tree_util.tree_map(lambda a: np.asarray(a[i]), result.trajectory)
+        traj = {
+            "t": tr.t,
+            "alpha_deg": tr.alpha * RAD_TO_DEG,
+            "alpha_ref_deg": tr.alpha_ref * RAD_TO_DEG,
+            "error_deg": (tr.alpha_ref - tr.alpha) * RAD_TO_DEG,
+            "mu": tr.mu,
+        }
+        out[name] = (values, metrics.STATUS_NAMES[int(result.status[i])], traj, _settings_info(controller, params.gains))
+    return out
 
 
 def run_all(final_time_s=None, progress=True):
     """All experiments x controllers: (metrics, settings, trajectories) nested dicts."""
     names = list(experiments.EXPERIMENTS)
-    bar = cli.Progress(len(names) * len(PAPER_ORDER), "paper: ") if progress else None
-    all_metrics, all_settings, all_traj = {}, {}, {}
-    for exp in names:
-        all_metrics[exp], all_settings[exp], all_traj[exp] = {}, {}, {}
-        for ctrl in PAPER_ORDER:
-            values, status, traj, info = run_experiment(exp, ctrl, final_time_s)
-            values["status"] = status
-            all_metrics[exp][ctrl], all_settings[exp][ctrl], all_traj[exp][ctrl] = values, info, traj
+    batches = groups(names)
+    bar = cli.Progress(len(batches) * len(PAPER_ORDER), "paper: ") if progress else None
+    all_metrics = {n: {} for n in names}
+    all_settings = {n: {} for n in names}
+    all_traj = {n: {} for n in names}
+    for ctrl in PAPER_ORDER:
+        for batch in batches:
+            for name, (values, status, traj, info) in run_group(batch, ctrl, final_time_s).items():
+                values["status"] = status
+                all_metrics[name][ctrl], all_settings[name][ctrl], all_traj[name][ctrl] = values, info, traj
             if bar:
-                bar.step(f"{exp} / {ctrl}: {status}, iae {values['iae']:.4g} deg s")
-    return all_metrics, all_settings, all_traj
+                bar.step(f"{ctrl}: {', '.join(batch)}")
+    # experiments in the paper's order, controllers in PAPER_ORDER
+    order = lambda table: {n: {c: table[n][c] for c in PAPER_ORDER} for n in names}
+    return order(all_metrics), order(all_settings), order(all_traj)
 
 
 def write_outputs(out_dir: Path, all_metrics, all_settings, all_traj, final_time_s, quick, wall_s):

@@ -308,3 +308,34 @@ def loss_curve(path: Path, losses, random_best, title="") -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def margin_figure(path: Path, name: str, description: str, unit: str, per_controller: dict) -> None:
+    """Pass/fail of every tested perturbation, one row per controller; the margin marked."""
+    controllers = list(per_controller)
+    fig, ax = plt.subplots(figsize=(8, 0.9 + 0.75 * len(controllers)))
+    positive = True
+    for row, c in enumerate(controllers):
+        r = per_controller[c]
+        tested = r.get("tested") or []
+        if not tested:
+            ax.text(0.01, row, "n/a", transform=ax.get_yaxis_transform(), va="center", fontsize=8)
+            continue
+        xs = np.array([v for v, _ in tested], float)
+        ok = np.array([k for _, k in tested], bool)
+        positive &= bool(np.all(xs > 0))
+        ax.scatter(xs[ok], np.full(ok.sum(), row), marker="o", color="#4daf4a", s=22, zorder=3)
+        ax.scatter(xs[~ok], np.full((~ok).sum(), row), marker="x", color="#e41a1c", s=30, zorder=3)
+        if r.get("margin") is not None:
+            ax.plot([r["margin"]] * 2, [row - 0.35, row + 0.35], color="k", lw=1.5)
+            ax.annotate(f"{r['margin']:.3g}", (r["margin"], row + 0.38), fontsize=8, ha="center")
+    if positive:
+        ax.set_xscale("log")
+    ax.set_yticks(range(len(controllers)), controllers)
+    ax.set_ylim(-0.7, len(controllers) - 0.3)
+    ax.set_xlabel(f"{description} [{unit}]  (green: every rollout meets the spec; red: some do not)")
+    ax.set_title(f"margin: {name}")
+    ax.grid(True, axis="x", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

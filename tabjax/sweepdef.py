@@ -114,9 +114,13 @@ class Plan:
         return sum(job.size for job in self.jobs)
 
 
+NOT_SWEEPS = ("margins",)  # sweeps/ also holds margins.toml and the tuning problems tune_*.toml
+
+
 def shipped() -> dict[str, Path]:
     """Shipped sweep names -> files."""
-    return {path.stem: path for path in sorted(SWEEPS_DIR.glob("*.toml"))}
+    return {path.stem: path for path in sorted(SWEEPS_DIR.glob("*.toml"))
+            if path.stem not in NOT_SWEEPS and not path.stem.startswith("tune_")}
 
 
 def describe(path: Path) -> str:

@@ -67,6 +67,8 @@ def validate_params(params) -> None:
                 unit=f"rad (alpha_min = {np.degrees(amin):g} deg)")
     require("timing.control_period_s", params.timing.control_period_s, gt=0.0, unit="s")
     require("timing.final_time_s", params.timing.final_time_s, gt=0.0, unit="s")
+    require("actuator.gain", params.actuator.gain, gt=0.0, unit="(dimensionless)")
+    require("actuator.delay_steps", params.actuator.delay_steps, ge=0.0, unit="samples")
     acc = params.sensor.accel_measurement
     if _is_concrete(acc) and not np.all(np.isin(_values(acc), (0, 1))):
         raise ValueError("sensor.accel_measurement: must be 0 (ideal) or 1 (backward_difference)")

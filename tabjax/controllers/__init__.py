@@ -14,7 +14,12 @@ hold). Continuous-time laws (the paper's comparators) also give
     rate(prepared, nominal, state, meas, ref) -> d state / dt
 
 so that the rollout can integrate them together with the plant (``loop="continuous"``); their
-``step`` is derived from these by :func:`sampled_from_continuous`. Adding a controller is one new
+``step`` is derived from these by :func:`sampled_from_continuous`. A sliding-mode law may give
+
+    diagnostics(prepared, nominal, state, meas, ref) -> {sliding_surface, boundary_layer,
+        fuzzy_term, alpha_dot_a, alpha_ddot_a, robust_gain}
+
+for the Lyapunov diagnostics of the rollout (LoopConfig.lyapunov). Adding a controller is one new
 module in this package that defines ``CONTROLLER = Controller(...)``.
 """
 from __future__ import annotations
@@ -49,6 +54,7 @@ class Controller(NamedTuple):
     output: Optional[Callable[..., Any]] = None
     rate: Optional[Callable[..., Any]] = None
     estimates_friction: bool = False
+    diagnostics: Optional[Callable[..., Any]] = None
 
     @property
     def continuous(self) -> bool:

@@ -72,6 +72,22 @@ def step(gains: AFSMCGains, nominal, state: AFSMCState, meas, ref, period_s):
     return AFSMCState(theta=theta, mu_prev=mu), mu, f_hat
 
 
+def diagnostics(gains: AFSMCGains, nominal, state: AFSMCState, meas, ref) -> dict:
+    """The quantities of the Lyapunov argument (section 4) at this sample, before the update:
+    s [rad/s], Delta [rad/s], theta^T phi [N], alpha_dot_a = alpha_d_dot + c e [rad/s],
+    alpha_ddot_a = alpha_d_ddot + c e_dot [rad/s^2] and the robust gain b [N]."""
+    e, e_dot = tracking_errors(meas, ref)
+    phi_alpha, phi_rate = basis_factors(gains.fuzzy, meas.alpha, meas.alpha_dot)
+    return {
+        "sliding_surface": sliding_surface(gains, e, e_dot),
+        "boundary_layer": gains.boundary_layer,
+        "fuzzy_term": phi_alpha @ state.theta @ phi_rate,
+        "alpha_dot_a": ref.alpha_dot + gains.c * e,
+        "alpha_ddot_a": ref.alpha_ddot + gains.c * e_dot,
+        "robust_gain": gains.b,
+    }
+
+
 CONTROLLER = Controller(
     name="afsmc",
     description="adaptive fuzzy sliding-mode control with time-delay friction estimate (the paper's)",
@@ -80,4 +96,5 @@ CONTROLLER = Controller(
     init=init,
     step=step,
     estimates_friction=True,
+    diagnostics=diagnostics,
 )
