@@ -108,7 +108,9 @@ class LoopConfig:
     every n-th sample in the trajectory (0: metrics only; samples 0, n, 2n, ...); unroll: lax.scan unroll factor;
     max_delay_steps: sampled loops, the length of the actuator delay line (actuator.delay_steps
     may be up to this); lyapunov: also accumulate the Lyapunov diagnostics of controllers that
-    expose them (reaching condition, fuzzy residual, the sufficient condition's slack).
+    expose them (reaching condition, fuzzy residual, the sufficient condition's slack);
+    smooth_settling: also accumulate settling_time_smooth_s, a differentiable surrogate of the
+    settling time (see tabjax.metrics), for gradient search.
     checkpoint_every: for gradients, rematerialise the scan in chunks of this many steps
     (jax.checkpoint): reverse mode then stores one carry per chunk and recomputes inside it, so
     memory grows like n / C + C (sqrt(n) at C ~ sqrt(n)) instead of n; 0 = off.
@@ -134,6 +136,7 @@ class LoopConfig:
     checkpoint_every: int = 0
     max_delay_steps: int = 0
     lyapunov: bool = False
+    smooth_settling: bool = False
 
     def __post_init__(self):
         controllers.get(self.controller)
@@ -176,7 +179,8 @@ class LoopConfig:
             skip |= {"disturbance_peak_deg", "disturbance_recovery_s"}
         if not (controllers.get(self.controller).estimates_friction and self.loop == "sampled"):
             skip.add("max_tde_error")
-        return tuple(name for name in metrics.METRIC_NAMES if name not in skip)
+        names = tuple(name for name in metrics.METRIC_NAMES if name not in skip)
+        return names + ("settling_time_smooth_s",) if self.smooth_settling else names
 
 
 def _startup_periods(startup_steps: int, growth: float) -> int:
@@ -370,7 +374,7 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
         active = alive & (t < tf)
         acc = metrics.update(c.acc, params.metrics, active, t, dt, tf, e, overshoot_sign, y.alpha, target,
                              mu, force - f_hat, params.disturbance.start_s, y.alpha_dot,
-                             compensated=cfg.dtype == "float32")
+                             compensated=cfg.dtype == "float32", smooth_settling=cfg.smooth_settling)
         lyap = c.lyapunov
         if cfg.lyapunov and ctrl.diagnostics is not None and cfg.loop == "sampled":
             lyap = _lyapunov_update(c.lyapunov, ctrl.diagnostics(prepared, params.nominal, c.controller, meas, ref),
@@ -472,7 +476,7 @@ def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
     else:
         carry, trajectory = steps(carry, cfg.n_steps), None
     values = metrics.finalize(carry.acc, params.timing.final_time_s,
-                              params.disturbance.start_s, cfg.metric_names)
+                              params.disturbance.start_s, cfg.metric_names, params.metrics)
     flow = carry.flow
     diagnostics = {"max_abs_rate_deg_s": carry.acc.max_abs_rate * metrics.RAD_TO_DEG}
     if cfg.lyapunov and ctrl.diagnostics is not None and cfg.loop == "sampled":

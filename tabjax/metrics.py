@@ -12,13 +12,19 @@ input). Angles are reported in degrees and times in seconds:
 - disturbance_peak_deg: max |e| on [t_d, t_d + 5 s]; disturbance_recovery_s: from t_d until
   |e| stays below 0.1 deg (0 if it never exceeds it, tf - t_d if it never recovers);
 - effort = int mu^2 dt [N^2 s], max_abs_u [N], tv_u = sum_k |mu_k - mu_{k-1}| [N];
-- max_tde_error = max |F_f - F_hat| [N] (controllers that estimate friction).
+- max_tde_error = max |F_f - F_hat| [N] (controllers that estimate friction);
+- settling_time_smooth_s (only with LoopConfig.smooth_settling): a differentiable surrogate of
+  settling_time_s for gradient search, (1/beta) log((1/tf) sum_k T exp(beta (t_k + T) g_k)) with
+  the soft gate g_k = sigmoid((|e_k| - band) / w): a soft maximum of the times at which |e| is
+  outside the band, 0 if it never is. It is below the settling time by about log(beta tf)/beta
+  (0.04 s at beta = 200/s, tf = 20 s) and is only a search objective; reports give the true one.
 """
 from __future__ import annotations
 
 import math
 from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 DEG = math.pi / 180.0
@@ -36,7 +42,8 @@ class MetricSettings(NamedTuple):
     """settling_band_rad (0.3 deg), final_window_s (2 s), late_error_after_s (3 s),
     disturbance_window_s (5 s), recovery_band_rad (0.1 deg); for the Lyapunov diagnostics the
     reaching rate eta [rad/s^2] of s s_dot <= -eta |s| and the time after which the fuzzy
-    residual and estimate error are taken (theta has converged), lyapunov_after_s [s]."""
+    residual and estimate error are taken (theta has converged), lyapunov_after_s [s]; for the
+    settling-time surrogate its time resolution beta [1/s] and the band's soft width w [rad]."""
 
     settling_band_rad: float = 0.3 * DEG
     final_window_s: float = 2.0
@@ -45,6 +52,8 @@ class MetricSettings(NamedTuple):
     recovery_band_rad: float = 0.1 * DEG
     reaching_rate_eta: float = 0.01
     lyapunov_after_s: float = 1.0
+    smooth_settling_rate_1_s: float = 200.0
+    smooth_settling_width_rad: float = 0.01 * DEG
 
 
 SUMS = ("iae", "ise", "itae", "final_abs_sum", "effort", "tv_u")
@@ -73,6 +82,7 @@ class Accumulator(NamedTuple):
     max_tde_error: Any
     max_abs_rate: Any
     compensation: Any
+    soft_settling: Any = 0.0  # log sum T exp(beta (t + T) g), updated only when asked for
 
 
 def init(dtype) -> Accumulator:
@@ -82,12 +92,14 @@ def init(dtype) -> Accumulator:
     fields["signed_peak"] = jnp.full((), -jnp.inf, dtype)
     fields["outside_now"] = jnp.zeros((), bool)
     fields["above_now"] = jnp.zeros((), bool)
+    fields["soft_settling"] = jnp.full((), -1e30, dtype)  # log 0, finite so that gradients stay finite
     fields["compensation"] = {name: z for name in SUMS}
     return Accumulator(**fields)
 
 
 def update(acc: Accumulator, s: MetricSettings, active, t, dt, tf, e, overshoot_sign, alpha, target,
-           mu, friction_error, disturbance_start, alpha_dot=0.0, compensated: bool = False) -> Accumulator:
+           mu, friction_error, disturbance_start, alpha_dot=0.0, compensated: bool = False,
+           smooth_settling: bool = False) -> Accumulator:
     """Add sample (t, e [rad], alpha [rad], mu [N], F_f - F_hat [N], alpha_dot [rad/s]) if
     ``active``; weight dt [s].
     With ``compensated`` (float32 rollouts) the sums use Kahan summation: a float32 sum of 1e6
@@ -118,7 +130,13 @@ def update(acc: Accumulator, s: MetricSettings, active, t, dt, tf, e, overshoot_
             sums[name] = total
         else:
             sums[name], comp[name] = getattr(acc, name) + term, acc.compensation[name]
+    soft = acc.soft_settling
+    if smooth_settling:
+        z = (abs_e - s.settling_band_rad) / s.smooth_settling_width_rad
+        term = jnp.log(dt) + s.smooth_settling_rate_1_s * (t + dt) * jax.nn.sigmoid(z)
+        soft = pick(jnp.logaddexp(acc.soft_settling, term), acc.soft_settling)
     return Accumulator(
+        soft_settling=soft,
         signed_peak=pick(jnp.maximum(acc.signed_peak, (alpha - target) * overshoot_sign), acc.signed_peak),
         last_outside_end=pick(jnp.where(outside, t + dt, acc.last_outside_end), acc.last_outside_end),
         outside_now=pick(outside, acc.outside_now),
@@ -136,7 +154,7 @@ def update(acc: Accumulator, s: MetricSettings, active, t, dt, tf, e, overshoot_
     )
 
 
-def finalize(acc: Accumulator, tf, disturbance_start, names) -> dict:
+def finalize(acc: Accumulator, tf, disturbance_start, names, s: MetricSettings = MetricSettings()) -> dict:
     """The metrics in reporting units (deg, s, N), restricted to ``names``."""
     settling = jnp.where(acc.outside_now, tf, acc.last_outside_end)
     recovery_end = jnp.where(acc.above_now, tf, acc.last_above_end)
@@ -155,4 +173,6 @@ def finalize(acc: Accumulator, tf, disturbance_start, names) -> dict:
         "tv_u": acc.tv_u,
         "max_tde_error": acc.max_tde_error,
     }
+    if "settling_time_smooth_s" in names:
+        out["settling_time_smooth_s"] = jnp.maximum(acc.soft_settling - jnp.log(tf), 0.0) / s.smooth_settling_rate_1_s
     return {name: out[name] for name in names}

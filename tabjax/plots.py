@@ -339,3 +339,71 @@ def margin_figure(path: Path, name: str, description: str, unit: str, per_contro
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def worst_responses(path: Path, name: str, metric: str, per_controller: dict) -> None:
+    """One panel per controller: the response at the nominal point and at the worst member found."""
+    ctrls = list(per_controller)
+    fig, axes = plt.subplots(len(ctrls), 1, figsize=(9, 2.6 * len(ctrls) + 0.6), sharex=True, squeeze=False)
+    for ax, c in zip(axes[:, 0], ctrls):
+        nominal, worst = per_controller[c]["nominal"], per_controller[c]["worst"]
+        ax.plot(nominal["t"], nominal["alpha_ref_deg"], color="tab:blue", lw=2.0, label="reference")
+        ax.plot(nominal["t"], nominal["alpha_deg"], color="0.35", lw=1.5, label="nominal member")
+        ax.plot(worst["t"], worst["alpha_deg"], color="tab:red", ls="--", lw=1.8, label=f"worst {metric} found")
+        ax.set_ylabel(f"{c}\nα [deg]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    axes[-1, 0].set_xlabel("time [s]")
+    axes[0, 0].set_title(f"{name}: nominal vs worst-case response (float64 re-simulation)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def search_vs_monte_carlo(path: Path, metric: str, per_controller: dict) -> None:
+    """Worst metric found against rollouts spent: gradient search vs Monte Carlo (failures at the top)."""
+    ctrls = list(per_controller)
+    fig, axes = plt.subplots(1, len(ctrls), figsize=(4.2 * len(ctrls), 3.6), squeeze=False)
+    for ax, c in zip(axes[0], ctrls):
+        search, starts, mc = per_controller[c]
+        xs = np.arange(1, len(search) + 1) * starts
+        finite = [v for v in list(search) + list(mc) if np.isfinite(v)]
+        top = (max(finite) * 1.1 if finite else 1.0)
+        clip = lambda v: np.where(np.isfinite(v), v, top)
+        ax.step(xs, clip(np.asarray(search, float)), where="post", color="tab:red", label="gradient search")
+        ax.step(np.arange(1, len(mc) + 1), clip(np.asarray(mc, float)), where="post", color="0.4", ls="--", label="Monte Carlo")
+        if not all(np.isfinite(list(search) + list(mc))):
+            ax.axhline(top, color="k", lw=0.6, ls=":")
+            ax.annotate("failure", (1, top), fontsize=8, va="bottom")
+        ax.set_xlabel("rollouts")
+        ax.set_ylabel(f"worst {METRIC_LABELS.get(metric, metric)} so far")
+        ax.set_title(c)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def sensitivity_ranking(path: Path, metric: str, rows: list, top: int = 10) -> None:
+    """Horizontal bars per controller: median |normalised sensitivity| of ``metric`` over the
+    Monte Carlo set, with the 10-90 % range of the signed values as whiskers."""
+    ctrls = list(dict.fromkeys(r["controller"] for r in rows))
+    fig, axes = plt.subplots(1, len(ctrls), figsize=(4.6 * len(ctrls), 0.35 * top + 1.6), squeeze=False)
+    for ax, c in zip(axes[0], ctrls):
+        sel = [r for r in rows if r["controller"] == c and r["metric"] == metric][:top][::-1]
+        y = np.arange(len(sel))
+        med = np.array([r["normalised_median_abs"] for r in sel], float)
+        lo = np.array([min(abs(r["normalised_p10"]), abs(r["normalised_p90"])) for r in sel], float)
+        hi = np.array([max(abs(r["normalised_p10"]), abs(r["normalised_p90"])) for r in sel], float)
+        ax.barh(y, np.nan_to_num(med), color="tab:orange", alpha=0.8)
+        ax.errorbar(np.nan_to_num(med), y, xerr=[np.clip(np.nan_to_num(med - lo), 0, None),
+                                                 np.clip(np.nan_to_num(hi - med), 0, None)],
+                    fmt="none", ecolor="0.3", lw=0.8)
+        ax.set_yticks(y, [r["parameter"] for r in sel], fontsize=8)
+        ax.set_xlabel(f"|normalised sensitivity| of {metric}")
+        ax.set_title(c)
+        ax.grid(True, axis="x", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -114,13 +114,14 @@ class Plan:
         return sum(job.size for job in self.jobs)
 
 
-NOT_SWEEPS = ("margins",)  # sweeps/ also holds margins.toml and the tuning problems tune_*.toml
+NOT_SWEEPS = ("margins",)  # sweeps/ also holds margins.toml, tuning problems tune_*.toml and
+NOT_SWEEP_PREFIXES = ("tune_", "worst_")  # uncertainty sets worst_*.toml
 
 
 def shipped() -> dict[str, Path]:
     """Shipped sweep names -> files."""
     return {path.stem: path for path in sorted(SWEEPS_DIR.glob("*.toml"))
-            if path.stem not in NOT_SWEEPS and not path.stem.startswith("tune_")}
+            if path.stem not in NOT_SWEEPS and not path.stem.startswith(NOT_SWEEP_PREFIXES)}
 
 
 def describe(path: Path) -> str:

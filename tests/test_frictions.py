@@ -74,6 +74,21 @@ def test_random_smooth_is_bounded_smooth_and_keyed():
     assert math.isclose(float(model.force(again, (), 3.3, 0.3, 0.0)), float(profiles[0][3300]), rel_tol=1e-12)
 
 
+def test_fourier_series_matches_direct_harmonics_and_its_bound():
+    model = frictions.get("fourier")
+    rng = np.random.default_rng(3)
+    cos_n, sin_n = rng.normal(size=8), rng.normal(size=8)
+    p = model.params_type(fundamental_rad_s=2.5, offset=-0.3, cos_N=tuple(cos_n), sin_N=tuple(sin_n))
+    t = np.linspace(0.0, 10.0, 4001)
+    f = np.asarray(jax.vmap(lambda tt: model.force(p, (), tt, 0.3, 0.0))(jnp.asarray(t)))
+    k = np.arange(1, 9)[:, None]
+    direct = -0.3 + cos_n @ np.cos(k * 2.5 * t) + sin_n @ np.sin(k * 2.5 * t)
+    np.testing.assert_allclose(f, direct, rtol=0, atol=1e-12)  # the recurrence against sin/cos of k w0 t
+    assert np.all(np.abs(f + 0.3) <= np.abs(cos_n).sum() + np.abs(sin_n).sum() + 1e-12)
+    default = model.params_type()  # the paper's F_f = sin t
+    assert math.isclose(float(model.force(default, (), 1.234, 0.3, 0.0)), math.sin(1.234), rel_tol=1e-14)
+
+
 @pytest.mark.parametrize("family", mixture.FAMILIES)
 def test_mixture_selects_each_family_exactly(family):
     model = frictions.get("mixture")
