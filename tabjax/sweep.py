@@ -128,28 +128,62 @@ def prepare_state(plan, out_dir: Path, chunk: int, fresh: bool) -> Path:
     return state
 
 
+def compile_jobs(plan, chunk: int, sharding, indices=None, progress: bool = False):
+    """Compile the programs of the jobs in ``indices`` (default: all) for chunks of ``chunk``
+    rows, concurrently: XLA compiles one program on one thread and releases the GIL, so the
+    programs of a sweep's controllers compile side by side on the cores. Tracing and lowering
+    stay on this thread. Returns ({job index: executable}, {"per_job_s", "wall_s"})."""
+    import concurrent.futures
+    import os
+
+    import jax
+
+    jobs = [job for job in plan.jobs if indices is None or job.index in indices]
+    start = time.perf_counter()
+    lowered = {}
+    for job in jobs:
+        values = _chunk_values(job, 0, min(job.size, chunk), chunk)
+        if sharding is not None:
+            values = jax.device_put(values, sharding)
+        lowered[job.index] = (job, _runner(job, sharding).lower(values))
+
+    def build(item):
+        job, low = item
+        t = time.perf_counter()
+        return job, low.compile(), time.perf_counter() - t
+
+    compiled, per_job = {}, {}
+    workers = max(1, min(len(jobs), os.cpu_count() or 1))
+    with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
+        for job, exe, seconds in pool.map(build, lowered.values()):
+            compiled[job.index] = exe
+            per_job[f"{job.part or 'all'}/{job.controller}"] = seconds
+    wall = time.perf_counter() - start
+    if progress and jobs:
+        print(f"{plan.name}: compiled {len(jobs)} program(s) in {wall:.1f} s on {workers} thread(s)",
+              file=sys.stderr, flush=True)
+    return compiled, {"per_job_s": per_job, "wall_s": wall}
+
+
 def run_chunks(plan, state: Path, chunk: int, n_devices: int, process_id: int = 0, num_processes: int = 1,
                progress: bool = True) -> dict:
     """Compute this process's missing chunks. Returns timing: compile_s per job, run_s, rollouts."""
     import jax
 
     sharding = _mesh_sharding(n_devices) if n_devices > 1 else None
-    timing = {"compile_s": {}, "run_s": 0.0, "rollouts": 0, "rollout_steps": 0, "chunks_run": 0, "chunks_reused": 0}
+    timing = {"compile_s": {}, "compile_wall_s": 0.0, "run_s": 0.0, "rollouts": 0, "rollout_steps": 0, "chunks_run": 0,
+              "chunks_reused": 0}
     all_chunks = list(_chunks(plan, chunk))
     mine = [item for g, item in enumerate(all_chunks) if g % num_processes == process_id]
-    compiled = {}
-    for n_done, (job, c, lo, hi) in enumerate(mine, start=1):
+    todo = [(job, c, lo, hi) for job, c, lo, hi in mine if not _chunk_path(state, job.index, c).exists()]
+    timing["chunks_reused"] = len(mine) - len(todo)
+    compiled, compile_timing = compile_jobs(plan, chunk, sharding, {job.index for job, *_ in todo}, progress)
+    timing["compile_s"], timing["compile_wall_s"] = compile_timing["per_job_s"], compile_timing["wall_s"]
+    for n_done, (job, c, lo, hi) in enumerate(todo, start=1):
         path = _chunk_path(state, job.index, c)
-        if path.exists():
-            timing["chunks_reused"] += 1
-            continue
         values = _chunk_values(job, lo, hi, chunk)
         if sharding is not None:
             values = jax.device_put(values, sharding)
-        if job.index not in compiled:
-            start = time.perf_counter()
-            compiled[job.index] = _runner(job, sharding).lower(values).compile()
-            timing["compile_s"][f"{job.part or 'all'}/{job.controller}"] = time.perf_counter() - start
         start = time.perf_counter()
         out_metrics, status = compiled[job.index](values)
         out = {name: np.asarray(v)[: hi - lo] for name, v in out_metrics.items()}
@@ -163,7 +197,7 @@ def run_chunks(plan, state: Path, chunk: int, n_devices: int, process_id: int = 
         if progress:
             label = f"{job.part + '/' if job.part else ''}{job.controller}"
             fails = int(np.count_nonzero(out["status"]))
-            print(f"[{n_done}/{len(mine)}] {plan.name} {label} rollouts {lo}-{hi - 1} of {job.size}: "
+            print(f"[{n_done}/{len(todo)}] {plan.name} {label} rollouts {lo}-{hi - 1} of {job.size}: "
                   f"{elapsed:.1f} s, {(hi - lo) / elapsed:.0f} rollouts/s, "
                   f"{(hi - lo) * job.cfg.n_steps / elapsed:.3g} rollout-steps/s"
                   + (f", {fails} failed" if fails else ""), file=sys.stderr, flush=True)
@@ -317,7 +351,7 @@ def manifest(plan, timing: dict, wall_s: float, chunk: int, n_devices: int, num_
         "chunk_size": chunk,
         "dtype": sorted({j.settings["dtype"] for j in plan.jobs}),
         "wall_time_s": wall_s,
-        "compile_time_s": sum(timing["compile_s"].values()),
+        "compile_time_s": timing.get("compile_wall_s", sum(timing["compile_s"].values())),  # wall, concurrent
         "compile_time_per_job_s": timing["compile_s"],
         "run_time_s": timing["run_s"],
         "chunks_run": timing["chunks_run"],
