@@ -171,21 +171,50 @@ def build(experiment: str | Experiment, controller: str, settings: Optional[Sett
     return cfg, params
 
 
-def batch_structure(names) -> Experiment:
-    """One Experiment whose static families can run every experiment in ``names`` side by side:
-    the shared reference and friction families, or the data-selected mixtures where they differ,
-    and the disturbance pulse if any of them has one (its magnitude is 0 for the others)."""
+def common_friction(names) -> str:
+    """The friction family that can run every experiment in ``names``: their own if they share
+    one; ``piecewise_sinusoid`` if they mix it with ``sinusoid`` (a sinusoid is a piecewise
+    sinusoid with equal segments, evaluated by the same arithmetic); else the data-selected
+    ``mixture``, which evaluates every family (dynamic ones included) at every step."""
+    families = {get(n).friction for n in names}
+    if len(families) == 1:
+        return families.pop()
+    if families <= {"sinusoid", "piecewise_sinusoid"}:
+        return "piecewise_sinusoid"
+    return "mixture"
+
+
+def friction_params_in(exp: Experiment, family: str):
+    """The friction parameters of experiment ``exp`` expressed in ``family`` (see common_friction)."""
     from tabjax.frictions import mixture as friction_mixture
 
+    if family == exp.friction:
+        return exp.friction_params if exp.friction_params is not None else frictions.get(family).params_type()
+    if family == "piecewise_sinusoid" and exp.friction == "sinusoid":
+        p = exp.friction_params if exp.friction_params is not None else frictions.get("sinusoid").params_type()
+        model = frictions.get("piecewise_sinusoid").params_type()
+        k = len(model.amplitude)
+        return model._replace(amplitude=(p.amplitude,) * k, frequency_rad_s=(p.frequency_rad_s,) * k,
+                              phase_rad=(p.phase_rad,) * k, offset=(p.offset,) * k)
+    if family == "mixture":
+        return friction_mixture.MixtureParams(
+            family=friction_mixture.family_index(exp.friction),
+            **({exp.friction: exp.friction_params} if exp.friction_params is not None else {}))
+    raise ValueError(f"friction: experiment {exp.name!r} ({exp.friction}) cannot run as {family!r}")
+
+
+def batch_structure(names) -> Experiment:
+    """One Experiment whose static families can run every experiment in ``names`` side by side:
+    the shared reference family or the data-selected mixture where they differ, the common
+    friction family (common_friction), and the disturbance pulse if any of them has one (its
+    magnitude is 0 for the others)."""
     exps = [get(n) for n in names]
     first = exps[0]
     reference = first.reference if len({e.reference for e in exps}) == 1 else "mixture"
-    friction = first.friction if len({e.friction for e in exps}) == 1 else "mixture"
+    friction = common_friction(names)
     ref_params = first.reference_params if reference != "mixture" else references.MixtureParams(
         kind=references.kind_index(first.reference), **{first.reference: first.reference_params})
-    fric_params = first.friction_params if friction != "mixture" else friction_mixture.MixtureParams(
-        family=friction_mixture.family_index(first.friction),
-        **({first.friction: first.friction_params} if first.friction_params is not None else {}))
+    fric_params = first.friction_params if friction == first.friction else friction_params_in(first, friction)
     return dataclasses.replace(first, name="+".join(names), reference=reference, friction=friction,
                                disturbance=any(e.disturbance for e in exps), reference_params=ref_params,
                                friction_params=fric_params)
@@ -207,10 +236,8 @@ def batch_rows(names, structure: Experiment, controller: str) -> dict:
                                                         **{exp.reference: exp.reference_params})
         else:
             row["reference"] = exp.reference_params
-        if structure.friction == "mixture":
-            row["friction"] = friction_mixture.MixtureParams(
-                family=friction_mixture.family_index(exp.friction),
-                **({exp.friction: exp.friction_params} if exp.friction_params is not None else {}))
+        if len({get(n).friction for n in names}) > 1:
+            row["friction"] = friction_params_in(exp, structure.friction)
         if structure.disturbance:
             row["disturbance.magnitude"] = float(exp.disturbance_params.magnitude) if exp.disturbance else 0.0
         if controller == "lqr":

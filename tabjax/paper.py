@@ -41,7 +41,10 @@ def _settings_info(controller: str, gains) -> dict:
 
 
 def groups(names) -> list[list[str]]:
-    """Experiments that share a friction family run side by side in one compiled program."""
+    """Experiments that can share a friction family (experiments.common_friction) run side by
+    side in one compiled program."""
+    if experiments.common_friction(names) != "mixture":
+        return [list(names)]
     by_family = {}
     for name in names:
         by_family.setdefault(experiments.get(name).friction, []).append(name)

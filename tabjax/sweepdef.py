@@ -442,16 +442,29 @@ def _quick_axis(ax: Axis, quick: dict) -> Axis:
     return ax
 
 
-def _experiment_leaves(name: str) -> dict:
-    """Leaf assignments that turn a mixture base into experiment ``name``: whole reference and
-    friction mixtures (the experiment's family active, the others at their defaults) and the
-    disturbance magnitude (0 when the experiment has none)."""
+def _experiment_leaves(name: str, friction: str = "mixture") -> dict:
+    """Leaf assignments that turn a mixture base into experiment ``name``: the whole reference
+    mixture (the experiment's family active, the others at their defaults), its friction in the
+    base's family ``friction`` (the mixture, or the common family of the swept experiments:
+    experiments.common_friction) and the disturbance magnitude (0 when the experiment has none)."""
     exp = experiments.get(name)
     return {
         "reference": _family_params("mixture", exp),
-        "friction": _friction_params("mixture", exp),
+        "friction": experiments.friction_params_in(exp, friction),
         "disturbance.magnitude": float(exp.disturbance_params.magnitude) if exp.disturbance else 0.0,
     }
+
+
+def _swept_experiments(d: dict) -> list:
+    """The experiments an 'experiment' axis can take (every one if its values are not a list)."""
+    names = []
+    for _, ax in _axis_tables(d):
+        if isinstance(ax, dict) and "experiment" in _axis_id(ax):
+            values = ax.get("values", ax.get("choice"))
+            if not isinstance(values, list) or not all(v in experiments.EXPERIMENTS for v in values):
+                return list(experiments.EXPERIMENTS)
+            names += values
+    return names
 
 
 def _base_settings(where, base: dict, controller: str, dtype: str, accel: str) -> experiments.Settings:
@@ -532,12 +545,15 @@ def _resolve(name: str, source: str, d: dict, quick: bool) -> Plan:
     parts_raw = d.get("part") or [{"name": "", "axis": d.get("axis", []), "combine": combine, "count": count}]
     uses_experiment = any("experiment" in _axis_id(ax) for _, ax in _axis_tables(d))
     reference = base.get("reference", "mixture" if uses_experiment else exp.reference)
-    friction = base.get("friction", "mixture" if uses_experiment else exp.friction)
+    swept = _swept_experiments(d) if uses_experiment else []
+    common = experiments.common_friction(swept) if swept else "mixture"
+    friction = base.get("friction", common if uses_experiment else exp.friction)
     _choice("base.reference", reference, list(references.MODELS))
     from tabjax import frictions
     _choice("base.friction", friction, list(frictions.MODELS))
-    if uses_experiment and (reference != "mixture" or friction != "mixture"):
-        raise DefinitionError("base: an 'experiment' axis needs reference = friction = 'mixture'")
+    if uses_experiment and (reference != "mixture" or friction not in ("mixture", common)):
+        raise DefinitionError(f"base: an 'experiment' axis needs reference = 'mixture' and friction = "
+                              f"'mixture'{f' or {common!r}' if common != 'mixture' else ''}")
     disturbance = bool(base.get("disturbance", exp.disturbance or uses_experiment))
     structure = dataclasses.replace(exp, reference=reference, friction=friction, disturbance=disturbance,
                                     reference_params=_family_params(reference, exp),
@@ -636,7 +652,7 @@ def _assignments(axes: list[Axis], coords: dict, params: Params, cfg: LoopConfig
         values = coords[ax.column]
         for leaf in ax.leaves:
             if leaf == "experiment":
-                per_row = [_experiment_leaves(v) for v in values]
+                per_row = [_experiment_leaves(v, cfg.friction) for v in values]
                 for key in per_row[0]:
                     stacked = jax.tree_util.tree_map(lambda *xs: np.asarray(xs), *[row[key] for row in per_row])
                     out.append((key, stacked))
