@@ -46,8 +46,13 @@ def _settings(controller: str, dtype: str):
 
 
 def _problem(controller: str, dtype: str, steps: int):
+    """The step experiment over exactly ``steps`` samples (tf = steps T, after any graded start)."""
+    from tabjax.loop import startup_duration
+
     settings = _settings(controller, dtype)
-    cfg, params = tabjax.build("tracking_step", controller, settings)
+    T, K = settings.control_period_s, settings.startup_steps
+    tf = float(startup_duration(K, settings.startup_growth, T)) + (steps - K) * T if K and steps > K else steps * T
+    cfg, params = tabjax.build("tracking_step", controller, settings, final_time_s=tf)
     return dataclasses.replace(cfg, n_steps=steps), params
 
 
@@ -123,18 +128,24 @@ def measure_numpy(controller: str, dtype: str, batch: int, steps: int) -> dict:
 
 
 def gradient_cost(quick: bool) -> dict:
-    """Time of value-and-gradient of the tuning objective over its value alone (tune_afsmc)."""
+    """Time of value-and-gradient of the tuning objective (tune_afsmc, as the tuner runs it:
+    jax.checkpoint every ~sqrt(n) steps) over the forward pass alone (the plain metric-only scan),
+    and over the forward pass of the checkpointed program (which XLA compiles differently)."""
     import jax
 
     from tabjax import tune
 
     problem = tune.resolve("afsmc", quick=quick, overrides=[("base.final_time_s", 1.0 if quick else 2.0)])
+    plain = dataclasses.replace(problem, cfg=dataclasses.replace(problem.cfg, checkpoint_every=0))
     theta = tune.initial_theta(problem)
     loss = tune.make_loss(problem)
-    fwd = jax.jit(lambda th: loss(th)[0]).lower(theta).compile()
-    grad = jax.jit(jax.value_and_grad(lambda th: loss(th)[0])).lower(theta).compile()
+    programs = {
+        "forward_s": jax.jit(lambda th: tune.make_loss(plain)(th)[0]).lower(theta).compile(),
+        "forward_checkpointed_s": jax.jit(lambda th: loss(th)[0]).lower(theta).compile(),
+        "value_and_grad_s": jax.jit(jax.value_and_grad(lambda th: loss(th)[0])).lower(theta).compile(),
+    }
     times = {}
-    for name, fn in (("forward_s", fwd), ("value_and_grad_s", grad)):
+    for name, fn in programs.items():
         jax.block_until_ready(fn(theta))
         best = math.inf
         for _ in range(2 if quick else 3):
@@ -143,32 +154,31 @@ def gradient_cost(quick: bool) -> dict:
             best = min(best, time.perf_counter() - t)
         times[name] = best
     return {**times, "ratio": times["value_and_grad_s"] / times["forward_s"],
+            "ratio_vs_checkpointed_forward": times["value_and_grad_s"] / times["forward_checkpointed_s"],
             "train_count": len(next(iter(problem.train_coords.values()))), "steps": problem.cfg.n_steps,
             "checkpoint_every": problem.cfg.checkpoint_every,
-            "peak_memory_mb_gradient": _memory_mb(grad), "peak_memory_mb_forward": _memory_mb(fwd)}
+            "peak_memory_mb_gradient": _memory_mb(programs["value_and_grad_s"]),
+            "peak_memory_mb_forward": _memory_mb(programs["forward_s"])}
 
 
 def sweep_compile_times(quick: bool) -> dict:
-    """Compile time of every job of every shipped sweep (chunk shapes of a real run)."""
+    """Compile time of every shipped sweep as ``python -m tabjax.sweep`` compiles it (every job's
+    program at a real run's chunk shape, concurrently: sweep.compile_jobs): the wall time, and
+    the sum of the per-program times (what one thread would take); --quick measures the main
+    job's sweep only."""
     import jax
 
     from tabjax import sweep
 
     out = {}
-    for name in sweepdef.shipped():
+    for name in (["friction_grid"] if quick else sweepdef.shipped()):
         plan = sweepdef.resolve(name, quick=quick)
         devices = len(jax.local_devices())
         chunk = sweep.chunk_size_for(plan, sweep.DEFAULT_CHUNK, devices)
         sharding = sweep._mesh_sharding(devices) if devices > 1 else None
-        total = 0.0
-        for job in plan.jobs:
-            values = sweep._chunk_values(job, 0, job.size, chunk)
-            if sharding is not None:
-                values = jax.device_put(values, sharding)
-            t = time.perf_counter()
-            sweep._runner(job, sharding).lower(values).compile()
-            total += time.perf_counter() - t
-        out[name] = {"compile_s": total, "jobs": len(plan.jobs)}
+        _, timing = sweep.compile_jobs(plan, chunk, sharding)
+        out[name] = {"compile_s": timing["wall_s"], "sum_per_program_s": sum(timing["per_job_s"].values()),
+                     "jobs": len(plan.jobs)}
     return out
 
 
