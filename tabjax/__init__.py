@@ -5,7 +5,7 @@ float64 is the reference precision, so importing tabjax enables JAX's 64-bit mod
 still runs in the dtype of its config (float32 or float64).
 
 On the CPU, importing tabjax before JAX starts its backend also sets XLA flags measured to be
-faster for this loop (see README, "Performance"): one host device per core, so that sweeps
+faster for this loop (see README, "Throughput"): one host device per core, so that sweeps
 shard over all cores, and, for the jaxlib versions where they were measured, no XNNPACK/YNNPACK
 fusions (2x slower here). Flags already in XLA_FLAGS win; TABJAX_XLA_FLAGS=0 disables this.
 """

@@ -131,8 +131,8 @@ def prepare_state(plan, out_dir: Path, chunk: int, fresh: bool) -> Path:
 def compile_jobs(plan, chunk: int, sharding, indices=None, progress: bool = False):
     """Compile the programs of the jobs in ``indices`` (default: all) for chunks of ``chunk``
     rows, concurrently: XLA compiles one program on one thread and releases the GIL, so the
-    programs of a sweep's controllers compile side by side on the cores. Tracing and lowering
-    stay on this thread. Returns ({job index: executable}, {"per_job_s", "wall_s"})."""
+    programs of a sweep's controllers compile side by side on the cores, and each compiles while
+    the next is traced and lowered (on this thread). Returns ({job index: executable}, {"per_job_s", "wall_s"})."""
     import concurrent.futures
     import os
 
@@ -140,22 +140,22 @@ def compile_jobs(plan, chunk: int, sharding, indices=None, progress: bool = Fals
 
     jobs = [job for job in plan.jobs if indices is None or job.index in indices]
     start = time.perf_counter()
-    lowered = {}
-    for job in jobs:
-        values = _chunk_values(job, 0, min(job.size, chunk), chunk)
-        if sharding is not None:
-            values = jax.device_put(values, sharding)
-        lowered[job.index] = (job, _runner(job, sharding).lower(values))
 
-    def build(item):
-        job, low = item
+    def build(job, low):
         t = time.perf_counter()
         return job, low.compile(), time.perf_counter() - t
 
     compiled, per_job = {}, {}
     workers = max(1, min(len(jobs), os.cpu_count() or 1))
     with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
-        for job, exe, seconds in pool.map(build, lowered.values()):
+        futures = []
+        for job in jobs:  # each program compiles while the next one is traced and lowered
+            values = _chunk_values(job, 0, min(job.size, chunk), chunk)
+            if sharding is not None:
+                values = jax.device_put(values, sharding)
+            futures.append(pool.submit(build, job, _runner(job, sharding).lower(values)))
+        for future in futures:
+            job, exe, seconds = future.result()
             compiled[job.index] = exe
             per_job[f"{job.part or 'all'}/{job.controller}"] = seconds
     wall = time.perf_counter() - start

@@ -393,6 +393,10 @@ def _resolve(name, source, d, quick) -> Plan:
         every = search.get("checkpoint_every", max(1, int(math.sqrt(cfg.n_steps))))
         _positive_int("search.checkpoint_every", every, 0)
         cfg = dataclasses.replace(cfg, smooth_settling=True, checkpoint_every=every)
+        for where, m in [("objective.metric", metric)] + [(f"sensitivity.metrics[{i}]", m) for i, m in enumerate(sens_metrics)]:
+            if m not in cfg.metric_names:
+                raise DefinitionError(f"{where}: {m!r} does not apply to experiment {exp_name!r}; "
+                                      f"choose from {', '.join(x for x in METRICS if x in cfg.metric_names)}")
         cfg64, params64 = experiments.build(structure, c, dataclasses.replace(settings, dtype="float64"), final_time_s=tf)
         params64 = sweepdef._apply_fixed(params64, base.get("set", {}))
         axes = tuple(_box_axis(f"axis[{i}]", ax, params) for i, ax in enumerate(d.get("axis", [])))

@@ -246,6 +246,8 @@ def test_cli_list_help_and_bad_input(tmp_path):
     assert run("--help").returncode == 0
     bad = run("step", "--set", "search.starts=0", "--out", str(tmp_path / "x"))
     assert bad.returncode == 2 and "search.starts" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    bad = run("step", "--set", "base.experiment=tracking_sine", "--set", "objective.metric=overshoot_deg")
+    assert bad.returncode == 2 and "objective.metric" in bad.stderr and "tracking_sine" in bad.stderr
     bad = run("nosuchset")
     assert bad.returncode == 2 and "unknown uncertainty set" in bad.stderr
     path = _write(tmp_path, m_low=1.2)  # the box must contain the nominal point
