@@ -219,13 +219,14 @@ def machine_peak() -> dict:
 
 
 def arithmetic_fraction(records: list, peak: dict) -> dict:
-    """Flops per rollout-step from the compiled program (XLA counts a while loop's body once),
-    times the best measured rate, over the peak."""
+    """Flops per rollout-step from the compiled program (XLA counts a while loop's body once;
+    a program sharded over d devices is costed per device, for batch / d rows), times the best
+    measured rate, over the peak."""
     out = {}
     for r in records:
         if r["engine"] != "tabjax" or not r.get("program_flops") or r["batch"] < 1024:
             continue
-        per_step = r["program_flops"] / r["batch"]
+        per_step = r["program_flops"] / (r["batch"] / r["devices"])
         key = f"{r['controller']}/{r['dtype']}"
         rate = per_step * r["rollout_steps_per_s"] / 1e9
         peak_g = peak.get(f"peak_gflops_{r['dtype']}")
