@@ -424,9 +424,7 @@ def wait_for_path(path: Path, timeout_s: float = 600.0) -> None:
 
 def list_sweeps() -> str:
     """The shipped sweeps, one per line with its description."""
-    table = sweepdef.shipped()
-    width = max(map(len, table)) if table else 0
-    return "\n".join(f"{name:<{width}}  {sweepdef.describe(path)}" for name, path in table.items())
+    return sweepdef.listing(sweepdef.shipped())
 
 
 def main(argv=None):

@@ -124,6 +124,32 @@ def shipped() -> dict[str, Path]:
             if path.stem not in NOT_SWEEPS and not path.stem.startswith(NOT_SWEEP_PREFIXES)}
 
 
+def shipped_prefixed(prefix: str) -> dict[str, Path]:
+    """Shipped definitions sweeps/PREFIX*.toml (tuning problems, uncertainty sets) -> files, by
+    name without the prefix."""
+    return {p.stem.removeprefix(prefix): p for p in sorted(SWEEPS_DIR.glob(f"{prefix}*.toml"))}
+
+
+def locate_prefixed(name_or_path: str, prefix: str, kind: str) -> tuple[str, Path]:
+    """(name, file) of a shipped sweeps/PREFIX*.toml definition or of a TOML path."""
+    table = shipped_prefixed(prefix)
+    if name_or_path in table:
+        return name_or_path, table[name_or_path]
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        if not path.is_file():
+            raise DefinitionError(f"{name_or_path}: no such {kind} file")
+        return path.stem.removeprefix(prefix), path
+    raise DefinitionError(f"unknown {kind} {name_or_path!r}; shipped: {', '.join(table) or 'none'}; "
+                          "or give a .toml path")
+
+
+def listing(table: dict) -> str:
+    """--list: one line per shipped definition, its name and description."""
+    width = max(map(len, table)) if table else 0
+    return "\n".join(f"{name:<{width}}  {describe(path)}" for name, path in table.items())
+
+
 def describe(path: Path) -> str:
     """The one-line description of a sweep file (or why it cannot be read)."""
     try:

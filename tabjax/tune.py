@@ -86,21 +86,12 @@ class Problem:
 
 def locate(name_or_path: str) -> tuple[str, Path]:
     """(name, file) of a shipped tuning definition (sweeps/tune_*.toml) or a TOML path."""
-    table = {p.stem.removeprefix("tune_"): p for p in sorted(sweepdef.SWEEPS_DIR.glob("tune_*.toml"))}
-    if name_or_path in table:
-        return name_or_path, table[name_or_path]
-    path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists():
-        if not path.is_file():
-            raise DefinitionError(f"{name_or_path}: no such tuning file")
-        return path.stem.removeprefix("tune_"), path
-    raise DefinitionError(f"unknown tuning problem {name_or_path!r}; shipped: {', '.join(table) or 'none'}; "
-                          "or give a .toml path")
+    return sweepdef.locate_prefixed(name_or_path, "tune_", "tuning problem")
 
 
 def shipped() -> dict[str, Path]:
     """Shipped tuning problems -> files."""
-    return {p.stem.removeprefix("tune_"): p for p in sorted(sweepdef.SWEEPS_DIR.glob("tune_*.toml"))}
+    return sweepdef.shipped_prefixed("tune_")
 
 
 def _draw(where, table, params, cfg, default_seed, quick_count):
@@ -593,9 +584,7 @@ def main(argv=None):
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")
     args = parser.parse_args(argv)
     if args.list:
-        table = shipped()
-        width = max(map(len, table)) if table else 0
-        print("\n".join(f"{n:<{width}}  {sweepdef.describe(p)}" for n, p in table.items()))
+        print(sweepdef.listing(shipped()))
         return
     if not args.name:
         raise cli.UsageError("NAME: give a tuning problem (see --list) or a TOML file")

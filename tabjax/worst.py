@@ -260,21 +260,12 @@ class Plan:
 
 def shipped() -> dict[str, Path]:
     """Shipped uncertainty sets -> files (sweeps/worst_*.toml)."""
-    return {p.stem.removeprefix(PREFIX): p for p in sorted(sweepdef.SWEEPS_DIR.glob(f"{PREFIX}*.toml"))}
+    return sweepdef.shipped_prefixed(PREFIX)
 
 
 def locate(name_or_path: str) -> tuple[str, Path]:
     """(name, file) of a shipped uncertainty set or a TOML path."""
-    table = shipped()
-    if name_or_path in table:
-        return name_or_path, table[name_or_path]
-    path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists():
-        if not path.is_file():
-            raise DefinitionError(f"{name_or_path}: no such file")
-        return path.stem.removeprefix(PREFIX), path
-    raise DefinitionError(f"unknown uncertainty set {name_or_path!r}; shipped: {', '.join(table) or 'none'}; "
-                          "or give a .toml path")
+    return sweepdef.locate_prefixed(name_or_path, PREFIX, "uncertainty set")
 
 
 def _positive_int(where, value, lo=1):
@@ -821,9 +812,7 @@ def main(argv=None):
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a key of the file")
     args = parser.parse_args(argv)
     if args.list:
-        table = shipped()
-        width = max(map(len, table)) if table else 0
-        print("\n".join(f"{n:<{width}}  {sweepdef.describe(p)}" for n, p in table.items()))
+        print(sweepdef.listing(shipped()))
         return
     if not args.name:
         raise cli.UsageError("NAME: give an uncertainty set (see --list) or a TOML file")
