@@ -225,7 +225,6 @@ def batch_rows(names, structure: Experiment, controller: str) -> dict:
     of a batch built on ``structure`` one of the experiments."""
     import jax
     import numpy as np
-    from tabjax.frictions import mixture as friction_mixture
 
     rows = []
     for name in names:
