@@ -742,9 +742,9 @@ def report_markdown(plan: Plan, results: list, wall_s: float) -> str:
                      f"{'yes: ' + '; '.join(mw['float64']['broken']) if mw['float64']['breaks_spec'] else 'no'} | "
                      f"{r['search']['rollouts']} / {r['monte_carlo']['rollouts']} | "
                      f"{r['search']['wall_s']:.0f} / {r['monte_carlo']['wall_s']:.0f} |")
-    lines += ["", "A search rollout costs a forward and a reverse pass (about 3-7 forward passes of compute), so at "
-              "equal wall time Monte Carlo could draw a few times more members; the budget compared here is "
-              "rollouts. Specifications: " + "; ".join(f"{r['controller']}: " + ", ".join(f"{k} <= {v:g}" for k, v in r['spec'].items())
+    lines += ["", "A search rollout costs a forward and a reverse pass (the wall times above include compilation), "
+              "so at equal wall time Monte Carlo could draw several times more members; the budget compared "
+              "here is rollouts. Specifications: " + "; ".join(f"{r['controller']}: " + ", ".join(f"{k} <= {v:g}" for k, v in r['spec'].items())
                                                         for r in results) + ", and every rollout valid.", ""]
     for r in results:
         sw = r["search"]["worst"]
