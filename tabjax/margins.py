@@ -22,14 +22,12 @@ import json
 import math
 import sys
 import time
-import tomllib
 from pathlib import Path
-from typing import Any, Optional
 
 import numpy as np
 
 import tabjax  # noqa: F401
-from tabjax import cli, experiments, linear, references, sweepdef
+from tabjax import cli, experiments, linear, sweepdef
 from tabjax.loop import get_leaf, rollout, set_leaf
 from tabjax.sweepdef import DefinitionError, _check_keys, _choice
 
@@ -102,19 +100,8 @@ class Plan:
 
 def resolve(path: Path = DEFINITION, *, quick: bool = False, overrides=()) -> Plan:
     """Parse and validate margins.toml (one-line DefinitionError on bad input)."""
-    source = str(path)
-    try:
-        raw = tomllib.loads(Path(path).read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise DefinitionError(f"{source}: not valid TOML: {exc}") from None
-    except OSError as exc:
-        raise DefinitionError(f"{source}: cannot read: {exc.strerror}") from None
-    d = sweepdef.apply_set(raw, list(overrides), source)
-    try:
-        return _resolve(source, d, quick)
-    except DefinitionError as exc:
-        message = str(exc)
-        raise DefinitionError(message if message.startswith(source) else f"{source}: {message}") from None
+    source, d = sweepdef.read_definition(path, overrides)
+    return sweepdef.in_source(source, _resolve, source, d, quick)
 
 
 def _flatten(table: dict, prefix: str = "") -> dict:

@@ -507,27 +507,38 @@ def _base_settings(where, base: dict, controller: str, dtype: str, accel: str) -
                                   for k, v in table.items()})
 
 
-def resolve(name_or_path: str, *, quick: bool = False, overrides: list[tuple[str, Any]] = (),
-            dtype: Optional[str] = None) -> Plan:
-    """Parse, validate and resolve a sweep into a Plan (raises DefinitionError, one line)."""
-    name, path = locate(name_or_path)
+def read_definition(path: Path, overrides=()) -> tuple[str, dict]:
+    """(source, definition) of a TOML definition file with ``--set`` overrides applied; a file
+    that cannot be read or parsed is a one-line DefinitionError naming it."""
     source = str(path)
     try:
-        raw = tomllib.loads(path.read_text())
+        raw = tomllib.loads(Path(path).read_text())
     except tomllib.TOMLDecodeError as exc:
         raise DefinitionError(f"{source}: not valid TOML: {exc}") from None
     except OSError as exc:
         raise DefinitionError(f"{source}: cannot read: {exc.strerror}") from None
-    definition = apply_set(raw, list(overrides), source)
-    if dtype is not None:
-        definition.setdefault("base", {})["dtype"] = dtype
+    return source, apply_set(raw, list(overrides), source)
+
+
+def in_source(source: str, resolve_fn, *args):
+    """``resolve_fn(*args)`` with every DefinitionError or ValueError prefixed by the file name."""
     try:
-        return _resolve(name, source, definition, quick)
+        return resolve_fn(*args)
     except DefinitionError as exc:
         message = str(exc)
         raise DefinitionError(message if message.startswith(source) else f"{source}: {message}") from None
     except ValueError as exc:
         raise DefinitionError(f"{source}: {exc}") from None
+
+
+def resolve(name_or_path: str, *, quick: bool = False, overrides: list[tuple[str, Any]] = (),
+            dtype: Optional[str] = None) -> Plan:
+    """Parse, validate and resolve a sweep into a Plan (raises DefinitionError, one line)."""
+    name, path = locate(name_or_path)
+    source, definition = read_definition(path, overrides)
+    if dtype is not None:
+        definition.setdefault("base", {})["dtype"] = dtype
+    return in_source(source, _resolve, name, source, definition, quick)
 
 
 def _resolve(name: str, source: str, d: dict, quick: bool) -> Plan:

@@ -31,7 +31,6 @@ import json
 import math
 import sys
 import time
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -114,25 +113,14 @@ def _draw(where, table, params, cfg, default_seed, quick_count):
 def resolve(name_or_path: str, *, quick: bool = False, overrides=(), steps=None, lr=None, seed=None) -> Problem:
     """Parse and validate a tuning definition (one-line DefinitionError on bad input)."""
     name, path = locate(name_or_path)
-    source = str(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise DefinitionError(f"{source}: not valid TOML: {exc}") from None
-    d = sweepdef.apply_set(raw, list(overrides), source)
+    source, d = sweepdef.read_definition(path, overrides)
     if steps is not None:
         d.setdefault("optimizer", {})["steps"] = steps
     if lr is not None:
         d.setdefault("optimizer", {})["learning_rate"] = lr
     if seed is not None:
         d["seed"] = seed
-    try:
-        return _resolve(name, source, d, quick)
-    except DefinitionError as exc:
-        message = str(exc)
-        raise DefinitionError(message if message.startswith(source) else f"{source}: {message}") from None
-    except ValueError as exc:
-        raise DefinitionError(f"{source}: {exc}") from None
+    return sweepdef.in_source(source, _resolve, name, source, d, quick)
 
 
 def _number(where, value, lo=None, hi=None, lo_open=False):
@@ -277,7 +265,6 @@ def _with_gains(problem: Problem, params, gains: dict):
 def per_member(problem: Problem, gains: dict, assignments: list):
     """Metrics, status and the per-member loss terms over a batch of assignments."""
     import jax
-    import jax.numpy as jnp
 
     base = _with_gains(problem, problem.params, gains)
     paths = [leaf for leaf, _ in assignments]

@@ -32,7 +32,6 @@ import json
 import math
 import sys
 import time
-import tomllib
 from pathlib import Path
 from typing import Any, Optional
 
@@ -283,21 +282,10 @@ def _positive(where, value):
 def resolve(name_or_path: str, *, quick: bool = False, overrides=(), seed: Optional[int] = None) -> Plan:
     """Parse and validate an uncertainty-set definition (one-line DefinitionError on bad input)."""
     name, path = locate(name_or_path)
-    source = str(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise DefinitionError(f"{source}: not valid TOML: {exc}") from None
-    d = sweepdef.apply_set(raw, list(overrides), source)
+    source, d = sweepdef.read_definition(path, overrides)
     if seed is not None:
         d["seed"] = seed
-    try:
-        return _resolve(name, source, d, quick)
-    except DefinitionError as exc:
-        message = str(exc)
-        raise DefinitionError(message if message.startswith(source) else f"{source}: {message}") from None
-    except ValueError as exc:
-        raise DefinitionError(f"{source}: {exc}") from None
+    return sweepdef.in_source(source, _resolve, name, source, d, quick)
 
 
 def _box_axis(where, ax, params) -> BoxAxis:
