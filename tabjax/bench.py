@@ -127,21 +127,22 @@ def measure_numpy(controller: str, dtype: str, batch: int, steps: int) -> dict:
 
 
 def gradient_cost(quick: bool) -> dict:
-    """Time of value-and-gradient of the tuning objective (tune_afsmc, as the tuner runs it:
-    jax.checkpoint every ~sqrt(n) steps) over the forward pass alone (the plain metric-only scan),
-    and over the forward pass of the checkpointed program (which XLA compiles differently)."""
+    """Time of value-and-gradient of the tuning objective (tune_afsmc) as the tuner computes it
+    (its automatic gradient mode: forward mode for its 5 gains), and in reverse mode (jax.checkpoint
+    every ~sqrt(n) steps), each over the forward pass alone (the plain metric-only scan)."""
     import jax
 
     from tabjax import tune
 
-    problem = tune.resolve("afsmc", quick=quick, overrides=[("base.final_time_s", 1.0 if quick else 2.0)])
+    overrides = [("base.final_time_s", 1.0 if quick else 2.0)]
+    problem = tune.resolve("afsmc", quick=quick, overrides=overrides)
+    reverse = tune.resolve("afsmc", quick=quick, overrides=overrides + [("optimizer.gradient", "reverse")])
     plain = dataclasses.replace(problem, cfg=dataclasses.replace(problem.cfg, checkpoint_every=0))
     theta = tune.initial_theta(problem)
-    loss = tune.make_loss(problem)
     programs = {
         "forward_s": jax.jit(lambda th: tune.make_loss(plain)(th)[0]).lower(theta).compile(),
-        "forward_checkpointed_s": jax.jit(lambda th: loss(th)[0]).lower(theta).compile(),
-        "value_and_grad_s": jax.jit(jax.value_and_grad(lambda th: loss(th)[0])).lower(theta).compile(),
+        "value_and_grad_s": jax.jit(tune.value_and_grad(problem)).lower(theta).compile(),
+        "reverse_value_and_grad_s": jax.jit(tune.value_and_grad(reverse)).lower(theta).compile(),
     }
     times = {}
     for name, fn in programs.items():
@@ -153,10 +154,12 @@ def gradient_cost(quick: bool) -> dict:
             best = min(best, time.perf_counter() - t)
         times[name] = best
     return {**times, "ratio": times["value_and_grad_s"] / times["forward_s"],
-            "ratio_vs_checkpointed_forward": times["value_and_grad_s"] / times["forward_checkpointed_s"],
+            "ratio_reverse": times["reverse_value_and_grad_s"] / times["forward_s"],
+            "gradient_mode": problem.optimizer["gradient"], "tuned_scalars": problem.optimizer["tuned_scalars"],
             "train_count": len(next(iter(problem.train_coords.values()))), "steps": problem.cfg.n_steps,
-            "checkpoint_every": problem.cfg.checkpoint_every,
+            "reverse_checkpoint_every": reverse.cfg.checkpoint_every,
             "peak_memory_mb_gradient": _memory_mb(programs["value_and_grad_s"]),
+            "peak_memory_mb_reverse": _memory_mb(programs["reverse_value_and_grad_s"]),
             "peak_memory_mb_forward": _memory_mb(programs["forward_s"])}
 
 
@@ -324,8 +327,9 @@ def table(result: dict) -> str:
         lines.append(f"{r['controller']:10s} {r['dtype']:8s} {r['batch']:7d} {r['tabjax_rollout_steps_per_s']:12.3g} "
                      f"{r['numpy_rollout_steps_per_s']:12.3g} {r['ratio']:7.1f}")
     g = result["gradient"]
-    lines.append(f"gradient of the tuning objective: {g['ratio']:.2f} x the forward time "
-                 f"({g['value_and_grad_s']:.2f} s vs {g['forward_s']:.2f} s; {g['train_count']} rollouts x {g['steps']} steps)")
+    lines.append(f"gradient of the tuning objective: {g['ratio']:.2f} x the forward time in {g['gradient_mode']} mode "
+                 f"({g['value_and_grad_s']:.2f} s vs {g['forward_s']:.2f} s; {g['train_count']} rollouts x {g['steps']} steps), "
+                 f"{g['ratio_reverse']:.2f} x in reverse mode")
     lines.append("sweep compile times: " + ", ".join(f"{k} {v['compile_s']:.1f} s" for k, v in result["sweep_compile"].items()))
     for key, a in result["arithmetic"].items():
         frac = f"{a['fraction_of_peak']:.2%}" if a["fraction_of_peak"] else "n/a"

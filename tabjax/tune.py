@@ -49,7 +49,14 @@ OBJECTIVE_KEYS = {"metric": str, "cvar_weight": (int, float), "cvar_level": (int
                   "chattering_weight": (int, float), "invalid_weight": (int, float)}
 PARAMS_KEYS = {"tune": list, "fuzzy": bool}
 OPTIMIZER_KEYS = {"steps": int, "learning_rate": (int, float), "clip_norm": (int, float), "schedule": str,
-                  "checkpoint_every": int}
+                  "checkpoint_every": int, "gradient": str}
+GRADIENT_MODES = ("auto", "forward", "reverse")
+# auto: forward mode up to this many tuned scalars, reverse mode above. Forward mode pushes one
+# tangent per scalar through the scan alongside the primal (vmapped, so the primal runs once);
+# reverse mode stores the carry (checkpointed) and walks the scan back. Measured on
+# sweeps/tune_afsmc.toml (16 rollouts x 40000 steps, 2 cores), value and gradient over the
+# forward time: 5 scalars 4.3x forward vs 8.6x reverse; 17 scalars 10.3x vs 9.5x.
+FORWARD_MODE_MAX_SCALARS = 12
 RANDOM_KEYS = {"log_range": list}
 QUICK_KEYS = {"final_time_s": (int, float), "train_count": int, "heldout_count": int, "steps": int}
 METRICS = ("itae", "ise", "iae")
@@ -173,7 +180,8 @@ def _resolve(name, source, d, quick) -> Problem:
     every = opt.get("checkpoint_every", max(1, int(math.sqrt(cfg.n_steps))))
     if not isinstance(every, int) or every < 0:
         raise DefinitionError(f"optimizer.checkpoint_every: must be an integer >= 0, got {every!r}")
-    cfg = dataclasses.replace(cfg, checkpoint_every=every)
+    gradient = opt.get("gradient", "auto")
+    _choice("optimizer.gradient", gradient, GRADIENT_MODES)
     optimizer = {"steps": steps, "schedule": schedule,
                  "learning_rate": _number("optimizer.learning_rate", opt.get("learning_rate", 0.05), 0, lo_open=True),
                  "clip_norm": _number("optimizer.clip_norm", opt.get("clip_norm", 1.0), 0, lo_open=True),
@@ -213,6 +221,13 @@ def _resolve(name, source, d, quick) -> Problem:
         transforms[leaf] = "identity" if "centres" in leaf else "log"
         if transforms[leaf] == "log" and np.any(value <= 0):
             raise DefinitionError(f"params.tune: {leaf} = {value} must be > 0 to be tuned in log space")
+    scalars = sum(int(np.size(get_leaf(params, leaf))) for leaf in leaves)
+    if gradient == "auto":
+        gradient = "forward" if scalars <= FORWARD_MODE_MAX_SCALARS else "reverse"
+    if gradient == "forward":  # no stored trajectory to rematerialise
+        every = optimizer["checkpoint_every"] = 0
+    optimizer.update(gradient=gradient, tuned_scalars=scalars)
+    cfg = dataclasses.replace(cfg, checkpoint_every=every)
 
     qc = quick_cfg["train_count"] if quick else None
     train, train_coords, _ = _draw("train", d.get("train", {"count": 8}), params, cfg, seed, qc)
@@ -319,6 +334,39 @@ def make_loss(problem: Problem, assignments=None):
     return loss
 
 
+def forward_value_and_grad(f):
+    """Like ``jax.value_and_grad(f, has_aux=True)`` for a scalar f of a small pytree, by forward
+    mode: one Jacobian-vector product per input scalar, vmapped over the unit tangents (the
+    primal and aux do not depend on the tangent, so they are computed once). Memory does not
+    grow with the scan length."""
+    import jax
+    import jax.numpy as jnp
+    from jax.flatten_util import ravel_pytree
+
+    def value_and_grad(theta):
+        flat, unravel = ravel_pytree(theta)
+
+        def directional(tangent):
+            (value, aux), (derivative, _) = jax.jvp(lambda x: f(unravel(x)), (flat,), (tangent,))
+            return value, aux, derivative
+
+        value, aux, derivatives = jax.vmap(directional, out_axes=(None, None, 0))(jnp.eye(flat.size, dtype=flat.dtype))
+        return (value, aux), unravel(derivatives)
+
+    return value_and_grad
+
+
+def value_and_grad(problem: Problem, assignments=None):
+    """theta -> ((loss, aux), gradient) of :func:`make_loss` in the problem's gradient mode
+    (``optimizer.gradient``: forward or reverse)."""
+    import jax
+
+    loss = make_loss(problem, assignments)
+    if problem.optimizer["gradient"] == "forward":
+        return forward_value_and_grad(loss)
+    return jax.value_and_grad(loss, has_aux=True)
+
+
 # ----------------------------------------------------------------------------- optimisation
 
 def optimizer(problem: Problem):
@@ -392,10 +440,9 @@ def refine(problem: Problem, out_dir: Path, resume: bool = False, progress: bool
     state_path = out_dir / STATE_FILE
     if resume and state_path.exists():
         start_step, theta, opt_state, history = _load_state(state_path, problem, opt_state)
-    value_and_grad = jax.jit(jax.value_and_grad(make_loss(problem), has_aux=True))
     update = jax.jit(opt.update)
     t0 = time.perf_counter()
-    compiled = value_and_grad.lower(theta).compile()
+    compiled = jax.jit(value_and_grad(problem)).lower(theta).compile()
     compile_s = time.perf_counter() - t0
     memory = compiled.memory_analysis()
     timing = {"compile_s": compile_s, "step_s": [],
@@ -518,11 +565,18 @@ def report_markdown(problem, gains_table, evaluations, timing, budget_sets, wall
     lines += ["", "## Cost", "",
               f"- {problem.optimizer['steps']} Adam steps, {np.mean(step_s) if step_s else float('nan'):.2f} s per step "
               f"(value and gradient over the training set), compile {timing['compile_s']:.1f} s, wall {wall_s:.0f} s;",
-              f"- peak memory of the compiled gradient program: {timing['peak_memory_mb']:.1f} MB "
-              f"(jax.checkpoint every {problem.optimizer['checkpoint_every']} of {problem.cfg.n_steps} steps);",
+              f"- peak memory of the compiled gradient program: {timing['peak_memory_mb']:.3g} MB "
+              f"({_gradient_words(problem)});",
               f"- horizon {float(problem.params.timing.final_time_s):g} s at T = {float(problem.params.timing.control_period_s):g} s, "
               f"dtype {problem.cfg.dtype}."]
     return "\n".join(lines) + "\n"
+
+
+def _gradient_words(problem: Problem) -> str:
+    o = problem.optimizer
+    if o["gradient"] == "forward":
+        return f"forward mode, {o['tuned_scalars']} tangents, {problem.cfg.n_steps} steps"
+    return f"reverse mode, jax.checkpoint every {o['checkpoint_every']} of {problem.cfg.n_steps} steps"
 
 
 def run(problem: Problem, out_dir: Path, resume: bool = False, progress: bool = True) -> dict:

@@ -52,7 +52,8 @@ def test_quick_benchmark_writes_its_records(tmp_path):
     assert {r["dtype"] for r in data["records"]} == {"float32", "float64"}
     assert {r["controller"] for r in data["records"]} == {"afsmc", "pid", "smpi", "lqr"}
     assert any(r["ratio"] > 0 for r in data["ratios"])
-    assert data["gradient"]["ratio"] > 1
+    assert data["gradient"]["ratio"] > 1 and data["gradient"]["ratio_reverse"] > 1
+    assert data["gradient"]["gradient_mode"] == "forward"
     assert data["sweep_compile"]["friction_grid"]["compile_s"] > 0
     assert all(m["independent_of_horizon"] for m in data["memory_vs_horizon"])
     assert "ratio" in proc.stdout

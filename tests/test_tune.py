@@ -64,10 +64,11 @@ def small(tmp_path, controller="afsmc", tune_leaves='["gains.a", "gains.b", "gai
 
 
 def _fd_check(problem, rel_tol):
+    """The tuner's own value_and_grad (its gradient mode) against central differences of the loss."""
     loss = jax.jit(lambda th: tune.make_loss(problem)(th)[0])
-    grad = jax.jit(jax.grad(lambda th: tune.make_loss(problem)(th)[0]))
     theta = {k: np.asarray(v, float) for k, v in tune.initial_theta(problem).items()}
-    g = grad(theta)
+    (value, _), g = jax.jit(tune.value_and_grad(problem))(theta)
+    assert abs(float(value) - float(loss(theta))) <= 1e-9 * abs(float(value))
     for leaf, value in theta.items():
         flat = np.atleast_1d(value)
         for i in range(flat.size):
@@ -85,13 +86,17 @@ def _fd_check(problem, rel_tol):
 
 @pytest.mark.slow
 def test_gradient_matches_central_differences_for_every_afsmc_gain(tmp_path):
-    _fd_check(tune.resolve(str(small(tmp_path))), rel_tol=1e-4)
+    problem = tune.resolve(str(small(tmp_path)))
+    assert problem.optimizer["gradient"] == "forward" and problem.cfg.checkpoint_every == 0  # auto: 5 scalars
+    _fd_check(problem, rel_tol=1e-4)
 
 
 @pytest.mark.slow
 def test_gradient_matches_central_differences_for_the_fuzzy_sets(tmp_path):
     problem = tune.resolve(str(small(tmp_path, tune_leaves='["gains.a"]', fuzzy="true")))
     assert len(problem.leaves) == 5
+    # auto: 13 scalars > FORWARD_MODE_MAX_SCALARS, so this checks reverse mode through jax.checkpoint
+    assert problem.optimizer["gradient"] == "reverse" and problem.cfg.checkpoint_every > 0
     _fd_check(problem, rel_tol=1e-4)
 
 
@@ -101,11 +106,27 @@ def test_gradient_matches_central_differences_for_a_comparator(tmp_path):
     _fd_check(problem, rel_tol=1e-4)
 
 
-def test_gradients_are_finite_when_training_members_diverge(tmp_path):
+def test_forward_and_reverse_mode_give_the_same_value_and_gradient(tmp_path):
+    path = str(small(tmp_path))
+    out = {}
+    for mode in ("forward", "reverse"):
+        problem = tune.resolve(path, overrides=[("optimizer.gradient", mode)])
+        assert problem.optimizer["gradient"] == mode
+        out[mode] = jax.jit(tune.value_and_grad(problem))(tune.initial_theta(problem))
+    (v_f, aux_f), g_f = out["forward"]
+    (v_r, aux_r), g_r = out["reverse"]
+    np.testing.assert_allclose(float(v_f), float(v_r), rtol=1e-10)
+    np.testing.assert_array_equal(np.asarray(aux_f["status"]), np.asarray(aux_r["status"]))
+    assert set(g_f) == set(g_r)
+    for leaf in g_f:
+        np.testing.assert_allclose(np.asarray(g_f[leaf]), np.asarray(g_r[leaf]), rtol=1e-8, err_msg=leaf)
+
+
+@pytest.mark.parametrize("mode", ["forward", "reverse"])
+def test_gradients_are_finite_when_training_members_diverge(tmp_path, mode):
     # true mass down to 0.2 x nominal: the time-delay estimate is unstable (needs m / m_nom > 1/2)
-    problem = tune.resolve(str(small(tmp_path, m_lo=0.2, tf=0.3)))
-    loss = tune.make_loss(problem)
-    (value, aux), grads = jax.jit(jax.value_and_grad(loss, has_aux=True))(tune.initial_theta(problem))
+    problem = tune.resolve(str(small(tmp_path, m_lo=0.2, tf=0.3)), overrides=[("optimizer.gradient", mode)])
+    (value, aux), grads = jax.jit(tune.value_and_grad(problem))(tune.initial_theta(problem))
     status = np.asarray(aux["status"])
     assert (status != 0).any() and (status == 0).any(), status
     assert np.isfinite(float(value))
@@ -160,7 +181,8 @@ def test_resume_gives_the_same_final_parameters(tmp_path):
 
 def test_cli_bad_input(tmp_path):
     for args, message in [(["no_such"], "unknown tuning problem"), (["afsmc", "--steps", "0"], "--steps"),
-                          (["afsmc", "--lr", "-1"], "--lr"), (["afsmc", "--set", "objective.metric=\"foo\""], "objective.metric")]:
+                          (["afsmc", "--lr", "-1"], "--lr"), (["afsmc", "--set", "objective.metric=\"foo\""], "objective.metric"),
+                          (["afsmc", "--set", "optimizer.gradient=\"sideways\""], "optimizer.gradient")]:
         proc = _cli(*args, "--out", tmp_path / "o")
         _, err = proc.communicate(timeout=120)
         assert proc.returncode == 2 and message in err and err.count("\n") == 1, err
