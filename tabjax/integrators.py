@@ -81,28 +81,53 @@ def rk4(f: Callable, t, y: Flow, h) -> Flow:
     return jax.tree_util.tree_map(lambda a, b, c, d: h * (a + 2 * b + 2 * c + d) / 6, k1, k2, k3, k4)
 
 
-def solve_small(a, b):
-    """Solve a x = b (b of shape (n,) or (n, m)) for a small dense a by Gauss-Jordan elimination
-    with partial pivoting, unrolled into scalar operations: pivoting is a chain of pairwise
-    row swaps by comparison and select, so under vmap every operation is elementwise over the
-    batch (per-member LAPACK calls, or gathers, are slow for millions of 3 x 3 systems)."""
+def lu_factor_small(a):
+    """PA = LU of a small dense a by Gaussian elimination with partial pivoting, unrolled into
+    scalar operations: pivoting is a chain of pairwise row swaps by comparison and select, so
+    under vmap every operation is elementwise over the batch (per-member LAPACK calls, or
+    gathers, are slow for millions of 5 x 5 systems). Returns (rows of L\\U, the swap flag of
+    each compared pair of rows in order, 1 / the pivots), the factors :func:`lu_solve_small` takes."""
     n = a.shape[-1]
-    vector = b.ndim == 1
-    rhs = b[:, None] if vector else b
-    m = [[a[i, j] for j in range(n)] + [rhs[i, j] for j in range(rhs.shape[1])] for i in range(n)]
+    m = [[a[i, j] for j in range(n)] for i in range(n)]
+    swaps, inverse_pivots = [], []
     for k in range(n):
         for i in range(k + 1, n):  # after these swaps row k holds the largest |m[.][k]| of rows k..n-1
             swap = jnp.abs(m[i][k]) > jnp.abs(m[k][k])
             m[k], m[i] = ([jnp.where(swap, x, y) for x, y in zip(m[i], m[k])],
                           [jnp.where(swap, y, x) for x, y in zip(m[i], m[k])])
-        inverse_pivot = 1.0 / m[k][k]
-        m[k] = [x * inverse_pivot for x in m[k]]
-        for i in range(n):
-            if i != k:
-                factor = m[i][k]
-                m[i] = [x - factor * y for x, y in zip(m[i], m[k])]
-    x = jnp.stack([jnp.stack(row[n:]) for row in m])
-    return x[:, 0] if vector else x
+            swaps.append(swap)
+        inverse_pivots.append(1.0 / m[k][k])
+        for i in range(k + 1, n):
+            factor = m[i][k] * inverse_pivots[k]
+            m[i] = m[i][:k] + [factor] + [x - factor * y for x, y in zip(m[i][k + 1:], m[k][k + 1:])]
+    return m, swaps, inverse_pivots
+
+
+def lu_solve_small(factors, b):
+    """Solve a x = b (b of shape (n,)) from ``lu_factor_small(a)``: the same swaps, then forward
+    and back substitution."""
+    m, swaps, inverse_pivots = factors
+    n = len(m)
+    x = [b[i] for i in range(n)]
+    pairs = [(k, i) for k in range(n) for i in range(k + 1, n)]  # the order lu_factor_small compared them
+    for (k, i), swap in zip(pairs, swaps):
+        x[k], x[i] = jnp.where(swap, x[i], x[k]), jnp.where(swap, x[k], x[i])
+    for i in range(n):  # L has a unit diagonal
+        for j in range(i):
+            x[i] = x[i] - m[i][j] * x[j]
+    for i in reversed(range(n)):
+        for j in range(i + 1, n):
+            x[i] = x[i] - m[i][j] * x[j]
+        x[i] = x[i] * inverse_pivots[i]
+    return jnp.stack(x)
+
+
+def solve_small(a, b):
+    """Solve a x = b (b of shape (n,) or (n, m)) for a small dense a (see :func:`lu_factor_small`)."""
+    factors = lu_factor_small(a)
+    if b.ndim == 1:
+        return lu_solve_small(factors, b)
+    return jnp.stack([lu_solve_small(factors, b[:, j]) for j in range(b.shape[1])], axis=1)
 
 
 def _value_and_jacobians(f, t, y):
@@ -136,10 +161,11 @@ def rosenbrock2(f: Callable, t, y: Flow, h) -> Flow:
     """
     flat, unravel, fy, jac, ft = _value_and_jacobians(f, t, y)
     g = ROS2_GAMMA
-    inverse = solve_small(jnp.eye(flat.size, dtype=flat.dtype) - g * h * jac, jnp.eye(flat.size, dtype=flat.dtype))
-    k1 = inverse @ (fy + g * h * ft)
+    # one factorisation, two substitutions: about half the operations of forming the inverse
+    factors = lu_factor_small(jnp.eye(flat.size, dtype=flat.dtype) - g * h * jac)
+    k1 = lu_solve_small(factors, fy + g * h * ft)
     f2 = ravel_pytree(f(t + h, unravel(flat + h * k1)))[0]
-    k2 = inverse @ (f2 - 2.0 * k1 - g * h * ft)
+    k2 = lu_solve_small(factors, f2 - 2.0 * k1 - g * h * ft)
     return unravel(1.5 * h * k1 + 0.5 * h * k2)
 
 

@@ -59,6 +59,18 @@ def test_solve_small_matches_numpy_with_pivoting():
     np.testing.assert_allclose(np.asarray(integrators.solve_small(jnp.asarray(a), jnp.eye(3))), np.linalg.inv(a), rtol=1e-9)
 
 
+def test_lu_factors_are_reused_for_two_right_hand_sides_under_vmap():
+    # ROS2 factors once and substitutes twice; batched systems whose pivots differ per member
+    rng = np.random.default_rng(2)
+    a = rng.normal(size=(64, 5, 5))
+    a[::2, 1, 1] = 0.0  # a zero pivot in the second column for half the batch
+    b1, b2 = rng.normal(size=(2, 64, 5))
+    factors = jax.vmap(integrators.lu_factor_small)(jnp.asarray(a))
+    for b in (b1, b2):
+        x = jax.vmap(integrators.lu_solve_small)(factors, jnp.asarray(b))
+        np.testing.assert_allclose(np.asarray(x), np.linalg.solve(a, b[..., None])[..., 0], rtol=1e-9, atol=1e-9)
+
+
 def test_kahan_addition_keeps_tiny_increments_in_float32():
     y = Flow(jnp.float32(0.35), jnp.float32(0.0), ())
     comp = jnp.float32(0.0)
