@@ -76,14 +76,27 @@ def _flops(compiled) -> tuple[float | None, float | None]:
         return None, None
 
 
+def engine_batch(cfg, params):
+    """The function the benchmark times: vmap of the rollout over friction amplitudes, returning
+    every metric and the status of each member, what the NumPy loop computes (a program that
+    returned one metric would let XLA drop the others' accumulation: 20-25 % less work)."""
+    import jax
+
+    def one(amplitude):
+        result = rollout(cfg, set_leaf(params, "friction.amplitude", amplitude))
+        return result.metrics, result.status
+
+    return jax.vmap(one)
+
+
 def measure_tabjax(controller: str, dtype: str, batch: int, steps: int, devices: int, repeats: int) -> dict:
-    """Compile and time jit(vmap(rollout)) over ``batch`` friction amplitudes."""
+    """Compile and time jit(engine_batch) over ``batch`` friction amplitudes."""
     import jax
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     cfg, params = _problem(controller, dtype, steps)
     amps = _amplitudes(batch)
-    run = jax.vmap(lambda a: rollout(cfg, set_leaf(params, "friction.amplitude", a)).metrics["iae"])
+    run = engine_batch(cfg, params)
     if devices > 1 and batch % devices == 0:
         sharding = NamedSharding(Mesh(np.array(jax.local_devices()[:devices]), ("b",)), PartitionSpec("b"))
         amps = jax.device_put(amps, sharding)
@@ -165,23 +178,35 @@ def gradient_cost(quick: bool) -> dict:
 
 def sweep_compile_times(quick: bool) -> dict:
     """Compile time of every shipped sweep as ``python -m tabjax.sweep`` compiles it (every job's
-    program at a real run's chunk shape, concurrently: sweep.compile_jobs): the wall time, and
-    the sum of the per-program times (what one thread would take); --quick measures the main
-    job's sweep only."""
+    program at a real run's chunk shape, concurrently: sweep.compile_jobs), each in a fresh
+    Python process as a user's run starts (in this process, after the benchmark's hundred other
+    programs, the same compilations take up to 30 % longer): the wall time, and the sum of the
+    per-program times (what one thread would take); --quick measures the main job's sweep only."""
+    import json
+    import subprocess
+
+    out = {}
+    for name in (["friction_grid"] if quick else sweepdef.shipped()):
+        code = f"import json; from tabjax import bench; print(json.dumps(bench.compile_sweep({name!r}, {quick!r})))"
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+        out[name] = json.loads(proc.stdout.strip().splitlines()[-1])
+    return out
+
+
+def compile_sweep(name: str, quick: bool) -> dict:
+    """Compile the programs of one shipped sweep as ``python -m tabjax.sweep`` does (see
+    :func:`sweep_compile_times`)."""
     import jax
 
     from tabjax import sweep
 
-    out = {}
-    for name in (["friction_grid"] if quick else sweepdef.shipped()):
-        plan = sweepdef.resolve(name, quick=quick)
-        devices = len(jax.local_devices())
-        chunk = sweep.chunk_size_for(plan, sweep.DEFAULT_CHUNK, devices)
-        sharding = sweep._mesh_sharding(devices) if devices > 1 else None
-        _, timing = sweep.compile_jobs(plan, chunk, sharding)
-        out[name] = {"compile_s": timing["wall_s"], "sum_per_program_s": sum(timing["per_job_s"].values()),
-                     "jobs": len(plan.jobs)}
-    return out
+    plan = sweepdef.resolve(name, quick=quick)
+    devices = len(jax.local_devices())
+    chunk = sweep.chunk_size_for(plan, sweep.DEFAULT_CHUNK, devices)
+    sharding = sweep._mesh_sharding(devices) if devices > 1 else None
+    _, timing = sweep.compile_jobs(plan, chunk, sharding)
+    return {"compile_s": timing["wall_s"], "sum_per_program_s": sum(timing["per_job_s"].values()),
+            "per_program_s": timing["per_job_s"], "jobs": len(plan.jobs)}
 
 
 def machine_peak() -> dict:

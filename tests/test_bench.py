@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from tabjax import bench, numpy_loop
-from tabjax.loop import rollout, set_leaf
 
 from sweep_helpers import ROOT
 
@@ -16,14 +15,16 @@ AMPS = np.array([0.0, 1.3, 2.9])
 
 
 def _jax(controller, steps):
+    """The program the benchmark times, at float64."""
     cfg, params = bench._problem(controller, "float64", steps)
-    out = jax.vmap(lambda a: rollout(cfg, set_leaf(params, "friction.amplitude", a)))(AMPS)
-    return {k: np.asarray(v) for k, v in out.metrics.items()}, np.asarray(out.status)
+    metrics, status = jax.jit(bench.engine_batch(cfg, params))(AMPS)
+    return {k: np.asarray(v) for k, v in metrics.items()}, np.asarray(status)
 
 
 def test_numpy_afsmc_loop_matches_the_engine():
     m_jax, s_jax = _jax("afsmc", 3000)
     m_np, s_np = numpy_loop.afsmc(AMPS, 2e-5, 3000)
+    assert set(m_jax) == set(m_np)  # equal work: the timed program computes every metric
     np.testing.assert_array_equal(s_np, s_jax)
     for name, v in m_jax.items():
         np.testing.assert_allclose(m_np[name], v, rtol=1e-9, atol=1e-12, err_msg=name)
@@ -35,6 +36,7 @@ def test_numpy_comparator_loops_match_the_engine(controller):
     m_jax, s_jax = _jax(controller, 1200)
     s = bench.SETTINGS[controller]
     m_np, s_np = numpy_loop.continuous(controller, AMPS, s["control_period_s"], 1200, s["startup_steps"], s["startup_growth"])
+    assert set(m_jax) == set(m_np)
     np.testing.assert_array_equal(s_np, s_jax)
     for name, v in m_jax.items():
         np.testing.assert_allclose(m_np[name], v, rtol=1e-8, atol=1e-10, err_msg=name)
