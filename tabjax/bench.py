@@ -24,7 +24,7 @@ import numpy as np
 
 import tabjax
 from tabjax import cli, numpy_loop, sweepdef
-from tabjax.loop import rollout, set_leaf
+from tabjax.loop import BLOCK_ROWS, batched, rollout, set_leaf
 
 DEFAULT_OUT = Path("results") / "bench"
 SETTINGS = {  # the sweeps' converged settings (sweeps/friction_grid.toml)
@@ -76,17 +76,17 @@ def _flops(compiled) -> tuple[float | None, float | None]:
         return None, None
 
 
-def engine_batch(cfg, params):
-    """The function the benchmark times: vmap of the rollout over friction amplitudes, returning
-    every metric and the status of each member, what the NumPy loop computes (a program that
-    returned one metric would let XLA drop the others' accumulation: 20-25 % less work)."""
-    import jax
+def engine_batch(cfg, params, block_rows: int = BLOCK_ROWS):
+    """The function the benchmark times: the rollout batched over friction amplitudes
+    (loop.batched: vmap, in blocks of ``block_rows`` rows beyond that), returning every metric
+    and the status of each member, what the NumPy loop computes (a program that returned one
+    metric would let XLA drop the others' accumulation: 20-25 % less work)."""
 
     def one(amplitude):
         result = rollout(cfg, set_leaf(params, "friction.amplitude", amplitude))
         return result.metrics, result.status
 
-    return jax.vmap(one)
+    return batched(one, block_rows)
 
 
 def measure_tabjax(controller: str, dtype: str, batch: int, steps: int, devices: int, repeats: int) -> dict:
@@ -98,9 +98,12 @@ def measure_tabjax(controller: str, dtype: str, batch: int, steps: int, devices:
     amps = _amplitudes(batch)
     run = engine_batch(cfg, params)
     if devices > 1 and batch % devices == 0:
-        sharding = NamedSharding(Mesh(np.array(jax.local_devices()[:devices]), ("b",)), PartitionSpec("b"))
+        mesh = Mesh(np.array(jax.local_devices()[:devices]), ("b",))
+        sharding = NamedSharding(mesh, PartitionSpec("b"))
         amps = jax.device_put(amps, sharding)
-        fn = jax.jit(run, in_shardings=sharding, out_shardings=sharding)
+        # each device runs its own rows, in blocks of BLOCK_ROWS (shard_map: blocking is per device)
+        fn = jax.jit(jax.shard_map(run, mesh=mesh, in_specs=PartitionSpec("b"), out_specs=PartitionSpec("b"),
+                                   check_vma=False))
     else:
         devices = 1
         fn = jax.jit(run)
@@ -115,7 +118,7 @@ def measure_tabjax(controller: str, dtype: str, batch: int, steps: int, devices:
         best = min(best, time.perf_counter() - t)
     flops, transcendentals = _flops(compiled)
     return {"engine": "tabjax", "controller": controller, "dtype": dtype, "batch": batch, "steps": steps,
-            "devices": devices, "rollout_steps_per_s": batch * steps / best, "compile_s": compile_s,
+            "devices": devices, "block_rows": BLOCK_ROWS, "rollout_steps_per_s": batch * steps / best, "compile_s": compile_s,
             "peak_memory_mb": _memory_mb(compiled), "wall_s": best, "program_flops": flops,
             "program_transcendentals": transcendentals}
 

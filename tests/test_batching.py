@@ -2,6 +2,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import tabjax as tj
 from tabjax.experiments import Settings
@@ -64,3 +65,21 @@ def test_nested_vmap_over_two_leaves():
     grid = jax.vmap(jax.vmap(run, (None, 0)), (0, None))(amps, masses)
     assert grid.shape == (3, 2)
     np.testing.assert_allclose(float(grid[2, 1]), float(run(2.0, 0.012)), rtol=1e-12)
+
+
+def test_blocked_batches_equal_one_vmap_and_do_not_recompile():
+    # 10 rows in blocks of 4 (two blocks and a remainder of 2) against one vmap over all 10
+    cfg, p = _short()
+    values = np.linspace(2.0, 11.0, 10)
+    whole = tj.simulate_batch(cfg, p, {"gains.a": values}, block_rows=0)
+    blocked = tj.simulate_batch(cfg, p, {"gains.a": values}, block_rows=4)
+    for name, v in whole.metrics.items():
+        np.testing.assert_allclose(np.asarray(blocked.metrics[name]), np.asarray(v), rtol=1e-12, atol=1e-12, err_msg=name)
+    np.testing.assert_array_equal(np.asarray(blocked.status), np.asarray(whole.status))
+    from tabjax import loop
+    size = loop._simulate_batch._cache_size()
+    again = tj.simulate_batch(cfg, tj.set_leaf(p, "plant.m", 0.011), {"gains.a": values + 1.0}, block_rows=4)
+    assert loop._simulate_batch._cache_size() == size
+    assert not np.allclose(np.asarray(again.metrics["iae"]), np.asarray(blocked.metrics["iae"]))
+    with pytest.raises(ValueError, match="block_rows"):
+        tj.simulate_batch(cfg, p, {"gains.a": values}, block_rows=-1)
