@@ -24,7 +24,7 @@ import numpy as np
 
 import tabjax
 from tabjax import cli, numpy_loop, sweepdef
-from tabjax.loop import BLOCK_ROWS, batched, rollout, set_leaf
+from tabjax.loop import batched, default_block_rows, rollout, set_leaf
 
 DEFAULT_OUT = Path("results") / "bench"
 SETTINGS = {  # the sweeps' converged settings (sweeps/friction_grid.toml)
@@ -76,9 +76,10 @@ def _flops(compiled) -> tuple[float | None, float | None]:
         return None, None
 
 
-def engine_batch(cfg, params, block_rows: int = BLOCK_ROWS):
+def engine_batch(cfg, params, block_rows=None):
     """The function the benchmark times: the rollout batched over friction amplitudes
-    (loop.batched: vmap, in blocks of ``block_rows`` rows beyond that), returning every metric
+    (loop.batched: vmap, in blocks of ``block_rows`` rows beyond that; by default 2048 on the CPU,
+    no blocks on accelerators), returning every metric
     and the status of each member, what the NumPy loop computes (a program that returned one
     metric would let XLA drop the others' accumulation: 20-25 % less work)."""
 
@@ -101,7 +102,7 @@ def measure_tabjax(controller: str, dtype: str, batch: int, steps: int, devices:
         mesh = Mesh(np.array(jax.local_devices()[:devices]), ("b",))
         sharding = NamedSharding(mesh, PartitionSpec("b"))
         amps = jax.device_put(amps, sharding)
-        # each device runs its own rows, in blocks of BLOCK_ROWS (shard_map: blocking is per device)
+        # each device runs its own rows, in blocks (shard_map: blocking is per device)
         fn = jax.jit(jax.shard_map(run, mesh=mesh, in_specs=PartitionSpec("b"), out_specs=PartitionSpec("b"),
                                    check_vma=False))
     else:
@@ -118,7 +119,7 @@ def measure_tabjax(controller: str, dtype: str, batch: int, steps: int, devices:
         best = min(best, time.perf_counter() - t)
     flops, transcendentals = _flops(compiled)
     return {"engine": "tabjax", "controller": controller, "dtype": dtype, "batch": batch, "steps": steps,
-            "devices": devices, "block_rows": BLOCK_ROWS, "rollout_steps_per_s": batch * steps / best, "compile_s": compile_s,
+            "devices": devices, "block_rows": default_block_rows(), "rollout_steps_per_s": batch * steps / best, "compile_s": compile_s,
             "peak_memory_mb": _memory_mb(compiled), "wall_s": best, "program_flops": flops,
             "program_transcendentals": transcendentals}
 

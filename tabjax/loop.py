@@ -527,15 +527,23 @@ def set_leaf(tree, path: str, value):
     return replace(tree, path.split("."))
 
 
-BLOCK_ROWS = 2048
+BLOCK_ROWS = 2048  # CPU: two dozen carried arrays of 2048 values fit a core's L2 cache
 
 
-def batched(fn, block_rows: int = BLOCK_ROWS):
+def default_block_rows() -> int:
+    """BLOCK_ROWS on the CPU; 0 (one vmap) on accelerators, which need wide batches to fill."""
+    return BLOCK_ROWS if jax.default_backend() == "cpu" else 0
+
+
+def batched(fn, block_rows: Optional[int] = None):
     """``jax.vmap(fn)`` over the leading axis of its argument, run ``block_rows`` rows at a time
     (``lax.map`` with ``batch_size``) when the batch is larger: each block's per-step working
     set (a few dozen arrays of one value per row) then stays in the core's L2 cache for the
     whole horizon. Measured, AFSMC float32 on 2 cores at 65536 rows: 3.5e7 rollout-steps/s
-    unblocked, 4.8e7 in blocks of 2048 rows per device. 0 = never block."""
+    unblocked, 4.8e7 in blocks of 2048 rows per device. 0 = never block; None =
+    :func:`default_block_rows`."""
+    if block_rows is None:
+        block_rows = default_block_rows()
     if not isinstance(block_rows, int) or block_rows < 0:
         raise ValueError(f"block_rows: must be an integer >= 0, got {block_rows!r}")
 
@@ -548,7 +556,7 @@ def batched(fn, block_rows: int = BLOCK_ROWS):
     return run
 
 
-def simulate_batch(cfg: LoopConfig, params: Params, batched_leaves: dict, block_rows: int = BLOCK_ROWS) -> RolloutResult:
+def simulate_batch(cfg: LoopConfig, params: Params, batched_leaves: dict, block_rows: Optional[int] = None) -> RolloutResult:
     """Rollouts over a batch: ``batched_leaves`` maps dotted leaf paths to 1-D arrays of equal
     length; every other leaf is shared. Returns a RolloutResult whose arrays have a leading
     batch axis. Batches larger than ``block_rows`` run in blocks (see :func:`batched`); the
