@@ -375,7 +375,7 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
         active = alive & (t < tf)
         acc = metrics.update(c.acc, params.metrics, active, t, dt, tf, e, overshoot_sign, y.alpha, target,
                              mu, force - f_hat, params.disturbance.start_s, y.alpha_dot,
-                             compensated=cfg.dtype == "float32", smooth_settling=cfg.smooth_settling)
+                             smooth_settling=cfg.smooth_settling)
         lyap = c.lyapunov
         if cfg.lyapunov and ctrl.diagnostics is not None and cfg.loop == "sampled":
             lyap = _lyapunov_update(c.lyapunov, ctrl.diagnostics(prepared, params.nominal, c.controller, meas, ref),

@@ -57,11 +57,15 @@ class MetricSettings(NamedTuple):
 
 
 SUMS = ("iae", "ise", "itae", "final_abs_sum", "effort", "tv_u")
+# The sums accumulate in float64 whatever the rollout's dtype: a float32 sum of 1e6 small terms
+# would drift by up to ~1e-2 relative. Measured against float32 Kahan sums (AFSMC float32,
+# 2 cores, every metric): 3.8-3.9e7 -> 4.6-4.7e7 rollout-steps/s at 1024 rows, +2-4 % at 4096
+# and 65536 (six carried values fewer, and no compensation arithmetic).
+SUM_DTYPE = jnp.float64
 
 
 class Accumulator(NamedTuple):
-    """Running sums and extrema (SI units: rad, s, N); ``compensation`` holds the Kahan terms of
-    the sums in float32 rollouts."""
+    """Running sums (in SUM_DTYPE) and extrema (in the rollout's dtype); SI units: rad, s, N."""
 
     iae: Any
     ise: Any
@@ -81,7 +85,6 @@ class Accumulator(NamedTuple):
     mu_last: Any
     max_tde_error: Any
     max_abs_rate: Any
-    compensation: Any
     soft_settling: Any = 0.0  # log sum T exp(beta (t + T) g), updated only when asked for
 
 
@@ -93,17 +96,15 @@ def init(dtype) -> Accumulator:
     fields["outside_now"] = jnp.zeros((), bool)
     fields["above_now"] = jnp.zeros((), bool)
     fields["soft_settling"] = jnp.full((), -1e30, dtype)  # log 0, finite so that gradients stay finite
-    fields["compensation"] = {name: z for name in SUMS}
+    for name in SUMS:
+        fields[name] = jnp.zeros((), SUM_DTYPE)
     return Accumulator(**fields)
 
 
 def update(acc: Accumulator, s: MetricSettings, active, t, dt, tf, e, overshoot_sign, alpha, target,
-           mu, friction_error, disturbance_start, alpha_dot=0.0, compensated: bool = False,
-           smooth_settling: bool = False) -> Accumulator:
+           mu, friction_error, disturbance_start, alpha_dot=0.0, smooth_settling: bool = False) -> Accumulator:
     """Add sample (t, e [rad], alpha [rad], mu [N], F_f - F_hat [N], alpha_dot [rad/s]) if
-    ``active``; weight dt [s].
-    With ``compensated`` (float32 rollouts) the sums use Kahan summation: a float32 sum of 1e6
-    small terms would otherwise drift by up to ~1e-2 relative."""
+    ``active``; weight dt [s]. Each term is computed in the rollout's dtype and added in SUM_DTYPE."""
     w = jnp.where(active, dt, 0.0)
     abs_e = jnp.abs(e)
     pick = lambda new, old: jnp.where(active, new, old)
@@ -121,15 +122,7 @@ def update(acc: Accumulator, s: MetricSettings, active, t, dt, tf, e, overshoot_
         "effort": w * mu**2,
         "tv_u": jnp.where(active & ~first, jnp.abs(mu - acc.mu_last), 0.0),
     }
-    sums, comp = {}, {}
-    for name, term in terms.items():
-        if compensated:
-            y = term - acc.compensation[name]
-            total = getattr(acc, name) + y
-            comp[name] = (total - getattr(acc, name)) - y
-            sums[name] = total
-        else:
-            sums[name], comp[name] = getattr(acc, name) + term, acc.compensation[name]
+    sums = {name: getattr(acc, name) + term.astype(SUM_DTYPE) for name, term in terms.items()}
     soft = acc.soft_settling
     if smooth_settling:
         z = (abs_e - s.settling_band_rad) / s.smooth_settling_width_rad
@@ -149,13 +142,13 @@ def update(acc: Accumulator, s: MetricSettings, active, t, dt, tf, e, overshoot_
         mu_last=pick(mu, acc.mu_last),
         max_tde_error=pick(jnp.maximum(acc.max_tde_error, jnp.abs(friction_error)), acc.max_tde_error),
         max_abs_rate=pick(jnp.maximum(acc.max_abs_rate, jnp.abs(alpha_dot)), acc.max_abs_rate),
-        compensation=comp,
         **sums,
     )
 
 
 def finalize(acc: Accumulator, tf, disturbance_start, names, s: MetricSettings = MetricSettings()) -> dict:
     """The metrics in reporting units (deg, s, N), restricted to ``names``."""
+    acc = acc._replace(**{name: getattr(acc, name).astype(acc.max_abs_u.dtype) for name in SUMS})  # rollout dtype
     settling = jnp.where(acc.outside_now, tf, acc.last_outside_end)
     recovery_end = jnp.where(acc.above_now, tf, acc.last_above_end)
     out = {
