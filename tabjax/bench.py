@@ -299,6 +299,23 @@ def run(quick: bool, progress: bool = True) -> dict:
                     for ctrl in ("pid", "smpi", "lqr"):
                         for b in cfg["comparator_batches"] if devices == all_devices else cfg["comparator_batches"][-1:]:
                             plan.append((ctrl, dtype, b, steps, devices))
+    numpy_plan = {}
+    for dtype in ("float32", "float64"):
+        for ctrl in ("afsmc", "pid", "smpi", "lqr"):
+            batches = cfg["afsmc_batches"] if ctrl == "afsmc" else cfg["comparator_batches"]
+            if dtype == "float64":
+                batches = [1024 if not quick else 64] if ctrl == "afsmc" else []
+            for b in batches:
+                if b <= cfg["numpy_max_batch"]:
+                    numpy_plan[(ctrl, dtype, b)] = cfg["numpy_steps"] if b <= 16384 else max(10, cfg["numpy_steps"] // 5)
+
+    def numpy_record(key):
+        r = measure_numpy(*key, numpy_plan.pop(key))
+        records.append(r)
+        if progress:
+            print(f"numpy {r['controller']} {r['dtype']} batch {r['batch']} steps {r['steps']}: "
+                  f"{r['rollout_steps_per_s']:.3g} rollout-steps/s", file=sys.stderr, flush=True)
+
     records = []
     start = time.perf_counter()
     for i, (ctrl, dtype, b, steps, devices) in enumerate(plan, 1):
@@ -307,20 +324,10 @@ def run(quick: bool, progress: bool = True) -> dict:
         if progress:
             print(f"[{i}/{len(plan)}] tabjax {ctrl} {dtype} batch {b} steps {steps} devices {r['devices']}: "
                   f"{r['rollout_steps_per_s']:.3g} rollout-steps/s (compile {r['compile_s']:.1f} s)", file=sys.stderr, flush=True)
-    for dtype in ("float32", "float64"):
-        for ctrl in ("afsmc", "pid", "smpi", "lqr"):
-            batches = cfg["afsmc_batches"] if ctrl == "afsmc" else cfg["comparator_batches"]
-            if dtype == "float64":
-                batches = [1024 if not quick else 64] if ctrl == "afsmc" else []
-            for b in batches:
-                if b > cfg["numpy_max_batch"]:
-                    continue
-                steps = cfg["numpy_steps"] if b <= 16384 else max(10, cfg["numpy_steps"] // 5)
-                r = measure_numpy(ctrl, dtype, b, steps)
-                records.append(r)
-                if progress:
-                    print(f"numpy {ctrl} {dtype} batch {b} steps {steps}: {r['rollout_steps_per_s']:.3g} rollout-steps/s",
-                          file=sys.stderr, flush=True)
+        if devices == all_devices and (ctrl, dtype, b) in numpy_plan:  # right after: this VM's speed drifts over minutes
+            numpy_record((ctrl, dtype, b))
+    for key in list(numpy_plan):
+        numpy_record(key)
     peak = machine_peak()
     result = {
         "records": records,
