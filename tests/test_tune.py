@@ -93,10 +93,12 @@ def test_gradient_matches_central_differences_for_every_afsmc_gain(tmp_path):
 
 @pytest.mark.slow
 def test_gradient_matches_central_differences_for_the_fuzzy_sets(tmp_path):
-    problem = tune.resolve(str(small(tmp_path, tune_leaves='["gains.a"]', fuzzy="true")))
-    assert len(problem.leaves) == 5
-    # auto: 13 scalars > FORWARD_MODE_MAX_SCALARS, so this checks reverse mode through jax.checkpoint
-    assert problem.optimizer["gradient"] == "reverse" and problem.cfg.checkpoint_every > 0
+    path = str(small(tmp_path, tune_leaves='["gains.a"]', fuzzy="true"))
+    assert tune.resolve(path).optimizer["gradient"] == "forward"  # auto: 13 scalars
+    # reverse mode through jax.checkpoint against the same differences
+    problem = tune.resolve(path, overrides=[("optimizer.gradient", "reverse")])
+    assert len(problem.leaves) == 5 and problem.optimizer["tuned_scalars"] == 13
+    assert problem.cfg.checkpoint_every > 0
     _fd_check(problem, rel_tol=1e-4)
 
 
