@@ -1,6 +1,6 @@
 """float32 against float64 on the paper experiments.
 
-float32 is offered: with compensated (Kahan) summation of alpha and float64 metric accumulators
+float32 is offered: with compensated (Kahan) summation of alpha and float64 metric sums
 every metric agrees with float64 within 2 % (or 1e-3 absolute in its unit). tv_u is the loosest:
 float32 round-off adds about 1e-7 N of noise to each of the 2e6 samples of mu."""
 import dataclasses
