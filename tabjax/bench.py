@@ -192,7 +192,9 @@ def sweep_compile_times(quick: bool) -> dict:
     out = {}
     for name in (["friction_grid"] if quick else sweepdef.shipped()):
         code = f"import json; from tabjax import bench; print(json.dumps(bench.compile_sweep({name!r}, {quick!r})))"
-        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"compiling sweep {name} in a fresh process failed:\n{proc.stderr[-2000:]}")
         out[name] = json.loads(proc.stdout.strip().splitlines()[-1])
     return out
 
