@@ -556,17 +556,17 @@ def batched(fn, block_rows: Optional[int] = None):
     return run
 
 
-def simulate_batch(cfg: LoopConfig, params: Params, batched_leaves: dict, block_rows: Optional[int] = None) -> RolloutResult:
-    """Rollouts over a batch: ``batched_leaves`` maps dotted leaf paths to 1-D arrays of equal
+def simulate_batch(cfg: LoopConfig, params: Params, batched: dict, block_rows: Optional[int] = None) -> RolloutResult:
+    """Rollouts over a batch: ``batched`` maps dotted leaf paths to 1-D arrays of equal
     length; every other leaf is shared. Returns a RolloutResult whose arrays have a leading
-    batch axis. Batches larger than ``block_rows`` run in blocks (see :func:`batched`); the
-    results do not depend on it."""
+    batch axis. Batches larger than ``block_rows`` run in blocks (see the function
+    ``batched`` of this module); the results do not depend on it."""
     from tabjax.validation import validate_params
 
-    sizes = {path: len(values) for path, values in batched_leaves.items()}
+    sizes = {path: len(values) for path, values in batched.items()}
     if len(set(sizes.values())) > 1:
         raise ValueError(f"batched: all arrays must have the same length, got {sizes}")
-    values = {path: jnp.asarray(v) for path, v in batched_leaves.items()}
+    values = {path: jnp.asarray(v) for path, v in batched.items()}
     checked = params
     for path, v in values.items():
         checked = set_leaf(checked, path, v)
