@@ -29,6 +29,24 @@ def add_common(parser: argparse.ArgumentParser, default_out: str) -> None:
                         help="a small run of the same code (also set by TABJAX_QUICK=1)")
 
 
+def add_definition(parser: argparse.ArgumentParser, kind: str, default_out: str, seed_help: str) -> None:
+    """The arguments of a CLI that runs a named definition file: NAME (shipped or a TOML path),
+    --out, --quick, --list, --seed S and --set KEY=VALUE."""
+    parser.add_argument("name", nargs="?", help=f"a shipped {kind} (see --list) or a TOML file")
+    add_common(parser, default_out)
+    parser.add_argument("--list", action="store_true", help=f"list the shipped {kind}s and exit")
+    parser.add_argument("--seed", type=int, default=None, metavar="S", help=seed_help)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a key of the file")
+
+
+def check_definition_args(args, kind: str) -> None:
+    """UsageError for a missing NAME or a negative --seed (after --list has been handled)."""
+    if not args.name:
+        raise UsageError(f"NAME: missing; give a shipped {kind} (see --list) or a TOML file")
+    if args.seed is not None and args.seed < 0:
+        raise UsageError(f"--seed: must be an integer >= 0, got {args.seed}")
+
+
 def main_wrapper(run, argv=None) -> int:
     """Run ``run(argv)``; a UsageError becomes one line on stderr and exit status 2."""
     try:

@@ -132,7 +132,11 @@ def shipped_prefixed(prefix: str) -> dict[str, Path]:
 
 def locate_prefixed(name_or_path: str, prefix: str, kind: str) -> tuple[str, Path]:
     """(name, file) of a shipped sweeps/PREFIX*.toml definition or of a TOML path."""
-    table = shipped_prefixed(prefix)
+    return _locate(name_or_path, shipped_prefixed(prefix), kind, prefix)
+
+
+def _locate(name_or_path: str, table: dict, kind: str, prefix: str = "") -> tuple[str, Path]:
+    """(name, file) for a name in ``table`` or the path of a TOML file (its stem without prefix)."""
     if name_or_path in table:
         return name_or_path, table[name_or_path]
     path = Path(name_or_path)
@@ -140,7 +144,9 @@ def locate_prefixed(name_or_path: str, prefix: str, kind: str) -> tuple[str, Pat
         if not path.is_file():
             raise DefinitionError(f"{name_or_path}: no such {kind} file")
         return path.stem.removeprefix(prefix), path
-    raise DefinitionError(f"unknown {kind} {name_or_path!r}; shipped: {', '.join(table) or 'none'}; "
+    hint = difflib.get_close_matches(name_or_path, list(table), n=1)
+    extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+    raise DefinitionError(f"unknown {kind} {name_or_path!r}{extra}; shipped: {', '.join(table) or 'none'}; "
                           "or give a .toml path")
 
 
@@ -160,17 +166,7 @@ def describe(path: Path) -> str:
 
 def locate(name_or_path: str) -> tuple[str, Path]:
     """(sweep name, file) for a shipped name or the path of a TOML file."""
-    table = shipped()
-    if name_or_path in table:
-        return name_or_path, table[name_or_path]
-    path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists():
-        if not path.is_file():
-            raise DefinitionError(f"{name_or_path}: no such sweep file")
-        return path.stem, path
-    hint = difflib.get_close_matches(name_or_path, list(table), n=1)
-    extra = f" (did you mean {hint[0]!r}?)" if hint else ""
-    raise DefinitionError(f"unknown sweep {name_or_path!r}{extra}; shipped: {', '.join(table)}; or give a .toml path")
+    return _locate(name_or_path, shipped(), "sweep")
 
 
 def _check_keys(where: str, table: dict, allowed: dict) -> None:

@@ -616,26 +616,19 @@ def run(problem: Problem, out_dir: Path, resume: bool = False, progress: bool = 
 def main(argv=None):
     """Entry point of ``python -m tabjax.tune``."""
     parser = argparse.ArgumentParser(prog="python -m tabjax.tune", description=__doc__.splitlines()[0])
-    parser.add_argument("name", nargs="?", help="a shipped tuning problem (see --list) or a TOML file")
-    cli.add_common(parser, "results/tune/<NAME>")
-    parser.add_argument("--list", action="store_true", help="list the shipped tuning problems and exit")
+    cli.add_definition(parser, "tuning problem", "results/tune/<NAME>", "seed of the training draws")
     parser.add_argument("--steps", type=int, default=None, metavar="N", help="optimizer steps (overrides the file)")
     parser.add_argument("--lr", type=float, default=None, metavar="X", help="learning rate (overrides the file)")
-    parser.add_argument("--seed", type=int, default=None, metavar="S", help="seed of the training draws")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a key of the file")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")
     args = parser.parse_args(argv)
     if args.list:
         print(sweepdef.listing(shipped()))
         return
-    if not args.name:
-        raise cli.UsageError("NAME: give a tuning problem (see --list) or a TOML file")
+    cli.check_definition_args(args, "tuning problem")
     if args.steps is not None and args.steps < 1:
         raise cli.UsageError(f"--steps: must be an integer >= 1, got {args.steps}")
     if args.lr is not None and not (math.isfinite(args.lr) and args.lr > 0):
         raise cli.UsageError(f"--lr: must be a positive number, got {args.lr}")
-    if args.seed is not None and args.seed < 0:
-        raise cli.UsageError(f"--seed: must be an integer >= 0, got {args.seed}")
     quick = args.quick or cli.quick_from_env()
     problem = resolve(args.name, quick=quick, overrides=sweepdef.parse_set(args.set), steps=args.steps,
                       lr=args.lr, seed=args.seed)

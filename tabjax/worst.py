@@ -793,19 +793,12 @@ def run(plan: Plan, out_dir: Path, progress: bool = True) -> dict:
 def main(argv=None):
     """Entry point of ``python -m tabjax.worst``."""
     parser = argparse.ArgumentParser(prog="python -m tabjax.worst", description=__doc__.splitlines()[0])
-    parser.add_argument("name", nargs="?", help="a shipped uncertainty set (see --list) or a TOML file")
-    cli.add_common(parser, "results/worst/<NAME>")
-    parser.add_argument("--list", action="store_true", help="list the shipped uncertainty sets and exit")
-    parser.add_argument("--seed", type=int, default=None, metavar="S", help="seed of the starts and Monte Carlo draws")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a key of the file")
+    cli.add_definition(parser, "uncertainty set", "results/worst/<NAME>", "seed of the starts and Monte Carlo draws")
     args = parser.parse_args(argv)
     if args.list:
         print(sweepdef.listing(shipped()))
         return
-    if not args.name:
-        raise cli.UsageError("NAME: give an uncertainty set (see --list) or a TOML file")
-    if args.seed is not None and args.seed < 0:
-        raise cli.UsageError(f"--seed: must be an integer >= 0, got {args.seed}")
+    cli.check_definition_args(args, "uncertainty set")
     quick = args.quick or cli.quick_from_env()
     plan = resolve(args.name, quick=quick, overrides=sweepdef.parse_set(args.set), seed=args.seed)
     out_dir = Path(args.out or DEFAULT_OUT / plan.name)
