@@ -12,11 +12,15 @@ formula of textbook codes returns NaN for moderate rates.
 """
 from __future__ import annotations
 
+import functools
 import math
+import operator
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+
+from tabjax.integrators import materialize
 
 RAD_TO_DEG = 180.0 / math.pi
 
@@ -44,33 +48,55 @@ class FuzzySets(NamedTuple):
     denominator_regulariser: float = 0.0
 
 
-def log_memberships(sets: FuzzySets, alpha_rad, alpha_dot_rad_s):
-    """Log of the 5 + 5 Gaussian memberships of alpha [rad] and alpha_dot [rad/s]."""
+def _entries(centres) -> list:
+    """The centres as a list of scalars (a tuple of leaves, or an array of shape (n,))."""
+    return [centres[i] for i in range(len(centres))]
+
+
+def log_membership_lists(sets: FuzzySets, alpha_rad, alpha_dot_rad_s):
+    """Log of the 5 + 5 Gaussian memberships of alpha [rad] and alpha_dot [rad/s], as two lists
+    of scalars: under vmap each is one array over the batch, so every operation of the basis is
+    elementwise over the batch."""
     x = alpha_rad * RAD_TO_DEG
     v = alpha_dot_rad_s * RAD_TO_DEG
-    log_mu = -0.5 * ((x - jnp.asarray(sets.alpha_centres_deg)) / sets.alpha_sigma_deg) ** 2
-    log_nu = -0.5 * ((v - jnp.asarray(sets.rate_centres_deg_s)) / sets.rate_sigma_deg_s) ** 2
+    log_mu = [-0.5 * ((x - c) / sets.alpha_sigma_deg) ** 2 for c in _entries(sets.alpha_centres_deg)]
+    log_nu = [-0.5 * ((v - c) / sets.rate_sigma_deg_s) ** 2 for c in _entries(sets.rate_centres_deg_s)]
     return log_mu, log_nu
 
 
-def basis_factors(sets: FuzzySets, alpha_rad, alpha_dot_rad_s):
-    """(phi_alpha, phi_rate), each of shape (5,), with phi = outer(phi_alpha, phi_rate) (eq. 15).
+def log_memberships(sets: FuzzySets, alpha_rad, alpha_dot_rad_s):
+    """Log of the 5 + 5 Gaussian memberships of alpha [rad] and alpha_dot [rad/s], each of shape (5,)."""
+    log_mu, log_nu = log_membership_lists(sets, alpha_rad, alpha_dot_rad_s)
+    return jnp.stack(log_mu), jnp.stack(log_nu)
+
+
+def basis_factor_lists(sets: FuzzySets, alpha_rad, alpha_dot_rad_s):
+    """(phi_alpha, phi_rate), two lists of 5 scalars, with phi_ij = phi_alpha[i] phi_rate[j] (eq. 15).
 
     With a positive denominator_regulariser r, phi_alpha carries the extra factor S / (S + r),
     S being the sum of the raw rule products. Ten exponentials in all: each softmax shifts by
     its largest log-membership, which also gives S = sum_mu sum_nu exp(top_mu + top_nu).
     """
-    log_mu, log_nu = log_memberships(sets, alpha_rad, alpha_dot_rad_s)
-    top_mu, top_nu = jnp.max(log_mu), jnp.max(log_nu)
-    e_mu = jnp.exp(log_mu - jax.lax.stop_gradient(top_mu))
-    e_nu = jnp.exp(log_nu - jax.lax.stop_gradient(top_nu))
-    sum_mu, sum_nu = jnp.sum(e_mu), jnp.sum(e_nu)
+    log_mu, log_nu = log_membership_lists(sets, alpha_rad, alpha_dot_rad_s)
+    top_mu, top_nu = materialize(jax.lax.stop_gradient((functools.reduce(jnp.maximum, log_mu),
+                                                          functools.reduce(jnp.maximum, log_nu))))
+    e_mu = [jnp.exp(x - top_mu) for x in log_mu]
+    e_nu = [jnp.exp(x - top_nu) for x in log_nu]
+    sum_mu, sum_nu = functools.reduce(operator.add, e_mu), functools.reduce(operator.add, e_nu)
     r = sets.denominator_regulariser
     # r / S = r exp(-(top_mu + top_nu)) / (sum_mu sum_nu); the exponent is clipped so that it stays
     # finite (and so do gradients) where S underflows and the factor is 0 anyway
     r_over_s = jnp.where(r > 0, r, 0.0) * jnp.exp(jnp.minimum(-(top_mu + top_nu), 60.0)) / (sum_mu * sum_nu)
     shrink = jnp.where(r > 0, 1.0 / (1.0 + r_over_s), 1.0)
-    return e_mu * (shrink / sum_mu), e_nu / sum_nu
+    scale_mu = shrink / sum_mu
+    return [x * scale_mu for x in e_mu], [x / sum_nu for x in e_nu]
+
+
+def basis_factors(sets: FuzzySets, alpha_rad, alpha_dot_rad_s):
+    """(phi_alpha, phi_rate), each of shape (5,), with phi = outer(phi_alpha, phi_rate) (eq. 15);
+    see :func:`basis_factor_lists`."""
+    phi_alpha, phi_rate = basis_factor_lists(sets, alpha_rad, alpha_dot_rad_s)
+    return jnp.stack(phi_alpha), jnp.stack(phi_rate)
 
 
 def basis(sets: FuzzySets, alpha_rad, alpha_dot_rad_s):

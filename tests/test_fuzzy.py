@@ -63,3 +63,33 @@ def test_optional_regulariser_matches_textbook_formula():
     # far outside the sets the regularised basis goes to zero instead of NaN
     far = basis(sets, 5 * DEG, 300 * DEG)
     assert bool(jnp.all(jnp.isfinite(far))) and float(far.sum()) < 1e-6
+
+
+def test_afsmc_step_weights_and_input_match_eq_18_20():
+    """Two control samples of the controller against eq. 16-20 written with NumPy and the
+    textbook basis: theta^T phi, mu, and theta_{k+1} = theta_k + T L s phi (the weights as the
+    5 x 5 matrix of afsmc.weights)."""
+    from tabjax.controllers import Measurement, afsmc
+    from tabjax.plant import PlantParams, inverse_dynamics
+    from tabjax.references import ReferenceSample
+
+    gains, nominal, T = afsmc.AFSMCGains(), PlantParams(), 1e-3
+    ref = ReferenceSample(*map(jnp.asarray, (20 * DEG, 0.0, 0.0)))
+    samples = [Measurement(*map(jnp.asarray, values)) for values in
+               ((0.0, 19.0 * DEG, 2.0 * DEG, 1.5), (T, 19.5 * DEG, -1.0 * DEG, -0.5))]
+    state = afsmc.init(gains, nominal)
+    theta, mu_prev = np.zeros((5, 5)), 0.0
+    for meas in samples:
+        state, mu, f_hat = afsmc.step(gains, nominal, state, meas, ref, T)
+        phi = direct(float(meas.alpha) / DEG, float(meas.alpha_dot) / DEG)
+        e, e_dot = float(ref.alpha - meas.alpha), float(ref.alpha_dot - meas.alpha_dot)
+        s = e_dot + gains.c * e
+        expected_f_hat = mu_prev - float(inverse_dynamics(nominal, meas.alpha, meas.alpha_dot, meas.alpha_ddot))
+        expected_mu = (np.sum(theta * phi) + expected_f_hat + gains.a * s
+                       + gains.b * np.clip(s / gains.boundary_layer, -1, 1))
+        theta = theta + T * gains.L * s * phi
+        mu_prev = expected_mu
+        np.testing.assert_allclose(float(f_hat), expected_f_hat, rtol=1e-12)
+        np.testing.assert_allclose(float(mu), expected_mu, rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(afsmc.weights(state)), theta, rtol=1e-12, atol=1e-300)
+    assert np.abs(theta).max() > 0  # the second sample used non-zero weights

@@ -16,13 +16,16 @@ term during the reaching phase. It is a leaf (``gains.boundary_layer``) and is s
 """
 from __future__ import annotations
 
+import functools
+import operator
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
 from tabjax import plant
 from tabjax.controllers import Controller, identity_prepare, tracking_errors
-from tabjax.fuzzy import FuzzySets, basis_factors
+from tabjax.fuzzy import FuzzySets, basis_factor_lists
+from tabjax.integrators import materialize
 
 
 class AFSMCGains(NamedTuple):
@@ -38,7 +41,10 @@ class AFSMCGains(NamedTuple):
 
 
 class AFSMCState(NamedTuple):
-    """theta: 5 x 5 fuzzy weights [N]; mu_prev: the input held over the last period [N]."""
+    """theta: the 5 x 5 fuzzy weights theta_ij [N] (alpha set i, rate set j) as a tuple of 25
+    scalars in row-major order (see :func:`weights`); mu_prev: the input held over the last
+    period [N]. One scalar per weight, so that under vmap each weight is one array over the
+    batch and the update and theta^T phi are elementwise over the batch."""
 
     theta: Any
     mu_prev: Any
@@ -46,7 +52,21 @@ class AFSMCState(NamedTuple):
 
 def init(gains: AFSMCGains, nominal) -> AFSMCState:
     """theta(0) = 0 and no previous input."""
-    return AFSMCState(theta=jnp.zeros((5, 5)), mu_prev=jnp.zeros(()))
+    n = len(gains.fuzzy.alpha_centres_deg) * len(gains.fuzzy.rate_centres_deg_s)
+    return AFSMCState(theta=tuple(jnp.zeros(()) for _ in range(n)), mu_prev=jnp.zeros(()))
+
+
+def weights(state: AFSMCState, n_rate_sets: int = 5):
+    """The fuzzy weights as a matrix of shape (alpha sets, rate sets)."""
+    return jnp.reshape(jnp.stack(state.theta), (-1, n_rate_sets))
+
+
+def _fuzzy_term(theta, phi_alpha, phi_rate):
+    """theta^T phi = sum_ij phi_alpha[i] theta_ij phi_rate[j]."""
+    n = len(phi_rate)
+    rows = [functools.reduce(operator.add, [theta[i * n + j] * phi_rate[j] for j in range(n)])
+            for i in range(len(phi_alpha))]
+    return functools.reduce(operator.add, [p * row for p, row in zip(phi_alpha, rows)])
 
 
 def sliding_surface(gains: AFSMCGains, e, e_dot):
@@ -63,12 +83,17 @@ def step(gains: AFSMCGains, nominal, state: AFSMCState, meas, ref, period_s):
     """One control sample: returns (new state, mu [N], F_hat [N])."""
     e, e_dot = tracking_errors(meas, ref)
     s = sliding_surface(gains, e, e_dot)
-    phi_alpha, phi_rate = basis_factors(gains.fuzzy, meas.alpha, meas.alpha_dot)
-    fuzzy_term = jnp.sum(phi_alpha[:, None] * state.theta * phi_rate[None, :])
+    # computed once each (materialize): otherwise XLA recomputes the basis inside each of the 25
+    # weight updates and theta^T phi inside each consumer of mu (AFSMC float32 at 2048 rows per
+    # core: 105 -> 60 us per sample)
+    phi_alpha, phi_rate = materialize(basis_factor_lists(gains.fuzzy, meas.alpha, meas.alpha_dot))
+    fuzzy_term = materialize(_fuzzy_term(state.theta, phi_alpha, phi_rate))
     f_hat = friction_estimate(nominal, state.mu_prev, meas.alpha, meas.alpha_dot, meas.alpha_ddot)
     sat = jnp.clip(s / gains.boundary_layer, -1.0, 1.0)
     mu = fuzzy_term + f_hat + gains.a * s + gains.b * sat
-    theta = state.theta + (period_s * gains.L * s) * (phi_alpha[:, None] * phi_rate[None, :])
+    rate = materialize(period_s * gains.L * s)
+    phi = [p * q for p in phi_alpha for q in phi_rate]  # row-major, as theta
+    theta = tuple(w + rate * phi_ij for w, phi_ij in zip(state.theta, phi))
     return AFSMCState(theta=theta, mu_prev=mu), mu, f_hat
 
 
@@ -77,11 +102,11 @@ def diagnostics(gains: AFSMCGains, nominal, state: AFSMCState, meas, ref) -> dic
     s [rad/s], Delta [rad/s], theta^T phi [N], alpha_dot_a = alpha_d_dot + c e [rad/s],
     alpha_ddot_a = alpha_d_ddot + c e_dot [rad/s^2] and the robust gain b [N]."""
     e, e_dot = tracking_errors(meas, ref)
-    phi_alpha, phi_rate = basis_factors(gains.fuzzy, meas.alpha, meas.alpha_dot)
+    phi_alpha, phi_rate = basis_factor_lists(gains.fuzzy, meas.alpha, meas.alpha_dot)
     return {
         "sliding_surface": sliding_surface(gains, e, e_dot),
         "boundary_layer": gains.boundary_layer,
-        "fuzzy_term": phi_alpha @ state.theta @ phi_rate,
+        "fuzzy_term": _fuzzy_term(state.theta, phi_alpha, phi_rate),
         "alpha_dot_a": ref.alpha_dot + gains.c * e,
         "alpha_ddot_a": ref.alpha_ddot + gains.c * e_dot,
         "robust_gain": gains.b,
