@@ -7,9 +7,18 @@ still runs in the dtype of its config (float32 or float64).
 On the CPU, importing tabjax before JAX starts its backend also sets XLA flags measured to be
 faster for this loop (see README, "Throughput"): one host device per core, so that sweeps
 shard over all cores, and, for the jaxlib versions where they were measured, no XNNPACK/YNNPACK
-fusions (2x slower here). Flags already in XLA_FLAGS win; TABJAX_XLA_FLAGS=0 disables this.
+fusions (2x slower here) and small while loops (the gradient programs) run as one function.
+Flags already in XLA_FLAGS win; TABJAX_XLA_FLAGS=0 disables this.
 """
 import os
+
+
+# XLA's CPU backend runs a while loop whose buffers stay under this many bytes as one compiled
+# function instead of one dispatched kernel per fusion. Its default hoists only the tiniest loops;
+# 300 kB takes in the gradient programs of tuning (16 rollouts, 5 tangents: 8-10x -> 2.4x the
+# forward time) and leaves the batch programs (1024-2048 rows per core) as they are, where the
+# hoisted form measured slower for the comparators (LQR at 512 rows/core 9e7 -> 6e7 at 1 MB).
+SMALL_LOOP_BYTES = 300_000
 
 
 def _configure_xla() -> None:
@@ -27,7 +36,8 @@ def _configure_xla() -> None:
         extra.append(f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
     if jaxlib_version.startswith("0.10."):  # unknown flags abort XLA: only where measured
         for flag in ("--xla_cpu_experimental_ynn_fusion_type=", "--xla_cpu_use_xnnpack=false",
-                     "--xla_cpu_experimental_xnn_fusion_type="):
+                     "--xla_cpu_experimental_xnn_fusion_type=",
+                     f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={SMALL_LOOP_BYTES}"):
             if flag.split("=")[0] not in flags:
                 extra.append(flag)
     if extra:
