@@ -78,8 +78,13 @@ def basis_factor_lists(sets: FuzzySets, alpha_rad, alpha_dot_rad_s):
     its largest log-membership, which also gives S = sum_mu sum_nu exp(top_mu + top_nu).
     """
     log_mu, log_nu = log_membership_lists(sets, alpha_rad, alpha_dot_rad_s)
-    top_mu, top_nu = materialize(jax.lax.stop_gradient((functools.reduce(jnp.maximum, log_mu),
-                                                          functools.reduce(jnp.maximum, log_nu))))
+    # The shifts are constants to AD everywhere, also in r / S below: S = sum_mu sum_nu
+    # exp(top_mu + top_nu) with the shift in both factors is exact, and its derivative is
+    # exact only if the shift is constant in both (a differentiable top in the exponent alone
+    # added a spurious term; tests/test_fuzzy.py checks against finite differences).
+    # Computed once (materialize), not inside each of the ten exponentials.
+    top_mu, top_nu = materialize(jax.lax.stop_gradient(
+        (functools.reduce(jnp.maximum, log_mu), functools.reduce(jnp.maximum, log_nu))))
     e_mu = [jnp.exp(x - top_mu) for x in log_mu]
     e_nu = [jnp.exp(x - top_nu) for x in log_nu]
     sum_mu, sum_nu = functools.reduce(operator.add, e_mu), functools.reduce(operator.add, e_nu)

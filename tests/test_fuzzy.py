@@ -93,3 +93,20 @@ def test_afsmc_step_weights_and_input_match_eq_18_20():
         np.testing.assert_allclose(float(mu), expected_mu, rtol=1e-12)
         np.testing.assert_allclose(np.asarray(afsmc.weights(state)), theta, rtol=1e-12, atol=1e-300)
     assert np.abs(theta).max() > 0  # the second sample used non-zero weights
+
+
+def test_basis_gradient_matches_finite_differences_with_regulariser():
+    """d/d(alpha, alpha_dot, alpha_sigma) of a weighted sum of the basis, with the regulariser
+    on (its factor S / (S + r) depends on the largest memberships), against central differences."""
+    weights_ij = np.arange(25.0).reshape(5, 5) / 25.0
+
+    def objective(x):
+        sets = SETS._replace(alpha_sigma_deg=x[2], denominator_regulariser=1e-3)
+        return jnp.sum(basis(sets, x[0] * DEG, x[1] * DEG) * weights_ij)
+
+    for point in ([21.0, 1.5, 1.39], [17.0, -2.0, 1.2], [24.0, 0.3, 1.6]):
+        x = jnp.asarray(point)
+        grad = np.asarray(jax.grad(objective)(x))
+        h = 1e-6
+        fd = [(float(objective(x.at[i].add(h))) - float(objective(x.at[i].add(-h)))) / (2 * h) for i in range(3)]
+        np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-9)
