@@ -64,12 +64,6 @@ def log_membership_lists(sets: FuzzySets, alpha_rad, alpha_dot_rad_s):
     return log_mu, log_nu
 
 
-def log_memberships(sets: FuzzySets, alpha_rad, alpha_dot_rad_s):
-    """Log of the 5 + 5 Gaussian memberships of alpha [rad] and alpha_dot [rad/s], each of shape (5,)."""
-    log_mu, log_nu = log_membership_lists(sets, alpha_rad, alpha_dot_rad_s)
-    return jnp.stack(log_mu), jnp.stack(log_nu)
-
-
 def basis_factor_lists(sets: FuzzySets, alpha_rad, alpha_dot_rad_s):
     """(phi_alpha, phi_rate), two lists of 5 scalars, with phi_ij = phi_alpha[i] phi_rate[j] (eq. 15).
 
