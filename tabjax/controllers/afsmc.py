@@ -21,6 +21,7 @@ import operator
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
+from jax import lax
 
 from tabjax import plant
 from tabjax.controllers import Controller, identity_prepare, tracking_errors
@@ -91,7 +92,11 @@ def step(gains: AFSMCGains, nominal, state: AFSMCState, meas, ref, period_s):
     f_hat = friction_estimate(nominal, state.mu_prev, meas.alpha, meas.alpha_dot, meas.alpha_ddot)
     sat = jnp.clip(s / gains.boundary_layer, -1.0, 1.0)
     mu = fuzzy_term + f_hat + gains.a * s + gains.b * sat
-    rate = materialize(period_s * gains.L * s)
+    # + 0 theta^T phi, an ordering and not a derivative (exact while theta^T phi is finite; a
+    # member where it is not has failed): XLA orders kernels by data only, so the update of the
+    # weights now runs after theta^T phi has read them and writes them in place, instead of
+    # copying all 25 every sample (34 -> 9 copies per step; 16384 rows 6.3-7.1e7 -> 7.8-8.5e7)
+    rate = materialize(period_s * gains.L * s + 0.0 * lax.stop_gradient(fuzzy_term))
     phi = [p * q for p in phi_alpha for q in phi_rate]  # row-major, as theta
     theta = tuple(w + rate * phi_ij for w, phi_ij in zip(state.theta, phi))
     return AFSMCState(theta=theta, mu_prev=mu), mu, f_hat
