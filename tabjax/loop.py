@@ -527,7 +527,7 @@ def set_leaf(tree, path: str, value):
     return replace(tree, path.split("."))
 
 
-BLOCK_ROWS = 2048  # CPU: two dozen carried arrays of 2048 values fit a core's L2 cache
+BLOCK_ROWS = 2048  # CPU: the ~55 carried arrays of 2048 values (AFSMC) fit a core's L2 cache
 
 
 def default_block_rows() -> int:

@@ -56,7 +56,8 @@ GRADIENT_MODES = ("auto", "forward", "reverse")
 # reverse mode stores the carry (checkpointed) and walks the scan back. Measured on
 # sweeps/tune_afsmc.toml (16 rollouts x 40000 steps, 2 cores), value and gradient over the
 # forward time: 5 scalars 3.8x forward mode vs 6.8x reverse; 17 scalars (with the fuzzy sets)
-# 7.9x vs 9.8x. Forward mode's cost grows with the count, reverse mode's does not.
+# 7.9x vs 9.8x (before the small-loop XLA flag of tabjax/__init__.py; with it, 5 scalars
+# measure 2.4-2.5x vs 7.4-8.2x). Forward mode's cost grows with the count, reverse mode's does not.
 FORWARD_MODE_MAX_SCALARS = 20
 RANDOM_KEYS = {"log_range": list}
 QUICK_KEYS = {"final_time_s": (int, float), "train_count": int, "heldout_count": int, "steps": int}

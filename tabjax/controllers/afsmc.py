@@ -57,9 +57,9 @@ def init(gains: AFSMCGains, nominal) -> AFSMCState:
     return AFSMCState(theta=tuple(jnp.zeros(()) for _ in range(n)), mu_prev=jnp.zeros(()))
 
 
-def weights(state: AFSMCState, n_rate_sets: int = 5):
-    """The fuzzy weights as a matrix of shape (alpha sets, rate sets)."""
-    return jnp.reshape(jnp.stack(state.theta), (-1, n_rate_sets))
+def weights(state: AFSMCState, sets: FuzzySets = FuzzySets()):
+    """The fuzzy weights as a matrix of shape (alpha sets, rate sets) of ``sets``."""
+    return jnp.reshape(jnp.stack(state.theta), (len(sets.alpha_centres_deg), len(sets.rate_centres_deg_s)))
 
 
 def _fuzzy_term(theta, phi_alpha, phi_rate):
