@@ -1,20 +1,29 @@
-"""Shared command-line plumbing: --quick (or TABJAX_QUICK=1), --out, one-line errors with exit 2,
-progress lines, and atomic output (files are staged, then moved into place only on success)."""
+"""The command line: ``tabjax <command>`` and ``python -m tabjax.<command>`` (the same flags),
+the arguments every command shares (--out, --quick or TABJAX_QUICK=1, --list, --seed, --set),
+one-line errors with exit status 2, and progress lines.
+
+A command configures the process before JAX starts: the CPU's XLA options
+(:func:`tabjax.sim.runtime.configure_cpu`) and JAX's 64-bit mode, in which the studies compute
+their float64 references. Importing tabjax does neither.
+"""
 from __future__ import annotations
 
 import argparse
-import contextlib
-import json
+import importlib
 import os
-import shutil
 import sys
-import tempfile
 import time
-from pathlib import Path
 
+from tabjax.errors import DefinitionError, OutputError, UsageError  # noqa: F401  (re-exported)
 
-class UsageError(ValueError):
-    """Bad input from the command line or a definition file: reported as one line, exit 2."""
+COMMANDS = {
+    "sweep": ("tabjax.studies.sweep", "thousands of rollouts of a named sweep, with statistics (the main job)"),
+    "paper": ("tabjax.studies.paper", "the paper's section 5: five experiments, Figures 4-8, the claims"),
+    "tune": ("tabjax.studies.tune", "refine a controller's gains by gradient through the loop"),
+    "worst": ("tabjax.studies.worst", "worst case over an uncertainty set, and sensitivities"),
+    "margins": ("tabjax.studies.margins", "empirical stability margins, checked against a baseline"),
+    "bench": ("tabjax.bench.run", "throughput against a NumPy loop of the same step"),
+}
 
 
 def quick_from_env() -> bool:
@@ -30,8 +39,8 @@ def add_common(parser: argparse.ArgumentParser, default_out: str) -> None:
 
 
 def add_definition(parser: argparse.ArgumentParser, kind: str, default_out: str, seed_help: str) -> None:
-    """The arguments of a CLI that runs a named definition file: NAME (shipped or a TOML path),
-    --out, --quick, --list, --seed S and --set KEY=VALUE."""
+    """The arguments of a command that runs a named definition file: NAME (shipped or a TOML
+    path), --out, --quick, --list, --seed S and --set KEY=VALUE."""
     parser.add_argument("name", nargs="?", help=f"a shipped {kind} (see --list) or a TOML file")
     add_common(parser, default_out)
     parser.add_argument("--list", action="store_true", help=f"list the shipped {kind}s and exit")
@@ -47,13 +56,17 @@ def check_definition_args(args, kind: str) -> None:
         raise UsageError(f"--seed: must be an integer >= 0, got {args.seed}")
 
 
+def prog(command: str) -> str:
+    """The program name a command's usage line shows."""
+    return f"tabjax {command}"
+
+
 def main_wrapper(run, argv=None) -> int:
     """Run ``run(argv)``; a UsageError becomes one line on stderr and exit status 2."""
     try:
         run(argv)
     except UsageError as exc:
-        prog = Path(sys.argv[0]).stem if sys.argv and sys.argv[0] else "tabjax"
-        print(f"{prog}: error: {exc}", file=sys.stderr)
+        print(f"tabjax: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
@@ -61,55 +74,50 @@ def main_wrapper(run, argv=None) -> int:
     return 0
 
 
-def check_writable(out_dir: Path) -> None:
-    """UsageError unless out_dir exists as a writable directory or can be created (nothing is
-    created here: the nearest existing ancestor must be a writable directory)."""
-    probe = out_dir
-    while not probe.exists():
-        if probe.parent == probe:
-            break
-        probe = probe.parent
-    if probe.exists() and not probe.is_dir():
-        raise UsageError(f"--out: {probe} exists and is not a directory")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise UsageError(f"--out: {probe} is not writable")
+def configure_process() -> None:
+    """What every command does before JAX starts: the CPU's XLA options and 64-bit mode."""
+    from tabjax.sim import runtime
+
+    runtime.configure_cpu()
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
 
 
-@contextlib.contextmanager
-def staged_output(out_dir: Path):
-    """Yield a staging directory; on success move every file in it into out_dir (each by an
-    atomic rename), on failure delete it and leave out_dir untouched."""
-    check_writable(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=".staging-", dir=out_dir))
-    try:
-        yield stage
-        for path in sorted(stage.rglob("*")):
-            if path.is_file():
-                target = out_dir / path.relative_to(stage)
-                target.parent.mkdir(parents=True, exist_ok=True)
-                os.replace(path, target)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
+def run_command(command: str, argv=None) -> int:
+    """Configure the process, then run ``command``'s main with ``argv``; returns the exit status."""
+    configure_process()
+    module = importlib.import_module(COMMANDS[command][0])
+    return main_wrapper(module.main, argv)
 
 
-def write_json(path: Path, obj) -> None:
-    """Write JSON atomically (temporary file in the same directory, then rename)."""
-    write_text(path, json.dumps(obj, indent=2, sort_keys=False, allow_nan=False) + "\n")
+def usage() -> str:
+    """The console script's help: one line per command."""
+    width = max(map(len, COMMANDS))
+    lines = ["usage: tabjax <command> [options]   (the same as python -m tabjax.<command>)", "", "commands:"]
+    lines += [f"  {name:<{width}}  {text}" for name, (_, text) in COMMANDS.items()]
+    lines += ["", "tabjax <command> --help shows a command's options."]
+    return "\n".join(lines)
 
 
-def write_text(path: Path, text: str) -> None:
-    """Write text atomically (temporary file in the same directory, then rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    with os.fdopen(fd, "w") as handle:
-        handle.write(text)
-    os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
-    os.replace(tmp, path)
+def main(argv=None) -> int:
+    """The console script ``tabjax``: ``tabjax <command> [options]``."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage())
+        return 0
+    if argv[0] == "--list":
+        print("\n".join(COMMANDS))
+        return 0
+    command, rest = argv[0], argv[1:]
+    if command not in COMMANDS:
+        print(f"tabjax: error: unknown command {command!r}; commands: {', '.join(COMMANDS)}", file=sys.stderr)
+        return 2
+    return run_command(command, rest)
 
 
 class Progress:
-    """Progress lines on stderr: ``[i/n] label  (elapsed s)``."""
+    """Progress lines on stderr: ``[i/n] label  (elapsed s, ETA s)``."""
 
     def __init__(self, total: int, label: str = ""):
         self.total, self.label, self.done, self.start = total, label, 0, time.perf_counter()
@@ -118,4 +126,6 @@ class Progress:
         """Count one unit of work and print a line."""
         self.done += 1
         elapsed = time.perf_counter() - self.start
-        print(f"[{self.done}/{self.total}] {self.label}{text}  ({elapsed:.1f} s)", file=sys.stderr, flush=True)
+        left = elapsed / self.done * (self.total - self.done) if self.done < self.total else 0.0
+        print(f"[{self.done}/{self.total}] {self.label}{text}  ({elapsed:.1f} s, ETA {left:.0f} s)",
+              file=sys.stderr, flush=True)

@@ -5,7 +5,11 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
 
-import tabjax  # noqa: E402,F401  (enables float64 before any test builds arrays)
+from tabjax.cli import configure_process  # noqa: E402
+
+# the tests run in the process the commands run in: the CPU's XLA options and 64-bit mode, set
+# before any test builds an array (importing tabjax sets neither)
+configure_process()
 
 
 def pytest_configure(config):
@@ -15,6 +19,6 @@ def pytest_configure(config):
 @pytest.fixture(scope="session")
 def paper_results():
     """The paper experiments at their converged settings: (metrics, settings, trajectories)."""
-    from tabjax import paper
+    from tabjax.studies import paper
 
     return paper.run_all(progress=False)

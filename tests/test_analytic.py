@@ -4,7 +4,6 @@ import math
 import numpy as np
 
 import tabjax as tj
-from tabjax.experiments import Settings
 
 RAD_TO_DEG = 180 / math.pi
 

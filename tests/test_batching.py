@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 import tabjax as tj
-from tabjax.experiments import Settings
-from tabjax.loop import rollout
+from tabjax.sim.experiments import Settings
+from tabjax.sim.loop import rollout
 
 SETTINGS = Settings(2e-5, 2e-5)
 
@@ -76,10 +76,10 @@ def test_blocked_batches_equal_one_vmap_and_do_not_recompile():
     for name, v in whole.metrics.items():
         np.testing.assert_allclose(np.asarray(blocked.metrics[name]), np.asarray(v), rtol=1e-12, atol=1e-12, err_msg=name)
     np.testing.assert_array_equal(np.asarray(blocked.status), np.asarray(whole.status))
-    from tabjax import loop
-    size = loop._simulate_batch._cache_size()
+    from tabjax.sim import batch
+    size = batch.run_batch._cache_size()
     again = tj.simulate_batch(cfg, tj.set_leaf(p, "plant.m", 0.011), {"gains.a": values + 1.0}, block_rows=4)
-    assert loop._simulate_batch._cache_size() == size
+    assert batch.run_batch._cache_size() == size
     assert not np.allclose(np.asarray(again.metrics["iae"]), np.asarray(blocked.metrics["iae"]))
     with pytest.raises(ValueError, match="block_rows"):
         tj.simulate_batch(cfg, p, {"gains.a": values}, block_rows=-1)

@@ -3,11 +3,10 @@ import json
 import subprocess
 import sys
 
-import jax
 import numpy as np
 import pytest
 
-from tabjax import bench, numpy_loop
+from tabjax.bench import run as bench, numpy_loop
 
 from sweep_helpers import ROOT
 
@@ -17,7 +16,7 @@ AMPS = np.array([0.0, 1.3, 2.9])
 def _jax(controller, steps):
     """The program the benchmark times, at float64."""
     cfg, params = bench._problem(controller, "float64", steps)
-    metrics, status = jax.jit(bench.engine_batch(cfg, params))(AMPS)
+    metrics, status = bench.engine_batch(cfg, params)((), (AMPS,))
     return {k: np.asarray(v) for k, v in metrics.items()}, np.asarray(status)
 
 

@@ -1,6 +1,6 @@
 """The paper's claims that reproduce under SPEC conventions are asserted; claims.md states the
 others with numbers."""
-from tabjax import claims
+from tabjax.report import claims
 
 
 def test_claims_1_2_5_reproduce(paper_results):

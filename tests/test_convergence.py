@@ -11,7 +11,7 @@ import dataclasses
 import pytest
 
 import tabjax as tj
-from tabjax.experiments import PAPER_SETTINGS
+from tabjax.sim.experiments import PAPER_SETTINGS
 
 REL, ABS = 0.01, 1e-3
 CORNER_REL = 0.025

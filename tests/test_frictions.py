@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tabjax import frictions
-from tabjax.frictions import mixture
+from tabjax.model import frictions
+from tabjax.model.frictions import mixture
 
 
 def test_stribeck_formula():

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tabjax.fuzzy import FuzzySets, basis
+from tabjax.model.fuzzy import FuzzySets, basis
 
 SETS = FuzzySets()
 DEG = np.pi / 180
@@ -69,9 +69,9 @@ def test_afsmc_step_weights_and_input_match_eq_18_20():
     """Two control samples of the controller against eq. 16-20 written with NumPy and the
     textbook basis: theta^T phi, mu, and theta_{k+1} = theta_k + T L s phi (the weights as the
     5 x 5 matrix of afsmc.weights)."""
-    from tabjax.controllers import Measurement, afsmc
-    from tabjax.plant import PlantParams, inverse_dynamics
-    from tabjax.references import ReferenceSample
+    from tabjax.model.controllers import Measurement, afsmc
+    from tabjax.model.plant import PlantParams, inverse_dynamics
+    from tabjax.model.references import ReferenceSample
 
     gains, nominal, T = afsmc.AFSMCGains(), PlantParams(), 1e-3
     ref = ReferenceSample(*map(jnp.asarray, (20 * DEG, 0.0, 0.0)))

@@ -6,8 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tabjax import integrators
-from tabjax.integrators import Flow
+from tabjax.model import arrays
+from tabjax.sim import integrators
+from tabjax.sim.integrators import Flow
 
 
 def oscillator(t, y):
@@ -86,10 +87,10 @@ def test_kahan_addition_keeps_tiny_increments_in_float32():
 def test_computed_once_functions_keep_their_values_and_derivatives():
     # value, first and second derivative (forward over forward and reverse over forward), under vmap
     x = jnp.linspace(-2.0, 2.0, 9)
-    cases = [(integrators.sin_once, np.sin, np.cos, lambda v: -np.sin(v)),
-             (integrators.cos_once, np.cos, lambda v: -np.sin(v), lambda v: -np.cos(v)),
-             (integrators.exp_once, np.exp, np.exp, np.exp),
-             (integrators.tanh_once, np.tanh, lambda v: 1 - np.tanh(v) ** 2,
+    cases = [(arrays.sin_once, np.sin, np.cos, lambda v: -np.sin(v)),
+             (arrays.cos_once, np.cos, lambda v: -np.sin(v), lambda v: -np.cos(v)),
+             (arrays.exp_once, np.exp, np.exp, np.exp),
+             (arrays.tanh_once, np.tanh, lambda v: 1 - np.tanh(v) ** 2,
               lambda v: -2 * np.tanh(v) * (1 - np.tanh(v) ** 2))]
     for fn, value, first, second in cases:
         xs = np.asarray(x)

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from scipy.linalg import solve_continuous_are
 
-from tabjax import plant
-from tabjax.controllers.lqr import LQRGains, linearized_plant, riccati_gain
-from tabjax.plant import PlantParams
+from tabjax.model import plant
+from tabjax.model.controllers.lqr import LQRGains, linearized_plant, riccati_gain
+from tabjax.model.plant import PlantParams
 
 DEG = math.pi / 180
 

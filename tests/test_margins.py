@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 
 import tabjax as tj
-from tabjax import linear, margins
-from tabjax.controllers.lqr import LQRGains, riccati_gain
-from tabjax.controllers.pid import PIDGains
-from tabjax.controllers.smpi import SMPIGains
-from tabjax.plant import PlantParams, elastic_stiffness, inertia
+from tabjax.model import linear
+from tabjax.studies import margins
+from tabjax.model.controllers.lqr import LQRGains, riccati_gain
+from tabjax.model.controllers.pid import PIDGains
+from tabjax.model.controllers.smpi import SMPIGains
+from tabjax.model.plant import PlantParams, elastic_stiffness, inertia
 
 from sweep_helpers import ROOT
 

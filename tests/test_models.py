@@ -6,8 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import tabjax as tj
-from tabjax import frictions, references
-from tabjax.experiments import Settings
+from tabjax.model import frictions, references
 
 DEG = math.pi / 180
 

@@ -2,7 +2,7 @@
 import numpy as np
 
 import tabjax as tj
-from tabjax.experiments import Settings
+from tabjax.sim.experiments import Settings
 
 from numpy_reference import afsmc_step_response, pid_step_response
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from tabjax import experiments, metrics
+from tabjax.sim import experiments, metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 SETTINGS_KEYS = {"control_period_s", "plant_step_s", "integrator", "dtype", "accel_measurement", "boundary_layer"}

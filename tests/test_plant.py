@@ -3,10 +3,9 @@ import math
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from tabjax import plant
-from tabjax.plant import PlantParams
+from tabjax.model import plant
+from tabjax.model.plant import PlantParams
 
 P = PlantParams()
 DEG = math.pi / 180

@@ -8,7 +8,7 @@ import dataclasses
 import pytest
 
 import tabjax as tj
-from tabjax.experiments import PAPER_SETTINGS
+from tabjax.sim.experiments import PAPER_SETTINGS
 
 REL, ABS = 0.02, 1e-3
 

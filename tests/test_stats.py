@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 
-from tabjax import stats
+from tabjax.report import stats
 
 
 def test_wilson_interval_known_values():

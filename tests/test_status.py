@@ -1,13 +1,12 @@
 """Per-rollout outcomes: a failing member is flagged and frozen, never NaN, never poisons others."""
 import math
 
-import jax.numpy as jnp
 import numpy as np
 
 import tabjax as tj
-from tabjax.experiments import Settings
-from tabjax.metrics import STATUS_NAMES
-from tabjax.references import StepParams
+from tabjax.sim.experiments import Settings
+from tabjax.sim.metrics import STATUS_NAMES
+from tabjax.model.references import StepParams
 
 DEG = math.pi / 180
 

@@ -1,13 +1,12 @@
 """Sweep definitions: parsing, shipped sweeps, and every bad-input case of the CLI."""
-import json
 
 import numpy as np
 import pytest
 
-from tabjax import sweepdef
-from tabjax.sweepdef import DefinitionError
+from tabjax.definitions import sweep as sweepdef
+from tabjax.definitions.sweep import DefinitionError
 
-from sweep_helpers import TINY, files, run_cli, write
+from sweep_helpers import TINY, run_cli, write
 
 
 def test_shipped_sweeps_resolve_with_the_promised_sizes():

@@ -1,5 +1,5 @@
 """Sweep execution: determinism, chunk-size and device invariance, resume after kill -9,
-several processes, NaN isolation, output schema, and the paper sweep against tabjax.paper."""
+several processes, NaN isolation, output schema, and the paper sweep against tabjax.studies.paper."""
 import json
 import os
 import signal
@@ -11,8 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tabjax import results, stats, sweep, sweepdef
-from tabjax.metrics import METRIC_NAMES
+from tabjax.report import results, stats
+from tabjax.studies import sweep
+from tabjax.definitions import sweep as sweepdef
+from tabjax.sim.metrics import METRIC_NAMES
 
 from sweep_helpers import ROOT, TINY, files, run_cli, write
 

@@ -7,8 +7,12 @@ import numpy as np
 import pytest
 
 import tabjax
-from tabjax import controllers, frictions, loop, results, sweep, sweepdef
-from tabjax.controllers import switch
+from tabjax.model import controllers, frictions
+from tabjax.sim import loop
+from tabjax.report import results
+from tabjax.studies import sweep
+from tabjax.definitions import sweep as sweepdef
+from tabjax.model.controllers import switch
 
 from sweep_helpers import write
 

@@ -6,13 +6,12 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 
-from tabjax import tune
+from tabjax.studies import tune
 
 from sweep_helpers import ROOT, write
 

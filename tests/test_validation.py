@@ -4,9 +4,10 @@ import math
 import pytest
 
 import tabjax as tj
-from tabjax.experiments import Settings
-from tabjax.plant import PlantParams
-from tabjax.loop import InitialState, LoopConfig
+from tabjax.sim import experiments
+from tabjax.sim.experiments import Settings
+from tabjax.model.plant import PlantParams
+from tabjax.sim.loop import InitialState, LoopConfig
 
 DEG = math.pi / 180
 
@@ -51,7 +52,7 @@ def test_non_finite_values(bad):
     with pytest.raises(ValueError, match=r"plant\.m: must be finite"):
         tj.build("tracking_step", "afsmc", plant=PlantParams(m=bad))
     with pytest.raises(ValueError, match=r"gains\.a: must be finite"):
-        gains = tj.experiments.default_gains("afsmc")._replace(a=bad)
+        gains = experiments.default_gains("afsmc")._replace(a=bad)
         tj.build("tracking_step", "afsmc", gains=gains)
     with pytest.raises(ValueError, match=r"control_period_s: must be finite"):
         tj.build("tracking_step", "afsmc", Settings(bad, 1e-5))

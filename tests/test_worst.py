@@ -1,4 +1,4 @@
-"""Worst-case search and sensitivities (tabjax.worst): a synthetic problem with a known worst
+"""Worst-case search and sensitivities (tabjax.studies.worst): a synthetic problem with a known worst
 case, projection onto the declared set, reverse-mode sensitivities against central finite
 differences, and spec-breaking worst cases re-simulated independently at float64."""
 import json
@@ -12,8 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tabjax import experiments, worst
-from tabjax.loop import rollout, set_leaf
+from tabjax.sim import experiments
+from tabjax.studies import worst
+from tabjax.sim.loop import rollout, set_leaf
 
 ROOT = Path(__file__).resolve().parent.parent
 

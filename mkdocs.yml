@@ -1,0 +1,57 @@
+site_name: tabjax
+site_description: A JAX batch simulator for robustness studies of a tendon-sheath actuated bending tip under adaptive fuzzy sliding-mode control
+docs_dir: docs
+strict: true
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+
+nav:
+  - Overview: index.md
+  - Model and open choices: model.md
+  - Sweep definition files: sweeps.md
+  - Studies:
+      - The paper reproduced: paper.md
+      - Gain refinement: tune.md
+      - Worst case and sensitivities: worst.md
+      - Stability margins: margins.md
+  - Performance: performance.md
+  - Testing: testing.md
+  - API reference: api.md
+
+# Pages link to each other only; files of the repository (results/, sweeps/, tests/) are named
+# as code, since they are not part of the site.
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
+
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.superfences
+  - pymdownx.highlight
+  - pymdownx.inlinehilite
+
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: google
+            show_source: false
+            show_root_heading: true
+            show_root_full_path: true
+            show_signature_annotations: false
+            members_order: source
+            filters: ["!^_"]
+            heading_level: 2

@@ -1,0 +1,390 @@
+"""``python -m tabjax.bench``: throughput of the rollout engine against a NumPy loop, in one run.
+
+Measures rollout-steps per second of the proposed controller's loop (and each comparator's)
+over batch sizes and two horizons, float32 and float64, on one and on all local devices, against
+the NumPy implementation of the same loop vectorised over the batch (tabjax/numpy_loop.py);
+peak memory of each compiled program (and of the NumPy run); the cost of the tuning objective's
+value and gradient relative to its value alone; compile times of every shipped sweep; and an
+estimate of the machine's arithmetic limit for this loop with the fraction of it reached.
+Writes results/bench/bench.json (or --out DIR) and prints a table.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+import platform
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+import tabjax
+from tabjax import cli
+from tabjax.report import files
+from tabjax.bench import numpy_loop
+from tabjax.definitions import sweep as sweepdef
+from tabjax.sim import batch
+from tabjax.sim.batch import default_block_rows
+
+DEFAULT_OUT = Path("results") / "bench"
+SETTINGS = {  # the sweeps' converged settings (sweeps/friction_grid.toml)
+    "afsmc": dict(control_period_s=2e-5, plant_step_s=2e-5),
+    "pid": dict(control_period_s=2e-4, plant_step_s=2e-4, startup_steps=400, startup_growth=1.01),
+    "smpi": dict(control_period_s=2e-4, plant_step_s=2e-4, startup_steps=400, startup_growth=1.01),
+    "lqr": dict(control_period_s=2e-4, plant_step_s=2e-4, startup_steps=400, startup_growth=1.01),
+}
+FULL = {"afsmc_batches": [1, 16, 256, 1024, 4096, 16384, 65536], "comparator_batches": [1, 1024, 16384],
+        "steps": [1000, 4000], "numpy_steps": 100, "numpy_max_batch": 65536, "repeats": 3}
+QUICK = {"afsmc_batches": [1, 64, 1024], "comparator_batches": [256], "steps": [200, 800], "numpy_steps": 50,
+         "numpy_max_batch": 1024, "repeats": 1}
+
+
+def _settings(controller: str, dtype: str):
+    base = tabjax.PAPER_SETTINGS[controller]
+    return dataclasses.replace(base, dtype=dtype, **SETTINGS[controller])
+
+
+def _problem(controller: str, dtype: str, steps: int):
+    """The step experiment over exactly ``steps`` samples (tf = steps T, after any graded start)."""
+    from tabjax.sim.loop import startup_duration
+
+    settings = _settings(controller, dtype)
+    T, K = settings.control_period_s, settings.startup_steps
+    tf = float(startup_duration(K, settings.startup_growth, T)) + (steps - K) * T if K and steps > K else steps * T
+    cfg, params = tabjax.build("tracking_step", controller, settings, final_time_s=tf)
+    return dataclasses.replace(cfg, n_steps=steps), params
+
+
+def _amplitudes(batch: int):
+    return np.linspace(0.0, 3.0, batch)
+
+
+def _memory_mb(compiled) -> float | None:
+    m = compiled.memory_analysis()
+    if m is None:
+        return None
+    return (m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes) / 1e6
+
+
+def _flops(compiled) -> tuple[float | None, float | None]:
+    try:
+        cost = compiled.cost_analysis()
+        if isinstance(cost, list):
+            cost = cost[0]
+        return float(cost.get("flops", float("nan"))), float(cost.get("transcendentals", float("nan")))
+    except Exception:  # noqa: BLE001 - cost analysis is optional per backend
+        return None, None
+
+
+def engine_batch(cfg, params, block_rows=None, mesh=None):
+    """The program the benchmark times, built as a sweep builds its jobs' programs
+    (tabjax.sim.batch.program: the base folded in, vmapped and blocked per device, sharded over
+    ``mesh``): ``run((), (amplitudes,))`` -> (metrics, status) over friction amplitudes. Every
+    metric and the status are returned, what the NumPy loop computes (a program that returned
+    one metric would let XLA drop the others' accumulation)."""
+    return batch.program(cfg, ("friction.amplitude",), batch.metrics_and_status, fixed=params,
+                         block_rows=block_rows, mesh=mesh)
+
+
+def measure_tabjax(controller: str, dtype: str, batch_size: int, steps: int, devices: int, repeats: int) -> dict:
+    """Compile and time engine_batch over ``batch_size`` friction amplitudes."""
+    import jax
+
+    cfg, params = _problem(controller, dtype, steps)
+    amps = _amplitudes(batch_size)
+    if devices > 1 and batch_size % devices == 0:
+        mesh = batch.mesh_of(devices)
+        amps = jax.device_put(amps, batch.row_sharding(mesh))
+    else:
+        devices, mesh = 1, None
+    run = engine_batch(cfg, params, mesh=mesh)
+    args = ((), (amps,))
+    t0 = time.perf_counter()
+    compiled = run.lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args))
+    best = math.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        best = min(best, time.perf_counter() - t)
+    flops, transcendentals = _flops(compiled)
+    return {"engine": "tabjax", "controller": controller, "dtype": dtype, "batch": batch_size, "steps": steps,
+            "devices": devices, "block_rows": default_block_rows(), "rollout_steps_per_s": batch_size * steps / best, "compile_s": compile_s,
+            "peak_memory_mb": _memory_mb(compiled), "wall_s": best, "program_flops": flops,
+            "program_transcendentals": transcendentals}
+
+
+def measure_numpy(controller: str, dtype: str, batch: int, steps: int) -> dict:
+    """Time the NumPy loop (the same algorithm) and its peak memory (tracemalloc)."""
+    np_dtype = np.float32 if dtype == "float32" else np.float64
+    settings = SETTINGS[controller]
+    tracemalloc.start()
+    t = time.perf_counter()
+    if controller == "afsmc":
+        numpy_loop.afsmc(_amplitudes(batch), settings["control_period_s"], steps, np_dtype)
+    else:
+        numpy_loop.continuous(controller, _amplitudes(batch), settings["control_period_s"], steps,
+                              settings["startup_steps"], settings["startup_growth"], np_dtype)
+    wall = time.perf_counter() - t
+    peak = tracemalloc.get_traced_memory()[1] / 1e6
+    tracemalloc.stop()
+    return {"engine": "numpy", "controller": controller, "dtype": dtype, "batch": batch, "steps": steps,
+            "devices": 1, "rollout_steps_per_s": batch * steps / wall, "compile_s": 0.0,
+            "peak_memory_mb": peak, "wall_s": wall}
+
+
+def gradient_cost(quick: bool) -> dict:
+    """Time of value-and-gradient of the tuning objective (tune_afsmc) as the tuner computes it
+    (its automatic gradient mode: forward mode for its 5 gains), and in reverse mode (jax.checkpoint
+    every ~sqrt(n) steps), each over the forward pass alone (the plain metric-only scan)."""
+    import jax
+
+    from tabjax.studies import tune
+
+    overrides = [("base.final_time_s", 1.0 if quick else 2.0)]
+    problem = tune.resolve("afsmc", quick=quick, overrides=overrides)
+    reverse = tune.resolve("afsmc", quick=quick, overrides=overrides + [("optimizer.gradient", "reverse")])
+    plain = dataclasses.replace(problem, cfg=dataclasses.replace(problem.cfg, checkpoint_every=0))
+    theta = tune.initial_theta(problem)
+    programs = {
+        "forward_s": jax.jit(lambda th: tune.make_loss(plain)(th)[0]).lower(theta).compile(),
+        "value_and_grad_s": jax.jit(tune.value_and_grad(problem)).lower(theta).compile(),
+        "reverse_value_and_grad_s": jax.jit(tune.value_and_grad(reverse)).lower(theta).compile(),
+    }
+    times = {}
+    for name, fn in programs.items():
+        jax.block_until_ready(fn(theta))
+        best = math.inf
+        for _ in range(2 if quick else 3):
+            t = time.perf_counter()
+            jax.block_until_ready(fn(theta))
+            best = min(best, time.perf_counter() - t)
+        times[name] = best
+    return {**times, "ratio": times["value_and_grad_s"] / times["forward_s"],
+            "ratio_reverse": times["reverse_value_and_grad_s"] / times["forward_s"],
+            "gradient_mode": problem.optimizer["gradient"], "tuned_scalars": problem.optimizer["tuned_scalars"],
+            "train_count": len(next(iter(problem.train_coords.values()))), "steps": problem.cfg.n_steps,
+            "reverse_checkpoint_every": reverse.cfg.checkpoint_every,
+            "peak_memory_mb_gradient": _memory_mb(programs["value_and_grad_s"]),
+            "peak_memory_mb_reverse": _memory_mb(programs["reverse_value_and_grad_s"]),
+            "peak_memory_mb_forward": _memory_mb(programs["forward_s"])}
+
+
+def sweep_compile_times(quick: bool) -> dict:
+    """Compile time of every shipped sweep as ``python -m tabjax.sweep`` compiles it (every job's
+    program at a real run's chunk shape, concurrently: sweep.compile_jobs), each in a fresh
+    Python process as a user's run starts (in this process, after the benchmark's hundred other
+    programs, the same compilations take up to 30 % longer): the wall time, and the sum of the
+    per-program times (what one thread would take); --quick measures the main job's sweep only."""
+    import json
+    import subprocess
+
+    out = {}
+    for name in (["friction_grid"] if quick else sweepdef.shipped()):
+        code = f"import json; from tabjax.bench import run; print(json.dumps(run.compile_sweep({name!r}, {quick!r})))"
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"compiling sweep {name} in a fresh process failed:\n{proc.stderr[-2000:]}")
+        out[name] = json.loads(proc.stdout.strip().splitlines()[-1])
+    return out
+
+
+def compile_sweep(name: str, quick: bool) -> dict:
+    """Compile the programs of one shipped sweep as ``python -m tabjax.sweep`` does (see
+    :func:`sweep_compile_times`)."""
+    import jax
+
+    from tabjax.studies import sweep
+
+    plan = sweepdef.resolve(name, quick=quick)
+    devices = len(jax.local_devices())
+    chunk = sweep.chunk_size_for(plan, sweep.DEFAULT_CHUNK, devices)
+    mesh = batch.mesh_of(devices) if devices > 1 else None
+    _, timing = sweep.compile_jobs(plan, chunk, mesh)
+    return {"compile_s": timing["wall_s"], "sum_per_program_s": sum(timing["per_program_s"].values()),
+            "per_program_s": timing["per_program_s"], "jobs": len(plan.jobs), "programs": len(timing["programs"])}
+
+
+def machine_peak() -> dict:
+    """Peak arithmetic rate of this machine from what it reports: CPU cores x clock x SIMD lanes
+    x 2 (FMA) x 2 (FMA ports); a table for known GPUs."""
+    import jax
+
+    device = jax.devices()[0]
+    info = {"platform": device.platform, "device_kind": device.device_kind}
+    if device.platform == "cpu":
+        flags, mhz, model = set(), None, platform.processor()
+        try:
+            text = Path("/proc/cpuinfo").read_text()
+            for line in text.splitlines():
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                elif line.startswith("cpu MHz") and mhz is None:
+                    mhz = float(line.split(":", 1)[1])
+                elif line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+        except OSError:
+            pass
+        lanes32 = 16 if "avx512f" in flags else 8 if "avx2" in flags else 4
+        fma = 2 if "fma" in flags or "avx512f" in flags else 1
+        cores = os.cpu_count() or 1
+        ghz = (mhz or 2000.0) / 1000.0
+        per_cycle32 = lanes32 * fma * 2
+        info.update({"model": model, "cores": cores, "ghz": ghz, "simd_lanes_float32": lanes32,
+                     "peak_gflops_float32": cores * ghz * per_cycle32, "peak_gflops_float64": cores * ghz * per_cycle32 / 2,
+                     "assumption": "2 FMA ports per core, every lane busy"})
+    else:
+        table = {"H100": (67e3, 34e3), "H200": (67e3, 34e3), "A100": (19.5e3, 9.7e3)}
+        for key, (f32, f64) in table.items():
+            if key in device.device_kind:
+                info.update({"peak_gflops_float32": f32, "peak_gflops_float64": f64, "assumption": "vendor non-tensor peak"})
+    return info
+
+
+def arithmetic_fraction(records: list, peak: dict) -> dict:
+    """Flops per rollout-step from the compiled program (XLA counts a while loop's body once;
+    a program sharded over d devices is costed per device, for batch / d rows), times the best
+    measured rate, over the peak."""
+    out = {}
+    for r in records:
+        if r["engine"] != "tabjax" or not r.get("program_flops") or r["batch"] < 1024:
+            continue
+        per_step = r["program_flops"] / (r["batch"] / r["devices"])
+        key = f"{r['controller']}/{r['dtype']}"
+        rate = per_step * r["rollout_steps_per_s"] / 1e9
+        peak_g = peak.get(f"peak_gflops_{r['dtype']}")
+        if key not in out or rate > out[key]["achieved_gflops"]:
+            out[key] = {"flops_per_rollout_step": per_step, "achieved_gflops": rate, "batch": r["batch"],
+                        "devices": r["devices"], "fraction_of_peak": rate / peak_g if peak_g else None}
+    return out
+
+
+def ratios(records: list) -> list:
+    """tabjax / NumPy throughput at equal controller, dtype and batch (best of each)."""
+    best = {}
+    for r in records:
+        key = (r["engine"], r["controller"], r["dtype"], r["batch"])
+        best[key] = max(best.get(key, 0.0), r["rollout_steps_per_s"])
+    out = []
+    for (engine, ctrl, dtype, rows), rate in sorted(best.items()):
+        if engine == "tabjax" and ("numpy", ctrl, dtype, rows) in best:
+            out.append({"controller": ctrl, "dtype": dtype, "batch": rows,
+                        "tabjax_rollout_steps_per_s": rate, "numpy_rollout_steps_per_s": best[("numpy", ctrl, dtype, rows)],
+                        "ratio": rate / best[("numpy", ctrl, dtype, rows)]})
+    return out
+
+
+def run(quick: bool, progress: bool = True) -> dict:
+    """Every measurement of the benchmark."""
+    import jax
+
+    cfg = QUICK if quick else FULL
+    all_devices = len(jax.local_devices())
+    plan = []
+    for dtype in ("float32", "float64"):
+        for devices in sorted({1, all_devices}):
+            for steps in cfg["steps"]:
+                batches = cfg["afsmc_batches"] if (dtype == "float32" and devices == all_devices) else [1024 if not quick else 64]
+                for b in batches:
+                    plan.append(("afsmc", dtype, b, steps, devices))
+                if dtype == "float32":
+                    for ctrl in ("pid", "smpi", "lqr"):
+                        for b in cfg["comparator_batches"] if devices == all_devices else cfg["comparator_batches"][-1:]:
+                            plan.append((ctrl, dtype, b, steps, devices))
+    numpy_plan = {}
+    for dtype in ("float32", "float64"):
+        for ctrl in ("afsmc", "pid", "smpi", "lqr"):
+            batches = cfg["afsmc_batches"] if ctrl == "afsmc" else cfg["comparator_batches"]
+            if dtype == "float64":
+                batches = [1024 if not quick else 64] if ctrl == "afsmc" else []
+            for b in batches:
+                if b <= cfg["numpy_max_batch"]:
+                    numpy_plan[(ctrl, dtype, b)] = cfg["numpy_steps"] if b <= 16384 else max(10, cfg["numpy_steps"] // 5)
+
+    def numpy_record(key):
+        r = measure_numpy(*key, numpy_plan.pop(key))
+        records.append(r)
+        if progress:
+            print(f"numpy {r['controller']} {r['dtype']} batch {r['batch']} steps {r['steps']}: "
+                  f"{r['rollout_steps_per_s']:.3g} rollout-steps/s", file=sys.stderr, flush=True)
+
+    records = []
+    start = time.perf_counter()
+    for i, (ctrl, dtype, b, steps, devices) in enumerate(plan, 1):
+        r = measure_tabjax(ctrl, dtype, b, steps, devices, cfg["repeats"])
+        records.append(r)
+        if progress:
+            print(f"[{i}/{len(plan)}] tabjax {ctrl} {dtype} batch {b} steps {steps} devices {r['devices']}: "
+                  f"{r['rollout_steps_per_s']:.3g} rollout-steps/s (compile {r['compile_s']:.1f} s)", file=sys.stderr, flush=True)
+        if devices == all_devices and (ctrl, dtype, b) in numpy_plan:  # right after: this VM's speed drifts over minutes
+            numpy_record((ctrl, dtype, b))
+    for key in list(numpy_plan):
+        numpy_record(key)
+    peak = machine_peak()
+    result = {
+        "records": records,
+        "ratios": ratios(records),
+        "memory_vs_horizon": memory_vs_horizon(records),
+        "gradient": gradient_cost(quick),
+        "sweep_compile": sweep_compile_times(quick),
+        "machine": peak,
+        "arithmetic": arithmetic_fraction(records, peak),
+        "versions": {"tabjax": tabjax.__version__, "jax": jax.__version__, "numpy": np.__version__},
+        "devices": [str(d) for d in jax.local_devices()],
+        "quick": quick,
+        "wall_s": time.perf_counter() - start,
+    }
+    return result
+
+
+def memory_vs_horizon(records: list) -> list:
+    """Peak memory of metric-only runs at the two horizons, same everything else."""
+    groups = {}
+    for r in records:
+        if r["engine"] == "tabjax":
+            groups.setdefault((r["controller"], r["dtype"], r["batch"], r["devices"]), {})[r["steps"]] = r["peak_memory_mb"]
+    return [{"controller": c, "dtype": d, "batch": b, "devices": n, "peak_memory_mb_by_steps": v,
+             "independent_of_horizon": len(set(v.values())) == 1}
+            for (c, d, b, n), v in sorted(groups.items()) if len(v) > 1]
+
+
+def table(result: dict) -> str:
+    """The printed summary."""
+    lines = [f"{'controller':10s} {'dtype':8s} {'batch':>7s} {'tabjax':>12s} {'numpy':>12s} {'ratio':>7s}"]
+    for r in result["ratios"]:
+        lines.append(f"{r['controller']:10s} {r['dtype']:8s} {r['batch']:7d} {r['tabjax_rollout_steps_per_s']:12.3g} "
+                     f"{r['numpy_rollout_steps_per_s']:12.3g} {r['ratio']:7.1f}")
+    g = result["gradient"]
+    lines.append(f"gradient of the tuning objective: {g['ratio']:.2f} x the forward time in {g['gradient_mode']} mode "
+                 f"({g['value_and_grad_s']:.2f} s vs {g['forward_s']:.2f} s; {g['train_count']} rollouts x {g['steps']} steps), "
+                 f"{g['ratio_reverse']:.2f} x in reverse mode")
+    lines.append("sweep compile times: " + ", ".join(f"{k} {v['compile_s']:.1f} s" for k, v in result["sweep_compile"].items()))
+    for key, a in result["arithmetic"].items():
+        frac = f"{a['fraction_of_peak']:.2%}" if a["fraction_of_peak"] else "n/a"
+        lines.append(f"{key}: {a['flops_per_rollout_step']:.0f} flops/rollout-step, {a['achieved_gflops']:.2f} GFLOP/s "
+                     f"= {frac} of the machine's peak")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    """Entry point of ``python -m tabjax.bench``."""
+    parser = argparse.ArgumentParser(prog=cli.prog("bench"), description=__doc__.splitlines()[0])
+    cli.add_common(parser, str(DEFAULT_OUT))
+    args = parser.parse_args(argv)
+    quick = args.quick or cli.quick_from_env()
+    out_dir = Path(args.out or DEFAULT_OUT)
+    files.check_writable(out_dir)
+    result = run(quick)
+    with files.staged_output(out_dir) as stage:
+        files.write_json(stage / "bench.json", result)
+    print(table(result))
+    print(f"wrote {out_dir}/bench.json in {result['wall_s']:.0f} s")
+
+
+if __name__ == "__main__":
+    sys.exit(cli.main_wrapper(main))

@@ -1,0 +1,80 @@
+"""A friction family chosen per rollout by data: F_f = scale * F_family.
+
+The params hold one component of every other friction model (found like all models: a new
+module joins the mixture by itself) and ``family``, the index of the active one in
+``FAMILIES``. All components are evaluated and the active one is selected, so one compiled
+program serves rollouts of different families side by side (Monte Carlo over families, the
+paper's experiments as one sweep). Dynamic components keep their states whether active or not.
+"""
+from __future__ import annotations
+
+import importlib
+import pkgutil
+from typing import NamedTuple
+
+
+import tabjax.model.frictions as _pkg
+from tabjax.model.frictions import FrictionModel
+from tabjax.model.arrays import select_by_index
+
+
+def _components() -> dict[str, FrictionModel]:
+    found = {}
+    for info in pkgutil.iter_modules(_pkg.__path__):
+        if info.name == __name__.rsplit(".", 1)[-1]:
+            continue
+        model = getattr(importlib.import_module(f"{_pkg.__name__}.{info.name}"), "MODEL", None)
+        if isinstance(model, FrictionModel):
+            found[model.name] = model
+    return dict(sorted(found.items()))
+
+
+COMPONENTS = _components()
+FAMILIES = tuple(COMPONENTS)
+
+MixtureParams = NamedTuple("MixtureParams", [("family", int), ("scale", float)]
+                           + [(name, model.params_type) for name, model in COMPONENTS.items()])
+MixtureParams.__new__.__defaults__ = (FAMILIES.index("sinusoid"), 1.0) + tuple(
+    model.params_type() for model in COMPONENTS.values())
+MixtureParams.__doc__ = (f"family: index into {FAMILIES}; scale: multiplies the active force "
+                         "[dimensionless]; one params field per family.")
+
+
+def family_index(name: str) -> int:
+    """Index of a family name in FAMILIES; ValueError listing them otherwise."""
+    if name not in FAMILIES:
+        raise ValueError(f"friction.family: unknown family {name!r}; known: {', '.join(FAMILIES)}")
+    return FAMILIES.index(name)
+
+
+def prepare(p):
+    """Prepare every component."""
+    return p._replace(**{name: model.prepare(getattr(p, name)) for name, model in COMPONENTS.items()})
+
+
+def init(p):
+    """A tuple of every component's state."""
+    return tuple(model.init(getattr(p, name)) for name, model in COMPONENTS.items())
+
+
+def rate(p, state, t, alpha, alpha_dot):
+    """Every component's state rate."""
+    return tuple(model.rate(getattr(p, name), s, t, alpha, alpha_dot)
+                 for (name, model), s in zip(COMPONENTS.items(), state))
+
+
+def force(p, state, t, alpha, alpha_dot):
+    """scale * the active component's F_f [N]."""
+    forces = [model.force(getattr(p, name), s, t, alpha, alpha_dot) for (name, model), s in zip(COMPONENTS.items(), state)]
+    return p.scale * select_by_index(p.family, forces)
+
+
+MODEL = FrictionModel(
+    name="mixture",
+    description="any of the other families, chosen per rollout by the leaf friction.family",
+    params_type=MixtureParams,
+    init=init,
+    force=force,
+    rate=rate,
+    prepare=prepare,
+)

@@ -1,0 +1,1 @@
+"""Reports: atomic output files, statistics, the paper's claims, loading results, figures."""

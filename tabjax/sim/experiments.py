@@ -1,0 +1,245 @@
+"""The paper's section-5 experiments and the settings each controller runs them at.
+
+``build(experiment, controller)`` returns the (LoopConfig, Params) pair of one rollout, validated.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Optional
+
+from tabjax.model import controllers, frictions, references, sensors
+from tabjax.sim.metrics import MetricSettings
+from tabjax.model.plant import PlantParams
+from tabjax.model.references import SineParams, StepParams, TriangleParams
+from tabjax.sim.loop import InitialState, Limits, LoopConfig, Params, Pulse, Timing, startup_duration
+from tabjax.model.sensors import SensorParams
+from tabjax.sim.validation import require, validate_params
+
+DEG = math.pi / 180.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    """A reference, a friction profile (and optional disturbance pulse), a horizon and alpha(0)."""
+
+    name: str
+    description: str
+    reference: str
+    reference_params: Any
+    friction: str = "sinusoid"
+    friction_params: Any = None
+    disturbance: bool = False
+    disturbance_params: Pulse = Pulse()
+    final_time_s: float = 20.0
+    initial: InitialState = InitialState()
+    figure: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """How a controller runs an experiment: control period T [s], plant step [s] (must divide T),
+    integrator, loop kind (sampled or continuous), dtype, acceleration measurement and, for
+    continuous loops, the number of graded start-up steps and their growth factor (see
+    loop.sample_time)."""
+
+    control_period_s: float
+    plant_step_s: float
+    integrator: str = "semi_implicit_euler"
+    loop: str = "sampled"
+    dtype: str = "float64"
+    accel_measurement: str = "ideal"
+    startup_steps: int = 0
+    startup_growth: float = 1.1
+
+    def as_dict(self) -> dict:
+        """The fields as a plain dict (for manifests)."""
+        return dataclasses.asdict(self)
+
+
+_triangle = TriangleParams()
+EXPERIMENTS: dict[str, Experiment] = {
+    e.name: e
+    for e in (
+        Experiment("tracking_step", "20 deg step from 5 deg, F_f = sin t", "step", StepParams(),
+                   figure="fig4_step.png"),
+        Experiment("tracking_sine", "5 sin(t) + 15 deg, F_f = sin t", "sine", SineParams(),
+                   figure="fig5_sine.png"),
+        Experiment("tracking_triangle", "0.1 Hz triangle 10..25 deg, F_f = sin t", "triangle", _triangle,
+                   figure="fig6_triangle.png"),
+        Experiment("varying_friction", "triangle reference, friction of eq. 37", "triangle", _triangle,
+                   friction="piecewise_sinusoid", figure="fig7_varying_friction.png"),
+        Experiment("disturbance", "20 deg step, F_f = sin t + 1 N on [10, 11) s", "step", StepParams(),
+                   disturbance=True, figure="fig8_disturbance.png"),
+    )
+}
+
+# Converged settings (tests/test_convergence.py halves T and the plant step and compares every
+# metric): the proposed controller is sampled-data; the comparators, continuous-time laws whose
+# fast poles (M/Kd ~ 3e-6 s for PID) make sampled versions unstable at realistic rates, are
+# integrated with the plant by the L-stable ROS2 method, with a graded start that resolves the
+# initial input transient.
+_CONTINUOUS = dict(integrator="rosenbrock2", loop="continuous", startup_steps=72)
+PAPER_SETTINGS: dict[str, Settings] = {
+    "afsmc": Settings(control_period_s=1e-5, plant_step_s=1e-5),
+    "pid": Settings(control_period_s=1e-4, plant_step_s=1e-4, **_CONTINUOUS),
+    "smpi": Settings(control_period_s=1e-4, plant_step_s=1e-4, **_CONTINUOUS),
+    "lqr": Settings(control_period_s=1e-4, plant_step_s=1e-4, **_CONTINUOUS),
+}
+
+
+def get(name: str) -> Experiment:
+    """The experiment called ``name``; ValueError listing the known ones otherwise."""
+    try:
+        return EXPERIMENTS[name]
+    except KeyError:
+        raise ValueError(f"experiment: unknown experiment {name!r}; known: {', '.join(EXPERIMENTS)}") from None
+
+
+def reference_centre_rad(reference: str, params) -> float:
+    """The reference's operating point: the step target, or the sine/triangle offset [rad]."""
+    if reference == "mixture":
+        name = references.KINDS[int(params.kind)]
+        return reference_centre_rad(name, getattr(params, name))
+    return params.target_rad if references.get(reference).is_step else params.offset_rad
+
+
+def default_gains(controller: str, experiment: Optional[Experiment] = None):
+    """The paper's gains; LQR is linearised about the experiment's reference centre."""
+    ctrl = controllers.get(controller)
+    gains = ctrl.gains_type()
+    if controller == "lqr" and experiment is not None:
+        gains = gains._replace(linearization_angle_rad=reference_centre_rad(experiment.reference,
+                                                                            experiment.reference_params))
+    return gains
+
+
+def substeps_for(control_period_s: float, plant_step_s: float) -> int:
+    """Number of plant steps per control period; ValueError unless the plant step divides T."""
+    require("control_period_s", control_period_s, gt=0.0, unit="s")
+    require("plant_step_s", plant_step_s, gt=0.0, unit="s")
+    ratio = control_period_s / plant_step_s
+    n = round(ratio)
+    if n < 1 or abs(ratio - n) > 1e-9 * max(1.0, ratio):
+        raise ValueError(f"plant_step_s: must divide control_period_s = {control_period_s:g} s "
+                         f"(T / step must be an integer >= 1), got {plant_step_s:g} s")
+    return n
+
+
+def steps_for(final_time_s: float, control_period_s: float, startup_steps: int = 0, startup_growth: float = 1.1) -> int:
+    """Number of samples covering [0, tf), including a graded start of ``startup_steps``."""
+    require("final_time_s", final_time_s, gt=0.0, unit="s")
+    rest = final_time_s - float(startup_duration(startup_steps, startup_growth, control_period_s))
+    return max(1, startup_steps + math.ceil(rest / control_period_s - 1e-9))
+
+
+def build(experiment: str | Experiment, controller: str, settings: Optional[Settings] = None, *,
+          plant: Optional[PlantParams] = None, nominal: Optional[PlantParams] = None, gains=None,
+          friction_params=None, sensor: SensorParams = SensorParams(), sensor_noise: bool = False,
+          limits: Limits = Limits(), metric_settings: MetricSettings = MetricSettings(),
+          initial: Optional[InitialState] = None, final_time_s: Optional[float] = None,
+          record_every: int = 0) -> tuple[LoopConfig, Params]:
+    """(LoopConfig, Params) of ``controller`` on ``experiment``; defaults are the paper's values
+    (eq. 33-35 and the converged PAPER_SETTINGS). Raises ValueError on invalid input."""
+    exp = get(experiment) if isinstance(experiment, str) else experiment
+    settings = settings or PAPER_SETTINGS[controller]
+    tf = exp.final_time_s if final_time_s is None else final_time_s
+    substeps = substeps_for(settings.control_period_s, settings.plant_step_s)
+    n_steps = steps_for(tf, settings.control_period_s, settings.startup_steps, settings.startup_growth)
+    fmodel = frictions.get(exp.friction)
+    cfg = LoopConfig(
+        controller=controller, n_steps=n_steps, reference=exp.reference, friction=exp.friction,
+        loop=settings.loop, substeps=substeps, integrator=settings.integrator,
+        sensor_noise=sensor_noise,
+        disturbance=exp.disturbance, record_every=record_every, dtype=settings.dtype,
+        startup_steps=settings.startup_steps, startup_growth=float(settings.startup_growth),
+    )
+    params = Params(
+        plant=plant or PlantParams(),
+        nominal=nominal or PlantParams(),
+        friction=friction_params or exp.friction_params or fmodel.params_type(),
+        disturbance=exp.disturbance_params,
+        reference=exp.reference_params,
+        gains=gains if gains is not None else default_gains(controller, exp),
+        sensor=sensor._replace(accel_measurement=sensors.accel_mode_index(settings.accel_measurement)),
+        initial=initial or exp.initial,
+        timing=Timing(settings.control_period_s, tf),
+        limits=limits,
+        metrics=metric_settings,
+    )
+    validate_params(params)
+    return cfg, params
+
+
+def common_friction(names) -> str:
+    """The friction family that can run every experiment in ``names``: their own if they share
+    one; ``piecewise_sinusoid`` if they mix it with ``sinusoid`` (a sinusoid is a piecewise
+    sinusoid with equal segments, evaluated by the same arithmetic); else the data-selected
+    ``mixture``, which evaluates every family (dynamic ones included) at every step."""
+    families = {get(n).friction for n in names}
+    if len(families) == 1:
+        return families.pop()
+    if families <= {"sinusoid", "piecewise_sinusoid"}:
+        return "piecewise_sinusoid"
+    return "mixture"
+
+
+def friction_params_in(exp: Experiment, family: str):
+    """The friction parameters of experiment ``exp`` expressed in ``family`` (see common_friction)."""
+    from tabjax.model.frictions import mixture as friction_mixture
+
+    if family == exp.friction:
+        return exp.friction_params if exp.friction_params is not None else frictions.get(family).params_type()
+    if family == "piecewise_sinusoid" and exp.friction == "sinusoid":
+        p = exp.friction_params if exp.friction_params is not None else frictions.get("sinusoid").params_type()
+        model = frictions.get("piecewise_sinusoid").params_type()
+        k = len(model.amplitude)
+        return model._replace(amplitude=(p.amplitude,) * k, frequency_rad_s=(p.frequency_rad_s,) * k,
+                              phase_rad=(p.phase_rad,) * k, offset=(p.offset,) * k)
+    if family == "mixture":
+        return friction_mixture.MixtureParams(
+            family=friction_mixture.family_index(exp.friction),
+            **({exp.friction: exp.friction_params} if exp.friction_params is not None else {}))
+    raise ValueError(f"friction: experiment {exp.name!r} ({exp.friction}) cannot run as {family!r}")
+
+
+def batch_structure(names) -> Experiment:
+    """One Experiment whose static families can run every experiment in ``names`` side by side:
+    the shared reference family or the data-selected mixture where they differ, the common
+    friction family (common_friction), and the disturbance pulse if any of them has one (its
+    magnitude is 0 for the others)."""
+    exps = [get(n) for n in names]
+    first = exps[0]
+    reference = first.reference if len({e.reference for e in exps}) == 1 else "mixture"
+    friction = common_friction(names)
+    ref_params = first.reference_params if reference != "mixture" else references.MixtureParams(
+        kind=references.kind_index(first.reference), **{first.reference: first.reference_params})
+    fric_params = first.friction_params if friction == first.friction else friction_params_in(first, friction)
+    return dataclasses.replace(first, name="+".join(names), reference=reference, friction=friction,
+                               disturbance=any(e.disturbance for e in exps), reference_params=ref_params,
+                               friction_params=fric_params)
+
+
+def batch_rows(names, structure: Experiment, controller: str) -> dict:
+    """Per-experiment leaf values (leading axis: the experiments in ``names``) that make each row
+    of a batch built on ``structure`` one of the experiments."""
+    import jax
+    import numpy as np
+
+    rows = []
+    for name in names:
+        exp = get(name)
+        row = {}
+        if structure.reference == "mixture":
+            row["reference"] = references.MixtureParams(kind=references.kind_index(exp.reference),
+                                                        **{exp.reference: exp.reference_params})
+        else:
+            row["reference"] = exp.reference_params
+        if len({get(n).friction for n in names}) > 1:
+            row["friction"] = friction_params_in(exp, structure.friction)
+        if structure.disturbance:
+            row["disturbance.magnitude"] = float(exp.disturbance_params.magnitude) if exp.disturbance else 0.0
+        if controller == "lqr":
+            row["gains.linearization_angle_rad"] = reference_centre_rad(exp.reference, exp.reference_params)
+        rows.append(row)
+    return {k: jax.tree_util.tree_map(lambda *xs: np.asarray(xs), *[r[k] for r in rows]) for k in rows[0]}

@@ -1,0 +1,533 @@
+"""The sampled-data closed loop under ``lax.scan``: one jitted program serves any parameter values.
+
+Static structure lives in :class:`LoopConfig` (which controller, friction family, reference
+family, loop kind, integrator, number of steps, dtype...). Every
+number lives in the :class:`Params` pytree, so new values never retrace and ``jax.vmap`` can
+batch any leaf (``simulate_batch``).
+
+Loops:
+- ``sampled``: the controller runs every T = ``timing.control_period_s`` and its input is held
+  (zero-order hold) while the plant (and any friction state) is integrated with ``substeps``
+  steps of T / substeps.
+- ``continuous``: a continuous-time controller (the comparators) is integrated together with the
+  plant as one ODE, ``substeps`` integrator steps per sample; metrics are sampled every T.
+
+Each rollout carries a status (ok, diverged, left_model, nonfinite). A rollout whose state
+leaves the valid range (alpha <= alpha_min or >= alpha_max), whose rate exceeds max_rate or
+whose state is non-finite is flagged at the first sample where that happens and frozen there:
+its metrics stop accumulating and never produce NaN.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from tabjax.model import controllers, frictions, plant, references, sensors
+from tabjax.sim import integrators, metrics, runtime
+from tabjax.model.controllers import Measurement
+from tabjax.model.arrays import materialize
+from tabjax.sim.integrators import Flow
+from tabjax.sim.metrics import MetricSettings
+from tabjax.model.plant import PlantParams
+from tabjax.model.sensors import SensorParams
+
+DEG = math.pi / 180.0
+STATUS_CODES = {name: code for code, name in enumerate(metrics.STATUS_NAMES)}
+
+
+class Pulse(NamedTuple):
+    """An extra constant force ``magnitude`` [N] added to F_f on [start_s, start_s + duration_s) [s]."""
+
+    start_s: float = 10.0
+    duration_s: float = 1.0
+    magnitude: float = 1.0
+
+
+class InitialState(NamedTuple):
+    """alpha(0) [rad] and alpha_dot(0) [rad/s] (paper: 5 deg at rest)."""
+
+    alpha_rad: float = 5.0 * DEG
+    alpha_dot_rad_s: float = 0.0
+
+
+class Timing(NamedTuple):
+    """control_period_s: T [s] (the sample interval of metrics in continuous loops);
+    final_time_s: tf [s]; metrics integrate over [0, tf)."""
+
+    control_period_s: float = 1e-5
+    final_time_s: float = 20.0
+
+
+class Limits(NamedTuple):
+    """Validity range: alpha_min_rad (0.5 deg) < alpha < alpha_max_rad (180 deg) keeps the rollout
+    in the constant-curvature model; |alpha_dot| > max_rate_rad_s (1e4 deg/s) counts as diverged."""
+
+    alpha_min_rad: float = 0.5 * DEG
+    alpha_max_rad: float = 180.0 * DEG
+    max_rate_rad_s: float = 1e4 * DEG
+
+
+class Actuator(NamedTuple):
+    """gain: the plant receives gain * mu while the controller (and its friction estimate) uses
+    mu [dimensionless]; delay_steps: the plant receives the command of delay_steps samples ago
+    (sampled loops; at most LoopConfig.max_delay_steps)."""
+
+    gain: float = 1.0
+    delay_steps: int = 0
+
+
+class Params(NamedTuple):
+    """Every number of a rollout. ``plant`` is the true plant, ``nominal`` the controller's model."""
+
+    plant: PlantParams
+    nominal: PlantParams
+    friction: Any
+    disturbance: Pulse
+    reference: Any
+    gains: Any
+    sensor: SensorParams
+    initial: InitialState
+    timing: Timing
+    limits: Limits
+    metrics: MetricSettings
+    actuator: Actuator = Actuator()
+
+
+LOOPS = ("sampled", "continuous")
+DTYPES = ("float32", "float64")
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    """The static structure of a rollout (hashable; a new config compiles a new program).
+
+    n_steps: number of samples (tf / T); substeps: plant steps per sample; record_every: keep
+    every n-th sample in the trajectory (0: metrics only; samples 0, n, 2n, ...); unroll: lax.scan unroll factor;
+    max_delay_steps: sampled loops, the length of the actuator delay line (actuator.delay_steps
+    may be up to this); lyapunov: also accumulate the Lyapunov diagnostics of controllers that
+    expose them (reaching condition, fuzzy residual, the sufficient condition's slack);
+    smooth_settling: also accumulate settling_time_smooth_s, a differentiable surrogate of the
+    settling time (see tabjax.sim.metrics), for gradient search.
+    checkpoint_every: for gradients, rematerialise the scan in chunks of this many steps
+    (jax.checkpoint): reverse mode then stores one carry per chunk and recomputes inside it, so
+    memory grows like n / C + C (sqrt(n) at C ~ sqrt(n)) instead of n; 0 = off.
+    startup_steps, startup_growth: continuous loops only, K first steps that grow geometrically
+    by the factor r from about T / r^K up to T, so that fast initial transients (the PID's
+    M / Kd = 5e-5 s at 5 deg, SMPI's 84 Hz ringing) are resolved; see :func:`sample_time`.
+    """
+
+    controller: str
+    n_steps: int
+    reference: str = "step"
+    friction: str = "sinusoid"
+    loop: str = "sampled"
+    substeps: int = 1
+    integrator: str = "semi_implicit_euler"
+    sensor_noise: bool = False
+    disturbance: bool = False
+    record_every: int = 0
+    dtype: str = "float64"
+    unroll: int = 1
+    startup_steps: int = 0
+    startup_growth: float = 1.1
+    checkpoint_every: int = 0
+    max_delay_steps: int = 0
+    lyapunov: bool = False
+    smooth_settling: bool = False
+
+    def __post_init__(self):
+        controllers.get(self.controller)
+        frictions.get(self.friction)
+        references.get(self.reference)
+        _check_choice("loop", self.loop, LOOPS)
+        _check_choice("integrator", self.integrator, tuple(integrators.INTEGRATORS))
+        _check_choice("dtype", self.dtype, DTYPES)
+        for name in ("n_steps", "substeps", "unroll"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
+        if not isinstance(self.max_delay_steps, int) or self.max_delay_steps < 0:
+            raise ValueError(f"max_delay_steps: must be an integer >= 0, got {self.max_delay_steps!r}")
+        if self.max_delay_steps and self.loop != "sampled":
+            raise ValueError("max_delay_steps: only sampled loops take an actuator delay")
+        if not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 0:
+            raise ValueError(f"checkpoint_every: must be an integer >= 0, got {self.checkpoint_every!r}")
+        if not isinstance(self.record_every, int) or self.record_every < 0:
+            raise ValueError(f"record_every: must be an integer >= 0, got {self.record_every!r}")
+        if not isinstance(self.startup_steps, int) or self.startup_steps < 0:
+            raise ValueError(f"startup_steps: must be an integer >= 0, got {self.startup_steps!r}")
+        if self.startup_steps and self.loop != "continuous":
+            raise ValueError("startup_steps: only continuous loops take a graded start")
+        if not isinstance(self.startup_growth, float) or not 1.0 < self.startup_growth <= 2.0:
+            raise ValueError(f"startup_growth: must be a float in (1, 2], got {self.startup_growth!r}")
+        if self.loop == "continuous":
+            if not controllers.get(self.controller).continuous:
+                raise ValueError(f"loop: controller {self.controller!r} has no continuous-time form; use 'sampled'")
+            if self.sensor_noise:
+                raise ValueError("sensor_noise: only sampled loops take sensor noise")
+
+    @property
+    def metric_names(self) -> tuple:
+        """The SPEC section 7 metrics that apply to this structure."""
+        skip = set()
+        if not references.get(self.reference).is_step:
+            skip.add("overshoot_deg")
+        if not self.disturbance:
+            skip |= {"disturbance_peak_deg", "disturbance_recovery_s"}
+        if not (controllers.get(self.controller).estimates_friction and self.loop == "sampled"):
+            skip.add("max_tde_error")
+        names = tuple(name for name in metrics.METRIC_NAMES if name not in skip)
+        return names + ("settling_time_smooth_s",) if self.smooth_settling else names
+
+
+def _startup_periods(startup_steps: int, growth: float) -> int:
+    """m: the graded start replaces the first m uniform periods (m = 10 for K = 72, r = 1.1)."""
+    return max(1, round((1.0 - growth ** (-startup_steps)) / (growth - 1.0)))
+
+
+def startup_duration(startup_steps: int, growth: float, period_s):
+    """Time covered by the graded start [s]: exactly m T, so later samples lie on the grid j T."""
+    return _startup_periods(startup_steps, growth) * period_s if startup_steps else 0.0 * period_s
+
+
+def sample_time(startup_steps: int, growth: float, k, period_s):
+    """(t_k, h_k): time [s] of sample k and the step that follows it. Uniform (k T, T) without a
+    graded start. With one of K steps and growth r, h_k = c T r^(k-K) for k < K (c ~ 1 scales
+    their sum to m T), then T, and t_k = (k - K + m) T, so that the samples after the start lie
+    on the same grid as without it (reference corners at multiples of T stay sampled)."""
+    kk = k.astype(jnp.result_type(period_s))
+    if not startup_steps:
+        return kk * period_s, period_s
+    r, K, m = growth, startup_steps, _startup_periods(startup_steps, growth)
+    scale = m * (r - 1.0) / (1.0 - r ** (-K))
+    early = kk < K
+    h = jnp.where(early, scale * period_s * r ** jnp.minimum(kk - K, 0.0), period_s)
+    t_early = scale * period_s * r ** (-K) * (r**kk - 1.0) / (r - 1.0)
+    t = jnp.where(early, t_early, (kk - K + m) * period_s)
+    return t, h
+
+
+def _check_choice(field, value, allowed):
+    if value not in allowed:
+        raise ValueError(f"{field}: must be one of {', '.join(allowed)}; got {value!r}")
+
+
+class Trajectory(NamedTuple):
+    """Decimated samples (SI): t [s], alpha, alpha_ref [rad], alpha_dot [rad/s], mu, friction,
+    friction_estimate [N]."""
+
+    t: Any
+    alpha: Any
+    alpha_ref: Any
+    alpha_dot: Any
+    mu: Any
+    friction: Any
+    friction_estimate: Any
+
+
+class RolloutResult(NamedTuple):
+    """metrics: {name: value} in reporting units (deg, s, N); status: code of STATUS_NAMES;
+    trajectory: a Trajectory or None; final_flow: the last valid plant state; diagnostics:
+    {name: value} beyond SPEC section 7 (``max_abs_rate_deg_s``: the peak |alpha_dot|)."""
+
+    metrics: dict
+    status: Any
+    trajectory: Optional[Trajectory]
+    final_flow: Flow
+    diagnostics: dict
+
+
+class _Lyapunov(NamedTuple):
+    s_prev: Any
+    outside: Any
+    violations: Any
+    max_residual: Any
+    max_tde_error: Any
+    robust_gain: Any
+
+
+class _Carry(NamedTuple):
+    k: Any
+    flow: Flow
+    alpha_compensation: Any
+    controller: Any
+    mu: Any          # the input the plant received over the last period [N]
+    rate_prev: Any
+    status: Any
+    acc: metrics.Accumulator
+    delay_line: Any  # ring buffer of the last max_delay_steps + 1 commands (slot k mod length)
+    lyapunov: Any
+
+
+def _total_friction(cfg, model, params, fstate, t, alpha, alpha_dot):
+    force = model.force(params.friction, fstate, t, alpha, alpha_dot)
+    if cfg.disturbance:
+        d = params.disturbance
+        force = force + jnp.where((t >= d.start_s) & (t < d.start_s + d.duration_s), d.magnitude, 0.0)
+    return force
+
+
+def _status(params, flow, mu):
+    leaves = jax.tree_util.tree_leaves((flow, mu))
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    lim = params.limits
+    left = (flow.alpha <= lim.alpha_min_rad) | (flow.alpha >= lim.alpha_max_rad)
+    diverged = jnp.abs(flow.alpha_dot) > lim.max_rate_rad_s
+    code = jnp.where(diverged, STATUS_CODES["diverged"], STATUS_CODES["ok"])
+    code = jnp.where(left, STATUS_CODES["left_model"], code)
+    return jnp.where(finite, code, STATUS_CODES["nonfinite"]).astype(jnp.int32)
+
+
+def _where_tree(cond, new, old):
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(cond, a, b), new, old)
+
+
+def _advance(cfg, f, t, flow, compensation, period):
+    """Integrate over one sample: ``substeps`` steps of period / substeps. alpha is summed with
+    Kahan compensation in float32 (``compensation`` is its running term)."""
+    increment = integrators.INTEGRATORS[cfg.integrator]
+    h = period / cfg.substeps
+    compensated = cfg.dtype == "float32"
+
+    def one(i, state):
+        y, comp = state
+        dy = increment(f, t + i * h, y, h)
+        if compensated:
+            return integrators.add(y, dy, comp)
+        return integrators.add(y, dy), comp
+
+    if cfg.substeps == 1:
+        return one(0, (flow, compensation))
+    return lax.fori_loop(0, cfg.substeps, one, (flow, compensation))
+
+
+def _make_body(cfg: LoopConfig, params: Params, prepared):
+    ctrl = controllers.get(cfg.controller)
+    fmodel = frictions.get(cfg.friction)
+    rmodel = references.get(cfg.reference)
+    dtype = jnp.dtype(cfg.dtype)
+    T = params.timing.control_period_s
+    tf = params.timing.final_time_s
+    target = rmodel.set_point(params.reference) if rmodel.is_step else jnp.zeros((), dtype)
+    overshoot_sign = jnp.sign(target - params.initial.alpha_rad)
+    friction = lambda fstate, t, a, v: _total_friction(cfg, fmodel, params, fstate, t, a, v)
+
+    def body(c: _Carry):
+        t, dt = sample_time(cfg.startup_steps, cfg.startup_growth, c.k, T)
+        alive = c.status == STATUS_CODES["ok"]
+        ref = rmodel.evaluate(params.reference, t)
+        y = c.flow
+        if cfg.loop == "sampled":
+            fstate = y.extra
+            force = friction(fstate, t, y.alpha, y.alpha_dot)
+            alpha_m, rate_m = sensors.measure(params.sensor, c.k, y.alpha, y.alpha_dot, cfg.sensor_noise)
+            accel = jnp.where(
+                params.sensor.accel_measurement == sensors.BACKWARD_DIFFERENCE,
+                jnp.where(c.k > 0, (rate_m - c.rate_prev) / T, 0.0),
+                plant.acceleration(params.plant, y.alpha, y.alpha_dot, c.mu, force),
+            )
+            meas = Measurement(t, alpha_m, rate_m, accel)
+            cstate, mu, f_hat = ctrl.step(prepared, params.nominal, c.controller, meas, ref, T)
+            mu, f_hat, force = materialize((mu, f_hat, force))
+            if cfg.max_delay_steps:  # a ring buffer: O(1) per step whatever its length
+                size = cfg.max_delay_steps + 1
+                delay_line = c.delay_line.at[c.k % size].set(mu)
+                lag = jnp.clip(params.actuator.delay_steps, 0, cfg.max_delay_steps)
+                # before the first command, the plant receives 0 (zero-initialised slots)
+                applied = params.actuator.gain * delay_line[(c.k - lag) % size]
+            else:
+                applied, delay_line = params.actuator.gain * mu, c.delay_line
+
+            def f(tt, z):
+                a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, applied, friction(z.extra, tt, z.alpha, z.alpha_dot))
+                return Flow(z.alpha_dot, a, fmodel.rate(params.friction, z.extra, tt, z.alpha, z.alpha_dot))
+
+            new_flow, new_comp = materialize(_advance(cfg, f, t, y, c.alpha_compensation, T))
+            new_cstate = cstate
+        else:
+            fstate, cstate0 = y.extra
+            force = friction(fstate, t, y.alpha, y.alpha_dot)
+            rate_m = y.alpha_dot
+            meas = Measurement(t, y.alpha, y.alpha_dot, jnp.zeros_like(t))
+            mu = ctrl.output(prepared, params.nominal, cstate0, meas, ref)
+            mu, force = materialize((mu, force))
+            f_hat = force
+
+            def f(tt, z):
+                fs, cs = z.extra
+                r = rmodel.evaluate(params.reference, tt)
+                m = Measurement(tt, z.alpha, z.alpha_dot, jnp.zeros_like(tt))
+                u = params.actuator.gain * ctrl.output(prepared, params.nominal, cs, m, r)
+                a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, u, friction(fs, tt, z.alpha, z.alpha_dot))
+                extra = (fmodel.rate(params.friction, fs, tt, z.alpha, z.alpha_dot),
+                         ctrl.rate(prepared, params.nominal, cs, m, r))
+                return Flow(z.alpha_dot, a, extra)
+
+            new_flow, new_comp = materialize(_advance(cfg, f, t, y, c.alpha_compensation, dt))
+            new_cstate = c.controller
+            applied, delay_line = params.actuator.gain * mu, c.delay_line
+
+        e = materialize(ref.alpha - y.alpha)
+        active = alive & (t < tf)
+        acc = metrics.update(c.acc, params.metrics, active, t, dt, tf, e, overshoot_sign, y.alpha, target,
+                             mu, force - f_hat, params.disturbance.start_s, y.alpha_dot,
+                             smooth_settling=cfg.smooth_settling)
+        lyap = c.lyapunov
+        if cfg.lyapunov and ctrl.diagnostics is not None and cfg.loop == "sampled":
+            lyap = _lyapunov_update(c.lyapunov, ctrl.diagnostics(prepared, params.nominal, c.controller, meas, ref),
+                                    params, y, ref, force - f_hat, T, t, active)
+        new_status = _status(params, new_flow, mu)
+        new_status = materialize(new_status)
+        keep = alive & (new_status == STATUS_CODES["ok"])
+        record = Trajectory(t, y.alpha, ref.alpha, y.alpha_dot, mu, force, f_hat)
+        carry = _Carry(
+            k=c.k + 1,
+            flow=_where_tree(keep, new_flow, y),
+            alpha_compensation=jnp.where(keep, new_comp, c.alpha_compensation),
+            # gated by the status before the step: the controller's update at the failing sample is
+            # computed from a valid state and harmless, and a predicate that needs this step's
+            # plant update would be fused (recomputed) into every element of the 5 x 5 weights
+            controller=_where_tree(alive, new_cstate, c.controller),
+            mu=jnp.where(keep, applied, c.mu),
+            rate_prev=rate_m,
+            status=jnp.where(alive, new_status, c.status),
+            acc=acc,
+            delay_line=_where_tree(alive, delay_line, c.delay_line),
+            lyapunov=lyap,
+        )
+        return carry, record
+
+    return body
+
+
+def _lyapunov_update(lyap: _Lyapunov, d: dict, params: Params, y, ref, friction_error, T, t, active):
+    """Reaching condition s s_dot <= -eta |s| outside the boundary layer (s_dot by backward
+    difference), and from t >= lyapunov_after_s the largest fuzzy residual |P - theta^T phi| with
+    P = M a_dd + C a_d + G of the true plant, and the largest |F_f - F_hat|."""
+    s_now = d["sliding_surface"]
+    s_dot = (s_now - lyap.s_prev) / T
+    outside = (jnp.abs(s_now) > d["boundary_layer"]) & active
+    settings = params.metrics
+    violated = outside & (s_now * s_dot > -settings.reaching_rate_eta * jnp.abs(s_now))
+    p_true = (plant.inertia(params.plant, y.alpha) * d["alpha_ddot_a"]
+              + plant.coriolis(params.plant, y.alpha, y.alpha_dot) * d["alpha_dot_a"] + plant.elastic(params.plant, y.alpha))
+    late = active & (t >= settings.lyapunov_after_s)
+    return _Lyapunov(
+        s_prev=s_now,
+        outside=lyap.outside + jnp.where(outside, 1.0, 0.0),
+        violations=lyap.violations + jnp.where(violated, 1.0, 0.0),
+        max_residual=jnp.where(late, jnp.maximum(lyap.max_residual, jnp.abs(p_true - d["fuzzy_term"])), lyap.max_residual),
+        max_tde_error=jnp.where(late, jnp.maximum(lyap.max_tde_error, jnp.abs(friction_error)), lyap.max_tde_error),
+        robust_gain=d["robust_gain"],
+    )
+
+
+def _cast(tree, dtype):
+    return jax.tree_util.tree_map(
+        lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.result_type(x), jnp.floating) else x, tree)
+
+
+def _initial_carry(cfg, params, prepared):
+    ctrl = controllers.get(cfg.controller)
+    fmodel = frictions.get(cfg.friction)
+    dtype = jnp.dtype(cfg.dtype)
+    fstate = _cast(fmodel.init(params.friction), dtype)
+    cstate = _cast(ctrl.init(prepared, params.nominal), dtype)
+    extra = fstate if cfg.loop == "sampled" else (fstate, cstate)
+    zero = jnp.zeros((), dtype)
+    flow = Flow(params.initial.alpha_rad, params.initial.alpha_dot_rad_s, extra)
+    lyap = _Lyapunov(*([zero] * len(_Lyapunov._fields))) if cfg.lyapunov else ()
+    return _Carry(k=jnp.zeros((), jnp.int32), flow=flow, alpha_compensation=zero, controller=cstate, mu=zero,
+                  rate_prev=zero, status=jnp.zeros((), jnp.int32), acc=metrics.init(dtype),
+                  delay_line=jnp.zeros((cfg.max_delay_steps + 1 if cfg.max_delay_steps else 0,), dtype),
+                  lyapunov=lyap)
+
+
+def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
+    runtime.require_float64(cfg.dtype)  # at trace time: the compile cache is keyed on the mode
+    params = _cast(params, jnp.dtype(cfg.dtype))
+    params = params._replace(friction=frictions.get(cfg.friction).prepare(params.friction))
+    ctrl = controllers.get(cfg.controller)
+    prepared = ctrl.prepare(params.gains, params.nominal)
+    body = _make_body(cfg, params, prepared)
+    carry = _initial_carry(cfg, params, prepared)
+
+    def plain(c, _):
+        return body(c)[0], None
+
+    def steps(c, n):
+        every = cfg.checkpoint_every
+        if not every or n <= every:
+            return lax.scan(plain, c, None, length=n, unroll=cfg.unroll)[0]
+        chunk = jax.checkpoint(lambda cc: lax.scan(plain, cc, None, length=every, unroll=cfg.unroll)[0])
+        c = lax.scan(lambda cc, _: (chunk(cc), None), c, None, length=n // every)[0]
+        return lax.scan(plain, c, None, length=n % every)[0] if n % every else c
+
+    if cfg.record_every:
+        def record_chunk(c, _):
+            c, record = body(c)
+            return steps(c, cfg.record_every - 1), record
+
+        carry, trajectory = lax.scan(record_chunk, carry, None, length=cfg.n_steps // cfg.record_every)
+        if cfg.n_steps % cfg.record_every:
+            carry = steps(carry, cfg.n_steps % cfg.record_every)
+    else:
+        carry, trajectory = steps(carry, cfg.n_steps), None
+    values = metrics.finalize(carry.acc, params.timing.final_time_s,
+                              params.disturbance.start_s, cfg.metric_names, params.metrics)
+    flow = carry.flow
+    diagnostics = {"max_abs_rate_deg_s": carry.acc.max_abs_rate * metrics.RAD_TO_DEG}
+    if cfg.lyapunov and ctrl.diagnostics is not None and cfg.loop == "sampled":
+        lyap = carry.lyapunov
+        diagnostics.update({
+            "outside_layer_fraction": lyap.outside / cfg.n_steps,
+            "reaching_violation_fraction": lyap.violations / jnp.maximum(lyap.outside, 1.0),
+            "max_fuzzy_residual_N": lyap.max_residual,
+            "max_tde_error_after_N": lyap.max_tde_error,
+            "sufficient_condition_slack_N": lyap.robust_gain - (lyap.max_residual + lyap.max_tde_error),
+        })
+    return RolloutResult(values, carry.status, trajectory, Flow(flow.alpha, flow.alpha_dot), diagnostics)
+
+
+rollout = jax.jit(_rollout, static_argnums=0)
+rollout.__doc__ = """Jitted rollout(config, params) -> RolloutResult; config static, params any pytree of
+values (new values never recompile). A float64 config needs JAX's 64-bit mode (ValueError when it
+is traced without: see tabjax.sim.runtime); :func:`simulate` enables it for the call."""
+
+
+def simulate(cfg: LoopConfig, params: Params) -> RolloutResult:
+    """One rollout with input validation (ValueError naming the field and its range); a float64
+    config runs in 64-bit mode whatever the global setting (see tabjax.sim.runtime)."""
+    from tabjax.sim.validation import validate_params
+
+    validate_params(params)
+    with runtime.float64_scope(cfg.dtype):
+        return rollout(cfg, params)
+
+
+def get_leaf(tree, path: str):
+    """The leaf (or sub-tree) of ``tree`` at a dotted path such as ``"gains.a"`` or ``"plant.m"``."""
+    node = tree
+    for part in path.split("."):
+        if not hasattr(node, "_fields") or part not in node._fields:
+            known = ", ".join(getattr(node, "_fields", ()))
+            raise ValueError(f"{path}: no field {part!r} here; known: {known}")
+        node = getattr(node, part)
+    return node
+
+
+def set_leaf(tree, path: str, value):
+    """A copy of ``tree`` with the leaf at dotted ``path`` replaced by ``value``."""
+    get_leaf(tree, path)  # names the whole path if it does not exist
+
+    def replace(node, parts):
+        head = parts[0]
+        new = value if len(parts) == 1 else replace(getattr(node, head), parts[1:])
+        return node._replace(**{head: new})
+
+    return replace(tree, path.split("."))

@@ -1,0 +1,83 @@
+"""Input validation outside jit: a bad value raises ValueError naming the field and its range."""
+from __future__ import annotations
+
+import numpy as np
+import jax
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _values(x):
+    return np.asarray(x, dtype=float)
+
+
+def _paths(tree, prefix=""):
+    """(dotted path, leaf) for every leaf of a tree of NamedTuples (tuple fields are one leaf)."""
+    if hasattr(tree, "_fields"):
+        for name in tree._fields:
+            yield from _paths(getattr(tree, name), f"{prefix}{name}." )
+    elif isinstance(tree, dict):
+        for name, value in tree.items():
+            yield from _paths(value, f"{prefix}{name}.")
+    else:
+        yield prefix[:-1], tree
+
+
+def require(field: str, value, *, gt=None, ge=None, lt=None, unit: str = ""):
+    """Raise ValueError unless every element of ``value`` is finite and within the bounds."""
+    if not _is_concrete(value):
+        return
+    v = _values(value)
+    suffix = f" {unit}" if unit else ""
+    shown = f"{v.item():g}" if v.size == 1 else f"values from {np.nanmin(v):g} to {np.nanmax(v):g}"
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{field}: must be finite, got {shown}")
+    bounds = []
+    if gt is not None:
+        bounds.append((np.all(v > gt), f"> {gt:g}"))
+    if ge is not None:
+        bounds.append((np.all(v >= ge), f">= {ge:g}"))
+    if lt is not None:
+        bounds.append((np.all(v < lt), f"< {lt:g}"))
+    for ok, text in bounds:
+        if not ok:
+            allowed = " and ".join(t for _, t in bounds)
+            raise ValueError(f"{field}: must be {allowed}{suffix}, got {shown}")
+
+
+def validate_params(params) -> None:
+    """Check a Params pytree: positive physical parameters, alpha(0) inside the valid range,
+    positive period and horizon, finite values everywhere (only concrete values are checked)."""
+    for path, leaf in _paths(params):
+        if path.endswith("key") or leaf is None:
+            continue
+        require(path, leaf)
+    units = {"m": "kg", "E": "Pa", "D": "m", "L": "m"}
+    for model in ("plant", "nominal"):
+        for name, unit in units.items():
+            require(f"{model}.{name}", getattr(getattr(params, model), name), gt=0.0, unit=unit)
+    lim = params.limits
+    require("limits.alpha_min_rad", lim.alpha_min_rad, gt=0.0, unit="rad")
+    if _is_concrete(lim.alpha_min_rad) and _is_concrete(params.initial.alpha_rad):
+        amin = float(np.max(_values(lim.alpha_min_rad)))
+        amax = float(np.min(_values(lim.alpha_max_rad)))
+        require("initial.alpha_rad", params.initial.alpha_rad, gt=amin, lt=amax,
+                unit=f"rad (alpha_min = {np.degrees(amin):g} deg)")
+    require("timing.control_period_s", params.timing.control_period_s, gt=0.0, unit="s")
+    require("timing.final_time_s", params.timing.final_time_s, gt=0.0, unit="s")
+    require("actuator.gain", params.actuator.gain, gt=0.0, unit="(dimensionless)")
+    require("actuator.delay_steps", params.actuator.delay_steps, ge=0.0, unit="samples")
+    acc = params.sensor.accel_measurement
+    if _is_concrete(acc) and not np.all(np.isin(_values(acc), (0, 1))):
+        raise ValueError("sensor.accel_measurement: must be 0 (ideal) or 1 (backward_difference)")
+    if hasattr(params.gains, "boundary_layer"):
+        require("gains.boundary_layer", params.gains.boundary_layer, gt=0.0, unit="rad/s")
+    if hasattr(params.gains, "law"):  # a switch between laws (tabjax.model.controllers.switch)
+        law, count = params.gains.law, len(params.gains._fields) - 1
+        if _is_concrete(law) and not np.all(np.isin(np.asarray(law), np.arange(count))):
+            raise ValueError(f"gains.law: must be an integer in [0, {count - 1}] (index into "
+                             f"{', '.join(params.gains._fields[1:])}), got {np.asarray(law).tolist()}")
+    if hasattr(params.gains, "r"):
+        require("gains.r", params.gains.r, gt=0.0, unit="1/N^2")

@@ -1,0 +1,1 @@
+"""The studies, one module per command: sweep, paper, tune, worst, margins."""

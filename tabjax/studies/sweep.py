@@ -1,0 +1,517 @@
+"""``python -m tabjax.sweep [NAME]``: thousands of rollouts of a named sweep, with statistics.
+
+NAME is a shipped sweep (``--list``) or the path of a TOML file; the default is friction_grid.
+Writes metrics.csv, summary.json, manifest.json and figures into results/<NAME>/ (or --out DIR).
+
+Execution: one compiled program per (part, controller), except that continuous-time comparators
+with the same structure share one whose law is a leaf (:func:`programs`), vmapped over a chunk
+of rollouts and sharded over the local devices; chunks are persisted as they finish (a killed run resumes);
+several processes of a jax.distributed job share the chunks and process 0 merges.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import io
+import json
+import math
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import tabjax
+from tabjax import cli
+from tabjax.sim import metrics
+from tabjax.report import figures as plots, stats, files
+from tabjax.model import references
+from tabjax.definitions import sweep as sweepdef
+from tabjax.model.controllers import switch
+from tabjax.sim import batch
+
+DEFAULT_SWEEP = "friction_grid"
+DEFAULT_CHUNK = 2048
+STATE_DIR = ".chunks"
+MERGE_TIMEOUT_S = 3600.0
+
+
+MIN_ROWS_PER_DEVICE = 8
+
+
+def chunk_size_for(plan, requested: int, n_devices: int) -> int:
+    """The chunk size used: no larger than the largest job, a multiple of the device count, and
+    at least MIN_ROWS_PER_DEVICE rows per device: XLA compiles batches of fewer than 4 rows
+    differently (last-bit differences), so padding small chunks keeps results identical for
+    any chunk size and device count."""
+    chunk = min(requested, max(job.size for job in plan.jobs))
+    per_device = max(MIN_ROWS_PER_DEVICE, math.ceil(chunk / n_devices))
+    return per_device * n_devices
+
+
+def shareable(a, b) -> bool:
+    """True when jobs a and b can run on one compiled program: continuous-loop laws that a switch
+    can join (see tabjax.model.controllers.switch), the same loop structure otherwise, the same swept
+    leaves (none of them a gain) and the same parameters except the gains."""
+    import jax
+
+    if a.cfg.loop != "continuous" or a.controller == b.controller:
+        return False
+    if dataclasses.replace(a.cfg, controller=b.cfg.controller) != b.cfg:
+        return False
+    paths = [leaf for leaf, _ in a.assignments]
+    if paths != [leaf for leaf, _ in b.assignments] or any(p == "gains" or p.startswith("gains.") for p in paths):
+        return False
+    try:
+        switch.build(f"{a.controller}{switch.SEPARATOR}{b.controller}")
+    except ValueError:
+        return False
+    rest_a, rest_b = (jax.tree_util.tree_flatten(j.params._replace(gains=None)) for j in (a, b))
+    return rest_a[1] == rest_b[1] and all(
+        np.asarray(x).dtype == np.asarray(y).dtype and np.array_equal(x, y) for x, y in zip(rest_a[0], rest_b[0]))
+
+
+def programs(plan, share: bool = True) -> list[list]:
+    """The sweep's compiled programs, as lists of the jobs each serves (in plan order): jobs that
+    are :func:`shareable` with every other job of a group share one program whose law is a leaf,
+    which compiles once instead of once per law (monte_carlo: the three comparators). Groups
+    depend on the plan only, never on the chunk size, the devices or a resumed run's missing
+    chunks, so that every rollout always runs under the same program."""
+    groups: list[list] = []
+    for job in plan.jobs:
+        home = next((g for g in groups if share and all(shareable(other, job) for other in g)), None)
+        if home is None:
+            groups.append([job])
+        else:
+            home.append(job)
+    return groups
+
+
+def _controller_name(group) -> str:
+    """The controller of a program: its job's, or the switch between its jobs' laws."""
+    return switch.SEPARATOR.join(job.controller for job in group)
+
+
+def program_label(group) -> str:
+    """part/controller of a program, e.g. ``all/pid|smpi|lqr``."""
+    return f"{group[0].part or 'all'}/{_controller_name(group)}"
+
+
+def _program_gains(group, job):
+    """The gains ``job`` passes to its group's program when laws share one (None otherwise): NumPy
+    leaves of fixed dtypes, with the law's index, so that every job of the group calls it with
+    the same argument types (see tabjax.model.controllers.switch)."""
+    import jax
+
+    if len(group) == 1:
+        return ()
+    gains = switch.gains(_controller_name(group), job.controller, job.params.gains)
+    return jax.tree_util.tree_map(lambda x: np.asarray(x, np.int32 if isinstance(x, (int, np.integer)) else np.float64),
+                                  gains)
+
+
+def _program_cfg(group):
+    job = group[0]
+    return job.cfg if len(group) == 1 else dataclasses.replace(job.cfg, controller=_controller_name(group))
+
+
+def _chunk_values(job, lo: int, hi: int, chunk: int):
+    """The swept leaves' values of rollouts lo..hi, padded to ``chunk`` by repeating the last."""
+    import jax
+
+    idx = np.arange(lo, lo + chunk)
+    idx = np.minimum(idx, hi - 1)
+    return tuple(jax.tree_util.tree_map(lambda a: np.asarray(a)[idx], values) for _, values in job.assignments)
+
+
+def _mesh(n_devices: int):
+    try:
+        return batch.mesh_of(n_devices)
+    except ValueError as exc:
+        raise cli.UsageError(f"--devices: {exc}") from None
+
+
+def _chunk_path(state: Path, job_index: int, chunk_index: int) -> Path:
+    return state / f"job{job_index:03d}_chunk{chunk_index:05d}.npz"
+
+
+def _chunks(plan, chunk: int):
+    """Every (job, chunk index, lo, hi) in a fixed global order."""
+    for job in plan.jobs:
+        for c in range(math.ceil(job.size / chunk)):
+            yield job, c, c * chunk, min(job.size, (c + 1) * chunk)
+
+
+def prepare_state(plan, out_dir: Path, chunk: int, fresh: bool) -> Path:
+    """The chunk directory of this run: reused when an interrupted run of the same definition
+    and chunk size left it; refused (UsageError) when the definition changed, unless fresh."""
+    state = out_dir / STATE_DIR
+    marker = state / "state.json"
+    if fresh and state.exists():
+        shutil.rmtree(state)
+    if marker.exists():
+        previous = json.loads(marker.read_text())
+        if previous.get("digest") != plan.digest:
+            raise cli.UsageError(f"{out_dir}: holds chunks of a different definition of {plan.name!r} "
+                                 f"(hash {previous.get('digest')} vs {plan.digest}); rerun with --fresh to discard them")
+        if previous.get("chunk_size") != chunk:
+            raise cli.UsageError(f"{out_dir}: the interrupted run used --chunk-size {previous.get('chunk_size')}; "
+                                 f"resume with that size or rerun with --fresh")
+        return state
+    state.mkdir(parents=True, exist_ok=True)
+    files.write_json(marker, {"name": plan.name, "digest": plan.digest, "chunk_size": chunk})
+    return state
+
+
+def _call_with_gains(exe, gains, values):
+    return exe(values, gains)
+
+
+def compile_jobs(plan, chunk: int, mesh, indices=None, progress: bool = False, share: bool = True):
+    """Compile the programs (see :func:`programs`) that serve the jobs in ``indices`` (default:
+    all) for chunks of ``chunk`` rows, concurrently: XLA compiles one program on one thread and
+    releases the GIL, so the programs compile side by side on the cores, and each compiles while
+    the next is traced and lowered (on this thread). Returns ({job index: callable(values) ->
+    (metrics, status)}, {"per_program_s": {label: s}, "wall_s", "programs": [label, ...]})."""
+    import concurrent.futures
+    import functools
+
+    groups = [g for g in programs(plan, share) if indices is None or any(job.index in indices for job in g)]
+    start = time.perf_counter()
+
+    def build(group, low):
+        t = time.perf_counter()
+        return group, low.compile(), time.perf_counter() - t
+
+    compiled, per_program = {}, {}
+    workers = max(1, min(len(groups), os.cpu_count() or 1))
+    with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = []
+        for group in groups:  # each program compiles while the next one is traced and lowered
+            job = group[0]
+            values = _put(_chunk_values(job, 0, min(job.size, chunk), chunk), mesh)
+            run = batch.program(_program_cfg(group), tuple(leaf for leaf, _ in job.assignments),
+                                fixed=job.params, shared_field="gains" if len(group) > 1 else None, mesh=mesh)
+            low = run.lower(_program_gains(group, job), values)
+            futures.append(pool.submit(build, group, low))
+        for future in futures:
+            group, exe, seconds = future.result()
+            for job in group:
+                compiled[job.index] = functools.partial(exe, _program_gains(group, job))
+            per_program[program_label(group)] = seconds
+    wall = time.perf_counter() - start
+    if progress and groups:
+        print(f"{plan.name}: compiled {len(groups)} program(s) for {sum(len(g) for g in groups)} job(s) in {wall:.1f} s "
+              f"on {workers} thread(s)", file=sys.stderr, flush=True)
+    return compiled, {"per_program_s": per_program, "wall_s": wall, "programs": list(per_program)}
+
+
+def _put(values, mesh):
+    """Row-batched values placed on the mesh's devices (rows split over them)."""
+    import jax
+
+    return values if mesh is None else jax.device_put(values, batch.row_sharding(mesh))
+
+
+def run_chunks(plan, state: Path, chunk: int, n_devices: int, process_id: int = 0, num_processes: int = 1,
+               progress: bool = True, share: bool = True) -> dict:
+    """Compute this process's missing chunks. Returns timing: compile_s per job, run_s, rollouts."""
+
+    mesh = _mesh(n_devices) if n_devices > 1 else None
+    timing = {"compile_s": {}, "compile_wall_s": 0.0, "run_s": 0.0, "rollouts": 0, "rollout_steps": 0, "chunks_run": 0,
+              "chunks_reused": 0}
+    all_chunks = list(_chunks(plan, chunk))
+    mine = [item for g, item in enumerate(all_chunks) if g % num_processes == process_id]
+    todo = [(job, c, lo, hi) for job, c, lo, hi in mine if not _chunk_path(state, job.index, c).exists()]
+    timing["chunks_reused"] = len(mine) - len(todo)
+    compiled, compile_timing = compile_jobs(plan, chunk, mesh, {job.index for job, *_ in todo}, progress, share)
+    timing["compile_s"], timing["compile_wall_s"] = compile_timing["per_program_s"], compile_timing["wall_s"]
+    for n_done, (job, c, lo, hi) in enumerate(todo, start=1):
+        path = _chunk_path(state, job.index, c)
+        values = _put(_chunk_values(job, lo, hi, chunk), mesh)
+        start = time.perf_counter()
+        out_metrics, status = compiled[job.index](values)
+        out = {name: np.asarray(v)[: hi - lo] for name, v in out_metrics.items()}
+        out["status"] = np.asarray(status)[: hi - lo]
+        elapsed = time.perf_counter() - start
+        files.write_npz(path, out)
+        timing["run_s"] += elapsed
+        timing["rollouts"] += hi - lo
+        timing["rollout_steps"] += (hi - lo) * job.cfg.n_steps
+        timing["chunks_run"] += 1
+        if progress:
+            label = f"{job.part + '/' if job.part else ''}{job.controller}"
+            fails = int(np.count_nonzero(out["status"]))
+            print(f"[{n_done}/{len(todo)}] {plan.name} {label} rollouts {lo}-{hi - 1} of {job.size}: "
+                  f"{elapsed:.1f} s, {(hi - lo) / elapsed:.0f} rollouts/s, "
+                  f"{(hi - lo) * job.cfg.n_steps / elapsed:.3g} rollout-steps/s"
+                  + (f", {fails} failed" if fails else ""), file=sys.stderr, flush=True)
+    return timing
+
+
+def wait_for_chunks(plan, state: Path, chunk: int, timeout_s: float = MERGE_TIMEOUT_S) -> None:
+    """Block until every chunk file exists (other processes write theirs)."""
+    needed = [_chunk_path(state, job.index, c) for job, c, _, _ in _chunks(plan, chunk)]
+    start = time.perf_counter()
+    while True:
+        missing = [p for p in needed if not p.exists()]
+        if not missing:
+            return
+        if time.perf_counter() - start > timeout_s:
+            raise cli.UsageError(f"{state}: {len(missing)} chunks still missing after {timeout_s:.0f} s")
+        time.sleep(0.2)
+
+
+def _applicable(job, name: str) -> np.ndarray:
+    """Per-rollout applicability of a metric for mixture structures (overshoot needs a step
+    reference, disturbance metrics a non-zero disturbance)."""
+    mask = np.ones(job.size, bool)
+    values = dict(job.assignments)
+    if name == "overshoot_deg" and job.cfg.reference == "mixture":
+        kind = values.get("reference")
+        kinds = np.asarray(kind.kind) if kind is not None else np.full(job.size, int(job.params.reference.kind))
+        mask &= kinds == references.kind_index("step")
+    if name in ("disturbance_peak_deg", "disturbance_recovery_s"):
+        magnitude = values.get("disturbance.magnitude", np.full(job.size, float(job.params.disturbance.magnitude)))
+        mask &= np.asarray(magnitude, float) != 0
+    return mask
+
+
+def collect(plan, state: Path, chunk: int) -> dict:
+    """All rows of the sweep from the chunk files: columns -> arrays (in plan order)."""
+    per_job = []
+    for job in plan.jobs:
+        pieces = [np.load(_chunk_path(state, job.index, c)) for c in range(math.ceil(job.size / chunk))]
+        data = {key: np.concatenate([p[key] for p in pieces]) for key in pieces[0].files}
+        per_job.append(data)
+    coord_cols = []
+    for job in plan.jobs:
+        coord_cols += [c for c in job.coords if c not in coord_cols]
+    metric_cols = [m for m in metrics.METRIC_NAMES if any(m in job.cfg.metric_names for job in plan.jobs)]
+    has_parts = any(job.part for job in plan.jobs)
+    columns = {"index": [], "controller": []}
+    if has_parts:
+        columns["part"] = []
+    for c in coord_cols:
+        columns[c] = []
+    for m in metric_cols:
+        columns[m] = []
+    columns["status"] = []
+    for job, data in zip(plan.jobs, per_job):
+        n = job.size
+        columns["index"].append(np.arange(n))
+        columns["controller"].append(np.full(n, job.controller, dtype=object))
+        if has_parts:
+            columns["part"].append(np.full(n, job.part, dtype=object))
+        for c in coord_cols:
+            columns[c].append(np.asarray(job.coords[c], dtype=object) if c in job.coords else np.full(n, None, dtype=object))
+        for m in metric_cols:
+            if m in data:
+                values = data[m].astype(float).astype(object)
+                values[~_applicable(job, m)] = None
+            else:
+                values = np.full(n, None, dtype=object)
+            columns[m].append(values)
+        columns["status"].append(np.array([metrics.STATUS_NAMES[int(s)] for s in data["status"]], dtype=object))
+    return {k: np.concatenate(v) for k, v in columns.items()}
+
+
+def _format(value) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, (float, np.floating)):
+        return format(float(value), ".17g")
+    return str(value)
+
+
+def to_csv(columns: dict) -> str:
+    """metrics.csv text: one row per rollout; empty cells for metrics that do not apply."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    names = list(columns)
+    writer.writerow(names)
+    n = len(columns[names[0]])
+    for i in range(n):
+        writer.writerow([_format(columns[name][i]) for name in names])
+    return buffer.getvalue()
+
+
+def summary(plan, columns: dict) -> dict:
+    """summary.json: per controller, per part and per declared group."""
+    metric_cols = [m for m in metrics.METRIC_NAMES if m in columns]
+
+    def block(mask):
+        out = {}
+        for ctrl in dict.fromkeys(columns["controller"]):
+            sel = mask & (columns["controller"] == ctrl)
+            if not sel.any():
+                continue
+            values = {m: np.array([np.nan if v is None else v for v in columns[m][sel]], float) for m in metric_cols}
+            values = {m: v for m, v in values.items() if np.isfinite(v).any() or not np.isnan(v).all()}
+            out[ctrl] = stats.summarize(columns["status"][sel], values)
+        return out
+
+    everything = np.ones(len(columns["controller"]), bool)
+    result = {"sweep": plan.name, "digest": plan.digest, "by_controller": block(everything)}
+    if "part" in columns:
+        result["by_part"] = {p: block(columns["part"] == p) for p in dict.fromkeys(columns["part"])}
+    if plan.groups:
+        result["by_group"] = {}
+        for g in plan.groups:
+            col = columns[g]
+            result["by_group"][g] = {_format(v): block(col == v) for v in dict.fromkeys(col.tolist())}
+    return result
+
+
+def _git_commit() -> str | None:
+    try:
+        root = Path(__file__).resolve().parents[2]
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=5)
+        return out.stdout.strip() or None if out.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def manifest(plan, timing: dict, wall_s: float, chunk: int, n_devices: int, num_processes: int) -> dict:
+    """manifest.json: definition and hash, seed, versions, devices, timings and throughput."""
+    import jax
+    import jaxlib
+
+    run_s = timing["run_s"] or float("nan")
+    return {
+        "sweep": plan.name,
+        "source": plan.source,
+        "digest": plan.digest,
+        "definition": plan.definition,
+        "quick": plan.quick,
+        "seed": plan.seed,
+        "rollouts": plan.total,
+        "jobs": [{"part": j.part, "controller": j.controller, "rollouts": j.size, "n_steps": j.cfg.n_steps,
+                  "loop": j.cfg.loop, "settings": j.settings} for j in plan.jobs],
+        "versions": {"tabjax": tabjax.__version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__,
+                     "numpy": np.__version__, "python": platform.python_version()},
+        "git_commit": _git_commit(),
+        "devices": [str(d) for d in jax.local_devices()[:n_devices]],
+        "processes": num_processes,
+        "chunk_size": chunk,
+        "dtype": sorted({j.settings["dtype"] for j in plan.jobs}),
+        "wall_time_s": wall_s,
+        "compile_time_s": timing.get("compile_wall_s", sum(timing["compile_s"].values())),  # wall, concurrent
+        "compile_time_per_program_s": timing["compile_s"],  # part/controller; "pid|smpi|lqr": one shared program
+        "run_time_s": timing["run_s"],
+        "chunks_run": timing["chunks_run"],
+        "chunks_reused": timing["chunks_reused"],
+        "rollouts_per_s": timing["rollouts"] / run_s if timing["rollouts"] else None,
+        "rollout_steps_per_s": timing["rollout_steps"] / run_s if timing["rollouts"] else None,
+    }
+
+
+def write_results(plan, out_dir: Path, columns: dict, info: dict) -> list[str]:
+    """metrics.csv, summary.json, manifest.json and figures, staged then moved into out_dir."""
+    with files.staged_output(out_dir) as stage:
+        files.write_text(stage / "metrics.csv", to_csv(columns))
+        files.write_json(stage / "summary.json", summary(plan, columns))
+        figures = plots.sweep_figures(stage, plan, columns)
+        info["figures"] = figures
+        files.write_json(stage / "manifest.json", info)
+    return figures
+
+
+def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None = None, fresh: bool = False,
+        process_id: int = 0, num_processes: int = 1, progress: bool = True, share: bool = True) -> dict | None:
+    """Run a resolved plan end to end; returns the manifest (None on processes other than 0).
+    share=False compiles one program per job (see :func:`programs`)."""
+    import jax
+
+    start = time.perf_counter()
+    n_devices = n_devices or len(jax.local_devices())
+    if n_devices > 1:
+        _mesh(n_devices)  # fails before anything is written
+    chunk = chunk_size_for(plan, chunk, n_devices)
+    files.check_writable(out_dir)
+    state = prepare_state(plan, out_dir, chunk, fresh) if process_id == 0 else out_dir / STATE_DIR
+    if process_id != 0:
+        wait_for_path(state / "state.json")
+    if progress:
+        print(f"{plan.name}: {plan.total} rollouts in {len(plan.jobs)} jobs, chunks of {chunk} on {n_devices} "
+              f"device(s){f', process {process_id + 1}/{num_processes}' if num_processes > 1 else ''}",
+              file=sys.stderr, flush=True)
+    timing = run_chunks(plan, state, chunk, n_devices, process_id, num_processes, progress, share)
+    if process_id != 0:
+        return None
+    wait_for_chunks(plan, state, chunk)
+    columns = collect(plan, state, chunk)
+    info = manifest(plan, timing, time.perf_counter() - start, chunk, n_devices, num_processes)
+    write_results(plan, out_dir, columns, info)
+    shutil.rmtree(state, ignore_errors=True)
+    return info
+
+
+def wait_for_path(path: Path, timeout_s: float = 600.0) -> None:
+    """Wait until another process has created ``path``."""
+    start = time.perf_counter()
+    while not path.exists():
+        if time.perf_counter() - start > timeout_s:
+            raise cli.UsageError(f"{path}: not created by process 0 within {timeout_s:.0f} s")
+        time.sleep(0.1)
+
+
+def list_sweeps() -> str:
+    """The shipped sweeps, one per line with its description."""
+    return sweepdef.listing(sweepdef.shipped())
+
+
+def main(argv=None):
+    """Entry point of ``python -m tabjax.sweep``."""
+    parser = argparse.ArgumentParser(prog=cli.prog("sweep"), description=__doc__.splitlines()[0],
+                                     epilog="Sweep files are documented in docs/sweeps.md.")
+    parser.add_argument("name", nargs="?", default=DEFAULT_SWEEP,
+                        help=f"a shipped sweep (see --list) or a TOML file (default: {DEFAULT_SWEEP})")
+    cli.add_common(parser, "results/<NAME>")
+    parser.add_argument("--list", action="store_true", help="list the shipped sweeps and exit")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a key of the definition, e.g. base.final_time_s=5 or axis.friction.amplitude.linspace=[0,2,8]")
+    parser.add_argument("--chunk-size", type=int, default=DEFAULT_CHUNK, metavar="N",
+                        help=f"rollouts per compiled call (default {DEFAULT_CHUNK}); memory grows with it, not with the sweep")
+    parser.add_argument("--dtype", choices=("float32", "float64"), default=None, help="override base.dtype")
+    parser.add_argument("--devices", type=int, default=None, metavar="N", help="local devices to shard over (default: all)")
+    parser.add_argument("--fresh", action="store_true", help="discard chunks of an interrupted run")
+    parser.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                        help="jax.distributed coordinator: run as one process of a multi-process job")
+    parser.add_argument("--num-processes", type=int, default=1, metavar="N", help="processes in the job")
+    parser.add_argument("--process-id", type=int, default=0, metavar="I", help="this process's index")
+    args = parser.parse_args(argv)
+    if args.list:
+        print(list_sweeps())
+        return
+    if args.chunk_size < 1:
+        raise cli.UsageError(f"--chunk-size: must be an integer >= 1, got {args.chunk_size}")
+    if args.devices is not None and args.devices < 1:
+        raise cli.UsageError(f"--devices: must be an integer >= 1, got {args.devices}")
+    if not 0 <= args.process_id < max(args.num_processes, 1):
+        raise cli.UsageError(f"--process-id: must be in [0, {args.num_processes - 1}], got {args.process_id}")
+    quick = args.quick or cli.quick_from_env()
+    plan = sweepdef.resolve(args.name, quick=quick, overrides=sweepdef.parse_set(args.set), dtype=args.dtype)
+    out_dir = Path(args.out or Path("results") / plan.name)
+    files.check_writable(out_dir)
+    if args.num_processes > 1:
+        if not args.coordinator:
+            raise cli.UsageError("--num-processes > 1 needs --coordinator HOST:PORT")
+        import jax
+
+        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
+    info = run(plan, out_dir, args.chunk_size, args.devices, args.fresh, args.process_id, args.num_processes)
+    if info is not None:
+        print(f"wrote {out_dir}/metrics.csv, summary.json, manifest.json and {len(info['figures'])} figures: "
+              f"{plan.total} rollouts in {info['wall_time_s']:.1f} s (compile {info['compile_time_s']:.1f} s, "
+              f"{info['rollout_steps_per_s'] or 0:.3g} rollout-steps/s)")
+
+
+if __name__ == "__main__":
+    sys.exit(cli.main_wrapper(main))
