@@ -131,7 +131,7 @@ def test_check_passes_on_the_shipped_controller_and_fails_on_a_weakened_one():
     assert "margin check passed" in shipped.stdout
     # a thinner boundary layer: the in-layer gain a + b / Delta grows from 25 to 105, so the sampled
     # sliding loop tolerates a 4x shorter period
-    weakened = _check(*only, "set.afsmc.gains.boundary_layer=0.02")
+    weakened = _check(*only, "base.set.afsmc.gains.boundary_layer=0.02")
     assert weakened.returncode == 1
     assert "margin check failed: afsmc control_period_s" in weakened.stderr and "below the floor" in weakened.stderr
 

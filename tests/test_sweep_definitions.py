@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from tabjax.definitions import reading
 from tabjax.definitions import sweep as sweepdef
 from tabjax.definitions.sweep import DefinitionError
 
@@ -75,7 +76,7 @@ labels = ["ideal", "bd"]
 
 def test_set_overrides_and_quick(tmp_path):
     path = write(tmp_path)
-    plan = sweepdef.resolve(str(path), overrides=sweepdef.parse_set(
+    plan = sweepdef.resolve(str(path), overrides=reading.parse_set(
         ["axis.friction.amplitude.linspace=[0, 1, 2]", "base.final_time_s=0.2", "seed=5"]))
     assert plan.jobs[0].size == 12 and plan.seed == 5
     assert plan.jobs[0].params.timing.final_time_s == 0.2

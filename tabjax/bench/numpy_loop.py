@@ -34,7 +34,7 @@ def _accel(alpha, rate, mu, friction):
 
 
 class Metrics:
-    """The online metrics of SPEC section 7 (as tabjax.sim.metrics), vectorised over the batch."""
+    """The online metrics of tabjax.sim.metrics, vectorised over the batch."""
 
     def __init__(self, n, dtype, tf, target, alpha0):
         z = lambda: np.zeros(n, dtype)
@@ -139,7 +139,7 @@ LINEAR_LAWS = {
 
 
 def lqr_law(angle_deg=20.0, q_e=1.0, q_e_dot=20.0, r=0.01):
-    """The LQR gains from the closed-form Riccati solution (see tabjax/controllers/lqr.py)."""
+    """The LQR gains from the closed-form Riccati solution (see tabjax/model/controllers/lqr.py)."""
     m_star = Plant.ml2 / (3 * math.radians(angle_deg) ** 2)
     a0, b0 = -Plant.k_g / m_star, -1.0 / m_star
     beta = b0**2 / r

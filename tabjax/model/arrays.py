@@ -11,8 +11,8 @@ def materialize(tree):
     """The same values, computed once: XLA's CPU fusion duplicates cheap-looking producers (a
     sine, the whole control law) into every consumer fusion, and the loop body has dozens of
     consumers (one per carried value). A reduction ends a fusion, so x -> sum([x, 0]) (exact:
-    x + 0 = x) makes XLA write x once and read it back. Measured: 4x on a sine feeding six
-    outputs, see README "Performance"."""
+    x + 0 = x) makes XLA write x once and read it back; the bench (tabjax bench,
+    results/bench/bench.json) measures the effect, see docs/performance.md."""
     return jax.tree_util.tree_map(lambda x: jnp.sum(jnp.stack([x, jnp.zeros_like(x)]), axis=0, dtype=x.dtype), tree)
 
 

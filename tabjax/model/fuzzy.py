@@ -1,6 +1,6 @@
 """Normalised Gaussian fuzzy basis of the proposed controller (paper eq. 15 and 35).
 
-Inputs are alpha and alpha_dot in degrees and deg/s (SPEC section 3): 5 Gaussian sets per input,
+Inputs are alpha and alpha_dot in degrees and deg/s: 5 Gaussian sets per input,
 exp(-(x - centre)^2 / (2 sigma^2)), 25 product rules normalised by their sum. Because the
 normaliser of a product of per-input memberships factorises,
 

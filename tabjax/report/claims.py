@@ -1,4 +1,4 @@
-"""The paper's claims (SPEC section 6), judged from measured metrics and trajectories.
+"""The paper's five claims, judged from measured metrics and trajectories.
 
 Thresholds (stated so that a reader can disagree with them):
 - "reaches the target / converges within 3 s": settling_time_s <= 3 (band 0.3 deg);
@@ -53,8 +53,9 @@ def _verdict(flags) -> str:
 
 
 def evaluate(metrics: dict, trajectories: dict, final_time_s: float = 20.0) -> list[Claim]:
-    """Judge the five claims. metrics[experiment][controller] holds SPEC section 7 metrics;
-    trajectories[experiment][controller] holds arrays t, error_deg (decimated)."""
+    """Judge the five claims. metrics[experiment][controller] holds the metrics of
+    :mod:`tabjax.sim.metrics`; trajectories[experiment][controller] holds arrays t, error_deg
+    (decimated)."""
     m, tr = metrics, trajectories
     claims = []
 
@@ -131,5 +132,5 @@ def to_markdown(claims: list[Claim], header: str = "") -> str:
         lines += [f"## Claim {c.number}: {c.verdict}", "", c.text, "", "Measured:", ""]
         lines += [f"- {part}" for part in c.evidence.split("; ")]
         lines.append("")
-    lines.append("Thresholds are stated in `tabjax/claims.py`.")
+    lines.append("Thresholds are stated in `tabjax/report/claims.py`.")
     return "\n".join(lines) + "\n"

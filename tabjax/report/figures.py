@@ -1,13 +1,32 @@
-"""Figures (matplotlib, Agg backend): the paper's Figures 4-8 style responses."""
+"""Figures (matplotlib, PNG): the paper's Figures 4-8 style responses.
+
+Each figure is a :class:`matplotlib.figure.Figure` on its own Agg canvas, without pyplot: importing
+this module selects no global backend and keeps no figure registry."""
 from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+
+def _subplots(nrows: int = 1, ncols: int = 1, *, figsize=None, layout=None, **kw):
+    """(figure, axes) as ``plt.subplots`` gives them (``kw``: sharex, squeeze, gridspec_kw, ...),
+    on a new figure with its own Agg canvas."""
+    fig = Figure(figsize=figsize, layout=layout)
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(nrows, ncols, **kw)
+
+
+def save(fig: Figure, path: Path, dpi: int = 100, tight: bool = True) -> str:
+    """Write ``fig`` to ``path`` (PNG at ``dpi``; ``tight``: tight_layout first) and return the
+    file name."""
+    if tight:
+        fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    return Path(path).name
+
 
 CONTROLLER_STYLE = {
     "initial": dict(color="0.35", ls="-", lw=1.6, label="initial (paper) gains"),
@@ -23,7 +42,7 @@ def response_figure(path: Path, title: str, trajectories: dict, events=()) -> No
     """Three panels over time: alpha and reference [deg]; error e = alpha_d - alpha [deg];
     |e| on a log scale (shows residual errors the linear panel cannot). ``trajectories`` maps a
     controller name to arrays t, alpha_deg, alpha_ref_deg, error_deg."""
-    fig, axes = plt.subplots(3, 1, figsize=(9, 8.5), sharex=True, gridspec_kw=dict(height_ratios=[2.2, 1.3, 1.3]))
+    fig, axes = _subplots(3, 1, figsize=(9, 8.5), sharex=True, gridspec_kw=dict(height_ratios=[2.2, 1.3, 1.3]))
     first = next(iter(trajectories.values()))
     axes[0].plot(first["t"], first["alpha_ref_deg"], color="tab:blue", lw=2.2, label="reference")
     for name, tr in trajectories.items():
@@ -43,9 +62,7 @@ def response_figure(path: Path, title: str, trajectories: dict, events=()) -> No
     axes[0].legend(loc="best", fontsize=9, ncol=2)
     for ax in axes:
         ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save(fig, path, dpi=110)
 
 
 STATUS_COLORS = {"ok": "#4daf4a", "diverged": "#e41a1c", "left_model": "#984ea3", "nonfinite": "#000000"}
@@ -120,7 +137,7 @@ def heatmaps(path: Path, columns, mask, controllers, x, y, metric, x_log=False, 
     from matplotlib.colors import BoundaryNorm, ListedColormap
 
     n = len(controllers)
-    fig, axes = plt.subplots(1, n, figsize=(4.4 * n, 3.9), squeeze=False, sharey=True, layout="constrained")
+    fig, axes = _subplots(1, n, figsize=(4.4 * n, 3.9), squeeze=False, sharey=True, layout="constrained")
     for ax, c in zip(axes[0], controllers):
         xs, ys, z, failed = _grid(columns, mask & (columns["controller"] == c), x, y, metric)
         ex, ey = _edges(xs, x_log), _edges(ys, y_log)
@@ -145,13 +162,12 @@ def heatmaps(path: Path, columns, mask, controllers, x, y, metric, x_log=False, 
         bar = fig.colorbar(mesh, ax=axes[0].tolist(), ticks=range(len(STATUS_COLORS)))
         bar.ax.set_yticklabels(list(STATUS_COLORS))
     fig.suptitle(title or METRIC_LABELS.get(metric, metric), fontsize=11)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save(fig, path, tight=False)  # constrained layout
 
 
 def lines(path: Path, columns, mask, controllers, x, metric, x_log=False, title="") -> None:
     """The metric against one swept coordinate, a line per controller; failures marked x."""
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, ax = _subplots(figsize=(7, 4.2))
     for c in controllers:
         sel = mask & (columns["controller"] == c)
         xs, vals = _floats(columns[x][sel]), _floats(columns[metric][sel])
@@ -168,15 +184,13 @@ def lines(path: Path, columns, mask, controllers, x, metric, x_log=False, title=
     ax.set_title(title)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save(fig, path)
 
 
 def cdfs(path: Path, columns, mask, controllers, metric, title="") -> None:
     """Empirical CDFs of a metric over the ok rollouts, one curve per controller (log x when the
     values span decades); the legend gives each controller's success rate."""
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, ax = _subplots(figsize=(7, 4.2))
     spans_decades = False
     for c in controllers:
         sel = mask & (columns["controller"] == c)
@@ -198,9 +212,7 @@ def cdfs(path: Path, columns, mask, controllers, metric, title="") -> None:
     ax.set_title(title)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save(fig, path)
 
 
 def comparison(path: Path, columns, controllers, metric_names, title="") -> None:
@@ -209,7 +221,7 @@ def comparison(path: Path, columns, controllers, metric_names, title="") -> None
     from tabjax.report.stats import wilson_interval
 
     panels = 1 + len(metric_names)
-    fig, axes = plt.subplots(1, panels, figsize=(3.3 * panels, 3.6), squeeze=False)
+    fig, axes = _subplots(1, panels, figsize=(3.3 * panels, 3.6), squeeze=False)
     axes = axes[0]
     xs = np.arange(len(controllers))
     colors = [CONTROLLER_STYLE.get(c, {}).get("color", "0.4") for c in controllers]
@@ -243,9 +255,7 @@ def comparison(path: Path, columns, controllers, metric_names, title="") -> None
         ax.grid(True, axis="y", alpha=0.3)
     axes[1 if len(axes) > 1 else 0].legend(fontsize=8)
     fig.suptitle(title, fontsize=11)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save(fig, path)
 
 
 def sweep_figures(stage: Path, plan, columns) -> list[str]:
@@ -293,7 +303,7 @@ def sweep_figures(stage: Path, plan, columns) -> list[str]:
 
 def loss_curve(path: Path, losses, random_best, title="") -> None:
     """Training loss per Adam step, and the best random-search loss per candidate (same budget)."""
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, ax = _subplots(figsize=(7, 4.2))
     ax.plot(np.arange(len(losses)), losses, marker="o", ms=3, color="tab:orange", label="gradient (Adam)")
     if len(random_best):
         ax.plot(np.arange(1, len(random_best) + 1), random_best, color="0.4", ls="--", label="random search (best so far)")
@@ -305,15 +315,13 @@ def loss_curve(path: Path, losses, random_best, title="") -> None:
     ax.set_title(title)
     ax.grid(True, alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save(fig, path)
 
 
 def margin_figure(path: Path, name: str, description: str, unit: str, per_controller: dict) -> None:
     """Pass/fail of every tested perturbation, one row per controller; the margin marked."""
     controllers = list(per_controller)
-    fig, ax = plt.subplots(figsize=(8, 0.9 + 0.75 * len(controllers)))
+    fig, ax = _subplots(figsize=(8, 0.9 + 0.75 * len(controllers)))
     positive = True
     for row, c in enumerate(controllers):
         r = per_controller[c]
@@ -336,15 +344,13 @@ def margin_figure(path: Path, name: str, description: str, unit: str, per_contro
     ax.set_xlabel(f"{description} [{unit}]  (green: every rollout meets the spec; red: some do not)")
     ax.set_title(f"margin: {name}")
     ax.grid(True, axis="x", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save(fig, path)
 
 
 def worst_responses(path: Path, name: str, metric: str, per_controller: dict) -> None:
     """One panel per controller: the response at the nominal point and at the worst member found."""
     ctrls = list(per_controller)
-    fig, axes = plt.subplots(len(ctrls), 1, figsize=(9, 2.6 * len(ctrls) + 0.6), sharex=True, squeeze=False)
+    fig, axes = _subplots(len(ctrls), 1, figsize=(9, 2.6 * len(ctrls) + 0.6), sharex=True, squeeze=False)
     for ax, c in zip(axes[:, 0], ctrls):
         nominal, worst = per_controller[c]["nominal"], per_controller[c]["worst"]
         ax.plot(nominal["t"], nominal["alpha_ref_deg"], color="tab:blue", lw=2.0, label="reference")
@@ -355,15 +361,13 @@ def worst_responses(path: Path, name: str, metric: str, per_controller: dict) ->
         ax.legend(loc="best", fontsize=8)
     axes[-1, 0].set_xlabel("time [s]")
     axes[0, 0].set_title(f"{name}: nominal vs worst-case response (float64 re-simulation)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save(fig, path)
 
 
 def search_vs_monte_carlo(path: Path, metric: str, per_controller: dict) -> None:
     """Worst metric found against rollouts spent: gradient search vs Monte Carlo (failures at the top)."""
     ctrls = list(per_controller)
-    fig, axes = plt.subplots(1, len(ctrls), figsize=(4.2 * len(ctrls), 3.6), squeeze=False)
+    fig, axes = _subplots(1, len(ctrls), figsize=(4.2 * len(ctrls), 3.6), squeeze=False)
     for ax, c in zip(axes[0], ctrls):
         search, starts, mc = per_controller[c]
         xs = np.arange(1, len(search) + 1) * starts
@@ -380,16 +384,14 @@ def search_vs_monte_carlo(path: Path, metric: str, per_controller: dict) -> None
         ax.set_title(c)
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save(fig, path)
 
 
 def sensitivity_ranking(path: Path, metric: str, rows: list, top: int = 10) -> None:
     """Horizontal bars per controller: median |normalised sensitivity| of ``metric`` over the
     Monte Carlo set, with the 10-90 % range of the signed values as whiskers."""
     ctrls = list(dict.fromkeys(r["controller"] for r in rows))
-    fig, axes = plt.subplots(1, len(ctrls), figsize=(4.6 * len(ctrls), 0.35 * top + 1.6), squeeze=False)
+    fig, axes = _subplots(1, len(ctrls), figsize=(4.6 * len(ctrls), 0.35 * top + 1.6), squeeze=False)
     for ax, c in zip(axes[0], ctrls):
         sel = [r for r in rows if r["controller"] == c and r["metric"] == metric][:top][::-1]
         y = np.arange(len(sel))
@@ -404,6 +406,4 @@ def sensitivity_ranking(path: Path, metric: str, rows: list, top: int = 10) -> N
         ax.set_xlabel(f"|normalised sensitivity| of {metric}")
         ax.set_title(c)
         ax.grid(True, axis="x", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save(fig, path)

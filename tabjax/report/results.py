@@ -94,7 +94,7 @@ def _column(name: str, values: list[str]) -> np.ndarray:
 
 
 def load(name_or_dir: str | Path, results_dir: Optional[Path] = None) -> SweepResults:
-    """The outputs of ``python -m tabjax.sweep NAME`` from results/NAME (or any directory)."""
+    """The outputs of ``tabjax sweep NAME`` from results/NAME (or any directory)."""
     path = Path(name_or_dir)
     if not (path / "metrics.csv").exists():
         path = Path(results_dir or RESULTS_DIR) / str(name_or_dir)

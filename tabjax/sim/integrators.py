@@ -133,8 +133,8 @@ def _value_and_jacobians(f, t, y):
     from one linearisation in (y, t) and one tangent evaluation per column, each materialized.
     Lists, not arrays: an (n, n) Jacobian from a vmapped tangent and a ravelled state is
     assembled by a concatenation, which XLA's CPU backend emits as one kernel that re-evaluates
-    the fused tangent computation for every entry (measured, PID ROS2 loop on a sinusoid:
-    5.1e7 -> 7.8e7 rollout-steps/s, 1.03e8 with the entries materialized)."""
+    the fused tangent computation for every entry; a list of materialized scalars computes each
+    entry once (docs/performance.md; the bench, results/bench/bench.json, measures it)."""
     leaves, treedef = jax.tree_util.tree_flatten(y)
     if any(jnp.ndim(x) for x in leaves):
         raise ValueError("implicit integrators: every state leaf must be a scalar per rollout")

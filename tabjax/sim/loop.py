@@ -20,6 +20,7 @@ its metrics stop accumulating and never produce NaN.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any, NamedTuple, Optional
 
@@ -173,7 +174,7 @@ class LoopConfig:
 
     @property
     def metric_names(self) -> tuple:
-        """The SPEC section 7 metrics that apply to this structure."""
+        """The metrics (:mod:`tabjax.sim.metrics`) that apply to this structure."""
         skip = set()
         if not references.get(self.reference).is_step:
             skip.add("overshoot_deg")
@@ -233,7 +234,7 @@ class Trajectory(NamedTuple):
 class RolloutResult(NamedTuple):
     """metrics: {name: value} in reporting units (deg, s, N); status: code of STATUS_NAMES;
     trajectory: a Trajectory or None; final_flow: the last valid plant state; diagnostics:
-    {name: value} beyond SPEC section 7 (``max_abs_rate_deg_s``: the peak |alpha_dot|)."""
+    {name: value} beyond the metrics (``max_abs_rate_deg_s``: the peak |alpha_dot|)."""
 
     metrics: dict
     status: Any
@@ -494,10 +495,12 @@ def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
     return RolloutResult(values, carry.status, trajectory, Flow(flow.alpha, flow.alpha_dot), diagnostics)
 
 
-rollout = jax.jit(_rollout, static_argnums=0)
-rollout.__doc__ = """Jitted rollout(config, params) -> RolloutResult; config static, params any pytree of
-values (new values never recompile). A float64 config needs JAX's 64-bit mode (ValueError when it
-is traced without: see tabjax.sim.runtime); :func:`simulate` enables it for the call."""
+@functools.partial(jax.jit, static_argnums=0)
+def rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
+    """Jitted rollout(config, params) -> RolloutResult; config static, params any pytree of
+    values (new values never recompile). A float64 config needs JAX's 64-bit mode (ValueError when
+    it is traced without: see tabjax.sim.runtime); :func:`simulate` enables it for the call."""
+    return _rollout(cfg, params)
 
 
 def simulate(cfg: LoopConfig, params: Params) -> RolloutResult:

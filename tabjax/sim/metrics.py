@@ -1,4 +1,4 @@
-"""Metrics of SPEC section 7, accumulated online in the scan carry (memory O(1) per rollout).
+"""The rollout metrics, accumulated online in the scan carry (memory O(1) per rollout).
 
 Every sample k (time t_k = k T, k = 0 .. n-1, T the control period, or the integration step of
 continuous loops) contributes with weight T (left rectangle rule; exact for the zero-order-held
@@ -58,9 +58,8 @@ class MetricSettings(NamedTuple):
 
 SUMS = ("iae", "ise", "itae", "final_abs_sum", "effort", "tv_u")
 # The sums accumulate in float64 whatever the rollout's dtype: a float32 sum of 1e6 small terms
-# would drift by up to ~1e-2 relative. Measured against float32 Kahan sums (AFSMC float32,
-# 2 cores, every metric): 3.8-3.9e7 -> 4.6-4.7e7 rollout-steps/s at 1024 rows, +2-4 % at 4096
-# and 65536 (six carried values fewer, and no compensation arithmetic).
+# would drift by up to ~1e-2 relative. A float64 sum also costs less than a compensated float32
+# (Kahan) sum: six carried values fewer and no compensation arithmetic (docs/performance.md).
 SUM_DTYPE = jnp.float64
 
 

@@ -29,161 +29,15 @@ from tabjax import cli
 from tabjax.report import files
 from tabjax.sim import experiments
 from tabjax.model import linear
-from tabjax.definitions import sweep as sweepdef
+from tabjax.definitions import reading, schema
+from tabjax.definitions.margins import (  # noqa: F401  (the study's public names)
+    BY_NAME, DEFINITION, MARGINS, Margin, Plan, resolve,
+)
 from tabjax.sim import batch
 from tabjax.sim.loop import get_leaf
-from tabjax.definitions.sweep import DefinitionError, _check_keys, _choice
 
-DEFINITION = sweepdef.SWEEPS_DIR / "margins.toml"
 DEFAULT_OUT = Path("results") / "margins"
 BASELINE = DEFAULT_OUT / "baseline.json"
-
-
-@dataclasses.dataclass(frozen=True)
-class Margin:
-    """A perturbation: its leaf, the direction in which it gets worse, its search limit."""
-
-    name: str
-    description: str
-    leaf: str
-    direction: int          # +1: larger is worse, -1: smaller is worse
-    limit: float
-    unit: str
-    relative: bool = True
-    integer: bool = False
-    sampled: bool = False   # needs the sampled form of continuous-time laws
-
-
-MARGINS = (
-    Margin("control_period_s", "largest control period T", "timing.control_period_s", +1, 1e-2, "s",
-           relative=False, sampled=True),
-    Margin("mass_ratio_lower", "smallest true/nominal mass ratio", "plant.m", -1, 1e-3, "ratio"),
-    Margin("mass_ratio_upper", "largest true/nominal mass ratio", "plant.m", +1, 1e3, "ratio"),
-    Margin("modulus_ratio", "largest true/nominal modulus ratio", "plant.E", +1, 1e8, "ratio"),
-    Margin("friction_scale", "largest friction amplitude scale", "friction.amplitude", +1, 1e3, "ratio"),
-    Margin("gain_scale_lower", "smallest actuator gain scale k", "actuator.gain", -1, 1e-3, "ratio"),
-    Margin("gain_scale_upper", "largest actuator gain scale k", "actuator.gain", +1, 1e3, "ratio"),
-    Margin("delay_s", "largest added actuator delay", "actuator.delay_steps", +1, 256, "s",
-           relative=False, integer=True, sampled=True),
-)
-BY_NAME = {m.name: m for m in MARGINS}
-
-TOP_KEYS = {"description": str, "controllers": list, "experiments": list, "final_time_s": (int, float),
-            "dtype": str, "spec": dict, "search": dict, "settings": dict, "sampled": dict, "set": dict,
-            "limits": dict, "lyapunov": dict, "margins": list, "check": dict, "quick": dict}
-SPEC_KEYS = {"settling_time_s": (int, float), "overshoot_deg": (int, float), "final_error_deg": (int, float)}
-SEARCH_KEYS = {"points": int, "rounds": int}
-CHECK_KEYS = {"tolerance": (int, float)}
-LYAP_KEYS = {"eta": (int, float), "after_s": (int, float)}
-
-
-@dataclasses.dataclass
-class Plan:
-    """A resolved margins definition."""
-
-    definition: dict
-    source: str
-    controllers: list
-    experiments: list
-    final_time_s: float
-    dtype: str
-    specs: dict             # controller -> {metric: bound}
-    points: int
-    rounds: int
-    settings: dict          # controller -> Settings (their own loop)
-    sampled: dict           # controller -> Settings (sampled form, for T and delay)
-    sampled_tf: dict        # controller -> horizon of the sampled form's margins [s]
-    fixed: dict             # controller -> {leaf: value}
-    limits: dict            # margin -> limit override
-    lyapunov: dict
-    margins: list
-    tolerance: float
-    quick: bool
-
-
-def resolve(path: Path = DEFINITION, *, quick: bool = False, overrides=()) -> Plan:
-    """Parse and validate margins.toml (one-line DefinitionError on bad input)."""
-    source, d = sweepdef.read_definition(path, overrides)
-    return sweepdef.in_source(source, _resolve, source, d, quick)
-
-
-def _flatten(table: dict, prefix: str = "") -> dict:
-    """{"gains": {"a": 1}} and {"gains.a": 1} both -> {"gains.a": 1} (--set writes nested keys)."""
-    out = {}
-    for key, value in table.items():
-        path = f"{prefix}{key}"
-        if isinstance(value, dict):
-            out.update(_flatten(value, path + "."))
-        else:
-            out[path] = value
-    return out
-
-
-def _resolve(source, d, quick) -> Plan:
-    _check_keys("top level", d, TOP_KEYS)
-    ctrls = d.get("controllers", ["afsmc", "pid", "smpi", "lqr"])
-    for c in ctrls:
-        _choice("controllers", c, list(experiments.controllers.CONTROLLERS))
-    exps = d.get("experiments", ["tracking_step"])
-    if not exps:
-        raise DefinitionError("experiments: name at least one experiment")
-    for e in exps:
-        _choice("experiments", e, list(experiments.EXPERIMENTS))
-    tf = float(d.get("final_time_s", 5.0))
-    if not tf > 0:
-        raise DefinitionError(f"final_time_s: must be > 0, got {tf:g}")
-    dtype = d.get("dtype", "float64")
-    _choice("dtype", dtype, ("float32", "float64"))
-    spec_table = d.get("spec", {})
-    specs = {}
-    base_spec = {k: v for k, v in spec_table.items() if not isinstance(v, dict)}
-    _check_keys("spec", base_spec, SPEC_KEYS)
-    for c in ctrls:
-        own = spec_table.get(c, {})
-        if not isinstance(own, dict):
-            raise DefinitionError(f"spec.{c}: must be a table")
-        _check_keys(f"spec.{c}", own, SPEC_KEYS)
-        specs[c] = {**base_spec, **own}
-    for key in spec_table:
-        if isinstance(spec_table[key], dict):
-            _choice("spec", key, list(experiments.controllers.CONTROLLERS))
-    search = d.get("search", {})
-    _check_keys("search", search, SEARCH_KEYS)
-    points, rounds = search.get("points", 8), search.get("rounds", 3)
-    if points < 2 or rounds < 1:
-        raise DefinitionError(f"search: points must be >= 2 and rounds >= 1, got {points}, {rounds}")
-    quick_table = d.get("quick", {})
-    if quick:
-        rounds = min(rounds, int(quick_table.get("rounds", 1)))
-        tf = min(tf, float(quick_table.get("final_time_s", tf)))
-    settings, sampled, fixed, sampled_tf = {}, {}, {}, {}
-    for c in ctrls:
-        base = {"settings": d.get("settings", {})}
-        settings[c] = sweepdef._base_settings("", base, c, dtype, "ideal")
-        table = d.get("sampled", {}).get(c)
-        if settings[c].loop == "sampled":
-            sampled[c] = settings[c]
-        elif table is not None:
-            _check_keys(f"sampled.{c}", table, {**sweepdef.SETTINGS_KEYS, "final_time_s": (int, float)})
-            sampled[c] = experiments.Settings(float(table["control_period_s"]),
-                                              float(table.get("plant_step_s", table["control_period_s"])),
-                                              table.get("integrator", "semi_implicit_euler"), "sampled", dtype)
-            if "final_time_s" in table:
-                sampled_tf[c] = min(float(table["final_time_s"]), tf)
-        fixed[c] = _flatten(d.get("set", {}).get(c, {}))
-    limits = dict(d.get("limits", {}))
-    for key, value in limits.items():
-        _choice("limits", key, list(BY_NAME))
-    names = d.get("margins", [m.name for m in MARGINS])
-    for n in names:
-        _choice("margins", n, list(BY_NAME))
-    lyap = d.get("lyapunov", {})
-    _check_keys("lyapunov", lyap, LYAP_KEYS)
-    check = d.get("check", {})
-    _check_keys("check", check, CHECK_KEYS)
-    return Plan(d, source, ctrls, exps, tf, dtype, specs, points, rounds, settings, sampled, sampled_tf, fixed, limits,
-                {"eta": float(lyap.get("eta", 0.01)), "after_s": float(lyap.get("after_s", 1.0))},
-                [BY_NAME[n] for n in names], float(check.get("tolerance", 0.1)), quick)
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -196,7 +50,7 @@ def _problem(plan: Plan, controller: str, settings, tf: float, max_delay: int = 
     structure = experiments.batch_structure(plan.experiments)
     cfg, params = experiments.build(structure, controller, settings, final_time_s=tf)
     cfg = dataclasses.replace(cfg, max_delay_steps=max_delay, lyapunov=lyapunov)
-    params = sweepdef._apply_fixed(params, plan.fixed.get(controller, {}))
+    params = schema.apply_fixed("base.set", params, plan.fixed.get(controller, {}))
     params = params._replace(metrics=params.metrics._replace(reaching_rate_eta=plan.lyapunov["eta"],
                                                              lyapunov_after_s=plan.lyapunov["after_s"]))
     return cfg, params, experiments.batch_rows(plan.experiments, structure, controller)
@@ -359,7 +213,7 @@ def linear_margins(plan: Plan) -> dict:
     out = {}
     for c in plan.controllers:
         if c in linear.LINEAR_CONTROLLERS:
-            params = sweepdef._apply_fixed(experiments.build("tracking_step", c)[1], plan.fixed.get(c, {}))
+            params = schema.apply_fixed("base.set", experiments.build("tracking_step", c)[1], plan.fixed.get(c, {}))
             out[c] = linear.comparator_margins(c, params.gains, params.plant)
     return out
 
@@ -488,7 +342,7 @@ def main(argv=None):
                         help="override a key of the definition, e.g. set.afsmc.gains.boundary_layer=0.02")
     args = parser.parse_args(argv)
     quick = args.quick or cli.quick_from_env()
-    plan = resolve(Path(args.definition), quick=quick, overrides=sweepdef.parse_set(args.set))
+    plan = resolve(Path(args.definition), quick=quick, overrides=reading.parse_set(args.set))
     out_dir = Path(args.out or DEFAULT_OUT)
     baseline = None
     if args.check:

@@ -31,6 +31,7 @@ from tabjax import cli
 from tabjax.sim import metrics
 from tabjax.report import figures as plots, stats, files
 from tabjax.model import references
+from tabjax.definitions import reading
 from tabjax.definitions import sweep as sweepdef
 from tabjax.model.controllers import switch
 from tabjax.sim import batch
@@ -463,7 +464,7 @@ def wait_for_path(path: Path, timeout_s: float = 600.0) -> None:
 
 def list_sweeps() -> str:
     """The shipped sweeps, one per line with its description."""
-    return sweepdef.listing(sweepdef.shipped())
+    return reading.listing("sweep")
 
 
 def main(argv=None):
@@ -496,7 +497,7 @@ def main(argv=None):
     if not 0 <= args.process_id < max(args.num_processes, 1):
         raise cli.UsageError(f"--process-id: must be in [0, {args.num_processes - 1}], got {args.process_id}")
     quick = args.quick or cli.quick_from_env()
-    plan = sweepdef.resolve(args.name, quick=quick, overrides=sweepdef.parse_set(args.set), dtype=args.dtype)
+    plan = sweepdef.resolve(args.name, quick=quick, overrides=reading.parse_set(args.set), dtype=args.dtype)
     out_dir = Path(args.out or Path("results") / plan.name)
     files.check_writable(out_dir)
     if args.num_processes > 1:

@@ -24,236 +24,24 @@ is any gains leaf, so the comparators' gains are tuned by the same machinery.
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
-import hashlib
 import json
 import math
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from tabjax import cli
-from tabjax.sim import experiments
 from tabjax.report import figures as plots, stats, files
-from tabjax.definitions import sweep as sweepdef
+from tabjax.definitions import reading
+from tabjax.definitions.tune import Problem, resolve
 from tabjax.sim import batch
 from tabjax.sim.loop import get_leaf, rollout, set_leaf
-from tabjax.definitions.sweep import DefinitionError, _check_keys, _choice
 
-TOP_KEYS = {"description": str, "controller": str, "seed": int, "base": dict, "train": dict, "heldout": dict,
-            "objective": dict, "params": dict, "optimizer": dict, "random_search": dict, "quick": dict}
-SET_KEYS = {"count": int, "seed": int, "axis": list}
-OBJECTIVE_KEYS = {"metric": str, "cvar_weight": (int, float), "cvar_level": (int, float),
-                  "overshoot_weight": (int, float), "effort_weight": (int, float),
-                  "chattering_weight": (int, float), "invalid_weight": (int, float)}
-PARAMS_KEYS = {"tune": list, "fuzzy": bool}
-OPTIMIZER_KEYS = {"steps": int, "learning_rate": (int, float), "clip_norm": (int, float), "schedule": str,
-                  "checkpoint_every": int, "gradient": str}
-GRADIENT_MODES = ("auto", "forward", "reverse")
-# auto: forward mode up to this many tuned scalars, reverse mode above. Forward mode pushes one
-# tangent per scalar through the scan alongside the primal (vmapped, so the primal runs once);
-# reverse mode stores the carry (checkpointed) and walks the scan back. Measured on
-# sweeps/tune_afsmc.toml (16 rollouts x 40000 steps, 2 cores), value and gradient over the
-# forward time: 5 scalars 3.8x forward mode vs 6.8x reverse; 17 scalars (with the fuzzy sets)
-# 7.9x vs 9.8x (before the small-loop XLA flag of tabjax/__init__.py; with it, 5 scalars
-# measure 2.4-2.5x vs 7.4-8.2x). Forward mode's cost grows with the count, reverse mode's does not.
-FORWARD_MODE_MAX_SCALARS = 20
-RANDOM_KEYS = {"log_range": list}
-QUICK_KEYS = {"final_time_s": (int, float), "train_count": int, "heldout_count": int, "steps": int}
-METRICS = ("itae", "ise", "iae")
-FUZZY_LEAVES = ("gains.fuzzy.alpha_centres_deg", "gains.fuzzy.alpha_sigma_deg",
-                "gains.fuzzy.rate_centres_deg_s", "gains.fuzzy.rate_sigma_deg_s")
 STATE_FILE = ".tune_state.npz"
 DEFAULT_OUT = Path("results") / "tune"
-
-
-@dataclasses.dataclass
-class Problem:
-    """A resolved tuning definition."""
-
-    name: str
-    source: str
-    definition: dict
-    digest: str
-    controller: str
-    cfg: Any
-    params: Any
-    train: list            # (leaf, values) assignments, batch axis first
-    train_coords: dict
-    heldout: list
-    heldout_coords: dict
-    leaves: list           # tuned leaf paths
-    transforms: dict       # leaf -> "log" | "identity"
-    objective: dict
-    optimizer: dict
-    random_log_range: tuple
-    seed: int
-    quick: bool
-
-
-def locate(name_or_path: str) -> tuple[str, Path]:
-    """(name, file) of a shipped tuning definition (sweeps/tune_*.toml) or a TOML path."""
-    return sweepdef.locate_prefixed(name_or_path, "tune_", "tuning problem")
-
-
-def shipped() -> dict[str, Path]:
-    """Shipped tuning problems -> files."""
-    return sweepdef.shipped_prefixed("tune_")
-
-
-def _draw(where, table, params, cfg, default_seed, quick_count):
-    _check_keys(where, table, SET_KEYS)
-    count = table.get("count")
-    if not isinstance(count, int) or count < 1:
-        raise DefinitionError(f"{where}.count: must be an integer >= 1, got {count!r}")
-    if quick_count is not None:
-        count = min(count, quick_count)
-    seed = table.get("seed", default_seed)
-    axes = [sweepdef._parse_axis(f"{where}.axis[{i}]", ax, params, "zip", count)
-            for i, ax in enumerate(table.get("axis", []))]
-    if any(not ax.random for ax in axes):
-        raise DefinitionError(f"{where}.axis: training and held-out sets take random samplers "
-                              f"({', '.join(sweepdef.RANDOM_SAMPLERS)})")
-    coords = sweepdef._combine(where, axes, "zip", np.random.default_rng(seed))
-    return sweepdef._assignments(axes, coords, params, cfg), coords, count
-
-
-def resolve(name_or_path: str, *, quick: bool = False, overrides=(), steps=None, lr=None, seed=None) -> Problem:
-    """Parse and validate a tuning definition (one-line DefinitionError on bad input)."""
-    name, path = locate(name_or_path)
-    source, d = sweepdef.read_definition(path, overrides)
-    if steps is not None:
-        d.setdefault("optimizer", {})["steps"] = steps
-    if lr is not None:
-        d.setdefault("optimizer", {})["learning_rate"] = lr
-    if seed is not None:
-        d["seed"] = seed
-    return sweepdef.in_source(source, _resolve, name, source, d, quick)
-
-
-def _number(where, value, lo=None, hi=None, lo_open=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise DefinitionError(f"{where}: must be a finite number, got {value!r}")
-    if lo is not None and (value <= lo if lo_open else value < lo):
-        raise DefinitionError(f"{where}: must be {'>' if lo_open else '>='} {lo:g}, got {value:g}")
-    if hi is not None and value > hi:
-        raise DefinitionError(f"{where}: must be <= {hi:g}, got {value:g}")
-    return float(value)
-
-
-def _resolve(name, source, d, quick) -> Problem:
-    _check_keys("top level", d, TOP_KEYS)
-    if "description" not in d:
-        raise DefinitionError("description: missing (a one-line description)")
-    controller = d.get("controller", "afsmc")
-    _choice("controller", controller, list(experiments.controllers.CONTROLLERS))
-    seed = d.get("seed", 0)
-    if seed < 0:
-        raise DefinitionError(f"seed: must be an integer >= 0, got {seed}")
-    quick_cfg = {"final_time_s": 1.0, "train_count": 4, "heldout_count": 16, "steps": 3}
-    _check_keys("quick", d.get("quick", {}), QUICK_KEYS)
-    quick_cfg.update(d.get("quick", {}))
-    base = d.get("base", {})
-    _check_keys("base", base, sweepdef.BASE_KEYS)
-    exp_name = base.get("experiment", "tracking_step")
-    _choice("base.experiment", exp_name, list(experiments.EXPERIMENTS))
-    exp = experiments.get(exp_name)
-    dtype = base.get("dtype", "float64")
-    _choice("base.dtype", dtype, ("float32", "float64"))
-    accel = base.get("accel_measurement", "ideal")
-    tf = float(base.get("final_time_s", exp.final_time_s))
-    if quick:
-        tf = min(tf, float(quick_cfg["final_time_s"]))
-    settings = sweepdef._base_settings("base", base, controller, dtype, accel)
-    noisy = bool(base.get("sensor_noise", False)) and settings.loop == "sampled"
-    cfg, params = experiments.build(exp, controller, settings, final_time_s=tf, sensor_noise=noisy)
-    params = sweepdef._apply_fixed(params, base.get("set", {}))
-
-    opt = d.get("optimizer", {})
-    _check_keys("optimizer", opt, OPTIMIZER_KEYS)
-    steps = opt.get("steps", 60)
-    if not isinstance(steps, int) or steps < 1:
-        raise DefinitionError(f"optimizer.steps: must be an integer >= 1, got {steps!r}")
-    if quick:
-        steps = min(steps, quick_cfg["steps"])
-    schedule = opt.get("schedule", "cosine")
-    _choice("optimizer.schedule", schedule, ("cosine", "constant"))
-    every = opt.get("checkpoint_every", max(1, int(math.sqrt(cfg.n_steps))))
-    if not isinstance(every, int) or every < 0:
-        raise DefinitionError(f"optimizer.checkpoint_every: must be an integer >= 0, got {every!r}")
-    gradient = opt.get("gradient", "auto")
-    _choice("optimizer.gradient", gradient, GRADIENT_MODES)
-    optimizer = {"steps": steps, "schedule": schedule,
-                 "learning_rate": _number("optimizer.learning_rate", opt.get("learning_rate", 0.05), 0, lo_open=True),
-                 "clip_norm": _number("optimizer.clip_norm", opt.get("clip_norm", 1.0), 0, lo_open=True),
-                 "checkpoint_every": every}
-
-    obj = d.get("objective", {})
-    _check_keys("objective", obj, OBJECTIVE_KEYS)
-    metric = obj.get("metric", "itae")
-    _choice("objective.metric", metric, METRICS)
-    objective = {
-        "metric": metric,
-        "cvar_weight": _number("objective.cvar_weight", obj.get("cvar_weight", 1.0), 0),
-        "cvar_level": _number("objective.cvar_level", obj.get("cvar_level", 0.9), 0, 1),
-        "overshoot_weight": _number("objective.overshoot_weight", obj.get("overshoot_weight", 1.0), 0),
-        "effort_weight": _number("objective.effort_weight", obj.get("effort_weight", 0.0), 0),
-        "chattering_weight": _number("objective.chattering_weight", obj.get("chattering_weight", 0.0), 0),
-        "invalid_weight": _number("objective.invalid_weight", obj.get("invalid_weight", 10.0), 0),
-    }
-    if objective["overshoot_weight"] and "overshoot_deg" not in cfg.metric_names:
-        raise DefinitionError("objective.overshoot_weight: the experiment's reference has no overshoot (not a step); set 0")
-
-    par = d.get("params", {})
-    _check_keys("params", par, PARAMS_KEYS)
-    leaves = list(par.get("tune", []))
-    if par.get("fuzzy", False):
-        leaves += [leaf for leaf in FUZZY_LEAVES if leaf not in leaves]
-    if not leaves:
-        raise DefinitionError("params.tune: name at least one gains leaf to tune, e.g. ['gains.a']")
-    transforms = {}
-    for leaf in leaves:
-        if not isinstance(leaf, str) or not leaf.startswith("gains."):
-            raise DefinitionError(f"params.tune: {leaf!r} is not a gains leaf (tuned leaves start with 'gains.')")
-        try:
-            value = np.asarray(get_leaf(params, leaf), float)
-        except ValueError as exc:
-            raise DefinitionError(f"params.tune: {exc}") from None
-        transforms[leaf] = "identity" if "centres" in leaf else "log"
-        if transforms[leaf] == "log" and np.any(value <= 0):
-            raise DefinitionError(f"params.tune: {leaf} = {value} must be > 0 to be tuned in log space")
-    scalars = sum(int(np.size(get_leaf(params, leaf))) for leaf in leaves)
-    if gradient == "auto":
-        gradient = "forward" if scalars <= FORWARD_MODE_MAX_SCALARS else "reverse"
-    if gradient == "forward":  # no stored trajectory to rematerialise
-        every = optimizer["checkpoint_every"] = 0
-    optimizer.update(gradient=gradient, tuned_scalars=scalars)
-    cfg = dataclasses.replace(cfg, checkpoint_every=every)
-
-    qc = quick_cfg["train_count"] if quick else None
-    train, train_coords, _ = _draw("train", d.get("train", {"count": 8}), params, cfg, seed, qc)
-    held_table = copy.deepcopy(d.get("heldout", {}))
-    held_table.setdefault("axis", d.get("train", {}).get("axis", []))
-    held_table.setdefault("count", 64)
-    held_table.setdefault("seed", seed + 1000)
-    if held_table["seed"] == d.get("train", {}).get("seed", seed):
-        raise DefinitionError("heldout.seed: must differ from the training seed (held-out data must be new)")
-    heldout, heldout_coords, _ = _draw("heldout", held_table, params, cfg, seed + 1000,
-                                       quick_cfg["heldout_count"] if quick else None)
-    rs = d.get("random_search", {})
-    _check_keys("random_search", rs, RANDOM_KEYS)
-    log_range = rs.get("log_range", [0.2, 5.0])
-    lo, hi = (_number("random_search.log_range", v, 0, lo_open=True) for v in log_range)
-    if lo >= hi:
-        raise DefinitionError(f"random_search.log_range: low {lo:g} must be < high {hi:g}")
-    canonical = json.dumps({"definition": d, "quick": quick}, sort_keys=True, default=str)
-    digest = hashlib.sha256(canonical.encode()).hexdigest()[:16]
-    return Problem(name, source, d, digest, controller, cfg, params, train, train_coords, heldout, heldout_coords,
-                   leaves, transforms, objective, optimizer, (lo, hi), seed, quick)
 
 
 # ----------------------------------------------------------------------------- the objective
@@ -610,7 +398,7 @@ def main(argv=None):
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")
     args = parser.parse_args(argv)
     if args.list:
-        print(sweepdef.listing(shipped()))
+        print(reading.listing("tune"))
         return
     cli.check_definition_args(args, "tuning problem")
     if args.steps is not None and args.steps < 1:
@@ -618,7 +406,7 @@ def main(argv=None):
     if args.lr is not None and not (math.isfinite(args.lr) and args.lr > 0):
         raise cli.UsageError(f"--lr: must be a positive number, got {args.lr}")
     quick = args.quick or cli.quick_from_env()
-    problem = resolve(args.name, quick=quick, overrides=sweepdef.parse_set(args.set), steps=args.steps,
+    problem = resolve(args.name, quick=quick, overrides=reading.parse_set(args.set), steps=args.steps,
                       lr=args.lr, seed=args.seed)
     out_dir = Path(args.out or DEFAULT_OUT / problem.name)
     files.check_writable(out_dir)

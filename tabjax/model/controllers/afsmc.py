@@ -85,8 +85,7 @@ def step(gains: AFSMCGains, nominal, state: AFSMCState, meas, ref, period_s):
     e, e_dot = tracking_errors(meas, ref)
     s = sliding_surface(gains, e, e_dot)
     # computed once each (materialize): otherwise XLA recomputes the basis inside each of the 25
-    # weight updates and theta^T phi inside each consumer of mu (AFSMC float32 at 2048 rows per
-    # core: 105 -> 60 us per sample)
+    # weight updates and theta^T phi inside each consumer of mu
     phi_alpha, phi_rate = materialize(basis_factor_lists(gains.fuzzy, meas.alpha, meas.alpha_dot))
     fuzzy_term = materialize(_fuzzy_term(state.theta, phi_alpha, phi_rate))
     f_hat = friction_estimate(nominal, state.mu_prev, meas.alpha, meas.alpha_dot, meas.alpha_ddot)
@@ -95,7 +94,7 @@ def step(gains: AFSMCGains, nominal, state: AFSMCState, meas, ref, period_s):
     # + 0 theta^T phi, an ordering and not a derivative (exact while theta^T phi is finite; a
     # member where it is not has failed): XLA orders kernels by data only, so the update of the
     # weights now runs after theta^T phi has read them and writes them in place, instead of
-    # copying all 25 every sample (34 -> 9 copies per step; 16384 rows 6.3-7.1e7 -> 7.8-8.5e7)
+    # copying all 25 every sample
     rate = materialize(period_s * gains.L * s + 0.0 * lax.stop_gradient(fuzzy_term))
     phi = [p * q for p in phi_alpha for q in phi_rate]  # row-major, as theta
     theta = tuple(w + rate * phi_ij for w, phi_ij in zip(state.theta, phi))

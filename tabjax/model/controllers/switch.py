@@ -3,9 +3,9 @@
 A sweep runs each of its controllers as its own job. The paper's comparators are continuous
 laws of a few operations each, integrated with the plant by the same ROS2 loop, so most of each
 job's program (plant, friction, Jacobian, LU, metrics) is the same. Compiling them as one
-program whose law is a leaf (``gains.law``) saves the compile of the others (sweep.py groups such
-jobs). Every law is evaluated and the active one selected with ``where``, so a rollout computes
-the same values as under its own law's program.
+program whose law is a leaf (``gains.law``) saves the compile of the others
+(:mod:`tabjax.studies.sweep` groups such jobs). Every law is evaluated and the active one
+selected with ``where``, so a rollout computes the same values as under its own law's program.
 
 The state is one shared slot: the active law's state leaves, padded with zeros to the longest
 law's, so the integrated system is no larger than under the law with the most state (a law with

@@ -37,8 +37,7 @@ class RandomSmoothParams(NamedTuple):
 def prepare(p: RandomSmoothParams) -> RandomSmoothParams:
     """Draw the series from the key (once per rollout, inside jit). The terms are kept as tuples of
     scalars: under vmap each is then one array over the batch and the series is elementwise
-    (a (batch, 8) sum is a reduction that XLA's CPU backend runs as scalar code; PID's ROS2 loop
-    on this family: 4.6e7 -> 6.9e7 rollout-steps/s)."""
+    (a (batch, 8) sum is a reduction that XLA's CPU backend runs as scalar code)."""
     dtype = jnp.result_type(p.amplitude)
     k1, k2, k3 = jax.random.split(jnp.asarray(p.key, jnp.uint32), 3)
     w = jax.random.normal(k1, (TERMS,), dtype)

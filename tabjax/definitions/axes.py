@@ -1,0 +1,327 @@
+"""Axes and samplers, shared by every definition file kind: an ``[[axis]]`` table names one
+or more leaves (or, with tables as values, a bundle of leaves) and one sampler, and resolves to
+one column of values per rollout, drawn from the definition's seed.
+
+Grid samplers: ``values``, ``linspace = [low, high, n]``, ``logspace = [low, high, n]`` (the
+endpoints are values, not exponents). Random samplers (with ``count``): ``uniform``,
+``loguniform``, ``normal``, ``lognormal`` (median, sigma of the log), ``lhs`` (one stratum per
+draw), ``choice`` and ``keys`` (PRNG keys). ``relative = true`` multiplies the base value.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from typing import Optional
+
+import jax
+import numpy as np
+
+from tabjax.definitions import reading
+from tabjax.definitions.schema import (
+    CATEGORICAL, check_keys, check_leaf, check_scalar, choice, family_params, internal_path, keys_of, to_internal,
+)
+from tabjax.errors import DefinitionError
+from tabjax.sim import experiments
+from tabjax.sim.loop import LoopConfig, Params, get_leaf
+
+GRID_SAMPLERS = ("values", "linspace", "logspace")
+RANDOM_SAMPLERS = ("uniform", "loguniform", "normal", "lognormal", "lhs", "choice", "keys")
+SAMPLERS = GRID_SAMPLERS + RANDOM_SAMPLERS
+
+
+@dataclasses.dataclass(frozen=True)
+class AxisTable:
+    """The keys of an ``[[axis]]`` table: ``leaf`` (a path or a list of paths set to the same
+    value), ``name`` (the column; default the leaf), ``relative`` (values multiply the base
+    value), exactly one sampler, ``labels`` (for values that are tables), ``count`` (random
+    samplers)."""
+
+    leaf: Optional[str | list] = None
+    name: Optional[str] = None
+    relative: bool = False
+    values: Optional[list] = None
+    linspace: Optional[list] = None
+    logspace: Optional[list] = None
+    uniform: Optional[list] = None
+    loguniform: Optional[list] = None
+    normal: Optional[list] = None
+    lognormal: Optional[list] = None
+    lhs: Optional[list] = None
+    choice: Optional[list] = None
+    keys: bool = False
+    labels: Optional[list] = None
+    count: Optional[int] = None
+
+
+AXIS_KEYS = {**keys_of(AxisTable, exclude=("leaf",)), "leaf": (str, list)}
+AXIS_KEYS = {k: AXIS_KEYS[k] for k in (f.name for f in dataclasses.fields(AxisTable))}
+
+
+@dataclasses.dataclass
+class Axis:
+    """One swept coordinate: ``leaves`` set to the same value, ``column`` names it in outputs."""
+
+    column: str
+    leaves: tuple
+    sampler: str
+    args: list
+    count: Optional[int]
+    relative: bool
+    categorical: Optional[tuple]   # allowed values (labels for bundles); None for numbers
+    bundle: bool = False           # values are tables of leaf -> value
+
+    @property
+    def random(self) -> bool:
+        """True for random samplers."""
+        return self.sampler in RANDOM_SAMPLERS
+
+
+
+def number_list(where, value, n, kinds=(int, float)):
+    if not isinstance(value, list) or len(value) != n or not all(isinstance(v, kinds) and not isinstance(v, bool) for v in value):
+        raise DefinitionError(f"{where}: must be a list of {n} numbers, got {value!r}")
+    if not all(math.isfinite(v) for v in value):
+        raise DefinitionError(f"{where}: values must be finite, got {value!r}")
+    return [float(v) for v in value]
+
+
+
+def parse_axis(where: str, ax: dict, base: Params, combine: str, count: Optional[int]) -> Axis:
+    if not isinstance(ax, dict):
+        raise DefinitionError(f"{where}: must be a table")
+    check_keys(where, ax, AXIS_KEYS)
+    samplers = [k for k in SAMPLERS if k in ax]
+    if len(samplers) != 1:
+        raise DefinitionError(f"{where}: give exactly one sampler of {', '.join(SAMPLERS)}; got {samplers or 'none'}")
+    sampler = samplers[0]
+    spec = ax[sampler]
+    bundle = sampler in ("values", "choice") and isinstance(spec, list) and bool(spec) and all(isinstance(v, dict) for v in spec)
+    if bundle:  # each value sets several leaves
+        if "leaf" in ax:
+            raise DefinitionError(f"{where}: an axis whose values are tables sets the leaves they name; drop 'leaf'")
+        if "name" not in ax:
+            raise DefinitionError(f"{where}: an axis whose values are tables needs a 'name' for its column")
+        for i, table in enumerate(spec):
+            if not table:
+                raise DefinitionError(f"{where}.{sampler}[{i}]: empty table")
+            for leaf, value in table.items():
+                check_leaf(f"{where}.{sampler}[{i}]", base, leaf)
+                check_scalar(f"{where}.{sampler}[{i}].{leaf}", leaf, value)
+        leaves = tuple(dict.fromkeys(leaf for table in spec for leaf in table))
+        labels = ax.get("labels", [", ".join(f"{k}={v}" for k, v in t.items()) for t in spec])
+        if not isinstance(labels, list) or len(labels) != len(spec) or not all(isinstance(x, str) for x in labels):
+            raise DefinitionError(f"{where}.labels: must be a list of {len(spec)} strings")
+        args, categorical = list(spec), tuple(labels)
+    else:
+        if "leaf" not in ax:
+            raise DefinitionError(f"{where}: missing key 'leaf' (a parameter path such as 'friction.amplitude')")
+        leaves = ax["leaf"] if isinstance(ax["leaf"], list) else [ax["leaf"]]
+        if not leaves or not all(isinstance(x, str) for x in leaves):
+            raise DefinitionError(f"{where}.leaf: must be a leaf path or a list of them")
+        for leaf in leaves:
+            check_leaf(f"{where}.leaf", base, leaf)
+        if "labels" in ax:
+            raise DefinitionError(f"{where}.labels: only for axes whose values are tables")
+        categorical = CATEGORICAL.get(leaves[0])
+        if len(leaves) > 1 and any(CATEGORICAL.get(x) != categorical for x in leaves):
+            raise DefinitionError(f"{where}.leaf: a categorical leaf cannot share an axis with others")
+        if sampler == "keys" and not all(leaf.endswith("key") for leaf in leaves):
+            raise DefinitionError(f"{where}.keys: only for PRNG key leaves (such as 'sensor.key'), got {leaves}")
+        if leaves and any(leaf.endswith("key") for leaf in leaves) and sampler != "keys":
+            raise DefinitionError(f"{where}: a PRNG key leaf takes 'keys = true'")
+        if categorical is not None and sampler not in ("values", "choice"):
+            raise DefinitionError(f"{where}: categorical leaf {leaves[0]!r} takes 'values' or 'choice' from {', '.join(categorical)}")
+        args = None
+    relative = bool(ax.get("relative", False))
+    column = ax.get("name") or (leaves[0] + ("_ratio" if relative else ""))
+    n = ax.get("count")
+    if sampler in ("values", "choice"):
+        if not isinstance(spec, list) or not spec:
+            raise DefinitionError(f"{where}.{sampler}: must be a non-empty list")
+        if not bundle:
+            for i, v in enumerate(spec):
+                if categorical is not None:
+                    choice(f"{where}.{sampler}[{i}]", v, categorical)
+                else:
+                    check_scalar(f"{where}.{sampler}[{i}]", leaves[0], v)
+            args = list(spec)
+    elif sampler == "keys":
+        if spec is not True:
+            raise DefinitionError(f"{where}.keys: must be true")
+        args = []
+    elif sampler in ("linspace", "logspace"):
+        if not isinstance(spec, list) or len(spec) != 3:
+            raise DefinitionError(f"{where}.{sampler}: must be [low, high, n], got {spec!r}")
+        lo, hi = number_list(f"{where}.{sampler}", spec[:2], 2)
+        if not isinstance(spec[2], int) or isinstance(spec[2], bool) or spec[2] < 1:
+            raise DefinitionError(f"{where}.{sampler}: n must be an integer >= 1, got {spec[2]!r}")
+        if lo > hi:
+            raise DefinitionError(f"{where}.{sampler}: low {lo:g} > high {hi:g}; must be low <= high")
+        if sampler == "logspace" and lo <= 0:
+            raise DefinitionError(f"{where}.logspace: endpoints must be > 0 (they are values, not exponents), got {lo:g}")
+        args = [lo, hi, spec[2]]
+    else:
+        a, b = number_list(f"{where}.{sampler}", spec, 2)
+        if sampler in ("uniform", "loguniform", "lhs") and a > b:
+            raise DefinitionError(f"{where}.{sampler}: low {a:g} > high {b:g}; must be low <= high")
+        if sampler == "loguniform" and a <= 0:
+            raise DefinitionError(f"{where}.loguniform: bounds must be > 0, got {a:g}")
+        if sampler in ("normal", "lognormal") and b < 0:
+            raise DefinitionError(f"{where}.{sampler}: the spread must be >= 0, got {b:g}")
+        if sampler == "lognormal" and a <= 0:
+            raise DefinitionError(f"{where}.lognormal: the median must be > 0, got {a:g}")
+        args = [a, b]
+    if sampler in RANDOM_SAMPLERS:
+        if combine == "product":
+            if n is None:
+                raise DefinitionError(f"{where}: a random sampler under combine = 'product' needs 'count'")
+        else:
+            n = count if n is None else n
+            if n is None:
+                raise DefinitionError(f"{where}: a random sampler needs 'count' (here or at the top level)")
+        if not isinstance(n, int) or n < 1:
+            raise DefinitionError(f"{where}.count: must be an integer >= 1, got {n!r}")
+    elif n is not None:
+        raise DefinitionError(f"{where}.count: only random samplers ({', '.join(RANDOM_SAMPLERS)}) take a count")
+    return Axis(column, tuple(leaves), sampler, args, n, relative, categorical, bundle)
+
+
+
+def axis_length(ax: Axis) -> int:
+    if ax.sampler == "values":
+        return len(ax.args)
+    if ax.random:
+        return ax.count
+    if ax.sampler in ("linspace", "logspace"):
+        return ax.args[2]
+    return ax.count
+
+
+def sample(ax: Axis, rng: np.random.Generator, n: int):
+    """Draw n values of an axis (reporting values)."""
+    s, a = ax.sampler, ax.args
+    if ax.bundle:
+        picks = np.arange(len(a)) if s == "values" else rng.integers(0, len(a), n)
+        return np.array([ax.categorical[i] for i in picks], dtype=object)
+    if s == "values":
+        return np.array(a, dtype=object if ax.categorical else float)
+    if s == "choice":
+        return np.array([a[i] for i in rng.integers(0, len(a), n)], dtype=object if ax.categorical else float)
+    if s == "keys":  # PRNG key data, one per rollout; the column shows it as one integer
+        words = rng.integers(0, 2**32, size=(n, 2), dtype=np.uint64)
+        return words[:, 0] * np.uint64(2**32) + words[:, 1]
+    if s == "linspace":
+        return np.linspace(a[0], a[1], a[2])
+    if s == "logspace":
+        return np.geomspace(a[0], a[1], a[2])
+    if s == "uniform":
+        return rng.uniform(a[0], a[1], n)
+    if s == "loguniform":
+        return np.exp(rng.uniform(math.log(a[0]), math.log(a[1]), n))
+    if s == "normal":
+        return rng.normal(a[0], a[1], n)
+    if s == "lognormal":
+        return a[0] * np.exp(rng.normal(0.0, a[1], n))
+    if s == "lhs":  # one stratum per draw, strata in random order (a Latin hypercube across axes)
+        strata = (rng.permutation(n) + rng.uniform(0.0, 1.0, n)) / n
+        return a[0] + (a[1] - a[0]) * strata
+    raise AssertionError(s)
+
+
+def combine(where: str, axes: list[Axis], combine: str, rng) -> dict:
+    """Coordinate columns of every rollout of a part."""
+    if not axes:
+        return {}
+    if combine == "zip":
+        lengths = {ax.column: axis_length(ax) for ax in axes}
+        if len(set(lengths.values())) > 1:
+            raise DefinitionError(f"{where}: zipped axes must have equal lengths, got {lengths}")
+        n = next(iter(lengths.values()))
+        return {ax.column: sample(ax, rng, n) for ax in axes}
+    columns = [sample(ax, rng, axis_length(ax)) for ax in axes]
+    index = np.indices([len(c) for c in columns]).reshape(len(columns), -1)
+    return {ax.column: col[idx] for ax, col, idx in zip(axes, columns, index)}
+
+
+def quick_axis(ax: Axis, quick: dict) -> Axis:
+    ax = copy.deepcopy(ax)
+    points = quick["max_points"]
+    if ax.sampler == "values" and len(ax.args) > points:
+        keep = np.unique(np.linspace(0, len(ax.args) - 1, points).round().astype(int))
+        ax.args = [ax.args[i] for i in keep]
+        if ax.bundle:
+            ax.categorical = tuple(ax.categorical[i] for i in keep)
+    elif ax.sampler in ("linspace", "logspace"):
+        ax.args = [ax.args[0], ax.args[1], min(ax.args[2], points)]
+    elif ax.random:
+        ax.count = min(ax.count, quick["count"])
+    return ax
+
+
+
+def experiment_leaves(name: str, friction: str = "mixture") -> dict:
+    """Leaf assignments that turn a mixture base into experiment ``name``: the whole reference
+    mixture (the experiment's family active, the others at their defaults), its friction in the
+    base's family ``friction`` (the mixture, or the common family of the swept experiments:
+    experiments.common_friction) and the disturbance magnitude (0 when the experiment has none)."""
+    exp = experiments.get(name)
+    return {
+        "reference": family_params("mixture", exp),
+        "friction": experiments.friction_params_in(exp, friction),
+        "disturbance.magnitude": float(exp.disturbance_params.magnitude) if exp.disturbance else 0.0,
+    }
+
+
+def swept_experiments(d: dict) -> list:
+    """The experiments an 'experiment' axis can take (every one if its values are not a list)."""
+    names = []
+    for _, ax in reading.axis_tables(d):
+        if isinstance(ax, dict) and "experiment" in reading.axis_ids(ax):
+            values = ax.get("values", ax.get("choice"))
+            if not isinstance(values, list) or not all(v in experiments.EXPERIMENTS for v in values):
+                return list(experiments.EXPERIMENTS)
+            names += values
+    return names
+
+
+
+def assignments(axes: list[Axis], coords: dict, params: Params, cfg: LoopConfig) -> list:
+    """(internal leaf path, per-rollout internal values) for every swept leaf."""
+    out = []
+    for ax in axes:
+        values = coords[ax.column]
+        for leaf in ax.leaves:
+            if leaf == "experiment":
+                per_row = [experiment_leaves(v, cfg.friction) for v in values]
+                for key in per_row[0]:
+                    stacked = jax.tree_util.tree_map(lambda *xs: np.asarray(xs), *[row[key] for row in per_row])
+                    out.append((key, stacked))
+                if cfg.controller == "lqr":
+                    angles = [experiments.reference_centre_rad(experiments.get(v).reference,
+                                                               experiments.get(v).reference_params) for v in values]
+                    out.append(("gains.linearization_angle_rad", np.asarray(angles, float)))
+            elif ax.bundle:
+                tables = [ax.args[ax.categorical.index(v)] for v in values]
+                if leaf in CATEGORICAL:
+                    default = CATEGORICAL[leaf][int(np.asarray(get_leaf(params, leaf)))]
+                    column = [t.get(leaf, default) for t in tables]
+                    out.append((leaf, np.array([CATEGORICAL[leaf].index(v) for v in column])))
+                else:
+                    internal = internal_path(leaf)
+                    default = float(np.asarray(get_leaf(params, internal)))
+                    column = np.array([float(to_internal(leaf, np.asarray(t[leaf], float))) if leaf in t else default
+                                       for t in tables])
+                    out.append((internal, column))
+            elif ax.sampler == "keys":
+                words = np.asarray(values, np.uint64)
+                out.append((leaf, np.stack([words >> np.uint64(32), words & np.uint64(2**32 - 1)], axis=1).astype(np.uint32)))
+            elif ax.categorical is not None:
+                out.append((leaf, np.array([ax.categorical.index(v) for v in values])))
+            else:
+                internal = internal_path(leaf)
+                v = to_internal(leaf, np.asarray(values, float))
+                if ax.relative:
+                    v = v * np.asarray(get_leaf(params, internal), float)
+                out.append((internal, v))
+    return out

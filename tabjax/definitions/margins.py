@@ -1,0 +1,149 @@
+"""The margins definition (``sweeps/margins.toml``): the shared ``[base]`` (dtype, horizon,
+per-controller settings and fixed leaves) plus the experiments every candidate runs, the
+specification each controller must meet (``[spec]``), the search, the sampled forms of the
+continuous-time comparators (``[sampled.<controller>]``), limits, the Lyapunov diagnostics'
+settings and the check's tolerance. :func:`resolve` returns a :class:`Plan`."""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from tabjax.definitions import reading, schema
+from tabjax.definitions.schema import check_keys, choice
+from tabjax.errors import DefinitionError
+from tabjax.model import controllers
+from tabjax.sim import experiments
+
+DEFINITION = reading.DEFINITIONS_DIR / "margins.toml"
+
+
+@dataclasses.dataclass(frozen=True)
+class Margin:
+    """A perturbation: its leaf, the direction in which it gets worse, its search limit."""
+
+    name: str
+    description: str
+    leaf: str
+    direction: int          # +1: larger is worse, -1: smaller is worse
+    limit: float
+    unit: str
+    relative: bool = True
+    integer: bool = False
+    sampled: bool = False   # needs the sampled form of continuous-time laws
+
+
+MARGINS = (
+    Margin("control_period_s", "largest control period T", "timing.control_period_s", +1, 1e-2, "s",
+           relative=False, sampled=True),
+    Margin("mass_ratio_lower", "smallest true/nominal mass ratio", "plant.m", -1, 1e-3, "ratio"),
+    Margin("mass_ratio_upper", "largest true/nominal mass ratio", "plant.m", +1, 1e3, "ratio"),
+    Margin("modulus_ratio", "largest true/nominal modulus ratio", "plant.E", +1, 1e8, "ratio"),
+    Margin("friction_scale", "largest friction amplitude scale", "friction.amplitude", +1, 1e3, "ratio"),
+    Margin("gain_scale_lower", "smallest actuator gain scale k", "actuator.gain", -1, 1e-3, "ratio"),
+    Margin("gain_scale_upper", "largest actuator gain scale k", "actuator.gain", +1, 1e3, "ratio"),
+    Margin("delay_s", "largest added actuator delay", "actuator.delay_steps", +1, 256, "s",
+           relative=False, integer=True, sampled=True),
+)
+BY_NAME = {m.name: m for m in MARGINS}
+
+TOP_KEYS = {"description": str, "controllers": list, "experiments": list, "base": dict, "spec": dict,
+            "search": dict, "sampled": dict, "limits": dict, "lyapunov": dict, "margins": list, "check": dict,
+            "quick": dict}
+QUICK_DEFAULTS = {"rounds": 1, "final_time_s": 0.0}  # final_time_s 0: keep the horizon
+# [base] keys of the sweeps that margins does not take: the experiments are a list of their own,
+# and the margins perturb the plant and the actuator of each experiment as the paper runs it
+NOT_BASE_KEYS = ("experiment", "reference", "friction", "disturbance", "sensor_noise", "accel_measurement")
+SPEC_KEYS = {"settling_time_s": (int, float), "overshoot_deg": (int, float), "final_error_deg": (int, float)}
+SEARCH_KEYS = {"points": int, "rounds": int}
+CHECK_KEYS = {"tolerance": (int, float)}
+LYAP_KEYS = {"eta": (int, float), "after_s": (int, float)}
+
+
+@dataclasses.dataclass
+class Plan:
+    """A resolved margins definition."""
+
+    definition: dict
+    source: str
+    controllers: list
+    experiments: list
+    final_time_s: float
+    dtype: str
+    specs: dict             # controller -> {metric: bound}
+    points: int
+    rounds: int
+    settings: dict          # controller -> Settings (their own loop)
+    sampled: dict           # controller -> Settings (sampled form, for T and delay)
+    sampled_tf: dict        # controller -> horizon of the sampled form's margins [s]
+    fixed: dict             # controller -> {leaf: value}
+    limits: dict            # margin -> limit override
+    lyapunov: dict
+    margins: list
+    tolerance: float
+    quick: bool
+
+
+def resolve(path: Path = DEFINITION, *, quick: bool = False, overrides=()) -> Plan:
+    """Parse and validate margins.toml (one-line DefinitionError on bad input)."""
+    source, d = reading.read(path, overrides)
+    return reading.in_source(source, _resolve, source, d, quick)
+
+
+def _resolve(source, d, quick) -> Plan:
+    check_keys("top level", d, TOP_KEYS)
+    ctrls = schema.controller_names(d)
+    exps = d.get("experiments", ["tracking_step"])
+    if not isinstance(exps, list) or not exps:
+        raise DefinitionError("experiments: name at least one experiment")
+    for e in exps:
+        choice("experiments", e, list(experiments.EXPERIMENTS))
+    quick_cfg = schema.quick_table(d, QUICK_DEFAULTS)
+    base = schema.parse_base(d, quick_final_time_s=quick_cfg["final_time_s"] or None if quick else None,
+                             exclude=NOT_BASE_KEYS)
+    tf, dtype = base.final_time_s, base.dtype
+    spec_table = d.get("spec", {})
+    specs = {}
+    base_spec = {k: v for k, v in spec_table.items() if not isinstance(v, dict)}
+    check_keys("spec", base_spec, SPEC_KEYS)
+    for c in ctrls:
+        own = spec_table.get(c, {})
+        if not isinstance(own, dict):
+            raise DefinitionError(f"spec.{c}: must be a table")
+        check_keys(f"spec.{c}", own, SPEC_KEYS)
+        specs[c] = {**base_spec, **own}
+    for key in spec_table:
+        if isinstance(spec_table[key], dict):
+            choice("spec", key, list(controllers.CONTROLLERS))
+    search = schema.section(d, "search", SEARCH_KEYS)
+    points, rounds = search.get("points", 8), search.get("rounds", 3)
+    if points < 2 or rounds < 1:
+        raise DefinitionError(f"search: points must be >= 2 and rounds >= 1, got {points}, {rounds}")
+    if quick:
+        rounds = min(rounds, int(quick_cfg["rounds"]))
+    settings, sampled, fixed, sampled_tf = {}, {}, {}, {}
+    for c in ctrls:
+        settings[c] = base.settings(c)
+        table = d.get("sampled", {}).get(c)
+        if settings[c].loop == "sampled":
+            sampled[c] = settings[c]
+        elif table is not None:
+            check_keys(f"sampled.{c}", table, {**schema.SETTINGS_KEYS, "final_time_s": (int, float)})
+            if "control_period_s" not in table:
+                raise DefinitionError(f"sampled.{c}: missing key 'control_period_s' (the sampled form's period [s])")
+            sampled[c] = experiments.Settings(float(table["control_period_s"]),
+                                              float(table.get("plant_step_s", table["control_period_s"])),
+                                              table.get("integrator", "semi_implicit_euler"), "sampled", dtype)
+            if "final_time_s" in table:
+                sampled_tf[c] = min(float(table["final_time_s"]), tf)
+        fixed[c] = base.fixed_for(c)
+    limits = dict(d.get("limits", {}))
+    for key, value in limits.items():
+        choice("limits", key, list(BY_NAME))
+    names = d.get("margins", [m.name for m in MARGINS])
+    for n in names:
+        choice("margins", n, list(BY_NAME))
+    lyap = schema.section(d, "lyapunov", LYAP_KEYS)
+    check = schema.section(d, "check", CHECK_KEYS)
+    return Plan(d, source, ctrls, exps, tf, dtype, specs, points, rounds, settings, sampled, sampled_tf, fixed, limits,
+                {"eta": float(lyap.get("eta", 0.01)), "after_s": float(lyap.get("after_s", 1.0))},
+                [BY_NAME[n] for n in names], float(check.get("tolerance", 0.1)), quick)

@@ -1,0 +1,170 @@
+"""Definition files on disk: the shipped ones in ``sweeps/``, a name or a path resolved to a
+file, reading TOML (stdlib ``tomllib``), ``--set KEY=VALUE`` overrides, and the digest that
+identifies a resolved definition in manifests and resumable state.
+
+Every problem is a one-line :class:`~tabjax.errors.DefinitionError` naming the file and the key.
+"""
+from __future__ import annotations
+
+import copy
+import difflib
+import hashlib
+import json
+import tomllib
+from pathlib import Path
+from typing import Any, Callable
+
+from tabjax.errors import DefinitionError
+
+DEFINITIONS_DIR = Path(__file__).resolve().parents[2] / "sweeps"
+
+# sweeps/ holds every file kind: tune_*.toml (tuning problems), worst_*.toml (uncertainty sets),
+# margins.toml, and the sweeps (every other file)
+KIND_PREFIXES = {"tune": "tune_", "worst": "worst_"}
+NOT_SWEEPS = ("margins",)
+
+
+def shipped(kind: str = "sweep") -> dict[str, Path]:
+    """Shipped definitions of one kind (sweep, tune, worst) -> files, by name (the file stem
+    without the kind's prefix)."""
+    if kind in KIND_PREFIXES:
+        prefix = KIND_PREFIXES[kind]
+        return {p.stem.removeprefix(prefix): p for p in sorted(DEFINITIONS_DIR.glob(f"{prefix}*.toml"))}
+    prefixes = tuple(KIND_PREFIXES.values())
+    return {p.stem: p for p in sorted(DEFINITIONS_DIR.glob("*.toml"))
+            if p.stem not in NOT_SWEEPS and not p.stem.startswith(prefixes)}
+
+
+def locate(name_or_path: str, kind: str = "sweep", label: str | None = None) -> tuple[str, Path]:
+    """(name, file) for a shipped name of ``kind`` or the path of a TOML file (named by its stem
+    without the kind's prefix); a DefinitionError with the shipped names otherwise."""
+    label = label or kind
+    table = shipped(kind)
+    if name_or_path in table:
+        return name_or_path, table[name_or_path]
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        if not path.is_file():
+            raise DefinitionError(f"{name_or_path}: no such {label} file")
+        return path.stem.removeprefix(KIND_PREFIXES.get(kind, "")), path
+    hint = difflib.get_close_matches(name_or_path, list(table), n=1)
+    extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+    raise DefinitionError(f"unknown {label} {name_or_path!r}{extra}; shipped: {', '.join(table) or 'none'}; "
+                          "or give a .toml path")
+
+
+def describe(path: Path) -> str:
+    """The one-line description of a definition file (or why it cannot be read)."""
+    try:
+        return tomllib.loads(Path(path).read_text()).get("description", "")
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        return f"(unreadable: {exc})"
+
+
+def listing(kind: str = "sweep") -> str:
+    """--list: one line per shipped definition of ``kind``, its name and description."""
+    table = shipped(kind)
+    width = max(map(len, table)) if table else 0
+    return "\n".join(f"{name:<{width}}  {describe(path)}" for name, path in table.items())
+
+
+def parse_set(items: list[str]) -> list[tuple[str, Any]]:
+    """``key=value`` strings -> (key, value); values are read as TOML values, else as strings."""
+    out = []
+    for item in items or []:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key or not raw.strip():
+            raise DefinitionError(f"--set: expected key=value, got {item!r}")
+        try:
+            value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw.strip()
+        out.append((key, value))
+    return out
+
+
+def axis_tables(definition: dict, sections=("axis",)):
+    """Every axis table of a definition with its location ``(where, table)``: top-level ``axis``
+    lists, those of ``part`` tables, and those of the named sections (tune's train.axis)."""
+    for name in sections:
+        node = definition
+        for key in name.split(".")[:-1]:
+            node = node.get(key, {}) if isinstance(node, dict) else {}
+        tables = node.get(name.split(".")[-1], []) if isinstance(node, dict) else []
+        for i, ax in enumerate(tables if isinstance(tables, list) else []):
+            yield f"{name}[{i}]", ax
+    for j, part in enumerate(definition.get("part", []) if isinstance(definition.get("part"), list) else []):
+        if isinstance(part, dict):
+            for i, ax in enumerate(part.get("axis", []) if isinstance(part.get("axis"), list) else []):
+                yield f"part[{j}].axis[{i}]", ax
+
+
+def axis_ids(ax) -> list[str]:
+    """The names an axis table answers to in ``--set axis.<id>.<field>``: its name and leaves."""
+    if not isinstance(ax, dict):
+        return []
+    leaves = ax.get("leaf")
+    names = [ax["name"]] if isinstance(ax.get("name"), str) else []
+    if isinstance(leaves, str):
+        names.append(leaves)
+    elif isinstance(leaves, list):
+        names += [x for x in leaves if isinstance(x, str)]
+    return names
+
+
+def apply_set(definition: dict, overrides: list[tuple[str, Any]], source: str) -> dict:
+    """A copy of the definition with --set overrides. Keys are dotted paths into the file
+    (``seed``, ``base.final_time_s``, ``base.settings.afsmc.control_period_s``); an axis is
+    addressed by its leaf or name: ``axis.friction.amplitude.linspace``."""
+    d = copy.deepcopy(definition)
+    for key, value in overrides:
+        parts = key.split(".")
+        if parts[0] == "axis":
+            rest = ".".join(parts[1:])
+            target = field = None
+            for _, ax in axis_tables(d):
+                for ident in axis_ids(ax):
+                    if rest.startswith(ident + "."):
+                        target, field = ax, rest[len(ident) + 1:]
+            if target is None:
+                raise DefinitionError(f"--set {key}: no axis with that leaf or name in {source}")
+            target[field] = value
+            continue
+        node = d
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise DefinitionError(f"--set {key}: {p!r} is not a table in {source}")
+        node[parts[-1]] = value
+    return d
+
+
+def read(path: Path, overrides=()) -> tuple[str, dict]:
+    """(source, definition) of a TOML definition file with ``--set`` overrides applied; a file
+    that cannot be read or parsed is a one-line DefinitionError naming it."""
+    source = str(path)
+    try:
+        raw = tomllib.loads(Path(path).read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise DefinitionError(f"{source}: not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise DefinitionError(f"{source}: cannot read: {exc.strerror}") from None
+    return source, apply_set(raw, list(overrides), source)
+
+
+def in_source(source: str, resolve_fn: Callable, *args):
+    """``resolve_fn(*args)`` with every DefinitionError or ValueError prefixed by the file name."""
+    try:
+        return resolve_fn(*args)
+    except DefinitionError as exc:
+        message = str(exc)
+        raise DefinitionError(message if message.startswith(source) else f"{source}: {message}") from None
+    except ValueError as exc:
+        raise DefinitionError(f"{source}: {exc}") from None
+
+
+def digest(definition: dict, quick: bool) -> str:
+    """The 16-hex-digit identity of a resolved definition (its content and the quick flag)."""
+    canonical = json.dumps({"definition": definition, "quick": quick}, sort_keys=True, default=str)
+    return hashlib.sha256(canonical.encode()).hexdigest()[:16]

@@ -1,0 +1,333 @@
+"""The one schema every definition file kind shares: typed key checks, ``[base]`` (the
+experiment, dtype, horizon, friction and reference families, per-controller settings and fixed
+leaves) and the units of leaf paths. Axes and samplers are in :mod:`tabjax.definitions.axes`;
+each file kind (sweep, tune, worst, margins) adds its own tables on top.
+
+Allowed keys come from dataclasses (:func:`keys_of`): ``[base]`` from :class:`BaseTable`, the
+settings tables from :class:`tabjax.sim.experiments.Settings`, so a new field is a new key.
+Errors locate the key (``base.settings.afsmc.plant_step_s``, ``axis[1].logspace``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import typing
+from typing import Any, Optional
+
+import numpy as np
+
+from tabjax.errors import DefinitionError
+from tabjax.model import controllers, frictions, references, sensors
+from tabjax.model.frictions import mixture as friction_mixture
+from tabjax.sim import experiments
+from tabjax.sim.loop import DTYPES, LoopConfig, Params, get_leaf, set_leaf
+
+DEG = math.pi / 180.0
+
+# categorical leaves: set by name, stored as the index of the name
+CATEGORICAL = {
+    "friction.family": friction_mixture.FAMILIES,
+    "reference.kind": references.KINDS,
+    "sensor.accel_measurement": sensors.ACCEL_MODES,
+    "experiment": tuple(experiments.EXPERIMENTS),
+}
+
+
+# ----------------------------------------------------------------------------- typed keys
+
+_TYPES = {float: (int, float), int: int, str: str, bool: bool, dict: dict, list: list}
+
+
+def keys_of(cls, exclude=()) -> dict:
+    """{field: allowed Python types} of a dataclass, from its annotations (Optional[X] is X;
+    a float field also takes an integer)."""
+    hints = typing.get_type_hints(cls)
+    out = {}
+    for field in dataclasses.fields(cls):
+        if field.name in exclude:
+            continue
+        kind = hints[field.name]
+        args = [a for a in typing.get_args(kind) if a is not type(None)]
+        if typing.get_origin(kind) is typing.Union:
+            kind = args[0]
+        kind = typing.get_origin(kind) or kind
+        out[field.name] = _TYPES.get(kind, kind)
+    return out
+
+
+def check_keys(where: str, table: dict, allowed: dict) -> None:
+    """DefinitionError for an unknown key (with the nearest allowed one) or a value of the wrong
+    type; ``allowed`` maps key -> type or tuple of types (booleans are never numbers)."""
+    if not isinstance(table, dict):
+        raise DefinitionError(f"{where}: must be a table, got {type(table).__name__} {table!r}")
+    for key, value in table.items():
+        if key not in allowed:
+            hint = difflib.get_close_matches(key, list(allowed), n=1)
+            extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+            raise DefinitionError(f"{where}: unknown key {key!r}{extra}; allowed: {', '.join(allowed)}")
+        kinds = allowed[key]
+        kinds = kinds if isinstance(kinds, tuple) else (kinds,)
+        if isinstance(value, bool) and bool not in kinds:
+            raise DefinitionError(f"{where}.{key}: must be {' or '.join(k.__name__ for k in kinds)}, got a boolean")
+        if not isinstance(value, kinds):
+            raise DefinitionError(f"{where}.{key}: must be {' or '.join(k.__name__ for k in kinds)}, "
+                                  f"got {type(value).__name__} {value!r}")
+
+
+def section(d: dict, name: str, allowed: dict) -> dict:
+    """The table ``d[name]`` (empty if absent), its keys checked."""
+    table = d.get(name, {})
+    check_keys(name, table, allowed)
+    return table
+
+
+def choice(where: str, value, allowed) -> None:
+    """DefinitionError unless ``value`` is one of ``allowed`` (with the nearest one as a hint)."""
+    if value not in allowed:
+        hint = difflib.get_close_matches(str(value), [str(a) for a in allowed], n=1)
+        extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+        raise DefinitionError(f"{where}: must be one of {', '.join(map(str, allowed))}; got {value!r}{extra}")
+
+
+def number(where: str, value, lo=None, hi=None, lo_open: bool = False) -> float:
+    """A finite number, optionally >= lo (> lo when lo_open) and <= hi."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise DefinitionError(f"{where}: must be a finite number, got {value!r}")
+    if lo is not None and (value <= lo if lo_open else value < lo):
+        raise DefinitionError(f"{where}: must be {'>' if lo_open else '>='} {lo:g}, got {value:g}")
+    if hi is not None and value > hi:
+        raise DefinitionError(f"{where}: must be <= {hi:g}, got {value:g}")
+    return float(value)
+
+
+def positive(where: str, value) -> float:
+    """A finite number > 0."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise DefinitionError(f"{where}: must be a finite number > 0, got {value!r}")
+    return float(value)
+
+
+def integer(where: str, value, lo: int = 1) -> int:
+    """An integer >= lo."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < lo:
+        raise DefinitionError(f"{where}: must be an integer >= {lo}, got {value!r}")
+    return value
+
+
+def seed_of(d: dict) -> int:
+    """The top-level ``seed`` (default 0), an integer >= 0."""
+    return integer("seed", d.get("seed", 0), 0)
+
+
+def controller_names(d: dict, key: str = "controllers", default=None) -> list:
+    """The controllers a definition names (a non-empty list of known names)."""
+    names = d.get(key, list(default if default is not None else controllers.PAPER_ORDER))
+    if not isinstance(names, list) or not names:
+        raise DefinitionError(f"{key}: must name at least one controller")
+    for c in names:
+        choice(key, c, list(controllers.CONTROLLERS))
+    return names
+
+
+def quick_table(d: dict, defaults: dict) -> dict:
+    """The ``[quick]`` table over its defaults (its keys are the defaults' keys)."""
+    allowed = {k: ((int, float) if isinstance(v, float) else type(v)) for k, v in defaults.items()}
+    return {**defaults, **section(d, "quick", allowed)}
+
+
+# ----------------------------------------------------------------------------- units of leaves
+
+def internal_path(leaf: str) -> str:
+    """Degree aliases: ``*_deg`` -> ``*_rad`` and ``*_deg_s`` -> ``*_rad_s`` (values converted)."""
+    if leaf.endswith("_deg_s"):
+        return leaf[: -len("_deg_s")] + "_rad_s"
+    if leaf.endswith("_deg"):
+        return leaf[: -len("_deg")] + "_rad"
+    return leaf
+
+
+def to_internal(leaf: str, values: np.ndarray) -> np.ndarray:
+    """Values of ``leaf`` in internal units (degrees -> radians for the degree aliases)."""
+    return values * DEG if internal_path(leaf) != leaf else values
+
+
+def check_leaf(where: str, params: Params, leaf: str) -> None:
+    """DefinitionError unless ``leaf`` names a leaf of ``params`` (or a categorical leaf)."""
+    if leaf in CATEGORICAL:
+        return
+    try:
+        node = get_leaf(params, internal_path(leaf))
+    except ValueError as exc:
+        raise DefinitionError(f"{where}: {exc}") from None
+    if hasattr(node, "_fields"):
+        raise DefinitionError(f"{where}: {leaf!r} is a group of parameters ({', '.join(node._fields)}), not a leaf")
+
+
+def check_scalar(where: str, leaf: str, value) -> None:
+    """DefinitionError unless ``value`` is a valid value of ``leaf`` (a name of a categorical
+    leaf, a finite number otherwise)."""
+    if leaf in CATEGORICAL:
+        choice(where, value, CATEGORICAL[leaf])
+    elif not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+        raise DefinitionError(f"{where}: must be a finite number, got {value!r}")
+
+
+def flatten(table: dict, prefix: str = "") -> dict:
+    """{"gains": {"a": 1}} and {"gains.a": 1} both -> {"gains.a": 1} (--set writes nested keys)."""
+    out = {}
+    for key, value in table.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flatten(value, path + "."))
+        else:
+            out[path] = value
+    return out
+
+
+def apply_fixed(where: str, params: Params, fixed: dict) -> Params:
+    """``params`` with the leaves of ``fixed`` ({leaf: number, list of numbers or category}) set."""
+    for leaf, value in fixed.items():
+        if leaf in CATEGORICAL and leaf != "experiment":
+            choice(f"{where}.{leaf}", value, CATEGORICAL[leaf])
+            value = CATEGORICAL[leaf].index(value)
+        elif not isinstance(value, (int, float, list)) or isinstance(value, bool):
+            raise DefinitionError(f"{where}.{leaf}: must be a number or a list of numbers, got {value!r}")
+        try:
+            get_leaf(params, internal_path(leaf))
+        except ValueError as exc:
+            raise DefinitionError(f"{where}: {exc}") from None
+        values = np.asarray(value, float)
+        params = set_leaf(params, internal_path(leaf),
+                          to_internal(leaf, values) if values.ndim == 0 else tuple(to_internal(leaf, values)))
+    return params
+
+
+# ----------------------------------------------------------------------------- [base]
+
+@dataclasses.dataclass(frozen=True)
+class BaseTable:
+    """The keys of ``[base]``: what every rollout of a definition shares.
+
+    experiment: one of the paper's experiments (its reference, friction, horizon, disturbance);
+    final_time_s: the horizon [s]; dtype: float32 or float64; accel_measurement: how the
+    controller's acceleration is measured (sampled loops); reference, friction: the families,
+    if not the experiment's (``mixture`` selects one per rollout by a leaf); sensor_noise: add
+    the sensor's noise (sampled loops); disturbance: include the disturbance pulse; settings:
+    per controller, a table of Settings fields (control_period_s, plant_step_s, integrator,
+    loop, startup_steps, startup_growth); set: fixed leaf values, ``"plant.m" = 0.012``, or for
+    one controller only under its name, ``afsmc."gains.a" = 3``."""
+
+    experiment: str = "tracking_step"
+    final_time_s: Optional[float] = None
+    dtype: str = "float64"
+    accel_measurement: str = "ideal"
+    reference: Optional[str] = None
+    friction: Optional[str] = None
+    sensor_noise: bool = False
+    disturbance: Optional[bool] = None
+    settings: dict = dataclasses.field(default_factory=dict)
+    set: dict = dataclasses.field(default_factory=dict)
+
+
+BASE_KEYS = keys_of(BaseTable)
+SETTINGS_KEYS = keys_of(experiments.Settings, exclude=("dtype", "accel_measurement"))
+
+
+@dataclasses.dataclass(frozen=True)
+class Base:
+    """A resolved ``[base]``: the experiment structure every rollout is built on, and how each
+    controller runs it."""
+
+    experiment: str                 # the experiment named in the file
+    structure: experiments.Experiment
+    dtype: str
+    accel_measurement: str
+    final_time_s: float
+    sensor_noise: bool
+    settings_table: dict            # controller -> {Settings field: value}
+    fixed: dict                     # flattened base.set: leaf -> value, or "<controller>.<leaf>"
+
+    def settings(self, controller: str, dtype: Optional[str] = None) -> experiments.Settings:
+        """The controller's converged settings with the file's overrides."""
+        table = self.settings_table.get(controller, {})
+        return dataclasses.replace(
+            experiments.PAPER_SETTINGS[controller], dtype=dtype or self.dtype, accel_measurement=self.accel_measurement,
+            **{k: (float(v) if SETTINGS_KEYS[k] == (int, float) else v) for k, v in table.items()})
+
+    def fixed_for(self, controller: str) -> dict:
+        """The fixed leaves that apply to ``controller``: the common ones, then its own."""
+        names = set(controllers.CONTROLLERS)
+        common = {k: v for k, v in self.fixed.items() if k.split(".")[0] not in names}
+        own = {k.split(".", 1)[1]: v for k, v in self.fixed.items() if k.split(".")[0] == controller}
+        return {**common, **own}
+
+    def build(self, controller: str, *, settings: Optional[experiments.Settings] = None,
+              structure: Optional[experiments.Experiment] = None,
+              final_time_s: Optional[float] = None) -> tuple[LoopConfig, Params]:
+        """(LoopConfig, Params) of ``controller`` on the base, with the fixed leaves set. Sensor
+        noise is a sampled-data notion: continuous-time laws see the exact state."""
+        settings = settings or self.settings(controller)
+        noisy = self.sensor_noise and settings.loop == "sampled"
+        cfg, params = experiments.build(structure or self.structure, controller, settings,
+                                        final_time_s=self.final_time_s if final_time_s is None else final_time_s,
+                                        sensor_noise=noisy)
+        return cfg, apply_fixed("base.set", params, self.fixed_for(controller))
+
+
+def family_params(reference: str, exp: experiments.Experiment) -> Any:
+    """The reference parameters of ``exp`` in the family ``reference`` (the mixture holds them)."""
+    if reference == exp.reference:
+        return exp.reference_params
+    if reference == "mixture":
+        return references.MixtureParams(kind=references.kind_index(exp.reference),
+                                        **{exp.reference: exp.reference_params})
+    return references.get(reference).params_type()
+
+
+def friction_params(friction: str, exp: experiments.Experiment) -> Any:
+    """The friction parameters of ``exp`` in the family ``friction`` (defaults for another one)."""
+    if friction == exp.friction:
+        return exp.friction_params
+    if friction == "mixture":
+        extra = {exp.friction: exp.friction_params} if exp.friction_params is not None else {}
+        return friction_mixture.MixtureParams(family=friction_mixture.family_index(exp.friction), **extra)
+    return None
+
+
+def parse_base(d: dict, *, quick_final_time_s: Optional[float] = None, swept_experiments: Optional[list] = None,
+               families: Optional[list] = None, exclude=()) -> Base:
+    """Resolve ``[base]``. ``swept_experiments``: the experiments an ``experiment`` axis takes
+    (the reference becomes the mixture, the friction their common family); ``families``: the
+    friction families this file kind allows; ``exclude``: keys this file kind does not take."""
+    allowed = {k: v for k, v in BASE_KEYS.items() if k not in exclude}
+    base = section(d, "base", allowed)
+    name = base.get("experiment", "tracking_step")
+    choice("base.experiment", name, list(experiments.EXPERIMENTS))
+    exp = experiments.get(name)
+    dtype = base.get("dtype", "float64")
+    choice("base.dtype", dtype, DTYPES)
+    accel = base.get("accel_measurement", "ideal")
+    choice("base.accel_measurement", accel, sensors.ACCEL_MODES)
+    tf = positive("base.final_time_s", base.get("final_time_s", exp.final_time_s))
+    if quick_final_time_s is not None:
+        tf = min(tf, float(quick_final_time_s))
+    uses_experiment = swept_experiments is not None
+    common = experiments.common_friction(swept_experiments) if swept_experiments else "mixture"
+    reference = base.get("reference", "mixture" if uses_experiment else exp.reference)
+    friction = base.get("friction", common if uses_experiment else exp.friction)
+    choice("base.reference", reference, list(references.MODELS))
+    choice("base.friction", friction, list(families if families is not None else frictions.MODELS))
+    if uses_experiment and (reference != "mixture" or friction not in ("mixture", common)):
+        raise DefinitionError(f"base: an 'experiment' axis needs reference = 'mixture' and friction = "
+                              f"'mixture'{f' or {common!r}' if common != 'mixture' else ''}")
+    disturbance = bool(base.get("disturbance", exp.disturbance or uses_experiment))
+    structure = dataclasses.replace(exp, reference=reference, friction=friction, disturbance=disturbance,
+                                    reference_params=family_params(reference, exp),
+                                    friction_params=friction_params(friction, exp))
+    settings = base.get("settings", {})
+    for key, table in settings.items():
+        choice("base.settings", key, list(controllers.CONTROLLERS))
+        check_keys(f"base.settings.{key}", table, SETTINGS_KEYS)
+    fixed = flatten(base.get("set", {}))
+    return Base(name, structure, dtype, accel, tf, bool(base.get("sensor_noise", False)), settings, fixed)

@@ -1,0 +1,198 @@
+"""Tuning problems (``sweeps/tune_*.toml``): the shared schema (``[base]``, axes) plus the
+tuned leaves (``[params]``), the robust objective (``[objective]``), the training and held-out
+sets (``[train]``, ``[heldout]``: random axes), the optimiser and the random-search baseline.
+:func:`resolve` returns a :class:`Problem` (one-line DefinitionError on bad input)."""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tabjax.definitions import axes, reading, schema
+from tabjax.definitions.schema import check_keys, choice, number
+from tabjax.errors import DefinitionError
+from tabjax.model import controllers
+from tabjax.sim.loop import get_leaf
+
+TOP_KEYS = {"description": str, "controller": str, "seed": int, "base": dict, "train": dict, "heldout": dict,
+            "objective": dict, "params": dict, "optimizer": dict, "random_search": dict, "quick": dict}
+SET_KEYS = {"count": int, "seed": int, "axis": list}
+OBJECTIVE_KEYS = {"metric": str, "cvar_weight": (int, float), "cvar_level": (int, float),
+                  "overshoot_weight": (int, float), "effort_weight": (int, float),
+                  "chattering_weight": (int, float), "invalid_weight": (int, float)}
+PARAMS_KEYS = {"tune": list, "fuzzy": bool}
+OPTIMIZER_KEYS = {"steps": int, "learning_rate": (int, float), "clip_norm": (int, float), "schedule": str,
+                  "checkpoint_every": int, "gradient": str}
+GRADIENT_MODES = ("auto", "forward", "reverse")
+# auto: forward mode up to this many tuned scalars, reverse mode above. Forward mode pushes one
+# tangent per scalar through the scan alongside the primal (vmapped, so the primal runs once);
+# reverse mode stores the carry (checkpointed) and walks the scan back: forward mode's cost grows
+# with the count, reverse mode's does not (the bench measures both: results/bench/bench.json).
+FORWARD_MODE_MAX_SCALARS = 20
+RANDOM_KEYS = {"log_range": list}
+QUICK_DEFAULTS = {"final_time_s": 1.0, "train_count": 4, "heldout_count": 16, "steps": 3}
+METRICS = ("itae", "ise", "iae")
+FUZZY_LEAVES = ("gains.fuzzy.alpha_centres_deg", "gains.fuzzy.alpha_sigma_deg",
+                "gains.fuzzy.rate_centres_deg_s", "gains.fuzzy.rate_sigma_deg_s")
+
+
+@dataclasses.dataclass
+class Problem:
+    """A resolved tuning definition."""
+
+    name: str
+    source: str
+    definition: dict
+    digest: str
+    controller: str
+    cfg: Any
+    params: Any
+    train: list            # (leaf, values) assignments, batch axis first
+    train_coords: dict
+    heldout: list
+    heldout_coords: dict
+    leaves: list           # tuned leaf paths
+    transforms: dict       # leaf -> "log" | "identity"
+    objective: dict
+    optimizer: dict
+    random_log_range: tuple
+    seed: int
+    quick: bool
+
+
+def locate(name_or_path: str) -> tuple[str, Path]:
+    """(name, file) of a shipped tuning definition (sweeps/tune_*.toml) or a TOML path."""
+    return reading.locate(name_or_path, "tune", "tuning problem")
+
+
+def shipped() -> dict[str, Path]:
+    """Shipped tuning problems -> reading."""
+    return reading.shipped("tune")
+
+
+def _draw(where, table, params, cfg, default_seed, quick_count):
+    check_keys(where, table, SET_KEYS)
+    count = table.get("count")
+    if not isinstance(count, int) or count < 1:
+        raise DefinitionError(f"{where}.count: must be an integer >= 1, got {count!r}")
+    if quick_count is not None:
+        count = min(count, quick_count)
+    seed = table.get("seed", default_seed)
+    drawn = [axes.parse_axis(f"{where}.axis[{i}]", ax, params, "zip", count)
+            for i, ax in enumerate(table.get("axis", []))]
+    if any(not ax.random for ax in drawn):
+        raise DefinitionError(f"{where}.axis: training and held-out sets take random samplers "
+                              f"({', '.join(axes.RANDOM_SAMPLERS)})")
+    coords = axes.combine(where, drawn, "zip", np.random.default_rng(seed))
+    return axes.assignments(drawn, coords, params, cfg), coords, count
+
+
+def resolve(name_or_path: str, *, quick: bool = False, overrides=(), steps=None, lr=None, seed=None) -> Problem:
+    """Parse and validate a tuning definition (one-line DefinitionError on bad input)."""
+    name, path = locate(name_or_path)
+    source, d = reading.read(path, overrides)
+    if steps is not None:
+        d.setdefault("optimizer", {})["steps"] = steps
+    if lr is not None:
+        d.setdefault("optimizer", {})["learning_rate"] = lr
+    if seed is not None:
+        d["seed"] = seed
+    return reading.in_source(source, _resolve, name, source, d, quick)
+
+
+def _resolve(name, source, d, quick) -> Problem:
+    check_keys("top level", d, TOP_KEYS)
+    if "description" not in d:
+        raise DefinitionError("description: missing (a one-line description)")
+    controller = d.get("controller", "afsmc")
+    choice("controller", controller, list(controllers.CONTROLLERS))
+    seed = schema.seed_of(d)
+    quick_cfg = schema.quick_table(d, QUICK_DEFAULTS)
+    base = schema.parse_base(d, quick_final_time_s=quick_cfg["final_time_s"] if quick else None)
+    cfg, params = base.build(controller)
+
+    opt = d.get("optimizer", {})
+    check_keys("optimizer", opt, OPTIMIZER_KEYS)
+    steps = opt.get("steps", 60)
+    if not isinstance(steps, int) or steps < 1:
+        raise DefinitionError(f"optimizer.steps: must be an integer >= 1, got {steps!r}")
+    if quick:
+        steps = min(steps, quick_cfg["steps"])
+    schedule = opt.get("schedule", "cosine")
+    choice("optimizer.schedule", schedule, ("cosine", "constant"))
+    every = opt.get("checkpoint_every", max(1, int(math.sqrt(cfg.n_steps))))
+    if not isinstance(every, int) or every < 0:
+        raise DefinitionError(f"optimizer.checkpoint_every: must be an integer >= 0, got {every!r}")
+    gradient = opt.get("gradient", "auto")
+    choice("optimizer.gradient", gradient, GRADIENT_MODES)
+    optimizer = {"steps": steps, "schedule": schedule,
+                 "learning_rate": number("optimizer.learning_rate", opt.get("learning_rate", 0.05), 0, lo_open=True),
+                 "clip_norm": number("optimizer.clip_norm", opt.get("clip_norm", 1.0), 0, lo_open=True),
+                 "checkpoint_every": every}
+
+    obj = d.get("objective", {})
+    check_keys("objective", obj, OBJECTIVE_KEYS)
+    metric = obj.get("metric", "itae")
+    choice("objective.metric", metric, METRICS)
+    objective = {
+        "metric": metric,
+        "cvar_weight": number("objective.cvar_weight", obj.get("cvar_weight", 1.0), 0),
+        "cvar_level": number("objective.cvar_level", obj.get("cvar_level", 0.9), 0, 1),
+        "overshoot_weight": number("objective.overshoot_weight", obj.get("overshoot_weight", 1.0), 0),
+        "effort_weight": number("objective.effort_weight", obj.get("effort_weight", 0.0), 0),
+        "chattering_weight": number("objective.chattering_weight", obj.get("chattering_weight", 0.0), 0),
+        "invalid_weight": number("objective.invalid_weight", obj.get("invalid_weight", 10.0), 0),
+    }
+    if objective["overshoot_weight"] and "overshoot_deg" not in cfg.metric_names:
+        raise DefinitionError("objective.overshoot_weight: the experiment's reference has no overshoot (not a step); set 0")
+
+    par = d.get("params", {})
+    check_keys("params", par, PARAMS_KEYS)
+    leaves = list(par.get("tune", []))
+    if par.get("fuzzy", False):
+        leaves += [leaf for leaf in FUZZY_LEAVES if leaf not in leaves]
+    if not leaves:
+        raise DefinitionError("params.tune: name at least one gains leaf to tune, e.g. ['gains.a']")
+    transforms = {}
+    for leaf in leaves:
+        if not isinstance(leaf, str) or not leaf.startswith("gains."):
+            raise DefinitionError(f"params.tune: {leaf!r} is not a gains leaf (tuned leaves start with 'gains.')")
+        try:
+            value = np.asarray(get_leaf(params, leaf), float)
+        except ValueError as exc:
+            raise DefinitionError(f"params.tune: {exc}") from None
+        transforms[leaf] = "identity" if "centres" in leaf else "log"
+        if transforms[leaf] == "log" and np.any(value <= 0):
+            raise DefinitionError(f"params.tune: {leaf} = {value} must be > 0 to be tuned in log space")
+    scalars = sum(int(np.size(get_leaf(params, leaf))) for leaf in leaves)
+    if gradient == "auto":
+        gradient = "forward" if scalars <= FORWARD_MODE_MAX_SCALARS else "reverse"
+    if gradient == "forward":  # no stored trajectory to rematerialise
+        every = optimizer["checkpoint_every"] = 0
+    optimizer.update(gradient=gradient, tuned_scalars=scalars)
+    cfg = dataclasses.replace(cfg, checkpoint_every=every)
+
+    qc = quick_cfg["train_count"] if quick else None
+    train, train_coords, _ = _draw("train", d.get("train", {"count": 8}), params, cfg, seed, qc)
+    held_table = copy.deepcopy(d.get("heldout", {}))
+    held_table.setdefault("axis", d.get("train", {}).get("axis", []))
+    held_table.setdefault("count", 64)
+    held_table.setdefault("seed", seed + 1000)
+    if held_table["seed"] == d.get("train", {}).get("seed", seed):
+        raise DefinitionError("heldout.seed: must differ from the training seed (held-out data must be new)")
+    heldout, heldout_coords, _ = _draw("heldout", held_table, params, cfg, seed + 1000,
+                                       quick_cfg["heldout_count"] if quick else None)
+    rs = d.get("random_search", {})
+    check_keys("random_search", rs, RANDOM_KEYS)
+    log_range = rs.get("log_range", [0.2, 5.0])
+    lo, hi = (number("random_search.log_range", v, 0, lo_open=True) for v in log_range)
+    if lo >= hi:
+        raise DefinitionError(f"random_search.log_range: low {lo:g} must be < high {hi:g}")
+    return Problem(name, source, d, reading.digest(d, quick), controller, cfg, params, train, train_coords, heldout, heldout_coords,
+                   leaves, transforms, objective, optimizer, (lo, hi), seed, quick)
+
+
