@@ -15,7 +15,7 @@ AMPS = np.array([0.0, 1.3, 2.9])
 
 def _jax(controller, steps):
     """The program the benchmark times, at float64."""
-    cfg, params = bench._problem(controller, "float64", steps)
+    cfg, params = bench.problem(controller, "float64", steps)
     metrics, status = bench.engine_batch(cfg, params)((), (AMPS,))
     return {k: np.asarray(v) for k, v in metrics.items()}, np.asarray(status)
 

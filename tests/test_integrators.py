@@ -110,7 +110,7 @@ def test_implicit_jacobian_lists_equal_jacfwd():
                                 (y.alpha * y.alpha_dot - y.extra[0] ** 2 + t,))
 
     y = integrators.Flow(jnp.asarray(0.4), jnp.asarray(-1.2), (jnp.asarray(0.7),))
-    leaves, treedef, value, jac, f_t = integrators._value_and_jacobians(f, jnp.asarray(0.25), y)
+    leaves, treedef, value, jac, f_t = integrators.value_and_jacobians(f, jnp.asarray(0.25), y)
     flat = lambda w: jnp.stack(jax.tree_util.tree_leaves(f(w[3], jax.tree_util.tree_unflatten(treedef, list(w[:3])))))
     w = jnp.asarray([0.4, -1.2, 0.7, 0.25])
     full = np.asarray(jax.jacfwd(flat)(w))

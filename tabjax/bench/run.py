@@ -48,7 +48,7 @@ def _settings(controller: str, dtype: str):
     return dataclasses.replace(base, dtype=dtype, **SETTINGS[controller])
 
 
-def _problem(controller: str, dtype: str, steps: int):
+def problem(controller: str, dtype: str, steps: int):
     """The step experiment over exactly ``steps`` samples (tf = steps T, after any graded start)."""
     from tabjax.sim.loop import startup_duration
 
@@ -94,7 +94,7 @@ def measure_tabjax(controller: str, dtype: str, batch_size: int, steps: int, dev
     """Compile and time engine_batch over ``batch_size`` friction amplitudes."""
     import jax
 
-    cfg, params = _problem(controller, dtype, steps)
+    cfg, params = problem(controller, dtype, steps)
     amps = _amplitudes(batch_size)
     if devices > 1 and batch_size % devices == 0:
         mesh = batch.mesh_of(devices)

@@ -136,6 +136,9 @@ def _resolve(source, d, quick) -> Plan:
             if "final_time_s" in table:
                 sampled_tf[c] = min(float(table["final_time_s"]), tf)
         fixed[c] = base.fixed_for(c)
+        # the studies set them on each candidate's parameters: a bad leaf is refused here, once
+        schema.apply_fixed("base.set", experiments.build(experiments.batch_structure(exps), c, settings[c],
+                                                         final_time_s=tf)[1], fixed[c])
     limits = dict(d.get("limits", {}))
     for key, value in limits.items():
         choice("limits", key, list(BY_NAME))

@@ -7,6 +7,7 @@ Every problem is a one-line :class:`~tabjax.errors.DefinitionError` naming the f
 from __future__ import annotations
 
 import copy
+import dataclasses
 import difflib
 import hashlib
 import json
@@ -168,3 +169,15 @@ def digest(definition: dict, quick: bool) -> str:
     """The 16-hex-digit identity of a resolved definition (its content and the quick flag)."""
     canonical = json.dumps({"definition": definition, "quick": quick}, sort_keys=True, default=str)
     return hashlib.sha256(canonical.encode()).hexdigest()[:16]
+
+
+@dataclasses.dataclass
+class Resolved:
+    """What every resolved definition carries: its name, its file, the definition as read (with
+    the overrides applied), its :func:`digest` and its seed."""
+
+    name: str
+    source: str
+    definition: dict
+    digest: str
+    seed: int

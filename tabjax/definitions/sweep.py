@@ -82,14 +82,9 @@ class Job:
 
 
 @dataclasses.dataclass
-class Plan:
+class Plan(reading.Resolved):
     """A resolved sweep."""
 
-    name: str
-    source: str
-    definition: dict
-    digest: str
-    seed: int
     jobs: list
     groups: list
     figures: dict

@@ -13,6 +13,8 @@ from typing import Any, Optional
 import numpy as np
 
 from tabjax.definitions import axes, reading, schema
+from tabjax.definitions.margins import SPEC_KEYS
+from tabjax.definitions.margins import resolve as margins_resolve
 from tabjax.definitions.schema import check_keys, choice, integer, positive
 from tabjax.errors import DefinitionError
 from tabjax.model import controllers, frictions
@@ -25,7 +27,6 @@ OBJECTIVE_KEYS = {"metric": str}
 SEARCH_KEYS = {"starts": int, "steps": int, "learning_rate": (int, float), "checkpoint_every": int}
 SENSITIVITY_KEYS = {"count": int, "metrics": list}
 QUICK_DEFAULTS = {"final_time_s": 1.0, "starts": 2, "steps": 2, "count": 2}
-SPEC_KEYS = {"settling_time_s": (int, float), "overshoot_deg": (int, float), "final_error_deg": (int, float)}
 METRICS = ("itae", "iae", "ise", "overshoot_deg", "final_error_deg", "max_error_after_3s_deg", "settling_time_s",
            "max_abs_u", "tv_u")
 
@@ -211,14 +212,9 @@ class Problem:
 
 
 @dataclasses.dataclass
-class Plan:
+class Plan(reading.Resolved):
     """A resolved worst-case study."""
 
-    name: str
-    source: str
-    definition: dict
-    digest: str
-    seed: int
     uset: UncertaintySet
     metric: str
     starts: int
@@ -272,7 +268,6 @@ def _box_axis(where, ax, params) -> BoxAxis:
 
 
 def _resolve(name, source, d, quick) -> Plan:
-    from tabjax.definitions import margins
 
     check_keys("top level", d, TOP_KEYS)
     if "description" not in d:
@@ -305,7 +300,7 @@ def _resolve(name, source, d, quick) -> Plan:
     exp_name = base.experiment
 
     spec_table = d.get("spec", {})
-    plan_m = margins.resolve()
+    plan_m = margins_resolve()
     problems, uset = [], None
     for c in ctrls:
         settings = base.settings(c)

@@ -128,7 +128,7 @@ def solve_small(a, b):
     return jnp.stack([lu_solve_small(factors, b[:, j]) for j in range(b.shape[1])], axis=1)
 
 
-def _value_and_jacobians(f, t, y):
+def value_and_jacobians(f, t, y):
     """(leaves of y, their tree, f(t, y), df/dy, df/dt) as lists of scalars (J[i][j] = df_i / dy_j),
     from one linearisation in (y, t) and one tangent evaluation per column, each materialized.
     Lists, not arrays: an (n, n) Jacobian from a vmapped tangent and a ravelled state is
@@ -156,7 +156,7 @@ def _implicit_matrix(jac, scale):
 
 def linearly_implicit_euler(f: Callable, t, y: Flow, h) -> Flow:
     """Increment (I - h J)^{-1} h f(t, y), J = df/dy at (t, y) by forward-mode autodiff (first order)."""
-    _, treedef, fy, jac, _ = _value_and_jacobians(f, t, y)
+    _, treedef, fy, jac, _ = value_and_jacobians(f, t, y)
     step = _lu_solve_list(lu_factor_small(_implicit_matrix(jac, h)), [h * v for v in fy])
     return jax.tree_util.tree_unflatten(treedef, step)
 
@@ -172,7 +172,7 @@ def rosenbrock2(f: Callable, t, y: Flow, h) -> Flow:
         (I - g h J) k2 = f(t + h, y + h k1) - 2 k1 - g h f_t
         y+ = y + 3/2 h k1 + 1/2 h k2        (the increment is returned)
     """
-    leaves, treedef, fy, jac, ft = _value_and_jacobians(f, t, y)
+    leaves, treedef, fy, jac, ft = value_and_jacobians(f, t, y)
     g = ROS2_GAMMA
     # one factorisation, two substitutions: about half the operations of forming the inverse
     factors = lu_factor_small(_implicit_matrix(jac, g * h))

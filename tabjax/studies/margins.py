@@ -1,7 +1,7 @@
 """``python -m tabjax.margins``: empirical stability margins, Lyapunov diagnostics, linear margins,
 and the CI check against a committed baseline.
 
-An empirical margin (SPEC section 8) is the largest perturbation at which every rollout of the
+An empirical margin is the largest perturbation at which every rollout of the
 declared set (sweeps/margins.toml: experiments, horizon) stays valid and meets the declared
 specification. It is found by batched grid refinement: ``points`` candidates between the last
 passing and the first failing value are simulated in one vmapped batch, ``rounds`` times, so the
@@ -315,7 +315,7 @@ def report_markdown(results: dict) -> str:
 
 def write_outputs(out_dir: Path, results: dict) -> list[str]:
     """margins.json, report.md and one figure per margin (staged, then moved into place)."""
-    from tabjax.report import figures as plots, files
+    from tabjax.report import figures, files
 
     names = []
     with files.staged_output(out_dir) as stage:
@@ -323,7 +323,7 @@ def write_outputs(out_dir: Path, results: dict) -> list[str]:
         files.write_text(stage / "report.md", report_markdown(results))
         for margin in next(iter(results["empirical"].values())):
             name = f"margin_{margin}.png"
-            plots.margin_figure(stage / name, margin, BY_NAME[margin].description, BY_NAME[margin].unit,
+            figures.margin_figure(stage / name, margin, BY_NAME[margin].description, BY_NAME[margin].unit,
                                 {c: t[margin] for c, t in results["empirical"].items()})
             names.append(name)
     return names

@@ -17,7 +17,7 @@ import numpy as np
 from tabjax.report import claims as claims_mod, files
 from tabjax import cli
 from tabjax.sim import experiments, metrics
-from tabjax.report import figures as plots
+from tabjax.report import figures
 from tabjax.model.controllers import PAPER_ORDER
 from tabjax.sim import batch
 
@@ -107,7 +107,7 @@ def write_outputs(out_dir: Path, all_metrics, all_settings, all_traj, final_time
                                                  "final_time_s": final_time_s, "quick": quick})
         for name, exp in experiments.EXPERIMENTS.items():
             events = {"varying_friction": claims_mod.SWITCH_TIMES_S, "disturbance": (10.0, 11.0)}.get(name, ())
-            plots.response_figure(stage / exp.figure, f"{name}: {exp.description}", all_traj[name],
+            figures.response_figure(stage / exp.figure, f"{name}: {exp.description}", all_traj[name],
                                   events=[e for e in events if e < final_time_s])
         judged = claims_mod.evaluate(all_metrics, all_traj, final_time_s)
         header = (f"Measured by `python -m tabjax.paper` in {wall_s:.0f} s (tf = {final_time_s:g} s"

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from tabjax import cli
-from tabjax.report import figures as plots, stats, files
+from tabjax.report import figures, files, stats
 from tabjax.definitions import reading
 from tabjax.definitions.tune import Problem, resolve
 from tabjax.sim import batch
@@ -382,8 +382,8 @@ def run(problem: Problem, out_dir: Path, resume: bool = False, progress: bool = 
             ",".join(format(row[c], ".17g") if isinstance(row[c], float) else str(row[c]) for c in columns)
             for row in history) + "\n")
         files.write_text(stage / "report.md", report_markdown(problem, gains_table, evaluations, timing, budget_sets, wall))
-        plots.loss_curve(stage / "loss_curve.png", [r["loss"] for r in history], rs_curve, problem.name)
-        plots.response_figure(stage / "response.png", f"{problem.name}: nominal response, initial vs refined gains",
+        figures.loss_curve(stage / "loss_curve.png", [r["loss"] for r in history], rs_curve, problem.name)
+        figures.response_figure(stage / "response.png", f"{problem.name}: nominal response, initial vs refined gains",
                               {"initial": response(problem, init), "refined": response(problem, theta)})
     (out_dir / STATE_FILE).unlink(missing_ok=True)
     return {"gains": gains_table, "heldout": evaluations, "history": history, "timing": timing, "wall_s": wall}

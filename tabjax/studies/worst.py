@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from tabjax import cli
-from tabjax.report import figures as plots, files
+from tabjax.report import figures, files
 from tabjax.definitions import reading
 from tabjax.definitions.worst import (  # noqa: F401  (the study's public names)
     BoxAxis, FunctionSpace, Plan, Problem, UncertaintySet, resolve,
@@ -401,13 +401,13 @@ def run(plan: Plan, out_dir: Path, progress: bool = True) -> dict:
             files.write_text(stage / "sensitivities.csv", ",".join(columns) + "\n"
                            + "\n".join(",".join(fmt(row[c]) for c in columns) for row in rows) + "\n")
         files.write_text(stage / "report.md", report_markdown(plan, results, wall))
-        plots.worst_responses(stage / "worst_response.png", plan.name, plan.metric,
+        figures.worst_responses(stage / "worst_response.png", plan.name, plan.metric,
                               {r["controller"]: r["_responses"] for r in results})
-        plots.search_vs_monte_carlo(stage / "search_vs_monte_carlo.png", plan.metric,
+        figures.search_vs_monte_carlo(stage / "search_vs_monte_carlo.png", plan.metric,
                                     {r["controller"]: (r["search"]["running_worst"], r["search"]["starts"],
                                                        r["monte_carlo"]["running_worst"]) for r in results})
         if rows:
-            plots.sensitivity_ranking(stage / "sensitivity_ranking.png", plan.sensitivity_metrics[0], rows)
+            figures.sensitivity_ranking(stage / "sensitivity_ranking.png", plan.sensitivity_metrics[0], rows)
     return {"results": results, "wall_s": wall}
 
 

@@ -1,0 +1,114 @@
+"""The tree shows the architecture: each layer imports only the layers below it, no module
+imports a private name of another, and importing tabjax changes no global state."""
+import ast
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = ROOT / "tabjax"
+# bottom up; a module may import its own layer and the ones before it. cli holds the flags the
+# commands share (the studies' mains use them; it starts a study by name, never by import);
+# "entry" is the `python -m tabjax.<command>` modules
+LAYERS = ["errors", "model", "sim", "definitions", "report", "cli", "studies", "bench", "entry"]
+COMMANDS = ("sweep", "paper", "tune", "worst", "margins")
+
+
+def _layer(module: str) -> str | None:
+    parts = module.split(".")
+    if parts[0] != "tabjax" or len(parts) < 2:
+        return None
+    head = parts[1]
+    return "entry" if head in COMMANDS or head == "__main__" else head
+
+
+def _modules():
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(ROOT).with_suffix("")
+        name = ".".join(rel.parts).removesuffix(".__init__")
+        yield name, ast.parse(path.read_text(), str(path))
+
+
+def _imports(tree, module):
+    """(imported module, imported names) of every import in a module, relative ones resolved."""
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                yield alias.name, ()
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                base = ".".join(module.split(".")[: -node.level] + ([base] if base else []))
+            yield base, tuple(a.name for a in node.names)
+
+
+def test_every_module_sits_in_a_known_layer():
+    for name, _ in _modules():
+        if name == "tabjax":
+            continue
+        assert _layer(name) in LAYERS, f"{name}: not in a layer ({', '.join(LAYERS)})"
+
+
+def test_layers_import_only_the_layers_below():
+    offences = []
+    for name, tree in _modules():
+        own = _layer(name)
+        if own is None:
+            continue
+        for target, names in _imports(tree, name):
+            targets = [target] if target != "tabjax" else [f"tabjax.{n}" for n in names]
+            for t in targets:
+                layer = _layer(t)
+                if layer in LAYERS and LAYERS.index(layer) > LAYERS.index(own):
+                    offences.append(f"{name} ({own}) imports {t} ({layer})")
+    assert not offences, "\n".join(offences)
+
+
+def test_no_private_name_is_imported_across_modules():
+    offences = []
+    for name, tree in _modules():
+        for target, names in _imports(tree, name):
+            if target.startswith("tabjax"):
+                offences += [f"{name}: from {target} import {n}" for n in names if n.startswith("_") and n != "__version__"]
+    assert not offences, "\n".join(offences)
+
+
+def test_no_module_is_a_grab_bag():
+    sizes = {name: len(ast.unparse(tree).splitlines()) for name, tree in _modules()}
+    assert all(n <= 520 for n in sizes.values()), {k: v for k, v in sizes.items() if v > 520}
+
+
+SNAPSHOT = """
+import json, os, jax
+before = (jax.config.jax_enable_x64, os.environ.get("XLA_FLAGS"))
+import tabjax, tabjax.sim.batch, tabjax.studies.sweep, tabjax.report.figures
+after = (jax.config.jax_enable_x64, os.environ.get("XLA_FLAGS"))
+print(json.dumps({"before": before, "after": after}))
+"""
+
+
+@pytest.mark.parametrize("flags", [None, "--xla_cpu_use_thunk_runtime=true"])
+def test_import_changes_no_global_state(flags):
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    if flags:
+        env["XLA_FLAGS"] = flags
+    proc = subprocess.run([sys.executable, "-c", SNAPSHOT], capture_output=True, text=True, env=env, cwd=ROOT, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    state = json.loads(proc.stdout)
+    assert state["before"] == state["after"] == [False, flags]
+
+
+def test_configure_cpu_is_opt_in_and_keeps_the_users_flags():
+    code = ("import os, tabjax; ok = tabjax.configure_cpu(3); import jax; "
+            "print(ok, os.environ['XLA_FLAGS'], len(jax.devices()), tabjax.configure_cpu(), sep='|')")
+    env = {**os.environ, "XLA_FLAGS": "--xla_cpu_use_thunk_runtime=true"}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    ok, flags, devices, again = proc.stdout.strip().split('|')
+    assert ok == "True" and again == "False"  # the second call comes after the backend started
+    assert flags.startswith("--xla_cpu_use_thunk_runtime=true") and "--xla_force_host_platform_device_count=3" in flags
+    assert devices == "3"
