@@ -1,6 +1,6 @@
 """An independent float64 reference of the closed loop in plain NumPy/SciPy.
 
-Written from the paper and SPEC alone: it imports nothing of tabjax. The proposed controller is
+Written from the paper and the documented conventions (docs/model.md) alone: it imports nothing of tabjax. The proposed controller is
 the same sampled-data algorithm (zero-order hold, semi-implicit Euler plant, ideal acceleration
 measurement); the PID is the continuous-time law integrated with SciPy's Radau solver.
 """

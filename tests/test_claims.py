@@ -1,4 +1,4 @@
-"""The paper's claims that reproduce under SPEC conventions are asserted; claims.md states the
+"""The paper's claims that reproduce under the documented conventions (docs/model.md) are asserted; claims.md states the
 others with numbers."""
 from tabjax.report import claims
 

@@ -2,7 +2,7 @@
 per-controller settings and fixed leaves) plus the experiments every candidate runs, the
 specification each controller must meet (``[spec]``), the search, the sampled forms of the
 continuous-time comparators (``[sampled.<controller>]``), limits, the Lyapunov diagnostics'
-settings and the check's tolerance. :func:`resolve` returns a :class:`Plan`."""
+settings and the check's tolerance. :func:`resolve` returns a :class:`MarginsPlan`."""
 from __future__ import annotations
 
 import dataclasses
@@ -60,7 +60,7 @@ LYAP_KEYS = {"eta": (int, float), "after_s": (int, float)}
 
 
 @dataclasses.dataclass
-class Plan:
+class MarginsPlan:
     """A resolved margins definition."""
 
     definition: dict
@@ -83,13 +83,13 @@ class Plan:
     quick: bool
 
 
-def resolve(path: Path = DEFINITION, *, quick: bool = False, overrides=()) -> Plan:
+def resolve(path: Path = DEFINITION, *, quick: bool = False, overrides=()) -> MarginsPlan:
     """Parse and validate margins.toml (one-line DefinitionError on bad input)."""
     source, d = reading.read(path, overrides)
     return reading.in_source(source, _resolve, source, d, quick)
 
 
-def _resolve(source, d, quick) -> Plan:
+def _resolve(source, d, quick) -> MarginsPlan:
     check_keys("top level", d, TOP_KEYS)
     ctrls = schema.controller_names(d)
     exps = d.get("experiments", ["tracking_step"])
@@ -147,6 +147,6 @@ def _resolve(source, d, quick) -> Plan:
         choice("margins", n, list(BY_NAME))
     lyap = schema.section(d, "lyapunov", LYAP_KEYS)
     check = schema.section(d, "check", CHECK_KEYS)
-    return Plan(d, source, ctrls, exps, tf, dtype, specs, points, rounds, settings, sampled, sampled_tf, fixed, limits,
+    return MarginsPlan(d, source, ctrls, exps, tf, dtype, specs, points, rounds, settings, sampled, sampled_tf, fixed, limits,
                 {"eta": float(lyap.get("eta", 0.01)), "after_s": float(lyap.get("after_s", 1.0))},
                 [BY_NAME[n] for n in names], float(check.get("tolerance", 0.1)), quick)

@@ -5,7 +5,7 @@
 
 :func:`resolve` validates a definition (one-line errors naming the file, the key and the
 allowed values), applies ``--quick`` and ``--set``, draws every coordinate from the seed, and
-returns a :class:`Plan`: one :class:`Job` per (part, controller), each a static LoopConfig, a
+returns a :class:`SweepPlan`: one :class:`Job` per (part, controller), each a static LoopConfig, a
 base Params and the per-rollout values of the swept leaves. The format is documented in
 docs/sweeps.md.
 """
@@ -82,7 +82,7 @@ class Job:
 
 
 @dataclasses.dataclass
-class Plan(reading.Resolved):
+class SweepPlan(reading.Resolved):
     """A resolved sweep."""
 
     jobs: list
@@ -107,8 +107,8 @@ def locate(name_or_path: str):
 
 
 def resolve(name_or_path: str, *, quick: bool = False, overrides: list[tuple[str, Any]] = (),
-            dtype: Optional[str] = None) -> Plan:
-    """Parse, validate and resolve a sweep into a Plan (raises DefinitionError, one line)."""
+            dtype: Optional[str] = None) -> SweepPlan:
+    """Parse, validate and resolve a sweep into a SweepPlan (raises DefinitionError, one line)."""
     name, path = locate(name_or_path)
     source, definition = reading.read(path, overrides)
     if dtype is not None:
@@ -116,7 +116,7 @@ def resolve(name_or_path: str, *, quick: bool = False, overrides: list[tuple[str
     return reading.in_source(source, _resolve, name, source, definition, quick)
 
 
-def _resolve(name: str, source: str, d: dict, quick: bool) -> Plan:
+def _resolve(name: str, source: str, d: dict, quick: bool) -> SweepPlan:
     check_keys("top level", d, TOP_KEYS)
     if "description" not in d:
         raise DefinitionError("description: missing (a one-line description of the sweep)")
@@ -177,4 +177,4 @@ def _resolve(name: str, source: str, d: dict, quick: bool) -> Plan:
     for g in groups:
         if g not in columns:
             raise DefinitionError(f"groups: {g!r} is not an axis column; columns: {', '.join(sorted(columns)) or 'none'}")
-    return Plan(name, source, d, reading.digest(d, quick), seed, jobs, groups, figures, quick)
+    return SweepPlan(name, source, d, reading.digest(d, quick), seed, jobs, groups, figures, quick)

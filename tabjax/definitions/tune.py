@@ -1,7 +1,7 @@
 """Tuning problems (``sweeps/tune_*.toml``): the shared schema (``[base]``, axes) plus the
 tuned leaves (``[params]``), the robust objective (``[objective]``), the training and held-out
 sets (``[train]``, ``[heldout]``: random axes), the optimiser and the random-search baseline.
-:func:`resolve` returns a :class:`Problem` (one-line DefinitionError on bad input)."""
+:func:`resolve` returns a :class:`TuningProblem` (one-line DefinitionError on bad input)."""
 from __future__ import annotations
 
 import copy
@@ -41,7 +41,7 @@ FUZZY_LEAVES = ("gains.fuzzy.alpha_centres_deg", "gains.fuzzy.alpha_sigma_deg",
 
 
 @dataclasses.dataclass
-class Problem:
+class TuningProblem:
     """A resolved tuning definition."""
 
     name: str
@@ -91,7 +91,7 @@ def _draw(where, table, params, cfg, default_seed, quick_count):
     return axes.assignments(drawn, coords, params, cfg), coords, count
 
 
-def resolve(name_or_path: str, *, quick: bool = False, overrides=(), steps=None, lr=None, seed=None) -> Problem:
+def resolve(name_or_path: str, *, quick: bool = False, overrides=(), steps=None, lr=None, seed=None) -> TuningProblem:
     """Parse and validate a tuning definition (one-line DefinitionError on bad input)."""
     name, path = locate(name_or_path)
     source, d = reading.read(path, overrides)
@@ -104,7 +104,7 @@ def resolve(name_or_path: str, *, quick: bool = False, overrides=(), steps=None,
     return reading.in_source(source, _resolve, name, source, d, quick)
 
 
-def _resolve(name, source, d, quick) -> Problem:
+def _resolve(name, source, d, quick) -> TuningProblem:
     check_keys("top level", d, TOP_KEYS)
     if "description" not in d:
         raise DefinitionError("description: missing (a one-line description)")
@@ -192,7 +192,7 @@ def _resolve(name, source, d, quick) -> Problem:
     lo, hi = (number("random_search.log_range", v, 0, lo_open=True) for v in log_range)
     if lo >= hi:
         raise DefinitionError(f"random_search.log_range: low {lo:g} must be < high {hi:g}")
-    return Problem(name, source, d, reading.digest(d, quick), controller, cfg, params, train, train_coords, heldout, heldout_coords,
-                   leaves, transforms, objective, optimizer, (lo, hi), seed, quick)
+    return TuningProblem(name, source, d, reading.digest(d, quick), controller, cfg, params, train, train_coords,
+                         heldout, heldout_coords, leaves, transforms, objective, optimizer, (lo, hi), seed, quick)
 
 

@@ -2,7 +2,7 @@
 (``[base]``, axes) plus a box (``[[axis]]`` tables with ``uniform`` or ``loguniform`` bounds), an
 optional Fourier function space for the friction profile (``[function]``), the objective, the
 search, the sensitivities and the specification (``[spec]``, default that of margins.toml).
-:func:`resolve` returns a :class:`Plan` (one-line DefinitionError on bad input)."""
+:func:`resolve` returns a :class:`WorstCaseStudy` (one-line DefinitionError on bad input)."""
 from __future__ import annotations
 
 import dataclasses
@@ -200,7 +200,7 @@ class UncertaintySet:
 # ----------------------------------------------------------------------------- the definition
 
 @dataclasses.dataclass
-class Problem:
+class WorstCaseProblem:
     """A resolved uncertainty-set definition, for one controller."""
 
     controller: str
@@ -212,7 +212,7 @@ class Problem:
 
 
 @dataclasses.dataclass
-class Plan(reading.Resolved):
+class WorstCaseStudy(reading.Resolved):
     """A resolved worst-case study."""
 
     uset: UncertaintySet
@@ -236,7 +236,7 @@ def locate(name_or_path: str) -> tuple[str, Path]:
     return reading.locate(name_or_path, "worst", "uncertainty set")
 
 
-def resolve(name_or_path: str, *, quick: bool = False, overrides=(), seed: Optional[int] = None) -> Plan:
+def resolve(name_or_path: str, *, quick: bool = False, overrides=(), seed: Optional[int] = None) -> WorstCaseStudy:
     """Parse and validate an uncertainty-set definition (one-line DefinitionError on bad input)."""
     name, path = locate(name_or_path)
     source, d = reading.read(path, overrides)
@@ -267,7 +267,7 @@ def _box_axis(where, ax, params) -> BoxAxis:
     return BoxAxis(ax.get("name") or leaves[0], leaves, lo, hi, parsed.sampler == "loguniform")
 
 
-def _resolve(name, source, d, quick) -> Plan:
+def _resolve(name, source, d, quick) -> WorstCaseStudy:
 
     check_keys("top level", d, TOP_KEYS)
     if "description" not in d:
@@ -343,10 +343,11 @@ def _resolve(name, source, d, quick) -> Plan:
         if isinstance(spec_table.get(c), dict):
             check_keys(f"spec.{c}", spec_table[c], SPEC_KEYS)
             spec.update(spec_table[c])
-        problems.append(Problem(c, cfg, params, cfg64, params64, {k: float(v) for k, v in spec.items()}))
+        problems.append(WorstCaseProblem(c, cfg, params, cfg64, params64, {k: float(v) for k, v in spec.items()}))
     for key, value in spec_table.items():
         if isinstance(value, dict):
             choice("spec", key, list(controllers.CONTROLLERS))
-    return Plan(name, source, d, reading.digest(d, quick), seed, uset, metric, starts, steps, lr, count, list(sens_metrics), problems, quick)
+    return WorstCaseStudy(name, source, d, reading.digest(d, quick), seed, uset, metric, starts, steps, lr, count,
+                          list(sens_metrics), problems, quick)
 
 

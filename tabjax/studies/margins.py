@@ -31,7 +31,7 @@ from tabjax.sim import experiments
 from tabjax.model import linear
 from tabjax.definitions import reading, schema
 from tabjax.definitions.margins import (  # noqa: F401  (the study's public names)
-    BY_NAME, DEFINITION, MARGINS, Margin, Plan, resolve,
+    BY_NAME, DEFINITION, MARGINS, Margin, MarginsPlan, resolve,
 )
 from tabjax.sim import batch
 from tabjax.sim.loop import get_leaf
@@ -46,7 +46,7 @@ PERTURBED = ("plant.m", "plant.E", "friction.amplitude", "actuator.gain", "actua
              "timing.control_period_s")
 
 
-def _problem(plan: Plan, controller: str, settings, tf: float, max_delay: int = 0, lyapunov: bool = False):
+def _problem(plan: MarginsPlan, controller: str, settings, tf: float, max_delay: int = 0, lyapunov: bool = False):
     structure = experiments.batch_structure(plan.experiments)
     cfg, params = experiments.build(structure, controller, settings, final_time_s=tf)
     cfg = dataclasses.replace(cfg, max_delay_steps=max_delay, lyapunov=lyapunov)
@@ -56,7 +56,7 @@ def _problem(plan: Plan, controller: str, settings, tf: float, max_delay: int = 
     return cfg, params, experiments.batch_rows(plan.experiments, structure, controller)
 
 
-def passes(plan: Plan, controller: str, metrics: dict, status) -> np.ndarray:
+def passes(plan: MarginsPlan, controller: str, metrics: dict, status) -> np.ndarray:
     """Per-rollout: valid and within the controller's specification."""
     ok = np.asarray(status) == 0
     for name, bound in plan.specs[controller].items():
@@ -73,7 +73,7 @@ def _run(cfg, params, rows: dict):
     return batch.run_batch(params, tuple(rows[k] for k in paths), cfg=cfg, paths=paths, outputs=batch.with_diagnostics)
 
 
-def _batch(plan: Plan, params, rows, overrides: dict, n_values: int) -> dict:
+def _batch(plan: MarginsPlan, params, rows, overrides: dict, n_values: int) -> dict:
     """Rows: every candidate value x every experiment. Perturbed leaves take their base value
     unless ``overrides`` gives per-candidate values."""
     import jax
@@ -90,7 +90,7 @@ def _batch(plan: Plan, params, rows, overrides: dict, n_values: int) -> dict:
     return out
 
 
-def _evaluate(plan: Plan, controller: str, margin: Margin, values: np.ndarray):
+def _evaluate(plan: MarginsPlan, controller: str, margin: Margin, values: np.ndarray):
     """(pass per candidate value, per-rollout metrics, status) for candidate values of a margin."""
     settings = plan.sampled.get(controller) if margin.sampled else plan.settings[controller]
     if margin.name == "control_period_s":  # the horizon needs tf / T_min samples; larger T stop at tf
@@ -151,7 +151,7 @@ def search(evaluate, start: float, limit: float, points: int, rounds: int, integ
             "beyond_limit": first_fail is None, "tested": tested}
 
 
-def empirical(plan: Plan, progress: bool = True) -> dict:
+def empirical(plan: MarginsPlan, progress: bool = True) -> dict:
     """Every declared margin of every controller."""
     out = {}
     for c in plan.controllers:
@@ -190,7 +190,7 @@ def empirical(plan: Plan, progress: bool = True) -> dict:
     return out
 
 
-def nominal(plan: Plan) -> dict:
+def nominal(plan: MarginsPlan) -> dict:
     """Each controller's metrics on the declared set at its nominal settings, the verdict
     against its specification, and (AFSMC) the Lyapunov diagnostics."""
     out = {}
@@ -208,7 +208,7 @@ def nominal(plan: Plan) -> dict:
     return out
 
 
-def linear_margins(plan: Plan) -> dict:
+def linear_margins(plan: MarginsPlan) -> dict:
     """Classical margins of the linear comparators at 5, 12.5 and 20 deg."""
     out = {}
     for c in plan.controllers:
@@ -249,7 +249,7 @@ def check(results: dict, baseline: dict) -> list[str]:
     return failures
 
 
-def run(plan: Plan, progress: bool = True) -> dict:
+def run(plan: MarginsPlan, progress: bool = True) -> dict:
     """Everything margins.json holds."""
     start = time.perf_counter()
     results = {"definition": plan.definition, "experiments": plan.experiments, "final_time_s": plan.final_time_s,

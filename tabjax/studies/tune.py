@@ -36,7 +36,7 @@ import numpy as np
 from tabjax import cli
 from tabjax.report import figures, files, stats
 from tabjax.definitions import reading
-from tabjax.definitions.tune import Problem, resolve
+from tabjax.definitions.tune import TuningProblem, resolve
 from tabjax.sim import batch
 from tabjax.sim.loop import get_leaf, rollout, set_leaf
 
@@ -46,7 +46,7 @@ DEFAULT_OUT = Path("results") / "tune"
 
 # ----------------------------------------------------------------------------- the objective
 
-def initial_theta(problem: Problem) -> dict:
+def initial_theta(problem: TuningProblem) -> dict:
     """Unconstrained parameters at the definition's gains: log for positive leaves."""
     theta = {}
     for leaf in problem.leaves:
@@ -55,14 +55,14 @@ def initial_theta(problem: Problem) -> dict:
     return theta
 
 
-def physical(problem: Problem, theta: dict) -> dict:
+def physical(problem: TuningProblem, theta: dict) -> dict:
     """Gains in their own units from unconstrained parameters."""
     import jax.numpy as jnp
 
     return {leaf: (jnp.exp(v) if problem.transforms[leaf] == "log" else v) for leaf, v in theta.items()}
 
 
-def _with_gains(problem: Problem, params, gains: dict):
+def _with_gains(problem: TuningProblem, params, gains: dict):
     for leaf, value in gains.items():
         original = get_leaf(problem.params, leaf)
         params = set_leaf(params, leaf, tuple(value[i] for i in range(len(original)))
@@ -70,7 +70,7 @@ def _with_gains(problem: Problem, params, gains: dict):
     return params
 
 
-def per_member(problem: Problem, gains: dict, assignments: list):
+def per_member(problem: TuningProblem, gains: dict, assignments: list):
     """Metrics, status and the per-member loss terms over a batch of assignments."""
     base = _with_gains(problem, problem.params, gains)
     paths = tuple(leaf for leaf, _ in assignments)
@@ -90,7 +90,7 @@ def per_member(problem: Problem, gains: dict, assignments: list):
     return m, status, terms
 
 
-def robust_loss(problem: Problem, terms, status):
+def robust_loss(problem: TuningProblem, terms, status):
     """mean + lambda CVaR_beta of the member losses; failed members count as a constant."""
     import jax
     import jax.numpy as jnp
@@ -106,7 +106,7 @@ def robust_loss(problem: Problem, terms, status):
     return jnp.mean(losses) + problem.objective["cvar_weight"] * tail, losses
 
 
-def make_loss(problem: Problem, assignments=None):
+def make_loss(problem: TuningProblem, assignments=None):
     """loss(theta) -> (loss, aux) over the training set (or ``assignments``)."""
     assignments = problem.train if assignments is None else assignments
 
@@ -140,7 +140,7 @@ def forward_value_and_grad(f):
     return value_and_grad
 
 
-def value_and_grad(problem: Problem, assignments=None):
+def value_and_grad(problem: TuningProblem, assignments=None):
     """theta -> ((loss, aux), gradient) of :func:`make_loss` in the problem's gradient mode
     (``optimizer.gradient``: forward or reverse)."""
     import jax
@@ -153,7 +153,7 @@ def value_and_grad(problem: Problem, assignments=None):
 
 # ----------------------------------------------------------------------------- optimisation
 
-def optimizer(problem: Problem):
+def optimizer(problem: TuningProblem):
     """optax: global-norm clipping, then Adam on a cosine (or constant) schedule."""
     import optax
 
@@ -163,7 +163,7 @@ def optimizer(problem: Problem):
     return optax.chain(optax.clip_by_global_norm(o["clip_norm"]), optax.adam(lr))
 
 
-def _save_state(path: Path, problem: Problem, step: int, theta, opt_state, history: list) -> None:
+def _save_state(path: Path, problem: TuningProblem, step: int, theta, opt_state, history: list) -> None:
     import jax
 
     leaves = jax.tree_util.tree_leaves(opt_state)
@@ -175,7 +175,7 @@ def _save_state(path: Path, problem: Problem, step: int, theta, opt_state, histo
     files.write_npz(path, arrays)
 
 
-def _load_state(path: Path, problem: Problem, opt_state_template):
+def _load_state(path: Path, problem: TuningProblem, opt_state_template):
     import jax
 
     data = np.load(path)
@@ -193,7 +193,7 @@ def _norm(tree) -> float:
     return float(math.sqrt(sum(float(np.sum(np.asarray(v) ** 2)) for v in tree.values())))
 
 
-def _row(problem: Problem, step: int, loss: float, grad_norm: float, theta) -> dict:
+def _row(problem: TuningProblem, step: int, loss: float, grad_norm: float, theta) -> dict:
     gains = {leaf: np.asarray(v) for leaf, v in physical(problem, theta).items()}
     row = {"step": step, "loss": loss, "grad_norm": grad_norm}
     for leaf, value in gains.items():
@@ -206,7 +206,7 @@ def _row(problem: Problem, step: int, loss: float, grad_norm: float, theta) -> d
     return row
 
 
-def refine(problem: Problem, out_dir: Path, resume: bool = False, progress: bool = True):
+def refine(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: bool = True):
     """Adam through the simulator; checkpoints after every step. Returns (theta, history, timing)."""
     import jax
 
@@ -246,7 +246,7 @@ def refine(problem: Problem, out_dir: Path, resume: bool = False, progress: bool
     return theta, history, timing
 
 
-def random_search(problem: Problem, budget_sets: int, progress: bool = True):
+def random_search(problem: TuningProblem, budget_sets: int, progress: bool = True):
     """The best of ``budget_sets`` random gain sets (log-uniform factors of the initial gains in
     random_search.log_range), each evaluated on the whole training set: the same number of
     training-set rollouts as the gradient run. Returns (theta, best training loss, curve)."""
@@ -274,7 +274,7 @@ def random_search(problem: Problem, budget_sets: int, progress: bool = True):
     return best_theta, best, curve
 
 
-def evaluate(problem: Problem, theta: dict) -> dict:
+def evaluate(problem: TuningProblem, theta: dict) -> dict:
     """Held-out statistics of a gain set: per metric mean with a 95 % interval, p95, CVaR95;
     success rate with its Wilson interval; and the objective on the held-out set."""
     import jax
@@ -300,7 +300,7 @@ def evaluate(problem: Problem, theta: dict) -> dict:
     return out
 
 
-def response(problem: Problem, theta: dict, record_points: int = 1500):
+def response(problem: TuningProblem, theta: dict, record_points: int = 1500):
     """Trajectory of the nominal member (the definition's base plant and friction) [deg]."""
     cfg = dataclasses.replace(problem.cfg, checkpoint_every=0,
                               record_every=max(1, problem.cfg.n_steps // record_points))
@@ -349,14 +349,14 @@ def report_markdown(problem, gains_table, evaluations, timing, budget_sets, wall
     return "\n".join(lines) + "\n"
 
 
-def _gradient_words(problem: Problem) -> str:
+def _gradient_words(problem: TuningProblem) -> str:
     o = problem.optimizer
     if o["gradient"] == "forward":
         return f"forward mode, {o['tuned_scalars']} tangents, {problem.cfg.n_steps} steps"
     return f"reverse mode, jax.checkpoint every {o['checkpoint_every']} of {problem.cfg.n_steps} steps"
 
 
-def run(problem: Problem, out_dir: Path, resume: bool = False, progress: bool = True) -> dict:
+def run(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: bool = True) -> dict:
     """Refine, run the random-search baseline, evaluate on held-out data, write the outputs."""
     start = time.perf_counter()
     files.check_writable(out_dir)

@@ -38,7 +38,7 @@ from tabjax import cli
 from tabjax.report import figures, files
 from tabjax.definitions import reading
 from tabjax.definitions.worst import (  # noqa: F401  (the study's public names)
-    BoxAxis, FunctionSpace, Plan, Problem, UncertaintySet, resolve,
+    BoxAxis, FunctionSpace, WorstCaseStudy, WorstCaseProblem, UncertaintySet, resolve,
 )
 from tabjax.sim import batch
 from tabjax.sim.loop import rollout
@@ -93,7 +93,7 @@ def projected_ascent(value_and_grad, project, x0, steps: int, learning_rate: flo
     return stack(iterates), np.stack(values), np.stack(alive_all), stack(auxes)
 
 
-def _member_fn(plan: Plan, problem: Problem):
+def _member_fn(plan: WorstCaseStudy, problem: WorstCaseProblem):
     """x (one member) -> (metrics, status) of its rollout."""
     uset = plan.uset
 
@@ -118,7 +118,7 @@ def _rank(metric_values, status) -> np.ndarray:
     return np.lexsort((-v, ~failed))
 
 
-def search_worst(plan: Plan, problem: Problem, progress: bool = True) -> dict:
+def search_worst(plan: WorstCaseStudy, problem: WorstCaseProblem, progress: bool = True) -> dict:
     """Projected gradient ascent from ``starts`` members (the nominal point and random draws)."""
     import jax
     import jax.numpy as jnp
@@ -168,7 +168,7 @@ def _running_worst(values_per_round, failed_per_round):
     return out
 
 
-def monte_carlo_worst(plan: Plan, problem: Problem, budget: int, chunk: int = 256) -> dict:
+def monte_carlo_worst(plan: WorstCaseStudy, problem: WorstCaseProblem, budget: int, chunk: int = 256) -> dict:
     """The worst of ``budget`` Monte Carlo draws from the same set."""
     import jax
     import jax.numpy as jnp
@@ -194,7 +194,7 @@ def monte_carlo_worst(plan: Plan, problem: Problem, budget: int, chunk: int = 25
             "running_worst": _running_worst(np.where(status != 0, np.inf, true), status != 0)}
 
 
-def resimulate(plan: Plan, problem: Problem, x) -> dict:
+def resimulate(plan: WorstCaseStudy, problem: WorstCaseProblem, x) -> dict:
     """The member re-simulated by the plain rollout at float64 and checked against the spec."""
     from tabjax.sim.loop import STATUS_CODES
 
@@ -212,7 +212,7 @@ def resimulate(plan: Plan, problem: Problem, x) -> dict:
 
 # ----------------------------------------------------------------------------- sensitivities
 
-def sensitivities(plan: Plan, problem: Problem) -> dict:
+def sensitivities(plan: WorstCaseStudy, problem: WorstCaseProblem) -> dict:
     """d metric / d parameter (reverse mode) at the nominal point and over ``count`` Monte Carlo
     members; elasticities and half-range-normalised sensitivities."""
     import jax
@@ -275,13 +275,13 @@ def sensitivity_rows(controller: str, s: dict) -> list:
 
 # ----------------------------------------------------------------------------- outputs
 
-def _member(plan: Plan, x, metrics: dict, status: int) -> dict:
+def _member(plan: WorstCaseStudy, x, metrics: dict, status: int) -> dict:
     return {"coordinates": plan.uset.coordinates(x), "u": np.asarray(x["u"], float).tolist(),
             "z": np.asarray(x["z"], float).tolist(), "status": int(status),
             "metrics": {k: float(v) for k, v in metrics.items()}}
 
 
-def _response(plan: Plan, problem: Problem, x, points: int = 1500) -> dict:
+def _response(plan: WorstCaseStudy, problem: WorstCaseProblem, x, points: int = 1500) -> dict:
     cfg = dataclasses.replace(problem.cfg64, record_every=max(1, problem.cfg64.n_steps // points))
     params = plan.uset.apply(problem.params64, plan.uset.physical({k: np.asarray(v, float) for k, v in x.items()}))
     tr = rollout(cfg, params).trajectory
@@ -290,7 +290,7 @@ def _response(plan: Plan, problem: Problem, x, points: int = 1500) -> dict:
             "error_deg": (np.asarray(tr.alpha_ref) - np.asarray(tr.alpha)) * rad}
 
 
-def study(plan: Plan, problem: Problem, progress: bool = True) -> dict:
+def study(plan: WorstCaseStudy, problem: WorstCaseProblem, progress: bool = True) -> dict:
     """Search, the Monte Carlo comparison at the same budget, the spec checks and sensitivities."""
     s = search_worst(plan, problem, progress)
     pick = lambda tree, i, k: {key: np.asarray(v)[i, k] for key, v in tree.items()}
@@ -323,7 +323,7 @@ def study(plan: Plan, problem: Problem, progress: bool = True) -> dict:
                                                 "worst": _response(plan, problem, worst_x)}}
 
 
-def report_markdown(plan: Plan, results: list, wall_s: float) -> str:
+def report_markdown(plan: WorstCaseStudy, results: list, wall_s: float) -> str:
     """report.md: the set, the worst members by search and by Monte Carlo, the sensitivity ranking."""
     u = plan.uset
     lines = [f"# Worst-case search: {plan.name}", "", plan.definition.get("description", ""), "",
@@ -379,7 +379,7 @@ def report_markdown(plan: Plan, results: list, wall_s: float) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run(plan: Plan, out_dir: Path, progress: bool = True) -> dict:
+def run(plan: WorstCaseStudy, out_dir: Path, progress: bool = True) -> dict:
     """Every controller's study; writes worst.json, sensitivities.csv, report.md and figures."""
     start = time.perf_counter()
     files.check_writable(out_dir)
