@@ -58,6 +58,23 @@ def test_same_seed_identical_files_and_chunk_size_invariance(tmp_path):
     assert files(tmp_path / "a") == files(tmp_path / "c")
 
 
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_files_are_byte_identical_for_any_device_count_and_chunk_size(tmp_path, monkeypatch, dtype):
+    # 8 rows per device program: a job of 24 rollouts runs as 3 calls on one device, as 2 calls
+    # (the last one padded) on two, in chunks of 8, 16 or 24 rows
+    monkeypatch.setattr(sweep, "DEVICE_ROWS", 8)
+    plan = sweepdef.resolve(str(write(tmp_path)), overrides=[("base.dtype", dtype)])
+    assert sweep.rows_per_device(plan) == 8 and sweep.chunk_size_for(plan, 5) == 8
+    runs = {}
+    for devices, chunk in [(1, 512), (2, 512), (2, 5), (1, 16)]:
+        out = tmp_path / f"d{devices}c{chunk}"
+        info = sweep.run(plan, out, chunk=chunk, n_devices=devices, progress=False)
+        assert info["rows_per_device"] == 8 and info["chunk_size"] == sweep.chunk_size_for(plan, chunk)
+        runs[(devices, chunk)] = files(out)
+    first = runs[(1, 512)]
+    assert all(r == first for r in runs.values()), [k for k, r in runs.items() if r != first]
+
+
 @pytest.mark.slow
 def test_one_and_two_devices_give_identical_files(tmp_path):
     path = write(tmp_path)
@@ -87,7 +104,11 @@ def test_two_processes_merge_to_the_single_process_files(tmp_path):
 
 @pytest.mark.slow
 def test_resume_after_kill_equals_an_uninterrupted_run(tmp_path):
-    text = TINY.replace("final_time_s = 0.4", "final_time_s = 1.5").replace("[0.0, 3.0, 4]", "[0.0, 3.0, 8]")
+    # three parts of 16 rollouts: 6 jobs of one chunk each (a chunk holds at least one
+    # per-device program's rows, here 16)
+    parts = "".join(f'[[part]]\nname = "p{j}"\n[[part.axis]]\nleaf = "friction.amplitude"\nlinspace = [0.0, 3.0, 16]\n'
+                    f'[[part.axis]]\nleaf = "friction.frequency_rad_s"\nvalues = [{0.5 + 2 * j}]\n' for j in range(3))
+    text = TINY.split("[[axis]]")[0].replace("final_time_s = 0.4", "final_time_s = 1.5") + parts
     path = write(tmp_path, text)
     reference = run_cli(path, "--out", tmp_path / "ref", "--chunk-size", "8")
     assert reference.returncode == 0, reference.stderr
@@ -102,8 +123,8 @@ def test_resume_after_kill_equals_an_uninterrupted_run(tmp_path):
     proc.wait()
     done = len(list(state.glob("job*_chunk*.npz")))
     chunk = json.loads((state / "state.json").read_text())["chunk_size"]
-    total = 2 * -(-48 // chunk)
-    assert 2 <= done < total and not (out / "metrics.csv").exists()
+    total = 6 * -(-16 // chunk)
+    assert chunk == 16 and 2 <= done < total and not (out / "metrics.csv").exists()
     # a changed definition is refused (exit 2), and nothing is lost
     changed = write(tmp_path, text.replace("seed = 3", "seed = 4"), "changed.toml")
     refused = run_cli(changed, "--out", out, "--chunk-size", "8")
@@ -115,7 +136,7 @@ def test_resume_after_kill_equals_an_uninterrupted_run(tmp_path):
     assert manifest["chunks_reused"] == done and manifest["chunks_run"] == total - done
     assert files(tmp_path / "ref") == files(out)
     rows = (out / "metrics.csv").read_text().splitlines()
-    assert len(rows) == 1 + 2 * 48 and len(set(rows)) == len(rows)  # no row lost or repeated
+    assert len(rows) == 1 + 6 * 16 and len(set(rows)) == len(rows)  # no row lost or repeated
     # --fresh discards the old chunks and accepts the changed definition
     fresh = run_cli(changed, "--out", out, "--chunk-size", "8", "--fresh")
     assert fresh.returncode == 0 and json.loads((out / "manifest.json").read_text())["seed"] == 4

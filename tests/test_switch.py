@@ -126,3 +126,14 @@ def test_a_sweep_on_shared_programs_equals_one_program_per_job(tmp_path):
             np.testing.assert_allclose(values, np.asarray(b.columns[name]), rtol=1e-10, atol=1e-14, err_msg=name)
         else:
             assert list(values) == list(b.columns[name]), name
+
+
+def test_parts_mixing_sampled_and_continuous_laws_group_without_error(tmp_path):
+    # a continuous comparator's job followed by the next part's sampled AFSMC job: not shareable
+    from sweep_helpers import TINY
+
+    parts = "".join(f'[[part]]\nname = "p{j}"\n[[part.axis]]\nleaf = "friction.amplitude"\nvalues = [0.5, 1.5]\n'
+                    for j in range(2))
+    plan = sweepdef.resolve(str(write(tmp_path, TINY.split("[[axis]]")[0] + parts)))
+    groups = sweep.programs(plan)
+    assert [[job.controller for job in g] for g in groups] == [["afsmc"], ["pid"], ["afsmc"], ["pid"]]

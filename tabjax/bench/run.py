@@ -186,7 +186,8 @@ def sweep_compile_times(quick: bool) -> dict:
 
     out = {}
     for name in (["friction_grid"] if quick else sweepdef.shipped()):
-        code = f"import json; from tabjax.bench import run; print(json.dumps(run.compile_sweep({name!r}, {quick!r})))"
+        code = ("import json; from tabjax.cli import configure_process; configure_process(); "  # as a command starts
+                f"from tabjax.bench import run; print(json.dumps(run.compile_sweep({name!r}, {quick!r})))")
         proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
         if proc.returncode != 0:
             raise RuntimeError(f"compiling sweep {name} in a fresh process failed:\n{proc.stderr[-2000:]}")
@@ -203,9 +204,8 @@ def compile_sweep(name: str, quick: bool) -> dict:
 
     plan = sweepdef.resolve(name, quick=quick)
     devices = len(jax.local_devices())
-    chunk = sweep.chunk_size_for(plan, sweep.DEFAULT_CHUNK, devices)
     mesh = batch.mesh_of(devices) if devices > 1 else None
-    _, timing = sweep.compile_jobs(plan, chunk, mesh)
+    _, timing = sweep.compile_jobs(plan, mesh)
     return {"compile_s": timing["wall_s"], "sum_per_program_s": sum(timing["per_program_s"].values()),
             "per_program_s": timing["per_program_s"], "jobs": len(plan.jobs), "programs": len(timing["programs"])}
 

@@ -36,16 +36,32 @@ MERGE_TIMEOUT_S = 3600.0
 
 
 MIN_ROWS_PER_DEVICE = 8
+DEVICE_ROWS = 1024   # the most rows of one device's program
 
 
-def chunk_size_for(plan, requested: int, n_devices: int) -> int:
-    """The chunk size used: no larger than the largest job, a multiple of the device count, and
-    at least MIN_ROWS_PER_DEVICE rows per device: XLA compiles batches of fewer than 4 rows
-    differently (last-bit differences), so padding small chunks keeps results identical for
-    any chunk size and device count."""
-    chunk = min(requested, max(job.size for job in plan.jobs))
-    per_device = max(MIN_ROWS_PER_DEVICE, math.ceil(chunk / n_devices))
-    return per_device * n_devices
+def rows_per_device(plan) -> int:
+    """Rows of every device's compiled program: DEVICE_ROWS, or the largest job rounded up to a
+    multiple of MIN_ROWS_PER_DEVICE if smaller. It depends on the plan only, so each rollout sits
+    at the same place of the same per-device program whatever the device count and the chunk
+    size: XLA vectorises a batch over SIMD lanes with a remainder loop, whose transcendental
+    functions round differently, so the place decides the last bit (and batches of fewer than 4
+    rows compile differently again)."""
+    largest = max(job.size for job in plan.jobs)
+    return min(DEVICE_ROWS, MIN_ROWS_PER_DEVICE * math.ceil(largest / MIN_ROWS_PER_DEVICE))
+
+
+def chunk_size_for(plan, requested: int) -> int:
+    """Rollouts per persisted chunk: the requested size, capped at the largest job and rounded up
+    to a multiple of :func:`rows_per_device`; the device count plays no part, so a run resumes
+    on another device count with the same chunks."""
+    rows = rows_per_device(plan)
+    wanted = min(requested, max(job.size for job in plan.jobs))
+    return rows * math.ceil(wanted / rows)
+
+
+def call_rows(plan, mesh) -> int:
+    """Rows of one call of a compiled program: rows_per_device on each device of the mesh."""
+    return rows_per_device(plan) * (mesh.size if mesh is not None else 1)
 
 
 def shareable(a, b) -> bool:
@@ -54,7 +70,7 @@ def shareable(a, b) -> bool:
     leaves (none of them a gain) and the same parameters except the gains."""
     import jax
 
-    if a.cfg.loop != "continuous" or a.controller == b.controller:
+    if a.cfg.loop != "continuous" or b.cfg.loop != "continuous" or a.controller == b.controller:
         return False
     if dataclasses.replace(a.cfg, controller=b.cfg.controller) != b.cfg:
         return False
@@ -162,7 +178,7 @@ def prepare_state(plan, out_dir: Path, chunk: int, fresh: bool) -> Path:
     return state
 
 
-def compile_jobs(plan, chunk: int, mesh, indices=None, progress: bool = False, share: bool = True):
+def compile_jobs(plan, mesh, indices=None, progress: bool = False, share: bool = True):
     """Compile the programs (see :func:`programs`) that serve the jobs in ``indices`` (default:
     all) for chunks of ``chunk`` rows, concurrently: XLA compiles one program on one thread and
     releases the GIL, so the programs compile side by side on the cores, and each compiles while
@@ -184,7 +200,8 @@ def compile_jobs(plan, chunk: int, mesh, indices=None, progress: bool = False, s
         futures = []
         for group in groups:  # each program compiles while the next one is traced and lowered
             job = group[0]
-            values = _put(_chunk_values(job, 0, min(job.size, chunk), chunk), mesh)
+            rows = call_rows(plan, mesh)
+            values = _put(_chunk_values(job, 0, min(job.size, rows), rows), mesh)
             run = batch.program(_program_cfg(group), tuple(leaf for leaf, _ in job.assignments),
                                 fixed=job.params, shared_field="gains" if len(group) > 1 else None, mesh=mesh)
             low = run.lower(_program_gains(group, job), values)
@@ -211,6 +228,7 @@ def _put(values, mesh):
 def run_chunks(plan, state: Path, chunk: int, n_devices: int, process_id: int = 0, num_processes: int = 1,
                progress: bool = True, share: bool = True) -> dict:
     """Compute this process's missing chunks. Returns timing: compile_s per job, run_s, rollouts."""
+    import jax
 
     mesh = _mesh(n_devices) if n_devices > 1 else None
     timing = {"compile_s": {}, "compile_wall_s": 0.0, "run_s": 0.0, "rollouts": 0, "rollout_steps": 0, "chunks_run": 0,
@@ -219,15 +237,19 @@ def run_chunks(plan, state: Path, chunk: int, n_devices: int, process_id: int = 
     mine = [item for g, item in enumerate(all_chunks) if g % num_processes == process_id]
     todo = [(job, c, lo, hi) for job, c, lo, hi in mine if not _chunk_path(state, job.index, c).exists()]
     timing["chunks_reused"] = len(mine) - len(todo)
-    compiled, compile_timing = compile_jobs(plan, chunk, mesh, {job.index for job, *_ in todo}, progress, share)
+    compiled, compile_timing = compile_jobs(plan, mesh, {job.index for job, *_ in todo}, progress, share)
+    rows = call_rows(plan, mesh)
     timing["compile_s"], timing["compile_wall_s"] = compile_timing["per_program_s"], compile_timing["wall_s"]
     for n_done, (job, c, lo, hi) in enumerate(todo, start=1):
         path = _chunk_path(state, job.index, c)
-        values = _put(_chunk_values(job, lo, hi, chunk), mesh)
         start = time.perf_counter()
-        out_metrics, status = compiled[job.index](values)
-        out = {name: np.asarray(v)[: hi - lo] for name, v in out_metrics.items()}
-        out["status"] = np.asarray(status)[: hi - lo]
+        values = _chunk_values(job, lo, hi, rows * math.ceil((hi - lo) / rows))
+        pieces = []
+        for first in range(0, hi - lo, rows):  # one call per rows_per_device rows on each device
+            piece = tuple(jax.tree_util.tree_map(lambda a: a[first:first + rows], v) for v in values)
+            pieces.append(compiled[job.index](_put(piece, mesh)))
+        out = {name: np.concatenate([np.asarray(m[name]) for m, _ in pieces])[: hi - lo] for name in pieces[0][0]}
+        out["status"] = np.concatenate([np.asarray(st) for _, st in pieces])[: hi - lo]
         elapsed = time.perf_counter() - start
         files.write_npz(path, out)
         timing["run_s"] += elapsed
@@ -277,7 +299,7 @@ def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None =
     n_devices = n_devices or len(jax.local_devices())
     if n_devices > 1:
         _mesh(n_devices)  # fails before anything is written
-    chunk = chunk_size_for(plan, chunk, n_devices)
+    chunk = chunk_size_for(plan, chunk)
     files.check_writable(out_dir)
     state = prepare_state(plan, out_dir, chunk, fresh) if process_id == 0 else out_dir / STATE_DIR
     if process_id != 0:
@@ -292,6 +314,7 @@ def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None =
     wait_for_chunks(plan, state, chunk)
     columns = collect(plan, state, chunk)
     info = sweep_tables.manifest(plan, timing, time.perf_counter() - start, chunk, n_devices, num_processes)
+    info["rows_per_device"] = rows_per_device(plan)  # the per-device program's shape (any device count)
     sweep_tables.write_results(plan, out_dir, columns, info)
     shutil.rmtree(state, ignore_errors=True)
     return info
