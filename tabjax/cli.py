@@ -11,7 +11,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
+import threading
 import time
 
 from tabjax.errors import DefinitionError, OutputError, UsageError  # noqa: F401  (re-exported)
@@ -61,16 +63,41 @@ def prog(command: str) -> str:
     return f"tabjax {command}"
 
 
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread so that every ``finally`` runs (locks, staging)."""
+
+
+def _terminate(signum, frame):
+    raise Terminated()
+
+
 def main_wrapper(run, argv=None) -> int:
-    """Run ``run(argv)``; a UsageError becomes one line on stderr and exit status 2."""
+    """Run ``run(argv)``: a UsageError, or an OS error on a file (a path that cannot be created,
+    a read-only file system, permission denied, disk full), becomes one line on stderr and exit
+    status 2; SIGINT and SIGTERM stop it with 130 and 143, after the ``finally`` blocks ran
+    (resumable state stays, partial outputs do not)."""
+    previous = signal.getsignal(signal.SIGTERM)
+    in_main = threading.current_thread() is threading.main_thread()
+    if in_main:
+        signal.signal(signal.SIGTERM, _terminate)
     try:
         run(argv)
     except UsageError as exc:
         print(f"tabjax: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"tabjax: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        print("tabjax: interrupted; rerun the same command to resume", file=sys.stderr)
         return 130
+    except Terminated:
+        print("tabjax: terminated; rerun the same command to resume", file=sys.stderr)
+        return 143
+    finally:
+        if in_main:
+            signal.signal(signal.SIGTERM, previous)
     return 0
 
 

@@ -5,6 +5,16 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
 
+import tempfile  # noqa: E402
+
+# one persistent compilation cache for the suite's processes (both xdist workers and the command
+# subprocesses the tests start, which inherit the environment): the tests compile the same
+# programs many times, and a cached program is the same executable, so results do not change
+CACHE = os.path.join(tempfile.gettempdir(), f"tabjax-test-jax-cache-{os.getuid()}")
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", CACHE)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
 from tabjax.cli import configure_process  # noqa: E402
 
 # the tests run in the process the commands run in: the CPU's XLA options and 64-bit mode, set

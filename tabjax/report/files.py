@@ -86,8 +86,8 @@ def write_npz(path: Path, arrays: dict) -> None:
 
 
 def check_writable(out_dir: Path) -> None:
-    """OutputError unless out_dir exists as a writable directory or can be created (nothing is
-    created here: the nearest existing ancestor must be a writable directory)."""
+    """OutputError unless out_dir exists as a writable directory or can be created: the nearest
+    existing ancestor must be a directory in which a file can be created (tried, then removed)."""
     probe = Path(out_dir)
     while not probe.exists():
         if probe.parent == probe:
@@ -95,8 +95,12 @@ def check_writable(out_dir: Path) -> None:
         probe = probe.parent
     if probe.exists() and not probe.is_dir():
         raise OutputError(f"--out: {probe} exists and is not a directory")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise OutputError(f"--out: {probe} is not writable")
+    try:  # a real write: os.access says yes to root on read-only file systems and in /proc
+        fd, tmp = tempfile.mkstemp(prefix=".tabjax-probe-", dir=probe)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as exc:
+        raise OutputError(f"--out: {out_dir}: cannot write in {probe} ({exc.strerror or exc})") from None
 
 
 @contextlib.contextmanager
@@ -108,7 +112,12 @@ def staged_output(out_dir: Path):
     out_dir.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=".staging-", dir=out_dir))
     try:
-        yield stage
+        try:
+            yield stage
+        except OSError as exc:  # name the file the user asked for, not its staging copy
+            if exc.filename and str(exc.filename).startswith(str(stage)):
+                exc.filename = str(out_dir / Path(exc.filename).relative_to(stage))
+            raise
         for path in sorted(stage.rglob("*")):
             if path.is_file():
                 target = out_dir / path.relative_to(stage)

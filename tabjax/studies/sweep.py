@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import os
 import shutil
@@ -27,11 +26,12 @@ from tabjax.report import files, sweep_tables
 from tabjax.definitions import reading
 from tabjax.definitions import sweep as sweepdef
 from tabjax.model.controllers import switch
+from tabjax.studies import run_state
+from tabjax.studies.run_state import STATE_DIR
 from tabjax.sim import batch
 
 DEFAULT_SWEEP = "friction_grid"
 DEFAULT_CHUNK = 2048
-STATE_DIR = ".chunks"
 MERGE_TIMEOUT_S = 3600.0
 
 
@@ -159,23 +159,45 @@ def _chunks(plan, chunk: int):
 
 def prepare_state(plan, out_dir: Path, chunk: int, fresh: bool) -> Path:
     """The chunk directory of this run: reused when an interrupted run of the same definition
-    and chunk size left it; refused (UsageError) when the definition changed, unless fresh."""
+    and chunk size left it; refused (UsageError) when the definition changed, unless fresh; a
+    state.json that is not whole is discarded with its chunks (the run says so)."""
     state = out_dir / STATE_DIR
-    marker = state / "state.json"
+    marker = state / run_state.STATE_FILE
     if fresh and state.exists():
         shutil.rmtree(state)
     if marker.exists():
-        previous = json.loads(marker.read_text())
-        if previous.get("digest") != plan.digest:
-            raise cli.UsageError(f"{out_dir}: holds chunks of a different definition of {plan.name!r} "
-                                 f"(hash {previous.get('digest')} vs {plan.digest}); rerun with --fresh to discard them")
-        if previous.get("chunk_size") != chunk:
-            raise cli.UsageError(f"{out_dir}: the interrupted run used --chunk-size {previous.get('chunk_size')}; "
-                                 f"resume with that size or rerun with --fresh")
-        return state
+        previous = run_state.read_state(marker)
+        if previous is None:
+            run_state.say(f"{marker}: corrupt (checksum mismatch or unreadable); discarding its chunks")
+            shutil.rmtree(state)
+        else:
+            _check_state(plan, out_dir, previous, chunk)
+            return state
     state.mkdir(parents=True, exist_ok=True)
-    files.write_json(marker, {"name": plan.name, "digest": plan.digest, "chunk_size": chunk})
+    run_state.write_state(marker, {"name": plan.name, "digest": plan.digest, "chunk_size": chunk})
     return state
+
+
+def _check_state(plan, out_dir: Path, previous: dict, chunk: int) -> None:
+    if previous.get("digest") != plan.digest:
+        raise cli.UsageError(f"{out_dir}: holds chunks of a different definition of {plan.name!r} "
+                             f"(hash {previous.get('digest')} vs {plan.digest}); rerun with --fresh to discard them")
+    if previous.get("chunk_size") != chunk:
+        raise cli.UsageError(f"{out_dir}: the interrupted run used --chunk-size {previous.get('chunk_size')}; "
+                             f"resume with that size or rerun with --fresh")
+
+
+def _finished(plan, state: Path, job, c: int, lo: int, hi: int) -> bool:
+    """True when the chunk's file is whole; a corrupt one is removed (and the run says so)."""
+    path = _chunk_path(state, job.index, c)
+    if not path.exists():
+        return False
+    data, why = run_state.read_chunk(path, hi - lo, keys=("status",))
+    if data is None:
+        run_state.say(f"{path.name}: {why}; recomputing it")
+        path.unlink(missing_ok=True)
+        return False
+    return True
 
 
 def compile_jobs(plan, mesh, indices=None, progress: bool = False, share: bool = True):
@@ -235,7 +257,7 @@ def run_chunks(plan, state: Path, chunk: int, n_devices: int, process_id: int = 
               "chunks_reused": 0}
     all_chunks = list(_chunks(plan, chunk))
     mine = [item for g, item in enumerate(all_chunks) if g % num_processes == process_id]
-    todo = [(job, c, lo, hi) for job, c, lo, hi in mine if not _chunk_path(state, job.index, c).exists()]
+    todo = [(job, c, lo, hi) for job, c, lo, hi in mine if not _finished(plan, state, job, c, lo, hi)]
     timing["chunks_reused"] = len(mine) - len(todo)
     compiled, compile_timing = compile_jobs(plan, mesh, {job.index for job, *_ in todo}, progress, share)
     rows = call_rows(plan, mesh)
@@ -251,7 +273,7 @@ def run_chunks(plan, state: Path, chunk: int, n_devices: int, process_id: int = 
         out = {name: np.concatenate([np.asarray(m[name]) for m, _ in pieces])[: hi - lo] for name in pieces[0][0]}
         out["status"] = np.concatenate([np.asarray(st) for _, st in pieces])[: hi - lo]
         elapsed = time.perf_counter() - start
-        files.write_npz(path, out)
+        run_state.write_chunk(path, out)
         timing["run_s"] += elapsed
         timing["rollouts"] += hi - lo
         timing["rollout_steps"] += (hi - lo) * job.cfg.n_steps
@@ -283,8 +305,14 @@ def collect(plan, state: Path, chunk: int) -> dict:
     """All rows of the sweep from the chunk files: columns -> arrays (in plan order)."""
     per_job = []
     for job in plan.jobs:
-        pieces = [np.load(_chunk_path(state, job.index, c)) for c in range(math.ceil(job.size / chunk))]
-        data = {key: np.concatenate([p[key] for p in pieces]) for key in pieces[0].files}
+        pieces = []
+        for c in range(math.ceil(job.size / chunk)):
+            path = _chunk_path(state, job.index, c)
+            data, why = run_state.read_chunk(path, min(chunk, job.size - c * chunk), keys=("status",))
+            if data is None:
+                raise cli.UsageError(f"{path}: {why}; rerun to recompute it")
+            pieces.append(data)
+        data = {key: np.concatenate([p[key] for p in pieces]) for key in pieces[0]}
         per_job.append(data)
     return sweep_tables.columns(plan, per_job)
 
@@ -301,16 +329,41 @@ def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None =
         _mesh(n_devices)  # fails before anything is written
     chunk = chunk_size_for(plan, chunk)
     files.check_writable(out_dir)
-    state = prepare_state(plan, out_dir, chunk, fresh) if process_id == 0 else out_dir / STATE_DIR
     if process_id != 0:
-        wait_for_path(state / "state.json")
+        return _run_worker(plan, out_dir, chunk, n_devices, process_id, num_processes, progress, share)
+    with run_state.lock(out_dir):
+        removed = run_state.remove_temporaries(out_dir)
+        if removed and progress:
+            run_state.say(f"{out_dir}: removed {removed} temporary file(s) of an interrupted run")
+        state = prepare_state(plan, out_dir, chunk, fresh)
+        return _run_main(plan, out_dir, state, chunk, n_devices, num_processes, progress, share, start)
+
+
+def _run_worker(plan, out_dir, chunk, n_devices, process_id, num_processes, progress, share) -> None:
+    """A process other than 0: its chunks, once process 0 has written a state it agrees with."""
+    state = out_dir / STATE_DIR
+    marker = state / run_state.STATE_FILE
+    wait_for_path(marker)
+    previous = run_state.read_state(marker)
+    if previous is None:
+        raise cli.UsageError(f"{marker}: corrupt (checksum mismatch or unreadable)")
+    _check_state(plan, out_dir, previous, chunk)
     if progress:
-        print(f"{plan.name}: {plan.total} rollouts in {len(plan.jobs)} jobs, chunks of {chunk} on {n_devices} "
-              f"device(s){f', process {process_id + 1}/{num_processes}' if num_processes > 1 else ''}",
-              file=sys.stderr, flush=True)
-    timing = run_chunks(plan, state, chunk, n_devices, process_id, num_processes, progress, share)
-    if process_id != 0:
-        return None
+        _header(plan, chunk, n_devices, process_id, num_processes)
+    run_chunks(plan, state, chunk, n_devices, process_id, num_processes, progress, share)
+    return None
+
+
+def _header(plan, chunk, n_devices, process_id, num_processes) -> None:
+    print(f"{plan.name}: {plan.total} rollouts in {len(plan.jobs)} jobs, chunks of {chunk} on {n_devices} "
+          f"device(s){f', process {process_id + 1}/{num_processes}' if num_processes > 1 else ''}",
+          file=sys.stderr, flush=True)
+
+
+def _run_main(plan, out_dir, state, chunk, n_devices, num_processes, progress, share, start) -> dict:
+    if progress:
+        _header(plan, chunk, n_devices, 0, num_processes)
+    timing = run_chunks(plan, state, chunk, n_devices, 0, num_processes, progress, share)
     wait_for_chunks(plan, state, chunk)
     columns = collect(plan, state, chunk)
     info = sweep_tables.manifest(plan, timing, time.perf_counter() - start, chunk, n_devices, num_processes)
