@@ -77,3 +77,44 @@ def test_bad_structure_choices():
         tj.build("nope", "afsmc")
     with pytest.raises(ValueError, match=r"gains.a.zz: no field 'zz'"):
         tj.set_leaf(tj.build("tracking_step", "afsmc", final_time_s=0.01)[1], "gains.a.zz", 1.0)
+
+
+@pytest.mark.parametrize("family,field", [("stribeck", "stribeck_velocity_rad_s"), ("stribeck", "smoothing_velocity_rad_s"),
+                                          ("lugre", "stribeck_velocity_rad_s"), ("lugre", "coulomb_N"),
+                                          ("dahl", "coulomb_N")])
+def test_values_that_turn_a_finite_state_into_nan_are_refused(family, field):
+    from tabjax.model import frictions
+
+    params_type = frictions.get(family).params_type
+    cfg, p = tj.build("tracking_step", "afsmc", Settings(2e-5, 2e-5), final_time_s=0.1)
+    with pytest.raises(ValueError, match=rf"friction\.{field}: must be > 0, got 0"):
+        tj.simulate(cfg, p._replace(friction=params_type(**{field: 0.0})))
+    # inside the mixture, under the family's name
+    from tabjax.model.frictions import mixture
+
+    bad = mixture.MixtureParams(**{family: params_type(**{field: 0.0})})
+    with pytest.raises(ValueError, match=rf"friction\.{family}\.{field}: must be > 0"):
+        experiments.validate_params(p._replace(friction=bad))
+
+
+def test_a_member_driven_nonfinite_leaves_the_others_statistics_unchanged():
+    import numpy as np
+
+    from tabjax.report import stats
+    from tabjax.sim.metrics import STATUS_NAMES
+
+    cfg, p = tj.build("tracking_step", "afsmc", Settings(2e-5, 2e-5), final_time_s=0.3)
+    # a finite friction offset of 1.5e308 N: the plant's acceleration F / M (M ~ 6e-3 kg) overflows
+    amplitudes = np.array([0.0, 1.5e308, 0.3, -0.4])
+    batch = tj.simulate_batch(cfg, p, {"friction.offset": amplitudes})
+    status = np.array([STATUS_NAMES[int(s)] for s in batch.status])
+    assert status.tolist() == ["ok", "nonfinite", "ok", "ok"]
+    assert all(np.all(np.isfinite(np.asarray(v))) for v in batch.metrics.values())  # frozen, never NaN
+    keep = np.array([0, 2, 3])
+    alone = tj.simulate_batch(cfg, p, {"friction.offset": amplitudes[keep]})
+    with_failure = stats.summarize(status, {k: np.asarray(v) for k, v in batch.metrics.items()})
+    without = stats.summarize(status[keep], {k: np.asarray(v) for k, v in alone.metrics.items()})
+    assert with_failure["count"] == 4 and with_failure["ok"] == 3 and with_failure["failures"] == {"nonfinite": 1}
+    for name, block in without["metrics"].items():
+        for key, value in block.items():
+            assert with_failure["metrics"][name][key] == pytest.approx(value, rel=1e-12, abs=1e-300), (name, key)

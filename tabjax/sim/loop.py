@@ -107,6 +107,10 @@ def _status(params, flow, mu):
     return jnp.where(finite, code, STATUS_CODES["nonfinite"]).astype(jnp.int32)
 
 
+def _finite_or_zero(x):
+    return jnp.where(jnp.isfinite(x), x, jnp.zeros_like(x))
+
+
 def _where_tree(cond, new, old):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(cond, a, b), new, old)
 
@@ -198,9 +202,11 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
 
         e = materialize(ref.alpha - y.alpha)
         active = alive & (t < tf)
+        # the sample at which a rollout fails may compute a non-finite input from its last valid
+        # state (an overflowing friction estimate): it is not accumulated, so no metric is NaN
         acc = metrics.update(c.acc, params.metrics, active, t, dt, tf, e, overshoot_sign, y.alpha, target,
-                             mu, force - f_hat, params.disturbance.start_s, y.alpha_dot,
-                             smooth_settling=cfg.smooth_settling)
+                             _finite_or_zero(mu), _finite_or_zero(force - f_hat), params.disturbance.start_s,
+                             y.alpha_dot, smooth_settling=cfg.smooth_settling)
         lyap = c.lyapunov
         if cfg.lyapunov and ctrl.diagnostics is not None and cfg.loop == "sampled":
             lyap = _lyapunov_update(c.lyapunov, ctrl.diagnostics(prepared, params.nominal, c.controller, meas, ref),

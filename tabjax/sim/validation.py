@@ -81,3 +81,19 @@ def validate_params(params) -> None:
                              f"{', '.join(params.gains._fields[1:])}), got {np.asarray(law).tolist()}")
     if hasattr(params.gains, "r"):
         require("gains.r", params.gains.r, gt=0.0, unit="1/N^2")
+    _check_friction("friction", params.friction)
+
+
+def _check_friction(prefix: str, node) -> None:
+    """The friction family's ``positive`` fields (the mixture's families, each under its name)."""
+    from tabjax.model import frictions
+
+    for model in frictions.MODELS.values():
+        if model.positive and isinstance(node, model.params_type):
+            for field in model.positive:
+                require(f"{prefix}.{field}", getattr(node, field), gt=0.0)
+            return
+    for field in getattr(node, "_fields", ()):
+        child = getattr(node, field)
+        if hasattr(child, "_fields"):
+            _check_friction(f"{prefix}.{field}", child)

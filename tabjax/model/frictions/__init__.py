@@ -7,7 +7,9 @@ A friction model is a :class:`FrictionModel`: a params pytree type plus pure fun
     force(params, state, t, alpha, alpha_dot) -> F_f [N]
     rate(params, state, t, alpha, alpha_dot) -> d state / dt
 
-with t [s], alpha [rad], alpha_dot [rad/s]. Dynamic models (LuGre, Dahl) keep their internal
+with t [s], alpha [rad], alpha_dot [rad/s]. ``positive`` names the params fields that must be
+> 0 (validation refuses 0 or less, one line naming the field): the ones the force or the rate
+divides by. Dynamic models (LuGre, Dahl) keep their internal
 state in the rollout carry and integrate it with the plant. Adding a model is one new module in
 this package that defines ``MODEL = FrictionModel(...)``; it is found by name automatically.
 """
@@ -28,6 +30,7 @@ class FrictionModel(NamedTuple):
     force: Callable[..., Any]
     rate: Callable[..., Any]
     prepare: Callable[[Any], Any] = lambda params: params
+    positive: tuple = ()   # params fields that must be > 0 (divisors: 0 would turn a finite state into NaN)
 
 
 def no_state(params):

@@ -51,4 +51,5 @@ MODEL = FrictionModel(
     init=init,
     force=force,
     rate=rate,
+    positive=("coulomb_N",),
 )

@@ -63,4 +63,5 @@ MODEL = FrictionModel(
     init=init,
     force=force,
     rate=rate,
+    positive=("coulomb_N", "static_N", "stribeck_velocity_rad_s"),
 )

@@ -43,4 +43,5 @@ MODEL = FrictionModel(
     init=no_state,
     force=force,
     rate=no_rate,
+    positive=("stribeck_velocity_rad_s", "smoothing_velocity_rad_s"),
 )
