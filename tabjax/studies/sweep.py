@@ -32,7 +32,7 @@ from tabjax.sim import batch
 
 DEFAULT_SWEEP = "friction_grid"
 DEFAULT_CHUNK = 2048
-MERGE_TIMEOUT_S = 3600.0
+WORKER_TIMEOUT_S = 300.0   # s without a finished chunk before process 0 gives up on the others
 
 
 MIN_ROWS_PER_DEVICE = 8
@@ -288,16 +288,25 @@ def run_chunks(plan, state: Path, chunk: int, n_devices: int, process_id: int = 
     return timing
 
 
-def wait_for_chunks(plan, state: Path, chunk: int, timeout_s: float = MERGE_TIMEOUT_S) -> None:
-    """Block until every chunk file exists (other processes write theirs)."""
-    needed = [_chunk_path(state, job.index, c) for job, c, _, _ in _chunks(plan, chunk)]
-    start = time.perf_counter()
+def wait_for_chunks(plan, state: Path, chunk: int, num_processes: int = 1,
+                    worker_timeout_s: float = WORKER_TIMEOUT_S) -> None:
+    """Block until every chunk file exists (other processes write theirs). When no new chunk
+    has appeared for ``worker_timeout_s`` seconds, a process has died (or hangs): UsageError
+    naming the processes whose chunks are missing; the finished chunks stay for the rerun."""
+    items = list(_chunks(plan, chunk))
+    last_count, last_change = -1, time.perf_counter()
     while True:
-        missing = [p for p in needed if not p.exists()]
+        missing = [g for g, (job, c, _, _) in enumerate(items) if not _chunk_path(state, job.index, c).exists()]
         if not missing:
             return
-        if time.perf_counter() - start > timeout_s:
-            raise cli.UsageError(f"{state}: {len(missing)} chunks still missing after {timeout_s:.0f} s")
+        if len(missing) != last_count:
+            last_count, last_change = len(missing), time.perf_counter()
+        elif time.perf_counter() - last_change > worker_timeout_s:
+            silent = sorted({g % num_processes for g in missing})
+            raise cli.UsageError(
+                f"{state}: {len(missing)} chunk(s) of process(es) {', '.join(str(i) for i in silent)} missing, "
+                f"none finished for {worker_timeout_s:g} s (--worker-timeout); a process died or hangs: rerun "
+                "every process with the same arguments to resume")
         time.sleep(0.2)
 
 
@@ -318,7 +327,8 @@ def collect(plan, state: Path, chunk: int) -> dict:
 
 
 def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None = None, fresh: bool = False,
-        process_id: int = 0, num_processes: int = 1, progress: bool = True, share: bool = True) -> dict | None:
+        process_id: int = 0, num_processes: int = 1, progress: bool = True, share: bool = True,
+        worker_timeout_s: float = WORKER_TIMEOUT_S) -> dict | None:
     """Run a resolved plan end to end; returns the manifest (None on processes other than 0).
     share=False compiles one program per job (see :func:`programs`)."""
     import jax
@@ -336,7 +346,8 @@ def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None =
         if removed and progress:
             run_state.say(f"{out_dir}: removed {removed} temporary file(s) of an interrupted run")
         state = prepare_state(plan, out_dir, chunk, fresh)
-        return _run_main(plan, out_dir, state, chunk, n_devices, num_processes, progress, share, start)
+        return _run_main(plan, out_dir, state, chunk, n_devices, num_processes, progress, share, start,
+                         worker_timeout_s)
 
 
 def _run_worker(plan, out_dir, chunk, n_devices, process_id, num_processes, progress, share) -> None:
@@ -360,11 +371,12 @@ def _header(plan, chunk, n_devices, process_id, num_processes) -> None:
           file=sys.stderr, flush=True)
 
 
-def _run_main(plan, out_dir, state, chunk, n_devices, num_processes, progress, share, start) -> dict:
+def _run_main(plan, out_dir, state, chunk, n_devices, num_processes, progress, share, start,
+              worker_timeout_s) -> dict:
     if progress:
         _header(plan, chunk, n_devices, 0, num_processes)
     timing = run_chunks(plan, state, chunk, n_devices, 0, num_processes, progress, share)
-    wait_for_chunks(plan, state, chunk)
+    wait_for_chunks(plan, state, chunk, num_processes, worker_timeout_s)
     columns = collect(plan, state, chunk)
     info = sweep_tables.manifest(plan, timing, time.perf_counter() - start, chunk, n_devices, num_processes)
     info["rows_per_device"] = rows_per_device(plan)  # the per-device program's shape (any device count)
@@ -406,6 +418,9 @@ def main(argv=None):
                         help="jax.distributed coordinator: run as one process of a multi-process job")
     parser.add_argument("--num-processes", type=int, default=1, metavar="N", help="processes in the job")
     parser.add_argument("--process-id", type=int, default=0, metavar="I", help="this process's index")
+    parser.add_argument("--worker-timeout", type=float, default=WORKER_TIMEOUT_S, metavar="S",
+                        help=f"process 0 stops (resumably) when no chunk of the others finished for S seconds "
+                             f"(default {WORKER_TIMEOUT_S:g})")
     args = parser.parse_args(argv)
     if args.list:
         print(list_sweeps())
@@ -414,6 +429,8 @@ def main(argv=None):
         raise cli.UsageError(f"--chunk-size: must be an integer >= 1, got {args.chunk_size}")
     if args.devices is not None and args.devices < 1:
         raise cli.UsageError(f"--devices: must be an integer >= 1, got {args.devices}")
+    if not args.worker_timeout > 0:
+        raise cli.UsageError(f"--worker-timeout: must be a number of seconds > 0, got {args.worker_timeout:g}")
     if not 0 <= args.process_id < max(args.num_processes, 1):
         raise cli.UsageError(f"--process-id: must be in [0, {args.num_processes - 1}], got {args.process_id}")
     quick = args.quick or cli.quick_from_env()
@@ -427,7 +444,8 @@ def main(argv=None):
 
         jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
                                    process_id=args.process_id)
-    info = run(plan, out_dir, args.chunk_size, args.devices, args.fresh, args.process_id, args.num_processes)
+    info = run(plan, out_dir, args.chunk_size, args.devices, args.fresh, args.process_id, args.num_processes,
+               worker_timeout_s=args.worker_timeout)
     if info is not None:
         print(f"wrote {out_dir}/metrics.csv, summary.json, manifest.json and {len(info['figures'])} figures: "
               f"{plan.total} rollouts in {info['wall_time_s']:.1f} s (compile {info['compile_time_s']:.1f} s, "
