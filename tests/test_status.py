@@ -8,6 +8,8 @@ from tabjax.sim.experiments import Settings
 from tabjax.sim.metrics import STATUS_NAMES
 from tabjax.model.references import StepParams
 
+import numpy_reference as ref
+
 DEG = math.pi / 180
 
 
@@ -18,16 +20,52 @@ def _finite(metrics):
 def test_sampled_loop_too_fast_for_the_period_diverges_and_freezes():
     # a = 200 gives a T / M = 200 * 2e-5 / 6e-3 ~ 0.7 at 5 deg but ~ 6.5 at 20 deg: the sampled
     # sliding loop loses stability on the way up and the rate exceeds 1e4 deg/s
-    cfg, p = tj.build("tracking_step", "afsmc", Settings(2e-5, 2e-5), final_time_s=0.5, record_every=1)
-    result = tj.simulate(cfg, tj.set_leaf(p, "gains.a", 200.0))
+    T, tf = 2e-5, 0.5
+    cfg, p = tj.build("tracking_step", "afsmc", Settings(T, T), final_time_s=tf, record_every=1)
+    p = tj.set_leaf(p, "gains.a", 200.0)
+    result = tj.simulate(cfg, p)
     assert STATUS_NAMES[int(result.status)] == "diverged"
     assert _finite(result.metrics)
-    alpha = np.asarray(result.trajectory.alpha)
-    assert np.all(np.isfinite(alpha))
-    # frozen: from some sample on the state no longer changes, and it changed before that
-    steps = np.diff(alpha)
-    frozen_from = int(np.nonzero(steps != 0)[0][-1]) + 1
-    assert 100 < frozen_from < len(steps) and np.all(steps[frozen_from:] == 0)
+    tr = {k: np.asarray(getattr(result.trajectory, k)) for k in result.trajectory._fields}
+    alpha, rate, mu, t = tr["alpha"], tr["alpha_dot"], tr["mu"], tr["t"]
+    assert np.all(np.isfinite(alpha)) and np.all(np.isfinite(rate))
+    # Independently of the rollout's status logic: one semi-implicit Euler step of the plant
+    # (eq. 1-2, F_f = sin t; tests/numpy_reference.py) from every recorded sample under its
+    # recorded held input. The first sample whose step leaves |alpha_dot| <= limit is j.
+    np.testing.assert_allclose(tr["friction"], np.sin(t), rtol=0, atol=1e-15)
+    rate_next = rate + T * ref.accel(alpha, rate, mu, np.sin(t))
+    alpha_next = alpha + T * rate_next
+    limit = p.limits.max_rate_rad_s
+    over = np.abs(rate_next) > limit
+    assert over.any()
+    j = int(np.argmax(over))
+    assert 100 < j < len(t) - 100  # it ran a while, and the freeze is visible in the record
+    # up to j the rollout advanced by exactly that step (round-off: 1e-12 of alpha and of the limit)
+    np.testing.assert_allclose(alpha[1:j + 1], alpha_next[:j], rtol=1e-12, atol=0)
+    np.testing.assert_allclose(rate[1:j + 1], rate_next[:j], rtol=0, atol=1e-12 * limit)
+    assert np.all(np.abs(rate[:j + 1]) <= limit) and alpha.min() > p.limits.alpha_min_rad
+    # flagged at j and frozen there: every later record is sample j's state, bit for bit, and so
+    # is the final state; the failing step's state (|alpha_dot| > limit) is never stored
+    assert np.all(alpha[j:] == alpha[j]) and np.all(rate[j:] == rate[j]) and alpha[j - 1] != alpha[j]
+    assert float(result.final_flow.alpha) == alpha[j] and float(result.final_flow.alpha_dot) == rate[j]
+    np.testing.assert_allclose(float(result.diagnostics["max_abs_rate_deg_s"]), np.abs(rate[:j + 1]).max() / DEG,
+                               rtol=1e-12)
+    # its metrics are those of the same rollout with a horizon ending at sample j (samples
+    # 0..j), which also fails at its last step; the settling time is "never settled" in both,
+    # i.e. each horizon
+    cfg_short, p_short = tj.build("tracking_step", "afsmc", Settings(T, T), final_time_s=(j + 1) * T)
+    assert cfg_short.n_steps == j + 1
+    short = tj.simulate(cfg_short, tj.set_leaf(p_short, "gains.a", 200.0))
+    assert STATUS_NAMES[int(short.status)] == "diverged"
+    assert float(result.metrics["settling_time_s"]) == tf
+    assert math.isclose(float(short.metrics["settling_time_s"]), (j + 1) * T, rel_tol=1e-12)
+    for name, value in short.metrics.items():
+        if name == "max_tde_error":
+            # the ideal estimate is exact up to round-off (6e-12 and 9e-12 N in the two programs,
+            # which XLA fuses differently): compared on the scale of the 1 N friction amplitude
+            assert abs(float(result.metrics[name]) - float(value)) < 1e-10, (name, float(result.metrics[name]), value)
+        elif name != "settling_time_s":
+            assert math.isclose(float(result.metrics[name]), float(value), rel_tol=1e-12, abs_tol=0.0), name
 
 
 def test_reference_below_alpha_min_leaves_the_model():

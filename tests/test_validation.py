@@ -118,3 +118,17 @@ def test_a_member_driven_nonfinite_leaves_the_others_statistics_unchanged():
     for name, block in without["metrics"].items():
         for key, value in block.items():
             assert with_failure["metrics"][name][key] == pytest.approx(value, rel=1e-12, abs=1e-300), (name, key)
+
+
+def test_an_actuator_delay_must_fit_the_delay_line():
+    import dataclasses
+
+    cfg, p = tj.build("tracking_step", "afsmc", Settings(2e-5, 2e-5), final_time_s=0.05)
+    with pytest.raises(ValueError, match=r"actuator\.delay_steps: must be <= LoopConfig\.max_delay_steps = 0"):
+        tj.simulate(cfg, tj.set_leaf(p, "actuator.delay_steps", 5))      # silently ignored before
+    longer = dataclasses.replace(cfg, max_delay_steps=2)
+    with pytest.raises(ValueError, match=r"max_delay_steps = 2 .*got 7"):
+        tj.simulate_batch(longer, p, {"actuator.delay_steps": [1, 7]})   # silently clipped to 2 before
+    with pytest.raises(ValueError, match=r"actuator\.delay_steps: must be a whole number of samples"):
+        tj.simulate(longer, tj.set_leaf(p, "actuator.delay_steps", 1.5))
+    tj.simulate(longer, tj.set_leaf(p, "actuator.delay_steps", 2))

@@ -210,9 +210,11 @@ def test_cli_worst_cases_that_break_the_spec_do_break_it_at_float64(tmp_path):
     # m/m_nom = 0.4 holds failing members; the PID overshoots more than 0.5 deg everywhere
     path = _write(tmp_path, controllers='["afsmc", "pid"]', tf=0.4, m_low=0.4)
     out = tmp_path / "out"
+    before = _results_snapshot()
     proc = subprocess.run([sys.executable, "-m", "tabjax.worst", str(path), "--out", str(out), "--seed", "3"],
                           cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    assert _results_snapshot() == before  # it wrote under --out only
     data = json.loads((out / "worst.json").read_text())
     assert {p.name for p in out.iterdir()} >= {"worst.json", "sensitivities.csv", "report.md", "worst_response.png",
                                                "sensitivity_ranking.png", "search_vs_monte_carlo.png"}
@@ -239,21 +241,34 @@ def test_cli_worst_cases_that_break_the_spec_do_break_it_at_float64(tmp_path):
     assert header.startswith("controller,metric,parameter,rank")
 
 
+def _results_snapshot():
+    """Every path under results/worst with its size and modification time (None if absent)."""
+    top = ROOT / "results" / "worst"
+    if not top.exists():
+        return None
+    return sorted((str(f.relative_to(top)), f.stat().st_size, f.stat().st_mtime_ns) for f in top.rglob("*"))
+
+
 def test_cli_list_help_and_bad_input(tmp_path):
-    run = lambda *a: subprocess.run([sys.executable, "-m", "tabjax.worst", *a], cwd=ROOT, capture_output=True,
-                                    text=True, timeout=300)
-    listed = run("--list")
+    before = _results_snapshot()
+    # every invocation names an output directory under tmp_path: none may fall back to results/
+    run = lambda *a, out: subprocess.run([sys.executable, "-m", "tabjax.worst", *a, "--out", str(tmp_path / out)],
+                                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    listed = run("--list", out="list")
     assert listed.returncode == 0 and "step" in listed.stdout
-    assert run("--help").returncode == 0
-    bad = run("step", "--set", "search.starts=0", "--out", str(tmp_path / "x"))
+    assert run("--help", out="help").returncode == 0
+    bad = run("step", "--set", "search.starts=0", out="x")
     assert bad.returncode == 2 and "search.starts" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
-    bad = run("step", "--set", "base.experiment=tracking_sine", "--set", "objective.metric=overshoot_deg")
+    bad = run("step", "--set", "base.experiment=tracking_sine", "--set", "objective.metric=overshoot_deg", out="z")
     assert bad.returncode == 2 and "objective.metric" in bad.stderr and "tracking_sine" in bad.stderr
-    bad = run("nosuchset")
+    bad = run("nosuchset", out="w")
     assert bad.returncode == 2 and "unknown uncertainty set" in bad.stderr
     path = _write(tmp_path, m_low=1.2)  # the box must contain the nominal point
-    bad = run(str(path), "--out", str(tmp_path / "y"))
-    assert bad.returncode == 2 and "plant.m" in bad.stderr and not (tmp_path / "y").exists()
+    bad = run(str(path), out="y")
+    assert bad.returncode == 2 and "plant.m" in bad.stderr
+    # bad input writes nothing, neither where it was told nor in results/
+    assert not any((tmp_path / d).exists() for d in ("list", "help", "x", "z", "w", "y"))
+    assert _results_snapshot() == before
 
 
 def test_smooth_settling_surrogate_matches_its_formula_and_tracks_the_settling_time():

@@ -12,6 +12,7 @@ docs/sweeps.md.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Optional
 
 import numpy as np
@@ -20,6 +21,7 @@ from tabjax.definitions import axes as axes_mod
 from tabjax.definitions import reading, schema
 from tabjax.definitions.schema import check_keys, choice
 from tabjax.errors import DefinitionError
+from tabjax.sim import metrics as metrics_mod
 from tabjax.sim.loop import LoopConfig, Params, set_leaf
 from tabjax.sim.validation import validate_params
 
@@ -128,15 +130,24 @@ def _resolve(name: str, source: str, d: dict, quick: bool) -> SweepPlan:
     choice("combine", combine, ("product", "zip"))
     count = d.get("count")
     if count is not None:
-        schema.integer("count", count)
+        schema.integer("count", count, 1, schema.MAX_POINTS, "draws of one random axis")
     quick_cfg = schema.quick_table(d, QUICK_DEFAULTS)
     figures = schema.section(d, "figures", FIGURES_KEYS)
+    for i, m in enumerate(figures.get("metrics", [])):
+        choice(f"figures.metrics[{i}]", m, list(metrics_mod.METRIC_NAMES) + ["status"])
+    for i, pair in enumerate(figures.get("heatmaps", [])):
+        if not isinstance(pair, list) or len(pair) != 2 or not all(isinstance(x, str) for x in pair):
+            raise DefinitionError(f"figures.heatmaps[{i}]: must be a pair of axis columns [x, y], got {schema.shown(pair)}")
+    groups = d.get("groups", [])
+    for i, g in enumerate(groups):
+        if not isinstance(g, str):
+            raise DefinitionError(f"groups[{i}]: must be an axis column name, got {schema.shown(g)}")
     uses_experiment = any("experiment" in reading.axis_ids(ax) for _, ax in reading.axis_tables(d))
     base = schema.parse_base(d, quick_final_time_s=quick_cfg["final_time_s"] if quick else None,
                              swept_experiments=axes_mod.swept_experiments(d) if uses_experiment else None)
 
     parts_raw = d.get("part") or [{"name": "", "axis": d.get("axis", []), "combine": combine, "count": count}]
-    jobs, index = [], 0
+    planned, total, part_names = [], 0, []
     for j, part in enumerate(parts_raw):
         where = f"part[{j}]" if "part" in d else "axis"
         if not isinstance(part, dict):
@@ -144,9 +155,14 @@ def _resolve(name: str, source: str, d: dict, quick: bool) -> SweepPlan:
         if "part" in d:
             check_keys(where, part, PART_KEYS)
         part_name = part.get("name", f"part{j}" if "part" in d else "")
+        if part_name in part_names:
+            raise DefinitionError(f"{where}.name: {part_name!r} names another part too; part names must differ")
+        part_names.append(part_name)
         part_combine = part.get("combine", combine)
         choice(f"{where}.combine", part_combine, ("product", "zip"))
         part_count = part.get("count", count)
+        if "part" in d and "count" in part:
+            schema.integer(f"{where}.count", part_count, 1, schema.MAX_POINTS, "draws of one random axis")
         if part_count is not None and quick:
             part_count = min(part_count, quick_cfg["count"])
         axes_raw = part.get("axis", [])
@@ -159,22 +175,39 @@ def _resolve(name: str, source: str, d: dict, quick: bool) -> SweepPlan:
                                         part_combine, part_count) for i, ax in enumerate(axes_raw)]
             if quick:
                 axes = [axes_mod.quick_axis(ax, quick_cfg) for ax in axes]
-            part_rng = np.random.default_rng([seed, j])  # the same draws for every controller
-            coords = axes_mod.combine(where, axes, part_combine, part_rng)
-            size = len(next(iter(coords.values()))) if coords else 1
-            assignments = axes_mod.assignments(axes, coords, params, cfg)
-            batched = params
-            for leaf, values in assignments:
-                batched = set_leaf(batched, leaf, values)
-            try:
-                validate_params(batched)
-            except ValueError as exc:
-                raise DefinitionError(f"{where}: {exc}") from None
-            jobs.append(Job(index, part_name, c, cfg, params, settings.as_dict(), coords, assignments, size, axes))
-            index += 1
-    groups = d.get("groups", [])
+            columns = [ax.column for ax in axes]
+            for column in columns:
+                if columns.count(column) > 1:
+                    raise DefinitionError(f"{where}: two axes have the column {column!r}; give one a 'name'")
+            lengths = [axes_mod.axis_length(ax) for ax in axes]
+            size = (math.prod(lengths) if part_combine == "product" else max(lengths)) if lengths else 1
+            total += size
+            if total > schema.MAX_ROLLOUTS:  # refused before anything is drawn
+                raise DefinitionError(
+                    f"{where}: too many rollouts: {' x '.join(map(str, lengths))} = {size:.3g} for {c} here, {total:.3g} "
+                    f"over the parts and controllers so far; a sweep has at most {schema.cap(schema.MAX_ROLLOUTS)}")
+            planned.append((j, where, part_name, part_combine, c, settings, cfg, params, axes))
+    jobs = []
+    for index, (j, where, part_name, part_combine, c, settings, cfg, params, axes) in enumerate(planned):
+        part_rng = np.random.default_rng([seed, j])  # the same draws for every controller
+        coords = axes_mod.combine(where, axes, part_combine, part_rng)
+        size = len(next(iter(coords.values()))) if coords else 1
+        assignments = axes_mod.assignments(axes, coords, params, cfg)
+        batched = params
+        for leaf, values in assignments:
+            batched = set_leaf(batched, leaf, values)
+        try:
+            validate_params(batched, cfg)
+        except ValueError as exc:
+            raise DefinitionError(f"{where}: {exc}") from None
+        jobs.append(Job(index, part_name, c, cfg, params, settings.as_dict(), coords, assignments, size, axes))
     columns = {col for job in jobs for col in job.coords}
     for g in groups:
         if g not in columns:
             raise DefinitionError(f"groups: {g!r} is not an axis column; columns: {', '.join(sorted(columns)) or 'none'}")
+    for i, pair in enumerate(figures.get("heatmaps", [])):
+        for x in pair:
+            if x not in columns:
+                raise DefinitionError(f"figures.heatmaps[{i}]: {x!r} is not an axis column; "
+                                      f"columns: {', '.join(sorted(columns)) or 'none'}")
     return SweepPlan(name, source, d, reading.digest(d, quick), seed, jobs, groups, figures, quick)

@@ -178,6 +178,6 @@ def simulate_batch(cfg: LoopConfig, params: Params, batched: dict, block_rows: O
     block_rows = _check_block_rows(block_rows)
     with runtime.float64_scope(cfg.dtype):
         values = {path: jnp.asarray(v) for path, v in batched.items()}
-        validate_params(set_leaves(params, list(values), list(values.values())))
+        validate_params(set_leaves(params, list(values), list(values.values())), cfg)
         return run_batch(params, tuple(values.values()), cfg=cfg, paths=tuple(values), outputs=whole_result,
                          block_rows=block_rows, mesh=mesh)

@@ -337,6 +337,6 @@ def simulate(cfg: LoopConfig, params: Params) -> RolloutResult:
     config runs in 64-bit mode whatever the global setting (see tabjax.sim.runtime)."""
     from tabjax.sim.validation import validate_params
 
-    validate_params(params)
+    validate_params(params, cfg)
     with runtime.float64_scope(cfg.dtype):
         return rollout(cfg, params)

@@ -47,9 +47,11 @@ def require(field: str, value, *, gt=None, ge=None, lt=None, unit: str = ""):
             raise ValueError(f"{field}: must be {allowed}{suffix}, got {shown}")
 
 
-def validate_params(params) -> None:
+def validate_params(params, cfg=None) -> None:
     """Check a Params pytree: positive physical parameters, alpha(0) inside the valid range,
-    positive period and horizon, finite values everywhere (only concrete values are checked)."""
+    positive period and horizon, finite values everywhere (only concrete values are checked);
+    with the LoopConfig ``cfg``, also what only the structure decides (the actuator delay fits
+    the delay line)."""
     for path, leaf in _paths(params):
         if path.endswith("key") or leaf is None:
             continue
@@ -69,6 +71,15 @@ def validate_params(params) -> None:
     require("timing.final_time_s", params.timing.final_time_s, gt=0.0, unit="s")
     require("actuator.gain", params.actuator.gain, gt=0.0, unit="(dimensionless)")
     require("actuator.delay_steps", params.actuator.delay_steps, ge=0.0, unit="samples")
+    delay = params.actuator.delay_steps
+    if _is_concrete(delay):
+        values = _values(delay)
+        if not np.all(values == np.round(values)):
+            raise ValueError(f"actuator.delay_steps: must be a whole number of samples, got {values.tolist()}")
+        longest = getattr(cfg, "max_delay_steps", None)
+        if longest is not None and np.any(values > longest):
+            raise ValueError(f"actuator.delay_steps: must be <= LoopConfig.max_delay_steps = {longest} (the length of "
+                             f"the delay line; 0 has none), got {values.max():g}")
     acc = params.sensor.accel_measurement
     if _is_concrete(acc) and not np.all(np.isin(_values(acc), (0, 1))):
         raise ValueError("sensor.accel_measurement: must be 0 (ideal) or 1 (backward_difference)")
