@@ -27,18 +27,110 @@ def test_search_brackets_a_known_boundary():
         return np.asarray(values) < 3.7
 
     r = margins.search(evaluate, 1.0, 100.0, points=12, rounds=3)
-    assert r["margin"] < 3.7 <= r["first_fail"]
+    # monotone: exactly the plain grid refinement's bracket (these values are the search's before
+    # the probe existed); the probe only adds failures, on the lattice 1.02^j up to 2x the failure
+    assert (r["margin"], r["first_fail"]) == (3.6908774864213836, 3.7007269007743058)
+    assert r["margin"] < 3.7 <= r["first_fail"] == r["earliest_fail"]
     assert r["first_fail"] / r["margin"] < 100 ** (1 / 12 ** 3) * 1.0001  # the bracket shrank points^rounds-fold
-    assert calls == [1, 12, 12, 12]
+    assert calls == [1, 12, 12, 12, 35] and r["probed_to"] == pytest.approx(2 * r["first_fail"])
+    assert not r["non_monotone"] and not any(p["passes"] for p in r["points"] if p["phase"] == "probe")
+    assert [p["value"] for p in r["points"]] == sorted(v for v, _ in r["tested"])
     beyond = margins.search(lambda v: np.ones(len(v), bool), 1.0, 50.0, points=4, rounds=3)
-    assert beyond["margin"] == 50.0 and beyond["beyond_limit"]
+    assert beyond["margin"] == 50.0 and beyond["beyond_limit"] and not beyond["non_monotone"]
     nominal_fail = margins.search(lambda v: np.zeros(len(v), bool), 1.0, 50.0, points=4, rounds=3)
     assert nominal_fail["fails_at_nominal"] and nominal_fail["margin"] is None
     integer = margins.search(lambda v: np.asarray(v) <= 13, 0, 64, points=8, rounds=3, integer=True)
-    assert integer["margin"] == 13 and integer["first_fail"] == 14
-    # not monotone: the margin is the first failure along the search, not a later recovery
+    assert integer["margin"] == 13 and integer["first_fail"] == 14 and not integer["non_monotone"]
+    assert set(range(15, 29)) <= {v for v, _ in integer["tested"]} and integer["probed_to"] == 28  # every sample to 2 x 14
+    # not monotone: a recovery beyond the first failure counts, up to the limit
     bumpy = margins.search(lambda v: (np.asarray(v) < 2) | (np.asarray(v) > 10), 1.0, 100.0, points=12, rounds=2)
-    assert bumpy["margin"] < 2
+    assert bumpy["margin"] == 100.0 and bumpy["beyond_limit"] and bumpy["non_monotone"] and 2 <= bumpy["earliest_fail"] <= 10
+    gap = margins.search(lambda v: (np.asarray(v) <= 13) | np.isin(v, [17, 18]), 0, 64, points=8, rounds=3, integer=True)
+    assert (gap["margin"], gap["first_fail"], gap["earliest_fail"], gap["non_monotone"]) == (18, 19, 14, True)
+
+
+# The AFSMC's lower mass ratio at T = 2e-5 s (results/margins): the step's final error crosses
+# its bound twice near the margin, so pass/fail along the ratio is pass, fail on [0.625, 0.655),
+# pass on [0.593, 0.625), fail below. With the first failure as the margin a grid with a point in
+# the gap reports about 0.68, one that steps over it lands in the island below.
+def _island(values):
+    m = 1.0 / np.asarray(values)  # the search runs on the reciprocal of a lower margin
+    ok = (m >= 0.655) | ((m >= 0.593) & (m < 0.625))
+    return ok, [{"experiment": "tracking_step", "metric": "final_error_deg", "value": 0.04 if k else 0.06,
+                 "bound": 0.05} for k in ok]
+
+
+GRIDS = [(12, 2), (10, 2), (12, 3), (10, 3), (8, 2), (16, 2)]
+
+
+def _lower(res):
+    return {"afsmc": {"mass_ratio_lower": margins.along_axis(res, lambda x: 1.0 / x)}}
+
+
+def test_non_monotone_margin_is_stable_across_grids():
+    runs = {g: margins.search(_island, 1.0, 1000.0, *g) for g in GRIDS}
+    for (points, rounds), r in runs.items():
+        m = 1.0 / r["margin"]
+        assert 0.593 <= m < 0.625 and 1.0 / r["first_fail"] < 0.593, (points, rounds, m)  # the island's
+        ok, _ = _island([p["value"] for p in r["points"]])
+        assert [p["passes"] for p in r["points"]] == list(ok)  # every tested point, in order along the axis
+        assert all(not p["passes"] for p in r["points"] if p["value"] > r["margin"])  # all fail beyond it
+        assert r["probed_to"] >= min(1000.0, 2 * r["first_fail"]) * (1 - 1e-12)  # 2x beyond the bracket
+        # flagged where the search tested the failing gap (a grid that skipped it saw no failure there)
+        assert r["non_monotone"] == any(0.625 <= 1.0 / p["value"] < 0.655 for p in r["points"])
+    assert runs[(12, 2)]["non_monotone"] and runs[(12, 3)]["non_monotone"]
+    assert 1.0 / runs[(12, 2)]["earliest_fail"] == pytest.approx(0.6494, abs=1e-4)  # the first failure stays listed
+    decided = {p["decided_by"]["value"] for p in runs[(12, 2)]["points"] if p["phase"] != "nominal"}
+    assert decided == {0.04, 0.06}  # what decided each point comes from the evaluation
+    # --check does not flip from one grid to the next; without the probe it does (the bracket alone
+    # lands on either side of the gap, or in the island)
+    for base in runs:
+        baseline = margins.baseline_from({"empirical": _lower(runs[base])}, 0.1)
+        for g in runs:
+            assert margins.check({"empirical": _lower(runs[g])}, baseline) == [], (base, g)
+    plain = {g: margins.search(_island, 1.0, 1000.0, *g, probe_span=1.0) for g in GRIDS}  # no probe
+    assert any(margins.check({"empirical": _lower(plain[g])}, margins.baseline_from({"empirical": _lower(plain[b])}, 0.1))
+               for b in plain for g in plain)
+    # the report lists the flagged axis' points from the last pass before the first failure on
+    lines = margins.non_monotone_markdown({"empirical": _lower(runs[(12, 2)])})
+    text = "\n".join(lines)
+    assert "`afsmc` smallest true/nominal mass ratio" in text and "First failure at 0.6494" in text
+    assert "| 0.68129 | pass | final_error_deg 0.04 <= 0.05 (tracking_step) | bracket |" in text
+    assert "| 0.64938 | FAIL | final_error_deg 0.06 > 0.05 (tracking_step) | bracket |" in text
+    assert margins.non_monotone_markdown({"empirical": _lower(runs[(12, 2)] | {"non_monotone": False})}) == []
+
+
+def _period(values):
+    # like the AFSMC's control period (results/margins, in units of T = 2e-5 s): a narrow failing
+    # gap at 3.4-3.6 that some grids find, passes to 5.3, fails to 8.3, a passing island to 8.8
+    x = np.asarray(values)
+    return (x < 3.4) | ((x >= 3.6) & (x < 5.3)) | ((x >= 8.3) & (x < 8.8))
+
+
+def test_non_monotone_upper_margin_is_stable_when_grids_find_different_first_failures():
+    runs = {g: margins.search(_period, 1.0, 500.0, *g) for g in GRIDS}
+    assert len({round(r["earliest_fail"], 1) for r in runs.values()}) > 2  # the grids disagree on it
+    upper = lambda r: {"empirical": {"afsmc": {"control_period_s": r}}}
+    for g, r in runs.items():
+        assert 8.3 <= r["margin"] < 8.8 <= r["first_fail"] and r["non_monotone"], g
+        assert all(not p["passes"] for p in r["points"] if p["value"] > r["margin"])
+        for b in runs:
+            assert margins.check(upper(r), margins.baseline_from(upper(runs[b]), 0.1)) == [], (b, g)
+    plain = {g: margins.search(_period, 1.0, 500.0, *g, probe_span=1.0) for g in GRIDS}
+    assert any(margins.check(upper(plain[g]), margins.baseline_from(upper(plain[b]), 0.1)) for b in plain for g in plain)
+
+
+def test_probe_settings():
+    from tabjax.definitions import reading
+    from tabjax.errors import DefinitionError
+
+    plan = margins.resolve()
+    assert (plan.probe_span, plan.probe_step) == (2.0, 0.02)
+    assert margins.resolve(quick=True).probe_step == 0.1
+    for bad, match in (("search.probe_span=0.5", "probe_span must be >= 1"), ("search.probe_step=0", "probe_step in"),
+                       ("search.probe_step=1e-6", "candidates per probe"), ("quick.probe_step=3", "quick.probe_step")):
+        with pytest.raises(DefinitionError, match=match):
+            margins.resolve(overrides=reading.parse_set([bad]))
 
 
 @pytest.mark.slow
@@ -131,7 +223,7 @@ def test_check_passes_on_the_shipped_controller_and_fails_on_a_weakened_one():
     assert "margin check passed" in shipped.stdout
     # a thinner boundary layer: the in-layer gain a + b / Delta grows from 25 to 105, so the sampled
     # sliding loop tolerates a 4x shorter period
-    weakened = _check(*only, "base.set.afsmc.gains.boundary_layer=0.02")
+    weakened = _check(only[0], 'margins=["control_period_s"]', "base.set.afsmc.gains.boundary_layer=0.02")
     assert weakened.returncode == 1
     assert "margin check failed: afsmc control_period_s" in weakened.stderr and "below the floor" in weakened.stderr
 
@@ -145,6 +237,12 @@ def test_quick_run_writes_the_outputs(tmp_path):
     data = json.loads((out / "margins.json").read_text())
     r = data["empirical"]["afsmc"]["gain_scale_upper"]
     assert r["margin"] < 2.0 < r["first_fail"] * 1.5 and r["tested"]  # the estimate's limit k < 2
+    assert [p["value"] for p in r["points"]] == sorted(v for v, _ in r["tested"]) and "non_monotone" in r
+    for p in r["points"]:  # what decided each point: an invalid rollout, or the bound it exceeds / comes closest to
+        d = p["decided_by"]
+        assert d["metric"] in ("status", "settling_time_s", "overshoot_deg", "final_error_deg"), d
+        assert (d["value"] == "ok") if d["metric"] == "status" and p["passes"] else (
+            d["metric"] == "status" or (d["value"] <= d["bound"]) == p["passes"]), p
     assert "lyapunov" in data["nominal"]["afsmc"] and "pid" not in data["linear"]
     assert set(data["linear"]["lqr"]) == {"5", "12.5", "20"}
     report = (out / "report.md").read_text()
@@ -152,14 +250,46 @@ def test_quick_run_writes_the_outputs(tmp_path):
     assert (out / "margin_gain_scale_upper.png").stat().st_size > 5000
 
 
-def test_lyapunov_diagnostics_are_consistent():
-    cfg, p = tj.build("tracking_step", "afsmc", tj.Settings(2e-5, 2e-5), final_time_s=3.0)
+def _diagnosed(cfg, p):
+    r = tj.rollout(cfg, p)
+    assert int(r.status) == 0
+    return ({k: float(v) for k, v in r.diagnostics.items()},
+            {k: np.asarray(v) for k, v in r.trajectory._asdict().items()})
+
+
+def test_lyapunov_diagnostics_against_the_recorded_trajectory():
     import dataclasses
-    cfg = dataclasses.replace(cfg, lyapunov=True)
-    d = {k: float(v) for k, v in tj.rollout(cfg, p).diagnostics.items()}
+
+    from tabjax.model import plant, references
+
+    cfg, p = tj.build("tracking_step", "afsmc", tj.Settings(2e-5, 2e-5), final_time_s=3.0)
+    cfg = dataclasses.replace(cfg, lyapunov=True, record_every=1)  # every sample recorded
+    d, tr = _diagnosed(cfg, p)
     assert d["sufficient_condition_slack_N"] == pytest.approx(2.0 - d["max_fuzzy_residual_N"] - d["max_tde_error_after_N"])
-    assert 0 <= d["reaching_violation_fraction"] <= 1 and 0 < d["outside_layer_fraction"] < 0.01
-    # a lighter true plant than the model: the time-delay estimate now errs, the slack shrinks
-    lighter = {k: float(v) for k, v in tj.rollout(cfg, tj.set_leaf(p, "plant.m", 0.008)).diagnostics.items()}
-    assert lighter["max_tde_error_after_N"] > 1e3 * max(d["max_tde_error_after_N"], 1e-12)
-    assert lighter["sufficient_condition_slack_N"] < d["sufficient_condition_slack_N"]
+    # the fractions, recomputed from the recorded alpha, alpha_dot and the reference:
+    # s = e_dot + c e, s_dot = (s_k - s_{k-1}) / T with s_{-1} = 0, violated: |s| > Delta and
+    # s s_dot > -eta |s|
+    T, g = p.timing.control_period_s, p.gains
+    ref = references.get(cfg.reference).evaluate(p.reference, tr["t"])
+    s = (np.asarray(ref.alpha_dot) - tr["alpha_dot"]) + g.c * (tr["alpha_ref"] - tr["alpha"])
+    outside = np.abs(s) > g.boundary_layer
+    violated = outside & (s * np.diff(s, prepend=0.0) / T > -p.metrics.reaching_rate_eta * np.abs(s))
+    assert len(s) == cfg.n_steps and 0 < outside.sum() < len(s)
+    assert d["outside_layer_fraction"] == pytest.approx(outside.sum() / cfg.n_steps, abs=1.5 / cfg.n_steps)
+    assert d["reaching_violation_fraction"] == pytest.approx(violated.sum() / outside.sum(), abs=1.5 / outside.sum())
+    # a boundary layer wider than any |s| on the way: never outside it, so neither fraction counts
+    wide, _ = _diagnosed(cfg, tj.set_leaf(p, "gains.boundary_layer", 10 * np.abs(s).max()))
+    assert wide["outside_layer_fraction"] == 0.0 and wide["reaching_violation_fraction"] == 0.0
+    # the true model's mass, m = 0.8 m_nom: the time-delay estimate F_hat = mu_{k-1} - (M_nom a +
+    # C_nom alpha_dot + G) errs by F - F_hat = (m_nom / m - 1) (M a + C alpha_dot), and the plant's
+    # inertial force M a + C alpha_dot = mu_{k-1} - F - G(alpha) is read off the recorded input,
+    # friction and angle; exact but for rounding (the estimate reads the true acceleration)
+    lighter = tj.set_leaf(p, "plant.m", 0.8 * p.nominal.m)
+    dl, tl = _diagnosed(cfg, lighter)
+    inertial = np.concatenate([[0.0], tl["mu"][:-1]]) - tl["friction"] - np.asarray(plant.elastic(lighter.plant, tl["alpha"]))
+    late = tl["t"] >= p.metrics.lyapunov_after_s
+    expected = (1 / 0.8 - 1) * np.abs(inertial[late]).max()
+    assert expected > 1e-5  # N: 1e-5 of the friction amplitude (1 N), far above rounding
+    assert dl["max_tde_error_after_N"] == pytest.approx(expected, rel=1e-6)
+    assert d["max_tde_error_after_N"] < 1e-12  # the true mass: nothing but rounding
+    assert dl["sufficient_condition_slack_N"] < d["sufficient_condition_slack_N"]

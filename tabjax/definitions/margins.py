@@ -6,6 +6,7 @@ settings and the check's tolerance. :func:`resolve` returns a :class:`MarginsPla
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 from tabjax.definitions import reading, schema
@@ -49,14 +50,44 @@ BY_NAME = {m.name: m for m in MARGINS}
 TOP_KEYS = {"description": str, "controllers": list, "experiments": list, "base": dict, "spec": dict,
             "search": dict, "sampled": dict, "limits": dict, "lyapunov": dict, "margins": list, "check": dict,
             "quick": dict}
-QUICK_DEFAULTS = {"rounds": 1, "final_time_s": 0.0}  # final_time_s 0: keep the horizon
+QUICK_DEFAULTS = {"rounds": 1, "final_time_s": 0.0, "probe_step": 0.1}  # final_time_s 0: keep the horizon
 # [base] keys of the sweeps that margins does not take: the experiments are a list of their own,
 # and the margins perturb the plant and the actuator of each experiment as the paper runs it
 NOT_BASE_KEYS = ("experiment", "reference", "friction", "disturbance", "sensor_noise", "accel_measurement")
 SPEC_KEYS = {"settling_time_s": (int, float), "overshoot_deg": (int, float), "final_error_deg": (int, float)}
-SEARCH_KEYS = {"points": int, "rounds": int}
+SEARCH_KEYS = {"points": int, "rounds": int, "probe_span": (int, float), "probe_step": (int, float)}
+# beyond the first failure the search probes a lattice start (1 + probe_step)^j (every integer, for
+# integer margins) up to probe_span x the failing value (in the search coordinate) or the limit
+PROBE_DEFAULTS = {"probe_span": 2.0, "probe_step": 0.02}
+MAX_PROBE_POINTS = 10**4   # lattice points of one probe (log span / log(1 + step))
 CHECK_KEYS = {"tolerance": (int, float)}
 LYAP_KEYS = {"eta": (int, float), "after_s": (int, float)}
+# the sampled form of a continuous-time comparator: its period, plant step, integrator and horizon
+SAMPLED_KEYS = {k: schema.SETTINGS_KEYS[k] for k in ("control_period_s", "plant_step_s", "integrator")}
+SAMPLED_KEYS["final_time_s"] = (int, float)
+MAX_ROUNDS = 100          # refinement rounds: past ~60 a float64 bracket cannot shrink
+MAX_DELAY_SAMPLES = 10**5  # the delay margin's search limit [samples]: a buffer of that many per rollout
+
+
+def check_spec(where: str, table: dict) -> None:
+    """A specification table: known keys, each bound a finite number >= 0."""
+    check_keys(where, table, SPEC_KEYS)
+    for key, value in table.items():
+        schema.number(f"{where}.{key}", value, 0)
+
+
+def check_limit(margin: "Margin", value, period_s: float) -> float:
+    """A margin's search limit: beyond the start in the margin's direction (an integer number of
+    samples for the delay)."""
+    where = f"limits.{margin.name}"
+    if margin.integer:
+        return schema.integer(where, value, 1, MAX_DELAY_SAMPLES, f"samples of {margin.unit} delay")
+    start = period_s if margin.name == "control_period_s" else 1.0
+    limit = schema.number(where, value, 0, lo_open=True)
+    if (limit - start) * margin.direction <= 0:
+        raise DefinitionError(f"{where}: must be {'>' if margin.direction > 0 else '<'} {start:g} "
+                              f"({margin.description}, searched from {start:g}), got {limit:g}")
+    return limit
 
 
 @dataclasses.dataclass
@@ -81,6 +112,8 @@ class MarginsPlan:
     margins: list
     tolerance: float
     quick: bool
+    probe_span: float = PROBE_DEFAULTS["probe_span"]   # probe up to span x the first failure (1: no probe)
+    probe_step: float = PROBE_DEFAULTS["probe_step"]   # relative spacing of the probe's lattice
 
 
 def resolve(path: Path = DEFINITION, *, quick: bool = False, overrides=()) -> MarginsPlan:
@@ -97,19 +130,19 @@ def _resolve(source, d, quick) -> MarginsPlan:
         raise DefinitionError("experiments: name at least one experiment")
     for e in exps:
         choice("experiments", e, list(experiments.EXPERIMENTS))
-    quick_cfg = schema.quick_table(d, QUICK_DEFAULTS)
+    quick_cfg = schema.quick_table(d, QUICK_DEFAULTS, zero_allowed=("final_time_s",))  # 0: keep
     base = schema.parse_base(d, quick_final_time_s=quick_cfg["final_time_s"] or None if quick else None,
                              exclude=NOT_BASE_KEYS)
     tf, dtype = base.final_time_s, base.dtype
     spec_table = d.get("spec", {})
     specs = {}
     base_spec = {k: v for k, v in spec_table.items() if not isinstance(v, dict)}
-    check_keys("spec", base_spec, SPEC_KEYS)
+    check_spec("spec", base_spec)
     for c in ctrls:
         own = spec_table.get(c, {})
         if not isinstance(own, dict):
             raise DefinitionError(f"spec.{c}: must be a table")
-        check_keys(f"spec.{c}", own, SPEC_KEYS)
+        check_spec(f"spec.{c}", own)
         specs[c] = {**base_spec, **own}
     for key in spec_table:
         if isinstance(spec_table[key], dict):
@@ -118,35 +151,62 @@ def _resolve(source, d, quick) -> MarginsPlan:
     points, rounds = search.get("points", 8), search.get("rounds", 3)
     if points < 2 or rounds < 1:
         raise DefinitionError(f"search: points must be >= 2 and rounds >= 1, got {points}, {rounds}")
+    schema.integer("search.points", points, 2, schema.MAX_POINTS, "candidates per round")
+    schema.integer("search.rounds", rounds, 1, MAX_ROUNDS, "refinement rounds")
+    probe_span = schema.number("search.probe_span", search.get("probe_span", PROBE_DEFAULTS["probe_span"]))
+    probe_step = schema.number("search.probe_step", search.get("probe_step", PROBE_DEFAULTS["probe_step"]))
+    if not probe_span >= 1.0 or not 0.0 < probe_step <= 1.0:
+        raise DefinitionError(f"search: probe_span must be >= 1 (1: no probe) and probe_step in (0, 1], "
+                              f"got {probe_span:g}, {probe_step:g}")
+    if not 0.0 < quick_cfg["probe_step"] <= 1.0:
+        raise DefinitionError(f"quick.probe_step: must be in (0, 1], got {quick_cfg['probe_step']:g}")
+    if math.log(probe_span) / math.log1p(probe_step) > MAX_PROBE_POINTS:
+        raise DefinitionError(f"search: probe_span {probe_span:g} in steps of {probe_step:g} is more than "
+                              f"{MAX_PROBE_POINTS} candidates per probe; take a larger probe_step or a smaller span")
     if quick:
         rounds = min(rounds, int(quick_cfg["rounds"]))
+        probe_step = max(probe_step, float(quick_cfg["probe_step"]))
     settings, sampled, fixed, sampled_tf = {}, {}, {}, {}
+    for key in d.get("sampled", {}):
+        choice("sampled", key, list(controllers.CONTROLLERS))
     for c in ctrls:
         settings[c] = base.settings(c)
         table = d.get("sampled", {}).get(c)
         if settings[c].loop == "sampled":
             sampled[c] = settings[c]
         elif table is not None:
-            check_keys(f"sampled.{c}", table, {**schema.SETTINGS_KEYS, "final_time_s": (int, float)})
+            check_keys(f"sampled.{c}", table, SAMPLED_KEYS)
+            schema.check_settings(f"sampled.{c}", table)
             if "control_period_s" not in table:
                 raise DefinitionError(f"sampled.{c}: missing key 'control_period_s' (the sampled form's period [s])")
             sampled[c] = experiments.Settings(float(table["control_period_s"]),
                                               float(table.get("plant_step_s", table["control_period_s"])),
                                               table.get("integrator", "semi_implicit_euler"), "sampled", dtype)
             if "final_time_s" in table:
-                sampled_tf[c] = min(float(table["final_time_s"]), tf)
+                sampled_tf[c] = min(schema.positive(f"sampled.{c}.final_time_s", table["final_time_s"]), tf)
+            schema.check_steps(f"sampled.{c}", sampled_tf.get(c, tf), sampled[c])
+            try:
+                experiments.build(experiments.batch_structure(exps), c, sampled[c], final_time_s=sampled_tf.get(c, tf))
+            except ValueError as exc:
+                raise DefinitionError(f"sampled.{c}: {exc}") from None
         fixed[c] = base.fixed_for(c)
         # the studies set them on each candidate's parameters: a bad leaf is refused here, once
+        schema.check_steps(f"base.settings.{c}", tf, settings[c])
         schema.apply_fixed("base.set", experiments.build(experiments.batch_structure(exps), c, settings[c],
                                                          final_time_s=tf)[1], fixed[c])
     limits = dict(d.get("limits", {}))
     for key, value in limits.items():
         choice("limits", key, list(BY_NAME))
-    names = d.get("margins", [m.name for m in MARGINS])
-    for n in names:
-        choice("margins", n, list(BY_NAME))
+        periods = [(sampled.get(c) or settings[c]).control_period_s for c in ctrls]
+        for period in (max(periods), min(periods)):  # the search starts from each controller's own
+            limits[key] = check_limit(BY_NAME[key], value, period)
+    names = schema.names_list("margins", d.get("margins", [m.name for m in MARGINS]), list(BY_NAME), "margin")
     lyap = schema.section(d, "lyapunov", LYAP_KEYS)
+    for key, value in lyap.items():
+        schema.number(f"lyapunov.{key}", value, 0)
     check = schema.section(d, "check", CHECK_KEYS)
+    if "tolerance" in check:
+        schema.number("check.tolerance", check["tolerance"], 0, 1)
     return MarginsPlan(d, source, ctrls, exps, tf, dtype, specs, points, rounds, settings, sampled, sampled_tf, fixed, limits,
                 {"eta": float(lyap.get("eta", 0.01)), "after_s": float(lyap.get("after_s", 1.0))},
-                [BY_NAME[n] for n in names], float(check.get("tolerance", 0.1)), quick)
+                [BY_NAME[n] for n in names], float(check.get("tolerance", 0.1)), quick, probe_span, probe_step)

@@ -319,7 +319,8 @@ def loss_curve(path: Path, losses, random_best, title="") -> None:
 
 
 def margin_figure(path: Path, name: str, description: str, unit: str, per_controller: dict) -> None:
-    """Pass/fail of every tested perturbation, one row per controller; the margin marked."""
+    """Pass/fail of every tested perturbation, one row per controller; the margin marked (and a
+    row whose pass/fail is not monotone labelled so)."""
     controllers = list(per_controller)
     fig, ax = _subplots(figsize=(8, 0.9 + 0.75 * len(controllers)))
     positive = True
@@ -332,16 +333,18 @@ def margin_figure(path: Path, name: str, description: str, unit: str, per_contro
         xs = np.array([v for v, _ in tested], float)
         ok = np.array([k for _, k in tested], bool)
         positive &= bool(np.all(xs > 0))
-        ax.scatter(xs[ok], np.full(ok.sum(), row), marker="o", color="#4daf4a", s=22, zorder=3)
+        ax.scatter(xs[ok], np.full(ok.sum(), row), marker="o", color="#4daf4a", s=22, zorder=4)  # over the fails
         ax.scatter(xs[~ok], np.full((~ok).sum(), row), marker="x", color="#e41a1c", s=30, zorder=3)
         if r.get("margin") is not None:
             ax.plot([r["margin"]] * 2, [row - 0.35, row + 0.35], color="k", lw=1.5)
             ax.annotate(f"{r['margin']:.3g}", (r["margin"], row + 0.38), fontsize=8, ha="center")
     if positive:
         ax.set_xscale("log")
-    ax.set_yticks(range(len(controllers)), controllers)
+    ax.set_yticks(range(len(controllers)), [f"{c}\n(not monotone)" if per_controller[c].get("non_monotone") else c
+                                            for c in controllers])
     ax.set_ylim(-0.7, len(controllers) - 0.3)
-    ax.set_xlabel(f"{description} [{unit}]  (green: every rollout meets the spec; red: some do not)")
+    ax.set_xlabel(f"{description} [{unit}]\n(green: every rollout meets the spec; red: some do not; "
+                  "black: the margin, all red beyond it)", fontsize=9)
     ax.set_title(f"margin: {name}")
     ax.grid(True, axis="x", alpha=0.3)
     save(fig, path)

@@ -213,7 +213,9 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
                                     params, y, ref, force - f_hat, T, t, active)
         new_status = _status(params, new_flow, mu)
         new_status = materialize(new_status)
-        keep = alive & (new_status == STATUS_CODES["ok"])
+        # a rollout ends at its horizon: past tf (a batch whose rows have different T runs the
+        # longest horizon) its state is frozen and its status no longer checked
+        keep = active & (new_status == STATUS_CODES["ok"])
         record = Trajectory(t, y.alpha, ref.alpha, y.alpha_dot, mu, force, f_hat)
         carry = _Carry(
             k=c.k + 1,
@@ -225,7 +227,7 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
             controller=_where_tree(alive, new_cstate, c.controller),
             mu=jnp.where(keep, applied, c.mu),
             rate_prev=rate_m,
-            status=jnp.where(alive, new_status, c.status),
+            status=jnp.where(active, new_status, c.status),
             acc=acc,
             delay_line=_where_tree(alive, delay_line, c.delay_line),
             lyapunov=lyap,

@@ -1,12 +1,18 @@
 """``python -m tabjax.margins``: empirical stability margins, Lyapunov diagnostics, linear margins,
 and the CI check against a committed baseline.
 
-An empirical margin is the largest perturbation at which every rollout of the
-declared set (sweeps/margins.toml: experiments, horizon) stays valid and meets the declared
+An empirical margin is the perturbation beyond which no tested value keeps every rollout of the
+declared set (sweeps/margins.toml: experiments, horizon) valid and within the declared
 specification. It is found by batched grid refinement: ``points`` candidates between the last
 passing and the first failing value are simulated in one vmapped batch, ``rounds`` times, so the
 bracket shrinks by points^rounds (log-spaced for continuous perturbations, integers for delays).
-The margin is the last passing value; margins.json also keeps the first failing one.
+Pass/fail need not be monotone along an axis (a chattering sampled loop can miss the final-error
+bound at one mass ratio and meet it at a smaller one), so the search then probes beyond the first
+failure, on a lattice that does not depend on the grid, up to ``probe_span`` times the failing
+value or the limit; a pass there moves the bracket, which is refined and probed beyond again.
+The margin is the value beyond which every tested point fails; margins.json also keeps the first
+failing value beyond it, flags the axis ``non_monotone`` where a pass lies beyond a failure, and
+lists every tested point with the metric that decided it.
 
 Perturbations: the control period T (sampled-data implementations: the comparators run their
 sampled form here), the plant/nominal mass ratio (down and up), the modulus ratio (up), a scale
@@ -18,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import sys
 import time
@@ -31,7 +38,7 @@ from tabjax.sim import experiments
 from tabjax.model import linear
 from tabjax.definitions import reading, schema
 from tabjax.definitions.margins import (  # noqa: F401  (the study's public names)
-    BY_NAME, DEFINITION, MARGINS, Margin, MarginsPlan, resolve,
+    BY_NAME, DEFINITION, MARGINS, PROBE_DEFAULTS, Margin, MarginsPlan, resolve,
 )
 from tabjax.sim import batch
 from tabjax.sim.loop import get_leaf
@@ -65,6 +72,38 @@ def passes(plan: MarginsPlan, controller: str, metrics: dict, status) -> np.ndar
     return ok
 
 
+BINDING = 1e8  # bounds at or above this are stability-only specifications, never binding
+
+
+def decisions(plan: MarginsPlan, controller: str, metrics: dict, status, n_values: int) -> list[dict]:
+    """What decided each candidate's verdict (rows: value x experiment): an invalid rollout
+    (``metric: status``), else the bound exceeded most, or for a pass come closest to (value /
+    bound; ``status ok`` under a stability-only specification)."""
+    from tabjax.sim.metrics import STATUS_NAMES
+
+    exps, spec = plan.experiments, plan.specs[controller]
+    status = np.asarray(status).reshape(n_values, len(exps))
+    out = []
+    for i in range(n_values):
+        bad = np.nonzero(status[i] != 0)[0]
+        if len(bad):
+            j = int(bad[0])
+            out.append({"experiment": exps[j], "metric": "status", "value": STATUS_NAMES[int(status[i, j])]})
+            continue
+        best = None
+        for name, bound in spec.items():
+            if name not in metrics or bound >= BINDING:
+                continue
+            values = np.asarray(metrics[name], float).reshape(n_values, len(exps))[i]
+            ratio = values / bound if bound > 0 else values - bound + 1.0
+            j = int(np.argmax(ratio))
+            if best is None or ratio[j] > best[0]:
+                best = (float(ratio[j]), {"experiment": exps[j], "metric": name, "value": float(values[j]),
+                                          "bound": float(bound)})
+        out.append(best[1] if best else {"experiment": None, "metric": "status", "value": "ok"})
+    return out
+
+
 def _run(cfg, params, rows: dict):
     """(metrics, status, diagnostics) of a batch of leaf values on ``params``: one compiled program
     per config (tabjax.sim.batch.run_batch), so every margin of a controller that keeps the config
@@ -90,12 +129,14 @@ def _batch(plan: MarginsPlan, params, rows, overrides: dict, n_values: int) -> d
     return out
 
 
-def _evaluate(plan: MarginsPlan, controller: str, margin: Margin, values: np.ndarray):
-    """(pass per candidate value, per-rollout metrics, status) for candidate values of a margin."""
+def _evaluate(plan: MarginsPlan, controller: str, margin: Margin, values: np.ndarray, horizon_period=None):
+    """(pass per candidate value, per-rollout metrics, status) for candidate values of a margin
+    (:func:`decisions` of the metrics and status: what decided each). On the control-period axis
+    every candidate runs the step count of ``horizon_period`` (default: the smallest candidate)."""
     settings = plan.sampled.get(controller) if margin.sampled else plan.settings[controller]
     if margin.name == "control_period_s":  # the horizon needs tf / T_min samples; larger T stop at tf
-        settings = dataclasses.replace(settings, control_period_s=float(np.min(values)),
-                                       plant_step_s=float(np.min(values)))
+        period = float(np.min(values) if horizon_period is None else min(horizon_period, np.min(values)))
+        settings = dataclasses.replace(settings, control_period_s=period, plant_step_s=period)
     max_delay = int(plan.limits.get("delay_s", BY_NAME["delay_s"].limit)) if margin.integer else 0
     tf = plan.sampled_tf.get(controller, plan.final_time_s) if margin.sampled else plan.final_time_s
     cfg, params, rows = _problem(plan, controller, settings, tf, max_delay=max_delay)
@@ -118,37 +159,161 @@ def _grid(lo: float, hi: float, points: int, integer: bool, log: bool):
     return np.linspace(lo, hi, points + 1)[1:]
 
 
-def search(evaluate, start: float, limit: float, points: int, rounds: int, integer: bool = False) -> dict:
-    """Grid refinement from ``start`` (must pass) towards ``limit``: returns the last passing
-    value, the first failing one (None if none up to the limit) and every evaluated point.
-    ``evaluate(values) -> bool array``."""
-    tested = []
-    ok0 = bool(evaluate(np.array([start]))[0])
-    tested.append((float(start), ok0))
-    if not ok0:
-        return {"margin": None, "first_fail": float(start), "fails_at_nominal": True, "beyond_limit": False,
-                "tested": tested}
-    lo, hi = float(start), float(limit)
-    first_fail = None
+def _lattice(start: float, limit: float, after: float, until: float, step: float, integer: bool, log: bool):
+    """The probe's candidates in (after, until]: start (1 + step)^j on log axes, every integer on
+    integer axes, start + j step (limit - start) otherwise; the same whatever the grid."""
+    if integer:
+        return np.arange(int(np.floor(after)) + 1, int(np.floor(until + 1e-9)) + 1).astype(float)
+    if log:
+        r = np.log1p(step)
+        j = np.arange(int(np.floor(np.log(after / start) / r)), int(np.ceil(np.log(until / start) / r)) + 1)
+        vals = start * np.exp(r * j)
+    else:
+        width = step * (limit - start)
+        j = np.arange(int(np.floor((after - start) / width)), int(np.ceil((until - start) / width)) + 1)
+        vals = start + width * j
+    return vals[(vals > after * (1 + 1e-12)) & (vals <= until * (1 + 1e-12))]
+
+
+def _call(evaluate, values):
+    """``evaluate(values)``: a bool array, or (bools, one decision per value)."""
+    out = evaluate(values)
+    ok, info = out if isinstance(out, tuple) else (out, None)
+    ok = np.asarray(ok, bool)
+    return ok, list(info) if info is not None else [None] * len(ok)
+
+
+PROBE_ROUNDS = 64  # at most this many probes (each moves the bracket outwards, so a few suffice)
+
+
+def search(evaluate, start: float, limit: float, points: int, rounds: int, integer: bool = False,
+           probe_span: float = PROBE_DEFAULTS["probe_span"], probe_step: float = PROBE_DEFAULTS["probe_step"]) -> dict:
+    """Grid refinement from ``start`` (must pass) towards ``limit``: ``rounds`` grids of ``points``
+    candidates between the largest pass and the first failure beyond it, then (``probe_span`` > 1)
+    the :func:`_lattice` beyond that failure up to ``probe_span`` times it; a pass there moves the
+    bracket (narrowed to one lattice step if wider than ``points`` of them, then refined by
+    max(1, rounds - 1) grids) and the probe goes on, until it finds no pass. ``evaluate(values)``
+    gives bools, or (bools, what decided each). Returns ``margin`` (the largest pass: every tested
+    point beyond it fails), ``first_fail`` beyond it (None: ``beyond_limit``), ``earliest_fail``,
+    ``non_monotone`` (a pass beyond a failure), ``probed_to``, ``limit``, ``tested`` ((value,
+    passes) as evaluated) and ``points`` (in order along the axis: value, passes, phase,
+    decided_by). Where pass/fail is monotone this is the plain grid refinement's answer."""
+    tested = []  # (value, passes, decided_by, phase)
+
+    def run(cands, phase):
+        ok, info = _call(evaluate, np.asarray(cands))
+        tested.extend(zip(map(float, cands), map(bool, ok), info, [phase] * len(ok)))
+        return ok
+
+    def bracket():
+        lo = max(x for x, ok, *_ in tested if ok)
+        fails = [x for x, ok, *_ in tested if not ok and x > lo]
+        return lo, (min(fails) if fails else None)
+
+    def untested(cands):
+        seen = np.array([x for x, *_ in tested])
+        return np.array([c for c in cands if not np.any(np.abs(seen - c) <= 1e-12 * max(abs(c), 1e-300))])
+
+    def result(probed_to=None):
+        ok_any = any(ok for _, ok, *_ in tested)
+        lo, hi = bracket() if ok_any else (None, float(start))
+        fails = [x for x, ok, *_ in tested if not ok]
+        earliest = min(fails) if fails else None
+        pts = sorted(tested, key=lambda t: t[0])
+        return {"margin": lo, "first_fail": hi, "earliest_fail": earliest, "fails_at_nominal": not ok_any,
+                "beyond_limit": ok_any and hi is None,
+                "non_monotone": bool(ok_any and earliest is not None and earliest < lo),
+                "probed_to": probed_to, "limit": float(limit), "tested": [(x, ok) for x, ok, *_ in tested],
+                "points": [{"value": x, "passes": ok, "phase": ph, "decided_by": info} for x, ok, info, ph in pts]}
+
+    if not run(np.array([start]), "nominal")[0]:
+        return result()
     log = not integer and start > 0
+    lo, hi = float(start), float(limit)
     for _ in range(rounds):
         cands = _grid(lo, hi, points, integer, log)
         if len(cands) == 0:
             break
-        ok = np.asarray(evaluate(cands), bool)
-        tested += list(zip(map(float, cands), map(bool, ok)))
-        fails = np.nonzero(~ok)[0]
-        if len(fails) == 0:
-            lo = float(cands[-1])
+        run(cands, "bracket")
+        lo, first = bracket()
+        if first is None:
             break
-        i = int(fails[0])
-        first_fail = float(cands[i])
-        lo = float(cands[i - 1]) if i > 0 else lo
-        hi = first_fail
+        hi = first
         if integer and hi - lo <= 1:
             break
-    return {"margin": lo, "first_fail": first_fail, "fails_at_nominal": False,
-            "beyond_limit": first_fail is None, "tested": tested}
+    lattice = lambda after, until: untested(_lattice(start, limit, after, until, probe_step, integer, log))
+    grow = lambda x, f: x * f if log else start + f * (x - start)  # f times as far out
+
+    def wider(lo, hi, steps):  # the bracket spans more than ``steps`` steps of the lattice
+        if log:
+            return hi > lo * (1 + probe_step) ** steps
+        return hi - lo > steps * (1 if integer else probe_step * (limit - start))
+
+    probed_to = None
+    for _ in range(PROBE_ROUNDS if probe_span > 1 else 0):
+        lo, hi = bracket()
+        if hi is None:
+            break
+        if any(x < lo for x, ok, *_ in tested if not ok):
+            # not monotone: narrow a bracket wider than points lattice steps to one step, then
+            # refine it, so that the margin's resolution does not depend on where the grid landed
+            while wider(lo, hi, points) and len(inner := lattice(lo, hi * (1 - 1e-9))):
+                run(inner, "probe")
+                lo, hi = bracket()
+            for _ in range(max(1, rounds - 1)):
+                lo, hi = bracket()
+                if hi is None or (integer and hi - lo <= 1):
+                    break
+                cands = untested(_grid(lo, hi, points, integer, log))
+                if len(cands) == 0:
+                    break
+                run(cands, "refine")
+            lo, hi = bracket()
+            if hi is None:
+                break
+        # the lattice up to span x the failure beyond the margin (not the earliest failure, which
+        # a grid may or may not have found): islands within that span of each other are all found
+        until = min(float(limit), grow(hi, probe_span))
+        probed_to = until if probed_to is None else max(probed_to, until)
+        beyond = lattice(hi, until)
+        if len(beyond) == 0 or not run(beyond, "probe").any():
+            break
+    return result(probed_to)
+
+
+def along_axis(res: dict, f) -> dict:
+    """``res`` with every value mapped by ``f`` (search coordinate -> the margin's units; the
+    points stay in order from the nominal value outwards)."""
+    g = lambda v: None if v is None else f(v)
+    points = [{**p, "value": f(p["value"])} for p in res["points"]]
+    return {**res, "margin": g(res["margin"]), "first_fail": g(res["first_fail"]),
+            "earliest_fail": g(res["earliest_fail"]), "probed_to": g(res["probed_to"]), "limit": g(res["limit"]),
+            "tested": [(f(v), ok) for v, ok in res["tested"]], "points": points}
+
+
+def _batched_evaluate(plan: MarginsPlan, controller: str, margin: Margin):
+    """``evaluate(values, to_axis) -> (passes, decisions)`` for one margin, in batches of ``points``
+    (the last padded) so that every call reuses one compiled program; on the control-period axis
+    the step count is its smallest period's, or beyond the first failure found that failure's
+    (a candidate of period T runs n T >= tf: metrics over [0, tf], validity over the whole run)."""
+    first_fail = []
+
+    def evaluate(v, to_axis):
+        values = to_axis(np.asarray(v, float))
+        horizon = min(first_fail) if first_fail and margin.name == "control_period_s" else None
+        ok, info = [], []
+        for i in range(0, len(values), plan.points):
+            chunk = values[i:i + plan.points]
+            size = plan.points if len(values) > 1 else 1
+            padded = np.concatenate([chunk, np.full(size - len(chunk), chunk[-1])])
+            k, m, status = _evaluate(plan, controller, margin, padded, horizon)
+            ok += list(k[:len(chunk)])
+            info += decisions(plan, controller, m, status, len(padded))[:len(chunk)]
+        ok = np.array(ok, bool)
+        first_fail.extend(values[~ok].tolist())
+        return ok, info
+
+    return evaluate
 
 
 def empirical(plan: MarginsPlan, progress: bool = True) -> dict:
@@ -166,26 +331,26 @@ def empirical(plan: MarginsPlan, progress: bool = True) -> dict:
             period = (plan.sampled.get(c) or plan.settings[c]).control_period_s
             if margin.name == "control_period_s":
                 start = period
+            evaluate = _batched_evaluate(plan, c, margin)
+            probe = {"probe_span": plan.probe_span, "probe_step": plan.probe_step}
             if margin.direction < 0:  # search downwards on the reciprocal
-                res = search(lambda v: _evaluate(plan, c, margin, 1.0 / v)[0], 1.0 / start, 1.0 / limit,
-                             plan.points, plan.rounds)
-                res = {**res, "margin": None if res["margin"] is None else 1.0 / res["margin"],
-                       "first_fail": None if res["first_fail"] is None else 1.0 / res["first_fail"],
-                       "tested": [(1.0 / v, ok) for v, ok in res["tested"]]}
+                res = search(lambda v: evaluate(v, lambda x: 1.0 / x), 1.0 / start, 1.0 / limit,
+                             plan.points, plan.rounds, **probe)
+                res = along_axis(res, lambda x: 1.0 / x)
             else:
-                res = search(lambda v: _evaluate(plan, c, margin, v)[0], start, limit, plan.points, plan.rounds,
-                             margin.integer)
+                res = search(lambda v: evaluate(v, lambda x: x), start, limit, plan.points, plan.rounds,
+                             margin.integer, **probe)
+                res = along_axis(res, float)
             if margin.integer:  # report seconds
-                res = {**res, "samples": res["margin"], "margin": None if res["margin"] is None else res["margin"] * period,
-                       "first_fail": None if res["first_fail"] is None else res["first_fail"] * period,
-                       "tested": [(v * period, ok) for v, ok in res["tested"]], "period_s": period}
+                res = {**along_axis(res, lambda x: x * period), "samples": res["margin"], "period_s": period}
             res["unit"], res["description"], res["direction"] = margin.unit, margin.description, margin.direction
             res["seconds"] = time.perf_counter() - t0
             out[c][margin.name] = res
             if progress:
                 shown = "fails at nominal" if res["fails_at_nominal"] else (
                     f"{res['margin']:.4g}" + (" (beyond the searched range)" if res["beyond_limit"] else
-                                              f" (fails at {res['first_fail']:.4g})"))
+                                              f" (fails at {res['first_fail']:.4g})")
+                    + (f", NOT monotone: fails first at {res['earliest_fail']:.4g}" if res["non_monotone"] else ""))
                 print(f"{c} {margin.name}: {shown}  ({res['seconds']:.1f} s)", file=sys.stderr, flush=True)
     return out
 
@@ -253,7 +418,8 @@ def run(plan: MarginsPlan, progress: bool = True) -> dict:
     """Everything margins.json holds."""
     start = time.perf_counter()
     results = {"definition": plan.definition, "experiments": plan.experiments, "final_time_s": plan.final_time_s,
-               "specs": plan.specs, "search": {"points": plan.points, "rounds": plan.rounds},
+               "specs": plan.specs, "search": {"points": plan.points, "rounds": plan.rounds,
+                                               "probe_span": plan.probe_span, "probe_step": plan.probe_step},
                "nominal": nominal(plan), "empirical": empirical(plan, progress), "linear": linear_margins(plan)}
     results["wall_time_s"] = time.perf_counter() - start
     return results
@@ -263,7 +429,10 @@ def report_markdown(results: dict) -> str:
     """report.md: the margins table, the nominal verdicts, Lyapunov diagnostics, linear margins."""
     lines = ["# Stability margins", "",
              f"Set: {', '.join(results['experiments'])}, tf = {results['final_time_s']:g} s. Search: "
-             f"{results['search']['points']} candidates x {results['search']['rounds']} rounds.", "",
+             f"{results['search']['points']} candidates x {results['search']['rounds']} rounds"
+             + (f", then a probe beyond the first failure up to {results['search']['probe_span']:g}x it on a lattice "
+                f"of {results['search']['probe_step']:.0%} steps (every sample, for delays)."
+                if results["search"].get("probe_span", 1.0) > 1 else "."), "",
              "## Specification and nominal verdict", ""]
     for c, n in results["nominal"].items():
         spec = ", ".join(f"{k} <= {v:g}" for k, v in n["spec"].items() if v < 1e8) or "valid rollouts only"
@@ -271,7 +440,8 @@ def report_markdown(results: dict) -> str:
         lines.append(f"- `{c}` ({spec}): {verdict} at nominal; " + "; ".join(
             f"{e}: settling {n['metrics']['settling_time_s'][i]:.3g} s, final error {n['metrics']['final_error_deg'][i]:.3g} deg"
             for i, e in enumerate(n["experiments"])))
-    lines += ["", "## Empirical margins (last passing value; first failing value in brackets)", "",
+    lines += ["", "## Empirical margins (the value beyond which every tested point fails; the first failing value "
+              "beyond it in brackets; * not monotone, see below)", "",
               "| margin | " + " | ".join(results["empirical"]) + " |", "|---|" + "---|" * len(results["empirical"])]
     names = list(next(iter(results["empirical"].values())))
     for name in names:
@@ -283,8 +453,10 @@ def report_markdown(results: dict) -> str:
             elif r["fails_at_nominal"]:
                 cells.append("fails at nominal")
             else:
-                cells.append(f"{r['margin']:.4g}" + (" (beyond range)" if r["beyond_limit"] else f" [{r['first_fail']:.4g}]"))
+                cells.append(f"{r['margin']:.4g}" + (" (beyond range)" if r["beyond_limit"] else f" [{r['first_fail']:.4g}]")
+                             + (" *" if r.get("non_monotone") else ""))
         lines.append(f"| {BY_NAME[name].description} [{BY_NAME[name].unit}] | " + " | ".join(cells) + " |")
+    lines += non_monotone_markdown(results)
     lyap = {c: n["lyapunov"] for c, n in results["nominal"].items() if "lyapunov" in n}
     if lyap:
         lines += ["", "## Lyapunov diagnostics along the nominal trajectories (empirical)", "",
@@ -311,6 +483,60 @@ def report_markdown(results: dict) -> str:
                              f"{fmt(m['disk_margin_alpha'])} | [{fmt(m['disk_gain_interval'][0])}, {fmt(m['disk_gain_interval'][1])}] |")
     lines += ["", f"Computed in {results['wall_time_s']:.0f} s."]
     return "\n".join(lines) + "\n"
+
+
+def _decided(d) -> str:
+    if not d:
+        return ""
+    where = f" ({d['experiment']})" if d.get("experiment") else ""
+    if d["metric"] == "status":
+        return f"status {d['value']}{where}"
+    return f"{d['metric']} {d['value']:.4g} {'<=' if d['value'] <= d['bound'] else '>'} {d['bound']:g}{where}"
+
+
+RUN_ENDS = 3  # report.md shows a run of more than 2 RUN_ENDS + 1 equal verdicts by its ends
+
+
+def non_monotone_markdown(results: dict) -> list[str]:
+    """For each axis flagged not monotone: the tested points from the last pass before the first
+    failure to the first failure beyond the margin, in order along the axis (a long run of equal
+    verdicts by its first and last RUN_ENDS points)."""
+    lines = []
+    for c, table in results["empirical"].items():
+        for name, r in table.items():
+            if not r.get("non_monotone"):
+                continue
+            if not lines:
+                lines += ["", "## Axes where pass/fail is not monotone", "",
+                          "A pass lies beyond a failure: the margin is the value beyond which every tested point "
+                          "fails (probed up to the value given), not the first failure.", ""]
+            pts, unit = r["points"], BY_NAME[name].unit
+            first = next(i for i, p in enumerate(pts) if not p["passes"])
+            last = next((i for i, p in enumerate(pts) if r["first_fail"] is not None and p["value"] == r["first_fail"]),
+                        len(pts) - 1)
+            shown = pts[max(first - 1, 0):last + 1]
+            probe = "" if r.get("probed_to") is None else (
+                f" (the probe's lattice reached {r['probed_to']:.4g} {unit}"
+                + (", the search limit" if r["probed_to"] == r.get("limit") else "")
+                + f"; {sum(p['phase'] == 'probe' for p in pts)} points probed)")
+            lines += [f"### `{c}` {BY_NAME[name].description}", "",
+                      f"First failure at {r['earliest_fail']:.4g} {unit}; margin {r['margin']:.4g} {unit}; "
+                      + ("no failure beyond it up to the limit." if r["first_fail"] is None else
+                         f"every tested point from {r['first_fail']:.4g} {unit} on fails{probe}."),
+                      "", f"| {name} [{unit}] | verdict | decided by | tested in |", "|---|---|---|---|"]
+            row = lambda p: (f"| {p['value']:.5g} | {'pass' if p['passes'] else 'FAIL'} | {_decided(p['decided_by'])} | "
+                             f"{p['phase']} |")
+            for _, run in itertools.groupby(shown, key=lambda p: p["passes"]):  # long runs: their ends
+                run = list(run)
+                if len(run) > 2 * RUN_ENDS + 1:
+                    lines += [row(p) for p in run[:RUN_ENDS]]
+                    lines.append(f"| ... | {len(run) - 2 * RUN_ENDS} more {'pass' if run[0]['passes'] else 'FAIL'} "
+                                 "(margins.json lists them) | | |")
+                    lines += [row(p) for p in run[-RUN_ENDS:]]
+                else:
+                    lines += [row(p) for p in run]
+            lines.append("")
+    return lines[:-1]
 
 
 def write_outputs(out_dir: Path, results: dict) -> list[str]:
@@ -340,18 +566,38 @@ def main(argv=None):
     parser.add_argument("--write-baseline", action="store_true", help="write the baseline from this run")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a key of the definition, e.g. set.afsmc.gains.boundary_layer=0.02")
+
+    def usage_error(message):  # one line, like every other bad input (argparse would add its usage)
+        raise cli.UsageError(f"{message} (see {cli.prog('margins')} --help)")
+
+    parser.error = usage_error
     args = parser.parse_args(argv)
+    for flag, value in (("--out", args.out), ("--baseline", args.baseline)):
+        if value is not None and (not value or "\0" in value):
+            raise cli.UsageError(f"{flag}: must be a path, got {value!r}")
     quick = args.quick or cli.quick_from_env()
     plan = resolve(Path(args.definition), quick=quick, overrides=reading.parse_set(args.set))
     out_dir = Path(args.out or DEFAULT_OUT)
     baseline = None
     if args.check:
         try:
-            baseline = json.loads(Path(args.baseline).read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise cli.UsageError(f"--baseline: cannot read {args.baseline}: {exc}") from None
+            baseline = json.loads(Path(args.baseline).read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:  # (a JSONDecodeError or UnicodeDecodeError is a ValueError)
+            raise cli.UsageError(f"--baseline: cannot read {args.baseline}: {reading.one_line(exc)}") from None
+        table = baseline.get("margins") if isinstance(baseline, dict) else None
+        tol = baseline.get("tolerance", 0.1) if isinstance(baseline, dict) else None
+        if (not isinstance(table, dict) or not schema.finite(tol) or not 0 <= tol < 1
+                or not all(isinstance(t, dict) and all(n in BY_NAME and schema.finite(v) for n, v in t.items())
+                           for t in table.values())):
+            raise cli.UsageError(f"--baseline: {args.baseline} is not a margins baseline: "
+                                 '{"tolerance": t in [0, 1), "margins": {controller: {margin: number}}}')
     if not args.check or args.out:
         files.check_writable(out_dir)
+    if args.write_baseline:  # refused now, not after the run
+        try:
+            files.check_writable(Path(args.baseline).parent)
+        except cli.OutputError as exc:
+            raise cli.OutputError(f"--baseline: {args.baseline}: {str(exc).removeprefix('--out: ')}") from None
     results = run(plan)
     if not args.check or args.out:
         write_outputs(out_dir, results)
