@@ -375,7 +375,14 @@ def main(argv=None):
     """Entry point of ``python -m tabjax.bench``."""
     parser = argparse.ArgumentParser(prog=cli.prog("bench"), description=__doc__.splitlines()[0])
     cli.add_common(parser, str(DEFAULT_OUT))
+
+    def usage_error(message):  # one line, like every other bad input (argparse would add its usage)
+        raise cli.UsageError(f"{message} (see {cli.prog('bench')} --help)")
+
+    parser.error = usage_error
     args = parser.parse_args(argv)
+    if args.out is not None and (not args.out or "\0" in args.out):
+        raise cli.UsageError(f"--out: must be a directory path, got {args.out!r}")
     quick = args.quick or cli.quick_from_env()
     out_dir = Path(args.out or DEFAULT_OUT)
     files.check_writable(out_dir)

@@ -19,7 +19,8 @@ import numpy as np
 
 from tabjax.definitions import reading
 from tabjax.definitions.schema import (
-    CATEGORICAL, check_keys, check_leaf, check_scalar, choice, family_params, internal_path, keys_of, to_internal,
+    CATEGORICAL, MAX_POINTS, check_keys, check_leaf, check_scalar, choice, family_params, finite, integer,
+    internal_path, keys_of, shown, to_internal,
 )
 from tabjax.errors import DefinitionError
 from tabjax.sim import experiments
@@ -81,8 +82,8 @@ class Axis:
 def number_list(where, value, n, kinds=(int, float)):
     if not isinstance(value, list) or len(value) != n or not all(isinstance(v, kinds) and not isinstance(v, bool) for v in value):
         raise DefinitionError(f"{where}: must be a list of {n} numbers, got {value!r}")
-    if not all(math.isfinite(v) for v in value):
-        raise DefinitionError(f"{where}: values must be finite, got {value!r}")
+    if not all(finite(v) for v in value):
+        raise DefinitionError(f"{where}: values must be finite numbers, got [{', '.join(map(shown, value))}]")
     return [float(v) for v in value]
 
 
@@ -106,12 +107,17 @@ def parse_axis(where: str, ax: dict, base: Params, combine: str, count: Optional
             if not table:
                 raise DefinitionError(f"{where}.{sampler}[{i}]: empty table")
             for leaf, value in table.items():
-                check_leaf(f"{where}.{sampler}[{i}]", base, leaf)
+                if leaf == "experiment":
+                    raise DefinitionError(f"{where}.{sampler}[{i}]: 'experiment' is an axis of its own "
+                                          "(leaf = 'experiment'), not a leaf of a table")
+                check_leaf(f"{where}.{sampler}[{i}]", base, leaf, scalar=True)
                 check_scalar(f"{where}.{sampler}[{i}].{leaf}", leaf, value)
         leaves = tuple(dict.fromkeys(leaf for table in spec for leaf in table))
         labels = ax.get("labels", [", ".join(f"{k}={v}" for k, v in t.items()) for t in spec])
         if not isinstance(labels, list) or len(labels) != len(spec) or not all(isinstance(x, str) for x in labels):
             raise DefinitionError(f"{where}.labels: must be a list of {len(spec)} strings")
+        if "labels" in ax and len(set(labels)) < len(labels):
+            raise DefinitionError(f"{where}.labels: must differ (each names one table), got {labels!r}")
         args, categorical = list(spec), tuple(labels)
     else:
         if "leaf" not in ax:
@@ -120,7 +126,7 @@ def parse_axis(where: str, ax: dict, base: Params, combine: str, count: Optional
         if not leaves or not all(isinstance(x, str) for x in leaves):
             raise DefinitionError(f"{where}.leaf: must be a leaf path or a list of them")
         for leaf in leaves:
-            check_leaf(f"{where}.leaf", base, leaf)
+            check_leaf(f"{where}.leaf", base, leaf, scalar=True)
         if "labels" in ax:
             raise DefinitionError(f"{where}.labels: only for axes whose values are tables")
         categorical = CATEGORICAL.get(leaves[0])
@@ -155,7 +161,8 @@ def parse_axis(where: str, ax: dict, base: Params, combine: str, count: Optional
             raise DefinitionError(f"{where}.{sampler}: must be [low, high, n], got {spec!r}")
         lo, hi = number_list(f"{where}.{sampler}", spec[:2], 2)
         if not isinstance(spec[2], int) or isinstance(spec[2], bool) or spec[2] < 1:
-            raise DefinitionError(f"{where}.{sampler}: n must be an integer >= 1, got {spec[2]!r}")
+            raise DefinitionError(f"{where}.{sampler}: n must be an integer >= 1, got {shown(spec[2])}")
+        integer(f"{where}.{sampler}: n", spec[2], 1, MAX_POINTS, "points of one axis")
         if lo > hi:
             raise DefinitionError(f"{where}.{sampler}: low {lo:g} > high {hi:g}; must be low <= high")
         if sampler == "logspace" and lo <= 0:
@@ -165,6 +172,8 @@ def parse_axis(where: str, ax: dict, base: Params, combine: str, count: Optional
         a, b = number_list(f"{where}.{sampler}", spec, 2)
         if sampler in ("uniform", "loguniform", "lhs") and a > b:
             raise DefinitionError(f"{where}.{sampler}: low {a:g} > high {b:g}; must be low <= high")
+        if sampler in ("uniform", "lhs") and not math.isfinite(b - a):
+            raise DefinitionError(f"{where}.{sampler}: high - low = {b:g} - {a:g} overflows; the range must be finite")
         if sampler == "loguniform" and a <= 0:
             raise DefinitionError(f"{where}.loguniform: bounds must be > 0, got {a:g}")
         if sampler in ("normal", "lognormal") and b < 0:
@@ -180,8 +189,7 @@ def parse_axis(where: str, ax: dict, base: Params, combine: str, count: Optional
             n = count if n is None else n
             if n is None:
                 raise DefinitionError(f"{where}: a random sampler needs 'count' (here or at the top level)")
-        if not isinstance(n, int) or n < 1:
-            raise DefinitionError(f"{where}.count: must be an integer >= 1, got {n!r}")
+        integer(f"{where}.count", n, 1, MAX_POINTS, "draws of one random axis")
     elif n is not None:
         raise DefinitionError(f"{where}.count: only random samplers ({', '.join(RANDOM_SAMPLERS)}) take a count")
     return Axis(column, tuple(leaves), sampler, args, n, relative, categorical, bundle)
@@ -199,15 +207,21 @@ def axis_length(ax: Axis) -> int:
 
 
 def sample(ax: Axis, rng: np.random.Generator, n: int):
-    """Draw n values of an axis (reporting values)."""
+    """Draw n values of an axis (reporting values); values that overflow are infinite (and the
+    parameter checks refuse them), without a warning."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _sample(ax, rng, n)
+
+
+def _sample(ax: Axis, rng: np.random.Generator, n: int):
     s, a = ax.sampler, ax.args
     if ax.bundle:
         picks = np.arange(len(a)) if s == "values" else rng.integers(0, len(a), n)
-        return np.array([ax.categorical[i] for i in picks], dtype=object)
+        return _objects(ax.categorical)[picks]
     if s == "values":
-        return np.array(a, dtype=object if ax.categorical else float)
+        return _objects(a) if ax.categorical else np.array(a, float)
     if s == "choice":
-        return np.array([a[i] for i in rng.integers(0, len(a), n)], dtype=object if ax.categorical else float)
+        return (_objects(a) if ax.categorical else np.array(a, float))[rng.integers(0, len(a), n)]
     if s == "keys":  # PRNG key data, one per rollout; the column shows it as one integer
         words = rng.integers(0, 2**32, size=(n, 2), dtype=np.uint64)
         return words[:, 0] * np.uint64(2**32) + words[:, 1]
@@ -227,6 +241,26 @@ def sample(ax: Axis, rng: np.random.Generator, n: int):
         strata = (rng.permutation(n) + rng.uniform(0.0, 1.0, n)) / n
         return a[0] + (a[1] - a[0]) * strata
     raise AssertionError(s)
+
+
+def _objects(names) -> np.ndarray:
+    """A 1-D object array of names."""
+    out = np.empty(len(names), dtype=object)
+    out[:] = list(names)
+    return out
+
+
+def _indices(values, names) -> np.ndarray:
+    """The index in ``names`` (the first, for a repeated name) of each value, vectorised over rows."""
+    if len(names) > 64:
+        position = {}
+        for i, name in enumerate(names):
+            position.setdefault(name, i)
+        return np.fromiter((position[v] for v in values), np.int64, len(values))
+    values, rows = np.asarray(values, dtype=object), np.zeros(len(values), np.int64)
+    for i in reversed(range(len(names))):  # the first of repeated names wins
+        rows[values == names[i]] = i
+    return rows
 
 
 def combine(where: str, axes: list[Axis], combine: str, rng) -> dict:
@@ -279,7 +313,8 @@ def swept_experiments(d: dict) -> list:
     for _, ax in reading.axis_tables(d):
         if isinstance(ax, dict) and "experiment" in reading.axis_ids(ax):
             values = ax.get("values", ax.get("choice"))
-            if not isinstance(values, list) or not all(v in experiments.EXPERIMENTS for v in values):
+            if not isinstance(values, list) or not all(isinstance(v, str) and v in experiments.EXPERIMENTS
+                                                       for v in values):
                 return list(experiments.EXPERIMENTS)
             names += values
     return names
@@ -292,32 +327,35 @@ def assignments(axes: list[Axis], coords: dict, params: Params, cfg: LoopConfig)
     for ax in axes:
         values = coords[ax.column]
         for leaf in ax.leaves:
-            if leaf == "experiment":
-                per_row = [experiment_leaves(v, cfg.friction) for v in values]
-                for key in per_row[0]:
-                    stacked = jax.tree_util.tree_map(lambda *xs: np.asarray(xs), *[row[key] for row in per_row])
+            if leaf == "experiment":  # built once per experiment, then indexed (rows may be millions)
+                names = list(dict.fromkeys(values))
+                position = {name: i for i, name in enumerate(names)}
+                rows = np.fromiter((position[v] for v in values), int, len(values))
+                per_name = [experiment_leaves(v, cfg.friction) for v in names]
+                for key in per_name[0]:
+                    stacked = jax.tree_util.tree_map(lambda *xs: np.asarray(xs)[rows], *[row[key] for row in per_name])
                     out.append((key, stacked))
                 if cfg.controller == "lqr":
                     angles = [experiments.reference_centre_rad(experiments.get(v).reference,
-                                                               experiments.get(v).reference_params) for v in values]
-                    out.append(("gains.linearization_angle_rad", np.asarray(angles, float)))
-            elif ax.bundle:
-                tables = [ax.args[ax.categorical.index(v)] for v in values]
+                                                               experiments.get(v).reference_params) for v in names]
+                    out.append(("gains.linearization_angle_rad", np.asarray(angles, float)[rows]))
+            elif ax.bundle:  # one value per table, then indexed by each row's table
+                rows = _indices(values, ax.categorical)
                 if leaf in CATEGORICAL:
                     default = CATEGORICAL[leaf][int(np.asarray(get_leaf(params, leaf)))]
-                    column = [t.get(leaf, default) for t in tables]
-                    out.append((leaf, np.array([CATEGORICAL[leaf].index(v) for v in column])))
+                    per_table = [CATEGORICAL[leaf].index(t.get(leaf, default)) for t in ax.args]
+                    out.append((leaf, np.array(per_table, np.int64)[rows]))
                 else:
                     internal = internal_path(leaf)
                     default = float(np.asarray(get_leaf(params, internal)))
-                    column = np.array([float(to_internal(leaf, np.asarray(t[leaf], float))) if leaf in t else default
-                                       for t in tables])
-                    out.append((internal, column))
+                    per_table = [float(to_internal(leaf, np.asarray(t[leaf], float))) if leaf in t else default
+                                 for t in ax.args]
+                    out.append((internal, np.array(per_table, float)[rows]))
             elif ax.sampler == "keys":
                 words = np.asarray(values, np.uint64)
                 out.append((leaf, np.stack([words >> np.uint64(32), words & np.uint64(2**32 - 1)], axis=1).astype(np.uint32)))
             elif ax.categorical is not None:
-                out.append((leaf, np.array([ax.categorical.index(v) for v in values])))
+                out.append((leaf, _indices(values, ax.categorical)))
             else:
                 internal = internal_path(leaf)
                 v = to_internal(leaf, np.asarray(values, float))

@@ -76,6 +76,18 @@ def check_spec(where: str, table: dict) -> None:
         schema.number(f"{where}.{key}", value, 0)
 
 
+def check_baseline(where: str, baseline) -> None:
+    """A margins baseline (margins --check): {"tolerance": t in [0, 1), "margins": {controller:
+    {margin: number}}}."""
+    table = baseline.get("margins") if isinstance(baseline, dict) else None
+    tol = baseline.get("tolerance", 0.1) if isinstance(baseline, dict) else None
+    if (not isinstance(table, dict) or not schema.finite(tol) or not 0 <= tol < 1
+            or not all(isinstance(t, dict) and all(n in BY_NAME and schema.finite(v) for n, v in t.items())
+                       for t in table.values())):
+        raise DefinitionError(f"{where}: not a margins baseline: "
+                              '{"tolerance": t in [0, 1), "margins": {controller: {margin: number}}}')
+
+
 def check_limit(margin: "Margin", value, period_s: float) -> float:
     """A margin's search limit: beyond the start in the margin's direction (an integer number of
     samples for the delay)."""

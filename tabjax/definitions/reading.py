@@ -12,6 +12,7 @@ import difflib
 import hashlib
 import json
 import tomllib
+import warnings
 from pathlib import Path
 from typing import Any, Callable
 
@@ -44,9 +45,13 @@ def locate(name_or_path: str, kind: str = "sweep", label: str | None = None) -> 
     if name_or_path in table:
         return name_or_path, table[name_or_path]
     path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists():
-        if not path.is_file():
-            raise DefinitionError(f"{name_or_path}: no such {label} file")
+    try:
+        exists, is_file = path.exists(), path.is_file()
+    except (OSError, ValueError) as exc:  # a name too long, a NUL byte
+        raise DefinitionError(f"{one_line(repr(name_or_path))}: not a usable path ({exc})") from None
+    if path.suffix == ".toml" or exists:
+        if not is_file:
+            raise DefinitionError(f"{one_line(name_or_path)}: no such {label} file")
         return path.stem.removeprefix(KIND_PREFIXES.get(kind, "")), path
     hint = difflib.get_close_matches(name_or_path, list(table), n=1)
     extra = f" (did you mean {hint[0]!r}?)" if hint else ""
@@ -54,12 +59,33 @@ def locate(name_or_path: str, kind: str = "sweep", label: str | None = None) -> 
                           "or give a .toml path")
 
 
+MAX_DEPTH = 32  # tables and lists nested deeper than this are not a definition (and would exhaust the stack)
+
+
+def too_deep(value) -> bool:
+    """True if ``value`` nests tables or lists more than MAX_DEPTH deep (checked without recursion)."""
+    stack = [(value, 0)]
+    while stack:
+        node, depth = stack.pop()
+        if isinstance(node, (dict, list)):
+            if depth > MAX_DEPTH:
+                return True
+            stack += [(child, depth + 1) for child in (node.values() if isinstance(node, dict) else node)]
+    return False
+
+
+def one_line(text: str) -> str:
+    """``text`` with every character that is not printable (line breaks, controls) escaped, so
+    that a message that quotes the user's keys or values stays one line."""
+    return "".join(ch if ch.isprintable() else ch.encode("unicode_escape").decode("ascii") for ch in str(text))
+
+
 def describe(path: Path) -> str:
     """The one-line description of a definition file (or why it cannot be read)."""
     try:
-        return tomllib.loads(Path(path).read_text()).get("description", "")
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        return f"(unreadable: {exc})"
+        return one_line(tomllib.loads(Path(path).read_text(encoding="utf-8")).get("description", ""))
+    except (OSError, ValueError) as exc:  # (TOMLDecodeError and UnicodeDecodeError are ValueErrors)
+        return one_line(f"(unreadable: {exc})")
 
 
 def listing(kind: str = "sweep") -> str:
@@ -78,10 +104,18 @@ def parse_set(items: list[str]) -> list[tuple[str, Any]]:
         if not sep or not key or not raw.strip():
             raise DefinitionError(f"--set: expected key=value, got {item!r}")
         try:
-            value = tomllib.loads(f"v = {raw.strip()}")["v"]
+            parsed = tomllib.loads(f"v = {raw.strip()}")
         except tomllib.TOMLDecodeError:
-            value = raw.strip()
-        out.append((key, value))
+            parsed = {"v": raw.strip()}
+        except ValueError as exc:  # an integer of more than 4300 digits
+            raise DefinitionError(f"--set {one_line(key)}: cannot read the value: {str(exc).split(';')[0]}") from None
+        except RecursionError:  # nested too deeply for the parser
+            parsed = None
+        if parsed is None or too_deep(parsed):
+            raise DefinitionError(f"--set {one_line(key)}: the value nests lists or tables more than {MAX_DEPTH} deep")
+        if list(parsed) != ["v"]:
+            raise DefinitionError(f"--set {one_line(key)}: the value must be one TOML value, got {raw.strip()!r}")
+        out.append((key, parsed["v"]))
     return out
 
 
@@ -129,14 +163,14 @@ def apply_set(definition: dict, overrides: list[tuple[str, Any]], source: str) -
                     if rest.startswith(ident + "."):
                         target, field = ax, rest[len(ident) + 1:]
             if target is None:
-                raise DefinitionError(f"--set {key}: no axis with that leaf or name in {source}")
+                raise DefinitionError(f"--set {one_line(key)}: no axis with that leaf or name in {source}")
             target[field] = value
             continue
         node = d
         for p in parts[:-1]:
             node = node.setdefault(p, {})
             if not isinstance(node, dict):
-                raise DefinitionError(f"--set {key}: {p!r} is not a table in {source}")
+                raise DefinitionError(f"--set {one_line(key)}: {p!r} is not a table in {source}")
         node[parts[-1]] = value
     return d
 
@@ -144,25 +178,45 @@ def apply_set(definition: dict, overrides: list[tuple[str, Any]], source: str) -
 def read(path: Path, overrides=()) -> tuple[str, dict]:
     """(source, definition) of a TOML definition file with ``--set`` overrides applied; a file
     that cannot be read or parsed is a one-line DefinitionError naming it."""
-    source = str(path)
+    source = one_line(str(path))
     try:
-        raw = tomllib.loads(Path(path).read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise DefinitionError(f"{source}: not valid TOML: {exc}") from None
+        data = Path(path).read_bytes()
     except OSError as exc:
-        raise DefinitionError(f"{source}: cannot read: {exc.strerror}") from None
-    return source, apply_set(raw, list(overrides), source)
+        raise DefinitionError(f"{source}: cannot read: {exc.strerror or exc}") from None
+    except ValueError as exc:  # a NUL byte in the path
+        raise DefinitionError(f"{source}: cannot read: {exc}") from None
+    try:
+        raw = tomllib.loads(data.decode("utf-8"))
+    except UnicodeDecodeError as exc:  # TOML is UTF-8 text
+        raise DefinitionError(f"{source}: not valid TOML: not UTF-8 text (byte {data[exc.start]:#04x} at "
+                              f"offset {exc.start})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise DefinitionError(f"{source}: not valid TOML: {one_line(exc)}") from None
+    except ValueError as exc:  # an integer of more than 4300 digits
+        raise DefinitionError(f"{source}: not valid TOML: {str(exc).split(';')[0]}") from None
+    except RecursionError:  # nested too deeply for the parser
+        raw = None
+    if raw is None or too_deep(raw):
+        raise DefinitionError(f"{source}: not a definition: lists or tables nested more than {MAX_DEPTH} deep")
+    definition = apply_set(raw, list(overrides), source)
+    if too_deep(definition):
+        raise DefinitionError(f"--set: the overrides nest tables more than {MAX_DEPTH} deep in {source}")
+    return source, definition
 
 
 def in_source(source: str, resolve_fn: Callable, *args):
-    """``resolve_fn(*args)`` with every DefinitionError or ValueError prefixed by the file name."""
+    """``resolve_fn(*args)`` with every DefinitionError or ValueError prefixed by the file name,
+    as one line. Numerical warnings are not printed: the resolvers report bad values themselves
+    (a warning on stderr would add lines to the one-line error)."""
     try:
-        return resolve_fn(*args)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return resolve_fn(*args)
     except DefinitionError as exc:
-        message = str(exc)
+        message = one_line(exc)
         raise DefinitionError(message if message.startswith(source) else f"{source}: {message}") from None
     except ValueError as exc:
-        raise DefinitionError(f"{source}: {exc}") from None
+        raise DefinitionError(f"{source}: {one_line(exc)}") from None
 
 
 def digest(definition: dict, quick: bool) -> str:

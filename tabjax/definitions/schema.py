@@ -20,8 +20,8 @@ import numpy as np
 from tabjax.errors import DefinitionError
 from tabjax.model import controllers, frictions, references, sensors
 from tabjax.model.frictions import mixture as friction_mixture
-from tabjax.sim import experiments
-from tabjax.sim.loop import DTYPES, LoopConfig, Params, get_leaf, set_leaf
+from tabjax.sim import experiments, integrators
+from tabjax.sim.loop import DTYPES, LOOPS, LoopConfig, Params, get_leaf, set_leaf
 
 DEG = math.pi / 180.0
 
@@ -32,6 +32,14 @@ CATEGORICAL = {
     "sensor.accel_measurement": sensors.ACCEL_MODES,
     "experiment": tuple(experiments.EXPERIMENTS),
 }
+
+
+# caps on sizes: a definition that asks for more is refused when it is read, before anything is
+# drawn, allocated or run (the runs it would start could not end, or would not fit in memory)
+MAX_POINTS = 10**7          # points of one axis; draws of one random axis, set or search
+MAX_ROLLOUTS = 10**8        # rollouts of one definition (a sweep over every part and controller)
+MAX_ITERATIONS = 10**6      # optimizer steps, search steps
+MAX_ROLLOUT_STEPS = 10**9   # samples x plant steps per sample of one rollout (int32 step counters)
 
 
 # ----------------------------------------------------------------------------- typed keys
@@ -90,10 +98,34 @@ def choice(where: str, value, allowed) -> None:
         raise DefinitionError(f"{where}: must be one of {', '.join(map(str, allowed))}; got {value!r}{extra}")
 
 
+def finite(value) -> bool:
+    """True for a number (not a boolean) that is finite as a float: an integer too large for a
+    float (TOML integers have any size) is not."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
+
+
+def shown(value) -> str:
+    """``repr(value)`` for a one-line message, an integer too large for a float by its size."""
+    if isinstance(value, int) and not isinstance(value, bool) and not finite(value):
+        return f"{'-' if value < 0 else ''}an integer of {int(value.bit_length() * math.log10(2)) + 1} digits"
+    return repr(value)
+
+
+def cap(n: int) -> str:
+    """A cap as a reader writes it: 10^7, not 10000000."""
+    exponent = round(math.log10(n))
+    return f"10^{exponent}" if 10**exponent == n else f"{n:,}"
+
+
 def number(where: str, value, lo=None, hi=None, lo_open: bool = False) -> float:
     """A finite number, optionally >= lo (> lo when lo_open) and <= hi."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise DefinitionError(f"{where}: must be a finite number, got {value!r}")
+    if not finite(value):
+        raise DefinitionError(f"{where}: must be a finite number, got {shown(value)}")
     if lo is not None and (value <= lo if lo_open else value < lo):
         raise DefinitionError(f"{where}: must be {'>' if lo_open else '>='} {lo:g}, got {value:g}")
     if hi is not None and value > hi:
@@ -103,15 +135,17 @@ def number(where: str, value, lo=None, hi=None, lo_open: bool = False) -> float:
 
 def positive(where: str, value) -> float:
     """A finite number > 0."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise DefinitionError(f"{where}: must be a finite number > 0, got {value!r}")
+    if not finite(value) or value <= 0:
+        raise DefinitionError(f"{where}: must be a finite number > 0, got {shown(value)}")
     return float(value)
 
 
-def integer(where: str, value, lo: int = 1) -> int:
-    """An integer >= lo."""
+def integer(where: str, value, lo: int = 1, hi: Optional[int] = None, what: str = "") -> int:
+    """An integer >= lo (and <= hi: ``what`` says what the cap bounds)."""
     if not isinstance(value, int) or isinstance(value, bool) or value < lo:
-        raise DefinitionError(f"{where}: must be an integer >= {lo}, got {value!r}")
+        raise DefinitionError(f"{where}: must be an integer >= {lo}, got {shown(value)}")
+    if hi is not None and value > hi:
+        raise DefinitionError(f"{where}: must be at most {cap(hi)} ({what or 'the maximum'}), got {shown(value)}")
     return value
 
 
@@ -120,20 +154,35 @@ def seed_of(d: dict) -> int:
     return integer("seed", d.get("seed", 0), 0)
 
 
-def controller_names(d: dict, key: str = "controllers", default=None) -> list:
-    """The controllers a definition names (a non-empty list of known names)."""
-    names = d.get(key, list(default if default is not None else controllers.PAPER_ORDER))
+def names_list(where: str, names, allowed, what: str) -> list:
+    """A non-empty list of distinct names out of ``allowed``."""
     if not isinstance(names, list) or not names:
-        raise DefinitionError(f"{key}: must name at least one controller")
-    for c in names:
-        choice(key, c, list(controllers.CONTROLLERS))
+        raise DefinitionError(f"{where}: must name at least one {what}; allowed: {', '.join(map(str, allowed))}")
+    for name in names:
+        choice(where, name, list(allowed))
+    for name in names:
+        if names.count(name) > 1:
+            raise DefinitionError(f"{where}: {name!r} is named twice")
     return names
 
 
-def quick_table(d: dict, defaults: dict) -> dict:
-    """The ``[quick]`` table over its defaults (its keys are the defaults' keys)."""
+def controller_names(d: dict, key: str = "controllers", default=None) -> list:
+    """The controllers a definition names (a non-empty list of distinct known names)."""
+    names = d.get(key, list(default if default is not None else controllers.PAPER_ORDER))
+    return names_list(key, names, list(controllers.CONTROLLERS), "controller")
+
+
+def quick_table(d: dict, defaults: dict, zero_allowed=()) -> dict:
+    """The ``[quick]`` table over its defaults (its keys are the defaults' keys): integers >= 1
+    and numbers > 0 (>= 0 for the keys in ``zero_allowed``)."""
     allowed = {k: ((int, float) if isinstance(v, float) else type(v)) for k, v in defaults.items()}
-    return {**defaults, **section(d, "quick", allowed)}
+    table = section(d, "quick", allowed)
+    for key, value in table.items():
+        if isinstance(defaults[key], float):
+            number(f"quick.{key}", value, 0, lo_open=key not in zero_allowed)
+        elif isinstance(defaults[key], int):
+            integer(f"quick.{key}", value, 0 if key in zero_allowed else 1)
+    return {**defaults, **table}
 
 
 # ----------------------------------------------------------------------------- units of leaves
@@ -152,16 +201,25 @@ def to_internal(leaf: str, values: np.ndarray) -> np.ndarray:
     return values * DEG if internal_path(leaf) != leaf else values
 
 
-def check_leaf(where: str, params: Params, leaf: str) -> None:
-    """DefinitionError unless ``leaf`` names a leaf of ``params`` (or a categorical leaf)."""
-    if leaf in CATEGORICAL:
-        return
+def check_leaf(where: str, params: Params, leaf: str, scalar: bool = False):
+    """The value of ``leaf`` in ``params`` (None for a categorical leaf); DefinitionError unless
+    it names a leaf (with ``scalar``, one that holds one number, not a list of them)."""
+    if leaf == "experiment":
+        return None
+    if not leaf.isprintable():
+        raise DefinitionError(f"{where}: {leaf!r} is not a parameter path")
     try:
         node = get_leaf(params, internal_path(leaf))
     except ValueError as exc:
         raise DefinitionError(f"{where}: {exc}") from None
+    if leaf in CATEGORICAL:
+        return None
     if hasattr(node, "_fields"):
         raise DefinitionError(f"{where}: {leaf!r} is a group of parameters ({', '.join(node._fields)}), not a leaf")
+    if scalar and isinstance(node, (tuple, list)) and not leaf.endswith("key"):  # (a PRNG key is one leaf)
+        raise DefinitionError(f"{where}: {leaf!r} holds a list of {len(node)} values, not one number; "
+                              "set the whole list in [base.set]")
+    return node
 
 
 def check_scalar(where: str, leaf: str, value) -> None:
@@ -169,8 +227,8 @@ def check_scalar(where: str, leaf: str, value) -> None:
     leaf, a finite number otherwise)."""
     if leaf in CATEGORICAL:
         choice(where, value, CATEGORICAL[leaf])
-    elif not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-        raise DefinitionError(f"{where}: must be a finite number, got {value!r}")
+    elif not finite(value):
+        raise DefinitionError(f"{where}: must be a finite number, got {shown(value)}")
 
 
 def flatten(table: dict, prefix: str = "") -> dict:
@@ -186,17 +244,21 @@ def flatten(table: dict, prefix: str = "") -> dict:
 
 
 def apply_fixed(where: str, params: Params, fixed: dict) -> Params:
-    """``params`` with the leaves of ``fixed`` ({leaf: number, list of numbers or category}) set."""
+    """``params`` with the leaves of ``fixed`` ({leaf: number, list of numbers or category}) set:
+    a number for a leaf that holds one, a list of as many numbers for a leaf that holds a list."""
     for leaf, value in fixed.items():
-        if leaf in CATEGORICAL and leaf != "experiment":
-            choice(f"{where}.{leaf}", value, CATEGORICAL[leaf])
+        key = f"{where}.{leaf}" if leaf.isprintable() else f"{where}: {leaf!r}"
+        if leaf == "experiment":
+            raise DefinitionError(f"{key}: the experiment is [base] experiment (or an axis), not a fixed leaf")
+        if leaf in CATEGORICAL:
+            choice(key, value, CATEGORICAL[leaf])
             value = CATEGORICAL[leaf].index(value)
-        elif not isinstance(value, (int, float, list)) or isinstance(value, bool):
-            raise DefinitionError(f"{where}.{leaf}: must be a number or a list of numbers, got {value!r}")
-        try:
-            get_leaf(params, internal_path(leaf))
-        except ValueError as exc:
-            raise DefinitionError(f"{where}: {exc}") from None
+        node = check_leaf(where, params, leaf)
+        if isinstance(node, (tuple, list)):
+            if not isinstance(value, list) or len(value) != len(node) or not all(map(finite, value)):
+                raise DefinitionError(f"{key}: must be a list of {len(node)} finite numbers, got {shown(value)}")
+        elif not finite(value):
+            raise DefinitionError(f"{key}: must be a finite number, got {shown(value)}")
         values = np.asarray(value, float)
         params = set_leaf(params, internal_path(leaf),
                           to_internal(leaf, values) if values.ndim == 0 else tuple(to_internal(leaf, values)))
@@ -269,10 +331,45 @@ class Base:
         noise is a sampled-data notion: continuous-time laws see the exact state."""
         settings = settings or self.settings(controller)
         noisy = self.sensor_noise and settings.loop == "sampled"
-        cfg, params = experiments.build(structure or self.structure, controller, settings,
-                                        final_time_s=self.final_time_s if final_time_s is None else final_time_s,
-                                        sensor_noise=noisy)
+        tf = self.final_time_s if final_time_s is None else final_time_s
+        check_steps(f"base.settings.{controller}", tf, settings)
+        try:
+            cfg, params = experiments.build(structure or self.structure, controller, settings, final_time_s=tf,
+                                            sensor_noise=noisy)
+        except ValueError as exc:  # (the settings: a plant step that does not divide the period, a loop)
+            raise DefinitionError(f"base.settings.{controller}: {exc}") from None
         return cfg, apply_fixed("base.set", params, self.fixed_for(controller))
+
+
+def check_steps(where: str, final_time_s: float, settings: experiments.Settings) -> None:
+    """DefinitionError if one rollout would take more than MAX_ROLLOUT_STEPS plant steps (checked
+    before anything counts them: the count may not even fit a float)."""
+    per_period = settings.control_period_s / settings.plant_step_s
+    if not per_period <= MAX_ROLLOUT_STEPS:
+        raise DefinitionError(f"{where}: control_period_s / plant_step_s = {settings.control_period_s:g} s / "
+                              f"{settings.plant_step_s:g} s is {per_period:.3g} plant steps per period; at most "
+                              f"{cap(MAX_ROLLOUT_STEPS)}")
+    steps = final_time_s / settings.plant_step_s + settings.startup_steps
+    if not steps <= MAX_ROLLOUT_STEPS:
+        raise DefinitionError(f"{where}: final_time_s = {final_time_s:g} s in plant steps of {settings.plant_step_s:g} s "
+                              f"is {steps:.3g} steps per rollout; at most {cap(MAX_ROLLOUT_STEPS)} (shorten the "
+                              "horizon or lengthen the steps)")
+
+
+def check_settings(where: str, table: dict) -> None:
+    """The values of a settings table (its keys and types already checked): periods > 0, a known
+    integrator and loop, startup_steps >= 0 and startup_growth in (1, 2]."""
+    for key in ("control_period_s", "plant_step_s"):
+        if key in table:
+            positive(f"{where}.{key}", table[key])
+    if "integrator" in table:
+        choice(f"{where}.integrator", table["integrator"], list(integrators.INTEGRATORS))
+    if "loop" in table:
+        choice(f"{where}.loop", table["loop"], list(LOOPS))
+    if "startup_steps" in table:
+        integer(f"{where}.startup_steps", table["startup_steps"], 0, MAX_ROLLOUT_STEPS, "steps per rollout")
+    if "startup_growth" in table:
+        number(f"{where}.startup_growth", table["startup_growth"], 1, 2, lo_open=True)
 
 
 def family_params(reference: str, exp: experiments.Experiment) -> Any:
@@ -329,5 +426,10 @@ def parse_base(d: dict, *, quick_final_time_s: Optional[float] = None, swept_exp
     for key, table in settings.items():
         choice("base.settings", key, list(controllers.CONTROLLERS))
         check_keys(f"base.settings.{key}", table, SETTINGS_KEYS)
+        check_settings(f"base.settings.{key}", table)
     fixed = flatten(base.get("set", {}))
+    for key in fixed:
+        if key in controllers.CONTROLLERS:
+            raise DefinitionError(f"base.set.{key}: must be a table of leaf = value (the fixed leaves of {key}), "
+                                  f"got {shown(fixed[key])}")
     return Base(name, structure, dtype, accel, tf, bool(base.get("sensor_noise", False)), settings, fixed)

@@ -76,14 +76,16 @@ def shipped() -> dict[str, Path]:
 
 def _draw(where, table, params, cfg, default_seed, quick_count):
     check_keys(where, table, SET_KEYS)
-    count = table.get("count")
-    if not isinstance(count, int) or count < 1:
-        raise DefinitionError(f"{where}.count: must be an integer >= 1, got {count!r}")
+    count = schema.integer(f"{where}.count", table.get("count"), 1, schema.MAX_POINTS, "members of a set")
     if quick_count is not None:
         count = min(count, quick_count)
-    seed = table.get("seed", default_seed)
+    seed = schema.integer(f"{where}.seed", table.get("seed", default_seed), 0)
     drawn = [axes.parse_axis(f"{where}.axis[{i}]", ax, params, "zip", count)
             for i, ax in enumerate(table.get("axis", []))]
+    columns = [ax.column for ax in drawn]
+    for column in columns:
+        if columns.count(column) > 1:
+            raise DefinitionError(f"{where}.axis: two axes have the column {column!r}; give one a 'name'")
     if any(not ax.random for ax in drawn):
         raise DefinitionError(f"{where}.axis: training and held-out sets take random samplers "
                               f"({', '.join(axes.RANDOM_SAMPLERS)})")
@@ -117,9 +119,7 @@ def _resolve(name, source, d, quick) -> TuningProblem:
 
     opt = d.get("optimizer", {})
     check_keys("optimizer", opt, OPTIMIZER_KEYS)
-    steps = opt.get("steps", 60)
-    if not isinstance(steps, int) or steps < 1:
-        raise DefinitionError(f"optimizer.steps: must be an integer >= 1, got {steps!r}")
+    steps = schema.integer("optimizer.steps", opt.get("steps", 60), 1, schema.MAX_ITERATIONS, "optimizer steps")
     if quick:
         steps = min(steps, quick_cfg["steps"])
     schedule = opt.get("schedule", "cosine")
@@ -160,11 +160,16 @@ def _resolve(name, source, d, quick) -> TuningProblem:
     transforms = {}
     for leaf in leaves:
         if not isinstance(leaf, str) or not leaf.startswith("gains."):
-            raise DefinitionError(f"params.tune: {leaf!r} is not a gains leaf (tuned leaves start with 'gains.')")
-        try:
-            value = np.asarray(get_leaf(params, leaf), float)
+            raise DefinitionError(f"params.tune: {schema.shown(leaf)} is not a gains leaf (tuned leaves start with 'gains.')")
+        if leaves.count(leaf) > 1:
+            raise DefinitionError(f"params.tune: {leaf!r} is named twice")
+        try:  # (the path as written: the fuzzy sets' own leaves are in degrees)
+            node = get_leaf(params, leaf)
         except ValueError as exc:
             raise DefinitionError(f"params.tune: {exc}") from None
+        if hasattr(node, "_fields"):
+            raise DefinitionError(f"params.tune: {leaf!r} is a group of parameters ({', '.join(node._fields)}), not a leaf")
+        value = np.asarray(node, float)
         transforms[leaf] = "identity" if "centres" in leaf else "log"
         if transforms[leaf] == "log" and np.any(value <= 0):
             raise DefinitionError(f"params.tune: {leaf} = {value} must be > 0 to be tuned in log space")
@@ -189,6 +194,8 @@ def _resolve(name, source, d, quick) -> TuningProblem:
     rs = d.get("random_search", {})
     check_keys("random_search", rs, RANDOM_KEYS)
     log_range = rs.get("log_range", [0.2, 5.0])
+    if len(log_range) != 2:
+        raise DefinitionError(f"random_search.log_range: must be [low, high] (factors > 0), got {schema.shown(log_range)}")
     lo, hi = (number("random_search.log_range", v, 0, lo_open=True) for v in log_range)
     if lo >= hi:
         raise DefinitionError(f"random_search.log_range: low {lo:g} must be < high {hi:g}")

@@ -13,7 +13,7 @@ from typing import Any, Optional
 import numpy as np
 
 from tabjax.definitions import axes, reading, schema
-from tabjax.definitions.margins import SPEC_KEYS
+from tabjax.definitions.margins import check_spec
 from tabjax.definitions.margins import resolve as margins_resolve
 from tabjax.definitions.schema import check_keys, choice, integer, positive
 from tabjax.errors import DefinitionError
@@ -166,6 +166,9 @@ class UncertaintySet:
         u = []
         for ax in self.axes:
             value = float(np.asarray(get_leaf(params, ax.leaves[0])))
+            if ax.log and value <= 0:
+                raise DefinitionError(f"axis {ax.column}: the base value {value:g} is not > 0, so no log-uniform "
+                                      f"range contains it; give 'uniform' bounds")
             c = ax.coordinate(value)
             if not -1e-9 <= c <= 1 + 1e-9:
                 raise DefinitionError(f"axis {ax.column}: the base value {value:g} lies outside [{ax.lo:g}, {ax.hi:g}]; "
@@ -274,7 +277,7 @@ def _resolve(name, source, d, quick) -> WorstCaseStudy:
         raise DefinitionError("description: missing (a one-line description of the set)")
     ctrls = schema.controller_names(d, default=["afsmc"])
     seed = schema.seed_of(d)
-    quick_cfg = schema.quick_table(d, QUICK_DEFAULTS)
+    quick_cfg = schema.quick_table(d, QUICK_DEFAULTS, zero_allowed=("steps", "count"))
 
     obj = d.get("objective", {})
     check_keys("objective", obj, OBJECTIVE_KEYS)
@@ -282,12 +285,15 @@ def _resolve(name, source, d, quick) -> WorstCaseStudy:
     choice("objective.metric", metric, METRICS)
     search = d.get("search", {})
     check_keys("search", search, SEARCH_KEYS)
-    starts = integer("search.starts", search.get("starts", 8))
-    steps = integer("search.steps", search.get("steps", 20), 0)
+    starts = integer("search.starts", search.get("starts", 8), 1, schema.MAX_POINTS, "starts of the search")
+    steps = integer("search.steps", search.get("steps", 20), 0, schema.MAX_ITERATIONS, "search steps")
+    if starts * (steps + 1) > schema.MAX_ROLLOUTS:
+        raise DefinitionError(f"search: starts x (steps + 1) = {starts} x {steps + 1} rollouts; at most "
+                              f"{schema.cap(schema.MAX_ROLLOUTS)}")
     lr = positive("search.learning_rate", search.get("learning_rate", 0.05))
     sens = d.get("sensitivity", {})
     check_keys("sensitivity", sens, SENSITIVITY_KEYS)
-    count = integer("sensitivity.count", sens.get("count", 16), 0)
+    count = integer("sensitivity.count", sens.get("count", 16), 0, schema.MAX_POINTS, "Monte Carlo members")
     sens_metrics = sens.get("metrics", ["itae", "overshoot_deg", "final_error_deg", "settling_time_s"])
     for i, m in enumerate(sens_metrics):
         choice(f"sensitivity.metrics[{i}]", m, METRICS)
@@ -319,7 +325,10 @@ def _resolve(name, source, d, quick) -> WorstCaseStudy:
             f = d["function"]
             check_keys("function", f, FUNCTION_KEYS)
             leaf = f.get("leaf", "friction")
-            node = get_leaf(params, leaf) if leaf == "friction" or leaf.startswith("friction.") else None
+            try:
+                node = get_leaf(params, leaf) if leaf == "friction" or leaf.startswith("friction.") else None
+            except ValueError as exc:
+                raise DefinitionError(f"function.leaf: {exc}") from None
             if node is None or type(node).__name__ != "FourierParams":
                 raise DefinitionError(f"function.leaf: {leaf!r} must hold Fourier friction parameters "
                                       "(set base.friction = 'fourier')")
@@ -338,10 +347,10 @@ def _resolve(name, source, d, quick) -> WorstCaseStudy:
         spec = dict(plan_m.specs.get(c, {k: v for k, v in plan_m.definition.get("spec", {}).items()
                                          if not isinstance(v, dict)}))
         own = {k: v for k, v in spec_table.items() if not isinstance(v, dict)}
-        check_keys("spec", own, SPEC_KEYS)
+        check_spec("spec", own)
         spec.update(own)
         if isinstance(spec_table.get(c), dict):
-            check_keys(f"spec.{c}", spec_table[c], SPEC_KEYS)
+            check_spec(f"spec.{c}", spec_table[c])
             spec.update(spec_table[c])
         problems.append(WorstCaseProblem(c, cfg, params, cfg64, params64, {k: float(v) for k, v in spec.items()}))
     for key, value in spec_table.items():

@@ -572,9 +572,8 @@ def main(argv=None):
 
     parser.error = usage_error
     args = parser.parse_args(argv)
-    for flag, value in (("--out", args.out), ("--baseline", args.baseline)):
-        if value is not None and (not value or "\0" in value):
-            raise cli.UsageError(f"{flag}: must be a path, got {value!r}")
+    if "\0" in (args.out or "") + args.baseline or not args.baseline:
+        raise cli.UsageError(f"--out, --baseline: must be paths, got {args.out!r}, {args.baseline!r}")
     quick = args.quick or cli.quick_from_env()
     plan = resolve(Path(args.definition), quick=quick, overrides=reading.parse_set(args.set))
     out_dir = Path(args.out or DEFAULT_OUT)
@@ -584,13 +583,9 @@ def main(argv=None):
             baseline = json.loads(Path(args.baseline).read_text(encoding="utf-8"))
         except (OSError, ValueError) as exc:  # (a JSONDecodeError or UnicodeDecodeError is a ValueError)
             raise cli.UsageError(f"--baseline: cannot read {args.baseline}: {reading.one_line(exc)}") from None
-        table = baseline.get("margins") if isinstance(baseline, dict) else None
-        tol = baseline.get("tolerance", 0.1) if isinstance(baseline, dict) else None
-        if (not isinstance(table, dict) or not schema.finite(tol) or not 0 <= tol < 1
-                or not all(isinstance(t, dict) and all(n in BY_NAME and schema.finite(v) for n, v in t.items())
-                           for t in table.values())):
-            raise cli.UsageError(f"--baseline: {args.baseline} is not a margins baseline: "
-                                 '{"tolerance": t in [0, 1), "margins": {controller: {margin: number}}}')
+        from tabjax.definitions.margins import check_baseline
+
+        check_baseline(f"--baseline: {args.baseline}", baseline)
     if not args.check or args.out:
         files.check_writable(out_dir)
     if args.write_baseline:  # refused now, not after the run
