@@ -4,7 +4,7 @@ run moved into place only on success), and one JSON encoding of floats for every
 
 JSON has no infinities or NaN: every report writes +-inf as the strings ``"inf"`` / ``"-inf"``
 (a margin that never failed, a settling time never reached) and NaN as ``null`` (a metric that
-does not apply), and :func:`from_jsonable` reads them back.
+does not apply).
 """
 from __future__ import annotations
 
@@ -39,17 +39,6 @@ def jsonable(obj):
         if math.isnan(v):
             return None
         return v if math.isfinite(v) else ("inf" if v > 0 else "-inf")
-    return obj
-
-
-def from_jsonable(obj):
-    """Inverse of :func:`jsonable` for floats: "inf"/"-inf" back to floats (None stays None)."""
-    if isinstance(obj, dict):
-        return {k: from_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [from_jsonable(v) for v in obj]
-    if obj in ("inf", "-inf"):
-        return float(obj)
     return obj
 
 
