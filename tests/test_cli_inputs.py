@@ -45,6 +45,7 @@ def blocker(tmp_path):
     return path
 
 
+@pytest.mark.slow
 def test_margins_bad_input(tmp_path, blocker):
     out = tmp_path / "out"
     not_toml = tmp_path / "not_toml.toml"
@@ -66,6 +67,7 @@ def test_margins_bad_input(tmp_path, blocker):
     ])
 
 
+@pytest.mark.slow
 def test_bench_bad_input(tmp_path, blocker):
     _check_all(tmp_path, [
         ("bench", ["--quick=yes", "--out", tmp_path / "out"], "argument --quick: ignored explicit argument 'yes'"),

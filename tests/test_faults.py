@@ -60,6 +60,7 @@ def test_os_errors_on_output_are_one_line_exit_2_and_nothing_partial(tmp_path, m
     assert files(out) == expected
 
 
+@pytest.mark.slow
 def test_unwritable_places_are_refused_before_any_work(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("keep")
@@ -82,6 +83,7 @@ def _interrupted_state(path, out, monkeypatch):
     return chunks
 
 
+@pytest.mark.slow
 def test_corrupt_chunks_are_recomputed_and_said(tmp_path, monkeypatch, capsys, reference):
     path, expected = reference
     out = tmp_path / "out"
@@ -103,6 +105,7 @@ def test_corrupt_chunks_are_recomputed_and_said(tmp_path, monkeypatch, capsys, r
     assert manifest["chunks_reused"] == 4 and manifest["chunks_run"] == 2
 
 
+@pytest.mark.slow
 def test_a_corrupt_state_file_is_discarded_with_its_chunks(tmp_path, monkeypatch, capsys, reference):
     path, expected = reference
     out = tmp_path / "out"
@@ -157,6 +160,7 @@ def test_signals_leave_a_state_a_rerun_completes(tmp_path, reference, signum, co
     assert json.loads((out / "manifest.json").read_text())["chunks_reused"] == done
 
 
+@pytest.mark.slow
 def test_a_dead_worker_is_detected_and_the_run_resumes(tmp_path, capsys, reference):
     # process 0 of 2 runs alone: process 1 never delivers its chunks
     path, expected = reference

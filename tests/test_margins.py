@@ -228,6 +228,7 @@ def test_check_passes_on_the_shipped_controller_and_fails_on_a_weakened_one():
     assert "margin check failed: afsmc control_period_s" in weakened.stderr and "below the floor" in weakened.stderr
 
 
+@pytest.mark.slow
 def test_quick_run_writes_the_outputs(tmp_path):
     out = tmp_path / "m"
     proc = subprocess.run([sys.executable, "-m", "tabjax.margins", "--quick", "--out", str(out),

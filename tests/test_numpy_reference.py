@@ -1,4 +1,5 @@
 """tabjax's rollout against the independent float64 NumPy/SciPy reference (tests/numpy_reference.py)."""
+import pytest
 import numpy as np
 
 import tabjax as tj
@@ -9,6 +10,7 @@ from numpy_reference import afsmc_step_response, pid_step_response
 RAD_TO_DEG = 180 / np.pi
 
 
+@pytest.mark.slow
 def test_afsmc_step_matches_numpy_loop():
     # Same algorithm and discretisation in both: agreement to round-off (stated: 1e-9 deg on
     # alpha, 1e-7 N on mu over 2 s = 2e5 samples).

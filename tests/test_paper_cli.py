@@ -45,6 +45,7 @@ def test_quick_run_writes_the_documented_files(tmp_path):
     assert not list(out.glob(".staging-*"))
 
 
+@pytest.mark.slow
 def test_help_and_bad_output_directory(tmp_path):
     proc = run("--help")
     assert proc.returncode == 0 and "--out" in proc.stdout and "--quick" in proc.stdout

@@ -75,6 +75,7 @@ def test_console_script_is_the_cli_main():
 
 @pytest.mark.parametrize("command,named", [("sweep", True), ("tune", True), ("worst", True), ("paper", False),
                                            ("margins", False), ("bench", False)])
+@pytest.mark.slow
 def test_every_command_has_the_shared_flags(command, named):
     via_script = _tabjax(command, "--help")
     via_module = subprocess.run([sys.executable, "-m", f"tabjax.{command}", "--help"], capture_output=True, text=True,

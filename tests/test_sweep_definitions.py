@@ -107,6 +107,7 @@ def test_bad_definitions_are_one_line_errors(tmp_path, label, text, message):
     assert message in str(info.value) and str(path) in str(info.value) and "\n" not in str(info.value)
 
 
+@pytest.mark.slow
 def test_cli_bad_input_exit_2_one_line_nothing_written(tmp_path):
     out = tmp_path / "out"
     bad = write(tmp_path, TINY.replace('seed = 3', 'sed = 3'), "bad.toml")

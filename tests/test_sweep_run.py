@@ -49,6 +49,7 @@ def test_output_schema(tmp_path):
     assert not (out / sweep.STATE_DIR).exists()
 
 
+@pytest.mark.slow
 def test_same_seed_identical_files_and_chunk_size_invariance(tmp_path):
     path = write(tmp_path)
     _run(path, tmp_path / "a", chunk=512)
@@ -58,6 +59,7 @@ def test_same_seed_identical_files_and_chunk_size_invariance(tmp_path):
     assert files(tmp_path / "a") == files(tmp_path / "c")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_files_are_byte_identical_for_any_device_count_and_chunk_size(tmp_path, monkeypatch, dtype):
     # 8 rows per device program: a job of 24 rollouts runs as 3 calls on one device, as 2 calls
@@ -187,6 +189,7 @@ def test_paper_sweep_equals_the_paper_cli(tmp_path, paper_results):
                 assert np.isnan(loaded.columns[name][i]), (exp, ctrl, name)  # not applicable: empty
 
 
+@pytest.mark.slow
 def test_monte_carlo_quick_runs_every_family(tmp_path):
     info, plan = _run("monte_carlo", tmp_path / "out", quick=True, overrides=[("count", 24)])
     loaded = results.load(tmp_path / "out")

@@ -111,6 +111,7 @@ lognormal = [1.0, 0.25]
 """
 
 
+@pytest.mark.slow
 def test_a_sweep_on_shared_programs_equals_one_program_per_job(tmp_path):
     plan = sweepdef.resolve(str(write(tmp_path, COMPARATOR_SWEEP, "comparators.toml")))
     assert [len(g) for g in sweep.programs(plan)] == [3]

@@ -180,6 +180,7 @@ def test_resume_gives_the_same_final_parameters(tmp_path):
     assert (tmp_path / "ref" / "history.csv").read_text() == (out / "history.csv").read_text()
 
 
+@pytest.mark.slow
 def test_cli_bad_input(tmp_path):
     for args, message in [(["no_such"], "unknown tuning problem"), (["afsmc", "--steps", "0"], "--steps"),
                           (["afsmc", "--lr", "-1"], "--lr"), (["afsmc", "--set", "objective.metric=\"foo\""], "objective.metric"),

@@ -149,6 +149,7 @@ def _write(tmp_path, **kw):
     return path
 
 
+@pytest.mark.slow
 def test_sensitivities_match_central_finite_differences(tmp_path):
     plan = worst.resolve(str(_write(tmp_path, controllers='["pid", "afsmc"]', tf=0.4)))
     plan.sensitivity_count = 0
@@ -249,6 +250,7 @@ def _results_snapshot():
     return sorted((str(f.relative_to(top)), f.stat().st_size, f.stat().st_mtime_ns) for f in top.rglob("*"))
 
 
+@pytest.mark.slow
 def test_cli_list_help_and_bad_input(tmp_path):
     before = _results_snapshot()
     # every invocation names an output directory under tmp_path: none may fall back to results/

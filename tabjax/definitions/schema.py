@@ -20,7 +20,8 @@ import numpy as np
 from tabjax.errors import DefinitionError
 from tabjax.model import controllers, frictions, references, sensors
 from tabjax.model.frictions import mixture as friction_mixture
-from tabjax.sim import experiments, integrators
+from tabjax.sim import channel_presets, experiments, integrators
+from tabjax.sim.channel import lines_for
 from tabjax.sim.loop import DTYPES, LOOPS, LoopConfig, Params, get_leaf, set_leaf
 
 DEG = math.pi / 180.0
@@ -277,7 +278,8 @@ class BaseTable:
     if not the experiment's (``mixture`` selects one per rollout by a leaf); sensor_noise: add
     the sensor's noise (sampled loops); disturbance: include the disturbance pulse; settings:
     per controller, a table of Settings fields (control_period_s, plant_step_s, integrator,
-    loop, startup_steps, startup_growth); set: fixed leaf values, ``"plant.m" = 0.012``, or for
+    loop, startup_steps, startup_growth); channel: the input channel, a preset (``"ideal"``,
+    ``"hardware"``) or a list of stage names (``["actuator", "play"]``); set: fixed leaf values, ``"plant.m" = 0.012``, or for
     one controller only under its name, ``afsmc."gains.a" = 3``."""
 
     experiment: str = "tracking_step"
@@ -288,11 +290,12 @@ class BaseTable:
     friction: Optional[str] = None
     sensor_noise: bool = False
     disturbance: Optional[bool] = None
+    channel: Optional[str] = None
     settings: dict = dataclasses.field(default_factory=dict)
     set: dict = dataclasses.field(default_factory=dict)
 
 
-BASE_KEYS = keys_of(BaseTable)
+BASE_KEYS = {**keys_of(BaseTable), "channel": (str, list)}  # a preset's name or a list of stage names
 SETTINGS_KEYS = keys_of(experiments.Settings, exclude=("dtype", "accel_measurement"))
 
 
@@ -309,12 +312,16 @@ class Base:
     sensor_noise: bool
     settings_table: dict            # controller -> {Settings field: value}
     fixed: dict                     # flattened base.set: leaf -> value, or "<controller>.<leaf>"
+    channel: Any = None             # a ChannelPreset (tabjax.sim.channel_presets)
 
     def settings(self, controller: str, dtype: Optional[str] = None) -> experiments.Settings:
         """The controller's converged settings with the file's overrides."""
         table = self.settings_table.get(controller, {})
+        paper = experiments.PAPER_SETTINGS[controller]
+        if self.channel is not None:  # the channel's control rate, under the file's own settings
+            paper = experiments.with_control_period(paper, self.channel.control_period_s)
         return dataclasses.replace(
-            experiments.PAPER_SETTINGS[controller], dtype=dtype or self.dtype, accel_measurement=self.accel_measurement,
+            paper, dtype=dtype or self.dtype, accel_measurement=self.accel_measurement,
             **{k: (float(v) if SETTINGS_KEYS[k] == (int, float) else v) for k, v in table.items()})
 
     def fixed_for(self, controller: str) -> dict:
@@ -335,10 +342,30 @@ class Base:
         check_steps(f"base.settings.{controller}", tf, settings)
         try:
             cfg, params = experiments.build(structure or self.structure, controller, settings, final_time_s=tf,
-                                            sensor_noise=noisy)
+                                            sensor_noise=noisy, channel=self.plain_channel())
         except ValueError as exc:  # (the settings: a plant step that does not divide the period, a loop)
             raise DefinitionError(f"base.settings.{controller}: {exc}") from None
-        return cfg, apply_fixed("base.set", params, self.fixed_for(controller))
+        fixed = self.fixed_for(controller)
+        check_channel_leaves("base.set", cfg, fixed)
+        params = apply_fixed("base.set", params, fixed)
+        return lines_for(cfg, params), params
+
+    def plain_channel(self):
+        """The channel preset without its control rate (the settings already carry it)."""
+        return None if self.channel is None else dataclasses.replace(self.channel, control_period_s=None)
+
+
+def check_channel_leaves(where: str, cfg: LoopConfig, leaves) -> None:
+    """DefinitionError for a ``channel.<kind>.*`` leaf whose kind of stage the channel does not
+    run (its value would change nothing)."""
+    from tabjax.model import channel
+
+    kinds = {channel.get(n).kind for n in cfg.channel}
+    for leaf in leaves:
+        parts = leaf.split(".")
+        if parts[0] == "channel" and len(parts) > 1 and parts[1] not in kinds:
+            raise DefinitionError(f"{where}: {leaf!r} sets the {parts[1]} stage, which this channel does not run "
+                                  f"(stages: {', '.join(cfg.channel) or 'none'}); name one in [base] channel")
 
 
 def check_steps(where: str, final_time_s: float, settings: experiments.Settings) -> None:
@@ -432,4 +459,13 @@ def parse_base(d: dict, *, quick_final_time_s: Optional[float] = None, swept_exp
         if key in controllers.CONTROLLERS:
             raise DefinitionError(f"base.set.{key}: must be a table of leaf = value (the fixed leaves of {key}), "
                                   f"got {shown(fixed[key])}")
-    return Base(name, structure, dtype, accel, tf, bool(base.get("sensor_noise", False)), settings, fixed)
+    channel = None
+    if "channel" in base:
+        spec = base["channel"]
+        if isinstance(spec, list) and not all(isinstance(x, str) for x in spec):
+            raise DefinitionError(f"base.channel: must be a preset name or a list of stage names, got {shown(spec)}")
+        try:
+            channel = channel_presets.resolve(spec)
+        except ValueError as exc:
+            raise DefinitionError(f"base.{exc}") from None
+    return Base(name, structure, dtype, accel, tf, bool(base.get("sensor_noise", False)), settings, fixed, channel)

@@ -22,6 +22,7 @@ from tabjax.definitions import reading, schema
 from tabjax.definitions.schema import check_keys, choice
 from tabjax.errors import DefinitionError
 from tabjax.sim import metrics as metrics_mod
+from tabjax.sim.channel import lines_for
 from tabjax.sim.loop import LoopConfig, Params, set_leaf
 from tabjax.sim.validation import validate_params
 
@@ -196,6 +197,8 @@ def _resolve(name: str, source: str, d: dict, quick: bool) -> SweepPlan:
         batched = params
         for leaf, values in assignments:
             batched = set_leaf(batched, leaf, values)
+        schema.check_channel_leaves(where, cfg, [leaf for leaf, _ in assignments])
+        cfg = lines_for(cfg, batched)  # delay and latency lines as long as the axes ask
         try:
             validate_params(batched, cfg)
         except ValueError as exc:

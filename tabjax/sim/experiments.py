@@ -12,7 +12,8 @@ from tabjax.model import controllers, frictions, references, sensors
 from tabjax.sim.metrics import MetricSettings
 from tabjax.model.plant import PlantParams
 from tabjax.model.references import SineParams, StepParams, TriangleParams
-from tabjax.sim.loop import InitialState, Limits, LoopConfig, Params, Pulse, Timing, startup_duration
+from tabjax.sim import channel_presets
+from tabjax.sim.loop import Actuator, InitialState, Limits, LoopConfig, Params, Pulse, Timing, startup_duration
 from tabjax.model.sensors import SensorParams
 from tabjax.sim.validation import require, validate_params
 
@@ -126,6 +127,17 @@ def substeps_for(control_period_s: float, plant_step_s: float) -> int:
     return n
 
 
+def with_control_period(settings: Settings, control_period_s: Optional[float]) -> Settings:
+    """``settings`` at the control period ``control_period_s`` [s] (None: unchanged); the plant
+    step is kept where it divides the new period, else it becomes the period."""
+    if control_period_s is None or control_period_s == settings.control_period_s:
+        return settings
+    ratio = control_period_s / settings.plant_step_s
+    keeps = settings.plant_step_s <= control_period_s and abs(ratio - round(ratio)) <= 1e-9 * ratio
+    return dataclasses.replace(settings, control_period_s=control_period_s,
+                               plant_step_s=settings.plant_step_s if keeps else control_period_s)
+
+
 def steps_for(final_time_s: float, control_period_s: float, startup_steps: int = 0, startup_growth: float = 1.1) -> int:
     """Number of samples covering [0, tf), including a graded start of ``startup_steps``."""
     require("final_time_s", final_time_s, gt=0.0, unit="s")
@@ -138,11 +150,16 @@ def build(experiment: str | Experiment, controller: str, settings: Optional[Sett
           friction_params=None, sensor: SensorParams = SensorParams(), sensor_noise: bool = False,
           limits: Limits = Limits(), metric_settings: MetricSettings = MetricSettings(),
           initial: Optional[InitialState] = None, final_time_s: Optional[float] = None,
-          record_every: int = 0) -> tuple[LoopConfig, Params]:
+          record_every: int = 0, channel=None) -> tuple[LoopConfig, Params]:
     """(LoopConfig, Params) of ``controller`` on ``experiment``; defaults are the paper's values
-    (eq. 33-35 and the converged PAPER_SETTINGS). Raises ValueError on invalid input."""
+    (eq. 33-35 and the converged PAPER_SETTINGS). ``channel``: the input channel, a preset name
+    (``"ideal"``, ``"hardware"``: :mod:`tabjax.sim.channel_presets`), a ChannelPreset, or stage
+    names (:mod:`tabjax.model.channel`); a preset with a control rate sets the control period
+    (the plant step stays where it divides it). Raises ValueError on invalid input."""
     exp = get(experiment) if isinstance(experiment, str) else experiment
     settings = settings or PAPER_SETTINGS[controller]
+    preset = channel_presets.resolve(channel)
+    settings = with_control_period(settings, preset.control_period_s)
     tf = exp.final_time_s if final_time_s is None else final_time_s
     substeps = substeps_for(settings.control_period_s, settings.plant_step_s)
     n_steps = steps_for(tf, settings.control_period_s, settings.startup_steps, settings.startup_growth)
@@ -153,6 +170,8 @@ def build(experiment: str | Experiment, controller: str, settings: Optional[Sett
         sensor_noise=sensor_noise,
         disturbance=exp.disturbance, record_every=record_every, dtype=settings.dtype,
         startup_steps=settings.startup_steps, startup_growth=float(settings.startup_growth),
+        channel=preset.stages, max_delay_steps=int(preset.delay_steps),
+        max_latency_steps=int(getattr(preset.params.sensing, "latency_samples", 0)) if "sensing" in preset.stages else 0,
     )
     params = Params(
         plant=plant or PlantParams(),
@@ -166,8 +185,10 @@ def build(experiment: str | Experiment, controller: str, settings: Optional[Sett
         timing=Timing(settings.control_period_s, tf),
         limits=limits,
         metrics=metric_settings,
+        actuator=Actuator(delay_steps=preset.delay_steps),
+        channel=preset.params,
     )
-    validate_params(params)
+    validate_params(params, cfg)
     return cfg, params
 
 

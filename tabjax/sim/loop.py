@@ -27,8 +27,10 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from tabjax.model import channel as channel_models
 from tabjax.model import controllers, frictions, plant, references, sensors
-from tabjax.sim import integrators, metrics, runtime
+from tabjax.model.channel import sensing as _sensing_stage  # noqa: F401  (channel_models.sensing)
+from tabjax.sim import channel, integrators, metrics, runtime
 from tabjax.model.controllers import Measurement
 from tabjax.model.arrays import materialize
 from tabjax.sim.integrators import Flow
@@ -86,6 +88,13 @@ class _Carry(NamedTuple):
     acc: metrics.Accumulator
     delay_line: Any  # ring buffer of the last max_delay_steps + 1 commands (slot k mod length)
     lyapunov: Any
+    channel: Any = ()   # the channel stages' memory (tabjax.sim.channel), () without a force path
+    sensing: Any = ()   # _Sensing with the sensing stage, else ()
+
+
+class _Sensing(NamedTuple):
+    truth: Any      # (max_latency_steps + 1, 3) ring buffer of the true (alpha, alpha_dot, alpha_ddot)
+    held: Any       # (3,) the measurement the controller sees: alpha, alpha_dot, alpha_ddot
 
 
 def _total_friction(cfg, model, params, fstate, t, alpha, alpha_dot):
@@ -96,8 +105,8 @@ def _total_friction(cfg, model, params, fstate, t, alpha, alpha_dot):
     return force
 
 
-def _status(params, flow, mu):
-    leaves = jax.tree_util.tree_leaves((flow, mu))
+def _status(params, flow, mu, memory=()):
+    leaves = jax.tree_util.tree_leaves((flow, mu, memory))
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
     lim = params.limits
     left = (flow.alpha <= lim.alpha_min_rad) | (flow.alpha >= lim.alpha_max_rad)
@@ -115,23 +124,48 @@ def _where_tree(cond, new, old):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(cond, a, b), new, old)
 
 
-def _advance(cfg, f, t, flow, compensation, period):
+def _advance(cfg, f, t, flow, compensation, period, memory=(), commit=None):
     """Integrate over one sample: ``substeps`` steps of period / substeps. alpha is summed with
-    Kahan compensation in float32 (``compensation`` is its running term)."""
+    Kahan compensation in float32 (``compensation`` is its running term). With a ``commit``,
+    ``f`` is ``f(memory, t_step)`` -> the right-hand side of one step that starts at t_step with
+    the channel's ``memory``, and ``commit(memory, t_step, t_end, y_end)`` the memory after it."""
     increment = integrators.INTEGRATORS[cfg.integrator]
     h = period / cfg.substeps
     compensated = cfg.dtype == "float32"
 
     def one(i, state):
-        y, comp = state
-        dy = increment(f, t + i * h, y, h)
+        y, comp, mem = state
+        t_step = t + i * h
+        rhs = f if commit is None else f(mem, t_step)
+        dy = increment(rhs, t_step, y, h)
         if compensated:
-            return integrators.add(y, dy, comp)
-        return integrators.add(y, dy), comp
+            y_new, comp = integrators.add(y, dy, comp)
+        else:
+            y_new = integrators.add(y, dy)
+        if commit is not None:
+            mem = materialize(commit(mem, t_step, t_step + h, y_new))
+        return y_new, comp, mem
 
     if cfg.substeps == 1:
-        return one(0, (flow, compensation))
-    return lax.fori_loop(0, cfg.substeps, one, (flow, compensation))
+        return one(0, (flow, compensation, memory))
+    return lax.fori_loop(0, cfg.substeps, one, (flow, compensation, memory))
+
+
+def _sense(cfg, params, c, y, true_accel, T):
+    """The sensing stage at sample k: record the true state, take a new (latent) sample every
+    N_s periods and hold it; noise and quantisation on each new sample."""
+    p = params.channel.sensing
+    size = cfg.max_latency_steps + 1
+    truth = c.sensing.truth.at[c.k % size].set(jnp.stack([y.alpha, y.alpha_dot, true_accel]))
+    latency = jnp.clip(jnp.asarray(p.latency_samples).astype(jnp.int32), 0, cfg.max_latency_steps)
+    seen = truth[(c.k - latency) % size]
+    alpha_m, rate_m = sensors.measure(params.sensor, c.k, seen[0], seen[1], cfg.sensor_noise)
+    spacing = jnp.maximum(jnp.asarray(p.period_samples).astype(jnp.int32), 1).astype(jnp.result_type(T)) * T
+    accel_m = jnp.where(params.sensor.accel_measurement == sensors.BACKWARD_DIFFERENCE,
+                        jnp.where(c.k > 0, (rate_m - c.sensing.held[1]) / spacing, 0.0), seen[2])
+    new = channel_models.sensing.is_sampling_instant(p, c.k)
+    held = jnp.where(new, jnp.stack([alpha_m, rate_m, accel_m]), c.sensing.held)
+    return held, _Sensing(truth, held)
 
 
 def _make_body(cfg: LoopConfig, params: Params, prepared):
@@ -144,6 +178,9 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
     target = rmodel.set_point(params.reference) if rmodel.is_step else jnp.zeros((), dtype)
     overshoot_sign = jnp.sign(target - params.initial.alpha_rad)
     friction = lambda fstate, t, a, v: _total_friction(cfg, fmodel, params, fstate, t, a, v)
+    force_path = channel.path(cfg)
+    integrated = any(force_path.integrated)
+    sensing = channel.has_sensing(cfg)
 
     def body(c: _Carry):
         t, dt = sample_time(cfg.startup_steps, cfg.startup_growth, c.k, T)
@@ -153,52 +190,117 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
         if cfg.loop == "sampled":
             fstate = y.extra
             force = friction(fstate, t, y.alpha, y.alpha_dot)
-            alpha_m, rate_m = sensors.measure(params.sensor, c.k, y.alpha, y.alpha_dot, cfg.sensor_noise)
-            accel = jnp.where(
-                params.sensor.accel_measurement == sensors.BACKWARD_DIFFERENCE,
-                jnp.where(c.k > 0, (rate_m - c.rate_prev) / T, 0.0),
-                plant.acceleration(params.plant, y.alpha, y.alpha_dot, c.mu, force),
-            )
+            if sensing:
+                true_accel = plant.acceleration(params.plant, y.alpha, y.alpha_dot, c.mu, force)
+                held, sensing_state = _sense(cfg, params, c, y, true_accel, T)
+                alpha_m, rate_m, accel = held[0], held[1], held[2]
+            else:
+                alpha_m, rate_m = sensors.measure(params.sensor, c.k, y.alpha, y.alpha_dot, cfg.sensor_noise)
+                accel = jnp.where(
+                    params.sensor.accel_measurement == sensors.BACKWARD_DIFFERENCE,
+                    jnp.where(c.k > 0, (rate_m - c.rate_prev) / T, 0.0),
+                    plant.acceleration(params.plant, y.alpha, y.alpha_dot, c.mu, force),
+                )
+                sensing_state = c.sensing
             meas = Measurement(t, alpha_m, rate_m, accel)
             cstate, mu, f_hat = ctrl.step(prepared, params.nominal, c.controller, meas, ref, T)
             mu, f_hat, force = materialize((mu, f_hat, force))
             if cfg.max_delay_steps:  # a ring buffer: O(1) per step whatever its length
-                size = cfg.max_delay_steps + 1
-                delay_line = c.delay_line.at[c.k % size].set(mu)
-                lag = jnp.clip(params.actuator.delay_steps, 0, cfg.max_delay_steps)
-                # before the first command, the plant receives 0 (zero-initialised slots)
-                applied = params.actuator.gain * delay_line[(c.k - lag) % size]
+                delay_line, command = _delayed(cfg, params, c, mu)
             else:
-                applied, delay_line = params.actuator.gain * mu, c.delay_line
+                command, delay_line = mu, c.delay_line
+            if force_path.stages:
+                memory = _where_tree(c.k == 0, channel.init(force_path, params, command, channel.context(t, y, 0.0 * t)),
+                                     c.channel)
 
-            def f(tt, z):
-                a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, applied, friction(z.extra, tt, z.alpha, z.alpha_dot))
-                return Flow(z.alpha_dot, a, fmodel.rate(params.friction, z.extra, tt, z.alpha, z.alpha_dot))
+                def f(mem, t_step):
+                    def rhs(tt, z):
+                        u = channel.apply(force_path, params, mem, command, channel.context(tt, z, tt - t_step))
+                        a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, u, friction(z.extra, tt, z.alpha, z.alpha_dot))
+                        return Flow(z.alpha_dot, a, fmodel.rate(params.friction, z.extra, tt, z.alpha, z.alpha_dot))
+                    return rhs
 
-            new_flow, new_comp = materialize(_advance(cfg, f, t, y, c.alpha_compensation, T))
+                def commit(mem, t_step, t_end, z):
+                    return channel.advance(force_path, params, mem, command, channel.context(t_end, z, t_end - t_step))
+
+                new_flow, new_comp, new_memory = materialize(
+                    _advance(cfg, f, t, y, c.alpha_compensation, T, memory, commit))
+                applied = channel.apply(force_path, params, new_memory, command,
+                                        channel.context(t + T, new_flow, 0.0 * t))
+            else:
+                applied, new_memory = params.actuator.gain * command, c.channel
+
+                def f(tt, z):
+                    a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, applied, friction(z.extra, tt, z.alpha, z.alpha_dot))
+                    return Flow(z.alpha_dot, a, fmodel.rate(params.friction, z.extra, tt, z.alpha, z.alpha_dot))
+
+                new_flow, new_comp, _ = materialize(_advance(cfg, f, t, y, c.alpha_compensation, T))
             new_cstate = cstate
         else:
-            fstate, cstate0 = y.extra
+            fstate, cstate0 = y.extra[0], y.extra[1]
             force = friction(fstate, t, y.alpha, y.alpha_dot)
-            rate_m = y.alpha_dot
-            meas = Measurement(t, y.alpha, y.alpha_dot, jnp.zeros_like(t))
+            if sensing:
+                held, sensing_state = _sense(cfg, params, c, y, jnp.zeros_like(t), T)
+                seen_alpha, seen_rate = held[0], held[1]
+            else:
+                seen_alpha, seen_rate, sensing_state = y.alpha, y.alpha_dot, c.sensing
+            rate_m = seen_rate
+            meas = Measurement(t, seen_alpha, seen_rate, jnp.zeros_like(t))
             mu = ctrl.output(prepared, params.nominal, cstate0, meas, ref)
             mu, force = materialize((mu, force))
             f_hat = force
+            if cfg.max_delay_steps:
+                delay_line, held_command = _delayed(cfg, params, c, mu)
+                delayed = params.actuator.delay_steps > 0
+            else:
+                delay_line, held_command, delayed = c.delay_line, mu, False
 
-            def f(tt, z):
-                fs, cs = z.extra
+            def command_at(tt, z):
+                """(command, measurement, reference, friction state, controller state) at (tt, z)."""
+                fs, cs = z.extra[0], z.extra[1]
                 r = rmodel.evaluate(params.reference, tt)
-                m = Measurement(tt, z.alpha, z.alpha_dot, jnp.zeros_like(tt))
-                u = params.actuator.gain * ctrl.output(prepared, params.nominal, cs, m, r)
-                a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, u, friction(fs, tt, z.alpha, z.alpha_dot))
-                extra = (fmodel.rate(params.friction, fs, tt, z.alpha, z.alpha_dot),
-                         ctrl.rate(prepared, params.nominal, cs, m, r))
-                return Flow(z.alpha_dot, a, extra)
+                m = Measurement(tt, seen_alpha if sensing else z.alpha, seen_rate if sensing else z.alpha_dot,
+                                jnp.zeros_like(tt))
+                live = ctrl.output(prepared, params.nominal, cs, m, r)
+                return jnp.where(delayed, held_command, live) if cfg.max_delay_steps else live, m, r, fs, cs
 
-            new_flow, new_comp = materialize(_advance(cfg, f, t, y, c.alpha_compensation, dt))
+            def stage_states(mem, z):
+                return channel.join(force_path, z.extra[2], mem) if integrated else mem
+
+            def f(mem, t_step):
+                def rhs(tt, z):
+                    command, m, r, fs, cs = command_at(tt, z)
+                    if force_path.stages:
+                        states = stage_states(mem, z)
+                        ctx = channel.context(tt, z, 0.0 * tt)
+                        u = channel.apply(force_path, params, states, command, ctx)
+                    else:
+                        u = params.actuator.gain * command
+                    a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, u, friction(fs, tt, z.alpha, z.alpha_dot))
+                    extra = (fmodel.rate(params.friction, fs, tt, z.alpha, z.alpha_dot),
+                             ctrl.rate(prepared, params.nominal, cs, m, r))
+                    if integrated:
+                        extra = extra + (channel.rates(force_path, params, states, command, ctx),)
+                    return Flow(z.alpha_dot, a, extra)
+                return rhs
+
+            def commit(mem, t_step, t_end, z):
+                command = command_at(t_end, z)[0]
+                states = channel.advance(force_path, params, stage_states(mem, z), command,
+                                         channel.context(t_end, z, 0.0 * t_end))
+                return channel.split(force_path, states)[1]
+
+            if force_path.stages:
+                first = channel.init(force_path, params, command_at(t, y)[0], channel.context(t, y, 0.0 * t))
+                memory = _where_tree(c.k == 0, channel.split(force_path, first)[1], c.channel)
+                new_flow, new_comp, new_memory = materialize(
+                    _advance(cfg, f, t, y, c.alpha_compensation, dt, memory, commit))
+                applied = channel.apply(force_path, params, stage_states(new_memory, new_flow),
+                                        command_at(t + dt, new_flow)[0], channel.context(t + dt, new_flow, 0.0 * t))
+            else:
+                new_flow, new_comp, _ = materialize(_advance(cfg, f((), t), t, y, c.alpha_compensation, dt))
+                applied, new_memory = params.actuator.gain * held_command, c.channel
             new_cstate = c.controller
-            applied, delay_line = params.actuator.gain * mu, c.delay_line
 
         e = materialize(ref.alpha - y.alpha)
         active = alive & (t < tf)
@@ -211,7 +313,7 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
         if cfg.lyapunov and ctrl.diagnostics is not None and cfg.loop == "sampled":
             lyap = _lyapunov_update(c.lyapunov, ctrl.diagnostics(prepared, params.nominal, c.controller, meas, ref),
                                     params, y, ref, force - f_hat, T, t, active)
-        new_status = _status(params, new_flow, mu)
+        new_status = _status(params, new_flow, mu, new_memory)
         new_status = materialize(new_status)
         # a rollout ends at its horizon: past tf (a batch whose rows have different T runs the
         # longest horizon) its state is frozen and its status no longer checked
@@ -231,10 +333,21 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
             acc=acc,
             delay_line=_where_tree(alive, delay_line, c.delay_line),
             lyapunov=lyap,
+            channel=_where_tree(keep, new_memory, c.channel),
+            sensing=_where_tree(alive, sensing_state, c.sensing),
         )
         return carry, record
 
     return body
+
+
+def _delayed(cfg, params, c, mu):
+    """(delay line with mu in slot k, the command of delay_steps samples ago): before the first
+    command the line holds 0."""
+    size = cfg.max_delay_steps + 1
+    delay_line = c.delay_line.at[c.k % size].set(mu)
+    lag = jnp.clip(jnp.asarray(params.actuator.delay_steps).astype(jnp.int32), 0, cfg.max_delay_steps)
+    return delay_line, delay_line[(c.k - lag) % size]
 
 
 def _lyapunov_update(lyap: _Lyapunov, d: dict, params: Params, y, ref, friction_error, T, t, active):
@@ -270,14 +383,25 @@ def _initial_carry(cfg, params, prepared):
     dtype = jnp.dtype(cfg.dtype)
     fstate = _cast(fmodel.init(params.friction), dtype)
     cstate = _cast(ctrl.init(prepared, params.nominal), dtype)
-    extra = fstate if cfg.loop == "sampled" else (fstate, cstate)
     zero = jnp.zeros((), dtype)
-    flow = Flow(params.initial.alpha_rad, params.initial.alpha_dot_rad_s, extra)
+    force_path = channel.path(cfg)
+    alpha0, rate0 = params.initial.alpha_rad, params.initial.alpha_dot_rad_s
+    # the stages' states for a zero command (the memory is set from the first command at k = 0)
+    states = _cast(channel.init(force_path, params, zero, channel.StageContext(zero, alpha0, rate0, zero)), dtype)
+    integrated, memory = channel.split(force_path, states)
+    extra = fstate if cfg.loop == "sampled" else (fstate, cstate)
+    if any(force_path.integrated):
+        extra = extra + (integrated,)
+    flow = Flow(alpha0, rate0, extra)
     lyap = _Lyapunov(*([zero] * len(_Lyapunov._fields))) if cfg.lyapunov else ()
+    sensing = ()
+    if channel.has_sensing(cfg):
+        first = jnp.stack([jnp.asarray(alpha0, dtype), jnp.asarray(rate0, dtype), zero])
+        sensing = _Sensing(jnp.tile(first, (cfg.max_latency_steps + 1, 1)), first)
     return _Carry(k=jnp.zeros((), jnp.int32), flow=flow, alpha_compensation=zero, controller=cstate, mu=zero,
                   rate_prev=zero, status=jnp.zeros((), jnp.int32), acc=metrics.init(dtype),
                   delay_line=jnp.zeros((cfg.max_delay_steps + 1 if cfg.max_delay_steps else 0,), dtype),
-                  lyapunov=lyap)
+                  lyapunov=lyap, channel=memory, sensing=sensing)
 
 
 def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:

@@ -10,7 +10,8 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-from tabjax.model import controllers, frictions, references
+from tabjax.model import channel, controllers, frictions, references
+from tabjax.model.channel import ChannelParams
 from tabjax.model.plant import PlantParams
 from tabjax.model.sensors import SensorParams
 from tabjax.sim import integrators, metrics
@@ -75,6 +76,7 @@ class Params(NamedTuple):
     limits: Limits
     metrics: MetricSettings
     actuator: Actuator = Actuator()
+    channel: ChannelParams = channel.default_params()
 
 
 LOOPS = ("sampled", "continuous")
@@ -116,6 +118,8 @@ class LoopConfig:
     startup_growth: float = 1.1
     checkpoint_every: int = 0
     max_delay_steps: int = 0
+    channel: tuple = ()
+    max_latency_steps: int = 0
     lyapunov: bool = False
     smooth_settling: bool = False
 
@@ -132,8 +136,15 @@ class LoopConfig:
                 raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
         if not isinstance(self.max_delay_steps, int) or self.max_delay_steps < 0:
             raise ValueError(f"max_delay_steps: must be an integer >= 0, got {self.max_delay_steps!r}")
-        if self.max_delay_steps and self.loop != "sampled":
-            raise ValueError("max_delay_steps: only sampled loops take an actuator delay")
+        if not isinstance(self.channel, tuple):
+            raise ValueError(f"channel: must be a tuple of stage names, got {self.channel!r}")
+        if self.channel != channel.ordered(self.channel):
+            raise ValueError(f"channel: stages must be given in the channel's order, "
+                             f"{', '.join(channel.ordered(self.channel))}; got {', '.join(self.channel)}")
+        if not isinstance(self.max_latency_steps, int) or self.max_latency_steps < 0:
+            raise ValueError(f"max_latency_steps: must be an integer >= 0, got {self.max_latency_steps!r}")
+        if self.max_latency_steps and "sensing" not in {channel.get(n).kind for n in self.channel}:
+            raise ValueError("max_latency_steps: only a channel with a sensing stage has a latency line")
         if not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 0:
             raise ValueError(f"checkpoint_every: must be an integer >= 0, got {self.checkpoint_every!r}")
         if not isinstance(self.record_every, int) or self.record_every < 0:

@@ -53,7 +53,7 @@ def validate_params(params, cfg=None) -> None:
     with the LoopConfig ``cfg``, also what only the structure decides (the actuator delay fits
     the delay line)."""
     for path, leaf in _paths(params):
-        if path.endswith("key") or leaf is None:
+        if path.endswith("key") or leaf is None or (isinstance(leaf, tuple) and not leaf):
             continue
         require(path, leaf)
     units = {"m": "kg", "E": "Pa", "D": "m", "L": "m"}
@@ -93,6 +93,53 @@ def validate_params(params, cfg=None) -> None:
     if hasattr(params.gains, "r"):
         require("gains.r", params.gains.r, gt=0.0, unit="1/N^2")
     _check_friction("friction", params.friction)
+    _check_channel(params.channel, cfg)
+
+
+def _whole(field: str, value, lo: int, hi=None, hi_name: str = "") -> None:
+    """ValueError unless every value is a whole number >= lo (and <= hi)."""
+    if not _is_concrete(value):
+        return
+    v = _values(value)
+    if not np.all(np.isfinite(v)) or not np.all(v == np.round(v)) or np.any(v < lo):
+        raise ValueError(f"{field}: must be a whole number >= {lo}, got {v.tolist() if v.size > 1 else v.item():g}")
+    if hi is not None and np.any(v > hi):
+        raise ValueError(f"{field}: must be <= {hi_name} = {hi}, got {v.max():g}")
+
+
+def _check_channel(node, cfg=None) -> None:
+    """Each channel slot's ranges (every slot whose params are a stage's, used or not), and what
+    only the structure decides: the latency fits the latency line."""
+    from tabjax.model import channel
+
+    for kind in channel.KINDS:
+        slot = getattr(node, kind)
+        for stage in channel.STAGES.values():
+            if stage.kind != kind or not isinstance(slot, stage.params_type):
+                continue
+            for field in stage.positive:
+                require(f"channel.{kind}.{field}", getattr(slot, field), gt=0.0)
+            for field in stage.nonnegative:
+                require(f"channel.{kind}.{field}", getattr(slot, field), ge=0.0)
+            if stage.name == "actuator" and _is_concrete(slot.rate_limit_N_s) and _is_concrete(slot.time_constant_s):
+                if np.any((_values(slot.rate_limit_N_s) > 0) & (_values(slot.time_constant_s) <= 0)):
+                    raise ValueError("channel.actuator.rate_limit_N_s: a rate limit acts through the lag; it needs "
+                                     "channel.actuator.time_constant_s > 0")
+            if stage.name == "backlash_like" and _is_concrete(slot.c_h) and _is_concrete(slot.b_h):
+                if np.any(_values(slot.c_h) <= _values(slot.b_h)):
+                    raise ValueError(f"channel.transmission.c_h: must be > b_h (c_h > b_h > 0), got c_h = "
+                                     f"{np.min(_values(slot.c_h)):g}, b_h = {np.max(_values(slot.b_h)):g}")
+            if stage.name == "bouc_wen":
+                require("channel.transmission.n", slot.n, ge=1.0)
+                require("channel.transmission.alpha_bw", slot.alpha_bw, ge=0.0)
+                if _is_concrete(slot.alpha_bw) and np.any(_values(slot.alpha_bw) > 1):
+                    raise ValueError(f"channel.transmission.alpha_bw: must be in [0, 1], got {np.max(_values(slot.alpha_bw)):g}")
+            if stage.name == "sensing":
+                _whole("channel.sensing.period_samples", slot.period_samples, 1)
+                uses = cfg is not None and "sensing" in getattr(cfg, "channel", ())
+                longest = cfg.max_latency_steps if uses else None
+                _whole("channel.sensing.latency_samples", slot.latency_samples, 0, longest,
+                       "LoopConfig.max_latency_steps (the length of the latency line)")
 
 
 def _check_friction(prefix: str, node) -> None:

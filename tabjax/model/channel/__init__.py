@@ -1,0 +1,126 @@
+"""The input channel (SPEC section 9): what lies between the controller's command and the tip.
+
+The paper applies the controller's mu to the plant exactly and at once. A real tendon-sheath
+tip has, in this order: a computation delay (``actuator.delay_steps``, a ring buffer in the
+loop), an **actuator** (saturation, first-order lag, rate limit), the **sheath**'s
+direction-dependent capstan gain, a **transmission** hysteresis from the proximal to the distal
+end (play operator, backlash-like hysteresis, Bouc-Wen), and the **sensing** of the tip angle
+(sample period, latency). Each stage is off unless the loop names it (``LoopConfig.channel``);
+all off is the paper, bit for bit.
+
+A force-path stage (kinds ``actuator``, ``sheath``, ``transmission``) is a :class:`ChannelStage`:
+a params pytree type plus pure functions of (params, state, input u [N], context):
+
+    init(params, u) -> state                   # at t = 0, given the stage's first input
+    output(params, state, u, ctx) -> y [N]     # the stage's output now
+    advance(params, state, u, ctx) -> state    # the state at the end of an integrator step
+    rate(params, state, u, ctx) -> d state/dt  # optional: a state integrated with the plant
+
+``ctx`` is a :class:`StageContext`: the time t [s], the tip's alpha [rad] and alpha_dot [rad/s],
+and ``elapsed`` [s], the time since the state was last advanced. In sampled loops the input of
+every stage is held over an integrator step (the command is a zero-order hold), so ``output``
+and ``advance`` may use the exact solution over ``elapsed`` (the actuator does). In continuous
+loops (the comparators, integrated by ROS2) a stage that gives ``rate`` has its state
+integrated with the plant and ``ctx.elapsed`` is 0; a stage without ``rate`` is a
+rate-independent operator on its input's path (the hysteresis models), advanced after every
+integrator step in both loops. ``positive`` / ``nonnegative`` name the params fields that must be
+> 0 / >= 0 (checked outside jit, one line naming the leaf).
+
+Adding a stage is one new module in this package that defines ``STAGE = ChannelStage(...)``;
+it is found by name. The sensing stage (kind ``sensing``) has parameters only: sampling and
+latency are applied by the loop to the measured state (:mod:`tabjax.model.channel.sensing`).
+"""
+from __future__ import annotations
+
+import importlib
+import pkgutil
+from typing import Any, Callable, NamedTuple, Optional
+
+KINDS = ("actuator", "sheath", "transmission", "sensing")
+FORCE_KINDS = ("actuator", "sheath", "transmission")
+
+
+class StageContext(NamedTuple):
+    """Where a stage is evaluated: t [s], alpha [rad], alpha_dot [rad/s], and ``elapsed`` [s],
+    the time since the stage's state was last advanced (0 in continuous loops)."""
+
+    t: Any
+    alpha: Any
+    alpha_dot: Any
+    elapsed: Any
+
+
+class ChannelStage(NamedTuple):
+    """A stage of the input channel; see the module docstring for each function's signature."""
+
+    name: str
+    kind: str
+    description: str
+    params_type: type
+    init: Optional[Callable[..., Any]] = None
+    output: Optional[Callable[..., Any]] = None
+    advance: Optional[Callable[..., Any]] = None
+    rate: Optional[Callable[..., Any]] = None
+    positive: tuple = ()
+    nonnegative: tuple = ()
+
+
+class ChannelParams(NamedTuple):
+    """The parameters of each kind of stage: ``actuator``, ``sheath``, ``transmission`` and
+    ``sensing`` each hold the params of the stage of that kind the loop runs, or those of the
+    shipped default (the transmission slot: () until one is chosen). Unused slots are ignored."""
+
+    actuator: Any = None
+    sheath: Any = None
+    transmission: Any = ()
+    sensing: Any = None
+
+
+def _discover() -> dict[str, ChannelStage]:
+    found = {}
+    for info in pkgutil.iter_modules(__path__):
+        module = importlib.import_module(f"{__name__}.{info.name}")
+        stage = getattr(module, "STAGE", None)
+        if isinstance(stage, ChannelStage):
+            found[stage.name] = stage
+    return dict(sorted(found.items()))
+
+
+STAGES: dict[str, ChannelStage] = _discover()
+
+
+def get(name: str) -> ChannelStage:
+    """The stage called ``name``; ValueError listing the known ones otherwise."""
+    try:
+        return STAGES[name]
+    except KeyError:
+        raise ValueError(f"channel: unknown stage {name!r}; known: {', '.join(STAGES)}") from None
+
+
+def default_params() -> ChannelParams:
+    """Every slot at its shipped stage's defaults (the transmission: none chosen)."""
+    from tabjax.model.channel import actuator, capstan, sensing
+
+    return ChannelParams(actuator.ActuatorParams(), capstan.CapstanParams(), (), sensing.SensingParams())
+
+
+def ordered(names) -> tuple:
+    """The stage names in the channel's order (actuator, sheath, transmission, sensing);
+    ValueError for an unknown name or two stages of one kind."""
+    stages = [get(n) for n in names]
+    kinds = [s.kind for s in stages]
+    for kind in set(kinds):
+        if kinds.count(kind) > 1:
+            twice = [s.name for s in stages if s.kind == kind]
+            raise ValueError(f"channel: at most one {kind} stage, got {', '.join(twice)}")
+    return tuple(s.name for s in sorted(stages, key=lambda s: KINDS.index(s.kind)))
+
+
+def with_stage_params(params: ChannelParams, names) -> ChannelParams:
+    """``params`` whose slots hold params of the named stages' types (defaults where a slot
+    holds another type)."""
+    for name in names:
+        stage = get(name)
+        if not isinstance(getattr(params, stage.kind), stage.params_type):
+            params = params._replace(**{stage.kind: stage.params_type()})
+    return params

@@ -1,0 +1,129 @@
+"""The input channel inside the loop: the force-path stages (:mod:`tabjax.model.channel`) run in
+order on the (delayed) command, with ``actuator.gain`` applied before the sheath, and the
+plant receives the last stage's output in place of mu.
+
+A stage's state is *memory* advanced after every integrator step (in sampled loops, where the
+command is held over the step, and for rate-independent stages in every loop), or, in
+continuous loops, a state the plant's integrator carries (stages that give ``rate``). With no
+force-path stage the plant receives ``gain * command``, the same arithmetic as without a
+channel.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from tabjax.model import channel as channel_models
+from tabjax.model.channel import StageContext
+
+
+class Path(NamedTuple):
+    """The force-path stages of a loop: (kind, stage) in order, and which of them are integrated
+    with the plant (continuous loops, stages with ``rate``)."""
+
+    stages: tuple
+    integrated: tuple
+
+
+def path(cfg) -> Path:
+    """The force-path stages of ``cfg`` (LoopConfig)."""
+    stages = tuple((s.kind, s) for s in (channel_models.get(n) for n in cfg.channel)
+                   if s.kind in channel_models.FORCE_KINDS)
+    integrated = tuple(cfg.loop == "continuous" and s.rate is not None for _, s in stages)
+    return Path(stages, integrated)
+
+
+def has_sensing(cfg) -> bool:
+    """True when ``cfg`` samples the tip through the sensing stage."""
+    return any(channel_models.get(n).kind == "sensing" for n in cfg.channel)
+
+
+def context(t, flow, elapsed) -> StageContext:
+    """The context of a stage at time t [s] on the plant state ``flow``."""
+    return StageContext(t, flow.alpha, flow.alpha_dot, elapsed)
+
+
+def _stage_params(params, kind):
+    return getattr(params.channel, kind)
+
+
+def apply(p: Path, params, states: tuple, command, ctx):
+    """The force the plant receives [N]: ``gain * command`` through the stages (gain after the
+    actuator, before the sheath)."""
+    return chain(p, params, states, command, ctx)[0]
+
+
+def chain(p: Path, params, states: tuple, command, ctx):
+    """(force [N], the inputs of each stage) with the actuator gain where it belongs."""
+    gain = params.actuator.gain
+    if not p.stages:
+        return gain * command, ()
+    u, inputs, gained = command, [], False
+    for (kind, stage), state in zip(p.stages, states):
+        if kind != "actuator" and not gained:
+            u, gained = gain * u, True
+        inputs.append(u)
+        u = stage.output(_stage_params(params, kind), state, u, ctx)
+    if not gained:
+        u = gain * u
+    return u, tuple(inputs)
+
+
+def init(p: Path, params, command, ctx) -> tuple:
+    """Each stage's state at t = 0 for the first command (each stage given its first input)."""
+    states, u, gained = [], command, False
+    for kind, stage in p.stages:
+        if kind != "actuator" and not gained:
+            u, gained = params.actuator.gain * u, True
+        sp = _stage_params(params, kind)
+        state = stage.init(sp, u)
+        states.append(state)
+        u = stage.output(sp, state, u, ctx._replace(elapsed=jnp.zeros_like(ctx.elapsed)))
+    return tuple(states)
+
+
+def advance(p: Path, params, states: tuple, command, ctx) -> tuple:
+    """The states at the end of an integrator step (``ctx`` at its end, elapsed = its length);
+    states integrated with the plant are left to the integrator."""
+    _, inputs = chain(p, params, states, command, ctx)
+    return tuple(state if integrated else stage.advance(_stage_params(params, kind), state, u, ctx)
+                 for (kind, stage), state, u, integrated in zip(p.stages, states, inputs, p.integrated))
+
+
+def rates(p: Path, params, states: tuple, command, ctx) -> tuple:
+    """d state / dt of the integrated stages (() for the others, whose state is not integrated)."""
+    _, inputs = chain(p, params, states, command, ctx)
+    return tuple(stage.rate(_stage_params(params, kind), state, u, ctx) if integrated else ()
+                 for (kind, stage), state, u, integrated in zip(p.stages, states, inputs, p.integrated))
+
+
+def split(p: Path, states: tuple) -> tuple[tuple, tuple]:
+    """(integrated states, memory states), each with () in the other's places."""
+    integrated = tuple(s if i else () for s, i in zip(states, p.integrated))
+    memory = tuple(() if i else s for s, i in zip(states, p.integrated))
+    return integrated, memory
+
+
+def join(p: Path, integrated: tuple, memory: tuple) -> tuple:
+    """The states from :func:`split`'s two parts."""
+    return tuple(a if i else b for a, b, i in zip(integrated, memory, p.integrated))
+
+
+
+def lines_for(cfg, params):
+    """``cfg`` with delay and latency lines long enough for the values in ``params`` (concrete
+    arrays: a batch's largest delay_steps and latency_samples); never shorter than they were."""
+    import dataclasses
+
+    import numpy as np
+
+    updates = {}
+    delay = np.max(np.asarray(params.actuator.delay_steps, float), initial=0.0)
+    if delay > cfg.max_delay_steps:
+        updates["max_delay_steps"] = int(delay)
+    if has_sensing(cfg) and hasattr(params.channel.sensing, "latency_samples"):
+        latency = np.max(np.asarray(params.channel.sensing.latency_samples, float), initial=0.0)
+        if latency > cfg.max_latency_steps:
+            updates["max_latency_steps"] = int(latency)
+    return dataclasses.replace(cfg, **updates) if updates else cfg
