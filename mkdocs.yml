@@ -12,6 +12,7 @@ theme:
 nav:
   - Overview: index.md
   - Model and open choices: model.md
+  - The input channel: channel.md
   - Sweep definition files: sweeps.md
   - Studies:
       - The paper reproduced: paper.md

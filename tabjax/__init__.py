@@ -4,7 +4,7 @@ sliding-mode control (Ren, Wang, Yu, Han, Front. Neurosci. 18:1330634, 2024) and
 Importing tabjax changes no global state (no XLA flags, no 64-bit mode): see
 :mod:`tabjax.sim.runtime` and :func:`configure_cpu` for the CPU options the command-line tools
 use. The layers, bottom up: ``model`` (plant, sensors, references, fuzzy basis, frictions,
-controllers) -> ``sim`` (integrators, loop, metrics, batch runner, experiments, validation) ->
+controllers, input-channel stages) -> ``sim`` (integrators, loop, metrics, batch runner, experiments, validation) ->
 ``definitions`` (definition files) -> ``studies`` (sweep, paper, tune, worst, margins) ->
 ``report`` (files, statistics, claims, figures); ``bench`` times the runner.
 """
@@ -13,9 +13,12 @@ from tabjax.model.plant import PlantParams
 from tabjax.sim.loop import LoopConfig, Params, RolloutResult, get_leaf, rollout, set_leaf, simulate
 from tabjax.sim.batch import simulate_batch
 from tabjax.sim.runtime import configure_cpu
+from tabjax.model.channel import ChannelParams, ChannelStage, StageContext
+from tabjax.sim.channel_presets import PRESETS as CHANNEL_PRESETS, ChannelPreset
 
 __version__ = "0.1.0"
 __all__ = [
     "EXPERIMENTS", "PAPER_SETTINGS", "Experiment", "Settings", "build", "PlantParams", "LoopConfig",
     "Params", "RolloutResult", "configure_cpu", "get_leaf", "rollout", "set_leaf", "simulate", "simulate_batch",
+    "ChannelParams", "ChannelStage", "StageContext", "ChannelPreset", "CHANNEL_PRESETS",
 ]

@@ -103,10 +103,10 @@ def play(u, previous, w):
 
 def afsmc_channel_rollout(tf=0.5, period=1e-5, substeps=1, delay_steps=0, tau=0.0, u_max=0.0, rate_limit=0.0,
                           actuator_gain=1.0, capstan_params=None, play_width=None, sensing=None,
-                          accel_measurement="ideal", friction_offset=0.0, target_deg=20.0, alpha0_deg=5.0, a=5.0, b=2.0, c=2.0,
-                          gain_l=2.0, delta=0.1):
-    """Rollout of the proposed controller on the step experiment with F_f = sin t through the
-    channel described in the module docstring. ``capstan_params``: None (no sheath stage) or
+                          accel_measurement="ideal", friction_offset=0.0, target_deg=20.0, alpha0_deg=5.0,
+                          a=5.0, b=2.0, c=2.0, gain_l=2.0, delta=0.1):
+    """Rollout of the proposed controller on the step experiment with F_f = sin t + ``friction_offset``
+    [N] through the channel described in the module docstring. ``capstan_params``: None (no sheath stage) or
     (mu_s, Theta [rad], v_eps [rad/s]) with a constant wrap; ``play_width``: None (no play) or w [N];
     ``sensing``: None (no sensing stage) or (N_s, l). ``tau`` = 0 and ``u_max`` = 0 with
     ``rate_limit`` = 0 is an actuator that passes sat(mu_c) = mu_c: the same arithmetic as none.

@@ -3,7 +3,8 @@
 Measures rollout-steps per second of the proposed controller's loop (and each comparator's)
 over batch sizes and two horizons, float32 and float64, on one and on all local devices, against
 the NumPy implementation of the same loop vectorised over the batch (tabjax/numpy_loop.py);
-peak memory of each compiled program (and of the NumPy run); the cost of the tuning objective's
+peak memory of each compiled program (and of the NumPy run); the cost of each input-channel
+stage against the loop without it; the cost of the tuning objective's
 value and gradient relative to its value alone; compile times of every shipped sweep; and an
 estimate of the machine's arithmetic limit for this loop with the fraction of it reached.
 Writes results/bench/bench.json (or --out DIR) and prints a table.
@@ -27,7 +28,7 @@ from tabjax import cli
 from tabjax.report import files
 from tabjax.bench import numpy_loop
 from tabjax.definitions import sweep as sweepdef
-from tabjax.sim import batch
+from tabjax.sim import batch, channel_presets
 from tabjax.sim.batch import default_block_rows
 
 DEFAULT_OUT = Path("results") / "bench"
@@ -48,14 +49,18 @@ def _settings(controller: str, dtype: str):
     return dataclasses.replace(base, dtype=dtype, **SETTINGS[controller])
 
 
-def problem(controller: str, dtype: str, steps: int):
-    """The step experiment over exactly ``steps`` samples (tf = steps T, after any graded start)."""
+def problem(controller: str, dtype: str, steps: int, channel=None):
+    """The step experiment over exactly ``steps`` samples (tf = steps T, after any graded start),
+    through the input ``channel`` (tabjax.build's argument; its control rate is not applied: the
+    settings are the sweeps')."""
     from tabjax.sim.loop import startup_duration
 
     settings = _settings(controller, dtype)
     T, K = settings.control_period_s, settings.startup_steps
     tf = float(startup_duration(K, settings.startup_growth, T)) + (steps - K) * T if K and steps > K else steps * T
-    cfg, params = tabjax.build("tracking_step", controller, settings, final_time_s=tf)
+    if channel is not None:
+        channel = dataclasses.replace(channel_presets.resolve(channel), control_period_s=None)
+    cfg, params = tabjax.build("tracking_step", controller, settings, final_time_s=tf, channel=channel)
     return dataclasses.replace(cfg, n_steps=steps), params
 
 
@@ -90,11 +95,12 @@ def engine_batch(cfg, params, block_rows=None, mesh=None):
                          block_rows=block_rows, mesh=mesh)
 
 
-def measure_tabjax(controller: str, dtype: str, batch_size: int, steps: int, devices: int, repeats: int) -> dict:
+def measure_tabjax(controller: str, dtype: str, batch_size: int, steps: int, devices: int, repeats: int,
+                   channel=None) -> dict:
     """Compile and time engine_batch over ``batch_size`` friction amplitudes."""
     import jax
 
-    cfg, params = problem(controller, dtype, steps)
+    cfg, params = problem(controller, dtype, steps, channel)
     amps = _amplitudes(batch_size)
     if devices > 1 and batch_size % devices == 0:
         mesh = batch.mesh_of(devices)
@@ -136,6 +142,40 @@ def measure_numpy(controller: str, dtype: str, batch: int, steps: int) -> dict:
     return {"engine": "numpy", "controller": controller, "dtype": dtype, "batch": batch, "steps": steps,
             "devices": 1, "rollout_steps_per_s": batch * steps / wall, "compile_s": 0.0,
             "peak_memory_mb": peak, "wall_s": wall}
+
+
+CHANNEL_CASES = {  # what each stage costs: the hardware preset's values, stage by stage and all on
+    "off": None,
+    "delay": channel_presets.ChannelPreset("delay", "", (), channel_presets.HARDWARE.params, delay_steps=1),
+    "actuator": ("actuator",),
+    "capstan": ("capstan",),
+    "play": ("play",),
+    "bouc_wen": ("bouc_wen",),
+    "sensing": channel_presets.ChannelPreset("sensing", "", ("sensing",), channel_presets.HARDWARE.params),
+    "hardware": "hardware",
+}
+
+
+def channel_cost(quick: bool, progress: bool = True) -> list:
+    """Throughput of the proposed controller's loop (float32) and of SMPI's (continuous, ROS2)
+    through each input-channel stage alone and through the hardware preset's channel, against
+    the same loop with every stage off, in this run (the ratio is the stage's cost)."""
+    batch_size, steps = (64, 200) if quick else (1024, 1000)
+    out = []
+    for ctrl in ("afsmc", "smpi"):
+        base = None
+        for name, spec in CHANNEL_CASES.items():
+            if ctrl != "afsmc" and name not in ("off", "actuator", "play", "hardware"):
+                continue
+            r = measure_tabjax(ctrl, "float32", batch_size, steps, 1, 1 if quick else 3, channel=spec)
+            base = r["rollout_steps_per_s"] if name == "off" else base
+            out.append({"controller": ctrl, "channel": name, "batch": batch_size, "steps": steps,
+                        "rollout_steps_per_s": r["rollout_steps_per_s"], "compile_s": r["compile_s"],
+                        "relative_to_off": r["rollout_steps_per_s"] / base})
+            if progress:
+                print(f"channel {ctrl} {name}: {r['rollout_steps_per_s']:.3g} rollout-steps/s "
+                      f"({out[-1]['relative_to_off']:.2f} x off)", file=sys.stderr, flush=True)
+    return out
 
 
 def gradient_cost(quick: bool) -> dict:
@@ -331,6 +371,7 @@ def run(quick: bool, progress: bool = True) -> dict:
         "ratios": ratios(records),
         "memory_vs_horizon": memory_vs_horizon(records),
         "gradient": gradient_cost(quick),
+        "channel": channel_cost(quick, progress),
         "sweep_compile": sweep_compile_times(quick),
         "machine": peak,
         "arithmetic": arithmetic_fraction(records, peak),
@@ -363,6 +404,8 @@ def table(result: dict) -> str:
     lines.append(f"gradient of the tuning objective: {g['ratio']:.2f} x the forward time in {g['gradient_mode']} mode "
                  f"({g['value_and_grad_s']:.2f} s vs {g['forward_s']:.2f} s; {g['train_count']} rollouts x {g['steps']} steps), "
                  f"{g['ratio_reverse']:.2f} x in reverse mode")
+    lines.append("input channel (afsmc, smpi; throughput relative to every stage off): " + ", ".join(
+        f"{r['controller']} {r['channel']} {r['relative_to_off']:.2f}" for r in result["channel"] if r["channel"] != "off"))
     lines.append("sweep compile times: " + ", ".join(f"{k} {v['compile_s']:.1f} s" for k, v in result["sweep_compile"].items()))
     for key, a in result["arithmetic"].items():
         frac = f"{a['fraction_of_peak']:.2%}" if a["fraction_of_peak"] else "n/a"

@@ -31,8 +31,12 @@ class Margin:
     relative: bool = True
     integer: bool = False
     sampled: bool = False   # needs the sampled form of continuous-time laws
+    stages: tuple = ()      # the input-channel stages it needs on (tabjax.model.channel)
+    start: float = None     # where the search starts (None: 1 for ratios, 0 for integers)
 
 
+FORCE_PATH = ("actuator", "capstan", "play")
+CHANNEL = FORCE_PATH + ("sensing",)
 MARGINS = (
     Margin("control_period_s", "largest control period T", "timing.control_period_s", +1, 1e-2, "s",
            relative=False, sampled=True),
@@ -44,7 +48,27 @@ MARGINS = (
     Margin("gain_scale_upper", "largest actuator gain scale k", "actuator.gain", +1, 1e3, "ratio"),
     Margin("delay_s", "largest added actuator delay", "actuator.delay_steps", +1, 256, "s",
            relative=False, integer=True, sampled=True),
+    # the input channel (SPEC 9): the force path's stages on, each neutral (no lag or limit, a
+    # straight sheath, no play) but the one whose margin is searched; the sensing margins add the
+    # sensing stage (for a continuous-time law, a sampled and held measurement even at N_s = 1)
+    Margin("backlash_half_width_N", "largest backlash half-width w (play operator)", "channel.transmission.half_width_N",
+           +1, 2.0, "N", relative=False, stages=FORCE_PATH, start=0.0),
+    Margin("wrap_angle_rad", "largest sheath wrap angle (capstan, mu_s = 0.1)", "channel.sheath.wrap_rad",
+           +1, 4 * math.pi, "rad", relative=False, stages=FORCE_PATH, start=0.0),
+    Margin("actuator_time_constant_s", "largest actuator time constant tau_a", "channel.actuator.time_constant_s",
+           +1, 1.0, "s", relative=False, stages=FORCE_PATH, start=1e-7),
+    Margin("force_limit_N", "smallest actuator force limit u_max", "channel.actuator.force_limit_N",
+           -1, 1e-2, "N", relative=False, stages=FORCE_PATH, start=1e3),
+    Margin("sensing_period_s", "longest tip-sensing period N_s T", "channel.sensing.period_samples",
+           +1, 64, "s", relative=False, integer=True, stages=CHANNEL, start=1.0),
+    Margin("sensing_latency_s", "longest tip-sensing latency l T", "channel.sensing.latency_samples",
+           +1, 64, "s", relative=False, integer=True, stages=CHANNEL),
 )
+# the channel's leaves at their neutral values: a channel margin's rollouts set all of those of
+# its stages, so the channel margins of a controller share two compiled programs
+CHANNEL_NEUTRAL = {"channel.actuator.time_constant_s": 0.0, "channel.actuator.force_limit_N": 0.0,
+                   "channel.sheath.wrap_rad": 0.0, "channel.transmission.half_width_N": 0.0,
+                   "channel.sensing.period_samples": 1, "channel.sensing.latency_samples": 0}
 BY_NAME = {m.name: m for m in MARGINS}
 
 TOP_KEYS = {"description": str, "controllers": list, "experiments": list, "base": dict, "spec": dict,
@@ -94,7 +118,7 @@ def check_limit(margin: "Margin", value, period_s: float) -> float:
     where = f"limits.{margin.name}"
     if margin.integer:
         return schema.integer(where, value, 1, MAX_DELAY_SAMPLES, f"samples of {margin.unit} delay")
-    start = period_s if margin.name == "control_period_s" else 1.0
+    start = period_s if margin.name == "control_period_s" else (1.0 if margin.start is None else margin.start)
     limit = schema.number(where, value, 0, lo_open=True)
     if (limit - start) * margin.direction <= 0:
         raise DefinitionError(f"{where}: must be {'>' if margin.direction > 0 else '<'} {start:g} "

@@ -172,6 +172,8 @@ def _resolve(name: str, source: str, d: dict, quick: bool) -> SweepPlan:
         for c in ctrl_names:
             settings = base.settings(c)
             cfg, params = base.build(c, settings=settings)
+            schema.check_channel_leaves(where, cfg, [leaf for ax in axes_raw if isinstance(ax, dict)
+                                                     for leaf in reading.axis_ids(ax)])
             axes = [axes_mod.parse_axis(f"{where}[{i}]" if "part" not in d else f"{where}.axis[{i}]", ax, params,
                                         part_combine, part_count) for i, ax in enumerate(axes_raw)]
             if quick:

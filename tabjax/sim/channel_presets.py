@@ -38,7 +38,7 @@ HARDWARE = ChannelPreset(
     stages=("actuator", "capstan", "play", "sensing"),
     params=ChannelParams(
         actuator=ActuatorParams(time_constant_s=1e-3, force_limit_N=10.0, rate_limit_N_s=0.0),
-        sheath=CapstanParams(friction_coefficient=0.1, wrap_rad=math.pi, smoothing_rate_rad_s=1e-3),
+        sheath=CapstanParams(friction_coefficient=0.1, wrap_rad=math.pi, smoothing_rate_rad_s=0.05),
         transmission=PlayParams(half_width_N=0.05),
         sensing=SensingParams(period_samples=1, latency_samples=1),
     ),
@@ -52,13 +52,35 @@ IDEAL = ChannelPreset(name="ideal", description="the paper's input: mu applied e
 PRESETS: dict[str, ChannelPreset] = {p.name: p for p in (IDEAL, HARDWARE)}
 
 
+def checked(preset: ChannelPreset) -> ChannelPreset:
+    """``preset`` with its stages' defaults in empty slots; ValueError naming the slot whose
+    parameters are another stage's, or a delay or latency that is not a whole number >= 0."""
+    params = preset.params
+    channel.ordered(preset.stages)  # known names, one stage per kind
+    for name in preset.stages:
+        stage = channel.get(name)
+        slot = getattr(params, stage.kind)
+        if slot is None or (isinstance(slot, tuple) and not slot):
+            params = params._replace(**{stage.kind: stage.params_type()})
+        elif not isinstance(slot, stage.params_type):
+            raise ValueError(f"channel.{stage.kind}: the {name} stage takes {stage.params_type.__name__}, "
+                             f"got {type(slot).__name__}")
+    values = [("actuator.delay_steps", preset.delay_steps)]
+    if "sensing" in preset.stages:
+        values.append(("channel.sensing.latency_samples", params.sensing.latency_samples))
+    for leaf, value in values:
+        if isinstance(value, bool) or not float(value) == round(float(value)) or float(value) < 0:
+            raise ValueError(f"{leaf}: must be a whole number >= 0, got {value!r}")
+    return dataclasses.replace(preset, params=params) if params is not preset.params else preset
+
+
 def resolve(spec) -> ChannelPreset:
     """A ChannelPreset from a preset name, a preset, or a sequence of stage names (defaults for
     their parameters); ValueError naming what is allowed otherwise."""
     if spec is None:
         return IDEAL
     if isinstance(spec, ChannelPreset):
-        return spec
+        return checked(spec)
     if isinstance(spec, str):
         if spec in PRESETS:
             return PRESETS[spec]

@@ -12,6 +12,13 @@ Loops:
 - ``continuous``: a continuous-time controller (the comparators) is integrated together with the
   plant as one ODE, ``substeps`` integrator steps per sample; metrics are sampled every T.
 
+The input channel (``LoopConfig.channel``, :mod:`tabjax.model.channel`, :mod:`tabjax.sim.channel`)
+sits between the command and the plant: the computation delay (a ring buffer), then the
+actuator, the sheath and the transmission, whose memory is advanced after every plant step
+(sampled loops: exactly over the held command) or, for the actuator in continuous loops,
+integrated with the plant; the sensing stage samples and delays what the controller measures.
+With no stage named the loop is the paper's, operation for operation.
+
 Each rollout carries a status (ok, diverged, left_model, nonfinite). A rollout whose state
 leaves the valid range (alpha <= alpha_min or >= alpha_max), whose rate exceeds max_rate or
 whose state is non-finite is flagged at the first sample where that happens and frozen there:
@@ -160,7 +167,7 @@ def _sense(cfg, params, c, y, true_accel, T):
     latency = jnp.clip(jnp.asarray(p.latency_samples).astype(jnp.int32), 0, cfg.max_latency_steps)
     seen = truth[(c.k - latency) % size]
     alpha_m, rate_m = sensors.measure(params.sensor, c.k, seen[0], seen[1], cfg.sensor_noise)
-    spacing = jnp.maximum(jnp.asarray(p.period_samples).astype(jnp.int32), 1).astype(jnp.result_type(T)) * T
+    spacing = jnp.maximum(jnp.round(jnp.asarray(p.period_samples, jnp.result_type(T))), 1.0) * T
     accel_m = jnp.where(params.sensor.accel_measurement == sensors.BACKWARD_DIFFERENCE,
                         jnp.where(c.k > 0, (rate_m - c.sensing.held[1]) / spacing, 0.0), seen[2])
     new = channel_models.sensing.is_sampling_instant(p, c.k)

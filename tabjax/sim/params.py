@@ -54,8 +54,9 @@ class Limits(NamedTuple):
 
 class Actuator(NamedTuple):
     """gain: the plant receives gain * mu while the controller (and its friction estimate) uses
-    mu [dimensionless]; delay_steps: the plant receives the command of delay_steps samples ago
-    (sampled loops; at most LoopConfig.max_delay_steps)."""
+    mu [dimensionless]; delay_steps: the computation delay, the plant receives the command of
+    delay_steps samples ago (at most LoopConfig.max_delay_steps; in continuous loops, a delay > 0
+    holds the law's output at the sample delay_steps periods ago, 0 keeps it continuous)."""
 
     gain: float = 1.0
     delay_steps: int = 0
@@ -89,8 +90,8 @@ class LoopConfig:
 
     n_steps: number of samples (tf / T); substeps: plant steps per sample; record_every: keep
     every n-th sample in the trajectory (0: metrics only; samples 0, n, 2n, ...); unroll: lax.scan unroll factor;
-    max_delay_steps: sampled loops, the length of the actuator delay line (actuator.delay_steps
-    may be up to this); lyapunov: also accumulate the Lyapunov diagnostics of controllers that
+    max_delay_steps: the length of the actuator delay line (actuator.delay_steps may be up to
+    this); lyapunov: also accumulate the Lyapunov diagnostics of controllers that
     expose them (reaching condition, fuzzy residual, the sufficient condition's slack);
     smooth_settling: also accumulate settling_time_smooth_s, a differentiable surrogate of the
     settling time (see tabjax.sim.metrics), for gradient search.

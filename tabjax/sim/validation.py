@@ -102,7 +102,9 @@ def _whole(field: str, value, lo: int, hi=None, hi_name: str = "") -> None:
         return
     v = _values(value)
     if not np.all(np.isfinite(v)) or not np.all(v == np.round(v)) or np.any(v < lo):
-        raise ValueError(f"{field}: must be a whole number >= {lo}, got {v.tolist() if v.size > 1 else v.item():g}")
+        bad = v[~(np.isfinite(v) & (v == np.round(v)) & (v >= lo))]
+        raise ValueError(f"{field}: must be a whole number >= {lo}, got {bad.flat[0]:g}"
+                         + (f" (and {bad.size - 1} more)" if bad.size > 1 else ""))
     if hi is not None and np.any(v > hi):
         raise ValueError(f"{field}: must be <= {hi_name} = {hi}, got {v.max():g}")
 

@@ -38,8 +38,9 @@ from tabjax.sim import experiments
 from tabjax.model import linear
 from tabjax.definitions import reading, schema
 from tabjax.definitions.margins import (  # noqa: F401  (the study's public names)
-    BY_NAME, DEFINITION, MARGINS, PROBE_DEFAULTS, Margin, MarginsPlan, resolve,
+    BY_NAME, CHANNEL_NEUTRAL, DEFINITION, MARGINS, PROBE_DEFAULTS, Margin, MarginsPlan, resolve,
 )
+from tabjax.model import channel as channel_models
 from tabjax.sim import batch
 from tabjax.sim.loop import get_leaf
 
@@ -53,10 +54,12 @@ PERTURBED = ("plant.m", "plant.E", "friction.amplitude", "actuator.gain", "actua
              "timing.control_period_s")
 
 
-def _problem(plan: MarginsPlan, controller: str, settings, tf: float, max_delay: int = 0, lyapunov: bool = False):
+def _problem(plan: MarginsPlan, controller: str, settings, tf: float, max_delay: int = 0, lyapunov: bool = False,
+             stages: tuple = (), max_latency: int = 0):
     structure = experiments.batch_structure(plan.experiments)
-    cfg, params = experiments.build(structure, controller, settings, final_time_s=tf)
-    cfg = dataclasses.replace(cfg, max_delay_steps=max_delay, lyapunov=lyapunov)
+    cfg, params = experiments.build(structure, controller, settings, final_time_s=tf, channel=stages or None)
+    cfg = dataclasses.replace(cfg, max_delay_steps=max_delay, lyapunov=lyapunov,
+                              max_latency_steps=max_latency if "sensing" in stages else 0)
     params = schema.apply_fixed("base.set", params, plan.fixed.get(controller, {}))
     params = params._replace(metrics=params.metrics._replace(reaching_rate_eta=plan.lyapunov["eta"],
                                                              lyapunov_after_s=plan.lyapunov["after_s"]))
@@ -120,7 +123,7 @@ def _batch(plan: MarginsPlan, params, rows, overrides: dict, n_values: int) -> d
     n_exp = len(plan.experiments)
     out = {k: jax.tree_util.tree_map(lambda a: np.tile(a, (n_values,) + (1,) * (np.ndim(a) - 1)), v)
            for k, v in rows.items()}
-    for leaf in PERTURBED:
+    for leaf in PERTURBED + tuple(k for k in overrides if k not in PERTURBED):
         values = overrides.get(leaf)
         if values is None:
             values = np.full(n_values, np.asarray(get_leaf(params, leaf)))
@@ -137,14 +140,21 @@ def _evaluate(plan: MarginsPlan, controller: str, margin: Margin, values: np.nda
     if margin.name == "control_period_s":  # the horizon needs tf / T_min samples; larger T stop at tf
         period = float(np.min(values) if horizon_period is None else min(horizon_period, np.min(values)))
         settings = dataclasses.replace(settings, control_period_s=period, plant_step_s=period)
-    max_delay = int(plan.limits.get("delay_s", BY_NAME["delay_s"].limit)) if margin.integer else 0
+    max_delay = int(plan.limits.get("delay_s", BY_NAME["delay_s"].limit)) if margin.name == "delay_s" else 0
+    max_latency = (int(plan.limits.get("sensing_latency_s", BY_NAME["sensing_latency_s"].limit))
+                   if "sensing" in margin.stages else 0)
     tf = plan.sampled_tf.get(controller, plan.final_time_s) if margin.sampled else plan.final_time_s
-    cfg, params, rows = _problem(plan, controller, settings, tf, max_delay=max_delay)
+    cfg, params, rows = _problem(plan, controller, settings, tf, max_delay=max_delay, stages=margin.stages,
+                                 max_latency=max_latency)
     if margin.name == "control_period_s":
         cfg = dataclasses.replace(cfg, substeps=1)  # the plant step follows each candidate T
     base_value = float(np.asarray(get_leaf(params, margin.leaf), float)) if margin.relative else 1.0
-    m, status, _ = _run(cfg, params, _batch(plan, params, rows, {margin.leaf: np.asarray(values, float) * base_value},
-                                            len(values)))
+    overrides = {margin.leaf: np.asarray(values, float) * base_value}
+    if margin.stages:  # every channel leaf in the rows (neutral but this margin's): one program for all six
+        kinds = {channel_models.get(n).kind for n in margin.stages}
+        neutral = {k: v for k, v in CHANNEL_NEUTRAL.items() if k.split(".")[1] in kinds}
+        overrides = {**{k: np.full(len(values), float(v)) for k, v in neutral.items()}, **overrides}
+    m, status, _ = _run(cfg, params, _batch(plan, params, rows, overrides, len(values)))
     m = {k: np.asarray(v) for k, v in m.items()}
     ok = passes(plan, controller, m, status).reshape(len(values), len(plan.experiments)).all(axis=1)
     return ok, m, np.asarray(status)
@@ -327,8 +337,8 @@ def empirical(plan: MarginsPlan, progress: bool = True) -> dict:
                 continue
             t0 = time.perf_counter()
             limit = float(plan.limits.get(margin.name, margin.limit))
-            start = 0.0 if margin.integer else 1.0
-            period = (plan.sampled.get(c) or plan.settings[c]).control_period_s
+            start = margin.start if margin.start is not None else (0.0 if margin.integer else 1.0)
+            period = ((plan.sampled.get(c) if margin.sampled else None) or plan.settings[c]).control_period_s
             if margin.name == "control_period_s":
                 start = period
             evaluate = _batched_evaluate(plan, c, margin)

@@ -5,7 +5,9 @@
 A tendon pulled through a sheath wrapped by the total angle Theta loses tension by the capstan
 factor exp(-mu_s Theta) while the tip moves the way it pulls (sigma = +1), and gains it by
 exp(+mu_s Theta) while the tip moves back (sigma = -1); tanh smooths the turn at rest over
-v_eps. k is the loop's actuator gain (``actuator.gain``), applied before this stage.
+v_eps (0.05 rad/s = 2.9 deg/s by default, as the Stribeck family's smoothing: the slope of the
+gain in alpha_dot acts as a damping |u| mu_s Theta / v_eps that the integrators must resolve).
+k is the loop's actuator gain (``actuator.gain``), applied before this stage.
 
 Theta(t) [rad] is a schedule: ``wrap_rad`` until ``change_start_s``, then a linear change by
 ``wrap_change_rad`` over ``change_duration_s`` (0: a step), then held: constant (change 0), a ramp
@@ -30,7 +32,7 @@ class CapstanParams(NamedTuple):
     wrap_change_rad: float = 0.0
     change_start_s: float = 0.0
     change_duration_s: float = 0.0
-    smoothing_rate_rad_s: float = 1e-3
+    smoothing_rate_rad_s: float = 0.05
 
 
 def wrap_angle(p: CapstanParams, t):

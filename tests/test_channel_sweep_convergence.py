@@ -1,0 +1,53 @@
+"""The channel sweeps' settings are converged where their stages bite: at a corner of each grid
+and at the hardware preset itself, halving the plant step (the control period is the
+controller's, and with sensing the sensor's: it stays) changes every metric by less than 1 %
+of its value, or by less than a floor on the metric's own scale where the value is near zero
+(stated below), for every controller. Short horizons (2 s: the transient, where the stages act,
+and the settling) in float64, to separate the discretisation from round-off."""
+import dataclasses
+
+import pytest
+
+import tabjax as tj
+from tabjax.definitions import sweep as sweepdef
+
+REL = 0.01
+# floors: 1e-3 deg for angles (0.3 % of the 0.3 deg settling band), 1e-3 s for times (a tenth
+# of the finest control period's 10 samples), 1e-3 of the step's N for forces, and for the
+# integrals their value at 1e-3 deg of error over the horizon
+FLOORS = {"final_error_deg": 1e-3, "overshoot_deg": 1e-3, "max_error_after_3s_deg": 1e-3, "settling_time_s": 1e-3,
+          "max_tde_error": 1e-3, "max_abs_u": 1e-3, "tv_u": 1e-2, "effort": 1e-4, "iae": 2e-3, "ise": 1e-5, "itae": 2e-3}
+HORIZON_S = 2.0
+
+CORNERS = {
+    "transmission_grid": {"channel.transmission.half_width_N": 0.3, "channel.sheath.wrap_rad": 12.566370614359172},
+    "actuator_grid": {"channel.actuator.time_constant_s": 1e-3, "channel.actuator.force_limit_N": 2.0},
+    "sensing_grid": {"channel.sensing.period_samples": 2, "channel.sensing.latency_samples": 1},
+    "hardware_monte_carlo": {},   # the preset's values
+}
+
+
+def _metrics(job, settings, point):
+    cfg, p = tj.build("tracking_step", job.controller, settings, final_time_s=HORIZON_S, channel=job.cfg.channel)
+    # the job's fixed leaves and the preset's values (the Monte Carlo's mixture at its base family,
+    # the sinusoid), at this horizon
+    p = job.params._replace(timing=p.timing)
+    cfg = dataclasses.replace(cfg, friction=job.cfg.friction, max_delay_steps=job.cfg.max_delay_steps,
+                              max_latency_steps=job.cfg.max_latency_steps)
+    for leaf, value in point.items():
+        p = tj.set_leaf(p, leaf, value)
+    result = tj.simulate(cfg, p)
+    return int(result.status), {k: float(v) for k, v in result.metrics.items()}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sweep", list(CORNERS))
+@pytest.mark.parametrize("controller", ["afsmc", "pid", "smpi", "lqr"])
+def test_channel_sweep_corner_is_converged_in_the_plant_step(sweep, controller):
+    job = next(j for j in sweepdef.resolve(sweep).jobs if j.controller == controller)
+    base = tj.Settings(**{**job.settings, "dtype": "float64"})
+    half = dataclasses.replace(base, plant_step_s=base.plant_step_s / 2)
+    (status0, coarse), (status1, fine) = (_metrics(job, s, CORNERS[sweep]) for s in (base, half))
+    assert status0 == status1
+    for name, v in fine.items():
+        assert abs(coarse[name] - v) <= max(REL * abs(v), FLOORS[name]), (name, coarse[name], v)
