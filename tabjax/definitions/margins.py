@@ -33,6 +33,7 @@ class Margin:
     sampled: bool = False   # needs the sampled form of continuous-time laws
     stages: tuple = ()      # the input-channel stages it needs on (tabjax.model.channel)
     start: float = None     # where the search starts (None: 1 for ratios, 0 for integers)
+    fine_step: bool = False  # runs at the controller's [channel] plant step
 
 
 FORCE_PATH = ("actuator", "capstan", "play")
@@ -56,13 +57,13 @@ MARGINS = (
     Margin("wrap_angle_rad", "largest sheath wrap angle (capstan, mu_s = 0.1)", "channel.sheath.wrap_rad",
            +1, 4 * math.pi, "rad", relative=False, stages=FORCE_PATH, start=0.0),
     Margin("actuator_time_constant_s", "largest actuator time constant tau_a", "channel.actuator.time_constant_s",
-           +1, 1.0, "s", relative=False, stages=FORCE_PATH, start=1e-7),
+           +1, 1.0, "s", relative=False, stages=FORCE_PATH, start=1e-7, fine_step=True),
     Margin("force_limit_N", "smallest actuator force limit u_max", "channel.actuator.force_limit_N",
-           -1, 1e-2, "N", relative=False, stages=FORCE_PATH, start=1e3),
+           -1, 1e-2, "N", relative=False, stages=FORCE_PATH, start=1e3, fine_step=True),
     Margin("sensing_period_s", "longest tip-sensing period N_s T", "channel.sensing.period_samples",
-           +1, 64, "s", relative=False, integer=True, stages=CHANNEL, start=1.0),
+           +1, 64, "s", relative=False, integer=True, stages=CHANNEL, start=1.0, fine_step=True),
     Margin("sensing_latency_s", "longest tip-sensing latency l T", "channel.sensing.latency_samples",
-           +1, 64, "s", relative=False, integer=True, stages=CHANNEL),
+           +1, 64, "s", relative=False, integer=True, stages=CHANNEL, fine_step=True),
 )
 # the channel's leaves at their neutral values: a channel margin's rollouts set all of those of
 # its stages, so the channel margins of a controller share two compiled programs
@@ -72,7 +73,7 @@ CHANNEL_NEUTRAL = {"channel.actuator.time_constant_s": 0.0, "channel.actuator.fo
 BY_NAME = {m.name: m for m in MARGINS}
 
 TOP_KEYS = {"description": str, "controllers": list, "experiments": list, "base": dict, "spec": dict,
-            "search": dict, "sampled": dict, "limits": dict, "lyapunov": dict, "margins": list, "check": dict,
+            "search": dict, "sampled": dict, "channel": dict, "limits": dict, "lyapunov": dict, "margins": list, "check": dict,
             "quick": dict}
 QUICK_DEFAULTS = {"rounds": 1, "final_time_s": 0.0, "probe_step": 0.1}  # final_time_s 0: keep the horizon
 # [base] keys of the sweeps that margins does not take: the experiments are a list of their own,
@@ -89,6 +90,10 @@ LYAP_KEYS = {"eta": (int, float), "after_s": (int, float)}
 # the sampled form of a continuous-time comparator: its period, plant step, integrator and horizon
 SAMPLED_KEYS = {k: schema.SETTINGS_KEYS[k] for k in ("control_period_s", "plant_step_s", "integrator")}
 SAMPLED_KEYS["final_time_s"] = (int, float)
+# the input-channel margins of a controller: a plant step of their own for the actuator and
+# sensing margins (stiff loops through the actuator's lag and limits need a finer one than the
+# paper's) and a horizon for all of them
+CHANNEL_KEYS = {"plant_step_s": (int, float), "final_time_s": (int, float)}
 MAX_ROUNDS = 100          # refinement rounds: past ~60 a float64 bracket cannot shrink
 MAX_DELAY_SAMPLES = 10**5  # the delay margin's search limit [samples]: a buffer of that many per rollout
 
@@ -150,6 +155,8 @@ class MarginsPlan:
     quick: bool
     probe_span: float = PROBE_DEFAULTS["probe_span"]   # probe up to span x the first failure (1: no probe)
     probe_step: float = PROBE_DEFAULTS["probe_step"]   # relative spacing of the probe's lattice
+    channel_settings: dict = dataclasses.field(default_factory=dict)  # controller -> Settings of its channel margins
+    channel_tf: dict = dataclasses.field(default_factory=dict)        # controller -> their horizon [s]
 
 
 def resolve(path: Path = DEFINITION, *, quick: bool = False, overrides=()) -> MarginsPlan:
@@ -230,6 +237,21 @@ def _resolve(source, d, quick) -> MarginsPlan:
         schema.check_steps(f"base.settings.{c}", tf, settings[c])
         schema.apply_fixed("base.set", experiments.build(experiments.batch_structure(exps), c, settings[c],
                                                          final_time_s=tf)[1], fixed[c])
+    channel_settings, channel_tf = {}, {}
+    for key in d.get("channel", {}):
+        choice("channel", key, list(controllers.CONTROLLERS))
+    for c in ctrls:
+        table = d.get("channel", {}).get(c, {})
+        check_keys(f"channel.{c}", table, CHANNEL_KEYS)
+        step = schema.positive(f"channel.{c}.plant_step_s", table.get("plant_step_s", settings[c].plant_step_s))
+        try:
+            experiments.substeps_for(settings[c].control_period_s, step)
+        except ValueError as exc:
+            raise DefinitionError(f"channel.{c}.{exc}") from None
+        channel_settings[c] = dataclasses.replace(settings[c], plant_step_s=step)
+        if "final_time_s" in table:
+            channel_tf[c] = min(schema.positive(f"channel.{c}.final_time_s", table["final_time_s"]), tf)
+        schema.check_steps(f"channel.{c}", channel_tf.get(c, tf), channel_settings[c])
     limits = dict(d.get("limits", {}))
     for key, value in limits.items():
         choice("limits", key, list(BY_NAME))
@@ -245,4 +267,5 @@ def _resolve(source, d, quick) -> MarginsPlan:
         schema.number("check.tolerance", check["tolerance"], 0, 1)
     return MarginsPlan(d, source, ctrls, exps, tf, dtype, specs, points, rounds, settings, sampled, sampled_tf, fixed, limits,
                 {"eta": float(lyap.get("eta", 0.01)), "after_s": float(lyap.get("after_s", 1.0))},
-                [BY_NAME[n] for n in names], float(check.get("tolerance", 0.1)), quick, probe_span, probe_step)
+                [BY_NAME[n] for n in names], float(check.get("tolerance", 0.1)), quick, probe_span, probe_step,
+                channel_settings, channel_tf)

@@ -39,9 +39,9 @@ def has_sensing(cfg) -> bool:
     return any(channel_models.get(n).kind == "sensing" for n in cfg.channel)
 
 
-def context(t, flow, elapsed) -> StageContext:
+def context(t, flow, elapsed, linearized: bool = False) -> StageContext:
     """The context of a stage at time t [s] on the plant state ``flow``."""
-    return StageContext(t, flow.alpha, flow.alpha_dot, elapsed)
+    return StageContext(t, flow.alpha, flow.alpha_dot, elapsed, linearized)
 
 
 def _stage_params(params, kind):

@@ -128,6 +128,19 @@ def solve_small(a, b):
     return jnp.stack([lu_solve_small(factors, b[:, j]) for j in range(b.shape[1])], axis=1)
 
 
+class Linearized(NamedTuple):
+    """A right-hand side ``f`` with the function ``linearized`` whose Jacobian the implicit
+    integrators use in place of f's (a W-method): the same values, and slopes that keep a stiff
+    coupling in the matrix where f's piecewise parts (a saturation, a backlash band) have slope 0
+    at the step's start but not within the step. Called, it is f."""
+
+    f: Callable
+    linearized: Callable
+
+    def __call__(self, t, y):
+        return self.f(t, y)
+
+
 def value_and_jacobians(f, t, y):
     """(leaves of y, their tree, f(t, y), df/dy, df/dt) as lists of scalars (J[i][j] = df_i / dy_j),
     from one linearisation in (y, t) and one tangent evaluation per column, each materialized.
@@ -139,6 +152,7 @@ def value_and_jacobians(f, t, y):
     if any(jnp.ndim(x) for x in leaves):
         raise ValueError("implicit integrators: every state leaf must be a scalar per rollout")
     n = len(leaves)
+    f = getattr(f, "linearized", f)
     g = lambda tt, *ys: jax.tree_util.tree_leaves(f(tt, jax.tree_util.tree_unflatten(treedef, list(ys))))
     value, tangent = jax.linearize(g, t, *leaves)
     zero = [jnp.zeros_like(x) for x in leaves]

@@ -221,11 +221,12 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
                                      c.channel)
 
                 def f(mem, t_step):
-                    def rhs(tt, z):
-                        u = channel.apply(force_path, params, mem, command, channel.context(tt, z, tt - t_step))
+                    def rhs(tt, z, linearized=False):
+                        ctx = channel.context(tt, z, tt - t_step, linearized)
+                        u = channel.apply(force_path, params, mem, command, ctx)
                         a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, u, friction(z.extra, tt, z.alpha, z.alpha_dot))
                         return Flow(z.alpha_dot, a, fmodel.rate(params.friction, z.extra, tt, z.alpha, z.alpha_dot))
-                    return rhs
+                    return integrators.Linearized(rhs, functools.partial(rhs, linearized=True))
 
                 def commit(mem, t_step, t_end, z):
                     return channel.advance(force_path, params, mem, command, channel.context(t_end, z, t_end - t_step))
@@ -275,11 +276,11 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
                 return channel.join(force_path, z.extra[2], mem) if integrated else mem
 
             def f(mem, t_step):
-                def rhs(tt, z):
+                def rhs(tt, z, linearized=False):
                     command, m, r, fs, cs = command_at(tt, z)
                     if force_path.stages:
                         states = stage_states(mem, z)
-                        ctx = channel.context(tt, z, 0.0 * tt)
+                        ctx = channel.context(tt, z, 0.0 * tt, linearized)
                         u = channel.apply(force_path, params, states, command, ctx)
                     else:
                         u = params.actuator.gain * command
@@ -289,7 +290,7 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
                     if integrated:
                         extra = extra + (channel.rates(force_path, params, states, command, ctx),)
                     return Flow(z.alpha_dot, a, extra)
-                return rhs
+                return integrators.Linearized(rhs, functools.partial(rhs, linearized=True)) if force_path.stages else rhs
 
             def commit(mem, t_step, t_end, z):
                 command = command_at(t_end, z)[0]

@@ -137,6 +137,8 @@ def _evaluate(plan: MarginsPlan, controller: str, margin: Margin, values: np.nda
     (:func:`decisions` of the metrics and status: what decided each). On the control-period axis
     every candidate runs the step count of ``horizon_period`` (default: the smallest candidate)."""
     settings = plan.sampled.get(controller) if margin.sampled else plan.settings[controller]
+    if margin.fine_step:
+        settings = plan.channel_settings.get(controller, settings)
     if margin.name == "control_period_s":  # the horizon needs tf / T_min samples; larger T stop at tf
         period = float(np.min(values) if horizon_period is None else min(horizon_period, np.min(values)))
         settings = dataclasses.replace(settings, control_period_s=period, plant_step_s=period)
@@ -144,6 +146,8 @@ def _evaluate(plan: MarginsPlan, controller: str, margin: Margin, values: np.nda
     max_latency = (int(plan.limits.get("sensing_latency_s", BY_NAME["sensing_latency_s"].limit))
                    if "sensing" in margin.stages else 0)
     tf = plan.sampled_tf.get(controller, plan.final_time_s) if margin.sampled else plan.final_time_s
+    if margin.stages:
+        tf = plan.channel_tf.get(controller, tf)
     cfg, params, rows = _problem(plan, controller, settings, tf, max_delay=max_delay, stages=margin.stages,
                                  max_latency=max_latency)
     if margin.name == "control_period_s":

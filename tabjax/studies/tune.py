@@ -321,6 +321,8 @@ def report_markdown(problem, gains_table, evaluations, timing, budget_sets, wall
              f" (+ penalties, see tabjax/tune.py). Training set {len(next(iter(problem.train_coords.values())))} "
              f"rollouts (seed {problem.seed}); held-out set {evaluations['initial']['count']} rollouts (another seed). "
              f"Random search: {budget_sets} gain sets on the training set (the gradient run's rollout budget).",
+             "", f"Training set over {', '.join(f'`{c}`' for c in problem.train_coords) or 'no axis'}; held-out set over "
+             f"{', '.join(f'`{c}`' for c in problem.heldout_coords) or 'no axis'}.",
              "", "## Held-out results (mean [95 % CI], p95, CVaR95 over the ok rollouts)", "",
              f"| gains | objective | success | {metric} mean [95 % CI] | {metric} p95 | {metric} CVaR95 | settling [s] | overshoot [deg] |",
              "|---|---|---|---|---|---|---|---|"]

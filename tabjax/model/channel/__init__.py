@@ -42,12 +42,16 @@ FORCE_KINDS = ("actuator", "sheath", "transmission")
 
 class StageContext(NamedTuple):
     """Where a stage is evaluated: t [s], alpha [rad], alpha_dot [rad/s], and ``elapsed`` [s],
-    the time since the stage's state was last advanced (0 in continuous loops)."""
+    the time since the stage's state was last advanced (0 in continuous loops). ``linearized``
+    (a Python bool) is True where an implicit integrator takes its Jacobian: a piecewise stage
+    may then return its value with the slope of its active branch replaced by the one beyond
+    its kink (:func:`slope_one`), so that a stiff loop through it stays in the matrix."""
 
     t: Any
     alpha: Any
     alpha_dot: Any
     elapsed: Any
+    linearized: bool = False
 
 
 class ChannelStage(NamedTuple):
@@ -74,6 +78,14 @@ class ChannelParams(NamedTuple):
     sheath: Any = None
     transmission: Any = ()
     sensing: Any = None
+
+
+def slope_one(value, u):
+    """``value`` with the derivative of ``u`` (slope 1 in the input): for the Jacobian of an
+    implicit integrator through a stage whose slope is 0 on a branch (saturated, inside the band)."""
+    import jax
+
+    return u + jax.lax.stop_gradient(value - u)
 
 
 def _discover() -> dict[str, ChannelStage]:

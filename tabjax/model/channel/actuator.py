@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from tabjax.model.channel import ChannelStage
+from tabjax.model.channel import ChannelStage, slope_one
 
 
 class ActuatorParams(NamedTuple):
@@ -70,8 +70,10 @@ def init(p: ActuatorParams, u) -> ActuatorState:
 
 
 def output(p: ActuatorParams, state: ActuatorState, command, ctx):
-    """u [N] after ctx.elapsed under the held command."""
-    return lagged(p, state.u, saturate(p, command), ctx.elapsed)
+    """u [N] after ctx.elapsed under the held command (for an implicit integrator's Jacobian, the
+    saturation with slope 1 beyond the limit too)."""
+    target = saturate(p, command)
+    return lagged(p, state.u, slope_one(target, command) if ctx.linearized else target, ctx.elapsed)
 
 
 def advance(p: ActuatorParams, state: ActuatorState, command, ctx) -> ActuatorState:
@@ -83,7 +85,8 @@ def rate(p: ActuatorParams, state: ActuatorState, command, ctx) -> ActuatorState
     """u_dot [N/s] = clip((sat(mu_c) - u) / tau, -r, r); 0 without a lag (u is then sat(mu_c))."""
     tau, r = p.time_constant_s, p.rate_limit_N_s
     has_lag = tau > 0
-    u_dot = (saturate(p, command) - state.u) / _safe(tau, has_lag)
+    target = saturate(p, command)
+    u_dot = ((slope_one(target, command) if ctx.linearized else target) - state.u) / _safe(tau, has_lag)
     u_dot = jnp.where(r > 0, jnp.clip(u_dot, -r, r), u_dot)
     return ActuatorState(jnp.where(has_lag, u_dot, 0.0))
 

@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from tabjax.model.channel import ChannelStage
+from tabjax.model.channel import ChannelStage, slope_one
 
 
 class PlayParams(NamedTuple):
@@ -40,8 +40,9 @@ def init(p: PlayParams, u) -> PlayState:
 
 
 def output(p: PlayParams, state: PlayState, u, ctx):
-    """mu_p [N]."""
-    return play(u, state.mu_p, p.half_width_N)
+    """mu_p [N] (for an implicit integrator's Jacobian, with slope 1 inside the band too)."""
+    value = play(u, state.mu_p, p.half_width_N)
+    return slope_one(value, u) if ctx.linearized else value
 
 
 def advance(p: PlayParams, state: PlayState, u, ctx) -> PlayState:
