@@ -1,6 +1,7 @@
 """An independent float64 NumPy reference of the sampled AFSMC loop with the input channel
-(SPEC section 9). It imports nothing of tabjax: the AFSMC loop is copied from
-tests/numpy_reference.py (``afsmc_rollout``) and the channel is written from the specification.
+(SPEC section 9). It imports nothing of tabjax: the plant and the fuzzy basis are those of
+tests/numpy_reference.py, the AFSMC loop follows its ``afsmc_rollout``, and the channel is written
+from the specification.
 
 The loop at sample k (t_k = k T), in the order the plant sees it:
 
@@ -30,34 +31,7 @@ import math
 
 import numpy as np
 
-DEG = math.pi / 180.0
-M_KG, E_PA, D_M, L_M = 0.01, 500.0, 0.003, 0.15
-K_G = 5 * math.pi * E_PA * D_M**4 / (64 * L_M)
-
-
-def inertia(alpha):
-    return M_KG * L_M**2 / (3 * alpha**2)
-
-
-def coriolis(alpha, rate):
-    return -M_KG * L_M**2 * rate / (3 * alpha**3)
-
-
-def accel(alpha, rate, mu, friction):
-    return (mu - friction - coriolis(alpha, rate) * rate - K_G * alpha) / inertia(alpha)
-
-
-ALPHA_CENTRES = np.array([5 * (9 - math.pi) / 2, 5 * (18 - math.pi) / 4, 22.5, 5 * (18 + math.pi) / 4, 5 * (9 + math.pi) / 2])
-RATE_CENTRES = np.array([5 * math.pi / 3, 5 * math.pi / 6, 0.0, -5 * math.pi / 6, -5 * math.pi / 3])
-
-
-def fuzzy_basis(alpha_deg, rate_deg_s, sigma1=1.39, sigma2=0.93):
-    """25 normalised rule strengths, shape (5, 5), by explicit log-sum-exp over all 25 products."""
-    log_products = (-(alpha_deg - ALPHA_CENTRES)[:, None] ** 2 / (2 * sigma1**2)
-                    - (rate_deg_s - RATE_CENTRES)[None, :] ** 2 / (2 * sigma2**2))
-    top = log_products.max()
-    w = np.exp(log_products - top)
-    return w / w.sum()
+from numpy_reference import DEG, K_G, accel, coriolis, fuzzy_basis, inertia  # noqa: F401  (the same plant and basis)
 
 
 def saturate(x, u_max):

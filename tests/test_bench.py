@@ -115,6 +115,13 @@ def test_quick_benchmark_writes_its_records(tmp_path):
     sweep = data["sweep_compile"]["friction_grid"]
     assert _positive(sweep["compile_s"]) and sweep["programs"] >= 1
     assert all(_positive(v) for v in sweep["per_program_s"].values()) and len(sweep["per_program_s"]) == sweep["programs"]
+    # the input channel's cost: measured rates, each stage's relative to every stage off
+    channel = data["channel"]
+    assert [r["channel"] for r in channel] == ["off", "actuator", "play", "hardware"]
+    off = channel[0]["rollout_steps_per_s"]
+    for r in channel:
+        assert _positive(r["rollout_steps_per_s"]) and r["controller"] == "afsmc", r
+        assert math.isclose(r["relative_to_off"], r["rollout_steps_per_s"] / off, rel_tol=1e-12), r
     # the printed table has one row per ratio
     lines = proc.stdout.splitlines()
     assert lines[0].split() == ["controller", "dtype", "batch", "tabjax", "numpy", "ratio"]

@@ -26,8 +26,8 @@ def test_channel_sweeps_resolve_with_their_stages_and_sizes():
         for job in plan.jobs:
             assert job.cfg.channel == stages, (name, job.controller)
     sizes = {name: {j.controller: j.size for j in sweepdef.resolve(name).jobs} for name in CHANNEL_SWEEPS}
-    assert set(sizes["transmission_grid"].values()) == {256}
-    assert set(sizes["actuator_grid"].values()) == {144}
+    assert set(sizes["transmission_grid"].values()) == {144}
+    assert set(sizes["actuator_grid"].values()) == {100}
     assert set(sizes["sensing_grid"].values()) == {64}
     assert min(sizes["hardware_monte_carlo"].values()) >= 4096
 

@@ -10,9 +10,11 @@ channel.
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 from tabjax.model import channel as channel_models
 from tabjax.model.channel import StageContext
@@ -54,32 +56,39 @@ def apply(p: Path, params, states: tuple, command, ctx):
     return chain(p, params, states, command, ctx)[0]
 
 
-def chain(p: Path, params, states: tuple, command, ctx):
-    """(force [N], the inputs of each stage) with the actuator gain where it belongs."""
+def _walk(p: Path, params, command, stage_input):
+    """Run the stages in order on ``command``: ``stage_input(i, kind, stage, u)`` sees each
+    stage's input u (the actuator gain applied after the actuator) and returns its output."""
     gain = params.actuator.gain
-    if not p.stages:
-        return gain * command, ()
-    u, inputs, gained = command, [], False
-    for (kind, stage), state in zip(p.stages, states):
+    u, gained = command, False
+    for i, (kind, stage) in enumerate(p.stages):
         if kind != "actuator" and not gained:
             u, gained = gain * u, True
+        u = stage_input(i, kind, stage, u)
+    return u if gained else gain * u
+
+
+def chain(p: Path, params, states: tuple, command, ctx):
+    """(force [N], the inputs of each stage) with the actuator gain where it belongs."""
+    inputs = []
+
+    def through(i, kind, stage, u):
         inputs.append(u)
-        u = stage.output(_stage_params(params, kind), state, u, ctx)
-    if not gained:
-        u = gain * u
-    return u, tuple(inputs)
+        return stage.output(_stage_params(params, kind), states[i], u, ctx)
+
+    return _walk(p, params, command, through), tuple(inputs)
 
 
 def init(p: Path, params, command, ctx) -> tuple:
     """Each stage's state at t = 0 for the first command (each stage given its first input)."""
-    states, u, gained = [], command, False
-    for kind, stage in p.stages:
-        if kind != "actuator" and not gained:
-            u, gained = params.actuator.gain * u, True
-        sp = _stage_params(params, kind)
-        state = stage.init(sp, u)
-        states.append(state)
-        u = stage.output(sp, state, u, ctx._replace(elapsed=jnp.zeros_like(ctx.elapsed)))
+    states = []
+    at_rest = ctx._replace(elapsed=jnp.zeros_like(ctx.elapsed))
+
+    def start(i, kind, stage, u):
+        states.append(stage.init(_stage_params(params, kind), u))
+        return stage.output(_stage_params(params, kind), states[-1], u, at_rest)
+
+    _walk(p, params, command, start)
     return tuple(states)
 
 
@@ -110,14 +119,9 @@ def join(p: Path, integrated: tuple, memory: tuple) -> tuple:
     return tuple(a if i else b for a, b, i in zip(integrated, memory, p.integrated))
 
 
-
 def lines_for(cfg, params):
     """``cfg`` with delay and latency lines long enough for the values in ``params`` (concrete
     arrays: a batch's largest delay_steps and latency_samples); never shorter than they were."""
-    import dataclasses
-
-    import numpy as np
-
     updates = {}
     delay = np.max(np.asarray(params.actuator.delay_steps, float), initial=0.0)
     if delay > cfg.max_delay_steps:
