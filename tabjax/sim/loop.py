@@ -34,9 +34,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from tabjax.model import channel as channel_models
 from tabjax.model import controllers, frictions, plant, references, sensors
-from tabjax.model.channel import sensing as _sensing_stage  # noqa: F401  (channel_models.sensing)
+from tabjax.model.channel.sensing import is_sampling_instant
 from tabjax.sim import channel, integrators, metrics, runtime
 from tabjax.model.controllers import Measurement
 from tabjax.model.arrays import materialize
@@ -170,7 +169,7 @@ def _sense(cfg, params, c, y, true_accel, T):
     spacing = jnp.maximum(jnp.round(jnp.asarray(p.period_samples, jnp.result_type(T))), 1.0) * T
     accel_m = jnp.where(params.sensor.accel_measurement == sensors.BACKWARD_DIFFERENCE,
                         jnp.where(c.k > 0, (rate_m - c.sensing.held[1]) / spacing, 0.0), seen[2])
-    new = channel_models.sensing.is_sampling_instant(p, c.k)
+    new = is_sampling_instant(p, c.k)
     held = jnp.where(new, jnp.stack([alpha_m, rate_m, accel_m]), c.sensing.held)
     return held, _Sensing(truth, held)
 
