@@ -67,6 +67,7 @@ def test_nested_vmap_over_two_leaves():
     np.testing.assert_allclose(float(grid[2, 1]), float(run(2.0, 0.012)), rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_blocked_batches_equal_one_vmap_and_do_not_recompile():
     # 10 rows in blocks of 4 (two blocks and a remainder of 2) against one vmap over all 10
     cfg, p = _short()

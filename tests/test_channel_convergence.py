@@ -79,6 +79,7 @@ CASES = [pytest.param(c, t, marks=[pytest.mark.slow] if t == "bouc_wen" else [],
          for c in LOOPS for t in TRANSMISSIONS]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("controller,transmission", CASES)
 def test_halving_the_step_with_the_channel_on_changes_no_metric(controller, transmission):
     settings, tau, limit = LOOPS[controller]

@@ -98,6 +98,7 @@ def _assert_matches_central_differences(plain, x0, leaf, derivative, rel_step):
 ACTUATOR_LEAVES = ["channel.actuator.time_constant_s", "channel.actuator.force_limit_N"]
 
 
+@pytest.mark.slow
 def test_actuator_lag_and_binding_saturation_match_central_differences():
     # tau = 2e-5 s (two control periods: lag on, the loop stays smooth); u_max = 3 N binds (the
     # command asks up to 4.6 N on this step, and winds up to ~100 N while clipped)
@@ -115,6 +116,7 @@ def test_actuator_lag_and_binding_saturation_match_central_differences():
                                         jac["channel.actuator.force_limit_N"], 1e-3)
 
 
+@pytest.mark.slow
 def test_force_limit_that_never_binds_has_zero_gradient():
     # u_max = 20 N: the command peaks at 8 N, so no sample is clipped
     values, (status, peak), jac, plain, x0 = _reverse(
@@ -131,6 +133,7 @@ def test_force_limit_that_never_binds_has_zero_gradient():
 
 # ----------------------------------------------------------------------------- sheath, transmission
 
+@pytest.mark.slow
 def test_capstan_gain_matches_central_differences():
     # mu_s = 0.1, Theta = pi (the defaults): exp(-mu_s Theta sigma) is smooth in both, and sigma's
     # turn (tanh(alpha_dot / v_eps)) does not move with them; a 1 % step keeps the round-off at ~5e-6
@@ -143,6 +146,7 @@ def test_capstan_gain_matches_central_differences():
     np.testing.assert_allclose(float(x0[leaves[0]]) * jac[leaves[0]], float(x0[leaves[1]]) * jac[leaves[1]], rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_play_half_width_matches_central_differences_away_from_kinks():
     # w = 0.02 N: every sample at which the band switches between held and pushed as w moves is a
     # kink. At w = 0.05 N one lies 0.1 % to 0.3 % away (steps of 0.3 % to 3 % are 1 % to 5 % off);
@@ -155,6 +159,7 @@ def test_play_half_width_matches_central_differences_away_from_kinks():
                                         jac["channel.transmission.half_width_N"], 1e-2)
 
 
+@pytest.mark.slow
 def test_backlash_like_hysteresis_matches_central_differences():
     # a_h = 10 /N, c_h = 1, b_h = 0.7 (c_h > b_h > 0): the closed form is smooth in all three on
     # each monotone step. Steps of 0.3 %: at 3 % the curvature in c_h shows (2e-3 off), at 0.01 %
@@ -182,6 +187,7 @@ def test_bouc_wen_matches_central_differences_by_forward_mode():
     _assert_matches_central_differences(plain, x0, "channel.transmission.beta", np.asarray(jac["channel.transmission.beta"]), 3e-3)
 
 
+@pytest.mark.slow
 def test_directional_derivative_through_the_whole_force_path_by_jvp():
     # actuator (lag tau = 5e-6 s, u_max = 20 N: not binding) -> gain -> capstan -> play (w = 0.05 N):
     # the chain rule through every stage at once, along one direction of relative changes

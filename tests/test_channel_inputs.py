@@ -385,6 +385,7 @@ def test_simulate_batch_refuses_a_batch_of_fractional_latencies():
 
 # ----------------------------------------------------------------------------- failing stages
 
+@pytest.mark.slow
 def test_a_stage_that_breaks_one_rollout_is_flagged_and_harms_no_other():
     """Two Bouc-Wen transmissions that throw the tip out among three normal ones: a purely
     hysteretic one (alpha_bw = 0) with A = 1e6, whose z jumps to its bound A / (beta + gamma) =

@@ -1,6 +1,11 @@
 """The paper's claims that reproduce under the documented conventions (docs/model.md) are asserted; claims.md states the
 others with numbers."""
+import pytest
+
 from tabjax.report import claims
+
+# every test here reads the paper's full run (the session's paper_results: 20 s to compute)
+pytestmark = pytest.mark.slow
 
 
 def test_claims_1_2_5_reproduce(paper_results):

@@ -37,6 +37,7 @@ def reference(tmp_path_factory):
     return path, files(tmp / "out")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("error", [errno.ENOSPC, errno.EROFS, errno.EACCES])
 def test_os_errors_on_output_are_one_line_exit_2_and_nothing_partial(tmp_path, monkeypatch, capsys, reference, error):
     path, expected = reference
@@ -118,6 +119,7 @@ def test_a_corrupt_state_file_is_discarded_with_its_chunks(tmp_path, monkeypatch
     assert files(out) == expected and json.loads((out / "manifest.json").read_text())["chunks_reused"] == 0
 
 
+@pytest.mark.slow
 def test_one_run_per_output_directory(tmp_path, capsys, reference):
     path, expected = reference
     out = tmp_path / "out"

@@ -439,6 +439,7 @@ def _shipped(kind):
     return st.sampled_from(sorted(SHIPPED[kind])).map(lambda name: SHIPPED[kind][name])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind,cases", [("sweep", 500), ("tune", 300), ("worst", 300), ("margins", 300)])
 def test_mutated_shipped_files(kind, cases):
     @settings(FUZZ, max_examples=cases)

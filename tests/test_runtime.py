@@ -28,6 +28,7 @@ print(json.dumps({"iae": float(one.metrics["iae"]), "dtype": str(one.metrics["ia
 """
 
 
+@pytest.mark.slow
 def test_float64_rollouts_work_without_global_configuration():
     proc = subprocess.run([sys.executable, "-c", FLOAT64_IN_32_BIT_MODE], capture_output=True, text=True,
                           cwd=ROOT, timeout=300)
@@ -62,6 +63,7 @@ def _tabjax(*args):
     return subprocess.run([sys.executable, "-m", "tabjax", *args], capture_output=True, text=True, cwd=ROOT, timeout=300)
 
 
+@pytest.mark.slow
 def test_console_script_is_the_cli_main():
     scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
     assert scripts == {"tabjax": "tabjax.cli:main"}

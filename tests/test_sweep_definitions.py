@@ -131,6 +131,7 @@ def test_cli_bad_input_exit_2_one_line_nothing_written(tmp_path):
     assert proc.returncode == 2 and "not a directory" in proc.stderr and blocker.read_text() == "keep"
 
 
+@pytest.mark.slow
 def test_cli_list_and_help():
     proc = run_cli("--list")
     assert proc.returncode == 0

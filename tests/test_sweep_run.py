@@ -26,6 +26,7 @@ def _run(path, out, **kw):
     return sweep.run(plan, Path(out), chunk=kw.get("chunk", 512), progress=False), plan
 
 
+@pytest.mark.slow
 def test_output_schema(tmp_path):
     info, plan = _run(write(tmp_path), tmp_path / "out")
     out = tmp_path / "out"

@@ -107,6 +107,7 @@ def test_gradient_matches_central_differences_for_a_comparator(tmp_path):
     _fd_check(problem, rel_tol=1e-4)
 
 
+@pytest.mark.slow
 def test_forward_and_reverse_mode_give_the_same_value_and_gradient(tmp_path):
     path = str(small(tmp_path))
     out = {}
@@ -123,6 +124,7 @@ def test_forward_and_reverse_mode_give_the_same_value_and_gradient(tmp_path):
         np.testing.assert_allclose(np.asarray(g_f[leaf]), np.asarray(g_r[leaf]), rtol=1e-8, err_msg=leaf)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["forward", "reverse"])
 def test_gradients_are_finite_when_training_members_diverge(tmp_path, mode):
     # true mass down to 0.2 x nominal: the time-delay estimate is unstable (needs m / m_nom > 1/2)
@@ -134,6 +136,7 @@ def test_gradients_are_finite_when_training_members_diverge(tmp_path, mode):
     assert all(np.all(np.isfinite(np.asarray(g))) for g in grads.values()), grads
 
 
+@pytest.mark.slow
 def test_loss_decreases_and_refined_gains_beat_the_initial_on_heldout(tmp_path):
     problem = tune.resolve("afsmc", quick=True, steps=4)
     result = tune.run(problem, tmp_path / "out", progress=False)

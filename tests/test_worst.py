@@ -273,6 +273,7 @@ def test_cli_list_help_and_bad_input(tmp_path):
     assert _results_snapshot() == before
 
 
+@pytest.mark.slow
 def test_smooth_settling_surrogate_matches_its_formula_and_tracks_the_settling_time():
     import dataclasses
 
