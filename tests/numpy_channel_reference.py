@@ -1,5 +1,5 @@
 """An independent float64 NumPy reference of the sampled AFSMC loop with the input channel
-(SPEC section 9). It imports nothing of tabjax: the plant and the fuzzy basis are those of
+(docs/channel.md). It imports nothing of tabjax: the plant and the fuzzy basis are those of
 tests/numpy_reference.py, the AFSMC loop follows its ``afsmc_rollout``, and the channel is written
 from the specification.
 

@@ -1,4 +1,4 @@
-"""The metrics are converged with the input channel on (SPEC section 9): halving the integration
+"""The metrics are converged with the input channel on (docs/channel.md): halving the integration
 step moves every metric by less than 1 % of itself, or by less than a stated floor for metrics
 that are (near) zero.
 

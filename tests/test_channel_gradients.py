@@ -1,4 +1,4 @@
-"""Gradients through the input channel (SPEC section 9): jax.grad (reverse mode) and jax.jvp
+"""Gradients through the input channel (docs/channel.md): jax.grad (reverse mode) and jax.jvp
 (forward mode) of smooth metrics of short rollouts with respect to the channel's leaves, against
 central finite differences; and the ``tune`` / ``worst`` command lines taking channel leaves end
 to end.

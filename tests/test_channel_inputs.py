@@ -1,4 +1,4 @@
-"""Bad input to the input channel (SPEC section 9): every channel parameter is checked outside
+"""Bad input to the input channel (docs/channel.md): every channel parameter is checked outside
 jit, with one line naming the leaf and its allowed range.
 
 - from the command line (``tabjax sweep``, ``tabjax paper``, run in-process through

@@ -1,4 +1,4 @@
-"""The input channel's stages (SPEC section 9, tabjax.model.channel) against independent references:
+"""The input channel's stages (docs/channel.md, tabjax.model.channel) against independent references:
 closed forms, and float64 NumPy loops written here (the ``_np_*`` helpers use nothing of tabjax),
 and the closed loop with the channel against tests/numpy_channel_reference.py.
 

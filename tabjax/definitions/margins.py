@@ -49,7 +49,7 @@ MARGINS = (
     Margin("gain_scale_upper", "largest actuator gain scale k", "actuator.gain", +1, 1e3, "ratio"),
     Margin("delay_s", "largest added actuator delay", "actuator.delay_steps", +1, 256, "s",
            relative=False, integer=True, sampled=True),
-    # the input channel (SPEC 9): the force path's stages on, each neutral (no lag or limit, a
+    # the input channel: the force path's stages on, each neutral (no lag or limit, a
     # straight sheath, no play) but the one whose margin is searched; the sensing margins add the
     # sensing stage (for a continuous-time law, a sampled and held measurement even at N_s = 1)
     Margin("backlash_half_width_N", "largest backlash half-width w (play operator)", "channel.transmission.half_width_N",

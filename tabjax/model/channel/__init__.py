@@ -1,4 +1,4 @@
-"""The input channel (SPEC section 9): what lies between the controller's command and the tip.
+"""The input channel: what lies between the controller's command and the tip.
 
 The paper applies the controller's mu to the plant exactly and at once. A real tendon-sheath
 tip has, in this order: a computation delay (``actuator.delay_steps``, a ring buffer in the
