@@ -117,7 +117,7 @@ def test_quick_benchmark_writes_its_records(tmp_path):
     assert all(_positive(v) for v in sweep["per_program_s"].values()) and len(sweep["per_program_s"]) == sweep["programs"]
     # the input channel's cost: measured rates, each stage's relative to every stage off
     channel = data["channel"]
-    assert [r["channel"] for r in channel] == ["off", "actuator", "play", "hardware"]
+    assert [r["channel"] for r in channel] == ["off", "hardware"]
     off = channel[0]["rollout_steps_per_s"]
     for r in channel:
         assert _positive(r["rollout_steps_per_s"]) and r["controller"] == "afsmc", r

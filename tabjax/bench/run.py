@@ -165,7 +165,9 @@ def channel_cost(quick: bool, progress: bool = True) -> list:
     for ctrl in ("afsmc",) if quick else ("afsmc", "smpi"):
         base = None
         for name, spec in CHANNEL_CASES.items():
-            if (ctrl != "afsmc" or quick) and name not in ("off", "actuator", "play", "hardware"):
+            if quick and name not in ("off", "hardware"):
+                continue
+            if ctrl != "afsmc" and name not in ("off", "actuator", "play", "hardware"):
                 continue
             r = measure_tabjax(ctrl, "float32", batch_size, steps, 1, 1 if quick else 3, channel=spec)
             base = r["rollout_steps_per_s"] if name == "off" else base
