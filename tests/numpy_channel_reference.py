@@ -31,7 +31,7 @@ import math
 
 import numpy as np
 
-from numpy_reference import DEG, K_G, accel, coriolis, fuzzy_basis, inertia  # noqa: F401  (the same plant and basis)
+from numpy_reference import DEG, accel, afsmc_law  # the same plant and control law
 
 
 def saturate(x, u_max):
@@ -134,12 +134,7 @@ def afsmc_channel_rollout(tf=0.5, period=1e-5, substeps=1, delay_steps=0, tau=0.
                 acc_meas = true_acc
             else:
                 acc_meas = (rate_m - rate_m_prev) / period if k > 0 else 0.0
-        e, e_dot = target - alpha_m, -rate_m
-        s = e_dot + c * e
-        phi = fuzzy_basis(alpha_m / DEG, rate_m / DEG)
-        f_hat = mu_prev - inertia(alpha_m) * acc_meas - coriolis(alpha_m, rate_m) * rate_m - K_G * alpha_m
-        mu = float(np.sum(theta * phi)) + f_hat + a * s + b * min(1.0, max(-1.0, s / delta))
-        theta = theta + period * gain_l * s * phi
+        mu, f_hat, theta = afsmc_law(theta, mu_prev, alpha_m, rate_m, acc_meas, target, period, a, b, c, gain_l, delta)
         commands.append(mu)
         command = commands[k - delay_steps] if k >= delay_steps else 0.0
         target_u = saturate(command, u_max)

@@ -58,6 +58,16 @@ def quantize(x, step):
     return float(np.round(x / step) * step) if step > 0 else x
 
 
+def afsmc_law(theta, mu_prev, alpha_m, rate_m, acc_meas, target, period, a, b, c, gain_l, delta):
+    """One sample of the proposed controller on a step (eq. 6-20): (mu, f_hat, theta after eq. 20)."""
+    e, e_dot = target - alpha_m, -rate_m
+    s = e_dot + c * e
+    phi = fuzzy_basis(alpha_m / DEG, rate_m / DEG)
+    f_hat = mu_prev - inertia(alpha_m) * acc_meas - coriolis(alpha_m, rate_m) * rate_m - K_G * alpha_m
+    mu = float(np.sum(theta * phi)) + f_hat + a * s + b * min(1.0, max(-1.0, s / delta))
+    return mu, f_hat, theta + period * gain_l * s * phi
+
+
 def afsmc_rollout(tf=0.05, period=1e-5, substeps=1, delay_steps=0, actuator_gain=1.0, accel_measurement="ideal",
                   alpha_quantum_rad=0.0, rate_quantum_rad_s=0.0, target_deg=20.0, alpha0_deg=5.0, a=5.0, b=2.0,
                   c=2.0, gain_l=2.0, delta=0.1):
@@ -87,12 +97,7 @@ def afsmc_rollout(tf=0.05, period=1e-5, substeps=1, delay_steps=0, actuator_gain
             acc_meas = accel(alpha, rate, applied_prev, friction)
         else:
             acc_meas = (rate_m - rate_m_prev) / period if k > 0 else 0.0
-        e, e_dot = target - alpha_m, -rate_m
-        s = e_dot + c * e
-        phi = fuzzy_basis(alpha_m / DEG, rate_m / DEG)
-        f_hat = mu_prev - inertia(alpha_m) * acc_meas - coriolis(alpha_m, rate_m) * rate_m - K_G * alpha_m
-        mu = float(np.sum(theta * phi)) + f_hat + a * s + b * min(1.0, max(-1.0, s / delta))
-        theta = theta + period * gain_l * s * phi
+        mu, f_hat, theta = afsmc_law(theta, mu_prev, alpha_m, rate_m, acc_meas, target, period, a, b, c, gain_l, delta)
         commands.append(mu)
         applied = actuator_gain * commands[k - delay_steps] if k >= delay_steps else 0.0
         for key, v in zip(out, (t, alpha, rate, mu, applied, friction, f_hat)):

@@ -66,7 +66,8 @@ MARGINS = (
            +1, 64, "s", relative=False, integer=True, stages=CHANNEL, fine_step=True),
 )
 # the channel's leaves at their neutral values: a channel margin's rollouts set all of those of
-# its stages, so the channel margins of a controller share two compiled programs
+# its stages, so the channel margins of a controller share three compiled programs (backlash
+# and wrap; the actuator's two at the [channel] plant step; the sensing ones)
 CHANNEL_NEUTRAL = {"channel.actuator.time_constant_s": 0.0, "channel.actuator.force_limit_N": 0.0,
                    "channel.sheath.wrap_rad": 0.0, "channel.transmission.half_width_N": 0.0,
                    "channel.sensing.period_samples": 1, "channel.sensing.latency_samples": 0}

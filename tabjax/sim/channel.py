@@ -100,9 +100,9 @@ def advance(p: Path, params, states: tuple, command, ctx) -> tuple:
                  for (kind, stage), state, u, integrated in zip(p.stages, states, inputs, p.integrated))
 
 
-def rates(p: Path, params, states: tuple, command, ctx) -> tuple:
-    """d state / dt of the integrated stages (() for the others, whose state is not integrated)."""
-    _, inputs = chain(p, params, states, command, ctx)
+def rates(p: Path, params, states: tuple, inputs: tuple, ctx) -> tuple:
+    """d state / dt of the integrated stages given each stage's input (:func:`chain`'s second
+    output); () for the others, whose state is not integrated."""
     return tuple(stage.rate(_stage_params(params, kind), state, u, ctx) if integrated else ()
                  for (kind, stage), state, u, integrated in zip(p.stages, states, inputs, p.integrated))
 

@@ -88,7 +88,7 @@ class _Carry(NamedTuple):
     flow: Flow
     alpha_compensation: Any
     controller: Any
-    mu: Any          # the input the plant received over the last period [N]
+    mu: Any          # sampled loops: the input the plant received at the end of the last period [N]
     rate_prev: Any
     status: Any
     acc: metrics.Accumulator
@@ -280,14 +280,14 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
                     if force_path.stages:
                         states = stage_states(mem, z)
                         ctx = channel.context(tt, z, 0.0 * tt, linearized)
-                        u = channel.apply(force_path, params, states, command, ctx)
+                        u, inputs = channel.chain(force_path, params, states, command, ctx)
                     else:
                         u = params.actuator.gain * command
                     a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, u, friction(fs, tt, z.alpha, z.alpha_dot))
                     extra = (fmodel.rate(params.friction, fs, tt, z.alpha, z.alpha_dot),
                              ctrl.rate(prepared, params.nominal, cs, m, r))
                     if integrated:
-                        extra = extra + (channel.rates(force_path, params, states, command, ctx),)
+                        extra = extra + (channel.rates(force_path, params, states, inputs, ctx),)
                     return Flow(z.alpha_dot, a, extra)
                 return integrators.Linearized(rhs, functools.partial(rhs, linearized=True)) if force_path.stages else rhs
 
@@ -302,11 +302,10 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
                 memory = _where_tree(c.k == 0, channel.split(force_path, first)[1], c.channel)
                 new_flow, new_comp, new_memory = materialize(
                     _advance(cfg, f, t, y, c.alpha_compensation, dt, memory, commit))
-                applied = channel.apply(force_path, params, stage_states(new_memory, new_flow),
-                                        command_at(t + dt, new_flow)[0], channel.context(t + dt, new_flow, 0.0 * t))
             else:
                 new_flow, new_comp, _ = materialize(_advance(cfg, f((), t), t, y, c.alpha_compensation, dt))
-                applied, new_memory = params.actuator.gain * held_command, c.channel
+                new_memory = c.channel
+            applied = params.actuator.gain * held_command  # (carry.mu: read by sampled loops only)
             new_cstate = c.controller
 
         e = materialize(ref.alpha - y.alpha)
