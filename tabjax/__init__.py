@@ -15,10 +15,18 @@ from tabjax.sim.batch import simulate_batch
 from tabjax.sim.runtime import configure_cpu
 from tabjax.model.channel import ChannelParams, ChannelStage, StageContext
 from tabjax.sim.channel_presets import PRESETS as CHANNEL_PRESETS, ChannelPreset
+# the extension API: the component types, what a controller sees, and the nominal model's terms
+from tabjax.model import plant
+from tabjax.model.controllers import (Controller, Measurement, get as get_controller, identity_prepare,
+                                      sampled_from_continuous, tracking_errors)
+from tabjax.model.frictions import FrictionModel, no_rate, no_state
+from tabjax.model.references import ReferenceSample
 
 __version__ = "0.1.0"
 __all__ = [
     "EXPERIMENTS", "PAPER_SETTINGS", "Experiment", "Settings", "build", "PlantParams", "LoopConfig",
     "Params", "RolloutResult", "configure_cpu", "get_leaf", "rollout", "set_leaf", "simulate", "simulate_batch",
     "ChannelParams", "ChannelStage", "StageContext", "ChannelPreset", "CHANNEL_PRESETS",
+    "plant", "get_controller", "Controller", "Measurement", "identity_prepare", "sampled_from_continuous", "tracking_errors",
+    "FrictionModel", "no_rate", "no_state", "ReferenceSample",
 ]

@@ -13,8 +13,9 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "tabjax"
 # bottom up; a module may import its own layer and the ones before it. cli holds the flags the
 # commands share (the studies' mains use them; it starts a study by name, never by import);
-# "entry" is the `python -m tabjax.<command>` modules
-LAYERS = ["errors", "model", "sim", "definitions", "report", "cli", "studies", "bench", "entry"]
+# "entry" is the `python -m tabjax.<command>` modules; "comparators" are plugins built on the
+# public API alone (see test_comparators_use_only_the_public_api)
+LAYERS = ["errors", "model", "sim", "definitions", "report", "cli", "studies", "bench", "comparators", "entry"]
 COMMANDS = ("sweep", "paper", "tune", "worst", "margins")
 
 
@@ -65,6 +66,27 @@ def test_layers_import_only_the_layers_below():
                 layer = _layer(t)
                 if layer in LAYERS and LAYERS.index(layer) > LAYERS.index(own):
                     offences.append(f"{name} ({own}) imports {t} ({layer})")
+    assert not offences, "\n".join(offences)
+
+
+def test_comparators_use_only_the_public_api():
+    """The literature's comparators come in through the door users' controllers do: ``import
+    tabjax`` and its public names, nothing from inside the package."""
+    import tabjax
+
+    offences = []
+    for name, tree in _modules():
+        if _layer(name) != "comparators":
+            continue
+        for target, names in _imports(tree, name):
+            if target == "tabjax":
+                offences += [f"{name}: tabjax.{n} is not public" for n in names if n not in tabjax.__all__]
+            elif target.startswith("tabjax"):
+                offences.append(f"{name} imports {target}")
+        for node in ast.walk(tree):  # attribute access: tabjax.X must be public too
+            if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id == "tabjax":
+                if node.attr not in tabjax.__all__:
+                    offences.append(f"{name}: tabjax.{node.attr} is not public")
     assert not offences, "\n".join(offences)
 
 

@@ -206,10 +206,12 @@ def read(path: Path, overrides=()) -> tuple[str, dict]:
 
 def in_source(source: str, resolve_fn: Callable, *args):
     """``resolve_fn(*args)`` with every DefinitionError or ValueError prefixed by the file name,
-    as one line. Numerical warnings are not printed: the resolvers report bad values themselves
+    as one line; component references (``file.py:ATTR``) inside are relative to the file's directory. Numerical warnings are not printed: the resolvers report bad values themselves
     (a warning on stderr would add lines to the one-line error)."""
+    from tabjax.model import components
+
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), components.relative_to(Path(source).parent):
             warnings.simplefilter("ignore", RuntimeWarning)
             return resolve_fn(*args)
     except DefinitionError as exc:

@@ -167,10 +167,30 @@ def names_list(where: str, names, allowed, what: str) -> list:
     return names
 
 
+def controller_ref(where: str, ref) -> str:
+    """The registered name of one controller reference (a name, ``file.py:ATTR`` relative to the
+    definition file, ``module:ATTR``): :mod:`tabjax.model.components`."""
+    if not isinstance(ref, str):
+        raise DefinitionError(f"{where}: must be a controller name or a 'file.py:ATTR' / 'module:ATTR' reference, "
+                              f"got {shown(ref)}")
+    try:
+        return controllers.resolve(ref)
+    except ValueError as exc:
+        raise DefinitionError(f"{where}: {exc}") from None
+
+
 def controller_names(d: dict, key: str = "controllers", default=None) -> list:
-    """The controllers a definition names (a non-empty list of distinct known names)."""
+    """The controllers a definition names (a non-empty list of distinct references), as their
+    registered names."""
     names = d.get(key, list(default if default is not None else controllers.PAPER_ORDER))
-    return names_list(key, names, list(controllers.CONTROLLERS), "controller")
+    if not isinstance(names, list) or not names:
+        raise DefinitionError(f"{key}: must name at least one controller; allowed: {', '.join(controllers.CONTROLLERS)} "
+                              "or 'file.py:ATTR' / 'module:ATTR' references")
+    resolved = [controller_ref(f"{key}[{i}]", ref) for i, ref in enumerate(names)]
+    for name in resolved:
+        if resolved.count(name) > 1:
+            raise DefinitionError(f"{key}: {name!r} is named twice")
+    return resolved
 
 
 def quick_table(d: dict, defaults: dict, zero_allowed=()) -> dict:
@@ -317,7 +337,7 @@ class Base:
     def settings(self, controller: str, dtype: Optional[str] = None) -> experiments.Settings:
         """The controller's converged settings with the file's overrides."""
         table = self.settings_table.get(controller, {})
-        paper = experiments.PAPER_SETTINGS[controller]
+        paper = experiments.settings_for(controller)
         if self.channel is not None:  # the channel's control rate, under the file's own settings
             paper = experiments.with_control_period(paper, self.channel.control_period_s)
         return dataclasses.replace(
@@ -441,6 +461,11 @@ def parse_base(d: dict, *, quick_final_time_s: Optional[float] = None, swept_exp
     reference = base.get("reference", "mixture" if uses_experiment else exp.reference)
     friction = base.get("friction", common if uses_experiment else exp.friction)
     choice("base.reference", reference, list(references.MODELS))
+    if isinstance(friction, str) and ":" in friction and families is None:  # a user's friction family
+        try:
+            friction = frictions.resolve(friction)
+        except ValueError as exc:
+            raise DefinitionError(f"base.friction: {exc}") from None
     choice("base.friction", friction, list(families if families is not None else frictions.MODELS))
     if uses_experiment and (reference != "mixture" or friction not in ("mixture", common)):
         raise DefinitionError(f"base: an 'experiment' axis needs reference = 'mixture' and friction = "

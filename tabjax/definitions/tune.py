@@ -110,8 +110,7 @@ def _resolve(name, source, d, quick) -> TuningProblem:
     check_keys("top level", d, TOP_KEYS)
     if "description" not in d:
         raise DefinitionError("description: missing (a one-line description)")
-    controller = d.get("controller", "afsmc")
-    choice("controller", controller, list(controllers.CONTROLLERS))
+    controller = schema.controller_ref("controller", d.get("controller", "afsmc"))
     seed = schema.seed_of(d)
     quick_cfg = schema.quick_table(d, QUICK_DEFAULTS)
     base = schema.parse_base(d, quick_final_time_s=quick_cfg["final_time_s"] if quick else None)

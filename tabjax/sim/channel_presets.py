@@ -75,20 +75,24 @@ def checked(preset: ChannelPreset) -> ChannelPreset:
 
 
 def resolve(spec) -> ChannelPreset:
-    """A ChannelPreset from a preset name, a preset, or a sequence of stage names (defaults for
-    their parameters); ValueError naming what is allowed otherwise."""
+    """A ChannelPreset from a preset name, a preset, or a sequence of stage references (names,
+    ``file.py:ATTR``, ``module:ATTR``, ChannelStage objects; defaults for their parameters);
+    ValueError naming what is allowed otherwise."""
     if spec is None:
         return IDEAL
     if isinstance(spec, ChannelPreset):
         return checked(spec)
+    if isinstance(spec, channel.ChannelStage):
+        spec = (spec,)
     if isinstance(spec, str):
         if spec in PRESETS:
             return PRESETS[spec]
-        if spec in channel.STAGES:
+        if spec in channel.STAGES or ":" in spec:
             spec = (spec,)
         else:
             raise ValueError(f"channel: unknown preset or stage {spec!r}; presets: {', '.join(PRESETS)}; "
-                             f"stages: {', '.join(channel.STAGES)}")
-    names = channel.ordered(tuple(spec))
+                             f"stages: {', '.join(channel.STAGES)} (or a 'file.py:ATTR' / 'module:ATTR' stage)")
+    names = channel.ordered(tuple(channel.resolve(s) if isinstance(s, (str, channel.ChannelStage)) else s
+                                  for s in spec))
     return ChannelPreset(name="+".join(names) or "ideal", description="stages " + ", ".join(names), stages=names,
                          params=channel.with_stage_params(channel.default_params(), names))

@@ -89,6 +89,36 @@ PAPER_SETTINGS: dict[str, Settings] = {
 }
 
 
+# A controller without its own settings (Controller.settings) runs as a sampled law at the
+# proposed controller's converged period.
+DEFAULT_SETTINGS = Settings(control_period_s=1e-5, plant_step_s=1e-5)
+
+
+def settings_for(controller) -> Settings:
+    """The settings ``controller`` (a name or a reference) runs at by default: the paper's
+    converged ones for its four controllers, else the law's own ``settings`` over
+    DEFAULT_SETTINGS (the plant step defaults to the control period); ValueError naming a field
+    that Settings does not have."""
+    name = controllers.resolve(controller)
+    if name in PAPER_SETTINGS:
+        return PAPER_SETTINGS[name]
+    own = controllers.get(name).settings
+    if not own:
+        return DEFAULT_SETTINGS
+    fields = {f.name for f in dataclasses.fields(Settings)}
+    unknown = sorted(set(own) - fields)
+    if unknown:
+        raise ValueError(f"controller {name!r}: settings has no field {unknown[0]!r}; fields: {', '.join(sorted(fields))}")
+    period = own.get("control_period_s", DEFAULT_SETTINGS.control_period_s)
+    merged = {**dataclasses.asdict(DEFAULT_SETTINGS), "control_period_s": period, "plant_step_s": period, **own}
+    try:
+        settings = Settings(**merged)
+        substeps_for(float(settings.control_period_s), float(settings.plant_step_s))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"controller {name!r}: settings: {exc}") from None
+    return settings
+
+
 def get(name: str) -> Experiment:
     """The experiment called ``name``; ValueError listing the known ones otherwise."""
     try:
@@ -145,7 +175,7 @@ def steps_for(final_time_s: float, control_period_s: float, startup_steps: int =
     return max(1, startup_steps + math.ceil(rest / control_period_s - 1e-9))
 
 
-def build(experiment: str | Experiment, controller: str, settings: Optional[Settings] = None, *,
+def build(experiment: str | Experiment, controller, settings: Optional[Settings] = None, *,
           plant: Optional[PlantParams] = None, nominal: Optional[PlantParams] = None, gains=None,
           friction_params=None, sensor: SensorParams = SensorParams(), sensor_noise: bool = False,
           limits: Limits = Limits(), metric_settings: MetricSettings = MetricSettings(),
@@ -155,9 +185,12 @@ def build(experiment: str | Experiment, controller: str, settings: Optional[Sett
     (eq. 33-35 and the converged PAPER_SETTINGS). ``channel``: the input channel, a preset name
     (``"ideal"``, ``"hardware"``: :mod:`tabjax.sim.channel_presets`), a ChannelPreset, or stage
     names (:mod:`tabjax.model.channel`); a preset with a control rate sets the control period
-    (the plant step stays where it divides it). Raises ValueError on invalid input."""
+    (the plant step stays where it divides it). ``controller``: a name, a reference
+    (``"my_laws.py:PD_TDE"``, ``"mypkg.laws:STA"``) or a :class:`tabjax.Controller` object; its
+    default settings are :func:`settings_for`'s. Raises ValueError on invalid input."""
     exp = get(experiment) if isinstance(experiment, str) else experiment
-    settings = settings or PAPER_SETTINGS[controller]
+    controller = controllers.resolve(controller)
+    settings = settings or settings_for(controller)
     preset = channel_presets.resolve(channel)
     settings = with_control_period(settings, preset.control_period_s)
     tf = exp.final_time_s if final_time_s is None else final_time_s

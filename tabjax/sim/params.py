@@ -125,8 +125,11 @@ class LoopConfig:
     smooth_settling: bool = False
 
     def __post_init__(self):
-        controllers.get(self.controller)
-        frictions.get(self.friction)
+        # references (a file's or module's component, an object) are kept by their registered name
+        object.__setattr__(self, "controller", controllers.resolve(self.controller))
+        object.__setattr__(self, "friction", frictions.resolve(self.friction))
+        if isinstance(self.channel, tuple):
+            object.__setattr__(self, "channel", tuple(channel.resolve(n) for n in self.channel))
         references.get(self.reference)
         _check_choice("loop", self.loop, LOOPS)
         _check_choice("integrator", self.integrator, tuple(integrators.INTEGRATORS))

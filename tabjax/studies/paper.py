@@ -32,7 +32,7 @@ QUICK_FINAL_TIME_S = 4.0
 
 def _settings_info(controller: str, gains, channel=None) -> dict:
     preset = channel_presets.resolve(channel)
-    info = experiments.with_control_period(experiments.PAPER_SETTINGS[controller], preset.control_period_s).as_dict()
+    info = experiments.with_control_period(experiments.settings_for(controller), preset.control_period_s).as_dict()
     return {
         "control_period_s": info["control_period_s"],
         "plant_step_s": info["plant_step_s"],

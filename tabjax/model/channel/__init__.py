@@ -27,7 +27,9 @@ integrator step in both loops. ``positive`` / ``nonnegative`` name the params fi
 > 0 / >= 0 (checked outside jit, one line naming the leaf).
 
 Adding a stage is one new module in this package that defines ``STAGE = ChannelStage(...)``;
-it is found by name. The sensing stage (kind ``sensing``) has parameters only: sampling and
+it is found by name; outside the package, a file or module defining one is named by reference
+(``my_stage.py:DEADZONE``) or installed as a ``tabjax.transmissions`` entry point
+(:mod:`tabjax.model.components`). The sensing stage (kind ``sensing``) has parameters only: sampling and
 latency are applied by the loop to the measured state (:mod:`tabjax.model.channel.sensing`).
 """
 from __future__ import annotations
@@ -35,6 +37,8 @@ from __future__ import annotations
 import importlib
 import pkgutil
 from typing import Any, Callable, NamedTuple, Optional
+
+from tabjax.model import components
 
 KINDS = ("actuator", "sheath", "transmission", "sensing")
 FORCE_KINDS = ("actuator", "sheath", "transmission")
@@ -98,15 +102,55 @@ def _discover() -> dict[str, ChannelStage]:
     return dict(sorted(found.items()))
 
 
-STAGES: dict[str, ChannelStage] = _discover()
+def check(stage: ChannelStage) -> None:
+    """ValueError unless ``stage``'s functions return what the loop expects, by one traced call
+    (``jax.eval_shape``) with its default parameters."""
+    import jax
 
+    from tabjax.model import components
 
-def get(name: str) -> ChannelStage:
-    """The stage called ``name``; ValueError listing the known ones otherwise."""
+    if stage.kind not in KINDS:
+        raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {stage.kind!r}")
+    if not isinstance(stage.params_type, type) or not hasattr(stage.params_type, "_fields"):
+        raise ValueError(f"params_type must be a NamedTuple class, got {stage.params_type!r}")
+    missing = [f for f in stage.positive + stage.nonnegative if f not in stage.params_type._fields]
+    if missing:
+        raise ValueError(f"positive/nonnegative name {', '.join(missing)}, not fields of {stage.params_type.__name__}")
     try:
-        return STAGES[name]
-    except KeyError:
-        raise ValueError(f"channel: unknown stage {name!r}; known: {', '.join(STAGES)}") from None
+        params = stage.params_type()
+    except TypeError as exc:
+        raise ValueError(f"params_type() must build the default parameters (every field with a default): {exc}") from None
+    if stage.kind == "sensing":
+        return
+    for field in ("init", "output", "advance"):
+        if not callable(getattr(stage, field)):
+            raise ValueError(f"a {stage.kind} stage gives {field} (a function), got {getattr(stage, field)!r}")
+
+    def probe(params, u, t, alpha, alpha_dot, elapsed):
+        ctx = StageContext(t, alpha, alpha_dot, elapsed)
+        state = stage.init(params, u)
+        out = (state, stage.output(params, state, u, ctx), stage.advance(params, state, u, ctx))
+        return out + ((stage.rate(params, state, u, ctx),) if stage.rate is not None else ())
+
+    out = jax.eval_shape(probe, params, 1.0, 0.0, 0.35, 0.0, 1e-5)
+    components.scalar("output", out[1])
+    components.same_structure("advance's state", out[2], out[0])
+    if stage.rate is not None:
+        components.same_structure("rate", out[3], out[0])
+
+
+STAGES = components.Registry("channel", "tabjax.transmissions", ChannelStage, _discover(), check, noun="stage")
+
+
+def get(name) -> ChannelStage:
+    """The stage ``name`` refers to (a name, ``file.py:ATTR``, ``module:ATTR`` or a ChannelStage:
+    :mod:`tabjax.model.components`); one-line ValueError otherwise."""
+    return STAGES.get(name)
+
+
+def resolve(ref) -> str:
+    """The name under which the stage ``ref`` refers to is registered."""
+    return STAGES.resolve(ref)
 
 
 def default_params() -> ChannelParams:

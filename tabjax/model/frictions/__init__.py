@@ -11,13 +11,17 @@ with t [s], alpha [rad], alpha_dot [rad/s]. ``positive`` names the params fields
 > 0 (validation refuses 0 or less, one line naming the field): the ones the force or the rate
 divides by. Dynamic models (LuGre, Dahl) keep their internal
 state in the rollout carry and integrate it with the plant. Adding a model is one new module in
-this package that defines ``MODEL = FrictionModel(...)``; it is found by name automatically.
+this package that defines ``MODEL = FrictionModel(...)``; it is found by name automatically. Outside
+the package, a file or module defining one is named by reference (``my_friction.py:COULOMB``) or
+installed as a ``tabjax.frictions`` entry point (:mod:`tabjax.model.components`).
 """
 from __future__ import annotations
 
 import importlib
 import pkgutil
 from typing import Any, Callable, NamedTuple
+
+from tabjax.model import components
 
 
 class FrictionModel(NamedTuple):
@@ -53,12 +57,45 @@ def _discover() -> dict[str, FrictionModel]:
     return dict(sorted(models.items()))
 
 
-MODELS: dict[str, FrictionModel] = _discover()
+def check(model: FrictionModel) -> None:
+    """ValueError unless ``model``'s functions return what the loop expects, by one traced call
+    (``jax.eval_shape``) with its default parameters."""
+    import jax
 
+    from tabjax.model import components
 
-def get(name: str) -> FrictionModel:
-    """The friction model called ``name``; ValueError listing the known ones otherwise."""
+    for field in ("init", "force", "rate", "prepare"):
+        if not callable(getattr(model, field)):
+            raise ValueError(f"{field} must be a function, got {type(getattr(model, field)).__name__}")
+    if not isinstance(model.params_type, type) or not hasattr(model.params_type, "_fields"):
+        raise ValueError(f"params_type must be a NamedTuple class, got {model.params_type!r}")
+    missing = [f for f in model.positive if f not in model.params_type._fields]
+    if missing:
+        raise ValueError(f"positive names {', '.join(missing)}, not fields of {model.params_type.__name__}")
     try:
-        return MODELS[name]
-    except KeyError:
-        raise ValueError(f"friction: unknown model {name!r}; known: {', '.join(MODELS)}") from None
+        params = model.params_type()
+    except TypeError as exc:
+        raise ValueError(f"params_type() must build the default parameters (every field with a default): {exc}") from None
+
+    def probe(params, t, alpha, alpha_dot):
+        prepared = model.prepare(params)
+        state = model.init(prepared)
+        return prepared, state, model.force(prepared, state, t, alpha, alpha_dot), model.rate(prepared, state, t, alpha, alpha_dot)
+
+    prepared, state, force, rate = jax.eval_shape(probe, params, 0.0, 0.35, 0.0)
+    components.scalar("force", force)
+    components.same_structure("rate", rate, state)
+
+
+MODELS = components.Registry("friction", "tabjax.frictions", FrictionModel, _discover(), check, noun="model")
+
+
+def get(name) -> FrictionModel:
+    """The friction model ``name`` refers to (a name, ``file.py:ATTR``, ``module:ATTR`` or a
+    FrictionModel: :mod:`tabjax.model.components`); one-line ValueError otherwise."""
+    return MODELS.get(name)
+
+
+def resolve(ref) -> str:
+    """The name under which the friction model ``ref`` refers to is registered."""
+    return MODELS.resolve(ref)
