@@ -56,7 +56,8 @@ def _load_file(ref: str, file_part: str) -> Any:
     if not path.is_absolute():
         path = (base if base is not None else Path.cwd()) / path
     path = path.resolve()
-    where = f"{path}" + (f" (relative to {base})" if base is not None and not Path(file_part).is_absolute() else "")
+    relative = base is not None and not Path(file_part).is_absolute()
+    where = f"{path}" + (f" (relative to the definition's directory {base.resolve()})" if relative else "")
     if not path.is_file():
         raise ValueError(f"no such file: {where}")
     module_name = "tabjax_user_" + hashlib.sha256(str(path).encode()).hexdigest()[:12]
@@ -93,6 +94,21 @@ def _attribute(module, attr: str, where: str):
     return obj
 
 
+REGISTRIES: list = []  # every Registry, for provenance()
+
+
+def provenance() -> dict:
+    """Where every component registered in this process that tabjax does not ship came from, by
+    kind and name (for manifests): {"controller": {"pd_tde": "file /abs/my_laws.py:PD_TDE (sha256
+    ...)"}, ...}; kinds with none are left out."""
+    out = {}
+    for registry in REGISTRIES:
+        own = {name: registry.origin(name) for name in registry._registered}
+        if own:
+            out[registry.what] = own
+    return out
+
+
 class Registry(Mapping):
     """The components of one kind, by name: the shipped ones, then the installed plugins (loaded
     on first use), then those registered in this process. A Mapping, so ``name in registry``,
@@ -106,6 +122,7 @@ class Registry(Mapping):
         self._origins: dict[str, str] = {name: "shipped" for name in shipped}
         self._check = check
         self._plugins: Optional[dict] = None
+        REGISTRIES.append(self)
 
     # -- the Mapping
     def _plugin_points(self) -> dict:
@@ -226,8 +243,9 @@ class Registry(Mapping):
                     origin = self._origins[name]
             else:
                 kind = "shipped" if name in self._shipped else "already registered"
-                raise ValueError(f"{where}: its name {name!r} clashes with the {kind} {self.noun} {name!r} "
-                                 f"({self._origins.get(name)}); give it another name")
+                known_origin = "" if name in self._shipped else f" ({self._origins.get(name)})"
+                raise ValueError(f"{where}: its name {name!r} clashes with the {kind} {self.noun} {name!r}"
+                                 f"{known_origin}; give it another name")
         elif expected_name is None and name in self._plugin_points():
             raise ValueError(f"{where}: its name {name!r} clashes with the installed plugin "
                              f"{self._plugin_points()[name].value!r}; give it another name")

@@ -40,7 +40,7 @@ from tabjax.definitions import reading, schema
 from tabjax.definitions.margins import (  # noqa: F401  (the study's public names)
     BY_NAME, CHANNEL_NEUTRAL, DEFINITION, MARGINS, PROBE_DEFAULTS, Margin, MarginsPlan, resolve,
 )
-from tabjax.model import channel as channel_models
+from tabjax.model import channel as channel_models, components
 from tabjax.sim import batch
 from tabjax.sim.loop import get_leaf
 
@@ -436,6 +436,7 @@ def run(plan: MarginsPlan, progress: bool = True) -> dict:
                                                "probe_span": plan.probe_span, "probe_step": plan.probe_step},
                "nominal": nominal(plan), "empirical": empirical(plan, progress), "linear": linear_margins(plan)}
     results["wall_time_s"] = time.perf_counter() - start
+    results["components"] = components.provenance()
     return results
 
 

@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from tabjax import cli
+from tabjax.model import components
 from tabjax.report import figures, files, stats
 from tabjax.definitions import reading
 from tabjax.definitions.tune import TuningProblem, resolve
@@ -375,6 +376,7 @@ def run(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: b
     wall = time.perf_counter() - start
     with files.staged_output(out_dir) as stage:
         files.write_json(stage / "gains.json", {**gains_table, "controller": problem.controller,
+                                              "components": components.provenance(),
                                               "digest": problem.digest, "seed": problem.seed,
                                               "training_loss": {"initial": history[0]["loss"], "refined": history[-1]["loss"],
                                                                 "random_search": rs_loss},

@@ -1,0 +1,400 @@
+"""A user's controller, friction family and channel stage from outside the package.
+
+Each test writes the user's files into a temporary directory that is not on tabjax's path and
+names them the three ways a user can: by file reference in a definition (relative to the
+definition file), as objects in Python, and as an installed plugin (a distribution's entry
+points). The commands run as users run them, in a subprocess from another working directory.
+"""
+import csv
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import tabjax
+
+ROOT = Path(__file__).resolve().parents[1]
+
+LAWS = '''
+"""A user's law: PD on the tracking error with the nominal model's feedforward and the
+one-sample time-delay estimate of everything else."""
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+
+import tabjax
+
+
+class Gains(NamedTuple):
+    kp: float = 4.0      # N/rad
+    kd: float = 0.4      # N s/rad
+
+
+class State(NamedTuple):
+    mu_prev: Any
+
+
+def init(gains, nominal):
+    return State(jnp.zeros(()))
+
+
+def step(gains, nominal, state, meas, ref, period_s):
+    e, e_dot = tabjax.tracking_errors(meas, ref)
+    f_hat = state.mu_prev - tabjax.plant.inverse_dynamics(nominal, meas.alpha, meas.alpha_dot, meas.alpha_ddot)
+    feedforward = tabjax.plant.inverse_dynamics(nominal, meas.alpha, meas.alpha_dot, ref.alpha_ddot)
+    mu = feedforward + f_hat + gains.kp * e + gains.kd * e_dot
+    return State(mu), mu, f_hat
+
+
+PD_TDE = tabjax.Controller(name="pd_tde", description="PD + time-delay estimate", gains_type=Gains,
+                           prepare=tabjax.identity_prepare, init=init, step=step, estimates_friction=True,
+                           settings={"control_period_s": 2e-5})
+PLAIN = PD_TDE._replace(name="pd_tde_plain", settings=None)
+NOT_A_CONTROLLER = {"name": "dict"}
+SHADOW = PD_TDE._replace(name="pid")
+
+
+def bad_step(gains, nominal, state, meas, ref, period_s):
+    mu = gains.kp * (ref.alpha - meas.alpha)
+    return state, mu      # no friction estimate
+
+
+def vector_step(gains, nominal, state, meas, ref, period_s):
+    mu = gains.kp * (ref.alpha - meas.alpha)
+    return State(jnp.zeros(3)), mu, 0.0 * mu    # the state changes shape
+
+
+TWO_OUTPUTS = PD_TDE._replace(name="two_outputs", step=bad_step)
+GROWING_STATE = PD_TDE._replace(name="growing_state", step=vector_step)
+'''
+
+FRICTION = '''
+"""A user's friction family: smoothed Coulomb friction."""
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+import tabjax
+
+
+class CoulombParams(NamedTuple):
+    level_N: float = 0.5
+    smoothing_rad_s: float = 0.05
+
+
+def force(p, state, t, alpha, alpha_dot):
+    return p.level_N * jnp.tanh(alpha_dot / p.smoothing_rad_s)
+
+
+COULOMB = tabjax.FrictionModel(name="smooth_coulomb", description="Fc tanh(alpha_dot / v)", params_type=CoulombParams,
+                               init=tabjax.no_state, force=force, rate=tabjax.no_rate, positive=("smoothing_rad_s",))
+'''
+
+STAGE = '''
+"""A user's transmission stage: a dead zone of half-width w (no memory)."""
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+import tabjax
+
+
+class DeadZoneParams(NamedTuple):
+    half_width_N: float = 0.02
+
+
+def init(p, u):
+    return ()
+
+
+def output(p, state, u, ctx):
+    return jnp.sign(u) * jnp.maximum(jnp.abs(u) - p.half_width_N, 0.0)
+
+
+def advance(p, state, u, ctx):
+    return ()
+
+
+DEADZONE = tabjax.ChannelStage(name="dead_zone", kind="transmission", description="dead zone",
+                               params_type=DeadZoneParams, init=init, output=output, advance=advance,
+                               nonnegative=("half_width_N",))
+'''
+
+
+def _write_components(directory: Path) -> Path:
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / "my_laws.py").write_text(LAWS)
+    (directory / "my_friction.py").write_text(FRICTION)
+    (directory / "my_stage.py").write_text(STAGE)
+    return directory
+
+
+def _run(command, *args, cwd, env=None, timeout=600):
+    """``python -m tabjax.<command>`` from ``cwd`` (not the repository: the user's own directory)."""
+    environment = {**os.environ, **(env or {})}
+    return subprocess.run([sys.executable, "-m", f"tabjax.{command}", *map(str, args)], cwd=cwd, capture_output=True,
+                          text=True, env=environment, timeout=timeout)
+
+
+SWEEP = """
+description = "a user's controller, friction family and channel stage, by file reference"
+controllers = ["{controller}"]
+seed = 0
+[base]
+experiment = "tracking_step"
+final_time_s = 0.6
+dtype = "float64"
+friction = "components/my_friction.py:COULOMB"
+channel = ["actuator", "components/my_stage.py:DEADZONE"]
+[base.set]
+"channel.actuator.time_constant_s" = 1e-4
+[[axis]]
+leaf = "gains.kp"
+linspace = [2.0, 6.0, 3]
+[[axis]]
+leaf = "channel.transmission.half_width_N"
+values = [0.0, 0.05]
+"""
+
+
+@pytest.fixture(scope="module")
+def user_dir(tmp_path_factory):
+    """The user's project: their components under components/, their definitions beside it."""
+    root = tmp_path_factory.mktemp("user_project")
+    _write_components(root / "components")
+    return root
+
+
+def test_sweep_runs_a_users_controller_friction_and_stage_from_a_definition(user_dir):
+    definition = user_dir / "mine.toml"
+    definition.write_text(SWEEP.format(controller="components/my_laws.py:PD_TDE"))
+    out = user_dir / "out_sweep"
+    proc = _run("sweep", definition, "--out", out, cwd=user_dir.parent)  # another working directory
+    assert proc.returncode == 0, proc.stderr
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    assert len(rows) == 6 and {r["controller"] for r in rows} == {"pd_tde"}
+    assert {float(r["gains.kp"]) for r in rows} == {2.0, 4.0, 6.0}
+    assert all(r["status"] == "ok" for r in rows)
+    manifest = json.loads((out / "manifest.json").read_text())
+    origin = json.dumps(manifest)
+    assert "my_laws.py:PD_TDE" in origin and "sha256" in origin and "my_friction.py:COULOMB" in origin
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _importable(user_dir):
+    """The test process imports the user's modules by name too (to compare the CLI's numbers
+    with the Python API's, on the same objects)."""
+    import importlib.util
+
+    for module, file in (("my_laws_for_test", "my_laws.py"), ("my_friction_for_test", "my_friction.py"),
+                         ("my_stage_for_test", "my_stage.py")):
+        spec = importlib.util.spec_from_file_location(module, user_dir / "components" / file)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[module] = mod
+        spec.loader.exec_module(mod)
+    yield
+    for module in ("my_laws_for_test", "my_friction_for_test", "my_stage_for_test"):
+        sys.modules.pop(module, None)
+
+
+def test_the_command_line_and_python_give_the_same_numbers(user_dir):
+    """The sweep's row (kp = 4, w = 0.05) is tabjax.build + simulate on the objects themselves."""
+    import my_friction_for_test
+    import my_laws_for_test
+    import my_stage_for_test
+
+    out = user_dir / "out_sweep"
+    if not (out / "metrics.csv").exists():
+        pytest.skip("needs the sweep test's output")
+    row = next(r for r in csv.DictReader(open(out / "metrics.csv"))
+               if float(r["gains.kp"]) == 4.0 and float(r["channel.transmission.half_width_N"]) == 0.05)
+    import dataclasses
+
+    exp = dataclasses.replace(tabjax.EXPERIMENTS["tracking_step"], friction=my_friction_for_test.COULOMB)
+    cfg, params = tabjax.build(exp, my_laws_for_test.PD_TDE, final_time_s=0.6,
+                               channel=["actuator", my_stage_for_test.DEADZONE])
+    assert cfg.controller == "pd_tde" and cfg.friction == "smooth_coulomb" and cfg.channel == ("actuator", "dead_zone")
+    assert params.timing.control_period_s == 2e-5  # the law's declared settings
+    params = tabjax.set_leaf(params, "gains.kp", 4.0)
+    params = tabjax.set_leaf(params, "channel.transmission.half_width_N", 0.05)
+    params = tabjax.set_leaf(params, "channel.actuator.time_constant_s", 1e-4)
+    result = tabjax.simulate(cfg, params)
+    for name in ("itae", "iae", "tv_u", "settling_time_s"):
+        got, want = float(row[name]), float(result.metrics[name])
+        assert abs(got - want) <= 1e-9 * max(abs(want), 1e-12), (name, got, want)
+
+
+def test_a_law_without_settings_runs_sampled_at_the_proposed_controllers_period():
+    import my_laws_for_test
+
+    cfg, params = tabjax.build("tracking_step", my_laws_for_test.PLAIN, final_time_s=0.1)
+    assert cfg.loop == "sampled" and params.timing.control_period_s == 1e-5 == tabjax.PAPER_SETTINGS["afsmc"].control_period_s
+
+
+def test_a_users_gains_are_leaves_one_program_serves_any_value():
+    import my_laws_for_test
+    from tabjax.sim import batch
+    from tabjax.sim.loop import rollout
+
+    cfg, params = tabjax.build("tracking_step", my_laws_for_test.PLAIN, final_time_s=0.05)
+    first = tabjax.simulate_batch(cfg, params, {"gains.kp": np.array([1.0, 3.0, 9.0])})
+    assert len(set(np.round(np.asarray(first.metrics["itae"]), 12))) == 3  # the gain moved the result
+    size = batch.run_batch._cache_size(), rollout._cache_size()
+    again = tabjax.simulate_batch(cfg, params, {"gains.kp": np.array([2.0, 4.0, 8.0])})
+    single = [float(tabjax.simulate(cfg, tabjax.set_leaf(params, "gains.kp", k)).metrics["itae"]) for k in (2.0, 5.0)]
+    assert (batch.run_batch._cache_size(), rollout._cache_size()) == (size[0], size[1] + 1)  # one rollout program
+    assert abs(single[0] - float(again.metrics["itae"][0])) <= 1e-12 * single[0] and single[0] != single[1]
+
+
+def test_tune_worst_and_margins_run_a_users_controller(user_dir):
+    (user_dir / "tune_mine.toml").write_text(textwrap.dedent("""
+        description = "tune the user's PD gains"
+        controller = "components/my_laws.py:PD_TDE"
+        [base]
+        experiment = "tracking_step"
+        final_time_s = 0.4
+        dtype = "float64"
+        [train]
+        count = 2
+        [[train.axis]]
+        leaf = "plant.m"
+        relative = true
+        uniform = [0.8, 1.2]
+        [heldout]
+        count = 3
+        seed = 7
+        [objective]
+        metric = "itae"
+        overshoot_weight = 0.0
+        [params]
+        tune = ["gains.kp", "gains.kd"]
+        [optimizer]
+        steps = 3
+        learning_rate = 0.1
+        """))
+    out = user_dir / "out_tune"
+    proc = _run("tune", user_dir / "tune_mine.toml", "--out", out, cwd=user_dir)
+    assert proc.returncode == 0, proc.stderr
+    gains = json.loads((out / "gains.json").read_text())
+    assert gains["controller"] == "pd_tde"
+    history = list(csv.DictReader(open(out / "history.csv")))
+    assert len(history) == 4 and float(history[-1]["loss"]) < float(history[0]["loss"])  # initial + 3 steps
+    assert "pd_tde" in (out / "report.md").read_text()
+
+    (user_dir / "worst_mine.toml").write_text(textwrap.dedent("""
+        description = "worst ITAE of the user's law over the mass"
+        controllers = ["components/my_laws.py:PD_TDE"]
+        [base]
+        experiment = "tracking_step"
+        final_time_s = 0.4
+        dtype = "float64"
+        [objective]
+        metric = "itae"
+        [[axis]]
+        leaf = "plant.m"
+        relative = true
+        uniform = [0.7, 1.3]
+        """))
+    out = user_dir / "out_worst"
+    proc = _run("worst", user_dir / "worst_mine.toml", "--out", out, "--quick", cwd=user_dir)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads((out / "worst.json").read_text()) if (out / "worst.json").exists() else None
+    listing = sorted(p.name for p in out.iterdir())
+    assert report is not None, listing
+    assert "pd_tde" in json.dumps(report)
+
+    (user_dir / "margins_mine.toml").write_text(textwrap.dedent("""
+        description = "margins of the user's law"
+        controllers = ["components/my_laws.py:PD_TDE"]
+        experiments = ["tracking_step"]
+        [spec]
+        settling_time_s = 1e9
+        overshoot_deg = 1e9
+        final_error_deg = 1e9
+        [base]
+        final_time_s = 0.4
+        dtype = "float64"
+        [search]
+        points = 4
+        rounds = 1
+        """))
+    out = user_dir / "out_margins"
+    proc = _run("margins", "--definition", user_dir / "margins_mine.toml", "--out", out, "--quick", cwd=user_dir)
+    assert proc.returncode == 0, proc.stderr
+    margins = json.loads((out / "margins.json").read_text())
+    assert "pd_tde" in json.dumps(margins)
+
+
+BAD = [
+    ("missing file", "components/nope.py:PD_TDE", ["no such file", "nope.py"]),
+    ("missing attribute", "components/my_laws.py:NOPE", ["no attribute 'NOPE'", "my_laws.py"]),
+    ("wrong type", "components/my_laws.py:NOT_A_CONTROLLER", ["is a dict, not a tabjax.Controller"]),
+    ("clash with a shipped name", "components/my_laws.py:SHADOW", ["'pid' clashes with the shipped controller"]),
+    ("wrong output structure", "components/my_laws.py:TWO_OUTPUTS", ["step must return (state, mu, friction_estimate)"]),
+    ("state changes shape", "components/my_laws.py:GROWING_STATE", ["step's new state must have the leaf shapes"]),
+    ("missing module", "no_such_package.laws:STA", ["no module named 'no_such_package'"]),
+]
+
+
+def test_a_bad_reference_is_one_line_naming_what_and_where_and_exit_2(user_dir):
+    """Each bad reference (started side by side): exit 2, one line naming the file or module and
+    what was looked for, and nothing written."""
+    running = []
+    for label, ref, needles in BAD:
+        definition = user_dir / f"bad_{label.replace(' ', '_')}.toml"
+        definition.write_text(SWEEP.format(controller=ref))
+        out = user_dir / f"out_bad_{label.replace(' ', '_')}"
+        proc = subprocess.Popen([sys.executable, "-m", "tabjax.sweep", str(definition), "--out", str(out)], cwd=user_dir,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        running.append((label, ref, needles, definition, out, proc))
+    for label, ref, needles, definition, out, proc in running:
+        _, stderr = proc.communicate(timeout=300)
+        lines = stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1, (label, stderr)
+        assert definition.name in lines[0] and ref.split(":")[0] in lines[0], (label, lines[0])
+        for needle in needles:
+            assert needle in lines[0], (label, lines[0])
+        assert not out.exists(), label
+
+
+def test_bad_friction_and_stage_references_are_one_line(user_dir):
+    text = SWEEP.format(controller="afsmc").replace("my_friction.py:COULOMB", "my_friction.py:MISSING")
+    (user_dir / "bad_friction.toml").write_text(text)
+    proc = _run("sweep", user_dir / "bad_friction.toml", "--out", user_dir / "x", cwd=user_dir)
+    assert proc.returncode == 2 and "base.friction" in proc.stderr and "no attribute 'MISSING'" in proc.stderr
+    text = SWEEP.format(controller="afsmc").replace("my_stage.py:DEADZONE", "my_laws.py:PD_TDE")
+    (user_dir / "bad_stage.toml").write_text(text)
+    proc = _run("sweep", user_dir / "bad_stage.toml", "--out", user_dir / "x", cwd=user_dir)
+    assert proc.returncode == 2 and "base.channel" in proc.stderr and "not a tabjax.ChannelStage" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and not (user_dir / "x").exists()
+
+
+PLUGIN = '''
+import tabjax
+from my_laws import PD_TDE
+PLUGGED = PD_TDE._replace(name="plugged_pd")
+'''
+
+
+def test_an_installed_plugin_is_found_by_its_entry_point_name(tmp_path):
+    """A distribution on the path whose entry points (group tabjax.controllers) name a law: the
+    definition names it like a shipped one."""
+    site = tmp_path / "site"
+    _write_components(site)
+    (site / "my_plugin.py").write_text(PLUGIN)
+    info = site / "my_plugin-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: my-plugin\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text("[tabjax.controllers]\nplugged_pd = my_plugin:PLUGGED\n")
+    (tmp_path / "p.toml").write_text(SWEEP.format(controller="plugged_pd").replace("components/", "site/"))
+    env = {"PYTHONPATH": os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")])}
+    proc = _run("sweep", tmp_path / "p.toml", "--out", tmp_path / "out", cwd=tmp_path, env=env)
+    assert proc.returncode == 0, proc.stderr
+    rows = list(csv.DictReader(open(tmp_path / "out" / "metrics.csv")))
+    assert {r["controller"] for r in rows} == {"plugged_pd"} and all(r["status"] == "ok" for r in rows)
+    assert "plugin my_plugin:PLUGGED (my-plugin 0.1)" in (tmp_path / "out" / "manifest.json").read_text()
