@@ -38,7 +38,7 @@ class Metrics:
 
     def __init__(self, n, dtype, tf, target, alpha0):
         z = lambda: np.zeros(n, dtype)
-        self.iae, self.ise, self.itae, self.effort, self.tv = z(), z(), z(), z(), z()
+        self.iae, self.ise, self.itae, self.effort, self.tv, self.du_power = z(), z(), z(), z(), z(), z()
         self.final_sum, self.final_count, self.late, self.max_u = z(), z(), z(), z()
         self.peak = np.full(n, -np.inf, dtype)
         self.last_outside, self.outside_now = z(), np.zeros(n, bool)
@@ -64,6 +64,7 @@ class Metrics:
         self.max_u = np.where(active, np.maximum(self.max_u, np.abs(mu)), self.max_u)
         if not self.first:
             self.tv += np.where(active, np.abs(mu - self.mu_last), 0.0)
+            self.du_power += w * (mu - self.mu_last) ** 2
         self.mu_last = np.where(active, mu, self.mu_last)
         self.first = False
         self.max_tde = np.where(active, np.maximum(self.max_tde, np.abs(friction_error)), self.max_tde)
@@ -75,7 +76,7 @@ class Metrics:
             "settling_time_s": np.minimum(np.where(self.outside_now, self.tf, self.last_outside), self.tf),
             "final_error_deg": self.final_sum / np.maximum(self.final_count, 1.0) * RAD_TO_DEG,
             "max_error_after_3s_deg": self.late * RAD_TO_DEG, "effort": self.effort, "max_abs_u": self.max_u,
-            "tv_u": self.tv, "max_tde_error": self.max_tde,
+            "tv_u": self.tv, "max_tde_error": self.max_tde, "chattering_power": self.du_power / self.tf,
         }
 
 

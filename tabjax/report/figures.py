@@ -72,7 +72,7 @@ METRIC_LABELS = {
     "settling_time_s": "settling time [s]", "final_error_deg": "final error [deg]",
     "max_error_after_3s_deg": "max |e| after 3 s [deg]", "disturbance_peak_deg": "disturbance peak [deg]",
     "disturbance_recovery_s": "disturbance recovery [s]", "effort": "effort ∫μ² [N² s]", "max_abs_u": "max |μ| [N]",
-    "tv_u": "TV(μ) [N]", "max_tde_error": "max |F − F̂| [N]", "status": "status",
+    "tv_u": "TV(μ) [N]", "chattering_power": "chattering power [N²]", "max_tde_error": "max |F − F̂| [N]", "status": "status",
 }
 
 
