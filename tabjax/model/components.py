@@ -247,6 +247,8 @@ class Registry(Mapping):
                 raise ValueError(f"{where}: its name {name!r} clashes with the {kind} {self.noun} {name!r}"
                                  f"{known_origin}; give it another name")
         elif expected_name is None and name in self._plugin_points():
+            if self._load_plugin(name) is obj:  # the plugin's own object, passed in before its name
+                return name
             raise ValueError(f"{where}: its name {name!r} clashes with the installed plugin "
                              f"{self._plugin_points()[name].value!r}; give it another name")
         if self._check is not None:
