@@ -13,12 +13,15 @@ nav:
   - Overview: index.md
   - Model and open choices: model.md
   - The input channel: channel.md
+  - Your own controller, friction, stage: extending.md
+  - Comparators from the literature: comparators.md
   - Sweep definition files: sweeps.md
   - Studies:
       - The paper reproduced: paper.md
       - Gain refinement: tune.md
       - Worst case and sensitivities: worst.md
       - Stability margins: margins.md
+      - Equal comparison: compare.md
   - Performance: performance.md
   - Testing: testing.md
   - API reference: api.md
