@@ -24,6 +24,7 @@ COMMANDS = {
     "tune": ("tabjax.studies.tune", "refine a controller's gains by gradient through the loop"),
     "worst": ("tabjax.studies.worst", "worst case over an uncertainty set, and sensitivities"),
     "margins": ("tabjax.studies.margins", "empirical stability margins, checked against a baseline"),
+    "compare": ("tabjax.studies.compare", "every controller tuned alike, compared on held-out draws"),
     "bench": ("tabjax.bench.run", "throughput against a NumPy loop of the same step"),
 }
 

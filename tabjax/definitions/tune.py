@@ -106,6 +106,12 @@ def resolve(name_or_path: str, *, quick: bool = False, overrides=(), steps=None,
     return reading.in_source(source, _resolve, name, source, d, quick)
 
 
+def resolve_table(name: str, source: str, d: dict, quick: bool = False) -> TuningProblem:
+    """A tuning problem from a definition table ``d`` built by another file kind (a comparison
+    builds one per controller); errors name ``source``."""
+    return reading.in_source(source, _resolve, name, source, d, quick)
+
+
 def _resolve(name, source, d, quick) -> TuningProblem:
     check_keys("top level", d, TOP_KEYS)
     if "description" not in d:

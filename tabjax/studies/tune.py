@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import sys
@@ -71,8 +72,28 @@ def _with_gains(problem: TuningProblem, params, gains: dict):
     return params
 
 
-def per_member(problem: TuningProblem, gains: dict, assignments: list):
-    """Metrics, status and the per-member loss terms over a batch of assignments."""
+@functools.cache
+def _finite_tangents():
+    import jax
+    import jax.numpy as jnp
+
+    @jax.custom_jvp
+    def finite_tangents(x):
+        """x; in forward mode, its tangent with every non-finite entry replaced by 0."""
+        return x
+
+    @finite_tangents.defjvp
+    def _(primals, tangents):
+        return primals[0], jnp.where(jnp.isfinite(tangents[0]), tangents[0], 0.0)
+
+    return finite_tangents
+
+
+def per_member(problem: TuningProblem, gains: dict, assignments: list, finite_tangents: bool = False):
+    """Metrics, status and the per-member loss terms over a batch of assignments.
+    ``finite_tangents`` (forward mode): a member whose loss term has a non-finite derivative (its
+    rollout's tangents overflowed: a loop that chatters at kN) contributes no gradient instead of
+    making every gradient NaN; its value still counts."""
     base = _with_gains(problem, problem.params, gains)
     paths = tuple(leaf for leaf, _ in assignments)
     values = tuple(v for _, v in assignments)
@@ -88,6 +109,8 @@ def per_member(problem: TuningProblem, gains: dict, assignments: list):
     if o["chattering_weight"]:
         terms = terms + o["chattering_weight"] * m["tv_u"]
     terms = terms + o["invalid_weight"] * (peak_rate / limit) ** 4
+    if finite_tangents:
+        return m, status, _finite_tangents()(terms), terms
     return m, status, terms
 
 
@@ -111,10 +134,14 @@ def make_loss(problem: TuningProblem, assignments=None):
     """loss(theta) -> (loss, aux) over the training set (or ``assignments``)."""
     assignments = problem.train if assignments is None else assignments
 
+    forward = problem.optimizer["gradient"] == "forward"
+
     def loss(theta):
-        m, status, terms = per_member(problem, physical(problem, theta), assignments)
+        out = per_member(problem, physical(problem, theta), assignments, finite_tangents=forward)
+        m, status, terms = out[:3]
         value, losses = robust_loss(problem, terms, status)
-        return value, {"losses": losses, "status": status, "metric": m[problem.objective["metric"]]}
+        aux = {"losses": losses, "status": status, "metric": m[problem.objective["metric"]]}
+        return value, ({**aux, "raw_terms": out[3]} if forward else aux)
 
     return loss
 
@@ -132,10 +159,15 @@ def forward_value_and_grad(f):
         flat, unravel = ravel_pytree(theta)
 
         def directional(tangent):
-            (value, aux), (derivative, _) = jax.jvp(lambda x: f(unravel(x)), (flat,), (tangent,))
-            return value, aux, derivative
+            (value, aux), (derivative, aux_tangent) = jax.jvp(lambda x: f(unravel(x)), (flat,), (tangent,))
+            raw = aux_tangent.get("raw_terms") if isinstance(aux_tangent, dict) else None
+            dropped = jnp.sum(~jnp.isfinite(raw)) if raw is not None else jnp.zeros((), jnp.int32)
+            return value, aux, derivative, dropped
 
-        value, aux, derivatives = jax.vmap(directional, out_axes=(None, None, 0))(jnp.eye(flat.size, dtype=flat.dtype))
+        value, aux, derivatives, dropped = jax.vmap(directional, out_axes=(None, None, 0, 0))(
+            jnp.eye(flat.size, dtype=flat.dtype))
+        if isinstance(aux, dict) and "raw_terms" in aux:  # members whose gradient was non-finite
+            aux = {**{k: v for k, v in aux.items() if k != "raw_terms"}, "dropped": jnp.max(dropped)}
         return (value, aux), unravel(derivatives)
 
     return value_and_grad
@@ -191,7 +223,12 @@ def _load_state(path: Path, problem: TuningProblem, opt_state_template):
 
 
 def _norm(tree) -> float:
-    return float(math.sqrt(sum(float(np.sum(np.asarray(v) ** 2)) for v in tree.values())))
+    """The global 2-norm, scaled by the largest entry first (finite gradients of 1e200 stay finite)."""
+    flat = np.concatenate([np.ravel(np.asarray(v, float)) for v in tree.values()])
+    scale = float(np.max(np.abs(flat))) if flat.size else 0.0
+    if not math.isfinite(scale) or scale == 0.0:
+        return scale
+    return scale * float(np.sqrt(np.sum((flat / scale) ** 2)))
 
 
 def _row(problem: TuningProblem, step: int, loss: float, grad_norm: float, theta) -> dict:
@@ -232,7 +269,11 @@ def refine(problem: TuningProblem, out_dir: Path, resume: bool = False, progress
         (loss, aux), grads = compiled(theta)
         if not all(np.all(np.isfinite(np.asarray(g))) for g in grads.values()):
             raise FloatingPointError(f"non-finite gradient at step {step}: {grads}")
-        history.append(_row(problem, step, float(loss), _norm(grads), theta))
+        norm = _norm(grads)
+        history.append(_row(problem, step, float(loss), norm, theta))
+        if norm > problem.optimizer["clip_norm"]:  # clipped here, where a norm of 1e200 does not overflow
+            grads = {k: np.asarray(v) * (problem.optimizer["clip_norm"] / norm) for k, v in grads.items()}
+        history[-1]["dropped_gradients"] = int(aux.get("dropped", 0))
         updates, opt_state = update(grads, opt_state, theta)
         theta = {k: np.asarray(theta[k] + updates[k]) for k in theta}
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -240,10 +281,13 @@ def refine(problem: TuningProblem, out_dir: Path, resume: bool = False, progress
         timing["step_s"].append(time.perf_counter() - t)
         if progress:
             failed = int(np.count_nonzero(np.asarray(aux["status"])))
+            dropped = history[-1]["dropped_gradients"]
             print(f"[{step + 1}/{steps}] {problem.name}: loss {float(loss):.5g}, |grad| {history[-1]['grad_norm']:.3g}"
-                  + (f", {failed} failed" if failed else "") + f"  ({timing['step_s'][-1]:.1f} s)", file=sys.stderr, flush=True)
-    (final_loss, _), final_grads = compiled(theta)
+                  + (f", {failed} failed" if failed else "") + (f", {dropped} without gradient" if dropped else "")
+                  + f"  ({timing['step_s'][-1]:.1f} s)", file=sys.stderr, flush=True)
+    (final_loss, final_aux), final_grads = compiled(theta)
     history.append(_row(problem, steps, float(final_loss), _norm(final_grads), theta))
+    history[-1]["dropped_gradients"] = int(final_aux.get("dropped", 0))
     return theta, history, timing
 
 
@@ -359,6 +403,14 @@ def _gradient_words(problem: TuningProblem) -> str:
     return f"reverse mode, jax.checkpoint every {o['checkpoint_every']} of {problem.cfg.n_steps} steps"
 
 
+def write_history(path: Path, history: list) -> None:
+    """history.csv: one row per evaluation of the training loss (step, loss, |grad|, the gains)."""
+    columns = list(history[0])
+    files.write_text(path, ",".join(columns) + "\n" + "\n".join(
+        ",".join(format(row.get(c, ""), ".17g") if isinstance(row.get(c), float) else str(row.get(c, "")) for c in columns)
+        for row in history) + "\n")
+
+
 def run(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: bool = True) -> dict:
     """Refine, run the random-search baseline, evaluate on held-out data, write the outputs."""
     start = time.perf_counter()
@@ -381,10 +433,7 @@ def run(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: b
                                               "training_loss": {"initial": history[0]["loss"], "refined": history[-1]["loss"],
                                                                 "random_search": rs_loss},
                                               "heldout": evaluations})
-        columns = list(history[0])
-        files.write_text(stage / "history.csv", ",".join(columns) + "\n" + "\n".join(
-            ",".join(format(row[c], ".17g") if isinstance(row[c], float) else str(row[c]) for c in columns)
-            for row in history) + "\n")
+        write_history(stage / "history.csv", history)
         files.write_text(stage / "report.md", report_markdown(problem, gains_table, evaluations, timing, budget_sets, wall))
         figures.loss_curve(stage / "loss_curve.png", [r["loss"] for r in history], rs_curve, problem.name)
         figures.response_figure(stage / "response.png", f"{problem.name}: nominal response, initial vs refined gains",

@@ -1,0 +1,128 @@
+"""Equal comparisons (``sweeps/compare_*.toml``): every controller tuned by the same objective,
+optimiser and rollout budget on one training set, then evaluated on a held-out set.
+
+The uncertainty comes from a sweep definition (``set = "hardware_monte_carlo"``, or a path
+relative to this file): its ``[base]``
+and its random axes are the training and held-out draws (another seed for each), so the
+comparison runs on exactly the set the sweep studies. A ``[base]`` table here overrides the set's.
+``[tune]`` names each controller's tuned leaves. Every other table (``[objective]``,
+``[optimizer]``, ``[train]``, ``[heldout]``, ``[quick]``) is a tuning problem's
+(:mod:`tabjax.definitions.tune`) and applies to every controller alike. ``[spec]`` is the success
+criterion of the held-out tables: a valid rollout within every bound.
+
+:func:`resolve` returns a :class:`ComparisonStudy` with one resolved TuningProblem per controller
+(one-line DefinitionError on bad input).
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+from pathlib import Path
+
+from tabjax.definitions import reading, schema, tune as tune_defs
+from tabjax.definitions.schema import check_keys, number
+from tabjax.errors import DefinitionError
+
+TOP_KEYS = {"description": str, "controllers": list, "seed": int, "set": str, "base": dict, "train": dict,
+            "heldout": dict, "objective": dict, "optimizer": dict, "spec": dict, "tune": dict, "quick": dict}
+SPEC_METRICS = ("settling_time_s", "overshoot_deg", "final_error_deg", "itae", "iae", "max_error_after_3s_deg")
+QUICK_DEFAULTS = dict(tune_defs.QUICK_DEFAULTS)
+
+
+@dataclasses.dataclass
+class ComparisonStudy:
+    """A resolved comparison: the set it draws from and one tuning problem per controller."""
+
+    name: str
+    source: str
+    definition: dict
+    digest: str
+    seed: int
+    quick: bool
+    set_name: str
+    controllers: list
+    problems: dict          # controller name -> TuningProblem
+    spec: dict              # metric -> upper bound (success: valid and within every bound)
+
+
+def locate(name_or_path: str) -> tuple[str, Path]:
+    """(name, file) of a shipped comparison (sweeps/compare_*.toml) or a TOML path."""
+    return reading.locate(name_or_path, "compare", "comparison")
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for key, value in over.items():
+        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+def resolve(name_or_path: str, *, quick: bool = False, overrides=(), seed=None) -> ComparisonStudy:
+    """Parse and validate a comparison definition (one-line DefinitionError on bad input)."""
+    name, path = locate(name_or_path)
+    source, d = reading.read(path, overrides)
+    if seed is not None:
+        d["seed"] = seed
+    return reading.in_source(source, _resolve, name, source, d, quick)
+
+
+def _resolve(name, source, d, quick) -> ComparisonStudy:
+    check_keys("top level", d, TOP_KEYS)
+    if "description" not in d:
+        raise DefinitionError("description: missing (a one-line description)")
+    seed = schema.seed_of(d)
+    if "set" not in d:
+        raise DefinitionError(f"set: missing; name the sweep whose uncertainty set the comparison draws from "
+                              f"(shipped: {', '.join(reading.shipped('sweep'))}) or a sweep's TOML path")
+    where = d["set"]
+    if isinstance(where, str) and where.endswith(".toml") and not Path(where).is_absolute():
+        where = str(Path(source).parent / where)  # a path is taken relative to this file
+    try:
+        set_name, set_path = reading.locate(where, "sweep")
+        set_source, set_d = reading.read(set_path, ())
+    except DefinitionError as exc:
+        raise DefinitionError(f"set: {exc}") from None
+    if "part" in set_d:
+        raise DefinitionError(f"set: {d['set']!r} has parts; a comparison draws from one set of axes")
+    axes = set_d.get("axis", [])
+    if not axes:
+        raise DefinitionError(f"set: {d['set']!r} has no axes to draw from")
+    base = _merge(set_d.get("base", {}), d.get("base", {}))
+    controllers = schema.controller_names(d)
+    table = d.get("tune", {})
+    if not isinstance(table, dict):
+        raise DefinitionError("tune: must be a table of controller = [tuned gains leaves]")
+    for key in table:
+        if key not in controllers:
+            raise DefinitionError(f"tune.{key}: not one of the compared controllers ({', '.join(controllers)})")
+    spec = d.get("spec", {})
+    check_keys("spec", spec, {k: (int, float) for k in SPEC_METRICS})
+    spec = {k: number(f"spec.{k}", v, 0) for k, v in spec.items()}
+    train = d.get("train", {})
+    heldout = d.get("heldout", {})
+    check_keys("train", train, {"count": int, "seed": int})
+    check_keys("heldout", heldout, {"count": int, "seed": int})
+    problems = {}
+    refs = d.get("controllers")
+    for i, controller in enumerate(controllers):
+        if controller not in table:
+            raise DefinitionError(f"tune.{controller}: missing; name the gains leaves to tune, e.g. {controller} = ['gains.a']")
+        problem_d = {
+            "description": f"{d['description']} ({controller})",
+            "controller": refs[i] if refs else controller,
+            "seed": seed,
+            "base": base,
+            "train": {**train, "axis": copy.deepcopy(axes)},
+            "heldout": {"count": 64, "seed": seed + 1000, **heldout, "axis": copy.deepcopy(axes)},
+            "objective": d.get("objective", {}),
+            "params": {"tune": table[controller]},
+            "optimizer": d.get("optimizer", {}),
+            "quick": d.get("quick", {}),
+        }
+        try:
+            problem = tune_defs.resolve_table(f"{name}_{controller}", source, problem_d, quick)
+        except DefinitionError as exc:  # the tables are this file's: name them as written here
+            message = str(exc).removeprefix(f"{source}: ").replace("params.tune", f"tune.{controller}")
+            raise DefinitionError(message) from None
+        problems[controller] = problem
+    return ComparisonStudy(name, source, d, reading.digest(d, quick), seed, quick, set_name, controllers, problems, spec)

@@ -1,0 +1,178 @@
+"""The equal comparison (`tabjax compare`): every controller tuned with the same objective and
+budget on the same training draws, then evaluated on the same held-out draws. The tables are
+recomputed here from the per-rollout file with NumPy (a separately written Wilson interval), the
+held-out rows of one controller are rerun with tabjax.simulate, and --resume reuses the tuning."""
+import csv
+import json
+import math
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SET = """
+description = "a small uncertainty set for the comparison test"
+controllers = ["afsmc"]
+seed = 0
+combine = "zip"
+count = 4
+[base]
+experiment = "tracking_step"
+final_time_s = 0.3
+dtype = "float64"
+[[axis]]
+leaf = "friction.amplitude"
+uniform = [0.0, 2.0]
+[[axis]]
+leaf = "plant.m"
+relative = true
+uniform = [0.8, 1.2]
+"""
+
+COMPARE = """
+description = "two laws tuned alike on a small set"
+controllers = ["tde_sta", "tdc"]
+seed = 3
+set = "small_set.toml"
+[base.settings.tde_sta]
+control_period_s = 2e-5
+plant_step_s = 2e-5
+[base.settings.tdc]
+control_period_s = 2e-5
+plant_step_s = 2e-5
+[train]
+count = 3
+[heldout]
+count = 6
+seed = 99
+[objective]
+metric = "itae"
+overshoot_weight = 1.0
+chattering_weight = 1e-3
+[optimizer]
+steps = 2
+learning_rate = 0.1
+[spec]
+settling_time_s = 0.25
+overshoot_deg = 0.5
+[tune]
+tde_sta = ["gains.k1", "gains.k2"]
+tdc = ["gains.kp", "gains.kd"]
+"""
+
+
+def _run(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "tabjax.compare", *map(str, args)], cwd=cwd, capture_output=True,
+                          text=True, timeout=900)
+
+
+@pytest.fixture(scope="module")
+def compared(tmp_path_factory):
+    root = tmp_path_factory.mktemp("compare")
+    (root / "small_set.toml").write_text(SET)
+    (root / "mine.toml").write_text(COMPARE)
+    proc = _run(root / "mine.toml", "--out", root / "out", cwd=root)
+    assert proc.returncode == 0, proc.stderr
+    assert "ETA" in proc.stderr  # progress with an estimate
+    return root
+
+
+def _wilson(k, n, z=1.959963984540054):
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return centre - half, centre + half
+
+
+def test_tables_are_the_statistics_of_the_heldout_rollouts(compared):
+    payload = json.loads((compared / "out" / "compare.json").read_text())
+    rows = list(csv.DictReader(open(compared / "out" / "heldout.csv")))
+    assert {r["controller"] for r in rows} == {"tde_sta", "tdc"}
+    for controller in ("tde_sta", "tdc"):
+        for label in ("default", "tuned"):
+            mine = [r for r in rows if r["controller"] == controller and r["gains"] == label]
+            assert len(mine) == 6
+            table = payload["controllers"][controller]["heldout"][label]
+            valid = [r for r in mine if r["status"] == "ok"]
+            good = [r for r in valid if float(r["settling_time_s"]) <= 0.25 and float(r["overshoot_deg"]) <= 0.5]
+            assert [int(r["success"]) for r in mine] == [int(r in good) for r in mine]
+            assert table["success"] == len(good) and table["valid"] == len(valid) and table["rollouts"] == 6
+            np.testing.assert_allclose(table["success_ci95"], _wilson(len(good), 6), rtol=1e-12)
+            for name in ("itae", "settling_time_s", "tv_u", "chattering_power", "effort"):
+                values = np.array([float(r[name]) for r in valid])
+                assert math.isclose(table[name]["median"], float(np.median(values)), rel_tol=1e-8)
+                assert math.isclose(table[name]["p95"], float(np.quantile(values, 0.95)), rel_tol=1e-8)
+    # every controller met the same held-out draws
+    coords = [c for c in rows[0] if c.startswith(("friction.", "plant."))]
+    assert coords
+    keys = {(r["controller"], r["gains"]) for r in rows}
+    draws = {key: tuple(tuple(r[c] for c in coords) for r in rows if (r["controller"], r["gains"]) == key) for key in keys}
+    assert len(set(draws.values())) == 1 and len(keys) == 4
+
+
+def test_same_budget_and_the_tuned_gains_rerun_to_the_same_numbers(compared):
+    import tabjax
+    from tabjax.definitions import compare
+
+    payload = json.loads((compared / "out" / "compare.json").read_text())
+    for controller in ("tde_sta", "tdc"):
+        history = list(csv.DictReader(open(compared / "out" / "tuning" / controller / "history.csv")))
+        assert len(history) == 3  # the initial point and 2 Adam steps, for each law
+    study = compare.resolve(str(compared / "mine.toml"))
+    problem = study.problems["tdc"]
+    tuned = payload["controllers"]["tdc"]["gains"]["tuned"]
+    rows = [r for r in csv.DictReader(open(compared / "out" / "heldout.csv")) if r["controller"] == "tdc" and r["gains"] == "tuned"]
+    for i in (0, 5):
+        params = problem.params
+        for leaf, value in tuned.items():
+            params = tabjax.set_leaf(params, leaf, value)
+        for leaf, values in problem.heldout:
+            params = tabjax.set_leaf(params, leaf, values[i])
+        result = tabjax.simulate(problem.cfg, params)
+        for name in ("itae", "tv_u", "settling_time_s"):
+            assert math.isclose(float(result.metrics[name]), float(rows[i][name]), rel_tol=1e-7), (i, name)
+
+
+def test_resume_reuses_the_tuning_and_gives_the_same_tables(compared):
+    before = json.loads((compared / "out" / "compare.json").read_text())
+    proc = _run(compared / "mine.toml", "--out", compared / "out", "--resume", cwd=compared)
+    assert proc.returncode == 0, proc.stderr
+    after = json.loads((compared / "out" / "compare.json").read_text())
+    assert all(after["controllers"][c]["reused"] for c in ("tde_sta", "tdc"))
+    for c in ("tde_sta", "tdc"):
+        assert after["controllers"][c]["heldout"] == before["controllers"][c]["heldout"]
+    summary = (compared / "out" / "summary.md").read_text()
+    assert "| tde_sta |" in summary and "| tdc |" in summary and (compared / "out" / "tdc.md").exists()
+
+
+BAD = [
+    (lambda t: t.replace('set = "small_set.toml"', 'set = "nope.toml"'), "set: "),
+    (lambda t: t.replace('tdc = ["gains.kp", "gains.kd"]\n', ""), "tune.tdc: missing"),
+    (lambda t: t.replace('tdc = ["gains.kp", "gains.kd"]', 'tdc = ["gains.nope"]'), "tune.tdc"),
+    (lambda t: t.replace("[spec]\n", "[spec]\nwobble = 1.0\n"), "spec"),
+    (lambda t: t.replace('controllers = ["tde_sta", "tdc"]', 'controllers = ["tde_sta", "tdc", "nope.py:X"]'),
+     "controllers[2]: controller 'nope.py:X': no such file"),
+]
+
+
+def test_bad_comparisons_are_one_line_and_write_nothing(tmp_path):
+    """Each bad definition (started side by side): exit 2, one line naming the file and the key."""
+    (tmp_path / "small_set.toml").write_text(SET)
+    running = []
+    for i, (edit, message) in enumerate(BAD):
+        (tmp_path / f"bad{i}.toml").write_text(edit(COMPARE))
+        proc = subprocess.Popen([sys.executable, "-m", "tabjax.compare", str(tmp_path / f"bad{i}.toml"), "--out",
+                                 str(tmp_path / f"out{i}")], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        running.append((i, message, proc))
+    for i, message, proc in running:
+        _, stderr = proc.communicate(timeout=300)
+        assert proc.returncode == 2 and len(stderr.strip().splitlines()) == 1, (i, stderr)
+        assert f"bad{i}.toml" in stderr and message in stderr, (i, stderr)
+        assert not (tmp_path / f"out{i}").exists()
