@@ -376,25 +376,35 @@ def test_bad_friction_and_stage_references_are_one_line(user_dir):
 
 PLUGIN = '''
 import tabjax
+from my_friction import COULOMB
 from my_laws import PD_TDE
+from my_stage import DEADZONE
 PLUGGED = PD_TDE._replace(name="plugged_pd")
+PLUGGED_FRICTION = COULOMB._replace(name="plugged_coulomb")
+PLUGGED_STAGE = DEADZONE._replace(name="plugged_dead_zone")
 '''
 
 
 def test_an_installed_plugin_is_found_by_its_entry_point_name(tmp_path):
-    """A distribution on the path whose entry points (group tabjax.controllers) name a law: the
-    definition names it like a shipped one."""
+    """A distribution on the path whose entry points (tabjax.controllers, tabjax.frictions,
+    tabjax.transmissions) name a law, a friction family and a stage: the definition names them
+    like shipped ones."""
     site = tmp_path / "site"
     _write_components(site)
     (site / "my_plugin.py").write_text(PLUGIN)
     info = site / "my_plugin-0.1.dist-info"
     info.mkdir()
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: my-plugin\nVersion: 0.1\n")
-    (info / "entry_points.txt").write_text("[tabjax.controllers]\nplugged_pd = my_plugin:PLUGGED\n")
-    (tmp_path / "p.toml").write_text(SWEEP.format(controller="plugged_pd").replace("components/", "site/"))
+    (info / "entry_points.txt").write_text("[tabjax.controllers]\nplugged_pd = my_plugin:PLUGGED\n"
+                                           "[tabjax.frictions]\nplugged_coulomb = my_plugin:PLUGGED_FRICTION\n"
+                                           "[tabjax.transmissions]\nplugged_dead_zone = my_plugin:PLUGGED_STAGE\n")
+    text = SWEEP.format(controller="plugged_pd").replace('"components/my_friction.py:COULOMB"', '"plugged_coulomb"')
+    (tmp_path / "p.toml").write_text(text.replace('"components/my_stage.py:DEADZONE"', '"plugged_dead_zone"'))
     env = {"PYTHONPATH": os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")])}
     proc = _run("sweep", tmp_path / "p.toml", "--out", tmp_path / "out", cwd=tmp_path, env=env)
     assert proc.returncode == 0, proc.stderr
     rows = list(csv.DictReader(open(tmp_path / "out" / "metrics.csv")))
     assert {r["controller"] for r in rows} == {"plugged_pd"} and all(r["status"] == "ok" for r in rows)
-    assert "plugin my_plugin:PLUGGED (my-plugin 0.1)" in (tmp_path / "out" / "manifest.json").read_text()
+    manifest = (tmp_path / "out" / "manifest.json").read_text()
+    for attr in ("PLUGGED", "PLUGGED_FRICTION", "PLUGGED_STAGE"):
+        assert f"plugin my_plugin:{attr} (my-plugin 0.1)" in manifest
