@@ -33,6 +33,9 @@ uniform = [0.0, 2.0]
 leaf = "plant.m"
 relative = true
 uniform = [0.8, 1.2]
+[[axis]]
+leaf = "actuator.delay_steps"
+choice = [0, 1]
 """
 
 COMPARE = """
@@ -40,6 +43,7 @@ description = "two laws tuned alike on a small set"
 controllers = ["tde_sta", "tdc"]
 seed = 3
 set = "small_set.toml"
+groups = ["actuator.delay_steps"]
 [base.settings.tde_sta]
 control_period_s = 2e-5
 plant_step_s = 2e-5
@@ -104,12 +108,16 @@ def test_tables_are_the_statistics_of_the_heldout_rollouts(compared):
             assert [int(r["success"]) for r in mine] == [int(r in good) for r in mine]
             assert table["success"] == len(good) and table["valid"] == len(valid) and table["rollouts"] == 6
             np.testing.assert_allclose(table["success_ci95"], _wilson(len(good), 6), rtol=1e-12)
+            by_delay = table["groups"]["actuator.delay_steps"]
+            for d in ("0", "1"):
+                here = [r for r in mine if r["actuator.delay_steps"] == d]
+                assert by_delay.get(d, [0, 0]) == [sum(r in good for r in here), len(here)]
             for name in ("itae", "settling_time_s", "tv_u", "chattering_power", "effort"):
                 values = np.array([float(r[name]) for r in valid])
                 assert math.isclose(table[name]["median"], float(np.median(values)), rel_tol=1e-8)
                 assert math.isclose(table[name]["p95"], float(np.quantile(values, 0.95)), rel_tol=1e-8)
     # every controller met the same held-out draws
-    coords = [c for c in rows[0] if c.startswith(("friction.", "plant."))]
+    coords = [c for c in rows[0] if c.startswith(("friction.", "plant.", "actuator."))]
     assert coords
     keys = {(r["controller"], r["gains"]) for r in rows}
     draws = {key: tuple(tuple(r[c] for c in coords) for r in rows if (r["controller"], r["gains"]) == key) for key in keys}
@@ -149,6 +157,7 @@ def test_resume_reuses_the_tuning_and_gives_the_same_tables(compared):
         assert after["controllers"][c]["heldout"] == before["controllers"][c]["heldout"]
     summary = (compared / "out" / "summary.md").read_text()
     assert "| tde_sta |" in summary and "| tdc |" in summary and (compared / "out" / "tdc.md").exists()
+    assert "Tuned success by `actuator.delay_steps`" in summary
 
 
 BAD = [

@@ -195,3 +195,38 @@ def test_cli_bad_input(tmp_path):
     proc = _cli("--list")
     out, _ = proc.communicate(timeout=120)
     assert "afsmc" in out
+
+
+def test_the_draws_size_the_delay_and_latency_lines(tmp_path):
+    """A training or held-out axis over the computation delay or the sensing latency gets a line
+    as long as its largest draw (a shorter one would clamp the delay), as a sweep's axes do."""
+    from tabjax.definitions import tune as tune_defs
+
+    text = """
+description = "delays in the draws"
+controller = "afsmc"
+[base]
+experiment = "tracking_step"
+final_time_s = 0.1
+channel = ["sensing"]
+[train]
+count = 4
+[[train.axis]]
+leaf = "actuator.delay_steps"
+choice = [0, 3]
+[heldout]
+count = 6
+seed = 5
+[[heldout.axis]]
+leaf = "channel.sensing.latency_samples"
+choice = [0, 7]
+[params]
+tune = ["gains.a"]
+"""
+    path = tmp_path / "delays.toml"
+    path.write_text(text)
+    problem = tune_defs.resolve(str(path))
+    delays = np.concatenate([v for leaf, v in problem.train if leaf == "actuator.delay_steps"])
+    latencies = np.concatenate([v for leaf, v in problem.heldout if leaf == "channel.sensing.latency_samples"])
+    assert problem.cfg.max_delay_steps == int(delays.max()) == 3
+    assert problem.cfg.max_latency_steps == int(latencies.max()) == 7

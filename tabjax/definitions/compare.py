@@ -5,7 +5,8 @@ The uncertainty comes from a sweep definition (``set = "hardware_monte_carlo"``,
 relative to this file): its ``[base]``
 and its random axes are the training and held-out draws (another seed for each), so the
 comparison runs on exactly the set the sweep studies. A ``[base]`` table here overrides the set's.
-``[tune]`` names each controller's tuned leaves. Every other table (``[objective]``,
+``[tune]`` names each controller's tuned leaves; ``groups`` (default: the set's) the held-out
+coordinates by which the summary breaks the success rates down. Every other table (``[objective]``,
 ``[optimizer]``, ``[train]``, ``[heldout]``, ``[quick]``) is a tuning problem's
 (:mod:`tabjax.definitions.tune`) and applies to every controller alike. ``[spec]`` is the success
 criterion of the held-out tables: a valid rollout within every bound.
@@ -24,7 +25,8 @@ from tabjax.definitions.schema import check_keys, number
 from tabjax.errors import DefinitionError
 
 TOP_KEYS = {"description": str, "controllers": list, "seed": int, "set": str, "base": dict, "train": dict,
-            "heldout": dict, "objective": dict, "optimizer": dict, "spec": dict, "tune": dict, "quick": dict}
+            "heldout": dict, "objective": dict, "optimizer": dict, "spec": dict, "tune": dict, "quick": dict,
+            "groups": list}
 SPEC_METRICS = ("settling_time_s", "overshoot_deg", "final_error_deg", "itae", "iae", "max_error_after_3s_deg")
 QUICK_DEFAULTS = dict(tune_defs.QUICK_DEFAULTS)
 
@@ -43,6 +45,7 @@ class ComparisonStudy:
     controllers: list
     problems: dict          # controller name -> TuningProblem
     spec: dict              # metric -> upper bound (success: valid and within every bound)
+    groups: list = dataclasses.field(default_factory=list)  # held-out coordinates the success is broken down by
 
 
 def locate(name_or_path: str) -> tuple[str, Path]:
@@ -125,4 +128,11 @@ def _resolve(name, source, d, quick) -> ComparisonStudy:
             message = str(exc).removeprefix(f"{source}: ").replace("params.tune", f"tune.{controller}")
             raise DefinitionError(message) from None
         problems[controller] = problem
-    return ComparisonStudy(name, source, d, reading.digest(d, quick), seed, quick, set_name, controllers, problems, spec)
+    groups = d.get("groups", set_d.get("groups", []))
+    coordinates = next(iter(problems.values())).heldout_coords
+    for i, g in enumerate(groups):
+        if g not in coordinates:
+            raise DefinitionError(f"groups[{i}]: {schema.shown(g)} is not a coordinate of the held-out draws; "
+                                  f"coordinates: {', '.join(coordinates)}")
+    return ComparisonStudy(name, source, d, reading.digest(d, quick), seed, quick, set_name, controllers, problems, spec,
+                           list(groups))

@@ -16,7 +16,9 @@ from tabjax.definitions import axes, reading, schema
 from tabjax.definitions.schema import check_keys, choice, number
 from tabjax.errors import DefinitionError
 from tabjax.model import controllers
-from tabjax.sim.loop import get_leaf
+from tabjax.sim.channel import lines_for
+from tabjax.sim.loop import get_leaf, set_leaf
+from tabjax.sim.validation import validate_params
 
 TOP_KEYS = {"description": str, "controller": str, "seed": int, "base": dict, "train": dict, "heldout": dict,
             "objective": dict, "params": dict, "optimizer": dict, "random_search": dict, "quick": dict}
@@ -196,6 +198,16 @@ def _resolve(name, source, d, quick) -> TuningProblem:
         raise DefinitionError("heldout.seed: must differ from the training seed (held-out data must be new)")
     heldout, heldout_coords, _ = _draw("heldout", held_table, params, cfg, seed + 1000,
                                        quick_cfg["heldout_count"] if quick else None)
+    for where, drawn in (("train", train), ("heldout", heldout)):  # delay and latency lines the draws need
+        batched = params
+        for leaf, values in drawn:
+            batched = set_leaf(batched, leaf, values)
+        schema.check_channel_leaves(f"{where}.axis", cfg, [leaf for leaf, _ in drawn])
+        cfg = lines_for(cfg, batched)
+        try:
+            validate_params(batched, cfg)
+        except ValueError as exc:
+            raise DefinitionError(f"{where}.axis: {exc}") from None
     rs = d.get("random_search", {})
     check_keys("random_search", rs, RANDOM_KEYS)
     log_range = rs.get("log_range", [0.2, 5.0])

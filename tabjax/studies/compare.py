@@ -155,6 +155,9 @@ def run(study: ComparisonStudy, out_dir: Path, resume: bool = False, progress: b
         for label, gain_set in sets.items():
             metrics, status = evaluate(_theta_of(problem, gain_set))
             rows[label] = table_row(metrics, status, study.spec)
+            good = successes(metrics, status, study.spec)
+            rows[label]["groups"] = {g: {_cell(v): [int(good[_same(coords[g], v)].sum()), int(_same(coords[g], v).sum())]
+                                         for v in _values(coords[g])} for g in study.groups}
             for i in range(status.size):
                 csv_rows.append([controller, label, i, STATUS_NAMES[int(status[i])],
                                  int(successes({k: v[i:i + 1] for k, v in metrics.items()}, status[i:i + 1], study.spec)[0])]
@@ -171,7 +174,7 @@ def run(study: ComparisonStudy, out_dir: Path, resume: bool = False, progress: b
                      f"{rows['default']['success']}/{rows['default']['rollouts']}")
     first = next(iter(study.problems.values()))
     payload = {"name": study.name, "source": study.source, "digest": study.digest, "seed": study.seed,
-               "quick": study.quick, "set": study.set_name, "spec": study.spec,
+               "quick": study.quick, "set": study.set_name, "spec": study.spec, "groups": study.groups,
                "objective": first.objective, "optimizer": first.optimizer,
                "train_count": len(first.train[0][1]) if first.train else 0,
                "heldout_count": int(next(iter(results.values()))["heldout"]["tuned"]["rollouts"]),
@@ -187,6 +190,16 @@ def run(study: ComparisonStudy, out_dir: Path, resume: bool = False, progress: b
         for controller in study.controllers:
             files.write_text(stage / f"{controller}.md", controller_markdown(payload, controller))
     return payload
+
+
+def _values(column) -> list:
+    """The distinct values of a held-out coordinate, in order."""
+    column = np.asarray(column)
+    return sorted(set(column.tolist()), key=lambda v: (isinstance(v, str), v))
+
+
+def _same(column, value) -> np.ndarray:
+    return np.asarray([c == value for c in np.asarray(column).tolist()])
 
 
 def _cell(value) -> str:
@@ -264,6 +277,23 @@ def controller_markdown(payload: dict, controller: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def groups_markdown(payload: dict, order: list) -> list:
+    """Where each law wins: the tuned success rate in each group of every ``groups`` coordinate
+    (the best in bold)."""
+    lines = []
+    first = payload["controllers"][order[0]]["heldout"]["tuned"].get("groups", {})
+    for g, values in first.items():
+        lines += ["", f"Tuned success by `{g}` (successes / draws; the best in bold):", "",
+                  f"| {g} | " + " | ".join(order) + " |", "|---|" + "---|" * len(order)]
+        for v in values:
+            counts = [payload["controllers"][c]["heldout"]["tuned"]["groups"][g][v] for c in order]
+            rates = [k / n if n else 0.0 for k, n in counts]
+            best = max(rates)
+            cells = [(f"**{k}/{n}**" if r == best and best > 0 else f"{k}/{n}") for (k, n), r in zip(counts, rates)]
+            lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def summary_markdown(payload: dict) -> str:
     """``summary.md``: every controller's tuned gains on the held-out set, best success first."""
     order = sorted(payload["controllers"], key=lambda c: (-payload["controllers"][c]["heldout"]["tuned"]["success"],
@@ -274,6 +304,7 @@ def summary_markdown(payload: dict) -> str:
     lines += ["", "At their default gains:", "", COLUMNS.replace("| gains |", "| controller (default) |"),
               "|---|---|---|---|---|---|---|---|---|---|"]
     lines += [_row(c, payload["controllers"][c]["heldout"]["default"]) for c in order]
+    lines += groups_markdown(payload, order)
     lines += ["", "Each controller's gains and invalid rollouts: `<controller>.md`; every held-out rollout: "
               "`heldout.csv`; each tuning run: `tuning/<controller>/`.", ""]
     return "\n".join(lines)
