@@ -75,7 +75,7 @@ BY_NAME = {m.name: m for m in MARGINS}
 
 TOP_KEYS = {"description": str, "controllers": list, "experiments": list, "base": dict, "spec": dict,
             "search": dict, "sampled": dict, "channel": dict, "limits": dict, "lyapunov": dict, "margins": list, "check": dict,
-            "quick": dict}
+            "quick": dict, "only": dict}
 QUICK_DEFAULTS = {"rounds": 1, "final_time_s": 0.0, "probe_step": 0.1}  # final_time_s 0: keep the horizon
 # [base] keys of the sweeps that margins does not take: the experiments are a list of their own,
 # and the margins perturb the plant and the actuator of each experiment as the paper runs it
@@ -158,6 +158,7 @@ class MarginsPlan:
     probe_step: float = PROBE_DEFAULTS["probe_step"]   # relative spacing of the probe's lattice
     channel_settings: dict = dataclasses.field(default_factory=dict)  # controller -> Settings of its channel margins
     channel_tf: dict = dataclasses.field(default_factory=dict)        # controller -> their horizon [s]
+    only: dict = dataclasses.field(default_factory=dict)              # controller -> the margins it is searched on
 
 
 def resolve(path: Path = DEFINITION, *, quick: bool = False, overrides=()) -> MarginsPlan:
@@ -260,6 +261,10 @@ def _resolve(source, d, quick) -> MarginsPlan:
         for period in (max(periods), min(periods)):  # the search starts from each controller's own
             limits[key] = check_limit(BY_NAME[key], value, period)
     names = schema.names_list("margins", d.get("margins", [m.name for m in MARGINS]), list(BY_NAME), "margin")
+    only = {}
+    for key, listed in d.get("only", {}).items():
+        choice("only", key, ctrls)
+        only[key] = schema.names_list(f"only.{key}", listed, names, "margin")
     lyap = schema.section(d, "lyapunov", LYAP_KEYS)
     for key, value in lyap.items():
         schema.number(f"lyapunov.{key}", value, 0)
@@ -269,4 +274,4 @@ def _resolve(source, d, quick) -> MarginsPlan:
     return MarginsPlan(d, source, ctrls, exps, tf, dtype, specs, points, rounds, settings, sampled, sampled_tf, fixed, limits,
                 {"eta": float(lyap.get("eta", 0.01)), "after_s": float(lyap.get("after_s", 1.0))},
                 [BY_NAME[n] for n in names], float(check.get("tolerance", 0.1)), quick, probe_span, probe_step,
-                channel_settings, channel_tf)
+                channel_settings, channel_tf, only)

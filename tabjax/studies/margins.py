@@ -46,6 +46,9 @@ from tabjax.sim.loop import get_leaf
 
 DEFAULT_OUT = Path("results") / "margins"
 BASELINE = DEFAULT_OUT / "baseline.json"
+# the quick search's margins (one refinement round, a coarser probe lattice): what CI checks;
+# --check --quick compares against it
+BASELINE_QUICK = DEFAULT_OUT / "baseline_quick.json"
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -336,6 +339,8 @@ def empirical(plan: MarginsPlan, progress: bool = True) -> dict:
     for c in plan.controllers:
         out[c] = {}
         for margin in plan.margins:
+            if c in plan.only and margin.name not in plan.only[c]:
+                continue  # [only]: this controller is searched on some margins only
             if margin.sampled and c not in plan.sampled:
                 out[c][margin.name] = {"margin": None, "not_applicable": f"{c} has no sampled form declared in [sampled.{c}]"}
                 continue
@@ -458,12 +463,14 @@ def report_markdown(results: dict) -> str:
     lines += ["", "## Empirical margins (the value beyond which every tested point fails; the first failing value "
               "beyond it in brackets; * not monotone, see below)", "",
               "| margin | " + " | ".join(results["empirical"]) + " |", "|---|" + "---|" * len(results["empirical"])]
-    names = list(next(iter(results["empirical"].values())))
+    names = list(dict.fromkeys(name for table in results["empirical"].values() for name in table))
     for name in names:
         cells = []
         for c, table in results["empirical"].items():
-            r = table[name]
-            if r.get("not_applicable"):
+            r = table.get(name)
+            if r is None:
+                cells.append("not searched")
+            elif r.get("not_applicable"):
                 cells.append("n/a")
             elif r["fails_at_nominal"]:
                 cells.append("fails at nominal")
@@ -562,10 +569,10 @@ def write_outputs(out_dir: Path, results: dict) -> list[str]:
     with files.staged_output(out_dir) as stage:
         files.write_json(stage / "margins.json", results)
         files.write_text(stage / "report.md", report_markdown(results))
-        for margin in next(iter(results["empirical"].values())):
+        for margin in dict.fromkeys(m for t in results["empirical"].values() for m in t):
             name = f"margin_{margin}.png"
             figures.margin_figure(stage / name, margin, BY_NAME[margin].description, BY_NAME[margin].unit,
-                                {c: t[margin] for c, t in results["empirical"].items()})
+                                {c: t[margin] for c, t in results["empirical"].items() if margin in t})
             names.append(name)
     return names
 
@@ -576,8 +583,10 @@ def main(argv=None):
     cli.add_common(parser, str(DEFAULT_OUT))
     parser.add_argument("--definition", default=str(DEFINITION), metavar="TOML", help="the margins definition")
     parser.add_argument("--check", action="store_true",
-                        help=f"compare with the committed baseline ({BASELINE}); exit 1 naming each margin below its floor")
-    parser.add_argument("--baseline", default=str(BASELINE), metavar="JSON", help="baseline for --check")
+                        help=f"compare with the committed baseline ({BASELINE}; with --quick {BASELINE_QUICK}); "
+                             "exit 1 naming each margin below its floor")
+    parser.add_argument("--baseline", default=None, metavar="JSON",
+                        help=f"baseline for --check and --write-baseline (default {BASELINE}, or {BASELINE_QUICK} with --quick)")
     parser.add_argument("--write-baseline", action="store_true", help="write the baseline from this run")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a key of the definition, e.g. set.afsmc.gains.boundary_layer=0.02")
@@ -587,9 +596,11 @@ def main(argv=None):
 
     parser.error = usage_error
     args = parser.parse_args(argv)
+    quick = args.quick or cli.quick_from_env()
+    if args.baseline is None:
+        args.baseline = str(BASELINE_QUICK if quick else BASELINE)
     if "\0" in (args.out or "") + args.baseline or not args.baseline:
         raise cli.UsageError(f"--out, --baseline: must be paths, got {args.out!r}, {args.baseline!r}")
-    quick = args.quick or cli.quick_from_env()
     plan = resolve(Path(args.definition), quick=quick, overrides=reading.parse_set(args.set))
     out_dir = Path(args.out or DEFAULT_OUT)
     baseline = None
