@@ -219,7 +219,7 @@ def metrics_from_samples(t, dt, tf, alpha, alpha_ref, mu, friction=None, frictio
         "effort": float(np.sum(dt * mu**2)),
         "max_abs_u": float(np.max(np.abs(mu))),
         "tv_u": float(np.sum(np.abs(np.diff(mu)))),
-        "chattering_power": float(np.sum(dt[1:] * np.diff(mu) ** 2) / tf),
+        "chattering_power": float(np.sum(dt[1:] * np.diff(mu) ** 2) / np.sum(dt)),
     }
     outside = abs_e > band_deg
     out["settling_time_s"] = (tf if outside[-1] else float(t[outside][-1] + dt[outside][-1])) if outside.any() else 0.0

@@ -93,6 +93,8 @@ def test_halving_the_step_with_the_channel_on_changes_no_metric(controller, tran
     assert set(coarse) == set(fine)
     assert coarse["max_abs_u"] > limit and fine["max_abs_u"] > limit  # the saturation binds
     for name, value in fine.items():
+        if name == "chattering_power":  # by definition the input's power at the sample rate (test_convergence.py)
+            continue
         floor = settings.control_period_s if name == "settling_time_s" else FLOORS[name]  # KeyError: state one
         tol = max(REL * abs(value), floor)
         assert abs(coarse[name] - value) <= tol, (name, coarse[name], value, tol)

@@ -85,6 +85,8 @@ def test_channel_sweep_corner_is_converged_in_the_plant_step(sweep, controller):
         return
     chatters = fine["tv_u"] > CHATTER_TV_N
     for name, v in fine.items():
+        if name == "chattering_power":  # by definition the input's power at the sample rate (test_convergence.py)
+            continue
         if chatters and name in INPUT_METRICS:
             continue
         rel = (CHATTERING_OVERSHOOT_REL if name == "overshoot_deg" else CHATTERING_REL) if chatters else REL

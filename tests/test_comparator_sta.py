@@ -241,6 +241,8 @@ def test_paper_experiments_converge_in_the_control_period(experiment):
         assert int(result.status) == 0
         results.append({k: float(v) for k, v in result.metrics.items()})
     for key, value in results[0].items():
+        if key == "chattering_power":  # by definition the input's power at the sample rate
+            continue
         assert abs(value - results[1][key]) <= 0.01 * abs(value) + 1e-4, (key, value, results[1][key])
     if experiment in ("tracking_step", "tracking_sine"):
         assert results[0]["settling_time_s"] < 3.0

@@ -27,6 +27,11 @@ from tabjax.sim.experiments import PAPER_SETTINGS
 REL = 0.01
 CORNER_REL = 0.025
 REL_BY_METRIC = {"final_error_deg": 0.03}
+# chattering_power is the power of the sample-to-sample increment: it measures the input at the
+# sample rate by definition (about T^2 mean(mu_dot^2) for a smooth input), so halving the step
+# changes it; its definition is checked in test_oracles.py
+RATE_DEPENDENT = ("chattering_power",)
+
 TIMES = ("settling_time_s", "disturbance_recovery_s")
 TDE_ROUNDOFF_N = 1e-12
 
@@ -49,6 +54,8 @@ def test_halving_the_step_changes_no_metric(experiment, controller, paper_result
     assert set(half) <= set(base)
     corner = tj.EXPERIMENTS[experiment].reference == "triangle" and cfg.loop == "continuous"
     for name, value in half.items():
+        if name in RATE_DEPENDENT:
+            continue
         if name == "max_tde_error":
             assert base[name] < TDE_ROUNDOFF_N and value < TDE_ROUNDOFF_N, (name, base[name], value)
             continue

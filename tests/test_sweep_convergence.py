@@ -28,4 +28,6 @@ def test_friction_grid_corner_is_converged(controller, amplitude, frequency):
         assert int(result.status) == 0
         values.append({k: float(v) for k, v in result.metrics.items()})
     for name, v in values[1].items():
+        if name == "chattering_power":  # by definition the input's power at the sample rate (test_convergence.py)
+            continue
         assert abs(values[0][name] - v) <= max(REL * abs(v), ABS), (name, values[0][name], v)

@@ -39,6 +39,7 @@ class Metrics:
     def __init__(self, n, dtype, tf, target, alpha0):
         z = lambda: np.zeros(n, dtype)
         self.iae, self.ise, self.itae, self.effort, self.tv, self.du_power = z(), z(), z(), z(), z(), z()
+        self.time_active = z()
         self.final_sum, self.final_count, self.late, self.max_u = z(), z(), z(), z()
         self.peak = np.full(n, -np.inf, dtype)
         self.last_outside, self.outside_now = z(), np.zeros(n, bool)
@@ -61,6 +62,7 @@ class Metrics:
         self.final_count += np.where(final, 1.0, 0.0)
         self.late = np.where(active & (t >= 3.0), np.maximum(self.late, ae), self.late)
         self.effort += w * mu * mu
+        self.time_active += w
         self.max_u = np.where(active, np.maximum(self.max_u, np.abs(mu)), self.max_u)
         if not self.first:
             self.tv += np.where(active, np.abs(mu - self.mu_last), 0.0)
@@ -76,7 +78,7 @@ class Metrics:
             "settling_time_s": np.minimum(np.where(self.outside_now, self.tf, self.last_outside), self.tf),
             "final_error_deg": self.final_sum / np.maximum(self.final_count, 1.0) * RAD_TO_DEG,
             "max_error_after_3s_deg": self.late * RAD_TO_DEG, "effort": self.effort, "max_abs_u": self.max_u,
-            "tv_u": self.tv, "max_tde_error": self.max_tde, "chattering_power": self.du_power / self.tf,
+            "tv_u": self.tv, "max_tde_error": self.max_tde, "chattering_power": self.du_power / np.maximum(self.time_active, np.finfo(float).tiny),
         }
 
 

@@ -12,8 +12,8 @@ input). Angles are reported in degrees and times in seconds:
 - disturbance_peak_deg: max |e| on [t_d, t_d + 5 s]; disturbance_recovery_s: from t_d until
   |e| stays below 0.1 deg (0 if it never exceeds it, tf - t_d if it never recovers);
 - effort = int mu^2 dt [N^2 s], max_abs_u [N], tv_u = sum_k |mu_k - mu_{k-1}| [N];
-- chattering_power = (1/tf) sum_k T (mu_k - mu_{k-1})^2 [N^2]: the time-averaged power of the
-  input's sample-to-sample increment, 4 A^2 for a +-A chatter at the sample rate and ~0 for an
+- chattering_power = sum_k T (mu_k - mu_{k-1})^2 / sum_k T [N^2], over the samples the rollout
+  ran (a failed one stops at its failure): the time-averaged power of the input's sample-to-sample increment, 4 A^2 for a +-A chatter at the sample rate and ~0 for an
   input that is smooth on the scale of T (TV(u) counts slow swings too; this does not);
 - max_tde_error = max |F_f - F_hat| [N] (controllers that estimate friction);
 - settling_time_smooth_s (only with LoopConfig.smooth_settling): a differentiable surrogate of
@@ -59,7 +59,7 @@ class MetricSettings(NamedTuple):
     smooth_settling_width_rad: float = 0.01 * DEG
 
 
-SUMS = ("iae", "ise", "itae", "final_abs_sum", "effort", "tv_u", "du_power")
+SUMS = ("iae", "ise", "itae", "final_abs_sum", "effort", "tv_u", "du_power", "time_active")
 # The sums accumulate in float64 whatever the rollout's dtype: a float32 sum of 1e6 small terms
 # would drift by up to ~1e-2 relative. A float64 sum also costs less than a compensated float32
 # (Kahan) sum: six carried values fewer and no compensation arithmetic (docs/performance.md).
@@ -88,6 +88,7 @@ class Accumulator(NamedTuple):
     max_tde_error: Any
     max_abs_rate: Any
     du_power: Any = 0.0       # sum T (mu_k - mu_{k-1})^2
+    time_active: Any = 0.0    # sum T over the samples accumulated
     soft_settling: Any = 0.0  # log sum T exp(beta (t + T) g), updated only when asked for
 
 
@@ -125,6 +126,7 @@ def update(acc: Accumulator, s: MetricSettings, active, t, dt, tf, e, overshoot_
         "effort": w * mu**2,
         "tv_u": jnp.where(active & ~first, jnp.abs(mu - acc.mu_last), 0.0),
         "du_power": jnp.where(active & ~first, w * (mu - acc.mu_last) ** 2, 0.0),
+        "time_active": w,
     }
     sums = {name: getattr(acc, name) + term.astype(SUM_DTYPE) for name, term in terms.items()}
     soft = acc.soft_settling
@@ -169,7 +171,7 @@ def finalize(acc: Accumulator, tf, disturbance_start, names, s: MetricSettings =
         "max_abs_u": acc.max_abs_u,
         "tv_u": acc.tv_u,
         "max_tde_error": acc.max_tde_error,
-        "chattering_power": acc.du_power / tf,
+        "chattering_power": acc.du_power / jnp.maximum(acc.time_active, jnp.finfo(acc.max_abs_u.dtype).tiny),
     }
     if "settling_time_smooth_s" in names:
         out["settling_time_smooth_s"] = jnp.maximum(acc.soft_settling - jnp.log(tf), 0.0) / s.smooth_settling_rate_1_s

@@ -13,7 +13,7 @@ another seed. One table per controller, and a summary across them, give on the h
 - ITAE [deg s^2]: median and p95;
 - settling time [s]: median and p95;
 - chattering: TV(u) = sum |mu_k - mu_{k-1}| [N] and its averaged power
-  (1/tf) sum T (mu_k - mu_{k-1})^2 [N^2], medians;
+  sum T (mu_k - mu_{k-1})^2 / sum T [N^2], medians;
 - effort: int mu^2 dt [N^2 s], median.
 
 The medians and p95 are over the valid rollouts, whose count each table gives: a metric of a
