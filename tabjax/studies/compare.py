@@ -159,8 +159,7 @@ def run(study: ComparisonStudy, out_dir: Path, resume: bool = False, progress: b
             rows[label]["groups"] = {g: {_cell(v): [int(good[_same(coords[g], v)].sum()), int(_same(coords[g], v).sum())]
                                          for v in _values(coords[g])} for g in study.groups}
             for i in range(status.size):
-                csv_rows.append([controller, label, i, STATUS_NAMES[int(status[i])],
-                                 int(successes({k: v[i:i + 1] for k, v in metrics.items()}, status[i:i + 1], study.spec)[0])]
+                csv_rows.append([controller, label, i, STATUS_NAMES[int(status[i])], int(good[i])]
                                 + [format(float(metrics[m][i]), ".9g") if m in metrics else "" for m in CSV_METRICS]
                                 + [_cell(coords[name][i]) for name in coordinate_names])
         results[controller] = {"leaves": problem.leaves, "gains": sets, "training_loss": losses,
