@@ -262,9 +262,11 @@ def _resolve(source, d, quick) -> MarginsPlan:
             limits[key] = check_limit(BY_NAME[key], value, period)
     names = schema.names_list("margins", d.get("margins", [m.name for m in MARGINS]), list(BY_NAME), "margin")
     only = {}
-    for key, listed in d.get("only", {}).items():
-        choice("only", key, ctrls)
-        only[key] = schema.names_list(f"only.{key}", listed, names, "margin")
+    for key, listed in d.get("only", {}).items():  # (a controller not in this run is ignored)
+        choice("only", key, list(controllers.CONTROLLERS))
+        margins_listed = schema.names_list(f"only.{key}", listed, list(BY_NAME), "margin")
+        if key in ctrls:
+            only[key] = [m for m in margins_listed if m in names]
     lyap = schema.section(d, "lyapunov", LYAP_KEYS)
     for key, value in lyap.items():
         schema.number(f"lyapunov.{key}", value, 0)
