@@ -11,3 +11,8 @@ class DefinitionError(UsageError):
 
 class OutputError(UsageError):
     """An output path that cannot be created or written: the message names it."""
+
+
+class ResultsError(UsageError):
+    """Sweep outputs that cannot be loaded, or a missing analysis library: the message names the
+    directory, file or library."""

@@ -34,7 +34,8 @@ def test_output_schema(tmp_path):
     assert header[:4] == ["index", "controller", "friction.amplitude", "friction.frequency_rad_s"]
     assert header[-1] == "status" and set(header[4:-1]) <= set(METRIC_NAMES)
     loaded = results.load(out)
-    assert len(loaded) == 48 and set(loaded.columns["controller"]) == {"afsmc", "pid"}
+    frame = loaded.to_pandas()
+    assert len(loaded) == 48 and set(frame["controller"]) == {"afsmc", "pid"}
     summary = json.loads((out / "summary.json").read_text())
     for ctrl in ("afsmc", "pid"):
         block = summary["by_controller"][ctrl]
@@ -161,12 +162,13 @@ values = [3.0, 5.0, 300.0, 8.0, 2000.0]
 """
     _run(write(tmp_path, text, "div.toml"), tmp_path / "out")
     loaded = results.load(tmp_path / "out")
-    status = loaded.columns["status"]
+    frame = loaded.to_pandas()
+    status = frame["status"]
     assert list(status == "ok") == [True, True, False, True, False]
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())["by_controller"]["afsmc"]
     assert summary["count"] == 5 and summary["ok"] == 3 and sum(summary["failures"].values()) == 2
-    ok_iae = loaded.columns["iae"][status == "ok"]
-    assert np.all(np.isfinite(loaded.columns["iae"]))
+    ok_iae = frame["iae"][status == "ok"]
+    assert np.all(np.isfinite(frame["iae"]))
     assert summary["metrics"]["iae"]["mean"] == pytest.approx(ok_iae.mean(), rel=1e-12)
     assert summary["metrics"]["iae"]["p95"] == pytest.approx(np.percentile(ok_iae, 95), rel=1e-12)
     lo, hi = stats.wilson_interval(3, 5)
@@ -177,25 +179,27 @@ values = [3.0, 5.0, 300.0, 8.0, 2000.0]
 def test_paper_sweep_equals_the_paper_cli(tmp_path, paper_results):
     info, plan = _run("paper", tmp_path / "out")
     loaded = results.load(tmp_path / "out")
+    frame = loaded.to_pandas()
     metrics = paper_results[0]
     for i in range(len(loaded)):
-        exp, ctrl = loaded.columns["experiment"][i], loaded.columns["controller"][i]
-        assert loaded.columns["status"][i] == "ok"
+        exp, ctrl = frame["experiment"][i], frame["controller"][i]
+        assert frame["status"][i] == "ok"
         for name, expected in metrics[exp][ctrl].items():
             if name == "status":
                 continue
-            assert loaded.columns[name][i] == pytest.approx(expected, rel=1e-9, abs=1e-12), (exp, ctrl, name)
+            assert frame[name][i] == pytest.approx(expected, rel=1e-9, abs=1e-12), (exp, ctrl, name)
         for name in METRIC_NAMES:
             if name not in metrics[exp][ctrl]:
-                assert np.isnan(loaded.columns[name][i]), (exp, ctrl, name)  # not applicable: empty
+                assert np.isnan(frame[name][i]), (exp, ctrl, name)  # not applicable: empty
 
 
 @pytest.mark.slow
 def test_monte_carlo_quick_runs_every_family(tmp_path):
     info, plan = _run("monte_carlo", tmp_path / "out", quick=True, overrides=[("count", 24)])
     loaded = results.load(tmp_path / "out")
+    frame = loaded.to_pandas()
     assert len(loaded) == 4 * 16
-    assert set(loaded.columns["measurement"]) == {"ideal", "backward_difference+noise"}
+    assert set(frame["measurement"]) == {"ideal", "backward_difference+noise"}
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert set(summary["by_group"]) == {"friction.family", "measurement"}
     assert any(name.startswith("cdf_") for name in info["figures"])

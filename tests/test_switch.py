@@ -119,14 +119,14 @@ def test_a_sweep_on_shared_programs_equals_one_program_per_job(tmp_path):
     separate = sweep.run(plan, tmp_path / "separate", chunk=4, progress=False, share=False)
     assert list(shared["compile_time_per_program_s"]) == ["all/pid|smpi|lqr"]
     assert len(separate["compile_time_per_program_s"]) == 3
-    a, b = results.load(tmp_path / "shared"), results.load(tmp_path / "separate")
-    assert list(a.columns["status"]) == list(b.columns["status"])
-    for name, column in a.columns.items():
+    a, b = results.load(tmp_path / "shared").to_pandas(), results.load(tmp_path / "separate").to_pandas()
+    assert list(a["status"]) == list(b["status"])
+    for name, column in a.items():
         values = np.asarray(column)
         if values.dtype.kind == "f":
-            np.testing.assert_allclose(values, np.asarray(b.columns[name]), rtol=1e-10, atol=1e-14, err_msg=name)
+            np.testing.assert_allclose(values, np.asarray(b[name]), rtol=1e-10, atol=1e-14, err_msg=name)
         else:
-            assert list(values) == list(b.columns[name]), name
+            assert list(values) == list(b[name]), name
 
 
 def test_parts_mixing_sampled_and_continuous_laws_group_without_error(tmp_path):

@@ -217,6 +217,29 @@ def internal_path(leaf: str) -> str:
     return leaf
 
 
+# units of leaves whose names do not end in one (the rest follow their suffix, LEAF_SUFFIX_UNITS)
+LEAF_UNITS = {
+    "plant.m": "kg", "plant.E": "Pa", "plant.D": "m", "plant.L": "m", "nominal.m": "kg", "nominal.E": "Pa",
+    "nominal.D": "m", "nominal.L": "m", "friction.amplitude": "N", "friction.offset": "N",
+    "disturbance.magnitude": "N", "friction.scale": "1", "channel.sheath.friction_coefficient": "1",
+    "actuator.gain": "1", "actuator.delay_steps": "control periods",
+}
+LEAF_SUFFIX_UNITS = (("_deg_s", "deg/s"), ("_rad_s", "rad/s"), ("_N_s", "N/s"), ("_1_s", "1/s"), ("_deg", "deg"),
+                     ("_rad", "rad"), ("_N", "N"), ("_s", "s"), ("_ratio", "1"), ("_samples", "samples"),
+                     ("_steps", "steps"))
+
+
+def leaf_unit(leaf: str) -> str | None:
+    """The unit of a leaf path as reported in outputs ("1" for a ratio; None when unknown, e.g.
+    a categorical leaf, a PRNG key or a user component's leaf without a unit suffix)."""
+    if leaf in LEAF_UNITS:
+        return LEAF_UNITS[leaf]
+    for suffix, unit in LEAF_SUFFIX_UNITS:
+        if leaf.endswith(suffix):
+            return unit
+    return None
+
+
 def to_internal(leaf: str, values: np.ndarray) -> np.ndarray:
     """Values of ``leaf`` in internal units (degrees -> radians for the degree aliases)."""
     return values * DEG if internal_path(leaf) != leaf else values

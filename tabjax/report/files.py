@@ -20,6 +20,8 @@ import numpy as np
 
 from tabjax.errors import OutputError
 
+STATE_DIR = ".chunks"   # a sweep run's chunks and state, inside its output directory (tabjax.studies.run_state)
+
 
 def jsonable(obj):
     """``obj`` with NumPy scalars and arrays as Python values, +-inf as "inf"/"-inf", NaN as None,
@@ -62,6 +64,11 @@ def _atomic(path: Path, write, mode: str) -> None:
 def write_text(path: Path, text: str) -> None:
     """Write text atomically."""
     _atomic(path, lambda handle: handle.write(text), "w")
+
+
+def write_bytes(path: Path, data: bytes) -> None:
+    """Write bytes atomically."""
+    _atomic(path, lambda handle: handle.write(data), "wb")
 
 
 def write_json(path: Path, obj) -> None:

@@ -1,7 +1,7 @@
-"""A sweep's outputs: metrics.csv (one row per rollout, empty cells where a metric does not
-apply), summary.json (per controller, part and declared group: success rate with its
+"""A sweep's outputs: metrics.csv and/or metrics.parquet (one row per rollout, empty cells or
+NaN where a metric does not apply), summary.json (per controller, part and declared group: success rate with its
 interval, median, p95 and CVaR95 of each metric), manifest.json (definition and digest, seed,
-versions, devices, timings) and the figures, staged and moved into place together."""
+versions, devices, timings), the figures and report.md, staged and moved into place together."""
 from __future__ import annotations
 
 import csv
@@ -14,7 +14,7 @@ import numpy as np
 
 import tabjax
 from tabjax.model import components, references
-from tabjax.report import figures, files, stats
+from tabjax.report import figures, files, results, stats, sweep_report
 from tabjax.sim import metrics
 
 
@@ -159,12 +159,24 @@ def manifest(plan, timing: dict, wall_s: float, chunk: int, n_devices: int, num_
     }
 
 
-def write_results(plan, out_dir: Path, columns: dict, info: dict) -> list[str]:
-    """metrics.csv, summary.json, manifest.json and figures, staged then moved into out_dir."""
+def write_results(plan, out_dir: Path, columns: dict, info: dict, fmt: str = "csv") -> list[str]:
+    """The metrics (metrics.csv, metrics.parquet or both: ``fmt`` is "csv", "parquet" or
+    "both"), summary.json, manifest.json, the figures and report.md, staged then moved into
+    out_dir; a metrics file of the other format left by an earlier run is removed."""
+    formats = results.FORMATS if fmt == "both" else (fmt,)
+    info["format"] = formats[0]   # the one tabjax.report.results.load reads
+    table = to_csv(columns)
+    sums = summary(plan, columns)
     with files.staged_output(out_dir) as stage:
-        files.write_text(stage / "metrics.csv", to_csv(columns))
-        files.write_json(stage / "summary.json", summary(plan, columns))
+        if "csv" in formats:
+            files.write_text(stage / "metrics.csv", table)
+        files.write_json(stage / "summary.json", sums)
         drawn = figures.sweep_figures(stage, plan, columns)
         info["figures"] = drawn
+        if "parquet" in formats:
+            files.write_bytes(stage / "metrics.parquet", results.parquet_bytes(table, info))
         files.write_json(stage / "manifest.json", info)
+        files.write_text(stage / sweep_report.REPORT_FILE, sweep_report.render(files.jsonable(sums), files.jsonable(info)))
+    for other in set(results.FORMATS) - set(formats):
+        (Path(out_dir) / results.METRICS_FILES[other]).unlink(missing_ok=True)
     return drawn

@@ -39,6 +39,12 @@ METRIC_NAMES = (
     "effort", "max_abs_u", "tv_u", "max_tde_error", "chattering_power",
 )
 STATUS_NAMES = ("ok", "diverged", "left_model", "nonfinite")
+METRIC_UNITS = {
+    "iae": "deg s", "ise": "deg^2 s", "itae": "deg s^2", "overshoot_deg": "deg", "settling_time_s": "s",
+    "final_error_deg": "deg", "max_error_after_3s_deg": "deg", "disturbance_peak_deg": "deg",
+    "disturbance_recovery_s": "s", "effort": "N^2 s", "max_abs_u": "N", "tv_u": "N", "max_tde_error": "N",
+    "chattering_power": "N^2", "settling_time_smooth_s": "s",
+}
 
 
 class MetricSettings(NamedTuple):

@@ -28,7 +28,7 @@ import numpy as np
 from tabjax.errors import UsageError
 from tabjax.report import files
 
-STATE_DIR = ".chunks"
+STATE_DIR = files.STATE_DIR
 STATE_FILE = "state.json"
 LOCK_FILE = ".lock"
 CHECKSUM_KEY = "sha256"

@@ -1,7 +1,8 @@
 """``python -m tabjax.sweep [NAME]``: thousands of rollouts of a named sweep, with statistics.
 
 NAME is a shipped sweep (``--list``) or the path of a TOML file; the default is friction_grid.
-Writes metrics.csv, summary.json, manifest.json and figures into results/<NAME>/ (or --out DIR).
+Writes metrics.csv (or metrics.parquet: --format), summary.json, manifest.json, figures and
+report.md into results/<NAME>/ (or --out DIR).
 
 Execution: one compiled program per (part, controller), except that continuous-time comparators
 with the same structure share one whose law is a leaf (:func:`programs`), vmapped over a chunk
@@ -22,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from tabjax import cli
-from tabjax.report import files, sweep_tables
+from tabjax.report import files, results, sweep_report, sweep_tables
 from tabjax.definitions import reading
 from tabjax.definitions import sweep as sweepdef
 from tabjax.model.controllers import switch
@@ -328,9 +329,10 @@ def collect(plan, state: Path, chunk: int) -> dict:
 
 def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None = None, fresh: bool = False,
         process_id: int = 0, num_processes: int = 1, progress: bool = True, share: bool = True,
-        worker_timeout_s: float = WORKER_TIMEOUT_S) -> dict | None:
+        worker_timeout_s: float = WORKER_TIMEOUT_S, fmt: str = "csv") -> dict | None:
     """Run a resolved plan end to end; returns the manifest (None on processes other than 0).
-    share=False compiles one program per job (see :func:`programs`)."""
+    share=False compiles one program per job (see :func:`programs`); ``fmt``: the metrics
+    file's format, "csv", "parquet" or "both"."""
     import jax
 
     start = time.perf_counter()
@@ -339,6 +341,8 @@ def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None =
         _mesh(n_devices)  # fails before anything is written
     chunk = chunk_size_for(plan, chunk)
     files.check_writable(out_dir)
+    if fmt != "csv":
+        results.check_format("parquet")   # before hours of work, not after
     if process_id != 0:
         return _run_worker(plan, out_dir, chunk, n_devices, process_id, num_processes, progress, share)
     with run_state.lock(out_dir):
@@ -347,7 +351,7 @@ def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None =
             run_state.say(f"{out_dir}: removed {removed} temporary file(s) of an interrupted run")
         state = prepare_state(plan, out_dir, chunk, fresh)
         return _run_main(plan, out_dir, state, chunk, n_devices, num_processes, progress, share, start,
-                         worker_timeout_s)
+                         worker_timeout_s, fmt)
 
 
 def _run_worker(plan, out_dir, chunk, n_devices, process_id, num_processes, progress, share) -> None:
@@ -372,7 +376,7 @@ def _header(plan, chunk, n_devices, process_id, num_processes) -> None:
 
 
 def _run_main(plan, out_dir, state, chunk, n_devices, num_processes, progress, share, start,
-              worker_timeout_s) -> dict:
+              worker_timeout_s, fmt) -> dict:
     if progress:
         _header(plan, chunk, n_devices, 0, num_processes)
     timing = run_chunks(plan, state, chunk, n_devices, 0, num_processes, progress, share)
@@ -380,7 +384,7 @@ def _run_main(plan, out_dir, state, chunk, n_devices, num_processes, progress, s
     columns = collect(plan, state, chunk)
     info = sweep_tables.manifest(plan, timing, time.perf_counter() - start, chunk, n_devices, num_processes)
     info["rows_per_device"] = rows_per_device(plan)  # the per-device program's shape (any device count)
-    sweep_tables.write_results(plan, out_dir, columns, info)
+    sweep_tables.write_results(plan, out_dir, columns, info, fmt)
     shutil.rmtree(state, ignore_errors=True)
     return info
 
@@ -392,6 +396,15 @@ def wait_for_path(path: Path, timeout_s: float = 600.0) -> None:
         if time.perf_counter() - start > timeout_s:
             raise cli.UsageError(f"{path}: not created by process 0 within {timeout_s:.0f} s")
         time.sleep(0.1)
+
+
+def rewrite_report(directory: Path) -> Path:
+    """Rewrite a sweep output directory's report.md from its summary.json and manifest.json
+    (UsageError naming the directory or file when they are missing or unreadable)."""
+    loaded = results.load(directory)   # the same one-line errors as a reader gets
+    if loaded.summary is None:
+        raise cli.UsageError(f"{directory}: no summary.json")
+    return sweep_report.write(loaded.directory)
 
 
 def list_sweeps() -> str:
@@ -421,9 +434,17 @@ def main(argv=None):
     parser.add_argument("--worker-timeout", type=float, default=WORKER_TIMEOUT_S, metavar="S",
                         help=f"process 0 stops (resumably) when no chunk of the others finished for S seconds "
                              f"(default {WORKER_TIMEOUT_S:g})")
+    parser.add_argument("--format", choices=("csv", "parquet", "both"), default="csv",
+                        help="the metrics file: metrics.csv (default), metrics.parquet (typed, compressed; needs the "
+                             "analysis extra) or both")
+    parser.add_argument("--report", default=None, metavar="DIR",
+                        help="rewrite DIR/report.md from the sweep outputs in DIR (summary.json, manifest.json) and exit")
     args = parser.parse_args(argv)
     if args.list:
         print(list_sweeps())
+        return
+    if args.report:
+        print(f"wrote {rewrite_report(Path(args.report))}")
         return
     if args.chunk_size < 1:
         raise cli.UsageError(f"--chunk-size: must be an integer >= 1, got {args.chunk_size}")
@@ -444,10 +465,13 @@ def main(argv=None):
 
         jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
                                    process_id=args.process_id)
+    if args.format != "csv":
+        results.check_format("parquet")
     info = run(plan, out_dir, args.chunk_size, args.devices, args.fresh, args.process_id, args.num_processes,
-               worker_timeout_s=args.worker_timeout)
+               worker_timeout_s=args.worker_timeout, fmt=args.format)
     if info is not None:
-        print(f"wrote {out_dir}/metrics.csv, summary.json, manifest.json and {len(info['figures'])} figures: "
+        metrics_files = "metrics.csv, metrics.parquet" if args.format == "both" else f"metrics.{args.format}"
+        print(f"wrote {out_dir}/{metrics_files}, summary.json, manifest.json, report.md and {len(info['figures'])} figures: "
               f"{plan.total} rollouts in {info['wall_time_s']:.1f} s (compile {info['compile_time_s']:.1f} s, "
               f"{info['rollout_steps_per_s'] or 0:.3g} rollout-steps/s)")
 
