@@ -16,6 +16,7 @@ nav:
   - Your own controller, friction, stage: extending.md
   - Comparators from the literature: comparators.md
   - Sweep definition files: sweeps.md
+  - Analysing results (pandas, xarray, Parquet): results.md
   - Studies:
       - The paper reproduced: paper.md
       - Gain refinement: tune.md

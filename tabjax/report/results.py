@@ -29,8 +29,9 @@ MANIFEST_KEY = b"tabjax.manifest"   # the manifest's JSON in the Parquet file's 
 # file's metadata, so that the file is byte-identical for any chunk size, device count and format
 RUN_FIELDS = ("wall_time_s", "compile_time_s", "compile_time_per_program_s", "run_time_s", "chunks_run",
               "chunks_reused", "rollouts_per_s", "rollout_steps_per_s", "devices", "processes", "chunk_size",
-              "format")
+              "format", "programs")
 NAME_COLUMNS = ("controller", "part")
+INTEGER_SUFFIXES = ("_steps", "_samples")   # integer leaves (a delay in samples); other numbers are floats
 INSTALL_HINT = "pip install 'tabjax[analysis]'"
 
 
@@ -83,11 +84,12 @@ def _typed_column(pd, name: str, text: np.ndarray):
         return pd.Categorical(text, categories=list(dict.fromkeys(text)))
     if name in METRIC_NAMES:
         return _floats(text, empty)
-    if name.endswith("key") and not empty.any():   # PRNG keys: unsigned 64-bit integers
-        return np.array([int(v) for v in text], dtype=np.uint64)
+    if not empty.any() and (name.endswith("key") or name.endswith(INTEGER_SUFFIXES)):
+        try:   # integer leaves; PRNG keys are unsigned 64-bit, which a float64 would round
+            return text.astype(np.uint64 if name.endswith("key") else np.int64)
+        except (ValueError, OverflowError):
+            pass
     try:
-        if not empty.any() and all(v.lstrip("-").isdigit() for v in text):
-            return text.astype(np.int64)
         return _floats(text, empty)
     except ValueError:   # labels: a categorical, in the order of first appearance
         values = np.where(empty, None, text)

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from tabjax.model import controllers, frictions, plant, references, sensors
+from tabjax.model import controllers, plant, references, sensors
 from tabjax.model.channel.sensing import is_sampling_instant
 from tabjax.sim import channel, integrators, metrics, runtime
 from tabjax.model.controllers import Measurement
@@ -176,7 +176,7 @@ def _sense(cfg, params, c, y, true_accel, T):
 
 def _make_body(cfg: LoopConfig, params: Params, prepared):
     ctrl = controllers.get(cfg.controller)
-    fmodel = frictions.get(cfg.friction)
+    fmodel = cfg.friction_model
     rmodel = references.get(cfg.reference)
     dtype = jnp.dtype(cfg.dtype)
     T = params.timing.control_period_s
@@ -385,7 +385,7 @@ def _cast(tree, dtype):
 
 def _initial_carry(cfg, params, prepared):
     ctrl = controllers.get(cfg.controller)
-    fmodel = frictions.get(cfg.friction)
+    fmodel = cfg.friction_model
     dtype = jnp.dtype(cfg.dtype)
     fstate = _cast(fmodel.init(params.friction), dtype)
     cstate = _cast(ctrl.init(prepared, params.nominal), dtype)
@@ -413,7 +413,7 @@ def _initial_carry(cfg, params, prepared):
 def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
     runtime.require_float64(cfg.dtype)  # at trace time: the compile cache is keyed on the mode
     params = _cast(params, jnp.dtype(cfg.dtype))
-    params = params._replace(friction=frictions.get(cfg.friction).prepare(params.friction))
+    params = params._replace(friction=cfg.friction_model.prepare(params.friction))
     ctrl = controllers.get(cfg.controller)
     for leaf, source in ctrl.follows:  # a negative gain follows the loop's own value (e.g. its delay)
         value = jnp.asarray(get_leaf(params, leaf))

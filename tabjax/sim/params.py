@@ -11,6 +11,7 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 
 from tabjax.model import channel, controllers, frictions, references
+from tabjax.model.frictions import mixture as friction_mixture
 from tabjax.model.channel import ChannelParams
 from tabjax.model.plant import PlantParams
 from tabjax.model.sensors import SensorParams
@@ -101,6 +102,10 @@ class LoopConfig:
     startup_steps, startup_growth: continuous loops only, K first steps that grow geometrically
     by the factor r from about T / r^K up to T, so that fast initial transients (the PID's
     M / Kd = 5e-5 s at 5 deg, SMPI's 84 Hz ringing) are resolved; see :func:`sample_time`.
+    friction_family: with the mixture friction, the one family of every rollout of this
+    program ("" = any, chosen per rollout): only its force is computed, the same number as the
+    mixture's (validation refuses rows of another family); a sweep splits its rows by family
+    onto such programs.
     """
 
     controller: str
@@ -123,6 +128,7 @@ class LoopConfig:
     max_latency_steps: int = 0
     lyapunov: bool = False
     smooth_settling: bool = False
+    friction_family: str = ""
 
     def __post_init__(self):
         # references (a file's or module's component, an object) are kept by their registered name
@@ -131,6 +137,10 @@ class LoopConfig:
         if isinstance(self.channel, tuple):
             object.__setattr__(self, "channel", tuple(channel.resolve(n) for n in self.channel))
         references.get(self.reference)
+        if self.friction_family:
+            if self.friction != "mixture":
+                raise ValueError(f"friction_family: only the mixture friction takes one, not {self.friction!r}")
+            friction_mixture.family_name(self.friction_family)
         _check_choice("loop", self.loop, LOOPS)
         _check_choice("integrator", self.integrator, tuple(integrators.INTEGRATORS))
         _check_choice("dtype", self.dtype, DTYPES)
@@ -164,6 +174,14 @@ class LoopConfig:
                 raise ValueError(f"loop: controller {self.controller!r} has no continuous-time form; use 'sampled'")
             if self.sensor_noise:
                 raise ValueError("sensor_noise: only sampled loops take sensor noise")
+
+    @property
+    def friction_model(self):
+        """The friction model the loop evaluates: the configured one, or the mixture restricted
+        to ``friction_family``."""
+        if self.friction_family:
+            return friction_mixture.restricted(self.friction_family)
+        return frictions.get(self.friction)
 
     @property
     def metric_names(self) -> tuple:

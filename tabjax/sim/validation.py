@@ -93,6 +93,14 @@ def validate_params(params, cfg=None) -> None:
     if hasattr(params.gains, "r"):
         require("gains.r", params.gains.r, gt=0.0, unit="1/N^2")
     _check_friction("friction", params.friction)
+    family = getattr(cfg, "friction_family", "")
+    if family and _is_concrete(params.friction.family):
+        from tabjax.model.frictions import mixture
+
+        found = set(np.unique(_values(params.friction.family)).astype(int).tolist()) - {mixture.family_index(family)}
+        if found:  # the program computes one family's force: rows of another would be silently wrong
+            raise ValueError(f"friction.family: a program restricted to {family!r} (LoopConfig.friction_family) "
+                             f"got rows of {', '.join(mixture.FAMILIES[i] for i in sorted(found) if 0 <= i < len(mixture.FAMILIES))}")
     _check_channel(params.channel, cfg)
 
 

@@ -40,6 +40,60 @@ MIN_ROWS_PER_DEVICE = 8
 DEVICE_ROWS = 1024   # the most rows of one device's program
 
 
+SPLIT_MIN_ROWS = 512   # a mixture job this large runs one program per friction family
+SPLIT_BLOCKS = 8       # a split plan's per-device program holds about 1/8 of its largest unit
+
+
+def split_plan(plan, split: bool = True, min_rows: int = SPLIT_MIN_ROWS):
+    """The plan a run executes: each job whose friction is the mixture and whose rows carry
+    ``friction.family`` (and that has at least ``min_rows`` rows: below that, compiling a
+    program per family costs more than evaluating every family) becomes one unit per family
+    present, on a program that computes only that family's force
+    (``LoopConfig.friction_family``); other jobs stay whole. Units are Jobs with ``source``
+    (the job's index) and ``source_rows`` (their rows in it); :func:`collect` puts the rows
+    back in the job's order. The split depends on the plan alone."""
+    from tabjax.model.frictions import mixture
+
+    units = []
+    for job in plan.jobs:
+        family = dict(job.assignments).get("friction.family")
+        if not split or job.cfg.friction != "mixture" or family is None or job.size < min_rows:
+            units.append(dataclasses.replace(job, index=len(units), source=job.index))
+            continue
+        family = np.asarray(family)
+        for name in mixture.FAMILIES:
+            rows = np.nonzero(family == mixture.family_index(name))[0]
+            if rows.size:
+                units.append(_unit(job, rows, name, len(units)))
+    return dataclasses.replace(plan, jobs=units)
+
+
+def _unit(job, rows: np.ndarray, family: str, index: int):
+    import jax
+
+    return dataclasses.replace(
+        job, index=index, cfg=dataclasses.replace(job.cfg, friction_family=family), size=int(rows.size),
+        coords={c: np.asarray(v)[rows] for c, v in job.coords.items()},
+        assignments=[(leaf, jax.tree_util.tree_map(lambda a: np.asarray(a)[rows], values)) for leaf, values in job.assignments],
+        source=job.index, source_rows=rows)
+
+
+def is_split(plan) -> bool:
+    """True when some job of ``plan`` runs as units of one friction family each."""
+    return any(job.source_rows is not None for job in plan.jobs)
+
+
+def layout(plan) -> str | None:
+    """A split plan's units (job, family, rows) as a short hash, kept in the run's state so that
+    chunks of another split are never reused; None for a plan that is not split."""
+    if not is_split(plan):
+        return None
+    import hashlib
+
+    text = ";".join(f"{j.source}:{j.cfg.friction_family}:{j.size}" for j in plan.jobs)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 def rows_per_device(plan) -> int:
     """Rows of every device's compiled program: DEVICE_ROWS, or the largest job rounded up to a
     multiple of MIN_ROWS_PER_DEVICE if smaller. It depends on the plan only, so each rollout sits
@@ -48,6 +102,8 @@ def rows_per_device(plan) -> int:
     functions round differently, so the place decides the last bit (and batches of fewer than 4
     rows compile differently again)."""
     largest = max(job.size for job in plan.jobs)
+    if is_split(plan):  # units of a fraction of a job: smaller programs, so that few rows are padding
+        return min(DEVICE_ROWS, MIN_ROWS_PER_DEVICE * math.ceil(largest / (MIN_ROWS_PER_DEVICE * SPLIT_BLOCKS)))
     return min(DEVICE_ROWS, MIN_ROWS_PER_DEVICE * math.ceil(largest / MIN_ROWS_PER_DEVICE))
 
 
@@ -109,8 +165,10 @@ def _controller_name(group) -> str:
 
 
 def program_label(group) -> str:
-    """part/controller of a program, e.g. ``all/pid|smpi|lqr``."""
-    return f"{group[0].part or 'all'}/{_controller_name(group)}"
+    """part/controller of a program, e.g. ``all/pid|smpi|lqr``, with the friction family of a
+    split plan's unit, e.g. ``all/afsmc[lugre]``."""
+    family = group[0].cfg.friction_family
+    return f"{group[0].part or 'all'}/{_controller_name(group)}" + (f"[{family}]" if family else "")
 
 
 def _program_gains(group, job):
@@ -175,7 +233,7 @@ def prepare_state(plan, out_dir: Path, chunk: int, fresh: bool) -> Path:
             _check_state(plan, out_dir, previous, chunk)
             return state
     state.mkdir(parents=True, exist_ok=True)
-    run_state.write_state(marker, {"name": plan.name, "digest": plan.digest, "chunk_size": chunk})
+    run_state.write_state(marker, {"name": plan.name, "digest": plan.digest, "chunk_size": chunk, "layout": layout(plan)})
     return state
 
 
@@ -183,6 +241,9 @@ def _check_state(plan, out_dir: Path, previous: dict, chunk: int) -> None:
     if previous.get("digest") != plan.digest:
         raise cli.UsageError(f"{out_dir}: holds chunks of a different definition of {plan.name!r} "
                              f"(hash {previous.get('digest')} vs {plan.digest}); rerun with --fresh to discard them")
+    if previous.get("layout") != layout(plan):
+        raise cli.UsageError(f"{out_dir}: holds chunks of another split of {plan.name!r} into programs (an earlier "
+                             f"tabjax, or a run with another split); rerun with --fresh to discard them")
     if previous.get("chunk_size") != chunk:
         raise cli.UsageError(f"{out_dir}: the interrupted run used --chunk-size {previous.get('chunk_size')}; "
                              f"resume with that size or rerun with --fresh")
@@ -255,7 +316,8 @@ def run_chunks(plan, state: Path, chunk: int, n_devices: int, process_id: int = 
 
     mesh = _mesh(n_devices) if n_devices > 1 else None
     timing = {"compile_s": {}, "compile_wall_s": 0.0, "run_s": 0.0, "rollouts": 0, "rollout_steps": 0, "chunks_run": 0,
-              "chunks_reused": 0}
+              "chunks_reused": 0, "per_program": {}}
+    label_of = {job.index: program_label(g) for g in programs(plan, share) for job in g}
     all_chunks = list(_chunks(plan, chunk))
     mine = [item for g, item in enumerate(all_chunks) if g % num_processes == process_id]
     todo = [(job, c, lo, hi) for job, c, lo, hi in mine if not _finished(plan, state, job, c, lo, hi)]
@@ -279,8 +341,13 @@ def run_chunks(plan, state: Path, chunk: int, n_devices: int, process_id: int = 
         timing["rollouts"] += hi - lo
         timing["rollout_steps"] += (hi - lo) * job.cfg.n_steps
         timing["chunks_run"] += 1
+        counted = timing["per_program"].setdefault(label_of[job.index], {"rollouts": 0, "rollout_steps": 0, "run_s": 0.0})
+        counted["rollouts"] += hi - lo
+        counted["rollout_steps"] += (hi - lo) * job.cfg.n_steps
+        counted["run_s"] += elapsed
         if progress:
-            label = f"{job.part + '/' if job.part else ''}{job.controller}"
+            label = f"{job.part + '/' if job.part else ''}{job.controller}" + (
+                f"[{job.cfg.friction_family}]" if job.cfg.friction_family else "")
             fails = int(np.count_nonzero(out["status"]))
             print(f"[{n_done}/{len(todo)}] {plan.name} {label} rollouts {lo}-{hi - 1} of {job.size}: "
                   f"{elapsed:.1f} s, {(hi - lo) / elapsed:.0f} rollouts/s, "
@@ -311,10 +378,12 @@ def wait_for_chunks(plan, state: Path, chunk: int, num_processes: int = 1,
         time.sleep(0.2)
 
 
-def collect(plan, state: Path, chunk: int) -> dict:
-    """All rows of the sweep from the chunk files: columns -> arrays (in plan order)."""
-    per_job = []
-    for job in plan.jobs:
+def collect(plan, state: Path, chunk: int, executed=None) -> dict:
+    """All rows of the sweep from the chunk files: columns -> arrays (in plan order). With
+    ``executed`` (the :func:`split_plan` that ran), each job's rows are gathered from its units."""
+    executed = executed or plan
+    per_unit = []
+    for job in executed.jobs:
         pieces = []
         for c in range(math.ceil(job.size / chunk)):
             path = _chunk_path(state, job.index, c)
@@ -322,20 +391,33 @@ def collect(plan, state: Path, chunk: int) -> dict:
             if data is None:
                 raise cli.UsageError(f"{path}: {why}; rerun to recompute it")
             pieces.append(data)
-        data = {key: np.concatenate([p[key] for p in pieces]) for key in pieces[0]}
-        per_job.append(data)
+        per_unit.append({key: np.concatenate([p[key] for p in pieces]) for key in pieces[0]})
+    per_job = []
+    for job in plan.jobs:
+        units = [(u, data) for u, data in zip(executed.jobs, per_unit) if (u.source if u.source is not None else u.index) == job.index]
+        if len(units) == 1 and units[0][0].source_rows is None:
+            per_job.append(units[0][1])
+            continue
+        merged = {key: np.empty((job.size,), units[0][1][key].dtype) for key in units[0][1]}
+        for unit, data in units:
+            for key, values in data.items():
+                merged[key][unit.source_rows] = values
+        per_job.append(merged)
     return sweep_tables.columns(plan, per_job)
 
 
 def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None = None, fresh: bool = False,
         process_id: int = 0, num_processes: int = 1, progress: bool = True, share: bool = True,
-        worker_timeout_s: float = WORKER_TIMEOUT_S, fmt: str = "csv") -> dict | None:
+        worker_timeout_s: float = WORKER_TIMEOUT_S, fmt: str = "csv", split: bool = True,
+        split_min_rows: int = SPLIT_MIN_ROWS) -> dict | None:
     """Run a resolved plan end to end; returns the manifest (None on processes other than 0).
-    share=False compiles one program per job (see :func:`programs`); ``fmt``: the metrics
-    file's format, "csv", "parquet" or "both"."""
+    share=False compiles one program per job (see :func:`programs`); split=False runs a mixture
+    job on one program that evaluates every friction family (see :func:`split_plan`); ``fmt``:
+    the metrics file's format, "csv", "parquet" or "both"."""
     import jax
 
     start = time.perf_counter()
+    source_plan, plan = plan, split_plan(plan, split, split_min_rows)
     n_devices = n_devices or len(jax.local_devices())
     if n_devices > 1:
         _mesh(n_devices)  # fails before anything is written
@@ -350,7 +432,7 @@ def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None =
         if removed and progress:
             run_state.say(f"{out_dir}: removed {removed} temporary file(s) of an interrupted run")
         state = prepare_state(plan, out_dir, chunk, fresh)
-        return _run_main(plan, out_dir, state, chunk, n_devices, num_processes, progress, share, start,
+        return _run_main(source_plan, plan, out_dir, state, chunk, n_devices, num_processes, progress, share, start,
                          worker_timeout_s, fmt)
 
 
@@ -369,22 +451,38 @@ def _run_worker(plan, out_dir, chunk, n_devices, process_id, num_processes, prog
     return None
 
 
+def program_rates(plan, timing: dict, share: bool = True) -> list:
+    """Per compiled program of this run: its label, the rollouts and rollout-steps it computed
+    (this run's chunks, not reused ones), its run time and its rate."""
+    out = []
+    for group in programs(plan, share):
+        label = program_label(group)
+        done = timing["per_program"].get(label, {"rollouts": 0, "rollout_steps": 0, "run_s": 0.0})
+        out.append({"program": label, "jobs": [f"{j.part + '/' if j.part else ''}{j.controller}" for j in group],
+                    "rollouts": sum(j.size for j in group), "rollouts_run": done["rollouts"], "run_s": done["run_s"],
+                    "compile_s": timing["compile_s"].get(label),
+                    "rollout_steps_per_s": done["rollout_steps"] / done["run_s"] if done["run_s"] else None})
+    return out
+
+
 def _header(plan, chunk, n_devices, process_id, num_processes) -> None:
-    print(f"{plan.name}: {plan.total} rollouts in {len(plan.jobs)} jobs, chunks of {chunk} on {n_devices} "
+    split = f" ({len(plan.jobs)} programs' units, split by friction family)" if is_split(plan) else ""
+    print(f"{plan.name}: {plan.total} rollouts in {len(plan.jobs)} jobs{split}, chunks of {chunk} on {n_devices} "
           f"device(s){f', process {process_id + 1}/{num_processes}' if num_processes > 1 else ''}",
           file=sys.stderr, flush=True)
 
 
-def _run_main(plan, out_dir, state, chunk, n_devices, num_processes, progress, share, start,
+def _run_main(source_plan, plan, out_dir, state, chunk, n_devices, num_processes, progress, share, start,
               worker_timeout_s, fmt) -> dict:
     if progress:
         _header(plan, chunk, n_devices, 0, num_processes)
     timing = run_chunks(plan, state, chunk, n_devices, 0, num_processes, progress, share)
     wait_for_chunks(plan, state, chunk, num_processes, worker_timeout_s)
-    columns = collect(plan, state, chunk)
-    info = sweep_tables.manifest(plan, timing, time.perf_counter() - start, chunk, n_devices, num_processes)
+    columns = collect(source_plan, state, chunk, plan)
+    info = sweep_tables.manifest(source_plan, timing, time.perf_counter() - start, chunk, n_devices, num_processes)
     info["rows_per_device"] = rows_per_device(plan)  # the per-device program's shape (any device count)
-    sweep_tables.write_results(plan, out_dir, columns, info, fmt)
+    info["programs"] = program_rates(plan, timing, share)
+    sweep_tables.write_results(source_plan, out_dir, columns, info, fmt)
     shutil.rmtree(state, ignore_errors=True)
     return info
 

@@ -8,6 +8,7 @@ paper's experiments as one sweep). Dynamic components keep their states whether 
 """
 from __future__ import annotations
 
+import functools
 import importlib
 import pkgutil
 from typing import NamedTuple
@@ -67,6 +68,34 @@ def force(p, state, t, alpha, alpha_dot):
     """scale * the active component's F_f [N]."""
     forces = [model.force(getattr(p, name), s, t, alpha, alpha_dot) for (name, model), s in zip(COMPONENTS.items(), state)]
     return p.scale * select_by_index(p.family, forces)
+
+
+@functools.lru_cache(maxsize=None)
+def restricted(family: str) -> FrictionModel:
+    """The mixture for rollouts that all have one family: the same parameters (and the same
+    force, bit for bit: the selected component's times the scale), but only that component is
+    prepared, carried and evaluated. A sweep runs the rows of each family on such a program
+    instead of evaluating every family at every step (LoopConfig.friction_family)."""
+    model = COMPONENTS[family_name(family)]
+
+    def only(p):
+        return getattr(p, family)
+
+    return FrictionModel(
+        name="mixture",
+        description=f"the mixture restricted to {family}",
+        params_type=MixtureParams,
+        init=lambda p: (model.init(only(p)),),
+        force=lambda p, state, t, alpha, alpha_dot: p.scale * model.force(only(p), state[0], t, alpha, alpha_dot),
+        rate=lambda p, state, t, alpha, alpha_dot: (model.rate(only(p), state[0], t, alpha, alpha_dot),),
+        prepare=lambda p: p._replace(**{family: model.prepare(only(p))}),
+    )
+
+
+def family_name(name: str) -> str:
+    """``name`` if it is a family of the mixture; ValueError listing them otherwise."""
+    family_index(name)
+    return name
 
 
 MODEL = FrictionModel(
