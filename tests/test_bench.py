@@ -1,13 +1,17 @@
-"""The benchmark compares equal work: its NumPy loop computes the same metrics as the JAX engine."""
+"""The benchmark compares equal work: its NumPy loop computes the same metrics as the JAX engine,
+its plain vmap(scan) baseline the engine's own numbers, its diffrax baseline the same integrals to
+the convergence tests' accuracy; the NumPy loop is timed uninstrumented; every ratio is the
+quotient of the rates it reports."""
 import json
 import math
 import subprocess
 import sys
+import tracemalloc
 
 import numpy as np
 import pytest
 
-from tabjax.bench import run as bench, numpy_loop
+from tabjax.bench import run as bench, baselines, numpy_loop
 
 from sweep_helpers import ROOT
 
@@ -15,15 +19,16 @@ AMPS = np.array([0.0, 1.3, 2.9])
 QUICK_STEPS = bench.QUICK["steps"]  # the two horizons of --quick
 
 
-def _jax(controller, steps):
-    """The program the benchmark times, at float64."""
-    cfg, params = bench.problem(controller, "float64", steps)
+def _engine(controller, steps, dtype="float64"):
+    """The program the benchmark times (float64 unless asked)."""
+    cfg, params = bench.problem(controller, dtype, steps)
     metrics, status = bench.engine_batch(cfg, params)((), (AMPS,))
     return {k: np.asarray(v) for k, v in metrics.items()}, np.asarray(status)
 
 
+
 def test_numpy_afsmc_loop_matches_the_engine():
-    m_jax, s_jax = _jax("afsmc", 3000)
+    m_jax, s_jax = _engine("afsmc", 3000)
     m_np, s_np = numpy_loop.afsmc(AMPS, 2e-5, 3000)
     assert set(m_jax) == set(m_np)  # equal work: the timed program computes every metric
     np.testing.assert_array_equal(s_np, s_jax)
@@ -34,7 +39,7 @@ def test_numpy_afsmc_loop_matches_the_engine():
 @pytest.mark.parametrize("controller", ["pid", "smpi", "lqr"])
 def test_numpy_comparator_loops_match_the_engine(controller):
     # the same ROS2 steps with a hand-written Jacobian: agreement to 1e-8 relative
-    m_jax, s_jax = _jax(controller, 1200)
+    m_jax, s_jax = _engine(controller, 1200)
     s = bench.SETTINGS[controller]
     m_np, s_np = numpy_loop.continuous(controller, AMPS, s["control_period_s"], 1200, s["startup_steps"], s["startup_growth"])
     assert set(m_jax) == set(m_np)
@@ -43,14 +48,180 @@ def test_numpy_comparator_loops_match_the_engine(controller):
         np.testing.assert_allclose(m_np[name], v, rtol=1e-8, atol=1e-10, err_msg=name)
 
 
+@pytest.mark.parametrize("controller", ["afsmc", "pid"])
+def test_numpy_float32_loop_stays_in_float32_and_near_the_engine(controller):
+    # the float32 path computes in float32 (no promotion to float64 on the way), and agrees with
+    # the engine's float32 program to float32 accuracy
+    steps = 3000 if controller == "afsmc" else 1200
+    m_jax, s_jax = _engine(controller, steps, "float32")
+    m_np, s_np = bench.run_numpy(controller, "float32", 3, steps)
+    np.testing.assert_array_equal(s_np, s_jax)
+    for name, v in m_np.items():
+        assert v.dtype == np.float32, (name, v.dtype)
+    for name in ("iae", "ise", "itae", "overshoot_deg", "final_error_deg"):
+        np.testing.assert_allclose(m_np[name], m_jax[name], rtol=1e-3, atol=1e-6, err_msg=name)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("controller", ["afsmc", "pid"])
+def test_vmap_scan_baseline_computes_the_engines_numbers(controller, dtype):
+    # plain jit(vmap(rollout)) of the same step: the engine's metrics and status to rounding
+    cfg, params = bench.problem(controller, dtype, 400)
+    m_engine, s_engine = _engine(controller, 400, dtype)
+    metrics, status = baselines.vmap_scan_program(cfg, params)(AMPS)
+    assert set(metrics) == set(m_engine)
+    np.testing.assert_array_equal(np.asarray(status), s_engine)
+    rtol = 1e-6 if dtype == "float32" else 1e-13
+    for name, v in m_engine.items():
+        assert np.asarray(metrics[name]).dtype == np.dtype(dtype), name
+        np.testing.assert_allclose(np.asarray(metrics[name]), v, rtol=rtol, atol=0.0, err_msg=name)
+
+
+@pytest.mark.parametrize("controller", ["pid", "smpi", "lqr"])
+def test_diffrax_baseline_integrals_agree_with_tabjax_within_1_percent(controller):
+    # the accuracy the convergence tests accept, at the bench's tolerances, against the engine in
+    # the dtype the bench times (float32) and in float64, at --quick's longest horizon
+    pytest.importorskip("diffrax")
+    steps = max(QUICK_STEPS)
+    cfg, params = bench.problem(controller, baselines.DIFFRAX_DTYPE, steps)
+    metrics, stats = baselines.diffrax_program(cfg, params)(AMPS)
+    assert np.all(np.asarray(stats["successful"]))
+    accepted = np.asarray(stats["accepted_steps"])
+    assert np.all((accepted > 0) & (accepted < baselines.DIFFRAX_MAX_STEPS)), accepted
+    for dtype in ("float32", "float64"):
+        m_engine, s_engine = _engine(controller, steps, dtype)
+        assert np.all(s_engine == 0)  # diffrax has no status: the rows must all be valid
+        for name in ("iae", "ise", "itae"):
+            np.testing.assert_allclose(np.asarray(metrics[name]), m_engine[name], rtol=0.01, atol=0.0,
+                                       err_msg=f"{name} {dtype}")
+
+
+def test_diffrax_baseline_covers_the_engines_horizon():
+    # the ODE is solved over the interval tabjax's samples cover: the whole horizon past the
+    # graded start, the graded start's covered part before it ends
+    for steps in QUICK_STEPS:
+        cfg, params = bench.problem("pid", "float64", steps)
+        covered = baselines.covered_time(cfg, params)
+        if steps > cfg.startup_steps:
+            assert math.isclose(covered, params.timing.final_time_s, rel_tol=1e-12)
+        else:
+            assert 0 < covered < params.timing.final_time_s
+
+
+def test_numpy_is_timed_uninstrumented_and_its_memory_measured_apart(monkeypatch):
+    # every timed run of the NumPy loop runs with tracemalloc off; the memory comes from one more
+    # run, traced, whose peak holds at least the loop's own arrays
+    tracing = []
+    loop = numpy_loop.afsmc
+
+    def spy(*args, **kwargs):
+        tracing.append(tracemalloc.is_tracing())
+        return loop(*args, **kwargs)
+
+    monkeypatch.setattr(bench.numpy_loop, "afsmc", spy)
+    rows, steps = 1024, 3
+    r = bench.measure_numpy("afsmc", "float32", rows, steps, repeats=2)
+    assert tracing == [False, False, False, True]  # a warm run, two timed runs, the memory run
+    assert not tracemalloc.is_tracing()
+    theta_and_scratch = 3 * 25 * rows * 4  # the weights and two scratch arrays, (5, 5, rows) float32
+    assert r["peak_memory_mb"] * 1e6 >= theta_and_scratch, r
+    assert r["timed_runs"] == 2 and r["compile_s"] == 0.0 and r["dtype"] == "float32"
+    assert math.isclose(r["rollout_steps_per_s"], rows * steps / r["wall_s"], rel_tol=1e-12)
+    r64 = bench.measure_numpy("afsmc", "float64", rows, steps, repeats=1)
+    assert r64["peak_memory_mb"] > r["peak_memory_mb"]  # twice the bytes per value
+
+
+def _record(engine, controller, dtype, batch, rate, steps=100):
+    return {"engine": engine, "controller": controller, "dtype": dtype, "batch": batch, "steps": steps,
+            "devices": 1, "rollout_steps_per_s": rate, "wall_s": batch * steps / rate}
+
+
+def test_ratios_take_numpys_faster_dtype_and_the_best_of_each_engine():
+    records = [
+        _record("tabjax", "afsmc", "float32", 64, 8e6), _record("tabjax", "afsmc", "float32", 64, 9e6, steps=200),
+        _record("numpy", "afsmc", "float32", 64, 2e5), _record("numpy", "afsmc", "float64", 64, 3e5),
+        _record("vmap_scan", "afsmc", "float32", 64, 6e6),
+        _record("tabjax", "afsmc", "float64", 64, 4e6), _record("vmap_scan", "afsmc", "float64", 64, 5e6),
+        _record("tabjax", "pid", "float32", 256, 3e7), _record("numpy", "pid", "float32", 256, 1e6),
+        _record("numpy", "pid", "float64", 256, 5e5), _record("diffrax", "pid", "float64", 256, 1e7),
+        dict(_record("diffrax", "pid", "float64", 256, 5e7, steps=200), successful=False),  # failed: not a rate
+    ]
+    got = {(r["controller"], r["dtype"], r["batch"]): r for r in bench.ratios(records)}
+    assert set(got) == {("afsmc", "float32", 64), ("afsmc", "float64", 64), ("pid", "float32", 256)}
+    a = got[("afsmc", "float32", 64)]
+    assert a["tabjax_rollout_steps_per_s"] == 9e6  # the best over horizons
+    assert a["numpy_faster_dtype"] == "float64" and a["numpy_rollout_steps_per_s"] == 3e5
+    assert (a["numpy_float32_rollout_steps_per_s"], a["numpy_float64_rollout_steps_per_s"]) == (2e5, 3e5)
+    assert a["ratio"] == 9e6 / 3e5 and a["ratio_vmap_scan"] == 9e6 / 6e6
+    assert a["diffrax_rollout_steps_per_s"] is None and a["ratio_diffrax"] is None
+    b = got[("afsmc", "float64", 64)]  # NumPy's faster dtype, whatever tabjax's; vmap(scan) in tabjax's
+    assert b["ratio"] == 4e6 / 3e5 and b["ratio_vmap_scan"] == 4e6 / 5e6
+    p = got[("pid", "float32", 256)]
+    assert p["numpy_faster_dtype"] == "float32" and p["ratio"] == 3e7 / 1e6
+    assert p["vmap_scan_rollout_steps_per_s"] is None and p["ratio_vmap_scan"] is None
+    assert p["diffrax_dtype"] == "float64" and p["ratio_diffrax"] == 3e7 / 1e7
+
+
+def test_a_missing_diffrax_is_one_skipped_line(monkeypatch):
+    monkeypatch.setitem(sys.modules, "diffrax", None)  # import diffrax -> ImportError
+    setup = bench.diffrax_setup()
+    assert set(setup) == {"skipped"} and "\n" not in setup["skipped"] and "[bench]" in setup["skipped"]
+
+
+@pytest.mark.parametrize("installed", [True, False])
+def test_each_baseline_is_measured_once_right_after_its_tabjax_record(monkeypatch, installed):
+    # the plan of run(), with every measurement stubbed: NumPy in both dtypes per (controller,
+    # batch), vmap(scan) per tabjax (controller, dtype, batch), diffrax per quick comparator and
+    # batch, each at the longest horizon and right after the tabjax record it pairs with
+    calls = []
+    longest = max(QUICK_STEPS)
+
+    def stub(engine):
+        def measure(*args, **kwargs):
+            keys = {"tabjax": ("controller", "dtype", "batch", "steps", "devices"),
+                    "numpy": ("controller", "dtype", "batch", "steps"),
+                    "vmap_scan": ("controller", "dtype", "batch", "steps"),
+                    "diffrax": ("controller", "batch", "steps")}[engine]
+            r = dict(zip(keys, args), engine=engine, rollout_steps_per_s=1.0, peak_memory_mb=1.0, wall_s=1.0,
+                     compile_s=0.0)
+            r.setdefault("dtype", "float64")
+            r.setdefault("devices", 1)
+            calls.append(r)
+            return r
+        return measure
+
+    for engine in ("tabjax", "numpy", "vmap_scan", "diffrax"):
+        monkeypatch.setattr(bench, f"measure_{engine}", stub(engine))
+    monkeypatch.setattr(bench, "gradient_cost", lambda quick: {})
+    monkeypatch.setattr(bench, "channel_cost", lambda quick, progress: [])
+    monkeypatch.setattr(bench, "sweep_compile_times", lambda quick: {})
+    if not installed:
+        monkeypatch.setitem(sys.modules, "diffrax", None)
+    result = bench.run(quick=True, progress=False)
+    tabjax = [r for r in calls if r["engine"] == "tabjax"]
+    numpy = [(r["controller"], r["dtype"], r["batch"]) for r in calls if r["engine"] == "numpy"]
+    vmap = [(r["controller"], r["dtype"], r["batch"]) for r in calls if r["engine"] == "vmap_scan"]
+    diffrax = [(r["controller"], r["batch"]) for r in calls if r["engine"] == "diffrax"]
+    pairs = {(r["controller"], r["batch"]) for r in tabjax}
+    assert sorted(numpy) == sorted((c, d, b) for c, b in pairs for d in ("float32", "float64"))
+    assert sorted(vmap) == sorted({(r["controller"], r["dtype"], r["batch"]) for r in tabjax})
+    assert sorted(diffrax) == (sorted({(c, b) for c, b in pairs if c in bench.QUICK["diffrax_controllers"]})
+                               if installed else [])
+    assert all(r["steps"] == longest for r in calls if r["engine"] in ("vmap_scan", "diffrax"))
+    for i, r in enumerate(calls):
+        if r["engine"] != "tabjax":
+            last = next(t for t in reversed(calls[:i]) if t["engine"] == "tabjax")
+            assert (last["controller"], last["batch"]) == (r["controller"], r["batch"]), (last, r)
+    assert ("skipped" in result["baselines"]["diffrax"]) is not installed
+    assert len(result["ratios"]) == len({(r["controller"], r["dtype"], r["batch"]) for r in tabjax})
+
+
 def _positive(x):
     return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
 
 
 @pytest.mark.slow
 def test_quick_benchmark_writes_its_records(tmp_path):
-    import jax
-
     proc = subprocess.run([sys.executable, "-m", "tabjax.bench", "--quick", "--out", str(tmp_path)], cwd=ROOT,
                           capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr
@@ -60,41 +231,74 @@ def test_quick_benchmark_writes_its_records(tmp_path):
     keys = {"engine", "controller", "dtype", "batch", "steps", "devices", "rollout_steps_per_s", "compile_s",
             "peak_memory_mb", "wall_s"}
     assert records and all(keys <= set(r) for r in records)
-    tabjax_records = [r for r in records if r["engine"] == "tabjax"]
-    numpy_records = [r for r in records if r["engine"] == "numpy"]
-    assert len(tabjax_records) + len(numpy_records) == len(records)
-    # every controller at float32, the proposed one at float64 too, each engine
-    pairs = {(r["controller"], r["dtype"]) for r in records}
+    by_engine = {e: [r for r in records if r["engine"] == e] for e in ("tabjax", "numpy", "vmap_scan", "diffrax")}
+    assert sum(map(len, by_engine.values())) == len(records)
+    tabjax_records, numpy_records = by_engine["tabjax"], by_engine["numpy"]
+    # every controller at float32, the proposed one at float64 too; NumPy in both dtypes for
+    # every (controller, batch) tabjax runs
+    pairs = {(r["controller"], r["dtype"]) for r in tabjax_records}
     assert pairs == {("afsmc", "float32"), ("pid", "float32"), ("smpi", "float32"), ("lqr", "float32"),
                      ("afsmc", "float64")}
-    assert {(r["controller"], r["dtype"]) for r in numpy_records} == pairs
+    rows = {(r["controller"], r["batch"]) for r in tabjax_records}
+    assert sorted((r["controller"], r["dtype"], r["batch"]) for r in numpy_records) == sorted(
+        (c, d, b) for c, b in rows for d in ("float32", "float64"))
     # real measurements: every rate and time is a finite positive number, and the rate is the
     # work over the best wall time
     for r in records:
         assert _positive(r["rollout_steps_per_s"]) and _positive(r["wall_s"]), r
         assert math.isclose(r["rollout_steps_per_s"], r["batch"] * r["steps"] / r["wall_s"], rel_tol=1e-9), r
-    # memory: NumPy's from tracemalloc always; tabjax's from XLA's analysis of each compiled
-    # program wherever the backend gives one (the CPU backend the benchmark runs on does)
-    reports_memory = jax.jit(lambda x: x + 1.0).lower(1.0).compile().memory_analysis() is not None
-    measured = lambda v: _positive(v) if reports_memory else v is None
-    assert all(_positive(r["peak_memory_mb"]) for r in numpy_records)
-    for r in tabjax_records:
-        assert measured(r["peak_memory_mb"]), r
-        assert _positive(r["compile_s"]) and r["steps"] in QUICK_STEPS and r["devices"] >= 1, r
-    assert all(r["compile_s"] == 0.0 for r in numpy_records)
-    # every NumPy record has its tabjax counterpart (same controller, dtype and batch), and the
-    # summary's ratio is the best tabjax rate over the best NumPy rate of that pair
+    # memory: NumPy's from tracemalloc in a separate untimed run; tabjax's and the JAX
+    # baselines' from XLA's analysis of each compiled program (the CPU backend gives one)
+    for r in numpy_records:
+        assert _positive(r["peak_memory_mb"]) and r["memory_source"] == "tracemalloc, separate untimed run", r
+        assert r["compile_s"] == 0.0 and r["timed_runs"] == bench.QUICK["repeats"], r
+    for r in tabjax_records + by_engine["vmap_scan"] + by_engine["diffrax"]:
+        assert _positive(r["peak_memory_mb"]) and _positive(r["compile_s"]) and r["devices"] >= 1, r
+        assert r["steps"] in QUICK_STEPS, r
+    # plain vmap(scan) once per tabjax (controller, dtype, batch), at the longest horizon, one device
+    assert sorted((r["controller"], r["dtype"], r["batch"]) for r in by_engine["vmap_scan"]) == sorted(
+        {(r["controller"], r["dtype"], r["batch"]) for r in tabjax_records})
+    assert all(r["steps"] == max(QUICK_STEPS) and r["devices"] == 1 for r in by_engine["vmap_scan"])
+    # diffrax, where installed: the quick comparators at their batch, solved successfully, its
+    # own accepted steps recorded; otherwise one line saying why it was skipped
+    diffrax = data["baselines"]["diffrax"]
+    try:
+        import diffrax as _  # noqa: F401
+        installed = True
+    except ImportError:
+        installed = False
+    if installed:
+        assert {(r["controller"], r["batch"]) for r in by_engine["diffrax"]} == {
+            (c, b) for c, b in rows if c in bench.QUICK["diffrax_controllers"]}
+        for r in by_engine["diffrax"]:
+            assert r["successful"] is True and r["dtype"] == diffrax["dtype"] == baselines.DIFFRAX_DTYPE, r
+            assert 0 < r["accepted_steps_mean"] <= r["accepted_steps_max"] < baselines.DIFFRAX_MAX_STEPS, r
+            assert (r["solver"], r["rtol"], r["atol"]) == (diffrax["solver"], diffrax["rtol"], diffrax["atol"]), r
+    else:
+        assert not by_engine["diffrax"] and "\n" not in diffrax["skipped"]
+    # the summary, recomputed from the records: per tabjax (controller, dtype, batch), the best
+    # rate of each engine, NumPy's faster dtype, and each ratio their quotient
     best = {}
     for r in records:
         key = (r["engine"], r["controller"], r["dtype"], r["batch"])
         best[key] = max(best.get(key, 0.0), r["rollout_steps_per_s"])
-    expected = {(c, d, b): best[("tabjax", c, d, b)] / best[("numpy", c, d, b)]
-                for (e, c, d, b) in best if e == "numpy"}
-    assert all(("tabjax", c, d, b) in best for (c, d, b) in expected)
-    got = {(r["controller"], r["dtype"], r["batch"]): r["ratio"] for r in data["ratios"]}
-    assert set(got) == set(expected)
-    for key, ratio in got.items():
-        assert _positive(ratio) and math.isclose(ratio, expected[key], rel_tol=1e-12), (key, ratio, expected[key])
+    got = {(r["controller"], r["dtype"], r["batch"]): r for r in data["ratios"]}
+    assert set(got) == {(c, d, b) for (e, c, d, b) in best if e == "tabjax"}
+    for (c, d, b), r in got.items():
+        rate = best[("tabjax", c, d, b)]
+        numpy = {nd: best[("numpy", c, nd, b)] for nd in ("float32", "float64")}
+        faster = max(numpy, key=numpy.get)
+        assert r["tabjax_rollout_steps_per_s"] == rate
+        assert (r["numpy_float32_rollout_steps_per_s"], r["numpy_float64_rollout_steps_per_s"]) == (
+            numpy["float32"], numpy["float64"])
+        assert r["numpy_faster_dtype"] == faster and r["numpy_rollout_steps_per_s"] == numpy[faster]
+        assert math.isclose(r["ratio"], rate / numpy[faster], rel_tol=1e-12), (c, d, b)
+        assert math.isclose(r["ratio_vmap_scan"], rate / best[("vmap_scan", c, d, b)], rel_tol=1e-12), (c, d, b)
+        diffrax_rate = best.get(("diffrax", c, baselines.DIFFRAX_DTYPE, b))
+        if diffrax_rate is None:
+            assert r["ratio_diffrax"] is None and r["diffrax_rollout_steps_per_s"] is None
+        else:
+            assert math.isclose(r["ratio_diffrax"], rate / diffrax_rate, rel_tol=1e-12), (c, d, b)
     # memory against the horizon: one entry per tabjax configuration, measured at both quick
     # horizons, equal (the metrics-only scan carries O(1) state)
     configurations = {(r["controller"], r["dtype"], r["batch"], r["devices"]) for r in tabjax_records}
@@ -103,7 +307,7 @@ def test_quick_benchmark_writes_its_records(tmp_path):
     for m in memory:
         values = m["peak_memory_mb_by_steps"]
         assert sorted(int(k) for k in values) == sorted(QUICK_STEPS), m
-        assert all(measured(v) for v in values.values()), m
+        assert all(_positive(v) for v in values.values()), m
         assert m["independent_of_horizon"] is True and len(set(values.values())) == 1, m
     # the gradient's cost: measured times, and ratios that are their quotients
     g = data["gradient"]
@@ -111,7 +315,7 @@ def test_quick_benchmark_writes_its_records(tmp_path):
     assert all(_positive(g[k]) for k in ("forward_s", "value_and_grad_s", "reverse_value_and_grad_s"))
     assert math.isclose(g["ratio"], g["value_and_grad_s"] / g["forward_s"], rel_tol=1e-12)
     assert math.isclose(g["ratio_reverse"], g["reverse_value_and_grad_s"] / g["forward_s"], rel_tol=1e-12)
-    assert all(measured(g[k]) for k in ("peak_memory_mb_gradient", "peak_memory_mb_reverse", "peak_memory_mb_forward"))
+    assert all(_positive(g[k]) for k in ("peak_memory_mb_gradient", "peak_memory_mb_reverse", "peak_memory_mb_forward"))
     sweep = data["sweep_compile"]["friction_grid"]
     assert _positive(sweep["compile_s"]) and sweep["programs"] >= 1
     assert all(_positive(v) for v in sweep["per_program_s"].values()) and len(sweep["per_program_s"]) == sweep["programs"]
@@ -122,9 +326,24 @@ def test_quick_benchmark_writes_its_records(tmp_path):
     for r in channel:
         assert _positive(r["rollout_steps_per_s"]) and r["controller"] == "afsmc", r
         assert math.isclose(r["relative_to_off"], r["rollout_steps_per_s"] / off, rel_tol=1e-12), r
-    # the printed table has one row per ratio
+    # the mixture sweep both ways: one program per law, and one per (law, family) whose rollouts
+    # add up to the law's; the speed-up is the quotient of the two measured rates
+    mix = data["mixture_split"]
+    assert [p["program"] for p in mix["one_program"]["programs"]] == ["all/pid"]
+    split_programs = {p["program"]: p for p in mix["split"]["programs"]}
+    assert set(split_programs) == {"all/pid[dahl]", "all/pid[sinusoid]"}
+    assert sum(p["rollouts"] for p in split_programs.values()) == mix["rollouts"] == 64
+    assert all(_positive(p["rollout_steps_per_s"]) for p in split_programs.values())
+    assert math.isclose(mix["speedup"], mix["split"]["rollout_steps_per_s"] / mix["one_program"]["rollout_steps_per_s"],
+                        rel_tol=1e-12)
+    law = mix["per_law"]["all/pid"]
+    assert law["slowest_family_rollout_steps_per_s"] == min(p["rollout_steps_per_s"] for p in split_programs.values())
+    # the printed table has one row per ratio, with every engine's rate and tabjax's ratio to each
     lines = proc.stdout.splitlines()
-    assert lines[0].split() == ["controller", "dtype", "batch", "tabjax", "numpy", "ratio"]
+    assert lines[0].split() == ["controller", "dtype", "batch", "tabjax", "numpy32", "numpy64", "vmap_scan",
+                                "diffrax", "x_numpy", "x_vmap", "x_diffrax"]
     assert len(lines) > len(data["ratios"])
     for r, line in zip(data["ratios"], lines[1:]):
-        assert line.split()[:3] == [r["controller"], r["dtype"], str(r["batch"])], line
+        cells = line.split()
+        assert cells[:3] == [r["controller"], r["dtype"], str(r["batch"])], line
+        assert cells[8] == f"{r['ratio']:.1f}/{r['numpy_faster_dtype'][-2:]}", line

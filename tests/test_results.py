@@ -219,18 +219,23 @@ def test_parts_are_one_dataset_each(tmp_path):
 def test_committed_results_load_in_both_libraries():
     for name in ("friction_grid", "hardware_monte_carlo"):
         loaded = results.load(ROOT / "results" / name)
-        rows = _csv_rows(loaded.directory)
         frame = loaded.to_pandas()
-        assert len(frame) == len(rows) == loaded.manifest["rollouts"]
+        assert len(frame) == loaded.manifest["rollouts"]
         ds = loaded.to_xarray()
-        if name == "friction_grid":
+        if name == "friction_grid":   # committed as metrics.csv
+            rows = _csv_rows(loaded.directory)
+            assert [r["controller"] for r in rows] == list(frame["controller"])
+            np.testing.assert_array_equal(_csv_floats(rows, "itae"), frame["itae"].to_numpy())
             assert dict(ds.sizes) == {"controller": 4, "friction.amplitude": 32, "friction.frequency_rad_s": 32}
             np.testing.assert_array_equal(ds["friction.amplitude"].values, np.linspace(0.0, 4.0, 32))
             np.testing.assert_allclose(ds["friction.frequency_rad_s"].values, np.geomspace(0.1, 100.0, 32), rtol=1e-15)
-        else:
+        else:   # committed as metrics.parquet (16384 rows): read here with pyarrow alone
+            table = pq.read_table(loaded.directory / "metrics.parquet").to_pydict()
+            assert table["controller"] == list(frame["controller"].astype(str))
+            np.testing.assert_array_equal(np.array(table["itae"], float), frame["itae"].to_numpy())
             assert dict(ds.sizes) == {"controller": 4, "draw": 4096}
             assert ds["friction.family"].dims == ("draw",)
-            family = [r["friction.family"] for r in rows if r["controller"] == "afsmc"]
+            family = [f for f, c in zip(table["friction.family"], table["controller"]) if c == "afsmc"]
             assert ds["friction.family"].values.tolist() == family
             assert isinstance(frame["friction.family"].dtype, pd.CategoricalDtype)
         ok = frame[(frame["controller"] == "afsmc") & (frame["status"] == "ok")]

@@ -74,7 +74,17 @@ def metric_table(text, metric):
 
 
 def read_csv(name):
-    with open(ROOT / "results" / name / "metrics.csv", newline="") as handle:
+    """(columns, rows as dicts of strings) of a committed sweep's metrics: its metrics.csv, or the
+    metrics.parquet that a large sweep commits instead, read with pyarrow alone."""
+    path = ROOT / "results" / name / "metrics.csv"
+    if not path.exists():
+        import pyarrow.parquet as pq
+
+        table = pq.read_table(path.with_suffix(".parquet")).to_pydict()
+        shown = {k: ["" if v is None or v != v else repr(v) if isinstance(v, float) else str(v) for v in vs]
+                 for k, vs in table.items()}
+        return list(shown), [dict(zip(shown, values)) for values in zip(*shown.values())]
+    with open(path, newline="") as handle:
         reader = csv.DictReader(handle)
         return reader.fieldnames, list(reader)
 

@@ -6,6 +6,15 @@ friction (one amplitude per batch member): the proposed controller sampled at T 
 hold and a semi-implicit Euler plant, and the comparators as continuous-time laws integrated
 with the plant by ROS2 (analytic Jacobian) after the same graded start; the same status rules
 and the same online metrics. It imports no JAX.
+
+Written as a careful NumPy user would, so that the bench's ratio is to a good loop, not a slow
+one: every array is laid out batch-last, so the fuzzy basis's reductions over its 5 sets and the
+25 weights' update are elementwise passes over contiguous rows of the batch (not reductions over
+a short trailing axis); the weights are updated in place; the ROS2 state is three contiguous
+arrays, and its 3 x 3 linear systems are solved by eliminating the two rows of the matrix
+I - gamma h J that are known in closed form (their diagonal is 1), once per step for both stages,
+elementwise over the batch, instead of one LAPACK call per member and stage
+(``np.linalg.solve`` on (batch, 3, 3)); no float64 temporaries in the float32 path.
 """
 from __future__ import annotations
 
@@ -47,29 +56,36 @@ class Metrics:
         self.first = True
         self.tf, self.target, self.sign = tf, target, np.sign(target - alpha0)
 
-    def update(self, active, t, dt, e, alpha, mu, friction_error):
+    def update(self, active, t, dt, e, alpha, mu, friction_error=None):
+        """Add the sample at time t [s] with weight dt [s] where ``active``; e, alpha [rad],
+        mu [N], friction_error [N] (None: not tracked, the comparators')."""
         w = np.where(active, dt, 0.0)
         ae = np.abs(e)
-        self.iae += w * ae
-        self.ise += w * e * e
+        w_ae = w * ae
+        self.iae += w_ae
+        self.ise += w_ae * ae  # = w e e exactly: rounding is symmetric in the sign
         self.itae += w * t * ae
-        self.peak = np.where(active, np.maximum(self.peak, (alpha - self.target) * self.sign), self.peak)
+        np.maximum(self.peak, np.where(active, (alpha - self.target) * self.sign, -np.inf), out=self.peak)
         outside = ae > 0.3 * DEG
-        self.last_outside = np.where(active & outside, t + dt, self.last_outside)
-        self.outside_now = np.where(active, outside, self.outside_now)
-        final = active & (t >= self.tf - 2.0)
-        self.final_sum += np.where(final, ae, 0.0)
-        self.final_count += np.where(final, 1.0, 0.0)
-        self.late = np.where(active & (t >= 3.0), np.maximum(self.late, ae), self.late)
-        self.effort += w * mu * mu
+        self.last_outside[active & outside] = t + dt
+        np.copyto(self.outside_now, outside, where=active)
+        if t >= self.tf - 2.0:  # t is one sample time for the whole batch
+            self.final_sum += np.where(active, ae, 0.0)
+            self.final_count += active  # a bool adds 0 or 1 in the metrics' dtype
+        if t >= 3.0:
+            np.maximum(self.late, np.where(active, ae, 0.0), out=self.late)
+        w_mu = w * mu
+        self.effort += w_mu * mu
         self.time_active += w
-        self.max_u = np.where(active, np.maximum(self.max_u, np.abs(mu)), self.max_u)
+        np.maximum(self.max_u, np.where(active, np.abs(mu), 0.0), out=self.max_u)
         if not self.first:
-            self.tv += np.where(active, np.abs(mu - self.mu_last), 0.0)
-            self.du_power += w * (mu - self.mu_last) ** 2
-        self.mu_last = np.where(active, mu, self.mu_last)
+            du = mu - self.mu_last
+            self.tv += np.where(active, np.abs(du), 0.0)
+            self.du_power += w * du**2
+        np.copyto(self.mu_last, mu, where=active)
         self.first = False
-        self.max_tde = np.where(active, np.maximum(self.max_tde, np.abs(friction_error)), self.max_tde)
+        if friction_error is not None:
+            np.maximum(self.max_tde, np.where(active, np.abs(friction_error), 0.0), out=self.max_tde)
 
     def finalize(self) -> dict:
         return {
@@ -78,15 +94,24 @@ class Metrics:
             "settling_time_s": np.minimum(np.where(self.outside_now, self.tf, self.last_outside), self.tf),
             "final_error_deg": self.final_sum / np.maximum(self.final_count, 1.0) * RAD_TO_DEG,
             "max_error_after_3s_deg": self.late * RAD_TO_DEG, "effort": self.effort, "max_abs_u": self.max_u,
-            "tv_u": self.tv, "max_tde_error": self.max_tde, "chattering_power": self.du_power / np.maximum(self.time_active, np.finfo(float).tiny),
+            "tv_u": self.tv, "max_tde_error": self.max_tde,
+            "chattering_power": self.du_power / np.maximum(self.time_active, np.finfo(self.time_active.dtype).tiny),
         }
 
 
 def _status(alpha, rate, mu):
     finite = np.isfinite(alpha) & np.isfinite(rate) & np.isfinite(mu)
     code = np.where(np.abs(rate) > 1e4 * DEG, 1, 0)
-    code = np.where((alpha <= 0.5 * DEG) | (alpha >= 180 * DEG), 2, code)
-    return np.where(finite, code, 3)
+    code[(alpha <= 0.5 * DEG) | (alpha >= 180 * DEG)] = 2
+    code[~finite] = 3
+    return code
+
+
+def _softmax_over_sets(logits):
+    """softmax over axis 0 (the sets) of a (sets, batch) array, the largest logit subtracted first."""
+    e = np.exp(logits - logits.max(axis=0))
+    e /= e.sum(axis=0)
+    return e
 
 
 def afsmc(amplitudes, period_s: float, n_steps: int, dtype=np.float64, a=5.0, b=2.0, c=2.0, gain_l=2.0,
@@ -98,12 +123,13 @@ def afsmc(amplitudes, period_s: float, n_steps: int, dtype=np.float64, a=5.0, b=
     T = dtype(period_s)
     alpha, rate = np.full(n, alpha0_deg * DEG, dtype), np.zeros(n, dtype)
     applied, mu_prev = np.zeros(n, dtype), np.zeros(n, dtype)
-    theta = np.zeros((n, 5, 5), dtype)
+    theta = np.zeros((5, 5, n), dtype)  # theta[i, j]: alpha set i, rate set j, batch last
+    rule, weighted = np.empty_like(theta), np.empty_like(theta)  # per-step scratch, reused
     status = np.zeros(n, np.int64)
     target = dtype(target_deg * DEG)
     tf = dtype(n_steps * period_s)
     acc = Metrics(n, dtype, tf, target, dtype(alpha0_deg * DEG))
-    ca, cr = ALPHA_CENTRES.astype(dtype), RATE_CENTRES.astype(dtype)
+    ca, cr = ALPHA_CENTRES.astype(dtype)[:, None], RATE_CENTRES.astype(dtype)[:, None]
     for k in range(n_steps):
         t = dtype(k) * T
         alive = status == 0
@@ -111,26 +137,27 @@ def afsmc(amplitudes, period_s: float, n_steps: int, dtype=np.float64, a=5.0, b=
         accel = _accel(alpha, rate, applied, force)
         e, e_dot = target - alpha, -rate
         s = e_dot + c * e
-        la = -0.5 * ((alpha[:, None] * RAD_TO_DEG - ca) / 1.39) ** 2
-        lr = -0.5 * ((rate[:, None] * RAD_TO_DEG - cr) / 0.93) ** 2
-        ea = np.exp(la - la.max(axis=1, keepdims=True))
-        er = np.exp(lr - lr.max(axis=1, keepdims=True))
-        pa, pr = ea / ea.sum(axis=1, keepdims=True), er / er.sum(axis=1, keepdims=True)
-        fuzzy = np.einsum("bi,bij,bj->b", pa, theta, pr)
+        pa = _softmax_over_sets(-0.5 * ((alpha * RAD_TO_DEG - ca) / 1.39) ** 2)  # (5, batch)
+        pr = _softmax_over_sets(-0.5 * ((rate * RAD_TO_DEG - cr) / 0.93) ** 2)
+        np.multiply(theta, pr, out=weighted)
+        fuzzy = (pa * weighted.sum(axis=1)).sum(axis=0)  # sum_i pa_i sum_j theta_ij pr_j
         inverse_dynamics = Plant.ml2 / (3 * alpha**2) * (accel - rate**2 / alpha) + Plant.k_g * alpha
         f_hat = mu_prev - inverse_dynamics
         mu = fuzzy + f_hat + a * s + b * np.clip(s / delta, -1.0, 1.0)
-        new_theta = theta + (T * gain_l * s)[:, None, None] * (pa[:, :, None] * pr[:, None, :])
         acc.update(alive & (t < tf), t, T, e, alpha, mu, force - f_hat)
+        # theta += T L s phi for the members alive before the step (a failed one's is frozen)
+        np.multiply(pa[:, None, :], pr[None, :, :], out=rule)
+        rule *= T * gain_l * s * alive
+        theta += rule
         new_rate = rate + T * _accel(alpha, rate, mu, force)
         new_alpha = alpha + T * new_rate
         new_status = _status(new_alpha, new_rate, mu)
         keep = alive & (new_status == 0)
-        alpha, rate = np.where(keep, new_alpha, alpha), np.where(keep, new_rate, rate)
-        theta = np.where(alive[:, None, None], new_theta, theta)
-        mu_prev = np.where(alive, mu, mu_prev)
-        applied = np.where(keep, mu, applied)
-        status = np.where(alive, new_status, status)
+        np.copyto(alpha, new_alpha, where=keep)
+        np.copyto(rate, new_rate, where=keep)
+        np.copyto(applied, mu, where=keep)
+        np.copyto(mu_prev, mu, where=alive)
+        np.copyto(status, new_status, where=alive)
     return acc.finalize(), status
 
 
@@ -161,60 +188,77 @@ def _sample_time(k, K, growth, T):
     return (k - K + m) * T, T
 
 
+def _ros2_factors(gh, j10, j11, j12, ae, av):
+    """What solving W k = r takes, W = I - gh J with J's rows (0, 1, 0), (j10, j11, j12) and
+    (-ae, -av, 0): the middle row (w10, w12) after eliminating k_alpha and k_z, and its pivot."""
+    w10, w11, w12 = -gh * j10, 1.0 - gh * j11, -gh * j12
+    c0 = w10 - w12 * (gh * ae)
+    return gh, gh * ae, gh * av, c0, w12, w11 + gh * (c0 - w12 * av)
+
+
+def _ros2_solve(factors, r0, r1, r2):
+    """k with W k = r: k_rate from the middle row, then k_alpha = r0 + gh k_rate and k_z from
+    the last row."""
+    gh, gh_ae, gh_av, c0, w12, pivot = factors
+    k1 = (r1 - c0 * r0 - w12 * r2) / pivot
+    k0 = r0 + gh * k1
+    return k0, k1, r2 - gh_ae * k0 - gh_av * k1
+
+
 def continuous(controller: str, amplitudes, period_s: float, n_steps: int, startup_steps: int = 72,
                startup_growth: float = 1.1, dtype=np.float64, target_deg=20.0, alpha0_deg=5.0):
     """A comparator as a continuous-time law, integrated with the plant by ROS2 (the analytic
-    Jacobian of y = (alpha, alpha_dot, z)). Returns (metrics, status)."""
+    Jacobian of y = (alpha, alpha_dot, z)). Returns (metrics, status).
+
+    The matrix of both stages, W = I - gamma h J, has the rows (1, -gamma h, 0) (alpha' =
+    alpha_dot) and (gamma h ae, gamma h av, 1) (z' = ae e + av e_dot): W k = r is solved by
+    eliminating k_alpha and k_z with them, then k_rate from the middle row's Schur complement
+    (a positive pivot for these laws: no pivoting needed)."""
     law = lqr_law() if controller == "lqr" else LINEAR_LAWS[controller]
     ke, kv, kz, ae, av = (dtype(law[k]) for k in ("ke", "kv", "kz", "ae", "av"))
     amp = np.asarray(amplitudes, dtype)
     n = amp.size
     target = dtype(target_deg * DEG)
-    y = np.zeros((n, 3), dtype)
-    y[:, 0] = alpha0_deg * DEG
+    alpha, rate, z = np.full(n, alpha0_deg * DEG, dtype), np.zeros(n, dtype), np.zeros(n, dtype)
     status = np.zeros(n, np.int64)
     m = max(1, round((1 - startup_growth ** (-startup_steps)) / (startup_growth - 1))) if startup_steps else 0
     tf = dtype((n_steps - startup_steps + m) * period_s) if startup_steps else dtype(n_steps * period_s)
     acc = Metrics(n, dtype, tf, target, dtype(alpha0_deg * DEG))
-    eye = np.eye(3, dtype=dtype)
 
-    def rhs(t, y):
-        alpha, rate, z = y[:, 0], y[:, 1], y[:, 2]
+    def rhs(t, alpha, rate, z):
+        """(alpha', alpha_dot', z', mu, the friction force) at (t, y)."""
         e, e_dot = target - alpha, -rate
         mu = ke * e + kv * e_dot + kz * z
-        return np.stack([rate, _accel(alpha, rate, mu, amp * np.sin(t)), ae * e + av * e_dot], axis=1), mu
-
-    def jacobian(t, y):
-        alpha, rate, z = y[:, 0], y[:, 1], y[:, 2]
-        e, e_dot = target - alpha, -rate
-        mu = ke * e + kv * e_dot + kz * z
-        q = mu - amp * np.sin(t) - Plant.k_g * alpha
-        j = np.zeros((n, 3, 3), dtype)
-        j[:, 0, 1] = 1.0
-        j[:, 1, 0] = 6 * alpha * q / Plant.ml2 + 3 * alpha**2 * (-ke - Plant.k_g) / Plant.ml2 - rate**2 / alpha**2
-        j[:, 1, 1] = 3 * alpha**2 * (-kv) / Plant.ml2 + 2 * rate / alpha
-        j[:, 1, 2] = 3 * alpha**2 * kz / Plant.ml2
-        j[:, 2, 0], j[:, 2, 1] = -ae, -av
-        ft = np.zeros((n, 3), dtype)
-        ft[:, 1] = 3 * alpha**2 * (-amp * np.cos(t)) / Plant.ml2
-        return j, ft
+        force = amp * np.sin(t)
+        return rate, _accel(alpha, rate, mu, force), ae * e + av * e_dot, mu, force
 
     for k in range(n_steps):
         t, h = _sample_time(k, startup_steps, startup_growth, period_s)
         t, h = dtype(t), dtype(h)
         alive = status == 0
-        fy, mu = rhs(t, y)
-        acc.update(alive & (t < tf), t, h, target - y[:, 0], y[:, 0], mu, np.zeros(n, dtype))
-        jac, ft = jacobian(t, y)
-        w = eye - GAMMA * h * jac
-        k1 = np.linalg.solve(w, (fy + GAMMA * h * ft)[..., None])[..., 0]
-        f2, _ = rhs(t + h, y + h * k1)
-        k2 = np.linalg.solve(w, (f2 - 2 * k1 - GAMMA * h * ft)[..., None])[..., 0]
-        new = y + 1.5 * h * k1 + 0.5 * h * k2
-        new_status = _status(new[:, 0], new[:, 1], mu)
+        f0, f1, f2, mu, force = rhs(t, alpha, rate, z)
+        acc.update(alive & (t < tf), t, h, target - alpha, alpha, mu)
+        # the middle row of J = d(alpha', alpha_dot', z') / d(alpha, alpha_dot, z), and df/dt
+        q = mu - force - Plant.k_g * alpha
+        j10 = 6 * alpha * q / Plant.ml2 + 3 * alpha**2 * (-ke - Plant.k_g) / Plant.ml2 - rate**2 / alpha**2
+        j11 = 3 * alpha**2 * (-kv) / Plant.ml2 + 2 * rate / alpha
+        j12 = 3 * alpha**2 * kz / Plant.ml2
+        ft1 = 3 * alpha**2 * (-amp * np.cos(t)) / Plant.ml2
+        gh = GAMMA * h
+        factors = _ros2_factors(gh, j10, j11, j12, ae, av)
+        ft_h = gh * ft1
+        a1, b1, c1 = _ros2_solve(factors, f0, f1 + ft_h, f2)
+        g0, g1, g2, _, _ = rhs(t + h, alpha + h * a1, rate + h * b1, z + h * c1)
+        a2, b2, c2 = _ros2_solve(factors, g0 - 2 * a1, g1 - 2 * b1 - ft_h, g2 - 2 * c1)
+        new_alpha = alpha + 1.5 * h * a1 + 0.5 * h * a2
+        new_rate = rate + 1.5 * h * b1 + 0.5 * h * b2
+        new_z = z + 1.5 * h * c1 + 0.5 * h * c2
+        new_status = _status(new_alpha, new_rate, mu)
         keep = alive & (new_status == 0)
-        y = np.where(keep[:, None], new, y)
-        status = np.where(alive, new_status, status)
+        np.copyto(alpha, new_alpha, where=keep)
+        np.copyto(rate, new_rate, where=keep)
+        np.copyto(z, new_z, where=keep)
+        np.copyto(status, new_status, where=alive)
     out = acc.finalize()
     del out["max_tde_error"]
     return out, status

@@ -1,10 +1,14 @@
-"""``python -m tabjax.bench``: throughput of the rollout engine against a NumPy loop, in one run.
+"""``python -m tabjax.bench``: throughput of the rollout engine against its baselines, in one run.
 
 Measures rollout-steps per second of the proposed controller's loop (and each comparator's)
 over batch sizes and two horizons, float32 and float64, on one and on all local devices, against
-the NumPy implementation of the same loop vectorised over the batch (tabjax/numpy_loop.py);
-peak memory of each compiled program (and of the NumPy run); the cost of each input-channel
-stage against the loop without it; the cost of the tuning objective's
+three baselines over the same rows (docs/performance.md, "Baselines"): the NumPy implementation
+of the same loop vectorised over the batch (tabjax/bench/numpy_loop.py), timed uninstrumented in
+float32 and float64, the ratio taken to its faster dtype; plain ``jax.jit(jax.vmap(rollout))`` of
+the same step; and, for the comparators, diffrax's implicit adaptive solver on the same closed
+loop (tabjax/bench/baselines.py; the ``bench`` extra, skipped without it). Also: peak memory of
+each compiled program (and of the NumPy loop, in a separate traced run); the cost of each
+input-channel stage against the loop without it; the cost of the tuning objective's
 value and gradient relative to its value alone; compile times of every shipped sweep; and an
 estimate of the machine's arithmetic limit for this loop with the fraction of it reached.
 Writes results/bench/bench.json (or --out DIR) and prints a table.
@@ -26,7 +30,7 @@ import numpy as np
 import tabjax
 from tabjax import cli
 from tabjax.report import files
-from tabjax.bench import numpy_loop
+from tabjax.bench import baselines, numpy_loop
 from tabjax.definitions import sweep as sweepdef
 from tabjax.sim import batch, channel_presets
 from tabjax.sim.batch import default_block_rows
@@ -39,9 +43,11 @@ SETTINGS = {  # the sweeps' converged settings (sweeps/friction_grid.toml)
     "lqr": dict(control_period_s=2e-4, plant_step_s=2e-4, startup_steps=400, startup_growth=1.01),
 }
 FULL = {"afsmc_batches": [1, 16, 256, 1024, 4096, 16384, 65536], "comparator_batches": [1, 1024, 16384],
-        "steps": [1000, 4000], "numpy_steps": 100, "numpy_max_batch": 65536, "repeats": 3}
+        "steps": [1000, 4000], "numpy_steps": 100, "numpy_max_batch": 65536, "repeats": 3,
+        "diffrax_controllers": ["pid", "smpi", "lqr"]}
 QUICK = {"afsmc_batches": [1, 64, 1024], "comparator_batches": [256], "steps": [200, 800], "numpy_steps": 50,
-         "numpy_max_batch": 1024, "repeats": 1}
+         "numpy_max_batch": 1024, "repeats": 1, "diffrax_controllers": ["pid"]}
+NUMPY_DTYPES = {"float32": np.float32, "float64": np.float64}
 
 
 def _settings(controller: str, dtype: str):
@@ -107,17 +113,7 @@ def measure_tabjax(controller: str, dtype: str, batch_size: int, steps: int, dev
         amps = jax.device_put(amps, batch.row_sharding(mesh))
     else:
         devices, mesh = 1, None
-    run = engine_batch(cfg, params, mesh=mesh)
-    args = ((), (amps,))
-    t0 = time.perf_counter()
-    compiled = run.lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(*args))
-    best = math.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        best = min(best, time.perf_counter() - t)
+    compiled, compile_s, best = _compile_and_time(engine_batch(cfg, params, mesh=mesh), ((), (amps,)), repeats)
     flops, transcendentals = _flops(compiled)
     return {"engine": "tabjax", "controller": controller, "dtype": dtype, "batch": batch_size, "steps": steps,
             "devices": devices, "block_rows": default_block_rows(), "rollout_steps_per_s": batch_size * steps / best, "compile_s": compile_s,
@@ -125,23 +121,97 @@ def measure_tabjax(controller: str, dtype: str, batch_size: int, steps: int, dev
             "program_transcendentals": transcendentals}
 
 
-def measure_numpy(controller: str, dtype: str, batch: int, steps: int) -> dict:
-    """Time the NumPy loop (the same algorithm) and its peak memory (tracemalloc)."""
-    np_dtype = np.float32 if dtype == "float32" else np.float64
+def _compile_and_time(program, args: tuple, repeats: int):
+    """(compiled program, compile time [s], best wall time [s] of ``repeats`` calls after a warm one)."""
+    import jax
+
+    t0 = time.perf_counter()
+    compiled = program.lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args))
+    best = math.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        best = min(best, time.perf_counter() - t)
+    return compiled, compile_s, best
+
+
+def run_numpy(controller: str, dtype: str, batch: int, steps: int):
+    """One run of the NumPy loop (the same algorithm) over the bench's rows: (metrics, status)."""
     settings = SETTINGS[controller]
-    tracemalloc.start()
-    t = time.perf_counter()
     if controller == "afsmc":
-        numpy_loop.afsmc(_amplitudes(batch), settings["control_period_s"], steps, np_dtype)
-    else:
-        numpy_loop.continuous(controller, _amplitudes(batch), settings["control_period_s"], steps,
-                              settings["startup_steps"], settings["startup_growth"], np_dtype)
-    wall = time.perf_counter() - t
-    peak = tracemalloc.get_traced_memory()[1] / 1e6
-    tracemalloc.stop()
+        return numpy_loop.afsmc(_amplitudes(batch), settings["control_period_s"], steps, NUMPY_DTYPES[dtype])
+    return numpy_loop.continuous(controller, _amplitudes(batch), settings["control_period_s"], steps,
+                                 settings["startup_steps"], settings["startup_growth"], NUMPY_DTYPES[dtype])
+
+
+def numpy_peak_memory_mb(controller: str, dtype: str, batch: int, steps: int) -> float:
+    """Peak memory [MB] the NumPy loop allocates in one run, from ``tracemalloc`` (NumPy reports
+    its arrays' buffers to it). Never timed: tracing every temporary slows the loop."""
+    tracemalloc.start()
+    try:
+        run_numpy(controller, dtype, batch, steps)
+        return tracemalloc.get_traced_memory()[1] / 1e6
+    finally:
+        tracemalloc.stop()
+
+
+def measure_numpy(controller: str, dtype: str, batch: int, steps: int, repeats: int = 1) -> dict:
+    """Time the NumPy loop uninstrumented (best of ``repeats`` runs after a warm one), then
+    measure its peak memory in a separate, untimed run (:func:`numpy_peak_memory_mb`)."""
+    run_numpy(controller, dtype, batch, steps)
+    wall = math.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        run_numpy(controller, dtype, batch, steps)
+        wall = min(wall, time.perf_counter() - t)
     return {"engine": "numpy", "controller": controller, "dtype": dtype, "batch": batch, "steps": steps,
             "devices": 1, "rollout_steps_per_s": batch * steps / wall, "compile_s": 0.0,
-            "peak_memory_mb": peak, "wall_s": wall}
+            "peak_memory_mb": numpy_peak_memory_mb(controller, dtype, batch, steps),
+            "memory_source": "tracemalloc, separate untimed run", "wall_s": wall, "timed_runs": repeats}
+
+
+def measure_vmap_scan(controller: str, dtype: str, batch_size: int, steps: int, repeats: int) -> dict:
+    """Compile and time plain ``jit(vmap(rollout))`` (baselines.vmap_scan_program) over the same
+    rows as engine_batch, on the default device."""
+    cfg, params = problem(controller, dtype, steps)
+    compiled, compile_s, best = _compile_and_time(baselines.vmap_scan_program(cfg, params),
+                                                  (_amplitudes(batch_size),), repeats)
+    return {"engine": "vmap_scan", "controller": controller, "dtype": dtype, "batch": batch_size, "steps": steps,
+            "devices": 1, "rollout_steps_per_s": batch_size * steps / best, "compile_s": compile_s,
+            "peak_memory_mb": _memory_mb(compiled), "wall_s": best}
+
+
+def diffrax_setup() -> dict:
+    """The diffrax baseline's settings, or {"skipped": reason} when diffrax is not installed."""
+    try:
+        import diffrax
+    except ImportError as exc:
+        return {"skipped": f"{exc.name or 'diffrax'} is not installed: pip install -e \".[bench]\""}
+    return {"version": diffrax.__version__, "solver": baselines.SOLVER, "rtol": baselines.DIFFRAX_RTOL,
+            "atol": baselines.DIFFRAX_ATOL, "dtype": baselines.DIFFRAX_DTYPE, "max_steps": baselines.DIFFRAX_MAX_STEPS,
+            "step_size_controller": "PIDController", "saved": "final state (SaveAt(t1=True))"}
+
+
+def measure_diffrax(controller: str, batch_size: int, steps: int, repeats: int) -> dict:
+    """Compile and time the comparator's closed loop solved by diffrax (baselines.diffrax_program)
+    over the same rows, to the time tabjax's ``steps`` samples cover. Its rate is in equivalent
+    rollout-steps per second: tabjax's step count times the rows over the time; diffrax's own
+    step counts are in the record."""
+    dtype = baselines.DIFFRAX_DTYPE
+    cfg, params = problem(controller, dtype, steps)
+    amps = _amplitudes(batch_size)
+    compiled, compile_s, best = _compile_and_time(baselines.diffrax_program(cfg, params), (amps,), repeats)
+    _, stats = compiled(amps)
+    accepted = np.asarray(stats["accepted_steps"])
+    return {"engine": "diffrax", "controller": controller, "dtype": dtype, "batch": batch_size, "steps": steps,
+            "devices": 1, "rollout_steps_per_s": batch_size * steps / best, "compile_s": compile_s,
+            "peak_memory_mb": _memory_mb(compiled), "wall_s": best, "solver": baselines.SOLVER,
+            "rtol": baselines.DIFFRAX_RTOL, "atol": baselines.DIFFRAX_ATOL, "t1_s": baselines.covered_time(cfg, params),
+            "accepted_steps_mean": float(accepted.mean()), "accepted_steps_max": int(accepted.max()),
+            "rejected_steps_max": int(np.asarray(stats["rejected_steps"]).max()),
+            "successful": bool(np.all(np.asarray(stats["successful"])))}
 
 
 CHANNEL_CASES = {  # what each stage costs: the hardware preset's values, stage by stage and all on
@@ -177,6 +247,46 @@ def channel_cost(quick: bool, progress: bool = True) -> list:
             if progress:
                 print(f"channel {ctrl} {name}: {r['rollout_steps_per_s']:.3g} rollout-steps/s "
                       f"({out[-1]['relative_to_off']:.2f} x off)", file=sys.stderr, flush=True)
+    return out
+
+
+def mixture_split(quick: bool, progress: bool = True) -> dict:
+    """The monte_carlo sweep (every friction family, four controllers) run both ways in this
+    run: on one program per controller that evaluates every family at every step (split=False)
+    and split into one program per family (the default), with the rate of each program; its
+    horizon is shortened (rollout-steps/s does not depend on it) and quick runs split their
+    small jobs too (below 512 rows a sweep would not)."""
+    import tempfile
+
+    from tabjax.studies import sweep
+
+    overrides = [("base.final_time_s", 0.5 if quick else 5.0)]
+    if quick:  # two families, one law: the same code at a fraction of the compile time
+        overrides += [("count", 64), ("controllers", ["pid"]), ("axis.friction.family.choice", ["sinusoid", "dahl"])]
+    plan = sweepdef.resolve("monte_carlo", overrides=overrides)
+    out = {"sweep": "monte_carlo", "final_time_s": overrides[0][1], "rollouts": plan.total}
+    with tempfile.TemporaryDirectory(prefix="tabjax-bench-") as tmp:
+        for name, kw in (("one_program", dict(split=False)), ("split", dict(split_min_rows=1 if quick else sweep.SPLIT_MIN_ROWS))):
+            info = sweep.run(plan, Path(tmp) / name, progress=False, **kw)
+            out[name] = {"rollout_steps_per_s": info["rollout_steps_per_s"], "run_time_s": info["run_time_s"],
+                         "compile_time_s": info["compile_time_s"], "programs": info["programs"]}
+            if progress:
+                print(f"monte_carlo {name}: {info['rollout_steps_per_s']:.3g} rollout-steps/s, run {info['run_time_s']:.1f} s, "
+                      f"compile {info['compile_time_s']:.1f} s", file=sys.stderr, flush=True)
+    out["speedup"] = out["split"]["rollout_steps_per_s"] / out["one_program"]["rollout_steps_per_s"]
+    out["speedup_wall"] = ((out["one_program"]["run_time_s"] + out["one_program"]["compile_time_s"])
+                           / (out["split"]["run_time_s"] + out["split"]["compile_time_s"]))
+    # per law: the split mixture's rate (all its families' rollout-steps over their run time)
+    # against its slowest family's program, and the one program's rate against that family
+    out["per_law"] = {}
+    for law in dict.fromkeys(p["program"].split("[")[0] for p in out["split"]["programs"]):
+        mine = [p for p in out["split"]["programs"] if p["program"].split("[")[0] == law and p["run_s"]]
+        steps = sum(p["rollout_steps_per_s"] * p["run_s"] for p in mine)
+        slowest = min(mine, key=lambda p: p["rollout_steps_per_s"])
+        whole = next((p["rollout_steps_per_s"] for p in out["one_program"]["programs"] if p["program"] == law), None)
+        out["per_law"][law] = {"split_rollout_steps_per_s": steps / sum(p["run_s"] for p in mine),
+                               "slowest_family": slowest["program"], "slowest_family_rollout_steps_per_s": slowest["rollout_steps_per_s"],
+                               "one_program_rollout_steps_per_s": whole}
     return out
 
 
@@ -306,18 +416,41 @@ def arithmetic_fraction(records: list, peak: dict) -> dict:
     return out
 
 
+def _quotient(rate, baseline):
+    return rate / baseline if baseline else None
+
+
 def ratios(records: list) -> list:
-    """tabjax / NumPy throughput at equal controller, dtype and batch (best of each)."""
+    """One row per tabjax (controller, dtype, batch): the best rate of tabjax and of each baseline
+    over horizons and devices, and tabjax's ratio to each: NumPy's in float32 and float64 and the
+    ratio to the faster of the two; plain vmap(scan)'s in the same dtype; diffrax's in its own
+    (equivalent rollout-steps/s; baselines.DIFFRAX_DTYPE). None where a baseline was not measured
+    (a diffrax solve that did not succeed on every row is no measurement)."""
     best = {}
     for r in records:
+        if r.get("successful") is False:
+            continue
         key = (r["engine"], r["controller"], r["dtype"], r["batch"])
         best[key] = max(best.get(key, 0.0), r["rollout_steps_per_s"])
     out = []
     for (engine, ctrl, dtype, rows), rate in sorted(best.items()):
-        if engine == "tabjax" and ("numpy", ctrl, dtype, rows) in best:
-            out.append({"controller": ctrl, "dtype": dtype, "batch": rows,
-                        "tabjax_rollout_steps_per_s": rate, "numpy_rollout_steps_per_s": best[("numpy", ctrl, dtype, rows)],
-                        "ratio": rate / best[("numpy", ctrl, dtype, rows)]})
+        if engine != "tabjax":
+            continue
+        numpy_rates = {d: best.get(("numpy", ctrl, d, rows)) for d in NUMPY_DTYPES}
+        faster = max((d for d in numpy_rates if numpy_rates[d]), key=numpy_rates.get, default=None)
+        vmap_scan = best.get(("vmap_scan", ctrl, dtype, rows))
+        diffrax = {d: v for (e, c, d, b), v in best.items() if (e, c, b) == ("diffrax", ctrl, rows)}
+        diffrax_dtype = max(diffrax, key=diffrax.get, default=None)
+        out.append({
+            "controller": ctrl, "dtype": dtype, "batch": rows, "tabjax_rollout_steps_per_s": rate,
+            "numpy_float32_rollout_steps_per_s": numpy_rates["float32"],
+            "numpy_float64_rollout_steps_per_s": numpy_rates["float64"], "numpy_faster_dtype": faster,
+            "numpy_rollout_steps_per_s": numpy_rates[faster] if faster else None,
+            "ratio": _quotient(rate, numpy_rates[faster] if faster else None),
+            "vmap_scan_rollout_steps_per_s": vmap_scan, "ratio_vmap_scan": _quotient(rate, vmap_scan),
+            "diffrax_rollout_steps_per_s": diffrax.get(diffrax_dtype), "diffrax_dtype": diffrax_dtype,
+            "ratio_diffrax": _quotient(rate, diffrax.get(diffrax_dtype)),
+        })
     return out
 
 
@@ -327,6 +460,7 @@ def run(quick: bool, progress: bool = True) -> dict:
 
     cfg = QUICK if quick else FULL
     all_devices = len(jax.local_devices())
+    longest = max(cfg["steps"])
     plan = []
     for dtype in ("float32", "float64"):
         for devices in sorted({1, all_devices}):
@@ -338,24 +472,41 @@ def run(quick: bool, progress: bool = True) -> dict:
                     for ctrl in ("pid", "smpi", "lqr"):
                         for b in cfg["comparator_batches"] if devices == all_devices else cfg["comparator_batches"][-1:]:
                             plan.append((ctrl, dtype, b, steps, devices))
+    # the baselines, each measured right after the first tabjax record it is compared with (this
+    # VM's speed drifts over minutes): NumPy in both dtypes per (controller, batch), plain
+    # vmap(scan) per (controller, dtype, batch) and diffrax per comparator and batch at the
+    # longest horizon
     numpy_plan = {}
-    for dtype in ("float32", "float64"):
-        for ctrl in ("afsmc", "pid", "smpi", "lqr"):
-            batches = cfg["afsmc_batches"] if ctrl == "afsmc" else cfg["comparator_batches"]
-            if dtype == "float64":
-                batches = [1024 if not quick else 64] if ctrl == "afsmc" else []
-            for b in batches:
-                if b <= cfg["numpy_max_batch"]:
-                    numpy_plan[(ctrl, dtype, b)] = cfg["numpy_steps"] if b <= 16384 else max(10, cfg["numpy_steps"] // 5)
+    for ctrl in ("afsmc", "pid", "smpi", "lqr"):
+        for b in cfg["afsmc_batches"] if ctrl == "afsmc" else cfg["comparator_batches"]:
+            if b <= cfg["numpy_max_batch"]:
+                numpy_plan[(ctrl, b)] = cfg["numpy_steps"] if b <= 16384 else max(10, cfg["numpy_steps"] // 5)
+    vmap_plan = {(ctrl, dtype, b) for ctrl, dtype, b, _, _ in plan}
+    diffrax = diffrax_setup()
+    diffrax_plan = set() if "skipped" in diffrax else {
+        (ctrl, b) for ctrl, dtype, b, _, _ in plan if ctrl in cfg["diffrax_controllers"]}
+    if progress and "skipped" in diffrax:
+        print(f"diffrax baseline skipped: {diffrax['skipped']}", file=sys.stderr, flush=True)
+    records = []
 
-    def numpy_record(key):
-        r = measure_numpy(*key, numpy_plan.pop(key))
+    def report(r):
         records.append(r)
         if progress:
-            print(f"numpy {r['controller']} {r['dtype']} batch {r['batch']} steps {r['steps']}: "
+            print(f"{r['engine']} {r['controller']} {r['dtype']} batch {r['batch']} steps {r['steps']}: "
                   f"{r['rollout_steps_per_s']:.3g} rollout-steps/s", file=sys.stderr, flush=True)
 
-    records = []
+    def baselines_after(ctrl, dtype, b, steps):
+        if (ctrl, b) in numpy_plan:
+            numpy_steps = numpy_plan.pop((ctrl, b))
+            for numpy_dtype in NUMPY_DTYPES:
+                report(measure_numpy(ctrl, numpy_dtype, b, numpy_steps, cfg["repeats"]))
+        if steps == longest and (ctrl, dtype, b) in vmap_plan:
+            vmap_plan.discard((ctrl, dtype, b))
+            report(measure_vmap_scan(ctrl, dtype, b, steps, cfg["repeats"]))
+        if steps == longest and (ctrl, b) in diffrax_plan:
+            diffrax_plan.discard((ctrl, b))
+            report(measure_diffrax(ctrl, b, steps, cfg["repeats"]))
+
     start = time.perf_counter()
     for i, (ctrl, dtype, b, steps, devices) in enumerate(plan, 1):
         r = measure_tabjax(ctrl, dtype, b, steps, devices, cfg["repeats"])
@@ -363,21 +514,27 @@ def run(quick: bool, progress: bool = True) -> dict:
         if progress:
             print(f"[{i}/{len(plan)}] tabjax {ctrl} {dtype} batch {b} steps {steps} devices {r['devices']}: "
                   f"{r['rollout_steps_per_s']:.3g} rollout-steps/s (compile {r['compile_s']:.1f} s)", file=sys.stderr, flush=True)
-        if devices == all_devices and (ctrl, dtype, b) in numpy_plan:  # right after: this VM's speed drifts over minutes
-            numpy_record((ctrl, dtype, b))
-    for key in list(numpy_plan):
-        numpy_record(key)
+        if devices == all_devices:
+            baselines_after(ctrl, dtype, b, steps)
+    for ctrl, dtype, b, steps, _ in plan:  # any left (none when every pair has an all-device record)
+        baselines_after(ctrl, dtype, b, longest)
     peak = machine_peak()
     result = {
         "records": records,
         "ratios": ratios(records),
+        "baselines": {"numpy": {"dtypes": list(NUMPY_DTYPES), "ratio_to": "the faster dtype",
+                                "memory": "tracemalloc, in a separate untimed run"},
+                      "vmap_scan": {"program": "jax.jit(jax.vmap(tabjax.rollout)) over the same rows", "devices": 1},
+                      "diffrax": diffrax},
         "memory_vs_horizon": memory_vs_horizon(records),
         "gradient": gradient_cost(quick),
         "channel": channel_cost(quick, progress),
+        "mixture_split": mixture_split(quick, progress),
         "sweep_compile": sweep_compile_times(quick),
         "machine": peak,
         "arithmetic": arithmetic_fraction(records, peak),
-        "versions": {"tabjax": tabjax.__version__, "jax": jax.__version__, "numpy": np.__version__},
+        "versions": {"tabjax": tabjax.__version__, "jax": jax.__version__, "numpy": np.__version__,
+                     "diffrax": diffrax.get("version")},
         "devices": [str(d) for d in jax.local_devices()],
         "quick": quick,
         "wall_s": time.perf_counter() - start,
@@ -397,11 +554,31 @@ def memory_vs_horizon(records: list) -> list:
 
 
 def table(result: dict) -> str:
-    """The printed summary."""
-    lines = [f"{'controller':10s} {'dtype':8s} {'batch':>7s} {'tabjax':>12s} {'numpy':>12s} {'ratio':>7s}"]
+    """The printed summary: rollout-steps/s of tabjax and each baseline, and tabjax's ratio to
+    each (NumPy: its faster dtype, marked 32 or 64; diffrax: equivalent rollout-steps/s)."""
+    rate = lambda v: f"{v:.3g}" if v else "-"
+    ratio = lambda v: f"{v:.1f}" if v else "-"
+    head = ("controller", "dtype", "batch", "tabjax", "numpy32", "numpy64", "vmap_scan", "diffrax",
+            "x_numpy", "x_vmap", "x_diffrax")
+    widths = (10, 8, 7, 10, 10, 10, 10, 10, 8, 7, 9)
+    row = lambda cells: " ".join(f"{c:{w}s}" if i < 2 else f"{c:>{w}s}" for i, (c, w) in enumerate(zip(cells, widths)))
+    lines = [row(head)]
     for r in result["ratios"]:
-        lines.append(f"{r['controller']:10s} {r['dtype']:8s} {r['batch']:7d} {r['tabjax_rollout_steps_per_s']:12.3g} "
-                     f"{r['numpy_rollout_steps_per_s']:12.3g} {r['ratio']:7.1f}")
+        faster = (r["numpy_faster_dtype"] or "")[-2:]
+        lines.append(row((r["controller"], r["dtype"], str(r["batch"]), rate(r["tabjax_rollout_steps_per_s"]),
+                          rate(r["numpy_float32_rollout_steps_per_s"]), rate(r["numpy_float64_rollout_steps_per_s"]),
+                          rate(r["vmap_scan_rollout_steps_per_s"]), rate(r["diffrax_rollout_steps_per_s"]),
+                          f"{ratio(r['ratio'])}/{faster}" if r["ratio"] else "-", ratio(r["ratio_vmap_scan"]),
+                          ratio(r["ratio_diffrax"]))))
+    diffrax = result["baselines"]["diffrax"]
+    if "skipped" in diffrax:
+        lines.append(f"diffrax baseline skipped: {diffrax['skipped']}")
+    else:
+        steps = [r for r in result["records"] if r["engine"] == "diffrax"]
+        lines.append(f"diffrax: {diffrax['solver']}, rtol {diffrax['rtol']:g}, atol {diffrax['atol']:g}, {diffrax['dtype']}; "
+                     "accepted steps (mean over rows) " + ", ".join(
+                         f"{r['controller']} {r['batch']} rows {r['accepted_steps_mean']:.0f} vs tabjax {r['steps']}"
+                         + ("" if r["successful"] else " (FAILED)") for r in steps))
     g = result["gradient"]
     lines.append(f"gradient of the tuning objective: {g['ratio']:.2f} x the forward time in {g['gradient_mode']} mode "
                  f"({g['value_and_grad_s']:.2f} s vs {g['forward_s']:.2f} s; {g['train_count']} rollouts x {g['steps']} steps), "
