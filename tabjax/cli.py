@@ -51,6 +51,14 @@ def add_definition(parser: argparse.ArgumentParser, kind: str, default_out: str,
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a key of the file")
 
 
+def add_progress(parser: argparse.ArgumentParser) -> None:
+    """--progress / --no-progress: draw the progress bars (tabjax.report.progress) or not; by
+    default (None) TABJAX_PROGRESS=1/0 decides, else whether stderr is a terminal."""
+    parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                        help="show progress bars (rollouts done, rate, ETA) on stderr; default: when stderr is a "
+                             "terminal (or TABJAX_PROGRESS=1/0)")
+
+
 def check_definition_args(args, kind: str) -> None:
     """UsageError for a missing NAME or a negative --seed (after --list has been handled)."""
     if not args.name:

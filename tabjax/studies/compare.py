@@ -37,6 +37,7 @@ from tabjax.definitions import reading
 from tabjax.definitions.compare import ComparisonStudy, resolve  # noqa: F401  (the study's public names)
 from tabjax.model import components
 from tabjax.report import files, stats
+from tabjax.report import progress as report_progress
 from tabjax.sim.metrics import STATUS_NAMES
 from tabjax.studies import tune
 
@@ -106,13 +107,14 @@ def _reuse(path: Path, problem) -> dict | None:
     return saved if saved.get("digest") == problem.digest else None
 
 
-def _tune(problem, out_dir: Path, progress: bool) -> tuple[dict, dict]:
+def _tune(problem, out_dir: Path, progress: bool, bar: bool = False) -> tuple[dict, dict]:
     """tabjax.tune's refinement of one controller (its optimiser on the training set), written to
-    ``out_dir`` (gains.json, history.csv, loss_curve.png); returns (gains, training losses)."""
+    ``out_dir`` (gains.json, history.csv, loss_curve.png); returns (gains, training losses).
+    ``bar``: tabjax.tune's progress bars."""
     from tabjax.report import figures
 
-    theta, history, timing = tune.refine(problem, out_dir, progress=progress)
-    rs_theta, rs_loss, rs_curve = tune.random_search(problem, problem.optimizer["steps"], progress)
+    theta, history, timing = tune.refine(problem, out_dir, progress=progress, bar=bar)
+    rs_theta, rs_loss, rs_curve = tune.random_search(problem, problem.optimizer["steps"], progress, bar)
     as_list = lambda th: {k: np.asarray(v).tolist() for k, v in tune.physical(problem, th).items()}
     gains = {"initial": as_list(tune.initial_theta(problem)), "gradient": as_list(theta), "random_search": as_list(rs_theta)}
     losses = {"initial": history[0]["loss"], "gradient": history[-1]["loss"], "random_search": rs_loss}
@@ -130,47 +132,59 @@ def _tune(problem, out_dir: Path, progress: bool) -> tuple[dict, dict]:
     return gains, losses
 
 
-def run(study: ComparisonStudy, out_dir: Path, resume: bool = False, progress: bool = True) -> dict:
-    """Tune every controller, evaluate on the held-out set, write the tables; returns them."""
+def run(study: ComparisonStudy, out_dir: Path, resume: bool = False, progress: bool = True,
+        bar: bool | None = None) -> dict:
+    """Tune every controller, evaluate on the held-out set, write the tables; returns them.
+    ``bar``: progress bars (True, False, or None: tabjax.report.progress.enabled decides) over the
+    controllers, each one's tuning and its held-out rollouts, instead of a line per controller."""
     start = time.perf_counter()
     files.check_writable(out_dir)
     out_dir = Path(out_dir)
-    bar = cli.Progress(len(study.controllers), "compare ") if progress else None
+    on = progress and report_progress.enabled(bar)
+    lines = cli.Progress(len(study.controllers), "compare ") if progress and not on else None
+    meter = report_progress.Progress(len(study.controllers), unit="controller", desc="compare", enabled=on)
     results, csv_rows = {}, []
     coordinate_names = list(next(iter(study.problems.values())).heldout_coords)
-    for controller in study.controllers:
-        problem = study.problems[controller]
-        tuning = out_dir / "tuning" / controller
-        saved = _reuse(tuning / "gains.json", problem) if resume else None
-        t0 = time.perf_counter()
-        if saved is None:
-            gains, losses = _tune(problem, tuning, progress)
-        else:
-            gains, losses = saved, saved.get("training_loss", {})
-        tuning_s = time.perf_counter() - t0
-        sets = {"default": gains["initial"], "tuned": gains["refined"]}
-        rows = {}
-        coords = problem.heldout_coords
-        evaluate = heldout_program(problem)
-        for label, gain_set in sets.items():
-            metrics, status = evaluate(_theta_of(problem, gain_set))
-            rows[label] = table_row(metrics, status, study.spec)
-            good = successes(metrics, status, study.spec)
-            rows[label]["groups"] = {g: {_cell(v): [int(good[_same(coords[g], v)].sum()), int(_same(coords[g], v).sum())]
-                                         for v in _values(coords[g])} for g in study.groups}
-            for i in range(status.size):
-                csv_rows.append([controller, label, i, STATUS_NAMES[int(status[i])], int(good[i])]
-                                + [format(float(metrics[m][i]), ".9g") if m in metrics else "" for m in CSV_METRICS]
-                                + [_cell(coords[name][i]) for name in coordinate_names])
-        results[controller] = {"leaves": problem.leaves, "gains": sets, "training_loss": losses,
-                               "heldout": rows, "tuning_s": tuning_s, "reused": saved is not None,
-                               "settings": {"control_period_s": float(problem.params.timing.control_period_s),
-                                            "loop": problem.cfg.loop, "n_steps": problem.cfg.n_steps,
-                                            "dtype": problem.cfg.dtype}}
-        if bar:
+    with meter:
+        for controller in study.controllers:
+            problem = study.problems[controller]
+            tuning = out_dir / "tuning" / controller
+            saved = _reuse(tuning / "gains.json", problem) if resume else None
+            t0 = time.perf_counter()
+            if saved is None:
+                meter.begin(1.0, "tuning", f"{controller}: tuning")
+                gains, losses = _tune(problem, tuning, progress, on)
+            else:
+                gains, losses = saved, saved.get("training_loss", {})
+            tuning_s = time.perf_counter() - t0
+            sets = {"default": gains["initial"], "tuned": gains["refined"]}
+            rows = {}
+            coords = problem.heldout_coords
+            evaluate = heldout_program(problem)
+            meter.begin(1.0, "held-out", f"{controller}: held-out")
+            for label, gain_set in sets.items():
+                metrics, status = evaluate(_theta_of(problem, gain_set))
+                rows[label] = table_row(metrics, status, study.spec)
+                good = successes(metrics, status, study.spec)
+                rows[label]["groups"] = {g: {_cell(v): [int(good[_same(coords[g], v)].sum()), int(_same(coords[g], v).sum())]
+                                             for v in _values(coords[g])} for g in study.groups}
+                for i in range(status.size):
+                    csv_rows.append([controller, label, i, STATUS_NAMES[int(status[i])], int(good[i])]
+                                    + [format(float(metrics[m][i]), ".9g") if m in metrics else "" for m in CSV_METRICS]
+                                    + [_cell(coords[name][i]) for name in coordinate_names])
+            results[controller] = {"leaves": problem.leaves, "gains": sets, "training_loss": losses,
+                                   "heldout": rows, "tuning_s": tuning_s, "reused": saved is not None,
+                                   "settings": {"control_period_s": float(problem.params.timing.control_period_s),
+                                                "loop": problem.cfg.loop, "n_steps": problem.cfg.n_steps,
+                                                "dtype": problem.cfg.dtype}}
             tuned = rows["tuned"]
-            bar.step(f"{controller}: tuned success {tuned['success']}/{tuned['rollouts']}, default "
-                     f"{rows['default']['success']}/{rows['default']['rollouts']}")
+            text = (f"{controller}: tuned success {tuned['success']}/{tuned['rollouts']}, default "
+                    f"{rows['default']['success']}/{rows['default']['rollouts']}")
+            if lines:
+                lines.step(text)
+            elif on:
+                meter.write(text)
+            meter.end(1)
     first = next(iter(study.problems.values()))
     payload = {"name": study.name, "source": study.source, "digest": study.digest, "seed": study.seed,
                "quick": study.quick, "set": study.set_name, "spec": study.spec, "groups": study.groups,
@@ -314,6 +328,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(prog=cli.prog("compare"), description=__doc__.splitlines()[0])
     cli.add_definition(parser, "comparison", "results/compare", "seed of the training draws")
     parser.add_argument("--resume", action="store_true", help="reuse the tuning runs already written for this definition")
+    cli.add_progress(parser)
     args = parser.parse_args(argv)
     if args.list:
         print(reading.listing("compare"))
@@ -323,6 +338,6 @@ def main(argv=None):
     cli.check_definition_args(args, "comparison")
     study = resolve(args.name, quick=args.quick or cli.quick_from_env(), overrides=reading.parse_set(args.set), seed=args.seed)
     out_dir = Path(args.out or DEFAULT_OUT)
-    payload = run(study, out_dir, resume=args.resume)
+    payload = run(study, out_dir, resume=args.resume, bar=args.progress)
     print(f"wrote {out_dir}/summary.md, compare.json, heldout.csv and {len(study.controllers)} controller tables "
           f"in {payload['wall_s']:.0f} s")

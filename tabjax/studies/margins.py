@@ -34,6 +34,7 @@ import numpy as np
 
 from tabjax import cli
 from tabjax.report import files
+from tabjax.report import progress as report_progress
 from tabjax.sim import experiments
 from tabjax.model import linear
 from tabjax.definitions import reading, schema
@@ -308,12 +309,13 @@ def along_axis(res: dict, f) -> dict:
             "tested": [(f(v), ok) for v, ok in res["tested"]], "points": points}
 
 
-def _batched_evaluate(plan: MarginsPlan, controller: str, margin: Margin):
+def _batched_evaluate(plan: MarginsPlan, controller: str, margin: Margin, meter=None):
     """``evaluate(values, to_axis) -> (passes, decisions)`` for one margin, in batches of ``points``
     (the last padded) so that every call reuses one compiled program; on the control-period axis
     the step count is its smallest period's, or beyond the first failure found that failure's
-    (a candidate of period T runs n T >= tf: metrics over [0, tf], validity over the whole run)."""
-    first_fail = []
+    (a candidate of period T runs n T >= tf: metrics over [0, tf], validity over the whole run);
+    ``meter``, a tabjax.report.progress.Progress, shows each batch."""
+    first_fail, meter = [], meter or report_progress.Progress(0, enabled=False)
 
     def evaluate(v, to_axis):
         values = to_axis(np.asarray(v, float))
@@ -323,7 +325,10 @@ def _batched_evaluate(plan: MarginsPlan, controller: str, margin: Margin):
             chunk = values[i:i + plan.points]
             size = plan.points if len(values) > 1 else 1
             padded = np.concatenate([chunk, np.full(size - len(chunk), chunk[-1])])
+            meter.begin(size, f"{controller} {margin.name} {size}",
+                        f"{controller} {margin.name}, {len(chunk)} candidate(s)")
             k, m, status = _evaluate(plan, controller, margin, padded, horizon)
+            meter.end()
             ok += list(k[:len(chunk)])
             info += decisions(plan, controller, m, status, len(padded))[:len(chunk)]
         ok = np.array(ok, bool)
@@ -333,14 +338,13 @@ def _batched_evaluate(plan: MarginsPlan, controller: str, margin: Margin):
     return evaluate
 
 
-def empirical(plan: MarginsPlan, progress: bool = True) -> dict:
-    """Every declared margin of every controller."""
-    out = {}
-    for c in plan.controllers:
-        out[c] = {}
-        for margin in plan.margins:
-            if c in plan.only and margin.name not in plan.only[c]:
-                continue  # [only]: this controller is searched on some margins only
+def empirical(plan: MarginsPlan, progress: bool = True, bar: bool | None = None) -> dict:
+    """Every declared margin of every controller (``bar``: a progress bar over them, or not)."""
+    out = {c: {} for c in plan.controllers}  # [only]: a controller searched on some margins only
+    pairs = [(c, m) for c in plan.controllers for m in plan.margins if c not in plan.only or m.name in plan.only[c]]
+    with report_progress.Progress(len(pairs), unit="margin", desc="margins",
+                                  enabled=progress and report_progress.enabled(bar)) as meter:
+        for c, margin in meter.iterate(pairs):
             if margin.sampled and c not in plan.sampled:
                 out[c][margin.name] = {"margin": None, "not_applicable": f"{c} has no sampled form declared in [sampled.{c}]"}
                 continue
@@ -350,7 +354,7 @@ def empirical(plan: MarginsPlan, progress: bool = True) -> dict:
             period = ((plan.sampled.get(c) if margin.sampled else None) or plan.settings[c]).control_period_s
             if margin.name == "control_period_s":
                 start = period
-            evaluate = _batched_evaluate(plan, c, margin)
+            evaluate = _batched_evaluate(plan, c, margin, meter)
             probe = {"probe_span": plan.probe_span, "probe_step": plan.probe_step}
             if margin.direction < 0:  # search downwards on the reciprocal
                 res = search(lambda v: evaluate(v, lambda x: 1.0 / x), 1.0 / start, 1.0 / limit,
@@ -370,7 +374,7 @@ def empirical(plan: MarginsPlan, progress: bool = True) -> dict:
                     f"{res['margin']:.4g}" + (" (beyond the searched range)" if res["beyond_limit"] else
                                               f" (fails at {res['first_fail']:.4g})")
                     + (f", NOT monotone: fails first at {res['earliest_fail']:.4g}" if res["non_monotone"] else ""))
-                print(f"{c} {margin.name}: {shown}  ({res['seconds']:.1f} s)", file=sys.stderr, flush=True)
+                meter.write(f"{c} {margin.name}: {shown}  ({res['seconds']:.1f} s)")
     return out
 
 
@@ -433,13 +437,13 @@ def check(results: dict, baseline: dict) -> list[str]:
     return failures
 
 
-def run(plan: MarginsPlan, progress: bool = True) -> dict:
-    """Everything margins.json holds."""
+def run(plan: MarginsPlan, progress: bool = True, bar: bool | None = None) -> dict:
+    """Everything margins.json holds (``bar``: see :func:`empirical`)."""
     start = time.perf_counter()
     results = {"definition": plan.definition, "experiments": plan.experiments, "final_time_s": plan.final_time_s,
                "specs": plan.specs, "search": {"points": plan.points, "rounds": plan.rounds,
                                                "probe_span": plan.probe_span, "probe_step": plan.probe_step},
-               "nominal": nominal(plan), "empirical": empirical(plan, progress), "linear": linear_margins(plan)}
+               "nominal": nominal(plan), "empirical": empirical(plan, progress, bar), "linear": linear_margins(plan)}
     results["wall_time_s"] = time.perf_counter() - start
     results["components"] = components.provenance()
     return results
@@ -594,6 +598,7 @@ def main(argv=None):
     def usage_error(message):  # one line, like every other bad input (argparse would add its usage)
         raise cli.UsageError(f"{message} (see {cli.prog('margins')} --help)")
 
+    cli.add_progress(parser)
     parser.error = usage_error
     args = parser.parse_args(argv)
     quick = args.quick or cli.quick_from_env()
@@ -619,7 +624,7 @@ def main(argv=None):
             files.check_writable(Path(args.baseline).parent)
         except cli.OutputError as exc:
             raise cli.OutputError(f"--baseline: {args.baseline}: {str(exc).removeprefix('--out: ')}") from None
-    results = run(plan)
+    results = run(plan, bar=args.progress)
     if not args.check or args.out:
         write_outputs(out_dir, results)
         print(f"wrote {out_dir}/margins.json, report.md and figures in {results['wall_time_s']:.0f} s")

@@ -24,6 +24,7 @@ import numpy as np
 
 from tabjax import cli
 from tabjax.report import files, results, sweep_report, sweep_tables
+from tabjax.report import progress as report_progress
 from tabjax.definitions import reading
 from tabjax.definitions import sweep as sweepdef
 from tabjax.model.controllers import switch
@@ -262,12 +263,13 @@ def _finished(plan, state: Path, job, c: int, lo: int, hi: int) -> bool:
     return True
 
 
-def compile_jobs(plan, mesh, indices=None, progress: bool = False, share: bool = True):
+def compile_jobs(plan, mesh, indices=None, progress: bool = False, share: bool = True, bar: bool = False):
     """Compile the programs (see :func:`programs`) that serve the jobs in ``indices`` (default:
     all) for chunks of ``chunk`` rows, concurrently: XLA compiles one program on one thread and
     releases the GIL, so the programs compile side by side on the cores, and each compiles while
     the next is traced and lowered (on this thread). Returns ({job index: callable(values) ->
-    (metrics, status)}, {"per_program_s": {label: s}, "wall_s", "programs": [label, ...]})."""
+    (metrics, status)}, {"per_program_s": {label: s}, "wall_s", "programs": [label, ...]}).
+    ``bar``: a progress bar over the programs while they compile (then the one line)."""
     import concurrent.futures
     import functools
 
@@ -280,7 +282,9 @@ def compile_jobs(plan, mesh, indices=None, progress: bool = False, share: bool =
 
     compiled, per_program = {}, {}
     workers = max(1, min(len(groups), os.cpu_count() or 1))
-    with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
+    shown = report_progress.Progress(len(groups), unit="program", desc=f"{plan.name}: compiling",
+                                     enabled=bar and bool(groups), leave=False)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool, shown:
         futures = []
         for group in groups:  # each program compiles while the next one is traced and lowered
             job = group[0]
@@ -295,6 +299,7 @@ def compile_jobs(plan, mesh, indices=None, progress: bool = False, share: bool =
             for job in group:
                 compiled[job.index] = functools.partial(exe, _program_gains(group, job))
             per_program[program_label(group)] = seconds
+            shown.update(1)
     wall = time.perf_counter() - start
     if progress and groups:
         print(f"{plan.name}: compiled {len(groups)} program(s) for {sum(len(g) for g in groups)} job(s) in {wall:.1f} s "
@@ -310,8 +315,10 @@ def _put(values, mesh):
 
 
 def run_chunks(plan, state: Path, chunk: int, n_devices: int, process_id: int = 0, num_processes: int = 1,
-               progress: bool = True, share: bool = True) -> dict:
-    """Compute this process's missing chunks. Returns timing: compile_s per job, run_s, rollouts."""
+               progress: bool = True, share: bool = True, bar: bool | None = None) -> dict:
+    """Compute this process's missing chunks. Returns timing: compile_s per job, run_s, rollouts.
+    With ``progress``, a progress bar (``bar``: tabjax.report.progress.enabled) counts the rollouts
+    after every compiled call; without a bar, one line per chunk."""
     import jax
 
     mesh = _mesh(n_devices) if n_devices > 1 else None
@@ -322,37 +329,50 @@ def run_chunks(plan, state: Path, chunk: int, n_devices: int, process_id: int = 
     mine = [item for g, item in enumerate(all_chunks) if g % num_processes == process_id]
     todo = [(job, c, lo, hi) for job, c, lo, hi in mine if not _finished(plan, state, job, c, lo, hi)]
     timing["chunks_reused"] = len(mine) - len(todo)
-    compiled, compile_timing = compile_jobs(plan, mesh, {job.index for job, *_ in todo}, progress, share)
+    on = progress and bool(todo) and report_progress.enabled(bar)
+    compiled, compile_timing = compile_jobs(plan, mesh, {job.index for job, *_ in todo}, progress, share, on)
     rows = call_rows(plan, mesh)
     timing["compile_s"], timing["compile_wall_s"] = compile_timing["per_program_s"], compile_timing["wall_s"]
-    for n_done, (job, c, lo, hi) in enumerate(todo, start=1):
-        path = _chunk_path(state, job.index, c)
-        start = time.perf_counter()
-        values = _chunk_values(job, lo, hi, rows * math.ceil((hi - lo) / rows))
-        pieces = []
-        for first in range(0, hi - lo, rows):  # one call per rows_per_device rows on each device
-            piece = tuple(jax.tree_util.tree_map(lambda a: a[first:first + rows], v) for v in values)
-            pieces.append(compiled[job.index](_put(piece, mesh)))
-        out = {name: np.concatenate([np.asarray(m[name]) for m, _ in pieces])[: hi - lo] for name in pieces[0][0]}
-        out["status"] = np.concatenate([np.asarray(st) for _, st in pieces])[: hi - lo]
-        elapsed = time.perf_counter() - start
-        run_state.write_chunk(path, out)
-        timing["run_s"] += elapsed
-        timing["rollouts"] += hi - lo
-        timing["rollout_steps"] += (hi - lo) * job.cfg.n_steps
-        timing["chunks_run"] += 1
-        counted = timing["per_program"].setdefault(label_of[job.index], {"rollouts": 0, "rollout_steps": 0, "run_s": 0.0})
-        counted["rollouts"] += hi - lo
-        counted["rollout_steps"] += (hi - lo) * job.cfg.n_steps
-        counted["run_s"] += elapsed
-        if progress:
+    total, missing = (sum(hi - lo for _, _, lo, hi in items) for items in (mine, todo))
+    where = f" process {process_id + 1}/{num_processes}" if num_processes > 1 else ""
+    with report_progress.Progress(total, desc=plan.name + where, enabled=on, initial=total - missing) as shown:
+        failed = 0
+        for n_done, (job, c, lo, hi) in enumerate(todo, start=1):
+            path = _chunk_path(state, job.index, c)
+            start = time.perf_counter()
+            values = _chunk_values(job, lo, hi, rows * math.ceil((hi - lo) / rows))
             label = f"{job.part + '/' if job.part else ''}{job.controller}" + (
                 f"[{job.cfg.friction_family}]" if job.cfg.friction_family else "")
+            pieces, calls = [], math.ceil((hi - lo) / rows)
+            for first in range(0, hi - lo, rows):  # one call per rows_per_device rows on each device
+                piece = tuple(jax.tree_util.tree_map(lambda a: a[first:first + rows], v) for v in values)
+                call = f" call {first // rows + 1}/{calls}" if calls > 1 else ""
+                shown.begin(rows * job.cfg.n_steps, label_of[job.index], f"{label} chunk {n_done}/{len(todo)}{call}")
+                pieces.append(compiled[job.index](_put(piece, mesh)))
+                if shown.on:
+                    jax.block_until_ready(pieces[-1])
+                shown.end(min(rows, hi - lo - first))
+            out = {name: np.concatenate([np.asarray(m[name]) for m, _ in pieces])[: hi - lo] for name in pieces[0][0]}
+            out["status"] = np.concatenate([np.asarray(st) for _, st in pieces])[: hi - lo]
+            elapsed = time.perf_counter() - start
+            run_state.write_chunk(path, out)
+            timing["run_s"] += elapsed
+            timing["rollouts"] += hi - lo
+            timing["rollout_steps"] += (hi - lo) * job.cfg.n_steps
+            timing["chunks_run"] += 1
+            counted = timing["per_program"].setdefault(label_of[job.index], {"rollouts": 0, "rollout_steps": 0, "run_s": 0.0})
+            counted["rollouts"] += hi - lo
+            counted["rollout_steps"] += (hi - lo) * job.cfg.n_steps
+            counted["run_s"] += elapsed
             fails = int(np.count_nonzero(out["status"]))
-            print(f"[{n_done}/{len(todo)}] {plan.name} {label} rollouts {lo}-{hi - 1} of {job.size}: "
-                  f"{elapsed:.1f} s, {(hi - lo) / elapsed:.0f} rollouts/s, "
-                  f"{(hi - lo) * job.cfg.n_steps / elapsed:.3g} rollout-steps/s"
-                  + (f", {fails} failed" if fails else ""), file=sys.stderr, flush=True)
+            failed += fails
+            if shown.on:
+                shown.set_postfix_str(f"{failed} failed" if failed else "")
+            elif progress:
+                print(f"[{n_done}/{len(todo)}] {plan.name} {label} rollouts {lo}-{hi - 1} of {job.size}: "
+                      f"{elapsed:.1f} s, {(hi - lo) / elapsed:.0f} rollouts/s, "
+                      f"{(hi - lo) * job.cfg.n_steps / elapsed:.3g} rollout-steps/s"
+                      + (f", {fails} failed" if fails else ""), file=sys.stderr, flush=True)
     return timing
 
 
@@ -409,11 +429,12 @@ def collect(plan, state: Path, chunk: int, executed=None) -> dict:
 def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None = None, fresh: bool = False,
         process_id: int = 0, num_processes: int = 1, progress: bool = True, share: bool = True,
         worker_timeout_s: float = WORKER_TIMEOUT_S, fmt: str = "csv", split: bool = True,
-        split_min_rows: int = SPLIT_MIN_ROWS) -> dict | None:
+        split_min_rows: int = SPLIT_MIN_ROWS, bar: bool | None = None) -> dict | None:
     """Run a resolved plan end to end; returns the manifest (None on processes other than 0).
     share=False compiles one program per job (see :func:`programs`); split=False runs a mixture
     job on one program that evaluates every friction family (see :func:`split_plan`); ``fmt``:
-    the metrics file's format, "csv", "parquet" or "both"."""
+    the metrics file's format, "csv", "parquet" or "both"; ``bar``: draw a progress bar (True,
+    False, or None: tabjax.report.progress.enabled decides) in place of the lines per chunk."""
     import jax
 
     start = time.perf_counter()
@@ -426,17 +447,17 @@ def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None =
     if fmt != "csv":
         results.check_format("parquet")   # before hours of work, not after
     if process_id != 0:
-        return _run_worker(plan, out_dir, chunk, n_devices, process_id, num_processes, progress, share)
+        return _run_worker(plan, out_dir, chunk, n_devices, process_id, num_processes, progress, share, bar)
     with run_state.lock(out_dir):
         removed = run_state.remove_temporaries(out_dir)
         if removed and progress:
             run_state.say(f"{out_dir}: removed {removed} temporary file(s) of an interrupted run")
         state = prepare_state(plan, out_dir, chunk, fresh)
         return _run_main(source_plan, plan, out_dir, state, chunk, n_devices, num_processes, progress, share, start,
-                         worker_timeout_s, fmt)
+                         worker_timeout_s, fmt, bar)
 
 
-def _run_worker(plan, out_dir, chunk, n_devices, process_id, num_processes, progress, share) -> None:
+def _run_worker(plan, out_dir, chunk, n_devices, process_id, num_processes, progress, share, bar=None) -> None:
     """A process other than 0: its chunks, once process 0 has written a state it agrees with."""
     state = out_dir / STATE_DIR
     marker = state / run_state.STATE_FILE
@@ -447,7 +468,7 @@ def _run_worker(plan, out_dir, chunk, n_devices, process_id, num_processes, prog
     _check_state(plan, out_dir, previous, chunk)
     if progress:
         _header(plan, chunk, n_devices, process_id, num_processes)
-    run_chunks(plan, state, chunk, n_devices, process_id, num_processes, progress, share)
+    run_chunks(plan, state, chunk, n_devices, process_id, num_processes, progress, share, bar)
     return None
 
 
@@ -473,10 +494,10 @@ def _header(plan, chunk, n_devices, process_id, num_processes) -> None:
 
 
 def _run_main(source_plan, plan, out_dir, state, chunk, n_devices, num_processes, progress, share, start,
-              worker_timeout_s, fmt) -> dict:
+              worker_timeout_s, fmt, bar=None) -> dict:
     if progress:
         _header(plan, chunk, n_devices, 0, num_processes)
-    timing = run_chunks(plan, state, chunk, n_devices, 0, num_processes, progress, share)
+    timing = run_chunks(plan, state, chunk, n_devices, 0, num_processes, progress, share, bar)
     wait_for_chunks(plan, state, chunk, num_processes, worker_timeout_s)
     columns = collect(source_plan, state, chunk, plan)
     info = sweep_tables.manifest(source_plan, timing, time.perf_counter() - start, chunk, n_devices, num_processes)
@@ -537,6 +558,7 @@ def main(argv=None):
                              "analysis extra) or both")
     parser.add_argument("--report", default=None, metavar="DIR",
                         help="rewrite DIR/report.md from the sweep outputs in DIR (summary.json, manifest.json) and exit")
+    cli.add_progress(parser)
     args = parser.parse_args(argv)
     if args.list:
         print(list_sweeps())
@@ -566,7 +588,7 @@ def main(argv=None):
     if args.format != "csv":
         results.check_format("parquet")
     info = run(plan, out_dir, args.chunk_size, args.devices, args.fresh, args.process_id, args.num_processes,
-               worker_timeout_s=args.worker_timeout, fmt=args.format)
+               worker_timeout_s=args.worker_timeout, fmt=args.format, bar=args.progress)
     if info is not None:
         metrics_files = "metrics.csv, metrics.parquet" if args.format == "both" else f"metrics.{args.format}"
         print(f"wrote {out_dir}/{metrics_files}, summary.json, manifest.json, report.md and {len(info['figures'])} figures: "

@@ -37,6 +37,7 @@ import numpy as np
 from tabjax import cli
 from tabjax.model import components
 from tabjax.report import figures, files, stats
+from tabjax.report import progress as report_progress
 from tabjax.definitions import reading
 from tabjax.definitions.tune import TuningProblem, resolve
 from tabjax.sim import batch
@@ -244,8 +245,17 @@ def _row(problem: TuningProblem, step: int, loss: float, grad_norm: float, theta
     return row
 
 
-def refine(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: bool = True):
-    """Adam through the simulator; checkpoints after every step. Returns (theta, history, timing)."""
+def set_size(assignments: list) -> int:
+    """Rollouts of a training or held-out set (its assignments' batch axis)."""
+    import jax
+
+    leaves = [leaf for _, values in assignments for leaf in jax.tree_util.tree_leaves(values)]
+    return int(np.shape(leaves[0])[0]) if leaves else 1
+
+
+def refine(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: bool = True, bar: bool = False):
+    """Adam through the simulator; checkpoints after every step. Returns (theta, history, timing).
+    ``bar``: a progress bar over the steps (tabjax.report.progress) instead of a line per step."""
     import jax
 
     opt = optimizer(problem)
@@ -257,44 +267,53 @@ def refine(problem: TuningProblem, out_dir: Path, resume: bool = False, progress
         start_step, theta, opt_state, history = _load_state(state_path, problem, opt_state)
     update = jax.jit(opt.update)
     t0 = time.perf_counter()
-    compiled = jax.jit(value_and_grad(problem)).lower(theta).compile()
+    with report_progress.Progress(1, unit="program", desc=f"{problem.name}: compiling", enabled=bar, leave=False):
+        compiled = jax.jit(value_and_grad(problem)).lower(theta).compile()
     compile_s = time.perf_counter() - t0
     memory = compiled.memory_analysis()
     timing = {"compile_s": compile_s, "step_s": [],
               "peak_memory_mb": (memory.temp_size_in_bytes + memory.argument_size_in_bytes
                                  + memory.output_size_in_bytes) / 1e6 if memory is not None else None}
     steps = problem.optimizer["steps"]
-    for step in range(start_step, steps):
-        t = time.perf_counter()
-        (loss, aux), grads = compiled(theta)
-        if not all(np.all(np.isfinite(np.asarray(g))) for g in grads.values()):
-            raise FloatingPointError(f"non-finite gradient at step {step}: {grads}")
-        norm = _norm(grads)
-        history.append(_row(problem, step, float(loss), norm, theta))
-        if norm > problem.optimizer["clip_norm"]:  # clipped here, where a norm of 1e200 does not overflow
-            grads = {k: np.asarray(v) * (problem.optimizer["clip_norm"] / norm) for k, v in grads.items()}
-        history[-1]["dropped_gradients"] = int(aux.get("dropped", 0))
-        updates, opt_state = update(grads, opt_state, theta)
-        theta = {k: np.asarray(theta[k] + updates[k]) for k in theta}
-        out_dir.mkdir(parents=True, exist_ok=True)
-        _save_state(state_path, problem, step + 1, theta, opt_state, history)
-        timing["step_s"].append(time.perf_counter() - t)
-        if progress:
+    shown = report_progress.Progress(steps, unit="step", desc=f"{problem.name}: Adam", enabled=bar, initial=start_step)
+    with shown:
+        for step in range(start_step, steps):
+            t = time.perf_counter()
+            shown.begin(1.0, "step", "this step")
+            (loss, aux), grads = compiled(theta)
+            if not all(np.all(np.isfinite(np.asarray(g))) for g in grads.values()):
+                raise FloatingPointError(f"non-finite gradient at step {step}: {grads}")
+            norm = _norm(grads)
+            history.append(_row(problem, step, float(loss), norm, theta))
+            if norm > problem.optimizer["clip_norm"]:  # clipped here, where a norm of 1e200 does not overflow
+                grads = {k: np.asarray(v) * (problem.optimizer["clip_norm"] / norm) for k, v in grads.items()}
+            history[-1]["dropped_gradients"] = int(aux.get("dropped", 0))
+            updates, opt_state = update(grads, opt_state, theta)
+            theta = {k: np.asarray(theta[k] + updates[k]) for k in theta}
+            out_dir.mkdir(parents=True, exist_ok=True)
+            _save_state(state_path, problem, step + 1, theta, opt_state, history)
+            timing["step_s"].append(time.perf_counter() - t)
             failed = int(np.count_nonzero(np.asarray(aux["status"])))
             dropped = history[-1]["dropped_gradients"]
-            print(f"[{step + 1}/{steps}] {problem.name}: loss {float(loss):.5g}, |grad| {history[-1]['grad_norm']:.3g}"
-                  + (f", {failed} failed" if failed else "") + (f", {dropped} without gradient" if dropped else "")
-                  + f"  ({timing['step_s'][-1]:.1f} s)", file=sys.stderr, flush=True)
+            text = (f"loss {float(loss):.5g}, |grad| {history[-1]['grad_norm']:.3g}"
+                    + (f", {failed} failed" if failed else "") + (f", {dropped} without gradient" if dropped else ""))
+            if shown.on:
+                shown.set_postfix_str(text)
+                shown.end(1)
+            elif progress:
+                print(f"[{step + 1}/{steps}] {problem.name}: {text}  ({timing['step_s'][-1]:.1f} s)",
+                      file=sys.stderr, flush=True)
     (final_loss, final_aux), final_grads = compiled(theta)
     history.append(_row(problem, steps, float(final_loss), _norm(final_grads), theta))
     history[-1]["dropped_gradients"] = int(final_aux.get("dropped", 0))
     return theta, history, timing
 
 
-def random_search(problem: TuningProblem, budget_sets: int, progress: bool = True):
+def random_search(problem: TuningProblem, budget_sets: int, progress: bool = True, bar: bool = False):
     """The best of ``budget_sets`` random gain sets (log-uniform factors of the initial gains in
     random_search.log_range), each evaluated on the whole training set: the same number of
-    training-set rollouts as the gradient run. Returns (theta, best training loss, curve)."""
+    training-set rollouts as the gradient run. Returns (theta, best training loss, curve).
+    ``bar``: a progress bar over the candidates instead of five lines."""
     import jax
 
     rng = np.random.default_rng([problem.seed, 77])
@@ -302,20 +321,26 @@ def random_search(problem: TuningProblem, budget_sets: int, progress: bool = Tru
     base = initial_theta(problem)
     loss = jax.jit(lambda th: make_loss(problem)(th)[0])
     best, best_theta, curve = math.inf, base, []
-    for i in range(budget_sets):
-        theta = {}
-        for leaf, v in base.items():
-            if problem.transforms[leaf] == "log":
-                theta[leaf] = v + rng.uniform(math.log(lo), math.log(hi), np.shape(v))
-            else:  # centres: shifted by up to +-20 % of their spread
-                spread = float(np.ptp(v)) or 1.0
-                theta[leaf] = v + rng.uniform(-0.2, 0.2, np.shape(v)) * spread
-        value = float(loss(theta))
-        if value < best:
-            best, best_theta = value, theta
-        curve.append(best)
-        if progress and (i + 1) % max(1, budget_sets // 5) == 0:
-            print(f"random search {i + 1}/{budget_sets}: best loss {best:.5g}", file=sys.stderr, flush=True)
+    shown = report_progress.Progress(budget_sets, unit="candidate", desc=f"{problem.name}: random search", enabled=bar)
+    with shown:
+        for i in range(budget_sets):
+            theta = {}
+            for leaf, v in base.items():
+                if problem.transforms[leaf] == "log":
+                    theta[leaf] = v + rng.uniform(math.log(lo), math.log(hi), np.shape(v))
+                else:  # centres: shifted by up to +-20 % of their spread
+                    spread = float(np.ptp(v)) or 1.0
+                    theta[leaf] = v + rng.uniform(-0.2, 0.2, np.shape(v)) * spread
+            shown.begin(1.0, "candidate", "this candidate")
+            value = float(loss(theta))
+            if value < best:
+                best, best_theta = value, theta
+            curve.append(best)
+            if shown.on:
+                shown.set_postfix_str(f"best loss {best:.5g}")
+                shown.end(1)
+            elif progress and (i + 1) % max(1, budget_sets // 5) == 0:
+                print(f"random search {i + 1}/{budget_sets}: best loss {best:.5g}", file=sys.stderr, flush=True)
     return best_theta, best, curve
 
 
@@ -411,18 +436,25 @@ def write_history(path: Path, history: list) -> None:
         for row in history) + "\n")
 
 
-def run(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: bool = True) -> dict:
-    """Refine, run the random-search baseline, evaluate on held-out data, write the outputs."""
+def run(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: bool = True,
+        bar: bool | None = None) -> dict:
+    """Refine, run the random-search baseline, evaluate on held-out data, write the outputs.
+    ``bar``: progress bars (True, False, or None: tabjax.report.progress.enabled decides)."""
     start = time.perf_counter()
     files.check_writable(out_dir)
     if not resume and (out_dir / STATE_FILE).exists():
         (out_dir / STATE_FILE).unlink()
-    theta, history, timing = refine(problem, out_dir, resume, progress)
+    on = progress and report_progress.enabled(bar)
+    theta, history, timing = refine(problem, out_dir, resume, progress, on)
     budget_sets = problem.optimizer["steps"]
-    rs_theta, rs_loss, rs_curve = random_search(problem, budget_sets, progress)
+    rs_theta, rs_loss, rs_curve = random_search(problem, budget_sets, progress, on)
     init = initial_theta(problem)
-    evaluations = {"initial": evaluate(problem, init), "refined": evaluate(problem, theta),
-                   "random": evaluate(problem, rs_theta)}
+    evaluations, count = {}, set_size(problem.heldout)
+    with report_progress.Progress(3 * count, desc=f"{problem.name}: held-out", enabled=on) as shown:
+        for key, th in (("initial", init), ("refined", theta), ("random", rs_theta)):
+            shown.begin(count, "held-out", f"{key} gains")
+            evaluations[key] = evaluate(problem, th)
+            shown.end(count)
     as_list = lambda th: {k: np.asarray(v).tolist() for k, v in physical(problem, th).items()}
     gains_table = {"initial": as_list(init), "refined": as_list(theta), "random_search": as_list(rs_theta)}
     wall = time.perf_counter() - start
@@ -449,6 +481,7 @@ def main(argv=None):
     parser.add_argument("--steps", type=int, default=None, metavar="N", help="optimizer steps (overrides the file)")
     parser.add_argument("--lr", type=float, default=None, metavar="X", help="learning rate (overrides the file)")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")
+    cli.add_progress(parser)
     args = parser.parse_args(argv)
     if args.list:
         print(reading.listing("tune"))
@@ -465,7 +498,7 @@ def main(argv=None):
     files.check_writable(out_dir)
     if args.resume and not (out_dir / STATE_FILE).exists():
         print(f"{out_dir}: no interrupted run to resume; starting from the beginning", file=sys.stderr)
-    result = run(problem, out_dir, resume=args.resume)
+    result = run(problem, out_dir, resume=args.resume, bar=args.progress)
     ev = result["heldout"]
     metric = problem.objective["metric"]
     print(f"held-out {metric}: initial {ev['initial']['metrics'][metric]['mean']:.4g}, refined "

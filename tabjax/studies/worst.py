@@ -37,6 +37,7 @@ import numpy as np
 from tabjax import cli
 from tabjax.model import components
 from tabjax.report import figures, files
+from tabjax.report import progress as report_progress
 from tabjax.definitions import reading
 from tabjax.definitions.worst import (  # noqa: F401  (the study's public names)
     BoxAxis, FunctionSpace, WorstCaseStudy, WorstCaseProblem, UncertaintySet, resolve,
@@ -119,8 +120,9 @@ def _rank(metric_values, status) -> np.ndarray:
     return np.lexsort((-v, ~failed))
 
 
-def search_worst(plan: WorstCaseStudy, problem: WorstCaseProblem, progress: bool = True) -> dict:
-    """Projected gradient ascent from ``starts`` members (the nominal point and random draws)."""
+def search_worst(plan: WorstCaseStudy, problem: WorstCaseProblem, progress: bool = True, bar: bool = False) -> dict:
+    """Projected gradient ascent from ``starts`` members (the nominal point and random draws).
+    ``bar``: a progress bar over the evaluations (tabjax.report.progress) instead of a line each."""
     import jax
     import jax.numpy as jnp
 
@@ -137,15 +139,24 @@ def search_worst(plan: WorstCaseStudy, problem: WorstCaseProblem, progress: bool
     draws = plan.uset.sample(rng, plan.starts - 1)
     x0 = {k: jnp.asarray(np.concatenate([nominal[k][None], draws[k]]), problem.cfg.dtype) for k in ("u", "z")}
     t0 = time.perf_counter()
+    shown = report_progress.Progress(plan.steps + 1, unit="step", desc=f"{plan.name}/{problem.controller}: search",
+                                     enabled=bar)
 
     def show(step, values, alive):
-        if progress:
-            print(f"[{step + 1}/{plan.steps + 1}] {plan.name}/{problem.controller} search: max {objective} "
-                  f"{np.nanmax(values):.5g}, {int((~alive).sum())} failed  ({time.perf_counter() - t0:.1f} s)",
-                  file=sys.stderr, flush=True)
+        text = f"max {objective} {np.nanmax(values):.5g}, {int((~alive).sum())} failed"
+        if shown.on:
+            shown.set_postfix_str(text)
+            shown.end(1)
+            if step < plan.steps:
+                shown.begin(1.0, "step", "this step")
+        elif progress:
+            print(f"[{step + 1}/{plan.steps + 1}] {plan.name}/{problem.controller} search: {text}  "
+                  f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)
 
-    iterates, values, alive, (metrics, status) = projected_ascent(batched, plan.uset.project, x0, plan.steps,
-                                                                  plan.learning_rate, show)
+    with shown:
+        shown.begin(1.0, "first", "first step (compiles)")
+        iterates, values, alive, (metrics, status) = projected_ascent(batched, plan.uset.project, x0, plan.steps,
+                                                                      plan.learning_rate, show)
     true = np.asarray(metrics[plan.metric], float)          # (steps + 1, starts)
     flat_rank = _rank(true.ravel(), status.ravel())
     step_idx, start_idx = np.unravel_index(flat_rank, true.shape)
@@ -169,8 +180,9 @@ def _running_worst(values_per_round, failed_per_round):
     return out
 
 
-def monte_carlo_worst(plan: WorstCaseStudy, problem: WorstCaseProblem, budget: int, chunk: int = 256) -> dict:
-    """The worst of ``budget`` Monte Carlo draws from the same set."""
+def monte_carlo_worst(plan: WorstCaseStudy, problem: WorstCaseProblem, budget: int, chunk: int = 256,
+                      bar: bool = False) -> dict:
+    """The worst of ``budget`` Monte Carlo draws from the same set (``bar``: a progress bar)."""
     import jax
     import jax.numpy as jnp
 
@@ -178,14 +190,18 @@ def monte_carlo_worst(plan: WorstCaseStudy, problem: WorstCaseProblem, budget: i
     x = plan.uset.sample(np.random.default_rng([plan.seed, 2]), budget)
     t0 = time.perf_counter()
     metrics, status = [], []
-    for i in range(0, budget, chunk):
-        part = {k: jnp.asarray(v[i:i + chunk], problem.cfg.dtype) for k, v in x.items()}
-        n = len(part["u"])
-        if n < chunk and budget > chunk:  # one compiled size: pad the last chunk
-            part = {k: jnp.concatenate([v, jnp.repeat(v[-1:], chunk - n, axis=0)]) for k, v in part.items()}
-        m, s = run(part)
-        metrics.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[:n], m))
-        status.append(np.asarray(s)[:n])
+    shown = report_progress.Progress(budget, desc=f"{plan.name}/{problem.controller}: Monte Carlo", enabled=bar)
+    with shown:
+        for i in range(0, budget, chunk):
+            part = {k: jnp.asarray(v[i:i + chunk], problem.cfg.dtype) for k, v in x.items()}
+            n = len(part["u"])
+            if n < chunk and budget > chunk:  # one compiled size: pad the last chunk
+                part = {k: jnp.concatenate([v, jnp.repeat(v[-1:], chunk - n, axis=0)]) for k, v in part.items()}
+            shown.begin(len(part["u"]), "chunk", f"rollouts {i}-{i + n - 1}")
+            m, s = run(part)
+            metrics.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[:n], m))
+            status.append(np.asarray(s)[:n])
+            shown.end(n)
     metrics = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *metrics)
     status = np.concatenate(status)
     order = _rank(np.asarray(metrics[plan.metric], float), status)
@@ -213,9 +229,10 @@ def resimulate(plan: WorstCaseStudy, problem: WorstCaseProblem, x) -> dict:
 
 # ----------------------------------------------------------------------------- sensitivities
 
-def sensitivities(plan: WorstCaseStudy, problem: WorstCaseProblem) -> dict:
+def sensitivities(plan: WorstCaseStudy, problem: WorstCaseProblem, bar: bool = False) -> dict:
     """d metric / d parameter (reverse mode) at the nominal point and over ``count`` Monte Carlo
-    members; elasticities and half-range-normalised sensitivities."""
+    members; elasticities and half-range-normalised sensitivities (``bar``: a progress bar over
+    the one batched call: its elapsed time)."""
     import jax
     import jax.numpy as jnp
 
@@ -236,7 +253,10 @@ def sensitivities(plan: WorstCaseStudy, problem: WorstCaseProblem) -> dict:
     vectors = np.stack([np.asarray(uset.flat(uset.physical({"u": members["u"][i], "z": members["z"][i]})))
                         for i in range(len(members["u"]))])
     t0 = time.perf_counter()
-    J, M, status = (np.asarray(a, float) for a in run(jnp.asarray(vectors, problem.cfg.dtype)))
+    with report_progress.Progress(len(vectors), desc=f"{plan.name}/{problem.controller}: sensitivities",
+                                  enabled=bar) as shown:
+        J, M, status = (np.asarray(a, float) for a in run(jnp.asarray(vectors, problem.cfg.dtype)))
+        shown.update(len(vectors))
     half = uset.half_ranges()
     with np.errstate(divide="ignore", invalid="ignore"):
         # a metric that is 0 (no overshoot) has no relative change: 0 where it does not move either
@@ -291,15 +311,17 @@ def _response(plan: WorstCaseStudy, problem: WorstCaseProblem, x, points: int = 
             "error_deg": (np.asarray(tr.alpha_ref) - np.asarray(tr.alpha)) * rad}
 
 
-def study(plan: WorstCaseStudy, problem: WorstCaseProblem, progress: bool = True) -> dict:
-    """Search, the Monte Carlo comparison at the same budget, the spec checks and sensitivities."""
-    s = search_worst(plan, problem, progress)
+def study(plan: WorstCaseStudy, problem: WorstCaseProblem, progress: bool = True, bar: bool | None = None) -> dict:
+    """Search, the Monte Carlo comparison at the same budget, the spec checks and sensitivities.
+    ``bar``: progress bars (True, False, or None: tabjax.report.progress.enabled decides)."""
+    on = progress and report_progress.enabled(bar)
+    s = search_worst(plan, problem, progress, on)
     pick = lambda tree, i, k: {key: np.asarray(v)[i, k] for key, v in tree.items()}
     members = [_member(plan, pick(s["iterates"], i, k), pick(s["metrics"], i, k), s["status"][i, k])
                for i, k in s["members"]]
     for (i, k), m in zip(s["members"], members):
         m["start"], m["step"] = k, i
-    mc = monte_carlo_worst(plan, problem, s["rollouts"])
+    mc = monte_carlo_worst(plan, problem, s["rollouts"], bar=on)
     j = int(mc["order"][0])
     mc_worst = _member(plan, {k: v[j] for k, v in mc["x"].items()}, {k: v[j] for k, v in mc["metrics"].items()},
                        mc["status"][j])
@@ -313,7 +335,7 @@ def study(plan: WorstCaseStudy, problem: WorstCaseProblem, progress: bool = True
         print(f"{plan.name}/{problem.controller}: worst {plan.metric} by search {members[0]['metrics'][plan.metric]:.5g}"
               f" (status {members[0]['status']}), by Monte Carlo {mc_worst['metrics'][plan.metric]:.5g}; "
               f"sensitivities over {plan.sensitivity_count} members...", file=sys.stderr, flush=True)
-    sens = sensitivities(plan, problem) if plan.sensitivity_metrics else None
+    sens = sensitivities(plan, problem, on) if plan.sensitivity_metrics else None
     return {"controller": problem.controller, "spec": problem.spec, "nominal": {"coordinates": plan.uset.coordinates(nominal_x),
                                                                                 **nominal},
             "search": {"worst": members[0], "per_start": members, "rollouts": s["rollouts"], "wall_s": s["wall_s"],
@@ -380,11 +402,12 @@ def report_markdown(plan: WorstCaseStudy, results: list, wall_s: float) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run(plan: WorstCaseStudy, out_dir: Path, progress: bool = True) -> dict:
-    """Every controller's study; writes worst.json, sensitivities.csv, report.md and figures."""
+def run(plan: WorstCaseStudy, out_dir: Path, progress: bool = True, bar: bool | None = None) -> dict:
+    """Every controller's study; writes worst.json, sensitivities.csv, report.md and figures
+    (``bar``: progress bars, see :func:`study`)."""
     start = time.perf_counter()
     files.check_writable(out_dir)
-    results = [study(plan, problem, progress) for problem in plan.problems]
+    results = [study(plan, problem, progress, bar) for problem in plan.problems]
     wall = time.perf_counter() - start
     rows = [row for r in results if r["sensitivity"] for row in sensitivity_rows(r["controller"], r["sensitivity"])]
     manifest = {"name": plan.name, "source": plan.source, "digest": plan.digest, "seed": plan.seed, "quick": plan.quick,
@@ -416,6 +439,7 @@ def main(argv=None):
     """Entry point of ``python -m tabjax.worst``."""
     parser = argparse.ArgumentParser(prog=cli.prog("worst"), description=__doc__.splitlines()[0])
     cli.add_definition(parser, "uncertainty set", "results/worst/<NAME>", "seed of the starts and Monte Carlo draws")
+    cli.add_progress(parser)
     args = parser.parse_args(argv)
     if args.list:
         print(reading.listing("worst"))
@@ -425,7 +449,7 @@ def main(argv=None):
     plan = resolve(args.name, quick=quick, overrides=reading.parse_set(args.set), seed=args.seed)
     out_dir = Path(args.out or DEFAULT_OUT / plan.name)
     files.check_writable(out_dir)
-    result = run(plan, out_dir)
+    result = run(plan, out_dir, bar=args.progress)
     for r in result["results"]:
         sw, mw = r["search"]["worst"], r["monte_carlo"]["worst"]
         print(f"{r['controller']}: worst {plan.metric} by search {sw['float64']['metrics'][plan.metric]:.4g}"
