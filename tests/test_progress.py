@@ -197,7 +197,10 @@ def test_the_flag_reaches_the_sweep(tmp_path, monkeypatch):
 
 # ----------------------------------------------------------------------------- every command's flags
 
-MAINS = {"sweep": sweep.main, "tune": tune.main, "worst": worst.main, "margins": margins.main, "compare": compare.main}
+from tabjax.bench import run as bench_run  # noqa: E402
+
+MAINS = {"sweep": sweep.main, "tune": tune.main, "worst": worst.main, "margins": margins.main, "compare": compare.main,
+         "bench": bench_run.main}
 
 
 @pytest.mark.parametrize("command", list(MAINS))

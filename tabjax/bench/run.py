@@ -30,6 +30,7 @@ import numpy as np
 import tabjax
 from tabjax import cli
 from tabjax.report import files
+from tabjax.report import progress as report_progress
 from tabjax.bench import baselines, numpy_loop
 from tabjax.definitions import sweep as sweepdef
 from tabjax.sim import batch, channel_presets
@@ -454,8 +455,9 @@ def ratios(records: list) -> list:
     return out
 
 
-def run(quick: bool, progress: bool = True) -> dict:
-    """Every measurement of the benchmark."""
+def run(quick: bool, progress: bool = True, bar: bool | None = None) -> dict:
+    """Every measurement of the benchmark; ``bar``: a progress bar over the throughput
+    measurements (None: when stderr is a terminal) in place of a line per measurement."""
     import jax
 
     cfg = QUICK if quick else FULL
@@ -491,7 +493,7 @@ def run(quick: bool, progress: bool = True) -> dict:
 
     def report(r):
         records.append(r)
-        if progress:
+        if progress and not report_progress.enabled(bar):
             print(f"{r['engine']} {r['controller']} {r['dtype']} batch {r['batch']} steps {r['steps']}: "
                   f"{r['rollout_steps_per_s']:.3g} rollout-steps/s", file=sys.stderr, flush=True)
 
@@ -508,14 +510,20 @@ def run(quick: bool, progress: bool = True) -> dict:
             report(measure_diffrax(ctrl, b, steps, cfg["repeats"]))
 
     start = time.perf_counter()
-    for i, (ctrl, dtype, b, steps, devices) in enumerate(plan, 1):
-        r = measure_tabjax(ctrl, dtype, b, steps, devices, cfg["repeats"])
-        records.append(r)
-        if progress:
-            print(f"[{i}/{len(plan)}] tabjax {ctrl} {dtype} batch {b} steps {steps} devices {r['devices']}: "
-                  f"{r['rollout_steps_per_s']:.3g} rollout-steps/s (compile {r['compile_s']:.1f} s)", file=sys.stderr, flush=True)
-        if devices == all_devices:
-            baselines_after(ctrl, dtype, b, steps)
+    shown = report_progress.Progress(len(plan), unit="measurement", desc="bench",
+                                     enabled=progress and report_progress.enabled(bar))
+    with shown:
+        for i, (ctrl, dtype, b, steps, devices) in enumerate(plan, 1):
+            shown.set_postfix_str(f"{ctrl} {dtype} batch {b} steps {steps}")
+            r = measure_tabjax(ctrl, dtype, b, steps, devices, cfg["repeats"])
+            records.append(r)
+            if progress and not shown.on:
+                print(f"[{i}/{len(plan)}] tabjax {ctrl} {dtype} batch {b} steps {steps} devices {r['devices']}: "
+                      f"{r['rollout_steps_per_s']:.3g} rollout-steps/s (compile {r['compile_s']:.1f} s)",
+                      file=sys.stderr, flush=True)
+            if devices == all_devices:
+                baselines_after(ctrl, dtype, b, steps)
+            shown.update(1)
     for ctrl, dtype, b, steps, _ in plan:  # any left (none when every pair has an all-device record)
         baselines_after(ctrl, dtype, b, longest)
     peak = machine_peak()
@@ -597,6 +605,7 @@ def main(argv=None):
     """Entry point of ``python -m tabjax.bench``."""
     parser = argparse.ArgumentParser(prog=cli.prog("bench"), description=__doc__.splitlines()[0])
     cli.add_common(parser, str(DEFAULT_OUT))
+    cli.add_progress(parser)
 
     def usage_error(message):  # one line, like every other bad input (argparse would add its usage)
         raise cli.UsageError(f"{message} (see {cli.prog('bench')} --help)")
@@ -608,7 +617,7 @@ def main(argv=None):
     quick = args.quick or cli.quick_from_env()
     out_dir = Path(args.out or DEFAULT_OUT)
     files.check_writable(out_dir)
-    result = run(quick)
+    result = run(quick, bar=args.progress)
     with files.staged_output(out_dir) as stage:
         files.write_json(stage / "bench.json", result)
     print(table(result))
