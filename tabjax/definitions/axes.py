@@ -278,18 +278,33 @@ def combine(where: str, axes: list[Axis], combine: str, rng) -> dict:
     return {ax.column: col[idx] for ax, col, idx in zip(axes, columns, index)}
 
 
+def quick_kept(n: int, points: int) -> np.ndarray:
+    """Indices of the values a --quick run keeps of a ``values`` axis of n values (at most
+    ``points``, spread over the list)."""
+    return np.unique(np.linspace(0, n - 1, points).round().astype(int)) if n > points else np.arange(n)
+
+
+def quick_length(sampler: str, n: int, quick: dict) -> int:
+    """Points of an axis of n points (a grid's values or points, a random axis's count) once
+    --quick has shrunk it (:func:`quick_axis`)."""
+    if sampler == "values":
+        return len(quick_kept(n, quick["max_points"]))
+    if sampler in GRID_SAMPLERS:
+        return min(n, quick["max_points"])
+    return min(n, quick["count"])
+
+
 def quick_axis(ax: Axis, quick: dict) -> Axis:
     ax = copy.deepcopy(ax)
-    points = quick["max_points"]
-    if ax.sampler == "values" and len(ax.args) > points:
-        keep = np.unique(np.linspace(0, len(ax.args) - 1, points).round().astype(int))
+    if ax.sampler == "values":
+        keep = quick_kept(len(ax.args), quick["max_points"])
         ax.args = [ax.args[i] for i in keep]
         if ax.bundle:
             ax.categorical = tuple(ax.categorical[i] for i in keep)
     elif ax.sampler in ("linspace", "logspace"):
-        ax.args = [ax.args[0], ax.args[1], min(ax.args[2], points)]
+        ax.args = [ax.args[0], ax.args[1], quick_length(ax.sampler, ax.args[2], quick)]
     elif ax.random:
-        ax.count = min(ax.count, quick["count"])
+        ax.count = quick_length(ax.sampler, ax.count, quick)
     return ax
 
 

@@ -6,9 +6,8 @@ import json
 import math
 from pathlib import Path
 
-import numpy as np
 
-from tabjax.definitions.axes import GRID_SAMPLERS, RANDOM_SAMPLERS
+from tabjax.definitions.axes import GRID_SAMPLERS, RANDOM_SAMPLERS, quick_length
 from tabjax.definitions.schema import leaf_unit
 from tabjax.definitions.sweep import QUICK_DEFAULTS
 from tabjax.report import files
@@ -100,15 +99,10 @@ def axis_sampler(ax: dict):
 def axis_length(ax: dict, count, quick: dict | None):
     """Points of an axis as the run drew them (after --quick shrank it); None if unknown."""
     s, spec = axis_sampler(ax), ax.get(axis_sampler(ax))
-    if s == "values":
-        n = len(spec)
-        if quick and n > quick["max_points"]:  # the rows quick_axis keeps
-            n = len(np.unique(np.linspace(0, n - 1, quick["max_points"]).round().astype(int)))
-        return n
-    if s in ("linspace", "logspace"):
-        return min(spec[2], quick["max_points"]) if quick else spec[2]
-    n = ax.get("count", count)
-    return None if n is None else (min(n, quick["count"]) if quick else n)
+    n = len(spec) if s == "values" else spec[2] if s in ("linspace", "logspace") else ax.get("count", count)
+    if n is None:
+        return None
+    return quick_length(s, n, quick) if quick else n
 
 
 def axis_text(ax: dict, with_count: bool, quick: dict | None, count) -> str:

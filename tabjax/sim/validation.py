@@ -4,6 +4,8 @@ from __future__ import annotations
 import numpy as np
 import jax
 
+from tabjax.model.frictions import mixture
+
 
 def _is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
@@ -95,8 +97,6 @@ def validate_params(params, cfg=None) -> None:
     _check_friction("friction", params.friction)
     family = getattr(cfg, "friction_family", "")
     if family and _is_concrete(params.friction.family):
-        from tabjax.model.frictions import mixture
-
         found = set(np.unique(_values(params.friction.family)).astype(int).tolist()) - {mixture.family_index(family)}
         if found:  # the program computes one family's force: rows of another would be silently wrong
             raise ValueError(f"friction.family: a program restricted to {family!r} (LoopConfig.friction_family) "

@@ -585,8 +585,6 @@ def main(argv=None):
 
         jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
                                    process_id=args.process_id)
-    if args.format != "csv":
-        results.check_format("parquet")
     info = run(plan, out_dir, args.chunk_size, args.devices, args.fresh, args.process_id, args.num_processes,
                worker_timeout_s=args.worker_timeout, fmt=args.format, bar=args.progress)
     if info is not None:
