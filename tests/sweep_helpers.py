@@ -4,6 +4,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from cli_helpers import run_command
+
 ROOT = Path(__file__).resolve().parents[1]
 
 TINY = """
@@ -36,7 +38,11 @@ def write(tmp_path, text=TINY, name="tiny.toml"):
     return path
 
 
-def run_cli(*args, env=None, timeout=600):
+def run_cli(*args, env=None, timeout=600, process=False):
+    """``tabjax sweep *args``: in this process (:func:`cli_helpers.run_command`), or with
+    ``process=True`` as ``python -m tabjax.sweep`` in a process of its own."""
+    if not process:
+        return run_command("sweep", *args, env=env)
     return subprocess.run([sys.executable, "-m", "tabjax.sweep", *map(str, args)], cwd=ROOT, capture_output=True,
                           text=True, env={**os.environ, **(env or {})}, timeout=timeout)
 

@@ -4,7 +4,6 @@ the convergence tests' accuracy; the NumPy loop is timed uninstrumented; every r
 quotient of the rates it reports."""
 import json
 import math
-import subprocess
 import sys
 import tracemalloc
 
@@ -13,7 +12,7 @@ import pytest
 
 from tabjax.bench import run as bench, baselines, numpy_loop
 
-from sweep_helpers import ROOT
+from cli_helpers import run_command
 
 AMPS = np.array([0.0, 1.3, 2.9])
 QUICK_STEPS = bench.QUICK["steps"]  # the two horizons of --quick
@@ -222,8 +221,7 @@ def _positive(x):
 
 @pytest.mark.slow
 def test_quick_benchmark_writes_its_records(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "tabjax.bench", "--quick", "--out", str(tmp_path)], cwd=ROOT,
-                          capture_output=True, text=True, timeout=900)
+    proc = run_command("bench", "--quick", "--out", tmp_path)
     assert proc.returncode == 0, proc.stderr
     data = json.loads((tmp_path / "bench.json").read_text())
     assert data["quick"] is True

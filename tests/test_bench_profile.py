@@ -2,13 +2,12 @@
 records against their own definitions."""
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from tabjax.bench import profile
+from cli_helpers import run_command
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -39,6 +38,23 @@ def test_the_summary_of_a_trace_written_by_hand():
     assert profile.summarize([], 1, 1) == {"unavailable": "the trace holds no kernel events"}
 
 
+def test_overlapping_kernel_events_on_a_thread_count_once_in_the_busy_time():
+    # a kernel event inside another (and one overlapping its end) on the same thread: the thread
+    # is busy 12 us (0..10, 12..14) of its 14 us span, never more than its span
+    events = [_event("fusion.1", 0.0, 8.0, 1), _event("fusion.2", 2.0, 3.0, 1), _event("copy.3", 6.0, 4.0, 1),
+              _event("copy.4", 12.0, 2.0, 1)]
+    got = profile.summarize(events, 1, threads=1)
+    assert math.isclose(got["in_kernels_share"], 12.0 / 14.0) and got["kernels_per_step"] == 4.0
+    # by kind, each microsecond once: fusion 0..8, copy 8..10 and 12..14
+    shares = {r["kind"]: r["share"] for r in got["by_kind"]}
+    assert math.isclose(shares["fusion"], 8 / 12) and math.isclose(shares["copy"], 4 / 12)
+    # a kernel's "end:" tail nested inside its event (as XLA's CPU runtime records it) adds nothing
+    nested = [_event("fusion.1", 0.0, 4.0, 1), _event("end: fusion.1", 3.0, 1.0, 1), _event("copy.2", 5.0, 1.0, 1)]
+    got = profile.summarize(nested, 1, threads=1)
+    assert math.isclose(got["in_kernels_share"], 5.0 / 6.0) and got["kernels_per_step"] == 2.0
+    assert math.isclose(sum(r["share"] for r in got["by_kind"]), 1.0)
+
+
 def test_op_names_come_from_the_hlo_metadata():
     text = ('  %add_select_fusion.25 = f32[2048]{0} fusion(%a, %b), kind=kLoop, calls=%fused_computation.44, '
             'metadata={op_name="jit(local)/shard_map/vmap(jit(rollout))/while/body/closed_call/jit(_where)/select_n" '
@@ -49,8 +65,7 @@ def test_op_names_come_from_the_hlo_metadata():
 
 @pytest.mark.slow
 def test_the_quick_profile_writes_consistent_records(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "tabjax.bench", "--profile", "--quick", "--out", str(tmp_path)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+    proc = run_command("bench", "--profile", "--quick", "--out", tmp_path)
     assert proc.returncode == 0, proc.stderr
     data = json.loads((tmp_path / "profile.json").read_text())
     assert not (tmp_path / "bench.json").exists()

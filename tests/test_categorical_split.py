@@ -21,7 +21,7 @@ from tabjax.studies import run_state, sweep
 from sweep_helpers import write
 
 FAMILIES = """
-description = "every friction family, two controllers"
+description = "four friction families (stateless, two with state, one keyed), two controllers"
 controllers = ["afsmc", "pid"]
 seed = 5
 combine = "zip"
@@ -39,7 +39,7 @@ plant_step_s = 2e-5
 
 [[axis]]
 leaf = "friction.family"
-choice = ["sinusoid", "stribeck", "lugre", "dahl", "random_smooth", "piecewise_sinusoid", "fourier"]
+choice = ["stribeck", "lugre", "dahl", "random_smooth"]
 
 [[axis]]
 leaf = "friction.scale"

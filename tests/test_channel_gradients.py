@@ -22,8 +22,6 @@ at two steps h and h / 2 per leaf (agreement at both shows the step spans no kin
 piecewise stages, see docs/channel.md "Gradients"); each leaf's step is stated where it is used.
 """
 import json
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -33,7 +31,7 @@ import pytest
 import tabjax as tj
 from tabjax.sim.experiments import Settings
 
-from sweep_helpers import ROOT
+from cli_helpers import run_command
 
 SETTINGS = Settings(control_period_s=1e-5, plant_step_s=1e-5)  # afsmc's paper settings: valid, 30000 steps
 TF = 0.3
@@ -317,8 +315,7 @@ BOUNDS = {"channel.actuator.time_constant_s": (1e-6, 1e-5), "channel.transmissio
 
 
 def _cli(module, path, out):
-    return subprocess.run([sys.executable, "-m", module, str(path), "--quick", "--out", str(out)], cwd=ROOT,
-                          capture_output=True, text=True, timeout=900)
+    return run_command(module.removeprefix("tabjax."), path, "--quick", "--out", out)
 
 
 @pytest.fixture(scope="module")

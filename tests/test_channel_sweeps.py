@@ -88,12 +88,10 @@ def test_a_channel_sweep_runs_with_heatmaps(tmp_path):
 
 @pytest.mark.slow
 def test_paper_under_the_hardware_channel_writes_the_claims_judged_again(tmp_path):
-    import subprocess
-    import sys
+    from cli_helpers import run_command
 
     out = tmp_path / "ph"
-    r = subprocess.run([sys.executable, "-m", "tabjax.paper", "--channel", "hardware", "--quick", "--out", str(out)],
-                       capture_output=True, text=True, timeout=600)
+    r = run_command("paper", "--channel", "hardware", "--quick", "--out", out)
     assert r.returncode == 0, r.stderr
     claims = (out / "claims.md").read_text()
     assert "--channel hardware" in claims and "input channel 'hardware'" in claims

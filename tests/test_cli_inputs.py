@@ -1,18 +1,12 @@
 """Bad input on the command lines of ``tabjax margins`` and ``tabjax bench``: every case exits
 with status 2 and exactly one line on stderr (``tabjax: error: ...``, no traceback), before any
-simulation, and writes nothing. The commands run as subprocesses, side by side."""
-import subprocess
-import sys
+simulation, and writes nothing. The commands run in this process (``tabjax.cli.run_command``, what
+``python -m tabjax.<command>`` runs); ``test_runtime`` checks the entry points themselves."""
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _start(module: str, *args) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", f"tabjax.{module}", *map(str, args)], cwd=ROOT, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+from cli_helpers import run_command
 
 
 def _files(root: Path) -> dict:
@@ -20,13 +14,11 @@ def _files(root: Path) -> dict:
 
 
 def _check_all(tmp_path: Path, cases: list) -> None:
-    """Run every (module, args, expected text) at once; each must fail cleanly and write nothing."""
+    """Run every (module, args, expected text); each must fail cleanly and write nothing."""
     before = _files(tmp_path)
-    finished = []
-    for i in range(0, len(cases), 4):  # four at a time (each imports JAX)
-        procs = [(_start(module, *args), module, args, expected) for module, args, expected in cases[i:i + 4]]
-        finished += [(proc.communicate(timeout=120), proc, module, args, expected) for proc, module, args, expected in procs]
-    for (out, err), proc, module, args, expected in finished:
+    for module, args, expected in cases:
+        proc = run_command(module, *args)
+        out, err = proc.stdout, proc.stderr
         lines = err.strip().splitlines()
         where = f"tabjax.{module} {' '.join(map(str, args))}: {err!r}"
         assert proc.returncode == 2, where

@@ -54,7 +54,8 @@ def _run(path, out, address, **kw):
 def test_a_cluster_started_by_the_cli_writes_the_local_files(tmp_path):
     path = write(tmp_path)
     local = run_cli(path, "--out", tmp_path / "local", "--chunk-size", "8")
-    remote = run_cli(path, "--out", tmp_path / "dask", "--chunk-size", "8", "--executor", "dask", "--workers", "2")
+    remote = run_cli(path, "--out", tmp_path / "dask", "--chunk-size", "8", "--executor", "dask", "--workers", "2",
+                     process=True)
     assert local.returncode == 0 and remote.returncode == 0, (local.stderr, remote.stderr)
     assert "on a Dask cluster started here (2 worker(s))" in remote.stderr
     assert files(tmp_path / "local") == files(tmp_path / "dask")
@@ -140,8 +141,8 @@ def test_a_users_components_from_files_run_on_the_workers(tmp_path, local_cluste
     definition = tmp_path / "mine.toml"
     definition.write_text(user.SWEEP.format(controller="components/my_laws.py:PD_TDE"))
     remote = run_cli(definition, "--out", tmp_path / "dask", "--executor", "dask", "--address",
-                     local_cluster.scheduler_address)
-    local = run_cli(definition, "--out", tmp_path / "local")
+                     local_cluster.scheduler_address, process=True)
+    local = run_cli(definition, "--out", tmp_path / "local", process=True)
     assert remote.returncode == 0 and local.returncode == 0, (remote.stderr, local.stderr)
     assert files(tmp_path / "dask") == files(tmp_path / "local")
 

@@ -5,14 +5,11 @@ held-out rows of one controller are rerun with tabjax.simulate, and --resume reu
 import csv
 import json
 import math
-import os
-import subprocess
-import sys
-import textwrap
 from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_helpers import run_command
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -72,8 +69,7 @@ tdc = ["gains.kp", "gains.kd"]
 
 
 def _run(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "tabjax.compare", *map(str, args)], cwd=cwd, capture_output=True,
-                          text=True, timeout=900)
+    return run_command("compare", *args, cwd=cwd)
 
 
 @pytest.fixture(scope="module")
@@ -173,15 +169,10 @@ BAD = [
 def test_bad_comparisons_are_one_line_and_write_nothing(tmp_path):
     """Each bad definition (started side by side): exit 2, one line naming the file and the key."""
     (tmp_path / "small_set.toml").write_text(SET)
-    running = []
     for i, (edit, message) in enumerate(BAD):
         (tmp_path / f"bad{i}.toml").write_text(edit(COMPARE))
-        proc = subprocess.Popen([sys.executable, "-m", "tabjax.compare", str(tmp_path / f"bad{i}.toml"), "--out",
-                                 str(tmp_path / f"out{i}")], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                text=True)
-        running.append((i, message, proc))
-    for i, message, proc in running:
-        _, stderr = proc.communicate(timeout=300)
+        proc = _run(tmp_path / f"bad{i}.toml", "--out", tmp_path / f"out{i}", cwd=tmp_path)
+        stderr = proc.stderr
         assert proc.returncode == 2 and len(stderr.strip().splitlines()) == 1, (i, stderr)
         assert f"bad{i}.toml" in stderr and message in stderr, (i, stderr)
         assert not (tmp_path / f"out{i}").exists()

@@ -2,8 +2,6 @@
 against closed-form Routh-Hurwitz bounds and crossover equations, and the CI check."""
 import json
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -16,7 +14,7 @@ from tabjax.model.controllers.pid import PIDGains
 from tabjax.model.controllers.smpi import SMPIGains
 from tabjax.model.plant import PlantParams, elastic_stiffness, inertia
 
-from sweep_helpers import ROOT
+from cli_helpers import run_command
 
 
 def test_search_brackets_a_known_boundary():
@@ -208,11 +206,11 @@ def test_lqr_loop_uses_the_riccati_gain():
     np.testing.assert_allclose(num, [float(fb.k_e_dot), float(fb.k_e)])
 
 
-def _check(*sets, timeout=600):
-    args = [sys.executable, "-m", "tabjax.margins", "--check"]
+def _check(*sets):
+    args = ["--check"]
     for s in sets:
         args += ["--set", s]
-    return subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    return run_command("margins", *args)
 
 
 @pytest.mark.slow
@@ -231,9 +229,8 @@ def test_check_passes_on_the_shipped_controller_and_fails_on_a_weakened_one():
 @pytest.mark.slow
 def test_quick_run_writes_the_outputs(tmp_path):
     out = tmp_path / "m"
-    proc = subprocess.run([sys.executable, "-m", "tabjax.margins", "--quick", "--out", str(out),
-                           "--set", 'controllers=["afsmc", "lqr"]', "--set", 'margins=["gain_scale_upper", "friction_scale"]'],
-                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+    proc = run_command("margins", "--quick", "--out", out, "--set", 'controllers=["afsmc", "lqr"]',
+                       "--set", 'margins=["gain_scale_upper", "friction_scale"]')
     assert proc.returncode == 0, proc.stderr
     data = json.loads((out / "margins.json").read_text())
     r = data["empirical"]["afsmc"]["gain_scale_upper"]

@@ -1,21 +1,19 @@
 """``python -m tabjax.paper``: output schema, figures, claims, bad input."""
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from tabjax.sim import experiments, metrics
 
+from cli_helpers import run_command
+
 ROOT = Path(__file__).resolve().parents[1]
 SETTINGS_KEYS = {"control_period_s", "plant_step_s", "integrator", "dtype", "accel_measurement", "boundary_layer"}
 
 
 def run(*args, env=None):
-    return subprocess.run([sys.executable, "-m", "tabjax.paper", *args], cwd=ROOT, capture_output=True, text=True,
-                          env={**os.environ, **(env or {})}, timeout=600)
+    return run_command("paper", *args, env=env)
 
 
 @pytest.mark.slow

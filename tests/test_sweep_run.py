@@ -86,8 +86,14 @@ def test_one_and_two_devices_give_identical_files_where_rollouts_chatter(tmp_pat
     # statuses (a program sharded over two devices and the one-device program differed so)
     common = ["monte_carlo", "--quick", "--set", 'controllers=["smpi"]', "--set", "base.final_time_s=1",
               "--dtype", "float64"]
-    one = run_cli(*common, "--out", tmp_path / "one", "--devices", "1", env=TWO_DEVICES)
-    two = run_cli(*common, "--out", tmp_path / "two", "--devices", "2", env=TWO_DEVICES)
+    # in this process where it has two devices (conftest: one per core), else in a process of two
+    import jax
+
+    process = jax.local_device_count() < 2
+    one = run_cli(*common, "--out", tmp_path / "one", "--devices", "1", env=TWO_DEVICES if process else None,
+                  process=process)
+    two = run_cli(*common, "--out", tmp_path / "two", "--devices", "2", env=TWO_DEVICES if process else None,
+                  process=process)
     assert one.returncode == 0 and two.returncode == 0, (one.stderr, two.stderr)
     assert len(json.loads((tmp_path / "two" / "manifest.json").read_text())["devices"]) == 2
     statuses = results.load(tmp_path / "one").to_pandas()["status"]

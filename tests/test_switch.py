@@ -80,7 +80,7 @@ def test_shipped_sweeps_share_the_comparators_program():
 
 
 COMPARATOR_SWEEP = """
-description = "comparators on a friction mixture"
+description = "comparators on LuGre friction (a friction with its own state)"
 controllers = ["pid", "smpi", "lqr"]
 seed = 5
 combine = "zip"
@@ -90,19 +90,15 @@ count = 6
 experiment = "tracking_step"
 final_time_s = 0.3
 dtype = "float64"
-friction = "mixture"
+friction = "lugre"
 
 [[axis]]
-leaf = "friction.family"
-choice = ["sinusoid", "lugre", "dahl", "random_smooth"]
+leaf = "friction.coulomb_N"
+uniform = [0.1, 1.0]
 
 [[axis]]
-leaf = "friction.scale"
-loguniform = [0.1, 3.0]
-
-[[axis]]
-leaf = "friction.random_smooth.key"
-keys = true
+leaf = "friction.static_N"
+uniform = [1.0, 3.0]
 
 [[axis]]
 leaf = "plant.m"

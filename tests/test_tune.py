@@ -14,6 +14,7 @@ import pytest
 from tabjax.studies import tune
 
 from sweep_helpers import ROOT, write
+from cli_helpers import run_command
 
 SMALL = """
 description = "small smooth tuning problem"
@@ -161,8 +162,8 @@ def _cli(*args, **kw):
 
 @pytest.mark.slow
 def test_resume_gives_the_same_final_parameters(tmp_path):
-    ref = _cli("afsmc", "--quick", "--steps", "6", "--out", tmp_path / "ref")
-    assert ref.wait(timeout=600) == 0, ref.stderr.read()
+    ref = run_command("tune", "afsmc", "--quick", "--steps", "6", "--out", tmp_path / "ref")
+    assert ref.returncode == 0, ref.stderr
     out = tmp_path / "killed"
     proc = _cli("afsmc", "--quick", "--steps", "6", "--out", out)
     state = out / tune.STATE_FILE
@@ -175,8 +176,8 @@ def test_resume_gives_the_same_final_parameters(tmp_path):
     proc.wait()
     stopped_at = int(np.load(state)["step"])
     assert 2 <= stopped_at < 6 and not (out / "gains.json").exists()
-    resumed = _cli("afsmc", "--quick", "--steps", "6", "--out", out, "--resume")
-    assert resumed.wait(timeout=600) == 0, resumed.stderr.read()
+    resumed = run_command("tune", "afsmc", "--quick", "--steps", "6", "--out", out, "--resume")
+    assert resumed.returncode == 0, resumed.stderr
     a = json.loads((tmp_path / "ref" / "gains.json").read_text())
     b = json.loads((out / "gains.json").read_text())
     assert a["refined"] == b["refined"]
@@ -188,13 +189,11 @@ def test_cli_bad_input(tmp_path):
     for args, message in [(["no_such"], "unknown tuning problem"), (["afsmc", "--steps", "0"], "--steps"),
                           (["afsmc", "--lr", "-1"], "--lr"), (["afsmc", "--set", "objective.metric=\"foo\""], "objective.metric"),
                           (["afsmc", "--set", "optimizer.gradient=\"sideways\""], "optimizer.gradient")]:
-        proc = _cli(*args, "--out", tmp_path / "o")
-        _, err = proc.communicate(timeout=120)
+        proc = run_command("tune", *args, "--out", tmp_path / "o")
+        err = proc.stderr
         assert proc.returncode == 2 and message in err and err.count("\n") == 1, err
         assert not (tmp_path / "o").exists()
-    proc = _cli("--list")
-    out, _ = proc.communicate(timeout=120)
-    assert "afsmc" in out
+    assert "afsmc" in run_command("tune", "--list").stdout
 
 
 def test_the_draws_size_the_delay_and_latency_lines(tmp_path):

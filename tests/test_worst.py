@@ -3,8 +3,6 @@ case, projection onto the declared set, reverse-mode sensitivities against centr
 differences, and spec-breaking worst cases re-simulated independently at float64."""
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import jax
@@ -15,6 +13,7 @@ import pytest
 from tabjax.sim import experiments
 from tabjax.studies import worst
 from tabjax.sim.loop import rollout, set_leaf
+from cli_helpers import run_command
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -212,8 +211,7 @@ def test_cli_worst_cases_that_break_the_spec_do_break_it_at_float64(tmp_path):
     path = _write(tmp_path, controllers='["afsmc", "pid"]', tf=0.4, m_low=0.4)
     out = tmp_path / "out"
     before = _results_snapshot()
-    proc = subprocess.run([sys.executable, "-m", "tabjax.worst", str(path), "--out", str(out), "--seed", "3"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=900)
+    proc = run_command("worst", path, "--out", out, "--seed", "3")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert _results_snapshot() == before  # it wrote under --out only
     data = json.loads((out / "worst.json").read_text())
@@ -254,8 +252,7 @@ def _results_snapshot():
 def test_cli_list_help_and_bad_input(tmp_path):
     before = _results_snapshot()
     # every invocation names an output directory under tmp_path: none may fall back to results/
-    run = lambda *a, out: subprocess.run([sys.executable, "-m", "tabjax.worst", *a, "--out", str(tmp_path / out)],
-                                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    run = lambda *a, out: run_command("worst", *a, "--out", tmp_path / out)
     listed = run("--list", out="list")
     assert listed.returncode == 0 and "step" in listed.stdout
     assert run("--help", out="help").returncode == 0

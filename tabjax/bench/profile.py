@@ -42,6 +42,18 @@ def op_names(hlo_text: str) -> dict:
     return out
 
 
+def _new_time(events) -> list:
+    """(event, the time it covers that no earlier-starting event on its thread covers [us]), in
+    start order: XLA's CPU runtime nests a kernel's "end: NAME" tail inside NAME's event, so
+    summing durations would count the tail twice; summed, these are the thread's busy time."""
+    out, end = [], -float("inf")
+    for e in sorted(events, key=lambda e: (e["ts"], -e["dur"])):
+        start, stop = e["ts"], e["ts"] + e["dur"]
+        out.append((e, max(0.0, stop - max(start, end))))
+        end = max(end, stop)
+    return out
+
+
 def summarize(events: list, steps: int, threads: int, names: dict | None = None) -> dict:
     """The per-step breakdown of a trace's complete events (``ph == "X"``, ``dur`` in us) of the
     ``threads`` busiest threads (one per device): kernels per step, us per step, the share of the
@@ -55,13 +67,14 @@ def summarize(events: list, steps: int, threads: int, names: dict | None = None)
     for thread in chosen:
         mine = [e for e in kernels if (e["pid"], e.get("tid")) == thread]
         span = max(e["ts"] + e["dur"] for e in mine) - min(e["ts"] for e in mine)
-        busy = sum(e["dur"] for e in mine)
-        # XLA's CPU runtime records a kernel's tail as "end: NAME": its time counts, not as a kernel
+        timed = _new_time(mine)
+        # XLA's CPU runtime records a kernel's tail as "end: NAME": its time counts (once), not
+        # as a kernel
         started = [e for e in mine if not e["name"].startswith("end: ")]
-        per_thread.append({"kernels": len(started), "span_us": span, "in_kernels_us": busy})
-        for e in mine:
+        per_thread.append({"kernels": len(started), "span_us": span, "in_kernels_us": sum(us for _, us in timed)})
+        for e, us in timed:
             kind = kernel_kind(e["name"].removeprefix("end: "))
-            kinds[kind] += e["dur"]
+            kinds[kind] += us
             counts[kind] += not e["name"].startswith("end: ")
             op = names.get(e["name"].removeprefix("end: "))
             if op:
