@@ -140,6 +140,11 @@ overshoot_deg = 0.5
 """
 
 
+# AFSMC loses stability below half the nominal mass (TDE: m/m_nom > 1/2), so a set reaching
+# m/m_nom = 0.4 holds failing members; the PID overshoots more than 0.5 deg everywhere
+CLI_SET = dict(controllers='["afsmc", "pid"]', tf=0.4, m_low=0.4)
+
+
 def _write(tmp_path, **kw):
     args = dict(controllers='["pid"]', tf=0.5, metric="itae", m_low=0.7)
     args.update(kw)
@@ -150,8 +155,9 @@ def _write(tmp_path, **kw):
 
 @pytest.mark.slow
 def test_sensitivities_match_central_finite_differences(tmp_path):
-    plan = worst.resolve(str(_write(tmp_path, controllers='["pid", "afsmc"]', tf=0.4)))
-    plan.sensitivity_count = 0
+    # the set of the command-line test below, so that the two compile the same programs (the
+    # derivatives are taken at the nominal point, vectors[0])
+    plan = worst.resolve(str(_write(tmp_path, **CLI_SET)))
     for problem in plan.problems:
         s = worst.sensitivities(plan, problem)
         v0 = s["vectors"][0]
@@ -206,9 +212,7 @@ def _independent_rollout(entry: dict, manifest: dict, controller: str, tf: float
 
 @pytest.mark.slow
 def test_cli_worst_cases_that_break_the_spec_do_break_it_at_float64(tmp_path):
-    # AFSMC loses stability below half the nominal mass (TDE: m/m_nom > 1/2), so a set reaching
-    # m/m_nom = 0.4 holds failing members; the PID overshoots more than 0.5 deg everywhere
-    path = _write(tmp_path, controllers='["afsmc", "pid"]', tf=0.4, m_low=0.4)
+    path = _write(tmp_path, **CLI_SET)   # failing members in the set (see CLI_SET)
     out = tmp_path / "out"
     before = _results_snapshot()
     proc = run_command("worst", path, "--out", out, "--seed", "3")
