@@ -194,6 +194,7 @@ def test_each_baseline_is_measured_once_right_after_its_tabjax_record(monkeypatc
     monkeypatch.setattr(bench, "gradient_cost", lambda quick: {})
     monkeypatch.setattr(bench, "channel_cost", lambda quick, progress: [])
     monkeypatch.setattr(bench, "sweep_compile_times", lambda quick: {})
+    monkeypatch.setattr(bench, "mixture_split", lambda quick, progress: {})
     if not installed:
         monkeypatch.setitem(sys.modules, "diffrax", None)
     result = bench.run(quick=True, progress=False)
