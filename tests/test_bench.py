@@ -76,6 +76,7 @@ def test_vmap_scan_baseline_computes_the_engines_numbers(controller, dtype):
         np.testing.assert_allclose(np.asarray(metrics[name]), v, rtol=rtol, atol=0.0, err_msg=name)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("controller", ["pid", "smpi", "lqr"])
 def test_diffrax_baseline_integrals_agree_with_tabjax_within_1_percent(controller):
     # the accuracy the convergence tests accept, at the bench's tolerances, against the engine in

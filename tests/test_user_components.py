@@ -251,6 +251,7 @@ def test_a_users_gains_are_leaves_one_program_serves_any_value():
     assert abs(single[0] - float(again.metrics["itae"][0])) <= 1e-12 * single[0] and single[0] != single[1]
 
 
+@pytest.mark.slow
 def test_tune_worst_and_margins_run_a_users_controller(user_dir):
     (user_dir / "tune_mine.toml").write_text(textwrap.dedent("""
         description = "tune the user's PD gains"

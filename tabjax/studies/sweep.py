@@ -316,10 +316,16 @@ def compile_jobs(plan, mesh, indices=None, progress: bool = False, share: bool =
     return compiled, {"per_program_s": per_program, "wall_s": wall, "programs": list(per_program)}
 
 
+def job_name(job, family: bool = False) -> str:
+    """A job's name: part/controller (controller without parts), with ``family`` the friction
+    family of a split plan's unit, e.g. ``afsmc[lugre]``."""
+    name = f"{job.part + '/' if job.part else ''}{job.controller}"
+    return name + (f"[{job.cfg.friction_family}]" if family and job.cfg.friction_family else "")
+
+
 def chunk_label(job) -> str:
     """A job's name in progress lines: part/controller[family]."""
-    return f"{job.part + '/' if job.part else ''}{job.controller}" + (
-        f"[{job.cfg.friction_family}]" if job.cfg.friction_family else "")
+    return job_name(job, family=True)
 
 
 def compute_chunk(run, job, lo: int, hi: int, rows: int, shown=None, label: str = "", where: str = "") -> dict:
@@ -488,7 +494,7 @@ def program_rates(plan, timing: dict, share: bool = True) -> list:
     for group in programs(plan, share):
         label = program_label(group)
         done = timing["per_program"].get(label, {"rollouts": 0, "rollout_steps": 0, "run_s": 0.0})
-        out.append({"program": label, "jobs": [f"{j.part + '/' if j.part else ''}{j.controller}" for j in group],
+        out.append({"program": label, "jobs": [job_name(j) for j in group],
                     "rollouts": sum(j.size for j in group), "rollouts_run": done["rollouts"], "run_s": done["run_s"],
                     "compile_s": timing["compile_s"].get(label),
                     "rollout_steps_per_s": done["rollout_steps"] / done["run_s"] if done["run_s"] else None})
