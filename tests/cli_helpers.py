@@ -2,9 +2,9 @@
 tabjax.<command>`` and ``tabjax <command>`` call after starting Python), with stdout and stderr
 captured and the environment and working directory set for the call.
 
-A command run this way reuses the programs the process compiled before, which is most of a
-command's time in the suite; the tests of what needs a process of its own (signals, ``kill -9``,
-a fresh interpreter's flags, the entry points themselves) start one instead.
+A command run this way starts no interpreter and imports nothing again, and it reuses the
+programs this process compiled before; the tests of what needs a process of its own (signals,
+``kill -9``, a fresh interpreter's flags, the entry points themselves) start one instead.
 """
 import contextlib
 import io

@@ -4,9 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from cli_helpers import run_command
-
-ROOT = Path(__file__).resolve().parents[1]
+from cli_helpers import ROOT, run_command
 
 TINY = """
 description = "tiny test sweep"

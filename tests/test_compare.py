@@ -167,7 +167,7 @@ BAD = [
 
 
 def test_bad_comparisons_are_one_line_and_write_nothing(tmp_path):
-    """Each bad definition (started side by side): exit 2, one line naming the file and the key."""
+    """Each bad definition: exit 2, one line naming the file and the key, nothing written."""
     (tmp_path / "small_set.toml").write_text(SET)
     for i, (edit, message) in enumerate(BAD):
         (tmp_path / f"bad{i}.toml").write_text(edit(COMPARE))
