@@ -240,6 +240,11 @@ def test_quick_benchmark_writes_its_records(tmp_path):
     assert pairs == {("afsmc", "float32"), ("pid", "float32"), ("smpi", "float32"), ("lqr", "float32"),
                      ("afsmc", "float64")}
     rows = {(r["controller"], r["batch"]) for r in tabjax_records}
+    # --quick runs on every device only (a batch too small to split runs on one)
+    import jax
+
+    n = len(jax.local_devices())
+    assert all(r["devices"] == (n if r["batch"] % n == 0 else 1) for r in tabjax_records), tabjax_records
     assert sorted((r["controller"], r["dtype"], r["batch"]) for r in numpy_records) == sorted(
         (c, d, b) for c, b in rows for d in ("float32", "float64"))
     # real measurements: every rate and time is a finite positive number, and the rate is the

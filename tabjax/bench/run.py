@@ -45,9 +45,10 @@ SETTINGS = {  # the sweeps' converged settings (sweeps/friction_grid.toml)
 }
 FULL = {"afsmc_batches": [1, 16, 256, 1024, 4096, 16384, 65536], "comparator_batches": [1, 1024, 16384],
         "steps": [1000, 4000], "numpy_steps": 100, "numpy_max_batch": 65536, "repeats": 3,
-        "diffrax_controllers": ["pid", "smpi", "lqr"]}
+        "diffrax_controllers": ["pid", "smpi", "lqr"], "one_device": True}
+# --quick: the same measurements, fewer of them, on all devices only (no one-device records)
 QUICK = {"afsmc_batches": [1, 64, 1024], "comparator_batches": [256], "steps": [200, 800], "numpy_steps": 50,
-         "numpy_max_batch": 1024, "repeats": 1, "diffrax_controllers": ["pid"]}
+         "numpy_max_batch": 1024, "repeats": 1, "diffrax_controllers": ["pid"], "one_device": False}
 NUMPY_DTYPES = {"float32": np.float32, "float64": np.float64}
 
 
@@ -474,7 +475,7 @@ def run(quick: bool, progress: bool = True, bar: bool | None = None) -> dict:
     longest = max(cfg["steps"])
     plan = []
     for dtype in ("float32", "float64"):
-        for devices in sorted({1, all_devices}):
+        for devices in sorted({1, all_devices}) if cfg["one_device"] else [all_devices]:
             for steps in cfg["steps"]:
                 batches = cfg["afsmc_batches"] if (dtype == "float32" and devices == all_devices) else [1024 if not quick else 64]
                 for b in batches:
