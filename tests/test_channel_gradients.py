@@ -314,8 +314,8 @@ count = 1
 BOUNDS = {"channel.actuator.time_constant_s": (1e-6, 1e-5), "channel.transmission.half_width_N": (0.0, 0.04)}
 
 
-def _cli(module, path, out):
-    return run_command(module.removeprefix("tabjax."), path, "--quick", "--out", out)
+def _cli(command, path, out):
+    return run_command(command, path, "--quick", "--out", out)
 
 
 @pytest.fixture(scope="module")
@@ -324,7 +324,7 @@ def tune_run(tmp_path_factory):
     path = d / "tune_channel.toml"
     path.write_text(TUNE)
     out = d / "out"
-    return _cli("tabjax.tune", path, out), out
+    return _cli("tune", path, out), out
 
 
 @pytest.mark.slow
@@ -359,7 +359,7 @@ def test_worst_cli_searches_and_ranks_channel_leaves(tmp_path):
     path = tmp_path / "worst_channel.toml"
     path.write_text(WORST)
     out = tmp_path / "out"
-    proc = _cli("tabjax.worst", path, out)
+    proc = _cli("worst", path, out)
     assert proc.returncode == 0, proc.stderr[-3000:]
     data = json.loads((out / "worst.json").read_text())
     assert [ax["column"] for ax in data["set"]["axes"]] == list(BOUNDS)
