@@ -113,6 +113,7 @@ print(json.dumps({"before": before, "after": after}))
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("flags", [None, "--xla_cpu_use_thunk_runtime=true"])
 def test_import_changes_no_global_state(flags):
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
@@ -124,6 +125,7 @@ def test_import_changes_no_global_state(flags):
     assert state["before"] == state["after"] == [False, flags]
 
 
+@pytest.mark.slow
 def test_configure_cpu_is_opt_in_and_keeps_the_users_flags():
     code = ("import os, tabjax; ok = tabjax.configure_cpu(3); import jax; "
             "print(ok, os.environ['XLA_FLAGS'], len(jax.devices()), tabjax.configure_cpu(), sep='|')")

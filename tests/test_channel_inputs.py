@@ -256,6 +256,7 @@ def test_paper_lists_the_channels(capsys):
     assert not captured.err
 
 
+@pytest.mark.slow
 def test_the_command_lines_as_subprocesses(tmp_path):
     """The same refusals through ``python -m``: what a user sees (both at once)."""
     path = definition(tmp_path, '["actuator"]')

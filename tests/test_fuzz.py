@@ -451,6 +451,7 @@ def test_mutated_shipped_files(kind, cases):
     run()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind,cases", [("sweep", 200), ("tune", 100), ("worst", 100), ("margins", 100)])
 def test_renumbered_shipped_files(kind, cases):
     @settings(FUZZ, max_examples=cases)
@@ -462,6 +463,7 @@ def test_renumbered_shipped_files(kind, cases):
     run()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind,cases", [("sweep", 250), ("tune", 150), ("worst", 150), ("margins", 150)])
 def test_generated_files(kind, cases):
     @settings(FUZZ, max_examples=cases)

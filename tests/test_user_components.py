@@ -342,6 +342,7 @@ BAD = [
 ]
 
 
+@pytest.mark.slow
 def test_a_bad_reference_is_one_line_naming_what_and_where_and_exit_2(user_dir):
     """Each bad reference (started side by side): exit 2, one line naming the file or module and
     what was looked for, and nothing written."""
@@ -363,6 +364,7 @@ def test_a_bad_reference_is_one_line_naming_what_and_where_and_exit_2(user_dir):
         assert not out.exists(), label
 
 
+@pytest.mark.slow
 def test_bad_friction_and_stage_references_are_one_line(user_dir):
     text = SWEEP.format(controller="afsmc").replace("my_friction.py:COULOMB", "my_friction.py:MISSING")
     (user_dir / "bad_friction.toml").write_text(text)
@@ -386,6 +388,7 @@ PLUGGED_STAGE = DEADZONE._replace(name="plugged_dead_zone")
 '''
 
 
+@pytest.mark.slow
 def test_an_installed_plugin_is_found_by_its_entry_point_name(tmp_path):
     """A distribution on the path whose entry points (tabjax.controllers, tabjax.frictions,
     tabjax.transmissions) name a law, a friction family and a stage: the definition names them
