@@ -352,3 +352,29 @@ def test_quick_benchmark_writes_its_records(tmp_path):
         cells = line.split()
         assert cells[:3] == [r["controller"], r["dtype"], str(r["batch"])], line
         assert cells[8] == f"{r['ratio']:.1f}/{r['numpy_faster_dtype'][-2:]}", line
+
+
+def test_arithmetic_fraction_against_both_peaks():
+    """flops per rollout-step = program flops / rows per device; the achieved rate over the
+    machine's peak and over the peak of XLA's 256-bit vectors (half of it on 512-bit cores)."""
+    peak = {"peak_gflops_float32": 320.0, "xla_vector_peak_gflops_float32": 160.0}
+    records = [{"engine": "tabjax", "controller": "afsmc", "dtype": "float32", "batch": 2048, "devices": 2,
+                "program_flops": 640.0 * 1024, "rollout_steps_per_s": 4e7},
+               {"engine": "tabjax", "controller": "afsmc", "dtype": "float32", "batch": 4096, "devices": 2,
+                "program_flops": 640.0 * 2048, "rollout_steps_per_s": 2e7},
+               {"engine": "tabjax", "controller": "afsmc", "dtype": "float32", "batch": 64, "devices": 2,
+                "program_flops": 640.0 * 32, "rollout_steps_per_s": 9e9}]  # under 1024 rows: not counted
+    a = bench.arithmetic_fraction(records, peak)["afsmc/float32"]
+    assert a["flops_per_rollout_step"] == 640.0 and a["batch"] == 2048
+    assert math.isclose(a["achieved_gflops"], 640 * 4e7 / 1e9)
+    assert math.isclose(a["fraction_of_peak"], 25.6 / 320) and math.isclose(a["fraction_of_xla_vector_peak"], 25.6 / 160)
+
+
+def test_the_xla_vector_peak_is_the_machines_at_eight_float32_lanes():
+    peak = bench.machine_peak()
+    if peak["platform"] != "cpu":
+        pytest.skip("a CPU's peak")
+    lanes = peak["simd_lanes_float32"]
+    assert peak["xla_vector_lanes_float32"] == min(lanes, 8)
+    assert math.isclose(peak["xla_vector_peak_gflops_float32"], peak["peak_gflops_float32"] * min(lanes, 8) / lanes)
+    assert math.isclose(peak["xla_vector_peak_gflops_float64"], peak["xla_vector_peak_gflops_float32"] / 2)

@@ -373,6 +373,9 @@ def compile_sweep(name: str, quick: bool) -> dict:
             "per_program_s": timing["per_program_s"], "jobs": len(plan.jobs), "programs": len(timing["programs"])}
 
 
+XLA_VECTOR_LANES_FLOAT32 = 8   # float32 lanes of the 256-bit vectors XLA's CPU backend emits
+
+
 def machine_peak() -> dict:
     """Peak arithmetic rate of this machine from what it reports: CPU cores x clock x SIMD lanes
     x 2 (FMA) x 2 (FMA ports); a table for known GPUs."""
@@ -398,8 +401,14 @@ def machine_peak() -> dict:
         cores = os.cpu_count() or 1
         ghz = (mhz or 2000.0) / 1000.0
         per_cycle32 = lanes32 * fma * 2
+        # XLA's CPU backend emits 256-bit vectors (its preferred width) even where the cores have
+        # 512-bit registers, so its code can reach at most the peak of 8 float32 lanes
+        xla_lanes32 = min(lanes32, XLA_VECTOR_LANES_FLOAT32)
         info.update({"model": model, "cores": cores, "ghz": ghz, "simd_lanes_float32": lanes32,
                      "peak_gflops_float32": cores * ghz * per_cycle32, "peak_gflops_float64": cores * ghz * per_cycle32 / 2,
+                     "xla_vector_lanes_float32": xla_lanes32,
+                     "xla_vector_peak_gflops_float32": cores * ghz * xla_lanes32 * fma * 2,
+                     "xla_vector_peak_gflops_float64": cores * ghz * xla_lanes32 * fma,
                      "assumption": "2 FMA ports per core, every lane busy"})
     else:
         table = {"H100": (67e3, 34e3), "H200": (67e3, 34e3), "A100": (19.5e3, 9.7e3)}
@@ -421,9 +430,11 @@ def arithmetic_fraction(records: list, peak: dict) -> dict:
         key = f"{r['controller']}/{r['dtype']}"
         rate = per_step * r["rollout_steps_per_s"] / 1e9
         peak_g = peak.get(f"peak_gflops_{r['dtype']}")
+        xla_g = peak.get(f"xla_vector_peak_gflops_{r['dtype']}")
         if key not in out or rate > out[key]["achieved_gflops"]:
             out[key] = {"flops_per_rollout_step": per_step, "achieved_gflops": rate, "batch": r["batch"],
-                        "devices": r["devices"], "fraction_of_peak": rate / peak_g if peak_g else None}
+                        "devices": r["devices"], "fraction_of_peak": rate / peak_g if peak_g else None,
+                        "fraction_of_xla_vector_peak": rate / xla_g if xla_g else None}
     return out
 
 
@@ -606,8 +617,9 @@ def table(result: dict) -> str:
     lines.append("sweep compile times: " + ", ".join(f"{k} {v['compile_s']:.1f} s" for k, v in result["sweep_compile"].items()))
     for key, a in result["arithmetic"].items():
         frac = f"{a['fraction_of_peak']:.2%}" if a["fraction_of_peak"] else "n/a"
+        xla = f", {a['fraction_of_xla_vector_peak']:.2%} of its peak in XLA's 256-bit vectors" if a.get("fraction_of_xla_vector_peak") else ""
         lines.append(f"{key}: {a['flops_per_rollout_step']:.0f} flops/rollout-step, {a['achieved_gflops']:.2f} GFLOP/s "
-                     f"= {frac} of the machine's peak")
+                     f"= {frac} of the machine's peak{xla}")
     return "\n".join(lines)
 
 
