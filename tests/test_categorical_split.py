@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import tabjax as tj
 from tabjax import errors
 from tabjax.definitions import sweep as sweepdef
 from tabjax.model.frictions import mixture
@@ -165,3 +166,29 @@ def test_chunks_of_another_split_are_not_reused(tmp_path):
                                                          "chunk_size": chunk, "layout": None})
     with pytest.raises(errors.UsageError, match="another split.*--fresh"):
         sweep.run(plan, out, chunk=8, progress=False, split_min_rows=1)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("controller,family", [("afsmc", "stribeck"), ("pid", "lugre")])
+def test_a_restricted_rollout_is_the_mixtures_bit_for_bit_with_the_base_as_an_argument(controller, family):
+    """The whole loop, not only the force: with every parameter an argument of the program (none
+    folded in as a constant: docs/performance.md says why a sweep's split differs in the last
+    bits), the restricted program's metrics equal the mixture's bit for bit, float64, 24 rows of
+    scale. For the PID the mixture's implicit step carries the other families' states too."""
+    jax.config.update("jax_enable_x64", True)
+    settings = dataclasses.replace(tj.PAPER_SETTINGS[controller], dtype="float64")
+    if controller == "afsmc":
+        settings = dataclasses.replace(settings, control_period_s=2e-5, plant_step_s=2e-5)
+    cfg, params = tj.build("tracking_step", controller, settings, final_time_s=0.3)
+    cfg = dataclasses.replace(cfg, friction="mixture")
+    params = params._replace(friction=mixture.MixtureParams()._replace(family=mixture.family_index(family)))
+    scales = jnp.asarray(np.random.default_rng(3).uniform(0.1, 1.0, 24))
+    out = []
+    for c in (cfg, dataclasses.replace(cfg, friction_family=family)):
+        run = jax.jit(jax.vmap(lambda p, s, c=c: tj.rollout(c, p._replace(friction=p.friction._replace(scale=s))).metrics,
+                               in_axes=(None, 0)))
+        out.append({k: np.asarray(v) for k, v in run(params, scales).items()})
+    whole, only = out
+    assert np.isfinite(whole["iae"]).all()
+    for name in whole:
+        np.testing.assert_array_equal(only[name], whole[name], err_msg=name)
