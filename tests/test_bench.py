@@ -304,9 +304,11 @@ def test_quick_benchmark_writes_its_records(tmp_path):
             assert r["ratio_diffrax"] is None and r["diffrax_rollout_steps_per_s"] is None
         else:
             assert math.isclose(r["ratio_diffrax"], rate / diffrax_rate, rel_tol=1e-12), (c, d, b)
-    # memory against the horizon: one entry per tabjax configuration, measured at both quick
-    # horizons, equal (the metrics-only scan carries O(1) state)
-    configurations = {(r["controller"], r["dtype"], r["batch"], r["devices"]) for r in tabjax_records}
+    # memory against the horizon: the shorter horizon only for --quick's one configuration, whose
+    # memory is the same at both horizons (the metrics-only scan carries O(1) state)
+    short = [r for r in tabjax_records if r["steps"] != max(QUICK_STEPS)]
+    assert sorted((r["controller"], r["dtype"], r["batch"]) for r in short) == sorted(bench.QUICK["short_horizon"])
+    configurations = {(r["controller"], r["dtype"], r["batch"], r["devices"]) for r in short}
     memory = data["memory_vs_horizon"]
     assert {(m["controller"], m["dtype"], m["batch"], m["devices"]) for m in memory} == configurations
     for m in memory:

@@ -45,10 +45,12 @@ SETTINGS = {  # the sweeps' converged settings (sweeps/friction_grid.toml)
 }
 FULL = {"afsmc_batches": [1, 16, 256, 1024, 4096, 16384, 65536], "comparator_batches": [1, 1024, 16384],
         "steps": [1000, 4000], "numpy_steps": 100, "numpy_max_batch": 65536, "repeats": 3,
-        "diffrax_controllers": ["pid", "smpi", "lqr"], "one_device": True}
-# --quick: the same measurements, fewer of them, on all devices only (no one-device records)
+        "diffrax_controllers": ["pid", "smpi", "lqr"], "one_device": True, "short_horizon": None}
+# --quick: the same measurements, fewer of them, on all devices only (no one-device records), and
+# the shorter horizon only for the configuration whose memory it compares with the longer one
 QUICK = {"afsmc_batches": [1, 64, 1024], "comparator_batches": [256], "steps": [200, 800], "numpy_steps": 50,
-         "numpy_max_batch": 1024, "repeats": 1, "diffrax_controllers": ["pid"], "one_device": False}
+         "numpy_max_batch": 1024, "repeats": 1, "diffrax_controllers": ["pid"], "one_device": False,
+         "short_horizon": [("afsmc", "float32", 64)]}
 NUMPY_DTYPES = {"float32": np.float32, "float64": np.float64}
 
 
@@ -495,6 +497,8 @@ def run(quick: bool, progress: bool = True, bar: bool | None = None) -> dict:
                     for ctrl in ("pid", "smpi", "lqr"):
                         for b in cfg["comparator_batches"] if devices == all_devices else cfg["comparator_batches"][-1:]:
                             plan.append((ctrl, dtype, b, steps, devices))
+    if cfg["short_horizon"] is not None:
+        plan = [m for m in plan if m[3] == longest or m[:3] in cfg["short_horizon"]]
     # the baselines, each measured right after the first tabjax record it is compared with (this
     # VM's speed drifts over minutes): NumPy in both dtypes per (controller, batch), plain
     # vmap(scan) per (controller, dtype, batch) and diffrax per comparator and batch at the
