@@ -402,15 +402,15 @@ def machine_peak() -> dict:
         fma = 2 if "fma" in flags or "avx512f" in flags else 1
         cores = os.cpu_count() or 1
         ghz = (mhz or 2000.0) / 1000.0
-        per_cycle32 = lanes32 * fma * 2
+        peak32 = cores * ghz * lanes32 * fma * 2
         # XLA's CPU backend emits 256-bit vectors (its preferred width) even where the cores have
         # 512-bit registers, so its code can reach at most the peak of 8 float32 lanes
         xla_lanes32 = min(lanes32, XLA_VECTOR_LANES_FLOAT32)
+        xla_peak32 = peak32 * xla_lanes32 / lanes32
         info.update({"model": model, "cores": cores, "ghz": ghz, "simd_lanes_float32": lanes32,
-                     "peak_gflops_float32": cores * ghz * per_cycle32, "peak_gflops_float64": cores * ghz * per_cycle32 / 2,
+                     "peak_gflops_float32": peak32, "peak_gflops_float64": peak32 / 2,
                      "xla_vector_lanes_float32": xla_lanes32,
-                     "xla_vector_peak_gflops_float32": cores * ghz * xla_lanes32 * fma * 2,
-                     "xla_vector_peak_gflops_float64": cores * ghz * xla_lanes32 * fma,
+                     "xla_vector_peak_gflops_float32": xla_peak32, "xla_vector_peak_gflops_float64": xla_peak32 / 2,
                      "assumption": "2 FMA ports per core, every lane busy"})
     else:
         table = {"H100": (67e3, 34e3), "H200": (67e3, 34e3), "A100": (19.5e3, 9.7e3)}
