@@ -10,7 +10,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import tabjax as tj
 from tabjax import errors
 from tabjax.definitions import sweep as sweepdef
 from tabjax.model.frictions import mixture
@@ -168,27 +167,35 @@ def test_chunks_of_another_split_are_not_reused(tmp_path):
         sweep.run(plan, out, chunk=8, progress=False, split_min_rows=1)
 
 
+WITHOUT_FMA = """
+import sys
+from pathlib import Path
+from tabjax.cli import configure_process
+configure_process()
+from tabjax.definitions import sweep as sweepdef
+from tabjax.studies import sweep
+plan = sweepdef.resolve(sys.argv[1])
+sweep.run(plan, Path(sys.argv[2]), chunk=8, progress=False, split_min_rows=1)
+sweep.run(plan, Path(sys.argv[3]), chunk=8, progress=False, split=False)
+"""
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("controller,family", [("afsmc", "stribeck"), ("pid", "lugre")])
-def test_a_restricted_rollout_is_the_mixtures_bit_for_bit_with_the_base_as_an_argument(controller, family):
-    """The whole loop, not only the force: with every parameter an argument of the program (none
-    folded in as a constant: docs/performance.md says why a sweep's split differs in the last
-    bits), the restricted program's metrics equal the mixture's bit for bit, float64, 24 rows of
-    scale. For the PID the mixture's implicit step carries the other families' states too."""
-    jax.config.update("jax_enable_x64", True)
-    settings = dataclasses.replace(tj.PAPER_SETTINGS[controller], dtype="float64")
-    if controller == "afsmc":
-        settings = dataclasses.replace(settings, control_period_s=2e-5, plant_step_s=2e-5)
-    cfg, params = tj.build("tracking_step", controller, settings, final_time_s=0.3)
-    cfg = dataclasses.replace(cfg, friction="mixture")
-    params = params._replace(friction=mixture.MixtureParams()._replace(family=mixture.family_index(family)))
-    scales = jnp.asarray(np.random.default_rng(3).uniform(0.1, 1.0, 24))
-    out = []
-    for c in (cfg, dataclasses.replace(cfg, friction_family=family)):
-        run = jax.jit(jax.vmap(lambda p, s, c=c: tj.rollout(c, p._replace(friction=p.friction._replace(scale=s))).metrics,
-                               in_axes=(None, 0)))
-        out.append({k: np.asarray(v) for k, v in run(params, scales).items()})
-    whole, only = out
-    assert np.isfinite(whole["iae"]).all()
-    for name in whole:
-        np.testing.assert_array_equal(only[name], whole[name], err_msg=name)
+def test_without_fused_multiply_add_a_split_sweep_is_the_whole_byte_for_byte(tmp_path):
+    """Why split and whole differ in the last bits (docs/performance.md): XLA's CPU code fuses a
+    multiply and the add that uses it into one FMA instruction (one rounding instead of two)
+    wherever both land in one kernel, and the two programs' kernels differ. With the FMA
+    instructions out of the code generator's reach (``--xla_cpu_max_isa=AVX``, in a fresh
+    process: XLA reads its flags once), the split sweep of four families and two controllers
+    writes the whole program's metrics.csv byte for byte, float64, the base folded in as usual."""
+    import os
+    import subprocess
+    import sys
+
+    definition = write(tmp_path, FAMILIES, "families.toml")
+    env = dict(os.environ, XLA_FLAGS="--xla_cpu_max_isa=AVX")
+    done = subprocess.run([sys.executable, "-c", WITHOUT_FMA, str(definition), str(tmp_path / "split"),
+                           str(tmp_path / "whole")], env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    split, whole = (tmp_path / "split" / "metrics.csv").read_bytes(), (tmp_path / "whole" / "metrics.csv").read_bytes()
+    assert split.count(b"\n") == 49 and split == whole
