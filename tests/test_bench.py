@@ -343,8 +343,18 @@ def test_quick_benchmark_writes_its_records(tmp_path):
     assert all(_positive(p["rollout_steps_per_s"]) for p in split_programs.values())
     assert math.isclose(mix["speedup"], mix["split"]["rollout_steps_per_s"] / mix["one_program"]["rollout_steps_per_s"],
                         rel_tol=1e-12)
-    law = mix["per_law"]["all/pid"]
+    law = mix["per_law"]["pid"]
     assert law["slowest_family_rollout_steps_per_s"] == min(p["rollout_steps_per_s"] for p in split_programs.values())
+    # each family alone: a sweep of the split's rows on the plain family (not the mixture)
+    alone = {p["program"]: p for p in mix["single_family"]["programs"]}
+    assert set(alone) == {"dahl/pid", "sinusoid/pid"}
+    assert {k: p["rollouts"] for k, p in alone.items()} == {
+        f"{k.split('[')[1][:-1]}/pid": p["rollouts"] for k, p in split_programs.items()}
+    assert law["single_family_rollout_steps_per_s"] == {k.split("/")[0]: p["rollout_steps_per_s"] for k, p in alone.items()}
+    slowest = min(alone.values(), key=lambda p: p["rollout_steps_per_s"])
+    assert law["slowest_single_family"] == slowest["program"].split("/")[0]
+    assert math.isclose(law["slowest_single_family_over_split"],
+                        slowest["rollout_steps_per_s"] / law["split_rollout_steps_per_s"], rel_tol=1e-12)
     # the printed table has one row per ratio, with every engine's rate and tabjax's ratio to each
     lines = proc.stdout.splitlines()
     assert lines[0].split() == ["controller", "dtype", "batch", "tabjax", "numpy32", "numpy64", "vmap_scan",
@@ -354,6 +364,35 @@ def test_quick_benchmark_writes_its_records(tmp_path):
         cells = line.split()
         assert cells[:3] == [r["controller"], r["dtype"], str(r["batch"])], line
         assert cells[8] == f"{r['ratio']:.1f}/{r['numpy_faster_dtype'][-2:]}", line
+
+
+def test_the_single_family_plan_runs_the_split_rows_on_each_plain_family():
+    """The mixture section's "each family alone": every unit of the split monte_carlo becomes a
+    job of its plain friction family with the unit's rows of every other leaf."""
+    from tabjax.bench import mixture
+    from tabjax.definitions import sweep as sweepdef
+    from tabjax.studies import sweep
+
+    units = sweep.split_plan(sweepdef.resolve("monte_carlo", overrides=[("count", 64)]), min_rows=1)
+    alone = mixture.single_family_plan(units)
+    assert len(alone.jobs) == len(units.jobs) == 4 * 6
+    for index, (unit, job) in enumerate(zip(units.jobs, alone.jobs)):
+        family = unit.cfg.friction_family
+        assert (job.index, job.part, job.controller, job.size) == (index, family, unit.controller, unit.size)
+        assert (job.cfg.friction, job.cfg.friction_family, job.cfg.n_steps) == (family, "", unit.cfg.n_steps)
+        assert job.params.friction == getattr(unit.params.friction, family)
+        assert job.params._replace(friction=None) == unit.params._replace(friction=None)
+        leaves, theirs = dict(job.assignments), dict(unit.assignments)
+        others = {leaf for leaf in theirs if not leaf.startswith("friction.")}
+        assert others and set(leaves) - {"friction.key"} == others
+        for leaf in others:
+            np.testing.assert_array_equal(leaves[leaf], theirs[leaf])
+        if family == "random_smooth":
+            np.testing.assert_array_equal(leaves["friction.key"], theirs["friction.random_smooth.key"])
+        else:
+            assert "friction.key" not in leaves
+    assert mixture.law_of("all/pid|smpi|lqr[dahl]") == mixture.law_of("dahl/pid|smpi|lqr") == "pid|smpi|lqr"
+    assert mixture.family_of("all/afsmc[lugre]") == mixture.family_of("lugre/afsmc") == "lugre"
 
 
 def test_arithmetic_fraction_against_both_peaks():

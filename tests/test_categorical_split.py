@@ -91,7 +91,7 @@ def test_split_plan_makes_one_unit_per_family_present(tmp_path):
     # small jobs and jobs without a family axis stay whole
     assert not sweep.is_split(sweep.split_plan(sweepdef.resolve("monte_carlo", quick=True)))
     grid = sweepdef.resolve("friction_grid")
-    assert not sweep.is_split(sweep.split_plan(grid)) and sweep.rows_per_device(sweep.split_plan(grid)) == 1024
+    assert not sweep.is_split(sweep.split_plan(grid)) and sweep.rows_per_device(sweep.split_plan(grid)) == 1024 // 8
 
 
 def test_validation_refuses_rows_of_another_family(tmp_path):

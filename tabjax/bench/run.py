@@ -32,6 +32,7 @@ from tabjax import cli
 from tabjax.report import files
 from tabjax.report import progress as report_progress
 from tabjax.bench import baselines, numpy_loop
+from tabjax.bench.mixture import mixture_split
 from tabjax.definitions import sweep as sweepdef
 from tabjax.sim import batch, channel_presets
 from tabjax.sim.batch import default_block_rows
@@ -260,46 +261,6 @@ def channel_cost(quick: bool, progress: bool = True) -> list:
             if progress:
                 print(f"channel {ctrl} {name}: {r['rollout_steps_per_s']:.3g} rollout-steps/s "
                       f"({out[-1]['relative_to_off']:.2f} x off)", file=sys.stderr, flush=True)
-    return out
-
-
-def mixture_split(quick: bool, progress: bool = True) -> dict:
-    """The monte_carlo sweep (every friction family, four controllers) run both ways in this
-    run: on one program per controller that evaluates every family at every step (split=False)
-    and split into one program per family (the default), with the rate of each program; its
-    horizon is shortened (rollout-steps/s does not depend on it) and quick runs split their
-    small jobs too (below 512 rows a sweep would not)."""
-    import tempfile
-
-    from tabjax.studies import sweep
-
-    overrides = [("base.final_time_s", 0.5 if quick else 5.0)]
-    if quick:  # two families, one law: the same code at a fraction of the compile time
-        overrides += [("count", 64), ("controllers", ["pid"]), ("axis.friction.family.choice", ["sinusoid", "dahl"])]
-    plan = sweepdef.resolve("monte_carlo", overrides=overrides)
-    out = {"sweep": "monte_carlo", "final_time_s": overrides[0][1], "rollouts": plan.total}
-    with tempfile.TemporaryDirectory(prefix="tabjax-bench-") as tmp:
-        for name, kw in (("one_program", dict(split=False)), ("split", dict(split_min_rows=1 if quick else sweep.SPLIT_MIN_ROWS))):
-            info = sweep.run(plan, Path(tmp) / name, progress=False, **kw)
-            out[name] = {"rollout_steps_per_s": info["rollout_steps_per_s"], "run_time_s": info["run_time_s"],
-                         "compile_time_s": info["compile_time_s"], "programs": info["programs"]}
-            if progress:
-                print(f"monte_carlo {name}: {info['rollout_steps_per_s']:.3g} rollout-steps/s, run {info['run_time_s']:.1f} s, "
-                      f"compile {info['compile_time_s']:.1f} s", file=sys.stderr, flush=True)
-    out["speedup"] = out["split"]["rollout_steps_per_s"] / out["one_program"]["rollout_steps_per_s"]
-    out["speedup_wall"] = ((out["one_program"]["run_time_s"] + out["one_program"]["compile_time_s"])
-                           / (out["split"]["run_time_s"] + out["split"]["compile_time_s"]))
-    # per law: the split mixture's rate (all its families' rollout-steps over their run time)
-    # against its slowest family's program, and the one program's rate against that family
-    out["per_law"] = {}
-    for law in dict.fromkeys(p["program"].split("[")[0] for p in out["split"]["programs"]):
-        mine = [p for p in out["split"]["programs"] if p["program"].split("[")[0] == law and p["run_s"]]
-        steps = sum(p["rollout_steps_per_s"] * p["run_s"] for p in mine)
-        slowest = min(mine, key=lambda p: p["rollout_steps_per_s"])
-        whole = next((p["rollout_steps_per_s"] for p in out["one_program"]["programs"] if p["program"] == law), None)
-        out["per_law"][law] = {"split_rollout_steps_per_s": steps / sum(p["run_s"] for p in mine),
-                               "slowest_family": slowest["program"], "slowest_family_rollout_steps_per_s": slowest["rollout_steps_per_s"],
-                               "one_program_rollout_steps_per_s": whole}
     return out
 
 

@@ -44,7 +44,8 @@ DEVICE_ROWS = 1024   # the most rows of one device's program
 
 
 SPLIT_MIN_ROWS = 512   # a mixture job this large runs one program per friction family
-SPLIT_BLOCKS = 8       # a split plan's per-device program holds about 1/8 of its largest unit
+DEVICE_BLOCKS = 8      # the largest job spans 8 per-device programs: up to 8 devices all busy
+EFFICIENT_ROWS = 32    # fewer rows per device run several times slower per row (docs/performance.md)
 
 
 def split_plan(plan, split: bool = True, min_rows: int = SPLIT_MIN_ROWS):
@@ -98,16 +99,20 @@ def layout(plan) -> str | None:
 
 
 def rows_per_device(plan) -> int:
-    """Rows of every device's compiled program: DEVICE_ROWS, or the largest job rounded up to a
-    multiple of MIN_ROWS_PER_DEVICE if smaller. It depends on the plan only, so each rollout sits
-    at the same place of the same per-device program whatever the device count and the chunk
-    size: XLA vectorises a batch over SIMD lanes with a remainder loop, whose transcendental
-    functions round differently, so the place decides the last bit (and batches of fewer than 4
-    rows compile differently again)."""
+    """Rows of every device's compiled program: an eighth of the largest job (DEVICE_BLOCKS),
+    rounded up to a multiple of MIN_ROWS_PER_DEVICE, at least EFFICIENT_ROWS and at most
+    DEVICE_ROWS (and never more than the largest job rounded up). A job then spans several
+    calls, each giving every device a share, so that a job smaller than DEVICE_ROWS times the
+    device count still keeps every device busy (a program as large as the job would give the
+    other devices only padding). It depends on the plan only, so each rollout sits at the same
+    place of the same per-device program whatever the device count and the chunk size: XLA
+    vectorises a batch over SIMD lanes with a remainder loop, whose transcendental functions
+    round differently, so the place decides the last bit (and batches of fewer than 4 rows
+    compile differently again)."""
     largest = max(job.size for job in plan.jobs)
-    if is_split(plan):  # units of a fraction of a job: smaller programs, so that few rows are padding
-        return min(DEVICE_ROWS, MIN_ROWS_PER_DEVICE * math.ceil(largest / (MIN_ROWS_PER_DEVICE * SPLIT_BLOCKS)))
-    return min(DEVICE_ROWS, MIN_ROWS_PER_DEVICE * math.ceil(largest / MIN_ROWS_PER_DEVICE))
+    whole = MIN_ROWS_PER_DEVICE * math.ceil(largest / MIN_ROWS_PER_DEVICE)
+    block = MIN_ROWS_PER_DEVICE * math.ceil(largest / (MIN_ROWS_PER_DEVICE * DEVICE_BLOCKS))
+    return min(DEVICE_ROWS, whole, max(EFFICIENT_ROWS, block))
 
 
 def chunk_size_for(plan, requested: int) -> int:
