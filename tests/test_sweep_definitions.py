@@ -140,3 +140,46 @@ def test_cli_list_and_help():
     proc = run_cli("--help")
     for flag in ("--out", "--quick", "--set", "--chunk-size", "--dtype", "--devices", "--fresh", "--list"):
         assert flag in proc.stdout
+
+
+DIGEST = """
+import hashlib, json, sys
+import numpy as np
+from tabjax.definitions import sweep as sweepdef
+out = {}
+for name in json.loads(sys.argv[1]):
+    h = hashlib.sha256()
+    for job in sweepdef.resolve(name).jobs:
+        for leaf, values in job.assignments:
+            h.update(leaf.encode())
+            for a in (values if isinstance(values, tuple) else (values,)):
+                h.update(np.ascontiguousarray(np.asarray(a)).tobytes())
+    out[name] = h.hexdigest()
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.slow
+def test_a_sweeps_values_do_not_depend_on_numpys_vector_code():
+    """The rows of every shipped sweep (grids, log-spaced grids, seeded draws, log-uniform and
+    log-normal ones) are the same bytes when NumPy may not use its AVX-512 code: NumPy's own
+    vector exponentials and powers round some values otherwise than the C library's, so a
+    sweep run on an AVX-512 machine would draw other values than one on an AVX2 machine. (On
+    a machine without AVX-512 both runs take the same path.)"""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    names = sorted(sweepdef.shipped())
+    runs = []
+    for disabled in (None, "X86_V4 AVX512_ICL AVX512_SPR"):
+        env = {k: v for k, v in os.environ.items() if k != "NPY_DISABLE_CPU_FEATURES"}
+        if disabled:
+            env["NPY_DISABLE_CPU_FEATURES"] = disabled
+        done = subprocess.run([sys.executable, "-c", DIGEST, json.dumps(names)], env=env, capture_output=True,
+                              text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-2000:]
+        runs.append(json.loads(done.stdout.splitlines()[-1]))
+    assert set(runs[0]) == set(names) and {"friction_grid", "monte_carlo"} <= set(names)
+    assert runs[0] == runs[1]

@@ -213,6 +213,31 @@ def sample(ax: Axis, rng: np.random.Generator, n: int):
         return _sample(ax, rng, n)
 
 
+# The samplers' exponentials and powers are the C library's scalar functions, not NumPy's: on a
+# CPU with AVX-512 NumPy computes them with vector code of its own that rounds some values
+# differently, and a sweep's values must not depend on the machine (tests/test_sweep_definitions.py).
+def _or_infinite(fn, *args) -> float:
+    try:
+        return fn(*args)
+    except OverflowError:  # where NumPy's result is infinite
+        return math.inf
+
+
+def _exp(x) -> np.ndarray:
+    return np.array([_or_infinite(math.exp, v) for v in np.asarray(x, float).tolist()], float)
+
+
+def _geomspace(lo: float, hi: float, n: int) -> np.ndarray:
+    """np.geomspace(lo, hi, n) for 0 < lo, hi, computed as NumPy does (powers of 10 of evenly
+    spaced exponents, the ends exact) but with the C library's log10 and pow."""
+    out = np.array([_or_infinite(math.pow, 10.0, e) for e in np.linspace(math.log10(lo), math.log10(hi), n).tolist()], float)
+    if n > 0:
+        out[0] = lo
+    if n > 1:
+        out[-1] = hi
+    return out
+
+
 def _sample(ax: Axis, rng: np.random.Generator, n: int):
     s, a = ax.sampler, ax.args
     if ax.bundle:
@@ -228,15 +253,15 @@ def _sample(ax: Axis, rng: np.random.Generator, n: int):
     if s == "linspace":
         return np.linspace(a[0], a[1], a[2])
     if s == "logspace":
-        return np.geomspace(a[0], a[1], a[2])
+        return _geomspace(a[0], a[1], a[2])
     if s == "uniform":
         return rng.uniform(a[0], a[1], n)
     if s == "loguniform":
-        return np.exp(rng.uniform(math.log(a[0]), math.log(a[1]), n))
+        return _exp(rng.uniform(math.log(a[0]), math.log(a[1]), n))
     if s == "normal":
         return rng.normal(a[0], a[1], n)
     if s == "lognormal":
-        return a[0] * np.exp(rng.normal(0.0, a[1], n))
+        return a[0] * _exp(rng.normal(0.0, a[1], n))
     if s == "lhs":  # one stratum per draw, strata in random order (a Latin hypercube across axes)
         strata = (rng.permutation(n) + rng.uniform(0.0, 1.0, n)) / n
         return a[0] + (a[1] - a[0]) * strata
