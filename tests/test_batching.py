@@ -84,3 +84,26 @@ def test_blocked_batches_equal_one_vmap_and_do_not_recompile():
     assert not np.allclose(np.asarray(again.metrics["iae"]), np.asarray(blocked.metrics["iae"]))
     with pytest.raises(ValueError, match="block_rows"):
         tj.simulate_batch(cfg, p, {"gains.a": values}, block_rows=-1)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("controller,dtype", [("afsmc", "float32"), ("afsmc", "float64"), ("pid", "float64")])
+def test_blocks_of_rows_compute_one_vmaps_bits(controller, dtype):
+    """Blocks change where the rows run, not what they compute: 3.5 blocks of 64 rows, in a
+    sweep-built program (the base folded in), bit for bit against one vmap over every row."""
+    import dataclasses
+
+    from tabjax.sim import batch
+
+    settings = dataclasses.replace(tj.PAPER_SETTINGS[controller], dtype=dtype)
+    cfg, params = tj.build("tracking_step", controller, settings, final_time_s=0.1)
+    amplitudes = np.linspace(0.0, 4.0, 64 * 7 // 2)
+    out = []
+    for rows in (64, 0):
+        program = batch.program(cfg, ("friction.amplitude",), fixed=params, block_rows=rows)
+        out.append(jax.tree_util.tree_map(np.asarray, program((), (amplitudes,))))
+    (blocked, status), (whole, whole_status) = out
+    np.testing.assert_array_equal(status, whole_status)
+    assert np.isfinite(whole["iae"]).all()
+    for name in whole:
+        np.testing.assert_array_equal(blocked[name], whole[name], err_msg=name)
