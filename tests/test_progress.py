@@ -172,8 +172,9 @@ def test_sweep_without_progress_prints_todays_lines(tmp_path, capsys):
 def test_sweep_counts_every_call_inside_a_chunk(tmp_path, capsys):
     assert _sweep(tmp_path, "--progress", "--devices", "1", text=TWO_CALLS) == 0
     err = capsys.readouterr().err
-    assert "1024/2048 rollouts" in err and "2048/2048 rollouts" in err   # after the first of two calls
-    assert "call 2/2" in err
+    # one chunk of 2048 rows in calls of 256 (the per-device program holds an eighth of the job)
+    assert "256/2048 rollouts" in err and "2048/2048 rollouts" in err   # after the first of eight calls
+    assert "call 2/8" in err and "call 8/8" in err
 
 
 def test_an_interrupted_sweep_closes_its_bar(tmp_path, capsys, monkeypatch):
