@@ -198,3 +198,23 @@ def test_monte_carlo_quick_runs_every_family(tmp_path):
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert set(summary["by_group"]) == {"friction.family", "measurement"}
     assert any(name.startswith("cdf_") for name in info["figures"])
+
+
+def test_a_sweep_without_axes_runs_the_base_once_per_controller(tmp_path):
+    """No [[axis]]: one rollout of the base per controller (it used to crash the runner, having
+    no swept leaf to count its rows by), equal to tabjax.simulate of the same settings to a few
+    float32 ulps (the sweep folds its base into the program, simulate takes it as an argument,
+    and XLA fuses the two into different multiply-adds: docs/performance.md)."""
+    import tabjax
+    from tabjax.sim.experiments import Settings
+
+    text = TINY.split("[[axis]]")[0]
+    done = run_cli(write(tmp_path, text), "--out", tmp_path / "out", "--no-progress")
+    assert done.returncode == 0, done.stderr
+    frame = results.load(tmp_path / "out").to_pandas()
+    assert list(frame["controller"]) == ["afsmc", "pid"] and list(frame["status"]) == ["ok", "ok"]
+    cfg, params = tabjax.build("tracking_step", "afsmc", Settings(2e-5, 2e-5, dtype="float32"), final_time_s=0.4)
+    expected = tabjax.simulate(cfg, params).metrics
+    row = frame[frame["controller"] == "afsmc"].iloc[0]
+    for name in ("iae", "itae", "effort", "tv_u", "final_error_deg"):
+        assert row[name] == pytest.approx(float(expected[name]), rel=4 * 2.0**-23), name

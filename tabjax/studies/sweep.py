@@ -198,11 +198,15 @@ def _program_cfg(group):
 
 
 def _chunk_values(job, lo: int, hi: int, chunk: int):
-    """The swept leaves' values of rollouts lo..hi, padded to ``chunk`` by repeating the last."""
+    """The swept leaves' values of rollouts lo..hi, padded to ``chunk`` by repeating the last; a
+    job without swept leaves (a sweep without axes) gets one placeholder column, which the
+    program's rows then count (its per-row function sets only the leaves it has paths for)."""
     import jax
 
     idx = np.arange(lo, lo + chunk)
     idx = np.minimum(idx, hi - 1)
+    if not job.assignments:
+        return (np.zeros(chunk, np.int32),)
     return tuple(jax.tree_util.tree_map(lambda a: np.asarray(a)[idx], values) for _, values in job.assignments)
 
 
