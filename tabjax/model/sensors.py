@@ -15,8 +15,12 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
-import jax
 import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from tabjax.model import threefry
+from tabjax.model.arrays import materialize
 
 ACCEL_MODES = ("ideal", "backward_difference")
 IDEAL, BACKWARD_DIFFERENCE = 0, 1
@@ -48,11 +52,34 @@ def quantize(x, quantum):
     return jnp.where(quantum > 0, jnp.round(x / safe) * safe, x)
 
 
+def standard_normals(key, k, dtype):
+    """Two N(0, 1) draws of ``dtype`` for sample k of the stream ``key`` (a uint32 pair): the
+    bits of ``jax.random.normal(jax.random.fold_in(key, k), (2,), dtype)``, computed with the
+    unrolled hash of :mod:`tabjax.model.threefry` (JAX's own loops on the CPU over the hash's
+    rounds, and with a key per rollout that loop was most of the step) and on scalars, so that a
+    batch's arithmetic is vectors over its rows; the uniform on (-1, 1) from the mantissa bits and
+    sqrt(2) erfinv are ``jax.random.normal``'s."""
+    dtype = jnp.dtype(dtype)
+    width, mantissa = (64, 52) if dtype == jnp.float64 else (32, 23)
+    uint = jnp.uint64 if width == 64 else jnp.uint32
+    one = np.array(1.0, dtype).view(uint)
+    low = np.nextafter(np.array(-1.0, dtype), np.array(0.0, dtype))
+    words = threefry.fold_in(key, jnp.asarray(k, jnp.uint32))
+
+    def normal(index):
+        bits = threefry.random_bits(words, index, width)
+        unit = lax.bitcast_convert_type((bits >> uint(width - mantissa)) | uint(one), dtype) - np.array(1.0, dtype)
+        uniform = jnp.maximum(low, unit * (np.array(1.0, dtype) - low) + low)
+        return np.array(np.sqrt(2), dtype) * lax.erf_inv(uniform)
+
+    return materialize((normal(0), normal(1)))  # once: the step has dozens of consumers of them
+
+
 def measure(p: SensorParams, k, alpha, alpha_dot, noisy: bool):
-    """Measured (alpha [rad], alpha_dot [rad/s]) at sample k; noise from fold_in(key, k)."""
+    """Measured (alpha [rad], alpha_dot [rad/s]) at sample k; noise from
+    :func:`standard_normals` of the key and k."""
     if noisy:
-        key = jax.random.fold_in(jnp.asarray(p.key, jnp.uint32), k)
-        n_alpha, n_rate = jax.random.normal(key, (2,), dtype=jnp.result_type(alpha))
+        n_alpha, n_rate = standard_normals(p.key, k, jnp.result_type(alpha))
         alpha = alpha + p.alpha_noise_std_rad * n_alpha
         alpha_dot = alpha_dot + p.rate_noise_std_rad_s * n_rate
     return quantize(alpha, p.alpha_quantum_rad), quantize(alpha_dot, p.rate_quantum_rad_s)
