@@ -20,6 +20,26 @@ def test_eq37_piecewise_friction():
     np.testing.assert_allclose(np.asarray(force(jnp.asarray(t))), expected, atol=1e-14)
 
 
+def test_piecewise_friction_with_a_segment_table_per_rollout():
+    """Four segments whose every value differs per rollout, batched with the time: each row's
+    force is its own segment's sinusoid."""
+    model = frictions.get("piecewise_sinusoid")
+    rng = np.random.default_rng(5)
+    rows = 64
+    switches = np.sort(rng.uniform(0.0, 10.0, (rows, 3)), axis=1)
+    amp, freq, phase, offset = (rng.uniform(-2.0, 2.0, (rows, 4)) for _ in range(4))
+    t = rng.uniform(-1.0, 11.0, rows)
+    columns = lambda a: tuple(jnp.asarray(a[:, i]) for i in range(a.shape[1]))
+    p = model.params_type(switch_times_s=columns(switches), amplitude=columns(amp), frequency_rad_s=columns(freq),
+                          phase_rad=columns(phase), offset=columns(offset))
+    got = jax.jit(jax.vmap(lambda p, t: model.force(p, (), t, 0.3, 0.0)))(p, jnp.asarray(t))
+    segment = (t[:, None] >= switches).sum(axis=1)
+    r = np.arange(rows)
+    expected = amp[r, segment] * np.sin(freq[r, segment] * t + phase[r, segment]) + offset[r, segment]
+    assert set(segment) == {0, 1, 2, 3}
+    np.testing.assert_allclose(np.asarray(got), expected, rtol=0, atol=1e-14 * np.abs(expected).max())
+
+
 def test_sinusoid_friction():
     model = frictions.get("sinusoid")
     p = model.params_type(amplitude=2.0, frequency_rad_s=3.0, phase_rad=0.5, offset=-0.25)

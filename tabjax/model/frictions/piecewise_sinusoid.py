@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from tabjax.model.arrays import sin_once
+from tabjax.model.arrays import select_by_index, sin_once
 from tabjax.model.frictions import FrictionModel, no_rate, no_state
 
 
@@ -27,10 +27,21 @@ class PiecewiseSinusoidParams(NamedTuple):
     offset: tuple = (0.0, -1.0, 1.0)
 
 
+def _scalars(values) -> list:
+    """A tuple of scalars, or an array's entries along its last axis, as a list of scalars."""
+    if isinstance(values, (tuple, list)):
+        return list(values)
+    values = jnp.asarray(values)
+    return [values[..., i] for i in range(values.shape[-1])]
+
+
 def force(p: PiecewiseSinusoidParams, state, t, alpha, alpha_dot):
-    """F_f(t) [N] of the segment that contains t."""
-    segment = jnp.sum(t >= jnp.asarray(p.switch_times_s))
-    pick = lambda values: jnp.asarray(values)[segment]
+    """F_f(t) [N] of the segment that contains t. Elementwise over a batch (a sum of comparisons
+    and a chain of selects: under vmap, with a time per rollout, a sum over an axis of switch
+    times and an index into the segments' arrays are a reduction and gathers, which end XLA's
+    fusions; the values are the same)."""
+    segment = sum(jnp.asarray(t >= s).astype(jnp.int32) for s in _scalars(p.switch_times_s))
+    pick = lambda values: select_by_index(segment, _scalars(values))
     return pick(p.amplitude) * sin_once(pick(p.frequency_rad_s) * t + pick(p.phase_rad)) + pick(p.offset)
 
 
