@@ -419,3 +419,20 @@ def test_the_xla_vector_peak_is_the_machines_at_eight_float32_lanes():
     assert peak["xla_vector_lanes_float32"] == min(lanes, 8)
     assert math.isclose(peak["xla_vector_peak_gflops_float32"], peak["peak_gflops_float32"] * min(lanes, 8) / lanes)
     assert math.isclose(peak["xla_vector_peak_gflops_float64"], peak["xla_vector_peak_gflops_float32"] / 2)
+
+
+def test_a_gpus_records_go_beside_the_cpus_not_over_them(monkeypatch, tmp_path):
+    """Without --out the bench writes results/bench on the CPU and results/bench-gpu on a GPU
+    (the records name the card: machine.device_kind), so a GPU run never replaces the CPU's."""
+    assert bench.default_out("cpu") == bench.DEFAULT_OUT
+    assert str(bench.default_out("gpu")).replace("\\", "/") == "results/bench-gpu"
+    assert "results/bench-gpu on a GPU" in run_command("bench", "--help").stdout
+    import jax
+
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(bench, "run", lambda quick, bar=None: {"wall_s": 0.0, "records": []})
+    monkeypatch.setattr(bench, "table", lambda result: "")
+    bench.main([])
+    assert (tmp_path / "results" / "bench-gpu" / "bench.json").exists()
+    assert not (tmp_path / "results" / "bench").exists()

@@ -38,6 +38,13 @@ from tabjax.sim import batch, channel_presets
 from tabjax.sim.batch import default_block_rows
 
 DEFAULT_OUT = Path("results") / "bench"
+
+
+def default_out(platform_name: str) -> Path:
+    """Where the records go without --out: results/bench on the CPU, results/bench-<platform>
+    (results/bench-gpu) elsewhere, so that a GPU's run never replaces the CPU's; the card is
+    named in the records' ``machine.device_kind``."""
+    return DEFAULT_OUT if platform_name == "cpu" else DEFAULT_OUT.with_name(f"bench-{platform_name}")
 SETTINGS = {  # the sweeps' converged settings (sweeps/friction_grid.toml)
     "afsmc": dict(control_period_s=2e-5, plant_step_s=2e-5),
     "pid": dict(control_period_s=2e-4, plant_step_s=2e-4, startup_steps=400, startup_growth=1.01),
@@ -591,7 +598,7 @@ def table(result: dict) -> str:
 def main(argv=None):
     """Entry point of ``python -m tabjax.bench``."""
     parser = argparse.ArgumentParser(prog=cli.prog("bench"), description=__doc__.splitlines()[0])
-    cli.add_common(parser, str(DEFAULT_OUT))
+    cli.add_common(parser, f"{DEFAULT_OUT} on the CPU, {default_out('gpu')} on a GPU")
     cli.add_progress(parser)
     parser.add_argument("--profile", action="store_true",
                         help="only trace the AFSMC's batched loop (4096 rollouts, float32) and write profile.json and "
@@ -605,7 +612,12 @@ def main(argv=None):
     if args.out is not None and (not args.out or "\0" in args.out):
         raise cli.UsageError(f"--out: must be a directory path, got {args.out!r}")
     quick = args.quick or cli.quick_from_env()
-    out_dir = Path(args.out or DEFAULT_OUT)
+    if args.out is None:
+        import jax
+
+        out_dir = default_out(jax.default_backend())
+    else:
+        out_dir = Path(args.out)
     files.check_writable(out_dir)
     if args.profile:
         from tabjax.bench import profile
