@@ -51,8 +51,9 @@ def _hash_rows(axis_size, in_batched, k1, k2, x1, x2):
 def hash_2x32(k1, k2, x1, x2):
     """The Threefry-2x32 hash of the counter words (x1, x2) under the key (k1, k2): two uint32
     words, elementwise over the arguments' broadcast shape. Under ``vmap`` with any argument
-    batched, the unrolled rounds; otherwise JAX's own (LLVM's vectoriser takes exponential time
-    over the unrolled rounds when every lane holds the same words)."""
+    batched, the unrolled rounds; otherwise JAX's own (with every lane holding the same words,
+    LLVM's loop vectoriser ran for more than ten minutes over the unrolled rounds inside a
+    rollout, in ``llvm::vputils::isUniformAcrossVFsAndUFs``)."""
     args = jnp.broadcast_arrays(*(jnp.asarray(a, jnp.uint32) for a in (k1, k2, x1, x2)))
     return _hash(*args)
 
