@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 
@@ -146,11 +145,17 @@ def test_signals_leave_a_state_a_rerun_completes(tmp_path, reference, signum, co
     proc = subprocess.Popen([sys.executable, "-m", "tabjax.sweep", str(path), "--out", str(out)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     state = out / run_state.STATE_DIR
-    deadline = time.time() + 300
-    while time.time() < deadline and not list(state.glob("job*_chunk*.npz")):
-        time.sleep(0.02)
+    seen = []
+    # signalled on the first chunk's line, printed once its file is written, with five to go (with
+    # a poll of the state directory instead, one CI run's signal had no effect: the run finished
+    # its six chunks of 0.2 s and exited 0)
+    for line in proc.stderr:
+        seen.append(line)
+        if line.startswith("[1/"):
+            break
     proc.send_signal(signum)
     _, err = proc.communicate(timeout=300)
+    err = "".join(seen) + err
     assert proc.returncode == code, err
     assert "rerun the same command to resume" in err
     assert not (out / "metrics.csv").exists() and not (out / ".lock").exists() and not list(out.glob(".staging-*"))
