@@ -45,6 +45,8 @@ def default_out(platform_name: str) -> Path:
     (results/bench-gpu) elsewhere, so that a GPU's run never replaces the CPU's; the card is
     named in the records' ``machine.device_kind``."""
     return DEFAULT_OUT if platform_name == "cpu" else DEFAULT_OUT.with_name(f"bench-{platform_name}")
+
+
 SETTINGS = {  # the sweeps' converged settings (sweeps/friction_grid.toml)
     "afsmc": dict(control_period_s=2e-5, plant_step_s=2e-5),
     "pid": dict(control_period_s=2e-4, plant_step_s=2e-4, startup_steps=400, startup_growth=1.01),

@@ -36,10 +36,10 @@ def _scalars(values) -> list:
 
 
 def force(p: PiecewiseSinusoidParams, state, t, alpha, alpha_dot):
-    """F_f(t) [N] of the segment that contains t. Elementwise over a batch (a sum of comparisons
-    and a chain of selects: under vmap, with a time per rollout, a sum over an axis of switch
-    times and an index into the segments' arrays are a reduction and gathers, which end XLA's
-    fusions; the values are the same)."""
+    """F_f(t) [N] of the segment that contains t, elementwise: a sum of comparisons and a chain of
+    selects (a sum over an axis of switch times and an index into the segments' arrays are a
+    reduction and gathers, each ending XLA's fusions, so each a kernel of its own in the step;
+    the values are the same)."""
     segment = sum(jnp.asarray(t >= s).astype(jnp.int32) for s in _scalars(p.switch_times_s))
     pick = lambda values: select_by_index(segment, _scalars(values))
     return pick(p.amplitude) * sin_once(pick(p.frequency_rad_s) * t + pick(p.phase_rad)) + pick(p.offset)
