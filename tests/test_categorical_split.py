@@ -187,13 +187,15 @@ def test_without_fused_multiply_add_a_split_sweep_is_the_whole_byte_for_byte(tmp
     wherever both land in one kernel, and the two programs' kernels differ. With the FMA
     instructions out of the code generator's reach (``--xla_cpu_max_isa=AVX``, in a fresh
     process: XLA reads its flags once), the split sweep of four families and two controllers
-    writes the whole program's metrics.csv byte for byte, float64, the base folded in as usual."""
+    writes the whole program's metrics.csv byte for byte, float64, the base folded in as usual.
+    On one host device: the claim is about the two programs' kernels, not the device count (the
+    device invariance is tested above), and each program then compiles once, not once per device."""
     import os
     import subprocess
     import sys
 
     definition = write(tmp_path, FAMILIES, "families.toml")
-    env = dict(os.environ, XLA_FLAGS="--xla_cpu_max_isa=AVX")
+    env = dict(os.environ, XLA_FLAGS="--xla_cpu_max_isa=AVX --xla_force_host_platform_device_count=1")
     done = subprocess.run([sys.executable, "-c", WITHOUT_FMA, str(definition), str(tmp_path / "split"),
                            str(tmp_path / "whole")], env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]

@@ -78,14 +78,20 @@ def test_console_script_is_the_cli_main():
 @pytest.mark.parametrize("command,named", [("sweep", True), ("tune", True), ("worst", True), ("paper", False),
                                            ("margins", False), ("bench", False)])
 @pytest.mark.slow
-def test_every_command_has_the_shared_flags(command, named):
-    via_script = _tabjax(command, "--help")
+def test_every_command_has_the_shared_flags(command, named, monkeypatch):
+    """``python -m tabjax.<command>`` in a fresh interpreter (its ``__main__`` block is the point)
+    against ``tabjax.cli.main``, the console script's function (test_console_script_is_the_cli_main
+    starts that one as a process), here in this process: the help texts must be the same bytes."""
+    from cli_helpers import run_console_script
+
+    monkeypatch.setenv("COLUMNS", "100")  # argparse wraps the help to the terminal's width
     via_module = subprocess.run([sys.executable, "-m", f"tabjax.{command}", "--help"], capture_output=True, text=True,
                                 cwd=ROOT, timeout=300)
+    via_script = run_console_script(command, "--help")
     assert via_script.returncode == via_module.returncode == 0
     assert via_script.stdout == via_module.stdout  # the same parser, the same flags
     for flag in ("--out", "--quick") + (("--list",) if named else ()):
         assert flag in via_script.stdout, (command, flag)
     if named:
-        listed = _tabjax(command, "--list")
+        listed = run_console_script(command, "--list")
         assert listed.returncode == 0 and listed.stdout.strip()

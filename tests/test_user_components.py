@@ -3,7 +3,9 @@
 Each test writes the user's files into a temporary directory that is not on tabjax's path and
 names them the three ways a user can: by file reference in a definition (relative to the
 definition file), as objects in Python, and as an installed plugin (a distribution's entry
-points). The commands run as users run them, in a subprocess from another working directory.
+points). The sweep, the bad references and the plugin run as users run them, in a subprocess
+from another working directory; tune, worst and margins on the user's law run in this process
+(``cli_helpers.run_command``, from the user's directory), on the same loading code.
 """
 import csv
 import json
@@ -17,6 +19,7 @@ import numpy as np
 import pytest
 
 import tabjax
+from cli_helpers import run_command
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -279,7 +282,7 @@ def test_tune_worst_and_margins_run_a_users_controller(user_dir):
         learning_rate = 0.1
         """))
     out = user_dir / "out_tune"
-    proc = _run("tune", user_dir / "tune_mine.toml", "--out", out, cwd=user_dir)
+    proc = run_command("tune", user_dir / "tune_mine.toml", "--out", out, cwd=user_dir)
     assert proc.returncode == 0, proc.stderr
     gains = json.loads((out / "gains.json").read_text())
     assert gains["controller"] == "pd_tde"
@@ -302,7 +305,7 @@ def test_tune_worst_and_margins_run_a_users_controller(user_dir):
         uniform = [0.7, 1.3]
         """))
     out = user_dir / "out_worst"
-    proc = _run("worst", user_dir / "worst_mine.toml", "--out", out, "--quick", cwd=user_dir)
+    proc = run_command("worst", user_dir / "worst_mine.toml", "--out", out, "--quick", cwd=user_dir)
     assert proc.returncode == 0, proc.stderr
     report = json.loads((out / "worst.json").read_text()) if (out / "worst.json").exists() else None
     listing = sorted(p.name for p in out.iterdir())
@@ -325,7 +328,7 @@ def test_tune_worst_and_margins_run_a_users_controller(user_dir):
         rounds = 1
         """))
     out = user_dir / "out_margins"
-    proc = _run("margins", "--definition", user_dir / "margins_mine.toml", "--out", out, "--quick", cwd=user_dir)
+    proc = run_command("margins", "--definition", user_dir / "margins_mine.toml", "--out", out, "--quick", cwd=user_dir)
     assert proc.returncode == 0, proc.stderr
     margins = json.loads((out / "margins.json").read_text())
     assert "pd_tde" in json.dumps(margins)
