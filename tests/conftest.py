@@ -5,6 +5,9 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
 
+# TABJAX_SUITE_PROFILE=DIR: where the time goes, per test and per compilation (tests/suite_profile.py)
+pytest_plugins = ["suite_profile"] if os.environ.get("TABJAX_SUITE_PROFILE") else []
+
 import tempfile  # noqa: E402
 
 # one persistent compilation cache for the suite's processes (both xdist workers and the command
