@@ -4,7 +4,8 @@
     python tests/suite_profile.py /tmp/profile              # the summary
 
 Per test: its wall time and JAX's compile events (``jax.monitoring``: tracing, lowering, XLA's
-backend compiling, the persistent cache's hits). Per compilation, when JAX still has the
+backend compiling, the persistent cache's hits). Per program built (compiled, or loaded from
+the persistent cache), when JAX still has the
 function it wraps (``jax._src.compiler.compile_or_get_cached``, a private name of jax 0.10:
 without it only the events are recorded): the module's name, its time, its device, a hash of
 its text and a hash of its text with every number replaced (shapes, step counts, constants
@@ -111,7 +112,8 @@ def summary(directory: str) -> str:
                 same_device += c["s"] * (c["device"] == seen["device"])
             by_structure[(c["structure"], c["device"])].setdefault(c["text"], c["s"])
         shared = sum(sum(sorted(texts.values())[:-1]) for texts in by_structure.values())
-        lines += [f"compilations: {len(compilations)}, {sum(c['s'] for c in compilations):.0f} s; "
+        lines += [f"programs built (compiled, or loaded from the cache): {len(compilations)}, "
+                  f"{sum(c['s'] for c in compilations):.0f} s; "
                   f"{len(first)} distinct programs, {len({c['structure'] for c in compilations})} structures",
                   f"  the same program again: on another device {other_device:.0f} s, on the same device "
                   f"{same_device:.0f} s",
