@@ -5,12 +5,12 @@
 
 Per test: its wall time and JAX's compile events (``jax.monitoring``: tracing, lowering, XLA's
 backend compiling, the persistent cache's hits). Per program built (compiled, or loaded from
-the persistent cache), when JAX still has the
-function it wraps (``jax._src.compiler.compile_or_get_cached``, a private name of jax 0.10:
-without it only the events are recorded): the module's name, its time, its device, a hash of
-its text and a hash of its text with every number replaced (shapes, step counts, constants
-folded into the program), which says how many compilations were the same program on another
-device, and how many structures they were. The commands' own subprocesses are not profiled.
+the persistent cache), where JAX still has the function this wraps
+(``jax._src.compiler.compile_or_get_cached``, a private name of jax 0.10; without it only the
+events are recorded): the module's name, its time, its device, a hash of its text and a hash
+of its text with every number replaced (shapes, step counts, constants folded into the
+program), which say how many builds were the same program on another device, and how many
+structures they were. The commands' own subprocesses are not profiled.
 """
 import collections
 import hashlib
