@@ -14,6 +14,7 @@ nav:
   - Model and open choices: model.md
   - The input channel: channel.md
   - Your own controller, friction, stage: extending.md
+  - "Recipe: my robot's rate": recipe_my_robot.md
   - Comparators from the literature: comparators.md
   - Sweep definition files: sweeps.md
   - Analysing results (pandas, xarray, Parquet): results.md
