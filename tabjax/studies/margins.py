@@ -593,7 +593,7 @@ def main(argv=None):
                         help=f"baseline for --check and --write-baseline (default {BASELINE}, or {BASELINE_QUICK} with --quick)")
     parser.add_argument("--write-baseline", action="store_true", help="write the baseline from this run")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a key of the definition, e.g. set.afsmc.gains.boundary_layer=0.02")
+                        help="override a key of the definition, e.g. base.set.afsmc.gains.boundary_layer=0.02")
 
     def usage_error(message):  # one line, like every other bad input (argparse would add its usage)
         raise cli.UsageError(f"{message} (see {cli.prog('margins')} --help)")
