@@ -24,6 +24,12 @@ nav:
       - Worst case and sensitivities: worst.md
       - Stability margins: margins.md
       - Equal comparison: compare.md
+  - Notebooks:
+      - Paper reproduction: notebooks/01_paper_reproduction.ipynb
+      - Robustness sweeps: notebooks/02_robustness_sweeps.ipynb
+      - Gain tuning: notebooks/03_gain_tuning.ipynb
+      - Margins: notebooks/04_margins.ipynb
+      - Your own controller: notebooks/05_your_own_controller.ipynb
   - Performance: performance.md
   - Testing: testing.md
   - API reference: api.md
@@ -47,6 +53,16 @@ markdown_extensions:
 
 plugins:
   - search
+  # the notebooks (docs/notebooks links to notebooks/, committed without outputs) are executed at
+  # every build, with their figures; TABJAX_QUICK=1 in the environment runs them small.
+  # allow_errors: false fails the build on a cell's error; cache: false, since the cache's key is
+  # the notebook's text and not the tabjax code it runs
+  - mkdocs-jupyter:
+      include: ["*.ipynb"]
+      execute: true
+      allow_errors: false
+      cache: false
+      include_source: false
   - mkdocstrings:
       default_handler: python
       handlers:

@@ -1,9 +1,13 @@
-"""The documentation: the MkDocs site builds in strict mode, the README keeps its front-door
-shape (length, the two set-up commands first), and every relative link in README.md and docs/
-points to a file that exists."""
+"""The documentation: the MkDocs site builds in strict mode, with the five notebooks executed in it
+(their figures in their pages, no error output, nothing written under results/ or notebooks/),
+the README keeps its front-door shape (length, the two set-up commands first), and every relative
+link in README.md and docs/ points to a file that exists."""
+import json
+import os
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -20,13 +24,58 @@ FENCE = re.compile(r"^(```|~~~).*?^\1\s*$", re.MULTILINE | re.DOTALL)
 CODE_SPAN = re.compile(r"(`+)(?:(?!\1).)+?\1", re.DOTALL)
 
 
+NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
+# a figure in a page built by mkdocs-jupyter: nbconvert embeds each image output as base64 PNG
+FIGURE = re.compile(r'<img[^>]+src="data:image/png;base64,')
+# an error output: IPython's traceback, whose first line is a rule of dashes in red
+ERROR_OUTPUT = re.compile(r"Traceback \(most recent call last\)|ansi-red-fg\">-{20,}")
+
+
+def _snapshot(directory: Path) -> dict:
+    """Every file under directory -> (size, mtime in ns)."""
+    return {str(p.relative_to(directory)): (p.stat().st_size, p.stat().st_mtime_ns)
+            for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory):
+    """The site built once with --strict, the notebooks executed in it (mkdocs-jupyter) in their
+    quick mode: the suite's one execution of the notebooks."""
+    tmp = tmp_path_factory.mktemp("docs")
+    before = {d: _snapshot(ROOT / d) for d in ("results", "notebooks")}
+    # the kernels inherit this environment: the quick mode, temporary files under tmp
+    env = {**os.environ, "TABJAX_QUICK": "1", "TMPDIR": str(tmp), "TABJAX_PROGRESS": "0",
+           "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    start = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp / "site")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=1200, env=env)
+    print(f"mkdocs build --strict with the notebooks executed: {time.perf_counter() - start:.1f} s")
+    return proc, tmp / "site", before
+
+
 @pytest.mark.slow
-def test_mkdocs_build_strict(tmp_path):
-    proc = subprocess.run(
-        [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path / "site")],
-        cwd=ROOT, capture_output=True, text=True, timeout=600,
-    )
-    assert proc.returncode == 0, f"mkdocs build --strict failed:\n{proc.stdout}\n{proc.stderr}"
+def test_mkdocs_build_strict(site):
+    proc, _, before = site
+    assert proc.returncode == 0, f"mkdocs build --strict failed:\n{proc.stdout[-6000:]}\n{proc.stderr[-6000:]}"
+    for directory, files in before.items():
+        assert _snapshot(ROOT / directory) == files, f"building the site (executing the notebooks) changed files under {directory}/"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("notebook", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_notebook_page_is_executed_with_its_figures(site, notebook):
+    """Each notebook's page holds its outputs: at least one figure per cell that shows one, and no
+    error output (the build also stops on a cell's error: allow_errors is false)."""
+    proc, out, _ = site
+    assert proc.returncode == 0, "the site did not build (test_mkdocs_build_strict says why)"
+    page = out / "notebooks" / notebook.stem / "index.html"
+    assert page.is_file(), f"no page for {notebook.name} in the site (mkdocs.yml's nav)"
+    html = page.read_text(encoding="utf-8")
+    cells = json.loads(notebook.read_text())["cells"]
+    shows = sum(1 for c in cells if c["cell_type"] == "code" and "plt.show()" in "".join(c["source"]))
+    figures = len(FIGURE.findall(html))
+    assert shows and figures >= shows, f"{notebook.name}: {figures} figures in its page, {shows} cells show one"
+    assert not ERROR_OUTPUT.search(html), f"{notebook.name}: its page has an error output"
 
 
 def test_readme_is_a_front_door():
