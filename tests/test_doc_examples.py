@@ -139,9 +139,9 @@ def _run_page(page, tmp_path, monkeypatch):
     print(f"{page.name}: {ran} examples run; skipped: {skipped}")
 
 
-# pages whose blocks take a while (commands that compile and run); the others run in the fast tier
-SLOW = {"README.md", "index.md", "recipe_my_robot.md", "sweeps.md", "results.md",
-        "tune.md", "worst.md", "margins.md", "compare.md", "performance.md", "testing.md"}
+# pages whose blocks compile and run rollouts (README's and the index's simulate and batch, the
+# recipe's sweep and margins); the others (builds, --list, loading committed results) are fast
+SLOW = {"README.md", "index.md", "recipe_my_robot.md"}
 
 
 @pytest.mark.parametrize("page", [pytest.param(p, id=p.relative_to(ROOT).as_posix(),
