@@ -213,17 +213,77 @@ def _check(*sets):
     return run_command("margins", *args)
 
 
+def test_check_reruns_the_committed_points_of_a_comparator():
+    # the committed baseline's points (its margin and first failure) of LQR's friction and gain
+    # margins: one program, one batch of 2 x 2 x 2 rollouts
+    proc = _check('controllers=["lqr"]', 'margins=["friction_scale", "gain_scale_lower"]')
+    assert proc.returncode == 0, proc.stderr
+    assert "margin check passed: 2 margins at their committed points" in proc.stdout and "in 1 batches" in proc.stdout
+
+
 @pytest.mark.slow
 def test_check_passes_on_the_shipped_controller_and_fails_on_a_weakened_one():
     only = ['controllers=["afsmc"]', 'margins=["control_period_s", "gain_scale_upper"]']
     shipped = _check(*only)
     assert shipped.returncode == 0, shipped.stderr
-    assert "margin check passed" in shipped.stdout
-    # a thinner boundary layer: the in-layer gain a + b / Delta grows from 25 to 105, so the sampled
-    # sliding loop tolerates a 4x shorter period
-    weakened = _check(only[0], 'margins=["control_period_s"]', "base.set.afsmc.gains.boundary_layer=0.02")
+    assert "margin check passed" in shipped.stdout and "grew" not in shipped.stdout
+    # a thinner boundary layer: the in-layer gain a + b / Delta grows from 25 to 105; the sine's
+    # final error then exceeds its bound at the committed gain margin 1.68 and at every point down
+    # to the floor 0.9 x 1.68, so the check fails naming the law, the margin, the point and the metric
+    thin = "base.set.afsmc.gains.boundary_layer=0.02"
+    weakened = _check(only[0], 'margins=["gain_scale_upper"]', thin)
     assert weakened.returncode == 1
-    assert "margin check failed: afsmc control_period_s" in weakened.stderr and "below the floor" in weakened.stderr
+    line = weakened.stderr.strip().splitlines()[-1]
+    assert line.startswith("margin check failed: afsmc gain_scale_upper: fails at the committed margin 1.681 ratio, "
+                           "decided by final_error_deg "), line
+    assert "floor 1.513 ratio" in line and "shrank by more than 10%" in line
+    # on the period axis, not monotone, the same law fails at the committed margin but passes
+    # within the tolerance below it: a note, not a failure (--check --full's search, probing from
+    # the weakened law's much earlier first failure, reports a margin below the floor)
+    period = _check(only[0], 'margins=["control_period_s"]', thin)
+    assert period.returncode == 0 and "within the 10% tolerance" in period.stdout, period.stdout + period.stderr
+
+
+def _tiny_plan():
+    """SMPI's lag margin on a 0.5 s step, valid rollouts only; a grid of 2 points in one round."""
+    return margins.resolve(overrides=[
+        ("controllers", ["smpi"]), ("experiments", ["tracking_step"]), ("margins", list(LAG)),
+        ("base.final_time_s", 0.5), ("search.points", 2), ("search.rounds", 1), ("search.probe_span", 1.0),
+        ("limits.actuator_time_constant_s", 3e-3)])
+
+
+def test_check_points_pass_fail_and_grow_against_the_search():
+    plan = _tiny_plan()
+    r = margins.empirical(plan, progress=False)["smpi"][LAG[0]]
+    assert r["margin"] is not None and r["first_fail"] is not None, r
+    baseline = margins.baseline_from({"empirical": {"smpi": {LAG[0]: r}}}, 0.1)
+    assert baseline["points"]["smpi"][LAG[0]] == {"margin": r["margin"], "first_fail": r["first_fail"]}
+    found = margins.check_points(plan, baseline, progress=False)
+    assert (found["failures"], found["notes"], found["checked"], found["batches"]) == ([], [], 1, 1)
+    # a baseline that claims the first failure as its margin: it fails there and at every point
+    # down to the floor (the failing side of the bracket), so the margin shrank by more than 10 %
+    f = r["first_fail"]
+    claimed = {**baseline, "points": {"smpi": {LAG[0]: {"margin": f, "first_fail": 1.2 * f}}}}
+    out = margins.check_points(plan, claimed, progress=False)
+    assert len(out["failures"]) == 1 and out["batches"] == 2, out
+    line = out["failures"][0]
+    assert line.startswith(f"smpi {LAG[0]}: fails at the committed margin {f:.4g} s, decided by status ")
+    assert f"floor {0.9 * f:.4g} s" in line
+    # a baseline whose first failure is the margin found: it passes there, the margin grew (a note)
+    grown = {**baseline, "points": {"smpi": {LAG[0]: {"margin": r["margin"] / 2, "first_fail": r["margin"]}}}}
+    out = margins.check_points(plan, grown, progress=False)
+    assert out["failures"] == [] and len(out["notes"]) == 1 and "margin grew: regenerate the baseline" in out["notes"][0]
+
+
+def test_band_reaches_the_floor_or_ceiling():
+    by = margins.BY_NAME
+    band = margins._band(by["control_period_s"], 1e-4, 0.1, 4)
+    assert band[0] == pytest.approx(0.9e-4) and band[-1] < 1e-4 and len(band) == 4
+    band = margins._band(by["force_limit_N"], 1.0, 0.1, 4)  # a lower margin: up to the ceiling
+    assert band[0] == pytest.approx(1.1) and band[-1] > 1.0
+    band = margins._band(by["delay_s"], 10 * 2e-5, 0.25, 4, 2e-5)  # every sample down to 7.5 -> 8
+    assert list(band) == [8.0, 9.0]
+    assert len(margins._band(by["delay_s"], 0.0, 0.1, 4, 2e-5)) == 0
 
 
 @pytest.mark.slow
@@ -291,3 +351,96 @@ def test_lyapunov_diagnostics_against_the_recorded_trajectory():
     assert dl["max_tde_error_after_N"] == pytest.approx(expected, rel=1e-6)
     assert d["max_tde_error_after_N"] < 1e-12  # the true mass: nothing but rounding
     assert dl["sufficient_condition_slack_N"] < d["sufficient_condition_slack_N"]
+
+
+# ----------------------------------------------------------------------------- fixed leaves
+
+LAG = ("actuator_time_constant_s",)
+FORCE_PATH_NEUTRAL = {"channel.sheath.wrap_rad": 0.0, "channel.transmission.half_width_N": 0.0}
+
+
+def _lag_plan(*fixed):
+    """SMPI's lag margin on a 0.5 s step (stability-only: valid rollouts), a coarse search."""
+    return margins.resolve(overrides=[
+        ("controllers", ["smpi"]), ("experiments", ["tracking_step"]), ("margins", list(LAG)),
+        ("base.final_time_s", 0.5), ("search.points", 6), ("search.rounds", 2), ("search.probe_span", 1.0),
+        *fixed])
+
+
+def _direct(tau_s, delay_steps):
+    """One rollout by the public API, built here: SMPI at its paper settings with the plant step
+    of [channel.smpi], the force path on with a straight sheath and no play, the lag tau_s and
+    delay_steps samples of delay."""
+    import dataclasses
+
+    settings = dataclasses.replace(tj.PAPER_SETTINGS["smpi"], plant_step_s=1e-5)
+    cfg, p = tj.build("tracking_step", "smpi", settings, final_time_s=0.5, channel=("actuator", "capstan", "play"))
+    cfg = dataclasses.replace(cfg, max_delay_steps=delay_steps)
+    for leaf, value in {**FORCE_PATH_NEUTRAL, "channel.actuator.time_constant_s": tau_s,
+                        "actuator.delay_steps": delay_steps}.items():
+        p = tj.set_leaf(p, leaf, value)
+    return int(tj.simulate(cfg, p).status)
+
+
+@pytest.mark.slow
+def test_lag_margin_given_a_fixed_delay_against_direct_rollouts():
+    plain = margins.empirical(_lag_plan(), progress=False)["smpi"][LAG[0]]
+    delayed = margins.empirical(_lag_plan(("base.set", {"actuator.delay_steps": 1})), progress=False)["smpi"][LAG[0]]
+    assert plain["margin"] is not None and delayed["margin"] is not None and delayed["first_fail"] is not None
+    assert delayed["margin"] < plain["margin"]  # one sample of delay costs lag margin
+    # the reported margin, confirmed by rollouts that do not go through the search: valid at the
+    # margin, invalid at the first failure beyond it and at the margin without the delay
+    assert _direct(delayed["margin"], 1) == 0
+    assert _direct(delayed["first_fail"], 1) != 0
+    assert _direct(plain["margin"], 1) != 0 and _direct(plain["margin"], 0) == 0
+
+
+def test_fixed_leaves_reach_every_margin_and_a_swept_one_is_not_searched():
+    plan = _lag_plan(("margins", list(LAG) + ["delay_s", "mass_ratio_upper"]),
+                     ("base.set", {"actuator.delay_steps": 2, "channel.actuator.force_limit_N": 50.0,
+                                   "channel.sensing.latency_samples": 3}))
+    by = margins.BY_NAME
+    # a margin with no stages of its own runs those of the fixed leaves, with the lines they need
+    cfg, p, rows = margins._prepare(plan, "smpi", by["mass_ratio_upper"], np.array([1.0, 2.0]))
+    assert cfg.channel == ("actuator", "sensing") and (cfg.max_delay_steps, cfg.max_latency_steps) == (2, 3)
+    assert float(p.channel.actuator.force_limit_N) == 50.0 and float(p.channel.actuator.time_constant_s) == 0.0
+    assert set(rows["actuator.delay_steps"]) == {2}
+    # a channel margin keeps the fixed channel leaves (the neutral values fill the others)
+    cfg, p, rows = margins._prepare(plan, "smpi", by["actuator_time_constant_s"], np.array([1e-3, 2e-3]))
+    assert cfg.channel == ("actuator", "capstan", "play", "sensing") and cfg.max_delay_steps == 2
+    assert "channel.actuator.force_limit_N" not in rows and float(p.channel.actuator.force_limit_N) == 50.0
+    assert list(rows["channel.sheath.wrap_rad"]) == [0.0, 0.0] and int(p.channel.sensing.latency_samples) == 3
+    assert list(rows["channel.actuator.time_constant_s"]) == [1e-3, 2e-3]
+    # the delay margin sweeps the fixed leaf: not searched, and the note says why
+    plan = _lag_plan(("margins", ["delay_s"]), ("base.set", {"actuator.delay_steps": 2}),
+                     ("sampled.smpi", {"control_period_s": 2e-5}))
+    r = margins.empirical(plan, progress=False)["smpi"]["delay_s"]
+    assert r["margin"] is None and "actuator.delay_steps" in r["not_applicable"]
+
+
+def test_fixed_leaves_under_the_experiment_rows_apply():
+    plan = margins.resolve(overrides=[("controllers", ["lqr"]), ("experiments", ["tracking_step", "tracking_sine"]),
+                                      ("base.set", {"gains.linearization_angle_rad": 0.2})])
+    _, _, rows = margins._prepare(plan, "lqr", margins.BY_NAME["mass_ratio_upper"], np.array([1.0]))
+    assert list(rows["gains.linearization_angle_rad"]) == [0.2, 0.2]
+
+
+def test_the_help_example_of_set_resolves():
+    import re
+
+    from tabjax.definitions import reading
+
+    text = " ".join(run_command("margins", "--help").stdout.split())
+    example = re.search(r"override a key of the definition, e\.g\. (\S+)", text).group(1)
+    assert example.startswith("base.set.")
+    plan = margins.resolve(overrides=reading.parse_set([example]))
+    leaf, value = example.removeprefix("base.set.afsmc.").split("=")
+    assert plan.fixed["afsmc"][leaf] == float(value)
+
+
+def test_check_options_refused_in_one_line():
+    for args, match in ((["--full"], "--full: only with --check"),
+                        (["--check", "--full", "--quick"], "--quick: the baseline holds the full search"),
+                        (["--check", "--out", "x"], "--check reruns the baseline's points and writes nothing")):
+        proc = run_command("margins", *args)
+        assert proc.returncode == 2 and match in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr

@@ -12,7 +12,7 @@ from pathlib import Path
 from tabjax.definitions import reading, schema
 from tabjax.definitions.schema import check_keys, choice
 from tabjax.errors import DefinitionError
-from tabjax.model import controllers
+from tabjax.model import channel as channel_models, controllers
 from tabjax.sim import experiments
 
 DEFINITION = reading.DEFINITIONS_DIR / "margins.toml"
@@ -73,13 +73,37 @@ CHANNEL_NEUTRAL = {"channel.actuator.time_constant_s": 0.0, "channel.actuator.fo
                    "channel.sensing.period_samples": 1, "channel.sensing.latency_samples": 0}
 BY_NAME = {m.name: m for m in MARGINS}
 
+
+def fixed_stages(fixed: dict) -> tuple:
+    """The stages of CHANNEL whose leaves ``fixed`` ([base.set]) sets: every margin runs them on,
+    so that a fixed channel leaf changes every margin (a margin with no channel stages of its own
+    runs only these; a channel margin, its own and these)."""
+    kinds = {leaf.split(".")[1] for leaf in fixed if leaf.startswith("channel.") and leaf.count(".") >= 2}
+    return tuple(n for n in CHANNEL if channel_models.get(n).kind in kinds)
+
+
+def stages_for(margin: "Margin", fixed: dict) -> tuple:
+    """The channel stages a margin's rollouts run: its own and those of the fixed leaves."""
+    extra = fixed_stages(fixed)
+    return tuple(n for n in CHANNEL if n in margin.stages or n in extra)
+
+
+def swept_fixed(margin: "Margin", fixed: dict):
+    """Why ``margin`` is not searched when [base.set] fixes the leaf it sweeps (an absolute
+    margin: a ratio margin scales the fixed value instead), or None."""
+    if margin.relative or margin.leaf not in fixed:
+        return None
+    return (f"[base.set] fixes {margin.leaf} = {fixed[margin.leaf]}, the leaf this margin sweeps: not searched "
+            "(drop the leaf from [base.set] to search it)")
+
 TOP_KEYS = {"description": str, "controllers": list, "experiments": list, "base": dict, "spec": dict,
             "search": dict, "sampled": dict, "channel": dict, "limits": dict, "lyapunov": dict, "margins": list, "check": dict,
             "quick": dict, "only": dict}
 QUICK_DEFAULTS = {"rounds": 1, "final_time_s": 0.0, "probe_step": 0.1}  # final_time_s 0: keep the horizon
 # [base] keys of the sweeps that margins does not take: the experiments are a list of their own,
 # and the margins perturb the plant and the actuator of each experiment as the paper runs it
-NOT_BASE_KEYS = ("experiment", "reference", "friction", "disturbance", "sensor_noise", "accel_measurement")
+# (the channel: its stages turn on by the leaves fixed in [base.set], each margin's own besides)
+NOT_BASE_KEYS = ("experiment", "reference", "friction", "disturbance", "sensor_noise", "accel_measurement", "channel")
 SPEC_KEYS = {"settling_time_s": (int, float), "overshoot_deg": (int, float), "final_error_deg": (int, float)}
 SEARCH_KEYS = {"points": int, "rounds": int, "probe_span": (int, float), "probe_step": (int, float)}
 # beyond the first failure the search probes a lattice start (1 + probe_step)^j (every integer, for
@@ -106,9 +130,11 @@ def check_spec(where: str, table: dict) -> None:
         schema.number(f"{where}.{key}", value, 0)
 
 
-def check_baseline(where: str, baseline) -> None:
+def check_baseline(where: str, baseline, points: bool = False) -> None:
     """A margins baseline (margins --check): {"tolerance": t in [0, 1), "margins": {controller:
-    {margin: number}}}."""
+    {margin: number}}}; with ``points`` (the check that reruns them) also {"points": {controller:
+    {margin: {"margin": number, "first_fail": number or null, "period_s": number (margins in
+    samples)}}}}, as --write-baseline writes it."""
     table = baseline.get("margins") if isinstance(baseline, dict) else None
     tol = baseline.get("tolerance", 0.1) if isinstance(baseline, dict) else None
     if (not isinstance(table, dict) or not schema.finite(tol) or not 0 <= tol < 1
@@ -116,6 +142,22 @@ def check_baseline(where: str, baseline) -> None:
                        for t in table.values())):
         raise DefinitionError(f"{where}: not a margins baseline: "
                               '{"tolerance": t in [0, 1), "margins": {controller: {margin: number}}}')
+    if not points:
+        return
+    pts = baseline.get("points")
+    if pts is None:
+        raise DefinitionError(f"{where}: has no deciding points (\"points\"): write it again with "
+                              "--write-baseline, or compare margins by a new search with --check --full")
+
+    def entry_ok(name, e):
+        return (name in BY_NAME and isinstance(e, dict) and schema.finite(e.get("margin"))
+                and (e.get("first_fail") is None or schema.finite(e["first_fail"]))
+                and (not BY_NAME[name].integer or (schema.finite(e.get("period_s")) and e["period_s"] > 0)))
+
+    if not isinstance(pts, dict) or not all(isinstance(t, dict) and all(entry_ok(n, e) for n, e in t.items())
+                                            for t in pts.values()):
+        raise DefinitionError(f'{where}: "points" must be {{controller: {{margin: {{"margin": number, "first_fail": '
+                              'number or null, "period_s": number (margins in samples)}}}}')
 
 
 def check_limit(margin: "Margin", value, period_s: float) -> float:
@@ -238,7 +280,8 @@ def _resolve(source, d, quick) -> MarginsPlan:
         # the studies set them on each candidate's parameters: a bad leaf is refused here, once
         schema.check_steps(f"base.settings.{c}", tf, settings[c])
         schema.apply_fixed("base.set", experiments.build(experiments.batch_structure(exps), c, settings[c],
-                                                         final_time_s=tf)[1], fixed[c])
+                                                         final_time_s=tf, channel=fixed_stages(fixed[c]) or None)[1],
+                           fixed[c])
     channel_settings, channel_tf = {}, {}
     for key in d.get("channel", {}):
         choice("channel", key, list(controllers.CONTROLLERS))

@@ -26,6 +26,7 @@ import argparse
 import dataclasses
 import itertools
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -39,17 +40,16 @@ from tabjax.sim import experiments
 from tabjax.model import linear
 from tabjax.definitions import reading, schema
 from tabjax.definitions.margins import (  # noqa: F401  (the study's public names)
-    BY_NAME, CHANNEL_NEUTRAL, DEFINITION, MARGINS, PROBE_DEFAULTS, Margin, MarginsPlan, resolve,
+    BY_NAME, CHANNEL, CHANNEL_NEUTRAL, DEFINITION, MARGINS, PROBE_DEFAULTS, Margin, MarginsPlan, fixed_stages,
+    resolve, stages_for, swept_fixed,
 )
 from tabjax.model import channel as channel_models, components
 from tabjax.sim import batch
-from tabjax.sim.loop import get_leaf
+from tabjax.sim.channel import lines_for
+from tabjax.sim.loop import get_leaf, set_leaf
 
 DEFAULT_OUT = Path("results") / "margins"
 BASELINE = DEFAULT_OUT / "baseline.json"
-# the quick search's margins (one refinement round, a coarser probe lattice): what CI checks;
-# --check --quick compares against it
-BASELINE_QUICK = DEFAULT_OUT / "baseline_quick.json"
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -60,11 +60,21 @@ PERTURBED = ("plant.m", "plant.E", "friction.amplitude", "actuator.gain", "actua
 
 def _problem(plan: MarginsPlan, controller: str, settings, tf: float, max_delay: int = 0, lyapunov: bool = False,
              stages: tuple = (), max_latency: int = 0):
+    """(cfg, params, experiment rows) of one margin's rollouts: ``stages`` on (with those that
+    the leaves fixed in [base.set] set), the fixed leaves applied, and delay and latency lines
+    at least ``max_delay`` and ``max_latency`` long and as long as the fixed values need."""
+    fixed = plan.fixed.get(controller, {})
+    stages = tuple(n for n in CHANNEL if n in stages or n in fixed_stages(fixed))
     structure = experiments.batch_structure(plan.experiments)
     cfg, params = experiments.build(structure, controller, settings, final_time_s=tf, channel=stages or None)
     cfg = dataclasses.replace(cfg, max_delay_steps=max_delay, lyapunov=lyapunov,
                               max_latency_steps=max_latency if "sensing" in stages else 0)
-    params = schema.apply_fixed("base.set", params, plan.fixed.get(controller, {}))
+    kinds = {channel_models.get(n).kind for n in stages}
+    for leaf, value in CHANNEL_NEUTRAL.items():  # a stage on is neutral but in its fixed leaves
+        if leaf.split(".")[1] in kinds:
+            params = set_leaf(params, leaf, type(value)(value))
+    params = schema.apply_fixed("base.set", params, fixed)
+    cfg = lines_for(cfg, params)  # a fixed delay or latency runs on a line of its length
     params = params._replace(metrics=params.metrics._replace(reaching_rate_eta=plan.lyapunov["eta"],
                                                              lyapunov_after_s=plan.lyapunov["after_s"]))
     return cfg, params, experiments.batch_rows(plan.experiments, structure, controller)
@@ -119,9 +129,11 @@ def _run(cfg, params, rows: dict):
     return batch.run_batch(params, tuple(rows[k] for k in paths), cfg=cfg, paths=paths, outputs=batch.with_diagnostics)
 
 
-def _batch(plan: MarginsPlan, params, rows, overrides: dict, n_values: int) -> dict:
+def _batch(plan: MarginsPlan, params, rows, overrides: dict, n_values: int, fixed: dict = {}) -> dict:
     """Rows: every candidate value x every experiment. Perturbed leaves take their base value
-    unless ``overrides`` gives per-candidate values."""
+    unless ``overrides`` gives per-candidate values; a leaf fixed in [base.set] (``fixed``) that
+    lies under an experiment's rows (its reference, friction, the LQR's linearisation angle)
+    keeps its fixed value in every row."""
     import jax
 
     n_exp = len(plan.experiments)
@@ -132,14 +144,17 @@ def _batch(plan: MarginsPlan, params, rows, overrides: dict, n_values: int) -> d
         if values is None:
             values = np.full(n_values, np.asarray(get_leaf(params, leaf)))
         out[leaf] = np.repeat(np.asarray(values), n_exp)
+    for leaf in map(schema.internal_path, fixed):
+        if leaf not in overrides and leaf not in PERTURBED and any(leaf == k or leaf.startswith(k + ".") for k in rows):
+            # (the more specific path is set after the row's subtree: batch paths run sorted)
+            out[leaf] = jax.tree_util.tree_map(lambda a: np.repeat(np.asarray(a)[None], n_values * n_exp, axis=0),
+                                               get_leaf(params, leaf))
     out["actuator.delay_steps"] = out["actuator.delay_steps"].astype(np.int64)
     return out
 
 
-def _evaluate(plan: MarginsPlan, controller: str, margin: Margin, values: np.ndarray, horizon_period=None):
-    """(pass per candidate value, per-rollout metrics, status) for candidate values of a margin
-    (:func:`decisions` of the metrics and status: what decided each). On the control-period axis
-    every candidate runs the step count of ``horizon_period`` (default: the smallest candidate)."""
+def _prepare(plan: MarginsPlan, controller: str, margin: Margin, values: np.ndarray, horizon_period=None):
+    """(cfg, params, batch rows) of candidate values of a margin: see :func:`_evaluate`."""
     settings = plan.sampled.get(controller) if margin.sampled else plan.settings[controller]
     if margin.fine_step:
         settings = plan.channel_settings.get(controller, settings)
@@ -152,17 +167,28 @@ def _evaluate(plan: MarginsPlan, controller: str, margin: Margin, values: np.nda
     tf = plan.sampled_tf.get(controller, plan.final_time_s) if margin.sampled else plan.final_time_s
     if margin.stages:
         tf = plan.channel_tf.get(controller, tf)
-    cfg, params, rows = _problem(plan, controller, settings, tf, max_delay=max_delay, stages=margin.stages,
+    fixed = plan.fixed.get(controller, {})
+    stages = stages_for(margin, fixed)
+    cfg, params, rows = _problem(plan, controller, settings, tf, max_delay=max_delay, stages=stages,
                                  max_latency=max_latency)
     if margin.name == "control_period_s":
         cfg = dataclasses.replace(cfg, substeps=1)  # the plant step follows each candidate T
     base_value = float(np.asarray(get_leaf(params, margin.leaf), float)) if margin.relative else 1.0
     overrides = {margin.leaf: np.asarray(values, float) * base_value}
-    if margin.stages:  # every channel leaf in the rows (neutral but this margin's): one program for all six
-        kinds = {channel_models.get(n).kind for n in margin.stages}
-        neutral = {k: v for k, v in CHANNEL_NEUTRAL.items() if k.split(".")[1] in kinds}
+    if stages:  # every channel leaf of the stages on in the rows, neutral but this margin's and the
+        # fixed ones: the channel margins of a controller share one program per plant step and stages
+        kinds = {channel_models.get(n).kind for n in stages}
+        neutral = {k: v for k, v in CHANNEL_NEUTRAL.items() if k.split(".")[1] in kinds and k not in fixed}
         overrides = {**{k: np.full(len(values), float(v)) for k, v in neutral.items()}, **overrides}
-    m, status, _ = _run(cfg, params, _batch(plan, params, rows, overrides, len(values)))
+    return cfg, params, _batch(plan, params, rows, overrides, len(values), fixed)
+
+
+def _evaluate(plan: MarginsPlan, controller: str, margin: Margin, values: np.ndarray, horizon_period=None):
+    """(pass per candidate value, per-rollout metrics, status) for candidate values of a margin
+    (:func:`decisions` of the metrics and status: what decided each). On the control-period axis
+    every candidate runs the step count of ``horizon_period`` (default: the smallest candidate)."""
+    cfg, params, rows = _prepare(plan, controller, margin, values, horizon_period)
+    m, status, _ = _run(cfg, params, rows)
     m = {k: np.asarray(v) for k, v in m.items()}
     ok = passes(plan, controller, m, status).reshape(len(values), len(plan.experiments)).all(axis=1)
     return ok, m, np.asarray(status)
@@ -348,6 +374,11 @@ def empirical(plan: MarginsPlan, progress: bool = True, bar: bool | None = None)
             if margin.sampled and c not in plan.sampled:
                 out[c][margin.name] = {"margin": None, "not_applicable": f"{c} has no sampled form declared in [sampled.{c}]"}
                 continue
+            if (why := swept_fixed(margin, plan.fixed.get(c, {}))) is not None:
+                out[c][margin.name] = {"margin": None, "not_applicable": why}
+                if progress:
+                    meter.write(f"{c} {margin.name}: {why}")
+                continue
             t0 = time.perf_counter()
             limit = float(plan.limits.get(margin.name, margin.limit))
             start = margin.start if margin.start is not None else (0.0 if margin.integer else 1.0)
@@ -386,7 +417,7 @@ def nominal(plan: MarginsPlan) -> dict:
         settings = plan.settings[c]
         lyap = experiments.controllers.get(c).diagnostics is not None and settings.loop == "sampled"
         cfg, params, rows = _problem(plan, c, settings, plan.final_time_s, lyapunov=lyap)
-        m, status, diag = _run(cfg, params, _batch(plan, params, rows, {}, 1))
+        m, status, diag = _run(cfg, params, _batch(plan, params, rows, {}, 1, plan.fixed.get(c, {})))
         m = {k: np.asarray(v).tolist() for k, v in m.items()}
         out[c] = {"experiments": plan.experiments, "metrics": m, "status": np.asarray(status).tolist(),
                   "passes_spec": passes(plan, c, {k: np.asarray(v) for k, v in m.items()}, status).tolist(),
@@ -401,7 +432,9 @@ def linear_margins(plan: MarginsPlan) -> dict:
     out = {}
     for c in plan.controllers:
         if c in linear.LINEAR_CONTROLLERS:
-            params = schema.apply_fixed("base.set", experiments.build("tracking_step", c)[1], plan.fixed.get(c, {}))
+            fixed = plan.fixed.get(c, {})  # (the linear model has neither the channel nor the delay)
+            params = schema.apply_fixed("base.set", experiments.build("tracking_step", c, channel=fixed_stages(fixed) or None)[1],
+                                        fixed)
             out[c] = linear.comparator_margins(c, params.gains, params.plant)
     return out
 
@@ -409,12 +442,143 @@ def linear_margins(plan: MarginsPlan) -> dict:
 # ----------------------------------------------------------------------------- check and outputs
 
 def baseline_from(results: dict, tolerance: float) -> dict:
-    """The baseline file's content: every margin that exists, with the tolerance."""
-    floors = {}
+    """The baseline file's content: every margin that exists, with the tolerance, and the points
+    that decide it (``points``: the margin and the first failure beyond it, in the margin's units;
+    for the margins counted in samples, the period that converts them), which ``--check`` reruns."""
+    floors, points = {}, {}
     for c, table in results["empirical"].items():
         floors[c] = {name: r["margin"] for name, r in table.items() if r.get("margin") is not None}
-    return {"tolerance": tolerance, "margins": floors,
-            "note": "margins may fall by this relative tolerance (rise, for lower margins) before --check fails"}
+        points[c] = {name: {"margin": r["margin"], "first_fail": r.get("first_fail"),
+                            **({"period_s": r["period_s"]} if "period_s" in r else {})}
+                     for name, r in table.items() if r.get("margin") is not None}
+    return {"tolerance": tolerance, "margins": floors, "points": points,
+            "note": "margins may fall by this relative tolerance (rise, for lower margins) before --check fails; "
+                    "--check reruns the points: the margin must pass (else a point between it and the floor), "
+                    "the first failure beyond it is expected to fail"}
+
+
+def _leaf_values(margin: Margin, values, period_s=None) -> np.ndarray:
+    """Values in the margin's units -> the values :func:`_evaluate` takes (samples for the
+    margins counted in samples)."""
+    values = np.asarray(values, float)
+    return np.round(values / period_s) if margin.integer else values
+
+
+def _band(margin: Margin, value: float, tolerance: float, points: int, period_s=None) -> np.ndarray:
+    """Leaf values from the floor (value (1 - tolerance); for a lower margin the ceiling value
+    (1 + tolerance)) up to, not including, the committed margin: every sample on the margins
+    counted in samples, else ``points`` spaced geometrically (linearly from 0)."""
+    bound = value * (1 - tolerance) if margin.direction > 0 else value * (1 + tolerance)
+    if margin.integer:
+        a, b = sorted((bound / period_s, value / period_s))
+        band = np.arange(int(np.ceil(a - 1e-9)), int(np.round(b)) + 1).astype(float)
+        return band[band != np.round(value / period_s)]
+    if bound == value:
+        return np.array([])
+    spaced = np.geomspace(bound, value, points + 1) if bound > 0 and value > 0 else np.linspace(bound, value, points + 1)
+    return spaced[:-1]
+
+
+CHECK_THREADS = max(2, os.cpu_count() or 1)  # programs of the check compiled and run at once
+
+
+def _check_tasks(plan: MarginsPlan, tasks: list, progress: bool = False, bar: bool | None = None) -> list:
+    """Run ``tasks`` ((controller, margin, leaf values, horizon period)), every task whose
+    rollouts share one compiled program (the same config, batch paths and base parameters) in one
+    batch; returns (passes, decisions) per task and the number of batches run."""
+    import jax
+
+    groups = {}
+    for i, (c, margin, values, horizon) in enumerate(tasks):
+        cfg, params, rows = _prepare(plan, c, margin, values, horizon)
+        digest = tuple(np.asarray(x).tobytes() for x in jax.tree_util.tree_leaves(params))
+        groups.setdefault((c, cfg, tuple(sorted(rows)), digest), []).append((i, params, rows))
+    out = [None] * len(tasks)
+
+    def run_group(key, members):
+        c, cfg, paths, _ = key
+        rows = {k: jax.tree_util.tree_map(lambda *a: np.concatenate(a), *[r[k] for _, _, r in members]) for k in paths}
+        m, status, _ = _run(cfg, members[0][1], rows)
+        m, status = {k: np.asarray(v) for k, v in m.items()}, np.asarray(status)
+        start = 0
+        for i, _, r in members:
+            size = len(r["actuator.delay_steps"])
+            part, st = {k: v[start:start + size] for k, v in m.items()}, status[start:start + size]
+            n_values = len(tasks[i][2])
+            ok = passes(plan, c, part, st).reshape(n_values, len(plan.experiments)).all(axis=1)
+            out[i] = (ok, decisions(plan, c, part, st, n_values))
+            start += size
+
+    # the programs in threads: XLA compiles and runs them outside the GIL, so a program compiles
+    # while another runs (each batch is a few rows: one program alone leaves cores idle)
+    from concurrent.futures import ThreadPoolExecutor
+
+    with report_progress.Progress(len(groups), unit="program", desc="margin points",
+                                  enabled=progress and report_progress.enabled(bar)) as meter, \
+            ThreadPoolExecutor(max_workers=max(1, min(len(groups), CHECK_THREADS))) as pool:
+        for future in [pool.submit(run_group, key, members) for key, members in groups.items()]:
+            future.result()
+            meter.update(1)
+    return out, len(groups)
+
+
+def check_points(plan: MarginsPlan, baseline: dict, progress: bool = True, bar: bool | None = None) -> dict:
+    """The baseline's deciding points rerun (``baseline["points"]``, for the controllers and
+    margins of ``plan``): each margin must pass at its committed value, and is expected to fail
+    at the committed first failure beyond it. A margin that fails at its value is rerun between
+    it and its floor (value (1 - tolerance); the ceiling (1 + tolerance) for a lower margin):
+    it shrank by more than the tolerance, and fails the check, when no point there passes. A
+    first failure that now passes grew the margin: a note, not a failure. Returns ``failures``
+    and ``notes`` (lines), ``checked`` (margins), ``rollouts``, ``batches`` and ``wall_time_s``."""
+    t0 = time.perf_counter()
+    tol = float(baseline.get("tolerance", 0.1))
+    tasks, where = [], []
+    for c in plan.controllers:
+        table = baseline["points"].get(c, {})
+        for margin in plan.margins:
+            entry = table.get(margin.name)
+            if entry is None or (c in plan.only and margin.name not in plan.only[c]):
+                continue
+            if (margin.sampled and c not in plan.sampled) or swept_fixed(margin, plan.fixed.get(c, {})):
+                continue
+            period = entry.get("period_s")
+            values = [entry["margin"]] + ([entry["first_fail"]] if entry.get("first_fail") is not None else [])
+            leaf = _leaf_values(margin, values, period)
+            tasks.append((c, margin, leaf, float(np.min(leaf)) if margin.name == "control_period_s" else None))
+            where.append(entry)
+    results, batches = _check_tasks(plan, tasks, progress, bar)
+    failures, notes, shrunk = [], [], []
+    for (c, margin, leaf, _), entry, (ok, info) in zip(tasks, where, results):
+        unit, m = margin.unit, entry["margin"]
+        if len(ok) > 1 and ok[1]:
+            notes.append(f"{c} {margin.name}: passes at the committed first failure {entry['first_fail']:.4g} {unit} "
+                         f"({_decided(info[1])}): margin grew: regenerate the baseline")
+        if not ok[0]:
+            band = _band(margin, m, tol, plan.points, entry.get("period_s"))
+            shrunk.append((c, margin, entry, info[0], band))
+    if shrunk:  # only where a margin fails at its value: the points down to its floor, one batch per program
+        runs = [(c, margin, band, float(np.min(band)) if margin.name == "control_period_s" else None)
+                for c, margin, _, _, band in shrunk if len(band)]
+        band_results, more = _check_tasks(plan, runs, progress, bar)
+        batches += more
+        by_task = iter(band_results)
+        for c, margin, entry, decided, band in shrunk:
+            ok = next(by_task)[0] if len(band) else np.array([], bool)
+            m, unit = entry["margin"], margin.unit
+            bound = m * (1 - tol) if margin.direction > 0 else m * (1 + tol)
+            word = "floor" if margin.direction > 0 else "ceiling"
+            if ok.any():
+                best = band[ok].max() if margin.direction > 0 else band[ok].min()
+                best = best * entry["period_s"] if margin.integer else best
+                notes.append(f"{c} {margin.name}: fails at the committed margin {m:.4g} {unit} ({_decided(decided)}) "
+                             f"but passes at {best:.4g} {unit}, within the {tol:.0%} tolerance")
+            else:
+                failures.append(f"{c} {margin.name}: fails at the committed margin {m:.4g} {unit}, decided by "
+                                f"{_decided(decided)}, and at every point tested from there to the {word} "
+                                f"{bound:.4g} {unit}: the margin shrank by more than {tol:.0%}")
+    return {"failures": failures, "notes": notes, "checked": len(tasks), "batches": batches,
+            "rollouts": sum(len(t[2]) for t in tasks) * len(plan.experiments),
+            "wall_time_s": time.perf_counter() - t0}
 
 
 def check(results: dict, baseline: dict) -> list[str]:
@@ -587,13 +751,17 @@ def main(argv=None):
     cli.add_common(parser, str(DEFAULT_OUT))
     parser.add_argument("--definition", default=str(DEFINITION), metavar="TOML", help="the margins definition")
     parser.add_argument("--check", action="store_true",
-                        help=f"compare with the committed baseline ({BASELINE}; with --quick {BASELINE_QUICK}); "
-                             "exit 1 naming each margin below its floor")
+                        help=f"rerun the committed baseline's deciding points ({BASELINE}): each margin must pass "
+                             "at its value (else at a point within the tolerance), its first failure should fail; "
+                             "exit 1 naming each margin that shrank by more than the tolerance")
+    parser.add_argument("--full", action="store_true",
+                        help="with --check: search every margin again and compare it with the baseline's value")
     parser.add_argument("--baseline", default=None, metavar="JSON",
-                        help=f"baseline for --check and --write-baseline (default {BASELINE}, or {BASELINE_QUICK} with --quick)")
-    parser.add_argument("--write-baseline", action="store_true", help="write the baseline from this run")
+                        help=f"baseline for --check and --write-baseline (default {BASELINE})")
+    parser.add_argument("--write-baseline", action="store_true",
+                        help="write the baseline (margins, tolerance, deciding points) from this run's full search")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a key of the definition, e.g. set.afsmc.gains.boundary_layer=0.02")
+                        help="override a key of the definition, e.g. base.set.afsmc.gains.boundary_layer=0.02")
 
     def usage_error(message):  # one line, like every other bad input (argparse would add its usage)
         raise cli.UsageError(f"{message} (see {cli.prog('margins')} --help)")
@@ -602,13 +770,19 @@ def main(argv=None):
     parser.error = usage_error
     args = parser.parse_args(argv)
     quick = args.quick or cli.quick_from_env()
+    if args.full and not args.check:
+        raise cli.UsageError(f"--full: only with --check (see {cli.prog('margins')} --help)")
+    if quick and (args.full or args.write_baseline):  # (--check alone runs no search for --quick to shrink)
+        raise cli.UsageError(f"--quick: the baseline holds the full search's margins; --check --full and "
+                             f"--write-baseline run that search, without --quick (or TABJAX_QUICK)")
     if args.baseline is None:
-        args.baseline = str(BASELINE_QUICK if quick else BASELINE)
+        args.baseline = str(BASELINE)
     if "\0" in (args.out or "") + args.baseline or not args.baseline:
         raise cli.UsageError(f"--out, --baseline: must be paths, got {args.out!r}, {args.baseline!r}")
-    plan = resolve(Path(args.definition), quick=quick, overrides=reading.parse_set(args.set))
+    plan = resolve(Path(args.definition), quick=quick and not args.check, overrides=reading.parse_set(args.set))
     out_dir = Path(args.out or DEFAULT_OUT)
     baseline = None
+    points_check = args.check and not args.full
     if args.check:
         try:
             baseline = json.loads(Path(args.baseline).read_text(encoding="utf-8"))
@@ -616,7 +790,22 @@ def main(argv=None):
             raise cli.UsageError(f"--baseline: cannot read {args.baseline}: {reading.one_line(exc)}") from None
         from tabjax.definitions.margins import check_baseline
 
-        check_baseline(f"--baseline: {args.baseline}", baseline)
+        check_baseline(f"--baseline: {args.baseline}", baseline, points=points_check)
+    if points_check:
+        if args.out or args.write_baseline:
+            raise cli.UsageError("--check reruns the baseline's points and writes nothing: --out and --write-baseline "
+                                 "need a search (--check --full, or no --check)")
+        report = check_points(plan, baseline, bar=args.progress)
+        for note in report["notes"]:
+            print(f"margin check: {note}")
+        for f in report["failures"]:
+            print(f"margin check failed: {f}", file=sys.stderr)
+        if report["failures"]:
+            raise SystemExit(1)
+        print(f"margin check passed: {report['checked']} margins at their committed points, none shrank by more "
+              f"than {baseline.get('tolerance', 0.1):.0%} ({report['rollouts']} rollouts in {report['batches']} "
+              f"batches, {report['wall_time_s']:.0f} s)")
+        return
     if not args.check or args.out:
         files.check_writable(out_dir)
     if args.write_baseline:  # refused now, not after the run
