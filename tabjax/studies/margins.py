@@ -18,7 +18,11 @@ Perturbations: the control period T (sampled-data implementations: the comparato
 sampled form here), the plant/nominal mass ratio (down and up), the modulus ratio (up), a scale
 of the friction amplitude, the gain scale k at the actuator (the plant receives k mu while the
 controller's estimate uses mu; down and up), and an added actuator delay (samples of the
-sampled form's period).
+sampled form's period). Every leaf fixed in ``[base.set]`` applies to every margin: a fixed delay
+or channel leaf runs on its line or stage (docs/margins.md, "Margins given fixed leaves").
+
+``--check`` reruns the committed baseline's deciding points (:func:`check_points`) instead of
+searching again; ``--check --full`` searches and compares (:func:`check`).
 """
 from __future__ import annotations
 
@@ -129,7 +133,7 @@ def _run(cfg, params, rows: dict):
     return batch.run_batch(params, tuple(rows[k] for k in paths), cfg=cfg, paths=paths, outputs=batch.with_diagnostics)
 
 
-def _batch(plan: MarginsPlan, params, rows, overrides: dict, n_values: int, fixed: dict = {}) -> dict:
+def _batch(plan: MarginsPlan, params, rows, overrides: dict, n_values: int, fixed: dict | None = None) -> dict:
     """Rows: every candidate value x every experiment. Perturbed leaves take their base value
     unless ``overrides`` gives per-candidate values; a leaf fixed in [base.set] (``fixed``) that
     lies under an experiment's rows (its reference, friction, the LQR's linearisation angle)
@@ -144,7 +148,7 @@ def _batch(plan: MarginsPlan, params, rows, overrides: dict, n_values: int, fixe
         if values is None:
             values = np.full(n_values, np.asarray(get_leaf(params, leaf)))
         out[leaf] = np.repeat(np.asarray(values), n_exp)
-    for leaf in map(schema.internal_path, fixed):
+    for leaf in map(schema.internal_path, fixed or {}):
         if leaf not in overrides and leaf not in PERTURBED and any(leaf == k or leaf.startswith(k + ".") for k in rows):
             # (the more specific path is set after the row's subtree: batch paths run sorted)
             out[leaf] = jax.tree_util.tree_map(lambda a: np.repeat(np.asarray(a)[None], n_values * n_exp, axis=0),
