@@ -62,7 +62,7 @@ GRIDS = [(12, 2), (10, 2), (12, 3), (10, 3), (8, 2), (16, 2)]
 
 
 def _lower(res):
-    return {"afsmc": {"mass_ratio_lower": margins.along_axis(res, lambda x: 1.0 / x)}}
+    return {"afsmc": {"mass_ratio_lower": {**margins.along_axis(res, lambda x: 1.0 / x), "direction": -1}}}
 
 
 def test_non_monotone_margin_is_stable_across_grids():
@@ -84,6 +84,9 @@ def test_non_monotone_margin_is_stable_across_grids():
     # lands on either side of the gap, or in the island)
     for base in runs:
         baseline = margins.baseline_from({"empirical": _lower(runs[base])}, 0.1)
+        if runs[base]["non_monotone"]:  # a lower margin: the last pass above the first failure
+            stable = baseline["points"]["afsmc"]["mass_ratio_lower"]["stable_to"]
+            assert stable >= 0.655 and stable > 1.0 / runs[base]["earliest_fail"] and _island([1.0 / stable])[0][0]
         for g in runs:
             assert margins.check({"empirical": _lower(runs[g])}, baseline) == [], (base, g)
     plain = {g: margins.search(_island, 1.0, 1000.0, *g, probe_span=1.0) for g in GRIDS}  # no probe
@@ -111,6 +114,9 @@ def test_non_monotone_upper_margin_is_stable_when_grids_find_different_first_fai
     upper = lambda r: {"empirical": {"afsmc": {"control_period_s": r}}}
     for g, r in runs.items():
         assert 8.3 <= r["margin"] < 8.8 <= r["first_fail"] and r["non_monotone"], g
+        # the baseline keeps the last pass before the first failure: --check reruns it too
+        stable = margins.baseline_from(upper(r), 0.1)["points"]["afsmc"]["control_period_s"]["stable_to"]
+        assert stable < r["earliest_fail"] and _period([stable])[0] and not _period([r["earliest_fail"]])[0], g
         assert all(not p["passes"] for p in r["points"] if p["value"] > r["margin"])
         for b in runs:
             assert margins.check(upper(r), margins.baseline_from(upper(runs[b]), 0.1)) == [], (b, g)
@@ -233,15 +239,19 @@ def test_check_passes_on_the_shipped_controller_and_fails_on_a_weakened_one():
     thin = "base.set.afsmc.gains.boundary_layer=0.02"
     weakened = _check(only[0], 'margins=["gain_scale_upper"]', thin)
     assert weakened.returncode == 1
-    line = weakened.stderr.strip().splitlines()[-1]
+    line = weakened.stderr.strip().splitlines()[0]
     assert line.startswith("margin check failed: afsmc gain_scale_upper: fails at the committed margin 1.681 ratio, "
-                           "decided by final_error_deg "), line
+                           "decided by final_error_deg "), weakened.stderr
     assert "floor 1.513 ratio" in line and "shrank by more than 10%" in line
     # on the period axis, not monotone, the same law fails at the committed margin but passes
-    # within the tolerance below it: a note, not a failure (--check --full's search, probing from
-    # the weakened law's much earlier first failure, reports a margin below the floor)
+    # within the tolerance below it (a note); it fails at the last pass before the committed first
+    # failure (1.03e-4 s) and down to its floor, and the check fails (the search of --check --full
+    # reports 3.5e-5 s, below the floor)
     period = _check(only[0], 'margins=["control_period_s"]', thin)
-    assert period.returncode == 0 and "within the 10% tolerance" in period.stdout, period.stdout + period.stderr
+    assert period.returncode == 1 and "within the 10% tolerance" in period.stdout, period.stdout + period.stderr
+    line = period.stderr.strip().splitlines()[-1]
+    assert line.startswith("margin check failed: afsmc control_period_s: fails at the last pass before the first "
+                           "failure (not monotone) 0.0001031 s, decided by final_error_deg "), line
 
 
 def _tiny_plan():

@@ -133,8 +133,8 @@ def check_spec(where: str, table: dict) -> None:
 def check_baseline(where: str, baseline, points: bool = False) -> None:
     """A margins baseline (margins --check): {"tolerance": t in [0, 1), "margins": {controller:
     {margin: number}}}; with ``points`` (the check that reruns them) also {"points": {controller:
-    {margin: {"margin": number, "first_fail": number or null, "period_s": number (margins in
-    samples)}}}}, as --write-baseline writes it."""
+    {margin: {"margin": number, "first_fail": number or null, "stable_to": number (axes not
+    monotone), "period_s": number (margins in samples)}}}}, as --write-baseline writes it."""
     table = baseline.get("margins") if isinstance(baseline, dict) else None
     tol = baseline.get("tolerance", 0.1) if isinstance(baseline, dict) else None
     if (not isinstance(table, dict) or not schema.finite(tol) or not 0 <= tol < 1
@@ -151,7 +151,7 @@ def check_baseline(where: str, baseline, points: bool = False) -> None:
 
     def entry_ok(name, e):
         return (name in BY_NAME and isinstance(e, dict) and schema.finite(e.get("margin"))
-                and (e.get("first_fail") is None or schema.finite(e["first_fail"]))
+                and all(e.get(k) is None or schema.finite(e[k]) for k in ("first_fail", "stable_to"))
                 and (not BY_NAME[name].integer or (schema.finite(e.get("period_s")) and e["period_s"] > 0)))
 
     if not isinstance(pts, dict) or not all(isinstance(t, dict) and all(entry_ok(n, e) for n, e in t.items())

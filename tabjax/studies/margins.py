@@ -448,17 +448,27 @@ def linear_margins(plan: MarginsPlan) -> dict:
 def baseline_from(results: dict, tolerance: float) -> dict:
     """The baseline file's content: every margin that exists, with the tolerance, and the points
     that decide it (``points``: the margin and the first failure beyond it, in the margin's units;
-    for the margins counted in samples, the period that converts them), which ``--check`` reruns."""
+    on an axis that is not monotone ``stable_to``, the last pass before the earliest failure; for
+    the margins counted in samples, the period that converts them), which ``--check`` reruns."""
     floors, points = {}, {}
     for c, table in results["empirical"].items():
         floors[c] = {name: r["margin"] for name, r in table.items() if r.get("margin") is not None}
         points[c] = {name: {"margin": r["margin"], "first_fail": r.get("first_fail"),
+                            **({"stable_to": _stable_to(r)} if r.get("non_monotone") else {}),
                             **({"period_s": r["period_s"]} if "period_s" in r else {})}
                      for name, r in table.items() if r.get("margin") is not None}
     return {"tolerance": tolerance, "margins": floors, "points": points,
             "note": "margins may fall by this relative tolerance (rise, for lower margins) before --check fails; "
                     "--check reruns the points: the margin must pass (else a point between it and the floor), "
                     "the first failure beyond it is expected to fail"}
+
+
+def _stable_to(r: dict):
+    """On an axis that is not monotone: the last passing point before the earliest failure (the
+    stretch the law keeps its specification over, from the nominal value on), or None."""
+    d = r.get("direction", +1)
+    before = [p["value"] for p in r.get("points", []) if p["passes"] and (p["value"] - r["earliest_fail"]) * d < 0]
+    return (max(before) if d > 0 else min(before)) if before else None
 
 
 def _leaf_values(margin: Margin, values, period_s=None) -> np.ndarray:
@@ -528,12 +538,14 @@ def _check_tasks(plan: MarginsPlan, tasks: list, progress: bool = False, bar: bo
 
 def check_points(plan: MarginsPlan, baseline: dict, progress: bool = True, bar: bool | None = None) -> dict:
     """The baseline's deciding points rerun (``baseline["points"]``, for the controllers and
-    margins of ``plan``): each margin must pass at its committed value, and is expected to fail
-    at the committed first failure beyond it. A margin that fails at its value is rerun between
-    it and its floor (value (1 - tolerance); the ceiling (1 + tolerance) for a lower margin):
-    it shrank by more than the tolerance, and fails the check, when no point there passes. A
-    first failure that now passes grew the margin: a note, not a failure. Returns ``failures``
-    and ``notes`` (lines), ``checked`` (margins), ``rollouts``, ``batches`` and ``wall_time_s``."""
+    margins of ``plan``): each margin must pass at its committed value (and, on an axis that is
+    not monotone, at ``stable_to``, the last pass before the first failure), and is expected to
+    fail at the committed first failure beyond it. A point that must pass and fails is rerun
+    between it and its floor (value (1 - tolerance); the ceiling (1 + tolerance) for a lower
+    margin): it shrank by more than the tolerance, and fails the check, when no point there
+    passes. A first failure that now passes grew the margin: a note, not a failure. Returns
+    ``failures`` and ``notes`` (lines), ``checked`` (margins), ``rollouts``, ``batches`` and
+    ``wall_time_s``."""
     t0 = time.perf_counter()
     tol = float(baseline.get("tolerance", 0.1))
     tasks, where = [], []
@@ -545,39 +557,41 @@ def check_points(plan: MarginsPlan, baseline: dict, progress: bool = True, bar: 
                 continue
             if (margin.sampled and c not in plan.sampled) or swept_fixed(margin, plan.fixed.get(c, {})):
                 continue
-            period = entry.get("period_s")
-            values = [entry["margin"]] + ([entry["first_fail"]] if entry.get("first_fail") is not None else [])
-            leaf = _leaf_values(margin, values, period)
+            must = [("the committed margin", entry["margin"])]
+            if entry.get("stable_to") is not None:
+                must.append(("the last pass before the first failure (not monotone)", entry["stable_to"]))
+            values = [v for _, v in must] + ([entry["first_fail"]] if entry.get("first_fail") is not None else [])
+            leaf = _leaf_values(margin, values, entry.get("period_s"))
             tasks.append((c, margin, leaf, float(np.min(leaf)) if margin.name == "control_period_s" else None))
-            where.append(entry)
+            where.append((entry, must))
     results, batches = _check_tasks(plan, tasks, progress, bar)
     failures, notes, shrunk = [], [], []
-    for (c, margin, leaf, _), entry, (ok, info) in zip(tasks, where, results):
-        unit, m = margin.unit, entry["margin"]
-        if len(ok) > 1 and ok[1]:
-            notes.append(f"{c} {margin.name}: passes at the committed first failure {entry['first_fail']:.4g} {unit} "
-                         f"({_decided(info[1])}): margin grew: regenerate the baseline")
-        if not ok[0]:
-            band = _band(margin, m, tol, plan.points, entry.get("period_s"))
-            shrunk.append((c, margin, entry, info[0], band))
-    if shrunk:  # only where a margin fails at its value: the points down to its floor, one batch per program
+    for (c, margin, leaf, _), (entry, must), (ok, info) in zip(tasks, where, results):
+        if len(ok) > len(must) and ok[-1]:
+            notes.append(f"{c} {margin.name}: passes at the committed first failure {entry['first_fail']:.4g} "
+                         f"{margin.unit} ({_decided(info[-1])}): margin grew: regenerate the baseline")
+        for k, (what, value) in enumerate(must):
+            if not ok[k]:
+                shrunk.append((c, margin, entry, what, value, info[k],
+                               _band(margin, value, tol, plan.points, entry.get("period_s"))))
+    if shrunk:  # only where a point fails that must pass: the points down to its floor, one batch per program
         runs = [(c, margin, band, float(np.min(band)) if margin.name == "control_period_s" else None)
-                for c, margin, _, _, band in shrunk if len(band)]
+                for c, margin, *_, band in shrunk if len(band)]
         band_results, more = _check_tasks(plan, runs, progress, bar)
         batches += more
         by_task = iter(band_results)
-        for c, margin, entry, decided, band in shrunk:
+        for c, margin, entry, what, m, decided, band in shrunk:
             ok = next(by_task)[0] if len(band) else np.array([], bool)
-            m, unit = entry["margin"], margin.unit
+            unit = margin.unit
             bound = m * (1 - tol) if margin.direction > 0 else m * (1 + tol)
             word = "floor" if margin.direction > 0 else "ceiling"
             if ok.any():
                 best = band[ok].max() if margin.direction > 0 else band[ok].min()
                 best = best * entry["period_s"] if margin.integer else best
-                notes.append(f"{c} {margin.name}: fails at the committed margin {m:.4g} {unit} ({_decided(decided)}) "
+                notes.append(f"{c} {margin.name}: fails at {what} {m:.4g} {unit} ({_decided(decided)}) "
                              f"but passes at {best:.4g} {unit}, within the {tol:.0%} tolerance")
             else:
-                failures.append(f"{c} {margin.name}: fails at the committed margin {m:.4g} {unit}, decided by "
+                failures.append(f"{c} {margin.name}: fails at {what} {m:.4g} {unit}, decided by "
                                 f"{_decided(decided)}, and at every point tested from there to the {word} "
                                 f"{bound:.4g} {unit}: the margin shrank by more than {tol:.0%}")
     return {"failures": failures, "notes": notes, "checked": len(tasks), "batches": batches,
