@@ -8,7 +8,7 @@ import pytest
 
 import tabjax as tj
 from tabjax.model import linear
-from tabjax.studies import margins
+from tabjax.studies import margins, margins_check
 from tabjax.model.controllers.lqr import LQRGains, riccati_gain
 from tabjax.model.controllers.pid import PIDGains
 from tabjax.model.controllers.smpi import SMPIGains
@@ -268,32 +268,32 @@ def test_check_points_pass_fail_and_grow_against_the_search():
     assert r["margin"] is not None and r["first_fail"] is not None, r
     baseline = margins.baseline_from({"empirical": {"smpi": {LAG[0]: r}}}, 0.1)
     assert baseline["points"]["smpi"][LAG[0]] == {"margin": r["margin"], "first_fail": r["first_fail"]}
-    found = margins.check_points(plan, baseline, progress=False)
+    found = margins_check.check_points(plan, baseline, progress=False)
     assert (found["failures"], found["notes"], found["checked"], found["batches"]) == ([], [], 1, 1)
     # a baseline that claims the first failure as its margin: it fails there and at every point
     # down to the floor (the failing side of the bracket), so the margin shrank by more than 10 %
     f = r["first_fail"]
     claimed = {**baseline, "points": {"smpi": {LAG[0]: {"margin": f, "first_fail": 1.2 * f}}}}
-    out = margins.check_points(plan, claimed, progress=False)
+    out = margins_check.check_points(plan, claimed, progress=False)
     assert len(out["failures"]) == 1 and out["batches"] == 2, out
     line = out["failures"][0]
     assert line.startswith(f"smpi {LAG[0]}: fails at the committed margin {f:.4g} s, decided by status ")
     assert f"floor {0.9 * f:.4g} s" in line
     # a baseline whose first failure is the margin found: it passes there, the margin grew (a note)
     grown = {**baseline, "points": {"smpi": {LAG[0]: {"margin": r["margin"] / 2, "first_fail": r["margin"]}}}}
-    out = margins.check_points(plan, grown, progress=False)
+    out = margins_check.check_points(plan, grown, progress=False)
     assert out["failures"] == [] and len(out["notes"]) == 1 and "margin grew: regenerate the baseline" in out["notes"][0]
 
 
 def test_band_reaches_the_floor_or_ceiling():
     by = margins.BY_NAME
-    band = margins._band(by["control_period_s"], 1e-4, 0.1, 4)
+    band = margins_check.band(by["control_period_s"], 1e-4, 0.1, 4)
     assert band[0] == pytest.approx(0.9e-4) and band[-1] < 1e-4 and len(band) == 4
-    band = margins._band(by["force_limit_N"], 1.0, 0.1, 4)  # a lower margin: up to the ceiling
+    band = margins_check.band(by["force_limit_N"], 1.0, 0.1, 4)  # a lower margin: up to the ceiling
     assert band[0] == pytest.approx(1.1) and band[-1] > 1.0
-    band = margins._band(by["delay_s"], 10 * 2e-5, 0.25, 4, 2e-5)  # every sample down to 7.5 -> 8
+    band = margins_check.band(by["delay_s"], 10 * 2e-5, 0.25, 4, 2e-5)  # every sample down to 7.5 -> 8
     assert list(band) == [8.0, 9.0]
-    assert len(margins._band(by["delay_s"], 0.0, 0.1, 4, 2e-5)) == 0
+    assert len(margins_check.band(by["delay_s"], 0.0, 0.1, 4, 2e-5)) == 0
 
 
 @pytest.mark.slow
@@ -411,12 +411,12 @@ def test_fixed_leaves_reach_every_margin_and_a_swept_one_is_not_searched():
                                    "channel.sensing.latency_samples": 3}))
     by = margins.BY_NAME
     # a margin with no stages of its own runs those of the fixed leaves, with the lines they need
-    cfg, p, rows = margins._prepare(plan, "smpi", by["mass_ratio_upper"], np.array([1.0, 2.0]))
+    cfg, p, rows = margins.prepare(plan, "smpi", by["mass_ratio_upper"], np.array([1.0, 2.0]))
     assert cfg.channel == ("actuator", "sensing") and (cfg.max_delay_steps, cfg.max_latency_steps) == (2, 3)
     assert float(p.channel.actuator.force_limit_N) == 50.0 and float(p.channel.actuator.time_constant_s) == 0.0
     assert set(rows["actuator.delay_steps"]) == {2}
     # a channel margin keeps the fixed channel leaves (the neutral values fill the others)
-    cfg, p, rows = margins._prepare(plan, "smpi", by["actuator_time_constant_s"], np.array([1e-3, 2e-3]))
+    cfg, p, rows = margins.prepare(plan, "smpi", by["actuator_time_constant_s"], np.array([1e-3, 2e-3]))
     assert cfg.channel == ("actuator", "capstan", "play", "sensing") and cfg.max_delay_steps == 2
     assert "channel.actuator.force_limit_N" not in rows and float(p.channel.actuator.force_limit_N) == 50.0
     assert list(rows["channel.sheath.wrap_rad"]) == [0.0, 0.0] and int(p.channel.sensing.latency_samples) == 3
@@ -431,7 +431,7 @@ def test_fixed_leaves_reach_every_margin_and_a_swept_one_is_not_searched():
 def test_fixed_leaves_under_the_experiment_rows_apply():
     plan = margins.resolve(overrides=[("controllers", ["lqr"]), ("experiments", ["tracking_step", "tracking_sine"]),
                                       ("base.set", {"gains.linearization_angle_rad": 0.2})])
-    _, _, rows = margins._prepare(plan, "lqr", margins.BY_NAME["mass_ratio_upper"], np.array([1.0]))
+    _, _, rows = margins.prepare(plan, "lqr", margins.BY_NAME["mass_ratio_upper"], np.array([1.0]))
     assert list(rows["gains.linearization_angle_rad"]) == [0.2, 0.2]
 
 

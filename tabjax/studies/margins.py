@@ -21,16 +21,15 @@ controller's estimate uses mu; down and up), and an added actuator delay (sample
 sampled form's period). Every leaf fixed in ``[base.set]`` applies to every margin: a fixed delay
 or channel leaf runs on its line or stage (docs/margins.md, "Margins given fixed leaves").
 
-``--check`` reruns the committed baseline's deciding points (:func:`check_points`) instead of
-searching again; ``--check --full`` searches and compares (:func:`check`).
+``--check`` reruns the committed baseline's deciding points instead of searching again
+(:mod:`tabjax.studies.margins_check`); ``--check --full`` searches and compares (:func:`check`).
+report.md is :mod:`tabjax.studies.margins_report`'s.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import itertools
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -48,6 +47,9 @@ from tabjax.definitions.margins import (  # noqa: F401  (the study's public name
     resolve, stages_for, swept_fixed,
 )
 from tabjax.model import channel as channel_models, components
+from tabjax.studies.margins_report import (  # noqa: F401  (the study's public names)
+    RUN_ENDS, decided_text, non_monotone_markdown, report_markdown,
+)
 from tabjax.sim import batch
 from tabjax.sim.channel import lines_for
 from tabjax.sim.loop import get_leaf, set_leaf
@@ -125,7 +127,7 @@ def decisions(plan: MarginsPlan, controller: str, metrics: dict, status, n_value
     return out
 
 
-def _run(cfg, params, rows: dict):
+def run_rows(cfg, params, rows: dict):
     """(metrics, status, diagnostics) of a batch of leaf values on ``params``: one compiled program
     per config (tabjax.sim.batch.run_batch), so every margin of a controller that keeps the config
     reuses it."""
@@ -157,7 +159,7 @@ def _batch(plan: MarginsPlan, params, rows, overrides: dict, n_values: int, fixe
     return out
 
 
-def _prepare(plan: MarginsPlan, controller: str, margin: Margin, values: np.ndarray, horizon_period=None):
+def prepare(plan: MarginsPlan, controller: str, margin: Margin, values: np.ndarray, horizon_period=None):
     """(cfg, params, batch rows) of candidate values of a margin: see :func:`_evaluate`."""
     settings = plan.sampled.get(controller) if margin.sampled else plan.settings[controller]
     if margin.fine_step:
@@ -191,8 +193,8 @@ def _evaluate(plan: MarginsPlan, controller: str, margin: Margin, values: np.nda
     """(pass per candidate value, per-rollout metrics, status) for candidate values of a margin
     (:func:`decisions` of the metrics and status: what decided each). On the control-period axis
     every candidate runs the step count of ``horizon_period`` (default: the smallest candidate)."""
-    cfg, params, rows = _prepare(plan, controller, margin, values, horizon_period)
-    m, status, _ = _run(cfg, params, rows)
+    cfg, params, rows = prepare(plan, controller, margin, values, horizon_period)
+    m, status, _ = run_rows(cfg, params, rows)
     m = {k: np.asarray(v) for k, v in m.items()}
     ok = passes(plan, controller, m, status).reshape(len(values), len(plan.experiments)).all(axis=1)
     return ok, m, np.asarray(status)
@@ -421,7 +423,7 @@ def nominal(plan: MarginsPlan) -> dict:
         settings = plan.settings[c]
         lyap = experiments.controllers.get(c).diagnostics is not None and settings.loop == "sampled"
         cfg, params, rows = _problem(plan, c, settings, plan.final_time_s, lyapunov=lyap)
-        m, status, diag = _run(cfg, params, _batch(plan, params, rows, {}, 1, plan.fixed.get(c, {})))
+        m, status, diag = run_rows(cfg, params, _batch(plan, params, rows, {}, 1, plan.fixed.get(c, {})))
         m = {k: np.asarray(v).tolist() for k, v in m.items()}
         out[c] = {"experiments": plan.experiments, "metrics": m, "status": np.asarray(status).tolist(),
                   "passes_spec": passes(plan, c, {k: np.asarray(v) for k, v in m.items()}, status).tolist(),
@@ -454,7 +456,7 @@ def baseline_from(results: dict, tolerance: float) -> dict:
     for c, table in results["empirical"].items():
         floors[c] = {name: r["margin"] for name, r in table.items() if r.get("margin") is not None}
         points[c] = {name: {"margin": r["margin"], "first_fail": r.get("first_fail"),
-                            **({"stable_to": _stable_to(r)} if r.get("non_monotone") else {}),
+                            **({"stable_to": stable_to(r)} if r.get("non_monotone") else {}),
                             **({"period_s": r["period_s"]} if "period_s" in r else {})}
                      for name, r in table.items() if r.get("margin") is not None}
     return {"tolerance": tolerance, "margins": floors, "points": points,
@@ -463,140 +465,12 @@ def baseline_from(results: dict, tolerance: float) -> dict:
                     "the first failure beyond it is expected to fail"}
 
 
-def _stable_to(r: dict):
+def stable_to(r: dict):
     """On an axis that is not monotone: the last passing point before the earliest failure (the
     stretch the law keeps its specification over, from the nominal value on), or None."""
     d = r.get("direction", +1)
     before = [p["value"] for p in r.get("points", []) if p["passes"] and (p["value"] - r["earliest_fail"]) * d < 0]
     return (max(before) if d > 0 else min(before)) if before else None
-
-
-def _leaf_values(margin: Margin, values, period_s=None) -> np.ndarray:
-    """Values in the margin's units -> the values :func:`_evaluate` takes (samples for the
-    margins counted in samples)."""
-    values = np.asarray(values, float)
-    return np.round(values / period_s) if margin.integer else values
-
-
-def _band(margin: Margin, value: float, tolerance: float, points: int, period_s=None) -> np.ndarray:
-    """Leaf values from the floor (value (1 - tolerance); for a lower margin the ceiling value
-    (1 + tolerance)) up to, not including, the committed margin: every sample on the margins
-    counted in samples, else ``points`` spaced geometrically (linearly from 0)."""
-    bound = value * (1 - tolerance) if margin.direction > 0 else value * (1 + tolerance)
-    if margin.integer:
-        a, b = sorted((bound / period_s, value / period_s))
-        band = np.arange(int(np.ceil(a - 1e-9)), int(np.round(b)) + 1).astype(float)
-        return band[band != np.round(value / period_s)]
-    if bound == value:
-        return np.array([])
-    spaced = np.geomspace(bound, value, points + 1) if bound > 0 and value > 0 else np.linspace(bound, value, points + 1)
-    return spaced[:-1]
-
-
-CHECK_THREADS = max(2, os.cpu_count() or 1)  # programs of the check compiled and run at once
-
-
-def _check_tasks(plan: MarginsPlan, tasks: list, progress: bool = False, bar: bool | None = None) -> list:
-    """Run ``tasks`` ((controller, margin, leaf values, horizon period)), every task whose
-    rollouts share one compiled program (the same config, batch paths and base parameters) in one
-    batch; returns (passes, decisions) per task and the number of batches run."""
-    import jax
-
-    groups = {}
-    for i, (c, margin, values, horizon) in enumerate(tasks):
-        cfg, params, rows = _prepare(plan, c, margin, values, horizon)
-        digest = tuple(np.asarray(x).tobytes() for x in jax.tree_util.tree_leaves(params))
-        groups.setdefault((c, cfg, tuple(sorted(rows)), digest), []).append((i, params, rows))
-    out = [None] * len(tasks)
-
-    def run_group(key, members):
-        c, cfg, paths, _ = key
-        rows = {k: jax.tree_util.tree_map(lambda *a: np.concatenate(a), *[r[k] for _, _, r in members]) for k in paths}
-        m, status, _ = _run(cfg, members[0][1], rows)
-        m, status = {k: np.asarray(v) for k, v in m.items()}, np.asarray(status)
-        start = 0
-        for i, _, r in members:
-            size = len(r["actuator.delay_steps"])
-            part, st = {k: v[start:start + size] for k, v in m.items()}, status[start:start + size]
-            n_values = len(tasks[i][2])
-            ok = passes(plan, c, part, st).reshape(n_values, len(plan.experiments)).all(axis=1)
-            out[i] = (ok, decisions(plan, c, part, st, n_values))
-            start += size
-
-    # the programs in threads: XLA compiles and runs them outside the GIL, so a program compiles
-    # while another runs (each batch is a few rows: one program alone leaves cores idle)
-    from concurrent.futures import ThreadPoolExecutor
-
-    with report_progress.Progress(len(groups), unit="program", desc="margin points",
-                                  enabled=progress and report_progress.enabled(bar)) as meter, \
-            ThreadPoolExecutor(max_workers=max(1, min(len(groups), CHECK_THREADS))) as pool:
-        for future in [pool.submit(run_group, key, members) for key, members in groups.items()]:
-            future.result()
-            meter.update(1)
-    return out, len(groups)
-
-
-def check_points(plan: MarginsPlan, baseline: dict, progress: bool = True, bar: bool | None = None) -> dict:
-    """The baseline's deciding points rerun (``baseline["points"]``, for the controllers and
-    margins of ``plan``): each margin must pass at its committed value (and, on an axis that is
-    not monotone, at ``stable_to``, the last pass before the first failure), and is expected to
-    fail at the committed first failure beyond it. A point that must pass and fails is rerun
-    between it and its floor (value (1 - tolerance); the ceiling (1 + tolerance) for a lower
-    margin): it shrank by more than the tolerance, and fails the check, when no point there
-    passes. A first failure that now passes grew the margin: a note, not a failure. Returns
-    ``failures`` and ``notes`` (lines), ``checked`` (margins), ``rollouts``, ``batches`` and
-    ``wall_time_s``."""
-    t0 = time.perf_counter()
-    tol = float(baseline.get("tolerance", 0.1))
-    tasks, where = [], []
-    for c in plan.controllers:
-        table = baseline["points"].get(c, {})
-        for margin in plan.margins:
-            entry = table.get(margin.name)
-            if entry is None or (c in plan.only and margin.name not in plan.only[c]):
-                continue
-            if (margin.sampled and c not in plan.sampled) or swept_fixed(margin, plan.fixed.get(c, {})):
-                continue
-            must = [("the committed margin", entry["margin"])]
-            if entry.get("stable_to") is not None:
-                must.append(("the last pass before the first failure (not monotone)", entry["stable_to"]))
-            values = [v for _, v in must] + ([entry["first_fail"]] if entry.get("first_fail") is not None else [])
-            leaf = _leaf_values(margin, values, entry.get("period_s"))
-            tasks.append((c, margin, leaf, float(np.min(leaf)) if margin.name == "control_period_s" else None))
-            where.append((entry, must))
-    results, batches = _check_tasks(plan, tasks, progress, bar)
-    failures, notes, shrunk = [], [], []
-    for (c, margin, leaf, _), (entry, must), (ok, info) in zip(tasks, where, results):
-        if len(ok) > len(must) and ok[-1]:
-            notes.append(f"{c} {margin.name}: passes at the committed first failure {entry['first_fail']:.4g} "
-                         f"{margin.unit} ({_decided(info[-1])}): margin grew: regenerate the baseline")
-        for k, (what, value) in enumerate(must):
-            if not ok[k]:
-                shrunk.append((c, margin, entry, what, value, info[k],
-                               _band(margin, value, tol, plan.points, entry.get("period_s"))))
-    if shrunk:  # only where a point fails that must pass: the points down to its floor, one batch per program
-        runs = [(c, margin, band, float(np.min(band)) if margin.name == "control_period_s" else None)
-                for c, margin, *_, band in shrunk if len(band)]
-        band_results, more = _check_tasks(plan, runs, progress, bar)
-        batches += more
-        by_task = iter(band_results)
-        for c, margin, entry, what, m, decided, band in shrunk:
-            ok = next(by_task)[0] if len(band) else np.array([], bool)
-            unit = margin.unit
-            bound = m * (1 - tol) if margin.direction > 0 else m * (1 + tol)
-            word = "floor" if margin.direction > 0 else "ceiling"
-            if ok.any():
-                best = band[ok].max() if margin.direction > 0 else band[ok].min()
-                best = best * entry["period_s"] if margin.integer else best
-                notes.append(f"{c} {margin.name}: fails at {what} {m:.4g} {unit} ({_decided(decided)}) "
-                             f"but passes at {best:.4g} {unit}, within the {tol:.0%} tolerance")
-            else:
-                failures.append(f"{c} {margin.name}: fails at {what} {m:.4g} {unit}, decided by "
-                                f"{_decided(decided)}, and at every point tested from there to the {word} "
-                                f"{bound:.4g} {unit}: the margin shrank by more than {tol:.0%}")
-    return {"failures": failures, "notes": notes, "checked": len(tasks), "batches": batches,
-            "rollouts": sum(len(t[2]) for t in tasks) * len(plan.experiments),
-            "wall_time_s": time.perf_counter() - t0}
 
 
 def check(results: dict, baseline: dict) -> list[str]:
@@ -629,122 +503,6 @@ def run(plan: MarginsPlan, progress: bool = True, bar: bool | None = None) -> di
     results["wall_time_s"] = time.perf_counter() - start
     results["components"] = components.provenance()
     return results
-
-
-def report_markdown(results: dict) -> str:
-    """report.md: the margins table, the nominal verdicts, Lyapunov diagnostics, linear margins."""
-    lines = ["# Stability margins", "",
-             f"Set: {', '.join(results['experiments'])}, tf = {results['final_time_s']:g} s. Search: "
-             f"{results['search']['points']} candidates x {results['search']['rounds']} rounds"
-             + (f", then a probe beyond the first failure up to {results['search']['probe_span']:g}x it on a lattice "
-                f"of {results['search']['probe_step']:.0%} steps (every sample, for delays)."
-                if results["search"].get("probe_span", 1.0) > 1 else "."), "",
-             "## Specification and nominal verdict", ""]
-    for c, n in results["nominal"].items():
-        spec = ", ".join(f"{k} <= {v:g}" for k, v in n["spec"].items() if v < 1e8) or "valid rollouts only"
-        verdict = "meets it" if all(n["passes_spec"]) else "does NOT meet it"
-        lines.append(f"- `{c}` ({spec}): {verdict} at nominal; " + "; ".join(
-            f"{e}: settling {n['metrics']['settling_time_s'][i]:.3g} s, final error {n['metrics']['final_error_deg'][i]:.3g} deg"
-            for i, e in enumerate(n["experiments"])))
-    lines += ["", "## Empirical margins (the value beyond which every tested point fails; the first failing value "
-              "beyond it in brackets; * not monotone, see below)", "",
-              "| margin | " + " | ".join(results["empirical"]) + " |", "|---|" + "---|" * len(results["empirical"])]
-    names = list(dict.fromkeys(name for table in results["empirical"].values() for name in table))
-    for name in names:
-        cells = []
-        for c, table in results["empirical"].items():
-            r = table.get(name)
-            if r is None:
-                cells.append("not searched")
-            elif r.get("not_applicable"):
-                cells.append("n/a")
-            elif r["fails_at_nominal"]:
-                cells.append("fails at nominal")
-            else:
-                cells.append(f"{r['margin']:.4g}" + (" (beyond range)" if r["beyond_limit"] else f" [{r['first_fail']:.4g}]")
-                             + (" *" if r.get("non_monotone") else ""))
-        lines.append(f"| {BY_NAME[name].description} [{BY_NAME[name].unit}] | " + " | ".join(cells) + " |")
-    lines += non_monotone_markdown(results)
-    lyap = {c: n["lyapunov"] for c, n in results["nominal"].items() if "lyapunov" in n}
-    if lyap:
-        lines += ["", "## Lyapunov diagnostics along the nominal trajectories (empirical)", "",
-                  "Fraction of samples outside the boundary layer |s| > Delta that violate the reaching condition "
-                  "s s_dot <= -eta |s|, and the slack b - (max |P - theta^T phi| + max |F_f - F_hat|) of the sufficient "
-                  "condition b >= |eps| + rho (after the fuzzy weights have had time to converge). Empirical: taken "
-                  "on the simulated trajectories, not a proof.", "",
-                  "| controller | experiment | outside layer | reaching violations | max fuzzy residual [N] | max TDE error [N] | slack [N] |",
-                  "|---|---|---|---|---|---|---|"]
-        for c, d in lyap.items():
-            for i, e in enumerate(results["nominal"][c]["experiments"]):
-                lines.append(f"| {c} | {e} | {d['outside_layer_fraction'][i]:.3g} | {d['reaching_violation_fraction'][i]:.3g} | "
-                             f"{d['max_fuzzy_residual_N'][i]:.3g} | {d['max_tde_error_after_N'][i]:.3g} | "
-                             f"{d['sufficient_condition_slack_N'][i]:.3g} |")
-    if results["linear"]:
-        lines += ["", "## Linear margins of the comparators (plant linearised at rest)", "",
-                  "| controller | angle [deg] | gain margin down / up | phase margin [deg] | crossover [rad/s] | delay margin [s] | disk margin alpha | disk gain interval |",
-                  "|---|---|---|---|---|---|---|---|"]
-        for c, table in results["linear"].items():
-            for angle, m in table.items():
-                fmt = lambda v: f"{v:.3g}" if isinstance(v, (int, float)) else str(v)
-                lines.append(f"| {c} | {angle} | {fmt(m['gain_margin_lower'])} / {fmt(m['gain_margin_upper'])} | "
-                             f"{fmt(m['phase_margin_deg'])} | {fmt(m['gain_crossover_rad_s'])} | {fmt(m['delay_margin_s'])} | "
-                             f"{fmt(m['disk_margin_alpha'])} | [{fmt(m['disk_gain_interval'][0])}, {fmt(m['disk_gain_interval'][1])}] |")
-    lines += ["", f"Computed in {results['wall_time_s']:.0f} s."]
-    return "\n".join(lines) + "\n"
-
-
-def _decided(d) -> str:
-    if not d:
-        return ""
-    where = f" ({d['experiment']})" if d.get("experiment") else ""
-    if d["metric"] == "status":
-        return f"status {d['value']}{where}"
-    return f"{d['metric']} {d['value']:.4g} {'<=' if d['value'] <= d['bound'] else '>'} {d['bound']:g}{where}"
-
-
-RUN_ENDS = 3  # report.md shows a run of more than 2 RUN_ENDS + 1 equal verdicts by its ends
-
-
-def non_monotone_markdown(results: dict) -> list[str]:
-    """For each axis flagged not monotone: the tested points from the last pass before the first
-    failure to the first failure beyond the margin, in order along the axis (a long run of equal
-    verdicts by its first and last RUN_ENDS points)."""
-    lines = []
-    for c, table in results["empirical"].items():
-        for name, r in table.items():
-            if not r.get("non_monotone"):
-                continue
-            if not lines:
-                lines += ["", "## Axes where pass/fail is not monotone", "",
-                          "A pass lies beyond a failure: the margin is the value beyond which every tested point "
-                          "fails (probed up to the value given), not the first failure.", ""]
-            pts, unit = r["points"], BY_NAME[name].unit
-            first = next(i for i, p in enumerate(pts) if not p["passes"])
-            last = next((i for i, p in enumerate(pts) if r["first_fail"] is not None and p["value"] == r["first_fail"]),
-                        len(pts) - 1)
-            shown = pts[max(first - 1, 0):last + 1]
-            probe = "" if r.get("probed_to") is None else (
-                f" (the probe's lattice reached {r['probed_to']:.4g} {unit}"
-                + (", the search limit" if r["probed_to"] == r.get("limit") else "")
-                + f"; {sum(p['phase'] == 'probe' for p in pts)} points probed)")
-            lines += [f"### `{c}` {BY_NAME[name].description}", "",
-                      f"First failure at {r['earliest_fail']:.4g} {unit}; margin {r['margin']:.4g} {unit}; "
-                      + ("no failure beyond it up to the limit." if r["first_fail"] is None else
-                         f"every tested point from {r['first_fail']:.4g} {unit} on fails{probe}."),
-                      "", f"| {name} [{unit}] | verdict | decided by | tested in |", "|---|---|---|---|"]
-            row = lambda p: (f"| {p['value']:.5g} | {'pass' if p['passes'] else 'FAIL'} | {_decided(p['decided_by'])} | "
-                             f"{p['phase']} |")
-            for _, run in itertools.groupby(shown, key=lambda p: p["passes"]):  # long runs: their ends
-                run = list(run)
-                if len(run) > 2 * RUN_ENDS + 1:
-                    lines += [row(p) for p in run[:RUN_ENDS]]
-                    lines.append(f"| ... | {len(run) - 2 * RUN_ENDS} more {'pass' if run[0]['passes'] else 'FAIL'} "
-                                 "(margins.json lists them) | | |")
-                    lines += [row(p) for p in run[-RUN_ENDS:]]
-                else:
-                    lines += [row(p) for p in run]
-            lines.append("")
-    return lines[:-1]
 
 
 def write_outputs(out_dir: Path, results: dict) -> list[str]:
@@ -792,7 +550,7 @@ def main(argv=None):
         raise cli.UsageError(f"--full: only with --check (see {cli.prog('margins')} --help)")
     if quick and (args.full or args.write_baseline):  # (--check alone runs no search for --quick to shrink)
         raise cli.UsageError(f"--quick: the baseline holds the full search's margins; --check --full and "
-                             f"--write-baseline run that search, without --quick (or TABJAX_QUICK)")
+                             "--write-baseline run that search, without --quick (or TABJAX_QUICK)")
     if args.baseline is None:
         args.baseline = str(BASELINE)
     if "\0" in (args.out or "") + args.baseline or not args.baseline:
@@ -813,6 +571,8 @@ def main(argv=None):
         if args.out or args.write_baseline:
             raise cli.UsageError("--check reruns the baseline's points and writes nothing: --out and --write-baseline "
                                  "need a search (--check --full, or no --check)")
+        from tabjax.studies.margins_check import check_points
+
         report = check_points(plan, baseline, bar=args.progress)
         for note in report["notes"]:
             print(f"margin check: {note}")

@@ -1,0 +1,142 @@
+"""``tabjax margins --check``: rerun the points of a committed baseline that decide each margin
+(:func:`check_points`; the baseline is :func:`tabjax.studies.margins.baseline_from`'s, and
+``--check --full`` compares a new search with it instead, :func:`tabjax.studies.margins.check`).
+See docs/margins.md, "The CI check"."""
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from tabjax.definitions.margins import Margin, MarginsPlan, swept_fixed
+from tabjax.report import progress as report_progress
+from tabjax.studies.margins import decisions, passes, prepare, run_rows
+from tabjax.studies.margins_report import decided_text
+
+
+def leaf_values(margin: Margin, values, period_s=None) -> np.ndarray:
+    """Values in the margin's units -> the values :func:`_evaluate` takes (samples for the
+    margins counted in samples)."""
+    values = np.asarray(values, float)
+    return np.round(values / period_s) if margin.integer else values
+
+
+def band(margin: Margin, value: float, tolerance: float, points: int, period_s=None) -> np.ndarray:
+    """Leaf values from the floor (value (1 - tolerance); for a lower margin the ceiling value
+    (1 + tolerance)) up to, not including, the committed margin: every sample on the margins
+    counted in samples, else ``points`` spaced geometrically (linearly from 0)."""
+    bound = value * (1 - tolerance) if margin.direction > 0 else value * (1 + tolerance)
+    if margin.integer:
+        a, b = sorted((bound / period_s, value / period_s))
+        samples = np.arange(int(np.ceil(a - 1e-9)), int(np.round(b)) + 1).astype(float)
+        return samples[samples != np.round(value / period_s)]
+    if bound == value:
+        return np.array([])
+    spaced = np.geomspace(bound, value, points + 1) if bound > 0 and value > 0 else np.linspace(bound, value, points + 1)
+    return spaced[:-1]
+
+
+CHECK_THREADS = max(2, os.cpu_count() or 1)  # programs of the check compiled and run at once
+
+
+def run_tasks(plan: MarginsPlan, tasks: list, progress: bool = False, bar: bool | None = None) -> list:
+    """Run ``tasks`` ((controller, margin, leaf values, horizon period)), every task whose
+    rollouts share one compiled program (the same config, batch paths and base parameters) in one
+    batch; returns (passes, decisions) per task and the number of batches run."""
+    import jax
+
+    groups = {}
+    for i, (c, margin, values, horizon) in enumerate(tasks):
+        cfg, params, rows = prepare(plan, c, margin, values, horizon)
+        digest = tuple(np.asarray(x).tobytes() for x in jax.tree_util.tree_leaves(params))
+        groups.setdefault((c, cfg, tuple(sorted(rows)), digest), []).append((i, params, rows))
+    out = [None] * len(tasks)
+
+    def run_group(key, members):
+        c, cfg, paths, _ = key
+        rows = {k: jax.tree_util.tree_map(lambda *a: np.concatenate(a), *[r[k] for _, _, r in members]) for k in paths}
+        m, status, _ = run_rows(cfg, members[0][1], rows)
+        m, status = {k: np.asarray(v) for k, v in m.items()}, np.asarray(status)
+        start = 0
+        for i, _, r in members:
+            size = len(r["actuator.delay_steps"])
+            part, st = {k: v[start:start + size] for k, v in m.items()}, status[start:start + size]
+            n_values = len(tasks[i][2])
+            ok = passes(plan, c, part, st).reshape(n_values, len(plan.experiments)).all(axis=1)
+            out[i] = (ok, decisions(plan, c, part, st, n_values))
+            start += size
+
+    # the programs in threads: XLA compiles and runs them outside the GIL, so a program compiles
+    # while another runs (each batch is a few rows: one program alone leaves cores idle)
+    with report_progress.Progress(len(groups), unit="program", desc="margin points",
+                                  enabled=progress and report_progress.enabled(bar)) as meter, \
+            ThreadPoolExecutor(max_workers=max(1, min(len(groups), CHECK_THREADS))) as pool:
+        for future in [pool.submit(run_group, key, members) for key, members in groups.items()]:
+            future.result()
+            meter.update(1)
+    return out, len(groups)
+
+
+def check_points(plan: MarginsPlan, baseline: dict, progress: bool = True, bar: bool | None = None) -> dict:
+    """The baseline's deciding points rerun (``baseline["points"]``, for the controllers and
+    margins of ``plan``): each margin must pass at its committed value (and, on an axis that is
+    not monotone, at ``stable_to``, the last pass before the first failure), and is expected to
+    fail at the committed first failure beyond it. A point that must pass and fails is rerun
+    between it and its floor (value (1 - tolerance); the ceiling (1 + tolerance) for a lower
+    margin): it shrank by more than the tolerance, and fails the check, when no point there
+    passes. A first failure that now passes grew the margin: a note, not a failure. Returns
+    ``failures`` and ``notes`` (lines), ``checked`` (margins), ``rollouts``, ``batches`` and
+    ``wall_time_s``."""
+    t0 = time.perf_counter()
+    tol = float(baseline.get("tolerance", 0.1))
+    tasks, where = [], []
+    for c in plan.controllers:
+        table = baseline["points"].get(c, {})
+        for margin in plan.margins:
+            entry = table.get(margin.name)
+            if entry is None or (c in plan.only and margin.name not in plan.only[c]):
+                continue
+            if (margin.sampled and c not in plan.sampled) or swept_fixed(margin, plan.fixed.get(c, {})):
+                continue
+            must = [("the committed margin", entry["margin"])]
+            if entry.get("stable_to") is not None:
+                must.append(("the last pass before the first failure (not monotone)", entry["stable_to"]))
+            values = [v for _, v in must] + ([entry["first_fail"]] if entry.get("first_fail") is not None else [])
+            leaf = leaf_values(margin, values, entry.get("period_s"))
+            tasks.append((c, margin, leaf, float(np.min(leaf)) if margin.name == "control_period_s" else None))
+            where.append((entry, must))
+    results, batches = run_tasks(plan, tasks, progress, bar)
+    failures, notes, shrunk = [], [], []
+    for (c, margin, leaf, _), (entry, must), (ok, info) in zip(tasks, where, results):
+        if len(ok) > len(must) and ok[-1]:
+            notes.append(f"{c} {margin.name}: passes at the committed first failure {entry['first_fail']:.4g} "
+                         f"{margin.unit} ({decided_text(info[-1])}): margin grew: regenerate the baseline")
+        for k, (what, value) in enumerate(must):
+            if not ok[k]:
+                shrunk.append((c, margin, entry, what, value, info[k],
+                               band(margin, value, tol, plan.points, entry.get("period_s"))))
+    if shrunk:  # only where a point fails that must pass: the points down to its floor, one batch per program
+        runs = [(c, margin, span, float(np.min(span)) if margin.name == "control_period_s" else None)
+                for c, margin, *_, span in shrunk if len(span)]
+        band_results, more = run_tasks(plan, runs, progress, bar)
+        batches += more
+        by_task = iter(band_results)
+        for c, margin, entry, what, m, decided, span in shrunk:
+            ok = next(by_task)[0] if len(span) else np.array([], bool)
+            unit = margin.unit
+            bound = m * (1 - tol) if margin.direction > 0 else m * (1 + tol)
+            word = "floor" if margin.direction > 0 else "ceiling"
+            if ok.any():
+                best = span[ok].max() if margin.direction > 0 else span[ok].min()
+                best = best * entry["period_s"] if margin.integer else best
+                notes.append(f"{c} {margin.name}: fails at {what} {m:.4g} {unit} ({decided_text(decided)}) "
+                             f"but passes at {best:.4g} {unit}, within the {tol:.0%} tolerance")
+            else:
+                failures.append(f"{c} {margin.name}: fails at {what} {m:.4g} {unit}, decided by "
+                                f"{decided_text(decided)}, and at every point tested from there to the {word} "
+                                f"{bound:.4g} {unit}: the margin shrank by more than {tol:.0%}")
+    return {"failures": failures, "notes": notes, "checked": len(tasks), "batches": batches,
+            "rollouts": sum(len(t[2]) for t in tasks) * len(plan.experiments),
+            "wall_time_s": time.perf_counter() - t0}
