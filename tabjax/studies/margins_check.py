@@ -17,8 +17,8 @@ from tabjax.studies.margins_report import decided_text
 
 
 def leaf_values(margin: Margin, values, period_s=None) -> np.ndarray:
-    """Values in the margin's units -> the values :func:`_evaluate` takes (samples for the
-    margins counted in samples)."""
+    """Values in the margin's units -> the values :func:`tabjax.studies.margins.prepare` takes
+    (samples for the margins counted in samples)."""
     values = np.asarray(values, float)
     return np.round(values / period_s) if margin.integer else values
 
@@ -41,7 +41,7 @@ def band(margin: Margin, value: float, tolerance: float, points: int, period_s=N
 CHECK_THREADS = max(2, os.cpu_count() or 1)  # programs of the check compiled and run at once
 
 
-def run_tasks(plan: MarginsPlan, tasks: list, progress: bool = False, bar: bool | None = None) -> list:
+def run_tasks(plan: MarginsPlan, tasks: list, progress: bool = False, bar: bool | None = None) -> tuple[list, int]:
     """Run ``tasks`` ((controller, margin, leaf values, horizon period)), every task whose
     rollouts share one compiled program (the same config, batch paths and base parameters) in one
     batch; returns (passes, decisions) per task and the number of batches run."""
