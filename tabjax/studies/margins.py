@@ -18,13 +18,17 @@ Perturbations: the control period T (sampled-data implementations: the comparato
 sampled form here), the plant/nominal mass ratio (down and up), the modulus ratio (up), a scale
 of the friction amplitude, the gain scale k at the actuator (the plant receives k mu while the
 controller's estimate uses mu; down and up), and an added actuator delay (samples of the
-sampled form's period).
+sampled form's period). Every leaf fixed in ``[base.set]`` applies to every margin: a fixed delay
+or channel leaf runs on its line or stage (docs/margins.md, "Margins given fixed leaves").
+
+``--check`` reruns the committed baseline's deciding points instead of searching again
+(:mod:`tabjax.studies.margins_check`); ``--check --full`` searches and compares (:func:`check`).
+report.md is :mod:`tabjax.studies.margins_report`'s.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import itertools
 import json
 import sys
 import time
@@ -39,17 +43,19 @@ from tabjax.sim import experiments
 from tabjax.model import linear
 from tabjax.definitions import reading, schema
 from tabjax.definitions.margins import (  # noqa: F401  (the study's public names)
-    BY_NAME, CHANNEL_NEUTRAL, DEFINITION, MARGINS, PROBE_DEFAULTS, Margin, MarginsPlan, resolve,
+    BY_NAME, CHANNEL, CHANNEL_NEUTRAL, DEFINITION, MARGINS, PROBE_DEFAULTS, Margin, MarginsPlan, fixed_stages,
+    resolve, stages_for, swept_fixed,
 )
 from tabjax.model import channel as channel_models, components
+from tabjax.studies.margins_report import (  # noqa: F401  (the study's public names)
+    RUN_ENDS, decided_text, non_monotone_markdown, report_markdown,
+)
 from tabjax.sim import batch
-from tabjax.sim.loop import get_leaf
+from tabjax.sim.channel import lines_for
+from tabjax.sim.loop import get_leaf, set_leaf
 
 DEFAULT_OUT = Path("results") / "margins"
 BASELINE = DEFAULT_OUT / "baseline.json"
-# the quick search's margins (one refinement round, a coarser probe lattice): what CI checks;
-# --check --quick compares against it
-BASELINE_QUICK = DEFAULT_OUT / "baseline_quick.json"
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -60,11 +66,21 @@ PERTURBED = ("plant.m", "plant.E", "friction.amplitude", "actuator.gain", "actua
 
 def _problem(plan: MarginsPlan, controller: str, settings, tf: float, max_delay: int = 0, lyapunov: bool = False,
              stages: tuple = (), max_latency: int = 0):
+    """(cfg, params, experiment rows) of one margin's rollouts: ``stages`` on (with those that
+    the leaves fixed in [base.set] set), the fixed leaves applied, and delay and latency lines
+    at least ``max_delay`` and ``max_latency`` long and as long as the fixed values need."""
+    fixed = plan.fixed.get(controller, {})
+    stages = tuple(n for n in CHANNEL if n in stages or n in fixed_stages(fixed))
     structure = experiments.batch_structure(plan.experiments)
     cfg, params = experiments.build(structure, controller, settings, final_time_s=tf, channel=stages or None)
     cfg = dataclasses.replace(cfg, max_delay_steps=max_delay, lyapunov=lyapunov,
                               max_latency_steps=max_latency if "sensing" in stages else 0)
-    params = schema.apply_fixed("base.set", params, plan.fixed.get(controller, {}))
+    kinds = {channel_models.get(n).kind for n in stages}
+    for leaf, value in CHANNEL_NEUTRAL.items():  # a stage on is neutral but in its fixed leaves
+        if leaf.split(".")[1] in kinds:
+            params = set_leaf(params, leaf, type(value)(value))
+    params = schema.apply_fixed("base.set", params, fixed)
+    cfg = lines_for(cfg, params)  # a fixed delay or latency runs on a line of its length
     params = params._replace(metrics=params.metrics._replace(reaching_rate_eta=plan.lyapunov["eta"],
                                                              lyapunov_after_s=plan.lyapunov["after_s"]))
     return cfg, params, experiments.batch_rows(plan.experiments, structure, controller)
@@ -111,7 +127,7 @@ def decisions(plan: MarginsPlan, controller: str, metrics: dict, status, n_value
     return out
 
 
-def _run(cfg, params, rows: dict):
+def run_rows(cfg, params, rows: dict):
     """(metrics, status, diagnostics) of a batch of leaf values on ``params``: one compiled program
     per config (tabjax.sim.batch.run_batch), so every margin of a controller that keeps the config
     reuses it."""
@@ -119,9 +135,11 @@ def _run(cfg, params, rows: dict):
     return batch.run_batch(params, tuple(rows[k] for k in paths), cfg=cfg, paths=paths, outputs=batch.with_diagnostics)
 
 
-def _batch(plan: MarginsPlan, params, rows, overrides: dict, n_values: int) -> dict:
+def _batch(plan: MarginsPlan, params, rows, overrides: dict, n_values: int, fixed: dict | None = None) -> dict:
     """Rows: every candidate value x every experiment. Perturbed leaves take their base value
-    unless ``overrides`` gives per-candidate values."""
+    unless ``overrides`` gives per-candidate values; a leaf fixed in [base.set] (``fixed``) that
+    lies under an experiment's rows (its reference, friction, the LQR's linearisation angle)
+    keeps its fixed value in every row."""
     import jax
 
     n_exp = len(plan.experiments)
@@ -132,14 +150,17 @@ def _batch(plan: MarginsPlan, params, rows, overrides: dict, n_values: int) -> d
         if values is None:
             values = np.full(n_values, np.asarray(get_leaf(params, leaf)))
         out[leaf] = np.repeat(np.asarray(values), n_exp)
+    for leaf in map(schema.internal_path, fixed or {}):
+        if leaf not in overrides and leaf not in PERTURBED and any(leaf == k or leaf.startswith(k + ".") for k in rows):
+            # (the more specific path is set after the row's subtree: batch paths run sorted)
+            out[leaf] = jax.tree_util.tree_map(lambda a: np.repeat(np.asarray(a)[None], n_values * n_exp, axis=0),
+                                               get_leaf(params, leaf))
     out["actuator.delay_steps"] = out["actuator.delay_steps"].astype(np.int64)
     return out
 
 
-def _evaluate(plan: MarginsPlan, controller: str, margin: Margin, values: np.ndarray, horizon_period=None):
-    """(pass per candidate value, per-rollout metrics, status) for candidate values of a margin
-    (:func:`decisions` of the metrics and status: what decided each). On the control-period axis
-    every candidate runs the step count of ``horizon_period`` (default: the smallest candidate)."""
+def prepare(plan: MarginsPlan, controller: str, margin: Margin, values: np.ndarray, horizon_period=None):
+    """(cfg, params, batch rows) of candidate values of a margin: see :func:`_evaluate`."""
     settings = plan.sampled.get(controller) if margin.sampled else plan.settings[controller]
     if margin.fine_step:
         settings = plan.channel_settings.get(controller, settings)
@@ -152,17 +173,28 @@ def _evaluate(plan: MarginsPlan, controller: str, margin: Margin, values: np.nda
     tf = plan.sampled_tf.get(controller, plan.final_time_s) if margin.sampled else plan.final_time_s
     if margin.stages:
         tf = plan.channel_tf.get(controller, tf)
-    cfg, params, rows = _problem(plan, controller, settings, tf, max_delay=max_delay, stages=margin.stages,
+    fixed = plan.fixed.get(controller, {})
+    stages = stages_for(margin, fixed)
+    cfg, params, rows = _problem(plan, controller, settings, tf, max_delay=max_delay, stages=stages,
                                  max_latency=max_latency)
     if margin.name == "control_period_s":
         cfg = dataclasses.replace(cfg, substeps=1)  # the plant step follows each candidate T
     base_value = float(np.asarray(get_leaf(params, margin.leaf), float)) if margin.relative else 1.0
     overrides = {margin.leaf: np.asarray(values, float) * base_value}
-    if margin.stages:  # every channel leaf in the rows (neutral but this margin's): one program for all six
-        kinds = {channel_models.get(n).kind for n in margin.stages}
-        neutral = {k: v for k, v in CHANNEL_NEUTRAL.items() if k.split(".")[1] in kinds}
+    if stages:  # every channel leaf of the stages on in the rows, neutral but this margin's and the
+        # fixed ones: the channel margins of a controller share one program per plant step and stages
+        kinds = {channel_models.get(n).kind for n in stages}
+        neutral = {k: v for k, v in CHANNEL_NEUTRAL.items() if k.split(".")[1] in kinds and k not in fixed}
         overrides = {**{k: np.full(len(values), float(v)) for k, v in neutral.items()}, **overrides}
-    m, status, _ = _run(cfg, params, _batch(plan, params, rows, overrides, len(values)))
+    return cfg, params, _batch(plan, params, rows, overrides, len(values), fixed)
+
+
+def _evaluate(plan: MarginsPlan, controller: str, margin: Margin, values: np.ndarray, horizon_period=None):
+    """(pass per candidate value, per-rollout metrics, status) for candidate values of a margin
+    (:func:`decisions` of the metrics and status: what decided each). On the control-period axis
+    every candidate runs the step count of ``horizon_period`` (default: the smallest candidate)."""
+    cfg, params, rows = prepare(plan, controller, margin, values, horizon_period)
+    m, status, _ = run_rows(cfg, params, rows)
     m = {k: np.asarray(v) for k, v in m.items()}
     ok = passes(plan, controller, m, status).reshape(len(values), len(plan.experiments)).all(axis=1)
     return ok, m, np.asarray(status)
@@ -348,6 +380,11 @@ def empirical(plan: MarginsPlan, progress: bool = True, bar: bool | None = None)
             if margin.sampled and c not in plan.sampled:
                 out[c][margin.name] = {"margin": None, "not_applicable": f"{c} has no sampled form declared in [sampled.{c}]"}
                 continue
+            if (why := swept_fixed(margin, plan.fixed.get(c, {}))) is not None:
+                out[c][margin.name] = {"margin": None, "not_applicable": why}
+                if progress:
+                    meter.write(f"{c} {margin.name}: {why}")
+                continue
             t0 = time.perf_counter()
             limit = float(plan.limits.get(margin.name, margin.limit))
             start = margin.start if margin.start is not None else (0.0 if margin.integer else 1.0)
@@ -386,7 +423,7 @@ def nominal(plan: MarginsPlan) -> dict:
         settings = plan.settings[c]
         lyap = experiments.controllers.get(c).diagnostics is not None and settings.loop == "sampled"
         cfg, params, rows = _problem(plan, c, settings, plan.final_time_s, lyapunov=lyap)
-        m, status, diag = _run(cfg, params, _batch(plan, params, rows, {}, 1))
+        m, status, diag = run_rows(cfg, params, _batch(plan, params, rows, {}, 1, plan.fixed.get(c, {})))
         m = {k: np.asarray(v).tolist() for k, v in m.items()}
         out[c] = {"experiments": plan.experiments, "metrics": m, "status": np.asarray(status).tolist(),
                   "passes_spec": passes(plan, c, {k: np.asarray(v) for k, v in m.items()}, status).tolist(),
@@ -401,7 +438,9 @@ def linear_margins(plan: MarginsPlan) -> dict:
     out = {}
     for c in plan.controllers:
         if c in linear.LINEAR_CONTROLLERS:
-            params = schema.apply_fixed("base.set", experiments.build("tracking_step", c)[1], plan.fixed.get(c, {}))
+            fixed = plan.fixed.get(c, {})  # (the linear model has neither the channel nor the delay)
+            params = schema.apply_fixed("base.set", experiments.build("tracking_step", c, channel=fixed_stages(fixed) or None)[1],
+                                        fixed)
             out[c] = linear.comparator_margins(c, params.gains, params.plant)
     return out
 
@@ -409,12 +448,29 @@ def linear_margins(plan: MarginsPlan) -> dict:
 # ----------------------------------------------------------------------------- check and outputs
 
 def baseline_from(results: dict, tolerance: float) -> dict:
-    """The baseline file's content: every margin that exists, with the tolerance."""
-    floors = {}
+    """The baseline file's content: every margin that exists, with the tolerance, and the points
+    that decide it (``points``: the margin and the first failure beyond it, in the margin's units;
+    on an axis that is not monotone ``stable_to``, the last pass before the earliest failure; for
+    the margins counted in samples, the period that converts them), which ``--check`` reruns."""
+    floors, points = {}, {}
     for c, table in results["empirical"].items():
         floors[c] = {name: r["margin"] for name, r in table.items() if r.get("margin") is not None}
-    return {"tolerance": tolerance, "margins": floors,
-            "note": "margins may fall by this relative tolerance (rise, for lower margins) before --check fails"}
+        points[c] = {name: {"margin": r["margin"], "first_fail": r.get("first_fail"),
+                            **({"stable_to": stable_to(r)} if r.get("non_monotone") else {}),
+                            **({"period_s": r["period_s"]} if "period_s" in r else {})}
+                     for name, r in table.items() if r.get("margin") is not None}
+    return {"tolerance": tolerance, "margins": floors, "points": points,
+            "note": "margins may fall by this relative tolerance (rise, for lower margins) before --check fails; "
+                    "--check reruns the points: the margin must pass (else a point between it and the floor), "
+                    "the first failure beyond it is expected to fail"}
+
+
+def stable_to(r: dict):
+    """On an axis that is not monotone: the last passing point before the earliest failure (the
+    stretch the law keeps its specification over, from the nominal value on), or None."""
+    d = r.get("direction", +1)
+    before = [p["value"] for p in r.get("points", []) if p["passes"] and (p["value"] - r["earliest_fail"]) * d < 0]
+    return (max(before) if d > 0 else min(before)) if before else None
 
 
 def check(results: dict, baseline: dict) -> list[str]:
@@ -449,122 +505,6 @@ def run(plan: MarginsPlan, progress: bool = True, bar: bool | None = None) -> di
     return results
 
 
-def report_markdown(results: dict) -> str:
-    """report.md: the margins table, the nominal verdicts, Lyapunov diagnostics, linear margins."""
-    lines = ["# Stability margins", "",
-             f"Set: {', '.join(results['experiments'])}, tf = {results['final_time_s']:g} s. Search: "
-             f"{results['search']['points']} candidates x {results['search']['rounds']} rounds"
-             + (f", then a probe beyond the first failure up to {results['search']['probe_span']:g}x it on a lattice "
-                f"of {results['search']['probe_step']:.0%} steps (every sample, for delays)."
-                if results["search"].get("probe_span", 1.0) > 1 else "."), "",
-             "## Specification and nominal verdict", ""]
-    for c, n in results["nominal"].items():
-        spec = ", ".join(f"{k} <= {v:g}" for k, v in n["spec"].items() if v < 1e8) or "valid rollouts only"
-        verdict = "meets it" if all(n["passes_spec"]) else "does NOT meet it"
-        lines.append(f"- `{c}` ({spec}): {verdict} at nominal; " + "; ".join(
-            f"{e}: settling {n['metrics']['settling_time_s'][i]:.3g} s, final error {n['metrics']['final_error_deg'][i]:.3g} deg"
-            for i, e in enumerate(n["experiments"])))
-    lines += ["", "## Empirical margins (the value beyond which every tested point fails; the first failing value "
-              "beyond it in brackets; * not monotone, see below)", "",
-              "| margin | " + " | ".join(results["empirical"]) + " |", "|---|" + "---|" * len(results["empirical"])]
-    names = list(dict.fromkeys(name for table in results["empirical"].values() for name in table))
-    for name in names:
-        cells = []
-        for c, table in results["empirical"].items():
-            r = table.get(name)
-            if r is None:
-                cells.append("not searched")
-            elif r.get("not_applicable"):
-                cells.append("n/a")
-            elif r["fails_at_nominal"]:
-                cells.append("fails at nominal")
-            else:
-                cells.append(f"{r['margin']:.4g}" + (" (beyond range)" if r["beyond_limit"] else f" [{r['first_fail']:.4g}]")
-                             + (" *" if r.get("non_monotone") else ""))
-        lines.append(f"| {BY_NAME[name].description} [{BY_NAME[name].unit}] | " + " | ".join(cells) + " |")
-    lines += non_monotone_markdown(results)
-    lyap = {c: n["lyapunov"] for c, n in results["nominal"].items() if "lyapunov" in n}
-    if lyap:
-        lines += ["", "## Lyapunov diagnostics along the nominal trajectories (empirical)", "",
-                  "Fraction of samples outside the boundary layer |s| > Delta that violate the reaching condition "
-                  "s s_dot <= -eta |s|, and the slack b - (max |P - theta^T phi| + max |F_f - F_hat|) of the sufficient "
-                  "condition b >= |eps| + rho (after the fuzzy weights have had time to converge). Empirical: taken "
-                  "on the simulated trajectories, not a proof.", "",
-                  "| controller | experiment | outside layer | reaching violations | max fuzzy residual [N] | max TDE error [N] | slack [N] |",
-                  "|---|---|---|---|---|---|---|"]
-        for c, d in lyap.items():
-            for i, e in enumerate(results["nominal"][c]["experiments"]):
-                lines.append(f"| {c} | {e} | {d['outside_layer_fraction'][i]:.3g} | {d['reaching_violation_fraction'][i]:.3g} | "
-                             f"{d['max_fuzzy_residual_N'][i]:.3g} | {d['max_tde_error_after_N'][i]:.3g} | "
-                             f"{d['sufficient_condition_slack_N'][i]:.3g} |")
-    if results["linear"]:
-        lines += ["", "## Linear margins of the comparators (plant linearised at rest)", "",
-                  "| controller | angle [deg] | gain margin down / up | phase margin [deg] | crossover [rad/s] | delay margin [s] | disk margin alpha | disk gain interval |",
-                  "|---|---|---|---|---|---|---|---|"]
-        for c, table in results["linear"].items():
-            for angle, m in table.items():
-                fmt = lambda v: f"{v:.3g}" if isinstance(v, (int, float)) else str(v)
-                lines.append(f"| {c} | {angle} | {fmt(m['gain_margin_lower'])} / {fmt(m['gain_margin_upper'])} | "
-                             f"{fmt(m['phase_margin_deg'])} | {fmt(m['gain_crossover_rad_s'])} | {fmt(m['delay_margin_s'])} | "
-                             f"{fmt(m['disk_margin_alpha'])} | [{fmt(m['disk_gain_interval'][0])}, {fmt(m['disk_gain_interval'][1])}] |")
-    lines += ["", f"Computed in {results['wall_time_s']:.0f} s."]
-    return "\n".join(lines) + "\n"
-
-
-def _decided(d) -> str:
-    if not d:
-        return ""
-    where = f" ({d['experiment']})" if d.get("experiment") else ""
-    if d["metric"] == "status":
-        return f"status {d['value']}{where}"
-    return f"{d['metric']} {d['value']:.4g} {'<=' if d['value'] <= d['bound'] else '>'} {d['bound']:g}{where}"
-
-
-RUN_ENDS = 3  # report.md shows a run of more than 2 RUN_ENDS + 1 equal verdicts by its ends
-
-
-def non_monotone_markdown(results: dict) -> list[str]:
-    """For each axis flagged not monotone: the tested points from the last pass before the first
-    failure to the first failure beyond the margin, in order along the axis (a long run of equal
-    verdicts by its first and last RUN_ENDS points)."""
-    lines = []
-    for c, table in results["empirical"].items():
-        for name, r in table.items():
-            if not r.get("non_monotone"):
-                continue
-            if not lines:
-                lines += ["", "## Axes where pass/fail is not monotone", "",
-                          "A pass lies beyond a failure: the margin is the value beyond which every tested point "
-                          "fails (probed up to the value given), not the first failure.", ""]
-            pts, unit = r["points"], BY_NAME[name].unit
-            first = next(i for i, p in enumerate(pts) if not p["passes"])
-            last = next((i for i, p in enumerate(pts) if r["first_fail"] is not None and p["value"] == r["first_fail"]),
-                        len(pts) - 1)
-            shown = pts[max(first - 1, 0):last + 1]
-            probe = "" if r.get("probed_to") is None else (
-                f" (the probe's lattice reached {r['probed_to']:.4g} {unit}"
-                + (", the search limit" if r["probed_to"] == r.get("limit") else "")
-                + f"; {sum(p['phase'] == 'probe' for p in pts)} points probed)")
-            lines += [f"### `{c}` {BY_NAME[name].description}", "",
-                      f"First failure at {r['earliest_fail']:.4g} {unit}; margin {r['margin']:.4g} {unit}; "
-                      + ("no failure beyond it up to the limit." if r["first_fail"] is None else
-                         f"every tested point from {r['first_fail']:.4g} {unit} on fails{probe}."),
-                      "", f"| {name} [{unit}] | verdict | decided by | tested in |", "|---|---|---|---|"]
-            row = lambda p: (f"| {p['value']:.5g} | {'pass' if p['passes'] else 'FAIL'} | {_decided(p['decided_by'])} | "
-                             f"{p['phase']} |")
-            for _, run in itertools.groupby(shown, key=lambda p: p["passes"]):  # long runs: their ends
-                run = list(run)
-                if len(run) > 2 * RUN_ENDS + 1:
-                    lines += [row(p) for p in run[:RUN_ENDS]]
-                    lines.append(f"| ... | {len(run) - 2 * RUN_ENDS} more {'pass' if run[0]['passes'] else 'FAIL'} "
-                                 "(margins.json lists them) | | |")
-                    lines += [row(p) for p in run[-RUN_ENDS:]]
-                else:
-                    lines += [row(p) for p in run]
-            lines.append("")
-    return lines[:-1]
-
-
 def write_outputs(out_dir: Path, results: dict) -> list[str]:
     """margins.json, report.md and one figure per margin (staged, then moved into place)."""
     from tabjax.report import figures, files
@@ -587,11 +527,15 @@ def main(argv=None):
     cli.add_common(parser, str(DEFAULT_OUT))
     parser.add_argument("--definition", default=str(DEFINITION), metavar="TOML", help="the margins definition")
     parser.add_argument("--check", action="store_true",
-                        help=f"compare with the committed baseline ({BASELINE}; with --quick {BASELINE_QUICK}); "
-                             "exit 1 naming each margin below its floor")
+                        help=f"rerun the committed baseline's deciding points ({BASELINE}): each margin must pass "
+                             "at its value (else at a point within the tolerance), its first failure should fail; "
+                             "exit 1 naming each margin that shrank by more than the tolerance")
+    parser.add_argument("--full", action="store_true",
+                        help="with --check: search every margin again and compare it with the baseline's value")
     parser.add_argument("--baseline", default=None, metavar="JSON",
-                        help=f"baseline for --check and --write-baseline (default {BASELINE}, or {BASELINE_QUICK} with --quick)")
-    parser.add_argument("--write-baseline", action="store_true", help="write the baseline from this run")
+                        help=f"baseline for --check and --write-baseline (default {BASELINE})")
+    parser.add_argument("--write-baseline", action="store_true",
+                        help="write the baseline (margins, tolerance, deciding points) from this run's full search")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a key of the definition, e.g. base.set.afsmc.gains.boundary_layer=0.02")
 
@@ -602,13 +546,19 @@ def main(argv=None):
     parser.error = usage_error
     args = parser.parse_args(argv)
     quick = args.quick or cli.quick_from_env()
+    if args.full and not args.check:
+        raise cli.UsageError(f"--full: only with --check (see {cli.prog('margins')} --help)")
+    if quick and (args.full or args.write_baseline):  # (--check alone runs no search for --quick to shrink)
+        raise cli.UsageError(f"--quick: the baseline holds the full search's margins; --check --full and "
+                             "--write-baseline run that search, without --quick (or TABJAX_QUICK)")
     if args.baseline is None:
-        args.baseline = str(BASELINE_QUICK if quick else BASELINE)
+        args.baseline = str(BASELINE)
     if "\0" in (args.out or "") + args.baseline or not args.baseline:
         raise cli.UsageError(f"--out, --baseline: must be paths, got {args.out!r}, {args.baseline!r}")
-    plan = resolve(Path(args.definition), quick=quick, overrides=reading.parse_set(args.set))
+    plan = resolve(Path(args.definition), quick=quick and not args.check, overrides=reading.parse_set(args.set))
     out_dir = Path(args.out or DEFAULT_OUT)
     baseline = None
+    points_check = args.check and not args.full
     if args.check:
         try:
             baseline = json.loads(Path(args.baseline).read_text(encoding="utf-8"))
@@ -616,7 +566,24 @@ def main(argv=None):
             raise cli.UsageError(f"--baseline: cannot read {args.baseline}: {reading.one_line(exc)}") from None
         from tabjax.definitions.margins import check_baseline
 
-        check_baseline(f"--baseline: {args.baseline}", baseline)
+        check_baseline(f"--baseline: {args.baseline}", baseline, points=points_check)
+    if points_check:
+        if args.out or args.write_baseline:
+            raise cli.UsageError("--check reruns the baseline's points and writes nothing: --out and --write-baseline "
+                                 "need a search (--check --full, or no --check)")
+        from tabjax.studies.margins_check import check_points
+
+        report = check_points(plan, baseline, bar=args.progress)
+        for note in report["notes"]:
+            print(f"margin check: {note}")
+        for f in report["failures"]:
+            print(f"margin check failed: {f}", file=sys.stderr)
+        if report["failures"]:
+            raise SystemExit(1)
+        print(f"margin check passed: {report['checked']} margins at their committed points, none shrank by more "
+              f"than {baseline.get('tolerance', 0.1):.0%} ({report['rollouts']} rollouts in {report['batches']} "
+              f"batches, {report['wall_time_s']:.0f} s)")
+        return
     if not args.check or args.out:
         files.check_writable(out_dir)
     if args.write_baseline:  # refused now, not after the run
