@@ -1,11 +1,12 @@
-"""Per-rollout outcomes: a failing member is flagged and frozen, never NaN, never poisons others."""
+"""Per-rollout outcomes: a failing member is flagged and frozen, never poisons others; the
+metrics it never reached are NaN, those accumulated to its failure keep their value."""
 import math
 
 import numpy as np
 
 import tabjax as tj
 from tabjax.sim.experiments import Settings
-from tabjax.sim.metrics import STATUS_NAMES
+from tabjax.sim.metrics import STATUS_NAMES, UNREACHED
 from tabjax.model.references import StepParams
 
 import numpy_reference as ref
@@ -17,6 +18,15 @@ def _finite(metrics):
     return all(np.all(np.isfinite(np.asarray(v))) for v in metrics.values())
 
 
+def _failed_metrics(metrics):
+    """A failed rollout's metrics: NaN where never reached (the final error, settling, overshoot,
+    ...), finite where accumulated to the failure (iae, itae, effort, ...)."""
+    reached = {k: v for k, v in metrics.items() if k not in UNREACHED}
+    assert {"iae", "itae", "effort"} <= set(reached)
+    assert {"final_error_deg", "overshoot_deg", "settling_time_s"} <= set(metrics) - set(reached)
+    return _finite(reached) and all(np.isnan(float(metrics[k])) for k in metrics if k in UNREACHED)
+
+
 def test_sampled_loop_too_fast_for_the_period_diverges_and_freezes():
     # a = 200 gives a T / M = 200 * 2e-5 / 6e-3 ~ 0.7 at 5 deg but ~ 6.5 at 20 deg: the sampled
     # sliding loop loses stability on the way up and the rate exceeds 1e4 deg/s
@@ -25,7 +35,7 @@ def test_sampled_loop_too_fast_for_the_period_diverges_and_freezes():
     p = tj.set_leaf(p, "gains.a", 200.0)
     result = tj.simulate(cfg, p)
     assert STATUS_NAMES[int(result.status)] == "diverged"
-    assert _finite(result.metrics)
+    assert _failed_metrics(result.metrics)
     tr = {k: np.asarray(getattr(result.trajectory, k)) for k in result.trajectory._fields}
     alpha, rate, mu, t = tr["alpha"], tr["alpha_dot"], tr["mu"], tr["t"]
     assert np.all(np.isfinite(alpha)) and np.all(np.isfinite(rate))
@@ -50,21 +60,26 @@ def test_sampled_loop_too_fast_for_the_period_diverges_and_freezes():
     assert float(result.final_flow.alpha) == alpha[j] and float(result.final_flow.alpha_dot) == rate[j]
     np.testing.assert_allclose(float(result.diagnostics["max_abs_rate_deg_s"]), np.abs(rate[:j + 1]).max() / DEG,
                                rtol=1e-12)
+    # the accumulated metrics run to the failure: the IAE and ITAE of samples 0..j, summed here
+    # from the record (left rectangle rule, weight T), in deg s and deg s^2
+    e_deg = np.abs(tr["alpha_ref"] - alpha) / DEG
+    np.testing.assert_allclose(float(result.metrics["iae"]), np.sum(T * e_deg[:j + 1]), rtol=1e-9)
+    np.testing.assert_allclose(float(result.metrics["itae"]), np.sum(T * t[:j + 1] * e_deg[:j + 1]), rtol=1e-9)
     # its metrics are those of the same rollout with a horizon ending at sample j (samples
-    # 0..j), which also fails at its last step; the settling time is "never settled" in both,
-    # i.e. each horizon
+    # 0..j), which also fails at its last step; what neither reached is NaN in both
     cfg_short, p_short = tj.build("tracking_step", "afsmc", Settings(T, T), final_time_s=(j + 1) * T)
     assert cfg_short.n_steps == j + 1
     short = tj.simulate(cfg_short, tj.set_leaf(p_short, "gains.a", 200.0))
     assert STATUS_NAMES[int(short.status)] == "diverged"
-    assert float(result.metrics["settling_time_s"]) == tf
-    assert math.isclose(float(short.metrics["settling_time_s"]), (j + 1) * T, rel_tol=1e-12)
+    assert _failed_metrics(short.metrics)
     for name, value in short.metrics.items():
+        if name in UNREACHED:
+            continue
         if name == "max_tde_error":
             # the ideal estimate is exact up to round-off (6e-12 and 9e-12 N in the two programs,
             # which XLA fuses differently): compared on the scale of the 1 N friction amplitude
             assert abs(float(result.metrics[name]) - float(value)) < 1e-10, (name, float(result.metrics[name]), value)
-        elif name != "settling_time_s":
+        else:
             assert math.isclose(float(result.metrics[name]), float(value), rel_tol=1e-12, abs_tol=0.0), name
 
 
@@ -74,7 +89,7 @@ def test_reference_below_alpha_min_leaves_the_model():
     result = tj.simulate(cfg, p)
     assert STATUS_NAMES[int(result.status)] == "left_model"
     assert float(result.final_flow.alpha) > p.limits.alpha_min_rad
-    assert _finite(result.metrics)
+    assert _failed_metrics(result.metrics)
 
 
 def test_diverging_members_do_not_poison_the_batch():
@@ -83,7 +98,8 @@ def test_diverging_members_do_not_poison_the_batch():
     batch = tj.simulate_batch(cfg, p, {"gains.a": gains})
     status = [STATUS_NAMES[int(s)] for s in batch.status]
     assert status[0] == "ok" and status[2] == "ok" and status[1] != "ok"
-    assert _finite(batch.metrics)
+    assert _failed_metrics({k: v[1] for k, v in batch.metrics.items()})
+    assert _finite({k: np.asarray(v)[[0, 2]] for k, v in batch.metrics.items()})
     for i in (0, 2):
         single = tj.simulate(cfg, tj.set_leaf(p, "gains.a", float(gains[i])))
         for name, v in single.metrics.items():

@@ -12,8 +12,8 @@ Thresholds (stated so that a reader can disagree with them):
   (dead band 0.01 deg); "responds much more slowly": settling time at least twice the proposed one;
 - disturbance: disturbance_peak_deg < 1 and disturbance_recovery_s <= 2.
 A rollout whose status is not ``ok`` (diverged, left the model, non-finite) is named with its
-status; its metrics stop where it failed, so it meets no claim of the proposed controller's, and
-a failed comparator counts as never steady.
+status; the metrics it never reached (settling, overshoot, final error...) are NaN, so it meets no
+claim of the proposed controller's, and a failed comparator counts as never steady.
 """
 from __future__ import annotations
 
@@ -61,7 +61,7 @@ def _valid(row: dict) -> bool:
 
 def _failed(row: dict) -> str:
     """" (STATUS: metrics up to the failure)" for a rollout that failed, else ""."""
-    return "" if _valid(row) else f" ({row['status'].upper()}: metrics up to the failure)"
+    return "" if _valid(row) else f" ({row['status'].upper()}: nan = never reached)"
 
 
 def evaluate(metrics: dict, trajectories: dict, final_time_s: float = 20.0) -> list[Claim]:

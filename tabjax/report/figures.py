@@ -175,9 +175,11 @@ def lines(path: Path, columns, mask, controllers, x, metric, x_log=False, title=
         style = CONTROLLER_STYLE.get(c, dict(label=c))
         ax.plot(xs[order], vals[order], marker="o", ms=3, **style)
         bad = columns["status"][sel] != "ok"
-        if bad.any():
-            ax.plot(xs[bad], np.zeros(bad.sum()) if np.isnan(vals[bad]).all() else vals[bad], "x",
-                    color=style.get("color", "k"), ms=8, label=f"{c}: failed")
+        if bad.any():  # a failed rollout's value where it has one, else on the x axis (never reached)
+            reached = np.isfinite(vals[bad])
+            ax.plot(xs[bad][reached], vals[bad][reached], "x", color=style.get("color", "k"), ms=8, label=f"{c}: failed")
+            ax.plot(xs[bad][~reached], np.zeros((~reached).sum()), "x", color=style.get("color", "k"), ms=8,
+                    transform=ax.get_xaxis_transform(), label=None if reached.any() else f"{c}: failed")
     ax.set_xscale("log" if x_log else "linear")
     ax.set_xlabel(x)
     ax.set_ylabel(METRIC_LABELS.get(metric, metric))

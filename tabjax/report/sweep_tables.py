@@ -1,5 +1,5 @@
 """A sweep's outputs: metrics.csv and/or metrics.parquet (one row per rollout, empty cells or
-NaN where a metric does not apply), summary.json (per controller, part and declared group: success rate with its
+NaN where a metric does not apply or a failed rollout never reached it), summary.json (per controller, part and declared group: success rate with its
 interval, median, p95 and CVaR95 of each metric), manifest.json (definition and digest, seed,
 versions, devices, timings), the figures and report.md, staged and moved into place together."""
 from __future__ import annotations
@@ -69,15 +69,16 @@ def columns(plan, per_job: list) -> dict:
 
 
 def format_value(value) -> str:
-    if value is None:
-        return ""
+    if value is None or (isinstance(value, (float, np.floating)) and np.isnan(value)):
+        return ""   # a metric that does not apply, or that a failed rollout never reached
     if isinstance(value, (float, np.floating)):
         return format(float(value), ".17g")
     return str(value)
 
 
 def to_csv(columns: dict) -> str:
-    """metrics.csv text: one row per rollout; empty cells for metrics that do not apply."""
+    """metrics.csv text: one row per rollout; empty cells for metrics that do not apply or that
+    a failed rollout never reached (NaN)."""
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
     names = list(columns)
@@ -99,7 +100,9 @@ def summary(plan, columns: dict) -> dict:
             if not sel.any():
                 continue
             values = {m: np.array([np.nan if v is None else v for v in columns[m][sel]], float) for m in metric_cols}
-            values = {m: v for m, v in values.items() if np.isfinite(v).any() or not np.isnan(v).all()}
+            # a metric is left out where it applies to no row (None), not where only failed rows
+            # (NaN: never reached) are selected
+            values = {m: v for m, v in values.items() if any(x is not None for x in columns[m][sel])}
             out[ctrl] = stats.summarize(columns["status"][sel], values)
         return out
 

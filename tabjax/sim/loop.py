@@ -22,7 +22,8 @@ With no stage named the loop is the paper's, operation for operation.
 Each rollout carries a status (ok, diverged, left_model, nonfinite). A rollout whose state
 leaves the valid range (alpha <= alpha_min or >= alpha_max), whose rate exceeds max_rate or
 whose state is non-finite is flagged at the first sample where that happens and frozen there:
-its metrics stop accumulating and never produce NaN.
+its metrics stop accumulating; those it never reached (the final error, settling time,
+overshoot, ...: tabjax.sim.metrics.UNREACHED) are NaN, the others count up to the failure.
 """
 from __future__ import annotations
 
@@ -444,7 +445,7 @@ def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
     else:
         carry, trajectory = steps(carry, cfg.n_steps), None
     values = metrics.finalize(carry.acc, params.timing.final_time_s,
-                              params.disturbance.start_s, cfg.metric_names, params.metrics)
+                              params.disturbance.start_s, cfg.metric_names, params.metrics, carry.status)
     flow = carry.flow
     diagnostics = {"max_abs_rate_deg_s": carry.acc.max_abs_rate * metrics.RAD_TO_DEG}
     if cfg.lyapunov and ctrl.diagnostics is not None and cfg.loop == "sampled":

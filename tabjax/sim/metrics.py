@@ -21,6 +21,13 @@ input). Angles are reported in degrees and times in seconds:
   the soft gate g_k = sigmoid((|e_k| - band) / w): a soft maximum of the times at which |e| is
   outside the band, 0 if it never is. It is below the settling time by about log(beta tf)/beta
   (0.04 s at beta = 200/s, tf = 20 s) and is only a search objective; reports give the true one.
+
+A rollout whose status is not ok is frozen at its failure (tabjax.sim.loop), so it never reaches
+the end of its horizon. The metrics that describe the response to the horizon (UNREACHED:
+overshoot, settling time, final error, late error, disturbance peak and recovery, the settling
+surrogate) are NaN for it, never a value that reads as a good response; the others (iae, ise,
+itae, effort, max_abs_u, tv_u, max_tde_error, chattering_power) are accumulated up to the failure
+and keep that value (a lower bound of what the full horizon would give).
 """
 from __future__ import annotations
 
@@ -38,6 +45,9 @@ METRIC_NAMES = (
     "max_error_after_3s_deg", "disturbance_peak_deg", "disturbance_recovery_s",
     "effort", "max_abs_u", "tv_u", "max_tde_error", "chattering_power",
 )
+# NaN for a rollout that failed before its horizon (see the module docstring)
+UNREACHED = ("overshoot_deg", "settling_time_s", "final_error_deg", "max_error_after_3s_deg",
+             "disturbance_peak_deg", "disturbance_recovery_s", "settling_time_smooth_s")
 STATUS_NAMES = ("ok", "diverged", "left_model", "nonfinite")
 METRIC_UNITS = {
     "iae": "deg s", "ise": "deg^2 s", "itae": "deg s^2", "overshoot_deg": "deg", "settling_time_s": "s",
@@ -158,8 +168,10 @@ def update(acc: Accumulator, s: MetricSettings, active, t, dt, tf, e, overshoot_
     )
 
 
-def finalize(acc: Accumulator, tf, disturbance_start, names, s: MetricSettings = MetricSettings()) -> dict:
-    """The metrics in reporting units (deg, s, N), restricted to ``names``."""
+def finalize(acc: Accumulator, tf, disturbance_start, names, s: MetricSettings = MetricSettings(),
+             status=None) -> dict:
+    """The metrics in reporting units (deg, s, N), restricted to ``names``; with ``status`` (the
+    rollout's code, 0 = ok), the UNREACHED metrics of a failed rollout are NaN."""
     acc = acc._replace(**{name: getattr(acc, name).astype(acc.max_abs_u.dtype) for name in SUMS})  # rollout dtype
     settling = jnp.where(acc.outside_now, tf, acc.last_outside_end)
     recovery_end = jnp.where(acc.above_now, tf, acc.last_above_end)
@@ -181,4 +193,8 @@ def finalize(acc: Accumulator, tf, disturbance_start, names, s: MetricSettings =
     }
     if "settling_time_smooth_s" in names:
         out["settling_time_smooth_s"] = jnp.maximum(acc.soft_settling - jnp.log(tf), 0.0) / s.smooth_settling_rate_1_s
+    if status is not None:
+        # a select, not arithmetic: a valid rollout's value (and its derivative) is untouched
+        valid = status == 0
+        out = {k: jnp.where(valid, v, jnp.nan) if k in UNREACHED else v for k, v in out.items()}
     return {name: out[name] for name in names}

@@ -170,7 +170,7 @@ def run(study: ComparisonStudy, out_dir: Path, resume: bool = False, progress: b
                                              for v in _values(coords[g])} for g in study.groups}
                 for i in range(status.size):
                     csv_rows.append([controller, label, i, STATUS_NAMES[int(status[i])], int(good[i])]
-                                    + [format(float(metrics[m][i]), ".9g") if m in metrics else "" for m in CSV_METRICS]
+                                    + [_number(metrics[m][i]) if m in metrics else "" for m in CSV_METRICS]
                                     + [_cell(coords[name][i]) for name in coordinate_names])
             results[controller] = {"leaves": problem.leaves, "gains": sets, "training_loss": losses,
                                    "heldout": rows, "tuning_s": tuning_s, "reused": saved is not None,
@@ -213,6 +213,11 @@ def _values(column) -> list:
 
 def _same(column, value) -> np.ndarray:
     return np.asarray([c == value for c in np.asarray(column).tolist()])
+
+
+def _number(value) -> str:
+    """A metric as a CSV cell: empty where a failed rollout never reached it (NaN)."""
+    return "" if math.isnan(float(value)) else format(float(value), ".9g")
 
 
 def _cell(value) -> str:

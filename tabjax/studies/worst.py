@@ -222,7 +222,7 @@ def resimulate(plan: WorstCaseStudy, problem: WorstCaseProblem, x) -> dict:
     status = int(r.status)
     broken = [] if status == 0 else [f"invalid rollout ({[k for k, v in STATUS_CODES.items() if v == status][0]})"]
     for name, bound in problem.spec.items():
-        if name in metrics and not metrics[name] <= bound:
+        if name in metrics and not metrics[name] <= bound and not (status and math.isnan(metrics[name])):
             broken.append(f"{name} = {metrics[name]:.4g} > {bound:g}")
     return {"metrics": metrics, "status": status, "breaks_spec": bool(broken), "broken": broken}
 
