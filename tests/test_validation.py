@@ -109,7 +109,13 @@ def test_a_member_driven_nonfinite_leaves_the_others_statistics_unchanged():
     batch = tj.simulate_batch(cfg, p, {"friction.offset": amplitudes})
     status = np.array([STATUS_NAMES[int(s)] for s in batch.status])
     assert status.tolist() == ["ok", "nonfinite", "ok", "ok"]
-    assert all(np.all(np.isfinite(np.asarray(v))) for v in batch.metrics.values())  # frozen, never NaN
+    # frozen: NaN only where the failed member never reached a metric (tabjax.sim.metrics.UNREACHED)
+    from tabjax.sim.metrics import UNREACHED
+
+    for name, v in batch.metrics.items():
+        v = np.asarray(v)
+        assert np.all(np.isfinite(v[status == "ok"])) and (np.all(np.isnan(v[1])) if name in UNREACHED
+                                                           else np.all(np.isfinite(v))), name
     keep = np.array([0, 2, 3])
     alone = tj.simulate_batch(cfg, p, {"friction.offset": amplitudes[keep]})
     with_failure = stats.summarize(status, {k: np.asarray(v) for k, v in batch.metrics.items()})
@@ -120,15 +126,48 @@ def test_a_member_driven_nonfinite_leaves_the_others_statistics_unchanged():
             assert with_failure["metrics"][name][key] == pytest.approx(value, rel=1e-12, abs=1e-300), (name, key)
 
 
-def test_an_actuator_delay_must_fit_the_delay_line():
+def test_simulate_sizes_the_delay_and_latency_lines_from_the_values():
+    """The lines' lengths are structure; simulate and simulate_batch take them from the values
+    (a batch: its largest), giving the rollout of a config sized by hand, bit for bit; the jitted
+    rollout's config is the user's, and validating values against a short line says what to do."""
     import dataclasses
 
-    cfg, p = tj.build("tracking_step", "afsmc", Settings(2e-5, 2e-5), final_time_s=0.05)
-    with pytest.raises(ValueError, match=r"actuator\.delay_steps: must be <= LoopConfig\.max_delay_steps = 0"):
-        tj.simulate(cfg, tj.set_leaf(p, "actuator.delay_steps", 5))      # silently ignored before
-    longer = dataclasses.replace(cfg, max_delay_steps=2)
-    with pytest.raises(ValueError, match=r"max_delay_steps = 2 .*got 7"):
-        tj.simulate_batch(longer, p, {"actuator.delay_steps": [1, 7]})   # silently clipped to 2 before
+    import numpy as np
+
+    from tabjax.sim import runtime
+    from tabjax.sim.validation import validate_params
+
+    cfg, p = tj.build("tracking_step", "afsmc", Settings(2e-5, 2e-5), channel=["actuator", "sensing"],
+                      final_time_s=0.05)
+    assert (cfg.max_delay_steps, cfg.max_latency_steps) == (0, 0)
+    q = tj.set_leaf(tj.set_leaf(p, "actuator.delay_steps", 3), "channel.sensing.latency_samples", 2)
+    got = tj.simulate(cfg, q)
+    by_hand = dataclasses.replace(cfg, max_delay_steps=3, max_latency_steps=2)
+    assert tj.build("tracking_step", "afsmc", Settings(2e-5, 2e-5), channel=["actuator", "sensing"],
+                    final_time_s=0.05, max_delay_steps=3, max_latency_steps=2)[0] == by_hand
+    with runtime.float64_scope(cfg.dtype):
+        want = tj.rollout(by_hand, q)
+    assert int(got.status) == int(want.status)  # (AFSMC at T = 2e-5 s does not survive 3 samples of delay)
+    for name, value in want.metrics.items():
+        assert np.array_equal(np.asarray(got.metrics[name]), np.asarray(value), equal_nan=True), name
+
+    batch = tj.simulate_batch(cfg, p, {"actuator.delay_steps": np.arange(5)})
+    for d in (0, 2, 4):
+        single = tj.simulate(cfg, tj.set_leaf(p, "actuator.delay_steps", d))
+        for name, value in single.metrics.items():
+            # (the ideal friction estimate is exact to round-off, ~1e-15 N: compared on the 1 N scale)
+            np.testing.assert_allclose(np.asarray(batch.metrics[name])[d], np.asarray(value), rtol=1e-12,
+                                       atol=1e-10 if name == "max_tde_error" else 0, err_msg=f"{name} at d = {d}")
+    itae = np.asarray(batch.metrics["itae"])
+    assert len(set(itae.tolist())) == 5   # each delay is its own loop (none clipped to another)
+
+    with pytest.raises(ValueError, match=r"actuator\.delay_steps: must be <= LoopConfig\.max_delay_steps = 0 .*got 5: "
+                                         r"tabjax\.simulate sizes the line .*build\(\.\.\., max_delay_steps=5\)"):
+        validate_params(tj.set_leaf(p, "actuator.delay_steps", 5), cfg)
+    with pytest.raises(ValueError, match=r"channel\.sensing\.latency_samples: must be <= LoopConfig\.max_latency_steps "
+                                         r"\(the length of the latency line\) = 0, got 4: .*max_latency_steps=4\)"):
+        validate_params(tj.set_leaf(p, "channel.sensing.latency_samples", 4), cfg)
     with pytest.raises(ValueError, match=r"actuator\.delay_steps: must be a whole number of samples"):
-        tj.simulate(longer, tj.set_leaf(p, "actuator.delay_steps", 1.5))
-    tj.simulate(longer, tj.set_leaf(p, "actuator.delay_steps", 2))
+        tj.simulate(cfg, tj.set_leaf(p, "actuator.delay_steps", 1.5))
+    with pytest.raises(ValueError, match=r"max_delay_steps: must be an integer >= 0, got -1"):
+        tj.build("tracking_step", "afsmc", max_delay_steps=-1)

@@ -196,9 +196,12 @@ def simulate_batch(cfg: LoopConfig, params: Params, batched: dict, block_rows: O
     leading batch axis; the results do not depend on ``block_rows`` (see :func:`blocked`).
     ``devices`` > 1 shards the rows over that many local devices (their count must divide the
     batch). Validates the values first (ValueError naming the field); a float64 config runs in
-    64-bit mode whatever the global setting."""
+    64-bit mode whatever the global setting. The delay and latency lines are sized from the
+    values (the batch's largest ``actuator.delay_steps`` and ``channel.sensing.latency_samples``),
+    never shorter than ``cfg``'s."""
     import jax.numpy as jnp
 
+    from tabjax.sim.channel import lines_for
     from tabjax.sim.validation import validate_params
 
     sizes = {path: len(values) for path, values in batched.items()}
@@ -213,6 +216,8 @@ def simulate_batch(cfg: LoopConfig, params: Params, batched: dict, block_rows: O
     block_rows = _check_block_rows(block_rows)
     with runtime.float64_scope(cfg.dtype):
         values = {path: jnp.asarray(v) for path, v in batched.items()}
-        validate_params(set_leaves(params, list(values), list(values.values())), cfg)
+        every = set_leaves(params, list(values), list(values.values()))
+        cfg = lines_for(cfg, every)
+        validate_params(every, cfg)
         return run_batch(params, tuple(values.values()), cfg=cfg, paths=tuple(values), outputs=whole_result,
                          block_rows=block_rows, mesh=mesh)

@@ -122,11 +122,17 @@ def join(p: Path, integrated: tuple, memory: tuple) -> tuple:
 def lines_for(cfg, params):
     """``cfg`` with delay and latency lines long enough for the values in ``params`` (concrete
     arrays: a batch's largest delay_steps and latency_samples); never shorter than they were."""
+    import jax
+
+    traced = lambda x: isinstance(x, jax.core.Tracer)  # values unseen (under jit): cfg as given
     updates = {}
+    if traced(params.actuator.delay_steps):
+        return cfg
     delay = np.max(np.asarray(params.actuator.delay_steps, float), initial=0.0)
     if delay > cfg.max_delay_steps:
         updates["max_delay_steps"] = int(delay)
-    if has_sensing(cfg) and hasattr(params.channel.sensing, "latency_samples"):
+    if (has_sensing(cfg) and hasattr(params.channel.sensing, "latency_samples")
+            and not traced(params.channel.sensing.latency_samples)):
         latency = np.max(np.asarray(params.channel.sensing.latency_samples, float), initial=0.0)
         if latency > cfg.max_latency_steps:
             updates["max_latency_steps"] = int(latency)

@@ -180,14 +180,19 @@ def build(experiment: str | Experiment, controller, settings: Optional[Settings]
           friction_params=None, sensor: SensorParams = SensorParams(), sensor_noise: bool = False,
           limits: Limits = Limits(), metric_settings: MetricSettings = MetricSettings(),
           initial: Optional[InitialState] = None, final_time_s: Optional[float] = None,
-          record_every: int = 0, channel=None) -> tuple[LoopConfig, Params]:
+          record_every: int = 0, channel=None, max_delay_steps: Optional[int] = None,
+          max_latency_steps: Optional[int] = None) -> tuple[LoopConfig, Params]:
     """(LoopConfig, Params) of ``controller`` on ``experiment``; defaults are the paper's values
     (eq. 33-35 and the converged PAPER_SETTINGS). ``channel``: the input channel, a preset name
     (``"ideal"``, ``"hardware"``: :mod:`tabjax.sim.channel_presets`), a ChannelPreset, or stage
     names (:mod:`tabjax.model.channel`); a preset with a control rate sets the control period
     (the plant step stays where it divides it). ``controller``: a name, a reference
     (``"my_laws.py:PD_TDE"``, ``"mypkg.laws:STA"``) or a :class:`tabjax.Controller` object; its
-    default settings are :func:`settings_for`'s. Raises ValueError on invalid input."""
+    default settings are :func:`settings_for`'s. The delay and latency lines fit the channel's
+    values; ``max_delay_steps`` / ``max_latency_steps`` lengthen them for larger values set later
+    and run by the jitted :func:`tabjax.rollout` (:func:`tabjax.simulate` and
+    :func:`tabjax.simulate_batch` size them from the values they get). Raises ValueError on
+    invalid input."""
     exp = get(experiment) if isinstance(experiment, str) else experiment
     controller = controllers.resolve(controller)
     settings = settings or settings_for(controller)
@@ -203,8 +208,9 @@ def build(experiment: str | Experiment, controller, settings: Optional[Settings]
         sensor_noise=sensor_noise,
         disturbance=exp.disturbance, record_every=record_every, dtype=settings.dtype,
         startup_steps=settings.startup_steps, startup_growth=float(settings.startup_growth),
-        channel=preset.stages, max_delay_steps=int(preset.delay_steps),
-        max_latency_steps=int(getattr(preset.params.sensing, "latency_samples", 0)) if "sensing" in preset.stages else 0,
+        channel=preset.stages, max_delay_steps=max(int(preset.delay_steps), _line("max_delay_steps", max_delay_steps)),
+        max_latency_steps=max(int(getattr(preset.params.sensing, "latency_samples", 0)) if "sensing" in preset.stages else 0,
+                              _line("max_latency_steps", max_latency_steps)),
     )
     params = Params(
         plant=plant or PlantParams(),
@@ -223,6 +229,14 @@ def build(experiment: str | Experiment, controller, settings: Optional[Settings]
     )
     validate_params(params, cfg)
     return cfg, params
+
+
+def _line(name: str, value) -> int:
+    if value is None:
+        return 0
+    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+        raise ValueError(f"{name}: must be an integer >= 0, got {value!r}")
+    return value
 
 
 def common_friction(names) -> str:

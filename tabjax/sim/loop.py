@@ -463,16 +463,24 @@ def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
 @functools.partial(jax.jit, static_argnums=0)
 def rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
     """Jitted rollout(config, params) -> RolloutResult; config static, params any pytree of
-    values (new values never recompile). A float64 config needs JAX's 64-bit mode (ValueError when
+    values (new values never recompile). It sees no values, so it neither validates nor sizes
+    the delay and latency lines: ``actuator.delay_steps`` and ``channel.sensing.latency_samples``
+    must be at most ``cfg.max_delay_steps`` / ``cfg.max_latency_steps`` (larger ones are clipped
+    to the line); :func:`simulate` sizes them, and ``build(..., max_delay_steps=N,
+    max_latency_steps=N)`` makes a config for values up to N. A float64 config needs JAX's 64-bit mode (ValueError when
     it is traced without: see tabjax.sim.runtime); :func:`simulate` enables it for the call."""
     return _rollout(cfg, params)
 
 
 def simulate(cfg: LoopConfig, params: Params) -> RolloutResult:
     """One rollout with input validation (ValueError naming the field and its range); a float64
-    config runs in 64-bit mode whatever the global setting (see tabjax.sim.runtime)."""
+    config runs in 64-bit mode whatever the global setting (see tabjax.sim.runtime). The delay
+    and latency lines are sized from ``params`` (``actuator.delay_steps``,
+    ``channel.sensing.latency_samples``): lengthened where the values ask for more than ``cfg``
+    holds, never shortened."""
     from tabjax.sim.validation import validate_params
 
+    cfg = channel.lines_for(cfg, params)
     validate_params(params, cfg)
     with runtime.float64_scope(cfg.dtype):
         return rollout(cfg, params)

@@ -81,7 +81,8 @@ def validate_params(params, cfg=None) -> None:
         longest = getattr(cfg, "max_delay_steps", None)
         if longest is not None and np.any(values > longest):
             raise ValueError(f"actuator.delay_steps: must be <= LoopConfig.max_delay_steps = {longest} (the length of "
-                             f"the delay line; 0 has none), got {values.max():g}")
+                             f"the delay line; 0 has none), got {values.max():g}: tabjax.simulate sizes the line from "
+                             f"the values; for rollout, build(..., max_delay_steps={int(values.max())})")
     acc = params.sensor.accel_measurement
     if _is_concrete(acc) and not np.all(np.isin(_values(acc), (0, 1))):
         raise ValueError("sensor.accel_measurement: must be 0 (ideal) or 1 (backward_difference)")
@@ -114,7 +115,9 @@ def _whole(field: str, value, lo: int, hi=None, hi_name: str = "") -> None:
         raise ValueError(f"{field}: must be a whole number >= {lo}, got {bad.flat[0]:g}"
                          + (f" (and {bad.size - 1} more)" if bad.size > 1 else ""))
     if hi is not None and np.any(v > hi):
-        raise ValueError(f"{field}: must be <= {hi_name} = {hi}, got {v.max():g}")
+        raise ValueError(f"{field}: must be <= {hi_name} = {hi}, got {v.max():g}"
+                         + (f": tabjax.simulate sizes the line from the values; for rollout, "
+                            f"build(..., max_latency_steps={int(v.max())})" if "latency" in field else ""))
 
 
 def _check_channel(node, cfg=None) -> None:
