@@ -415,3 +415,105 @@ def test_an_installed_plugin_is_found_by_its_entry_point_name(tmp_path):
     manifest = (tmp_path / "out" / "manifest.json").read_text()
     for attr in ("PLUGGED", "PLUGGED_FRICTION", "PLUGGED_STAGE"):
         assert f"plugin my_plugin:{attr} (my-plugin 0.1)" in manifest
+
+
+BOTH = """
+description = "the paper's controller and a user's PD + TDE over the actuator lag"
+controllers = ["afsmc", "components/my_laws.py:PD_TDE"]
+[base]
+experiment = "tracking_step"
+final_time_s = 0.3
+dtype = "float64"
+channel = ["actuator"]
+[base.settings.pd_tde]
+control_period_s = 2e-5
+[base.set.pd_tde]
+"gains.kd" = 0.5
+[[axis]]
+leaf = "channel.actuator.time_constant_s"
+values = [1e-5, 1e-3]
+[[axis]]
+leaf = "gains.kp"
+values = [2.0, 6.0]
+{controllers}
+"""
+
+
+def test_an_axis_of_the_users_gain_beside_the_papers_controller(user_dir):
+    """An axis with ``controllers = [...]`` varies those controllers' rows only; the others run
+    their base value once per point of the other axes, the column empty. Without the key the
+    file is refused with the line that names it; with the user's law dropped by --set, its
+    per-controller tables are ignored."""
+    definition = user_dir / "both.toml"
+    definition.write_text(BOTH.format(controllers='controllers = ["components/my_laws.py:PD_TDE"]'))
+    out = user_dir / "out_both"
+    proc = _run("sweep", definition, "--out", out, cwd=user_dir)
+    assert proc.returncode == 0, proc.stderr
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    mine = [r for r in rows if r["controller"] == "pd_tde"]
+    paper = [r for r in rows if r["controller"] == "afsmc"]
+    assert sorted((float(r["channel.actuator.time_constant_s"]), float(r["gains.kp"])) for r in mine) == [
+        (1e-5, 2.0), (1e-5, 6.0), (1e-3, 2.0), (1e-3, 6.0)]
+    assert sorted(float(r["channel.actuator.time_constant_s"]) for r in paper) == [1e-5, 1e-3]
+    assert all(r["gains.kp"] == "" for r in paper) and all(r["status"] == "ok" for r in rows)
+    # the law's rows are those of the Python API at the same values (kd fixed by its own table)
+    import my_laws_for_test
+
+    cfg, params = tabjax.build("tracking_step", my_laws_for_test.PD_TDE, final_time_s=0.3, channel=["actuator"])
+    params = tabjax.set_leaf(params, "gains.kd", 0.5)
+    batch = tabjax.simulate_batch(cfg, params, {"channel.actuator.time_constant_s": np.array([1e-5, 1e-5, 1e-3, 1e-3]),
+                                                "gains.kp": np.array([2.0, 6.0, 2.0, 6.0])})
+    by_point = {(float(r["channel.actuator.time_constant_s"]), float(r["gains.kp"])): float(r["itae"]) for r in mine}
+    for i, point in enumerate([(1e-5, 2.0), (1e-5, 6.0), (1e-3, 2.0), (1e-3, 6.0)]):
+        assert by_point[point] == float(batch.metrics["itae"][i])
+    report = (out / "report.md").read_text()
+    assert "varies the rows of `components/my_laws.py:PD_TDE` only" in report
+
+    definition.write_text(BOTH.format(controllers=""))
+    proc = _run("sweep", definition, "--out", user_dir / "out_refused", cwd=user_dir)
+    assert proc.returncode == 2 and not (user_dir / "out_refused").exists()
+    assert proc.stderr.strip().splitlines() == [
+        f"tabjax: error: {definition}: axis[1].leaf: afsmc has no leaf 'gains.kp'; to sweep it for the controllers "
+        "that have it, add controllers = [\"components/my_laws.py:PD_TDE\"] to the axis"]
+
+    # --set controllers=[...] drops the law: its settings and fixed-leaf tables are ignored, and
+    # its axis varies nothing
+    definition.write_text(BOTH.format(controllers='controllers = ["components/my_laws.py:PD_TDE"]'))
+    out = user_dir / "out_dropped"
+    proc = _run("sweep", definition, "--out", out, "--set", 'controllers=["afsmc"]', cwd=user_dir)
+    assert proc.returncode == 0, proc.stderr
+    dropped = list(csv.DictReader(open(out / "metrics.csv")))
+    assert [(r["controller"], r["channel.actuator.time_constant_s"]) for r in dropped] == [
+        (r["controller"], r["channel.actuator.time_constant_s"]) for r in paper]
+    assert [r["itae"] for r in dropped] == [r["itae"] for r in paper]   # the same rollouts, bit for bit
+
+
+def test_margins_ignore_the_tables_of_a_controller_dropped_by_set(user_dir):
+    (user_dir / "margins_both.toml").write_text(textwrap.dedent("""
+        description = "margins of PID and the user's law"
+        controllers = ["pid", "components/my_laws.py:PD_TDE"]
+        experiments = ["tracking_step"]
+        [spec]
+        settling_time_s = 1e9
+        overshoot_deg = 1e9
+        final_error_deg = 1e9
+        [spec.pd_tde]
+        settling_time_s = 1.0
+        [base]
+        final_time_s = 0.2
+        dtype = "float64"
+        [base.settings.pd_tde]
+        control_period_s = 2e-5
+        [only]
+        pid = ["gain_scale_upper"]
+        pd_tde = ["gain_scale_upper"]
+        [search]
+        points = 4
+        rounds = 1
+        """))
+    out = user_dir / "out_margins_dropped"
+    proc = _run("margins", "--definition", user_dir / "margins_both.toml", "--out", out, "--quick",
+                "--set", 'controllers=["pid"]', cwd=user_dir)
+    assert proc.returncode == 0, proc.stderr
+    margins = json.loads((out / "margins.json").read_text())
+    assert set(margins["nominal"]) == {"pid"} and set(margins["specs"]) == {"pid"}

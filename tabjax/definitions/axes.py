@@ -36,7 +36,7 @@ class AxisTable:
     """The keys of an ``[[axis]]`` table: ``leaf`` (a path or a list of paths set to the same
     value), ``name`` (the column; default the leaf), ``relative`` (values multiply the base
     value), exactly one sampler, ``labels`` (for values that are tables), ``count`` (random
-    samplers)."""
+    samplers), ``controllers`` (a sweep's axis: the controllers it applies to)."""
 
     leaf: Optional[str | list] = None
     name: Optional[str] = None
@@ -53,6 +53,7 @@ class AxisTable:
     keys: bool = False
     labels: Optional[list] = None
     count: Optional[int] = None
+    controllers: Optional[list] = None
 
 
 AXIS_KEYS = {**keys_of(AxisTable, exclude=("leaf",)), "leaf": (str, list)}
@@ -71,6 +72,7 @@ class Axis:
     relative: bool
     categorical: Optional[tuple]   # allowed values (labels for bundles); None for numbers
     bundle: bool = False           # values are tables of leaf -> value
+    controllers: Optional[tuple] = None  # a sweep's axis for these controllers only (None: all)
 
     @property
     def random(self) -> bool:
@@ -88,10 +90,16 @@ def number_list(where, value, n, kinds=(int, float)):
 
 
 
-def parse_axis(where: str, ax: dict, base: Params, combine: str, count: Optional[int]) -> Axis:
+def parse_axis(where: str, ax: dict, base: Params, combine: str, count: Optional[int],
+               controllers: Optional[tuple] = None) -> Axis:
+    """The Axis of table ``ax``, its leaves checked on ``base``; ``controllers``: the validated
+    names of its ``controllers`` key (a sweep's; the other kinds refuse the key)."""
     if not isinstance(ax, dict):
         raise DefinitionError(f"{where}: must be a table")
     check_keys(where, ax, AXIS_KEYS)
+    if "controllers" in ax and controllers is None:
+        raise DefinitionError(f"{where}.controllers: only a sweep's axes take 'controllers' (here the axis "
+                              "applies to the one controller)")
     samplers = [k for k in SAMPLERS if k in ax]
     if len(samplers) != 1:
         raise DefinitionError(f"{where}: give exactly one sampler of {', '.join(SAMPLERS)}; got {samplers or 'none'}")
@@ -192,7 +200,7 @@ def parse_axis(where: str, ax: dict, base: Params, combine: str, count: Optional
         integer(f"{where}.count", n, 1, MAX_POINTS, "draws of one random axis")
     elif n is not None:
         raise DefinitionError(f"{where}.count: only random samplers ({', '.join(RANDOM_SAMPLERS)}) take a count")
-    return Axis(column, tuple(leaves), sampler, args, n, relative, categorical, bundle)
+    return Axis(column, tuple(leaves), sampler, args, n, relative, categorical, bundle, controllers)
 
 
 
@@ -288,17 +296,28 @@ def _indices(values, names) -> np.ndarray:
     return rows
 
 
-def combine(where: str, axes: list[Axis], combine: str, rng) -> dict:
-    """Coordinate columns of every rollout of a part."""
+def applies(ax: Axis, controller: str) -> bool:
+    """Whether a sweep's axis varies ``controller``'s rows (its ``controllers`` key, else all)."""
+    return ax.controllers is None or controller in ax.controllers
+
+
+def combine(where: str, axes: list[Axis], combine: str, rng, controller: Optional[str] = None) -> dict:
+    """Coordinate columns of every rollout of a part (for ``controller``: without the axes that
+    do not apply to it, every axis still drawn so that the draws are the same for each)."""
     if not axes:
         return {}
+    kept = [controller is None or applies(ax, controller) for ax in axes]
     if combine == "zip":
         lengths = {ax.column: axis_length(ax) for ax in axes}
         if len(set(lengths.values())) > 1:
             raise DefinitionError(f"{where}: zipped axes must have equal lengths, got {lengths}")
         n = next(iter(lengths.values()))
-        return {ax.column: sample(ax, rng, n) for ax in axes}
+        drawn = {ax.column: sample(ax, rng, n) for ax in axes}
+        return {ax.column: drawn[ax.column] for ax, keep in zip(axes, kept) if keep}
     columns = [sample(ax, rng, axis_length(ax)) for ax in axes]
+    axes, columns = [a for a, k in zip(axes, kept) if k], [c for c, k in zip(columns, kept) if k]
+    if not axes:
+        return {}
     index = np.indices([len(c) for c in columns]).reshape(len(columns), -1)
     return {ax.column: col[idx] for ax, col, idx in zip(axes, columns, index)}
 
@@ -365,6 +384,8 @@ def assignments(axes: list[Axis], coords: dict, params: Params, cfg: LoopConfig)
     """(internal leaf path, per-rollout internal values) for every swept leaf."""
     out = []
     for ax in axes:
+        if ax.column not in coords:  # a sweep's axis for other controllers: this one's base value
+            continue
         values = coords[ax.column]
         for leaf in ax.leaves:
             if leaf == "experiment":  # built once per experiment, then indexed (rows may be millions)

@@ -21,7 +21,8 @@ import dataclasses
 from pathlib import Path
 
 from tabjax.definitions import reading, schema, tune as tune_defs
-from tabjax.definitions.schema import check_keys, number
+from tabjax.definitions.schema import check_keys, choice, number
+from tabjax.model import controllers as controllers_mod
 from tabjax.errors import DefinitionError
 
 TOP_KEYS = {"description": str, "controllers": list, "seed": int, "set": str, "base": dict, "train": dict,
@@ -95,9 +96,8 @@ def _resolve(name, source, d, quick) -> ComparisonStudy:
     table = d.get("tune", {})
     if not isinstance(table, dict):
         raise DefinitionError("tune: must be a table of controller = [tuned gains leaves]")
-    for key in table:
-        if key not in controllers:
-            raise DefinitionError(f"tune.{key}: not one of the compared controllers ({', '.join(controllers)})")
+    for key in table:  # a table of a controller the comparison does not run is ignored
+        choice("tune", key, list(controllers_mod.CONTROLLERS))
     spec = d.get("spec", {})
     check_keys("spec", spec, {k: (int, float) for k in SPEC_METRICS})
     spec = {k: number(f"spec.{k}", v, 0) for k, v in spec.items()}

@@ -202,7 +202,28 @@ def read(path: Path, overrides=()) -> tuple[str, dict]:
     definition = apply_set(raw, list(overrides), source)
     if too_deep(definition):
         raise DefinitionError(f"--set: the overrides nest tables more than {MAX_DEPTH} deep in {source}")
+    _know_dropped(source, raw, definition)
     return source, definition
+
+
+def _know_dropped(source: str, raw: dict, definition: dict) -> None:
+    """Register the controllers that ``--set controllers=[...]`` dropped from the file's list, so
+    that their per-controller tables (``[base.settings.NAME]``, ``[base.set.NAME]``, ``spec``,
+    ...) are known names, ignored like those of any controller the run does not use; a
+    reference that no longer loads is left alone (its tables then read as unknown names)."""
+    from tabjax.model import components, controllers
+
+    before, after = raw.get("controllers"), definition.get("controllers")
+    if not isinstance(before, list) or before == after:
+        return
+    kept = set(after) if isinstance(after, list) else set()
+    with components.relative_to(Path(source).parent):
+        for ref in before:
+            if isinstance(ref, str) and ref not in kept:
+                try:
+                    controllers.resolve(ref)
+                except Exception:  # noqa: BLE001 - not the run's controller: its errors are not the run's
+                    pass
 
 
 def in_source(source: str, resolve_fn: Callable, *args):

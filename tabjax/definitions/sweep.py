@@ -121,6 +121,51 @@ def resolve(name_or_path: str, *, quick: bool = False, overrides: list[tuple[str
     return reading.in_source(source, _resolve, name, source, definition, quick)
 
 
+def _axis_controllers(where: str, ax, ctrl_names: list, written: dict, built: dict) -> list:
+    """The controllers an axis varies: those of its ``controllers`` key that the sweep runs
+    (each must have the axis's leaves; a controller the sweep does not run, e.g. after
+    ``--set controllers=[...]``, is passed over, and an axis left with none varies nothing),
+    else every controller of the sweep, each of which must then have them (the line names the
+    key that limits the axis)."""
+    if not isinstance(ax, dict):
+        return ctrl_names   # parse_axis says what is wrong
+    leaves = [x for x in reading.axis_ids(ax) if x != ax.get("name")] or list(
+        dict.fromkeys(k for table in ax.get("values", ax.get("choice", [])) or [] if isinstance(table, dict) for k in table))
+    has = lambda c, leaf: _has_leaf(built[c][2], leaf)
+    if "controllers" not in ax:
+        for leaf in leaves:
+            lacking = [c for c in ctrl_names if not has(c, leaf)]
+            having = [c for c in ctrl_names if has(c, leaf)]
+            if lacking and having:
+                listed = ", ".join(f'"{written[c]}"' for c in having)
+                raise DefinitionError(f"{where}.leaf: {lacking[0]} has no leaf {leaf!r}; to sweep it for the controllers "
+                                      f"that have it, add controllers = [{listed}] to the axis")
+        return ctrl_names
+    names = ax["controllers"]
+    if not isinstance(names, list) or not names or not all(isinstance(x, str) for x in names):
+        raise DefinitionError(f"{where}.controllers: must be a non-empty list of this sweep's controllers "
+                              f"({', '.join(ctrl_names)})")
+    resolved = [schema.controller_ref(f"{where}.controllers[{i}]", x) for i, x in enumerate(names)]
+    for i, c in enumerate(resolved):
+        if c not in ctrl_names:
+            continue
+        if resolved.count(c) > 1:
+            raise DefinitionError(f"{where}.controllers: {c!r} is named twice")
+        for leaf in leaves:
+            if not has(c, leaf):
+                raise DefinitionError(f"{where}.controllers[{i}]: {c} has no leaf {leaf!r}; list only the controllers "
+                                      "that have it")
+    return [c for c in ctrl_names if c in resolved]   # in the sweep's order
+
+
+def _has_leaf(params: Params, leaf: str) -> bool:
+    try:
+        schema.check_leaf("", params, leaf)
+    except DefinitionError:
+        return False
+    return True
+
+
 def _resolve(name: str, source: str, d: dict, quick: bool) -> SweepPlan:
     check_keys("top level", d, TOP_KEYS)
     if "description" not in d:
@@ -149,6 +194,11 @@ def _resolve(name: str, source: str, d: dict, quick: bool) -> SweepPlan:
     base = schema.parse_base(d, quick_final_time_s=quick_cfg["final_time_s"] if quick else None,
                              swept_experiments=axes_mod.swept_experiments(d) if uses_experiment else None)
 
+    written = dict(zip(ctrl_names, d.get("controllers") or ctrl_names))   # as the file names them
+    built = {}
+    for c in ctrl_names:
+        settings = base.settings(c)
+        built[c] = (settings, *base.build(c, settings=settings))
     parts_raw = d.get("part") or [{"name": "", "axis": d.get("axis", []), "combine": combine, "count": count}]
     planned, total, part_names = [], 0, []
     for j, part in enumerate(parts_raw):
@@ -171,20 +221,24 @@ def _resolve(name: str, source: str, d: dict, quick: bool) -> SweepPlan:
         axes_raw = part.get("axis", [])
         if not isinstance(axes_raw, list):
             raise DefinitionError(f"{where}.axis: must be a list of tables ([[axis]])")
+        axis_where = [f"{where}[{i}]" if "part" not in d else f"{where}.axis[{i}]" for i in range(len(axes_raw))]
+        targets = [_axis_controllers(w, ax, ctrl_names, written, built) for w, ax in zip(axis_where, axes_raw)]
         for c in ctrl_names:
-            settings = base.settings(c)
-            cfg, params = base.build(c, settings=settings)
-            schema.check_channel_leaves(where, cfg, [leaf for ax in axes_raw if isinstance(ax, dict)
-                                                     for leaf in reading.axis_ids(ax)])
-            axes = [axes_mod.parse_axis(f"{where}[{i}]" if "part" not in d else f"{where}.axis[{i}]", ax, params,
-                                        part_combine, part_count) for i, ax in enumerate(axes_raw)]
+            settings, cfg, params = built[c]
+            schema.check_channel_leaves(where, cfg, [leaf for ax, t in zip(axes_raw, targets) if isinstance(ax, dict)
+                                                     and c in t for leaf in reading.axis_ids(ax)])
+            # an axis for other controllers is parsed on the first of them (drawn for every
+            # controller alike, then left out of this one's rows)
+            axes = [axes_mod.parse_axis(w, ax, built[c if c in t else t[0]][2], part_combine, part_count,
+                                        tuple(t) if isinstance(ax, dict) and "controllers" in ax else None)
+                    for w, ax, t in zip(axis_where, axes_raw, targets) if t]
             if quick:
                 axes = [axes_mod.quick_axis(ax, quick_cfg) for ax in axes]
             columns = [ax.column for ax in axes]
             for column in columns:
                 if columns.count(column) > 1:
                     raise DefinitionError(f"{where}: two axes have the column {column!r}; give one a 'name'")
-            lengths = [axes_mod.axis_length(ax) for ax in axes]
+            lengths = [axes_mod.axis_length(ax) for ax in axes if axes_mod.applies(ax, c)]
             size = (math.prod(lengths) if part_combine == "product" else max(lengths)) if lengths else 1
             total += size
             if total > schema.MAX_ROLLOUTS:  # refused before anything is drawn
@@ -195,7 +249,7 @@ def _resolve(name: str, source: str, d: dict, quick: bool) -> SweepPlan:
     jobs = []
     for index, (j, where, part_name, part_combine, c, settings, cfg, params, axes) in enumerate(planned):
         part_rng = np.random.default_rng([seed, j])  # the same draws for every controller
-        coords = axes_mod.combine(where, axes, part_combine, part_rng)
+        coords = axes_mod.combine(where, axes, part_combine, part_rng, c)
         size = len(next(iter(coords.values()))) if coords else 1
         assignments = axes_mod.assignments(axes, coords, params, cfg)
         batched = params

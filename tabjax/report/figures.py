@@ -280,9 +280,14 @@ def sweep_figures(stage: Path, plan, columns) -> list[str]:
         for x, y in pairs:
             if x not in columns or y not in columns:
                 continue
+            # an axis for some controllers only (its `controllers` key): a panel for those that have both
+            gridded = [c for c in controllers if any(v is not None for v in columns[x][mask & (columns["controller"] == c)])
+                       and any(v is not None for v in columns[y][mask & (columns["controller"] == c)])]
+            if not gridded:
+                continue
             for m in wanted:
                 name = f"heatmap_{prefix}{m}.png"
-                heatmaps(stage / name, columns, mask, controllers, x, y, m, log.get(x, False), log.get(y, False),
+                heatmaps(stage / name, columns, mask, gridded, x, y, m, log.get(x, False), log.get(y, False),
                          title=f"{plan.name}{' / ' + part if part else ''}: {METRIC_LABELS.get(m, m)}")
                 names.append(name)
         if len(grid_axes) == 1 and not random:

@@ -140,6 +140,9 @@ def axis_text(ax: dict, with_count: bool, quick: dict | None, count) -> str:
         what += f", setting {', '.join(f'`{x}`' for x in leaves)}"
     if with_count and s in RANDOM_SAMPLERS:
         what += f", {axis_length(ax, count, quick)} draws"
+    if isinstance(ax.get("controllers"), list):
+        what += (f"; it varies the rows of {join(f'`{c}`' for c in ax['controllers'])} only, the other "
+                 f"controllers' rows run at their base value with `{column}` empty")
     return f"`{column}` ({what})"
 
 
@@ -224,8 +227,9 @@ def definition_paragraph(name: str, manifest: dict) -> str:
                                                              part.get("count", count), quick, sizes.get(pname)))
         sentences.append(f"It has {len(parts)} parts, each swept on its own, per controller: " + "; ".join(parts) + ".")
     else:
+        some = any(isinstance(ax, dict) and "controllers" in ax for ax in d.get("axis") or [])
         sentences.append("Per controller it sweeps " + axes_text(d.get("axis") or [], combine, count, quick,
-                                                                 sizes.get("")) + ".")
+                                                                 None if some else sizes.get("")) + ".")
     if controllers:
         sentences.append(f"Controllers: {', '.join(f'`{c}`' for c in controllers)}.")
     if d.get("groups"):
