@@ -9,7 +9,8 @@ jit, with one line naming the leaf and its allowed range.
 - from the library (``tabjax.build`` with a ``ChannelPreset``, ``tabjax.simulate_batch``):
   ValueError, one line, naming the leaf;
 - a stage that drives one rollout of a batch to an invalid or non-finite state: that rollout's
-  status says so, every metric of every rollout stays finite (and so do the sweep statistics),
+  status says so, every metric stays finite but those the failed rollout never reached (NaN;
+  the sweep statistics stay finite),
   and the other rollouts are those of the same batch without it.
 
 """
@@ -34,7 +35,7 @@ from tabjax.report import stats
 from tabjax.sim import channel_presets
 from tabjax.sim.channel_presets import ChannelPreset
 from tabjax.sim.experiments import Settings
-from tabjax.sim.metrics import STATUS_NAMES
+from tabjax.sim.metrics import STATUS_NAMES, UNREACHED
 from tabjax.studies import paper, sweep
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -391,7 +392,7 @@ def test_a_stage_that_breaks_one_rollout_is_flagged_and_harms_no_other():
     """Two Bouc-Wen transmissions that throw the tip out among three normal ones: a purely
     hysteretic one (alpha_bw = 0) with A = 1e6, whose z jumps to its bound A / (beta + gamma) =
     2e5 N, and an unbounded one (beta = gamma = 0) with A = 1e308, whose force overflows. Their
-    status says so, every number stays finite, and the normal members equal the same batch
+    status says so, every number stays finite but what they never reached (NaN), and the normal members equal the same batch
     without the broken ones."""
     cfg, params = tabjax.build("tracking_step", "afsmc", SETTINGS, channel=["bouc_wen"], final_time_s=0.05)
     batched = {"channel.transmission.A": np.array([1.0, 1e6, 0.5, 1e308, 2.0]),
@@ -407,7 +408,11 @@ def test_a_stage_that_breaks_one_rollout_is_flagged_and_harms_no_other():
     assert [status[i] for i in normal] == ["ok"] * 3, status
     assert [STATUS_NAMES[int(s)] for s in np.asarray(alone.status)] == ["ok"] * 3
     for name, values in {**mixed.metrics, **mixed.diagnostics}.items():
-        assert np.all(np.isfinite(np.asarray(values))), (name, values)
+        values = np.asarray(values)
+        if name in UNREACHED:  # what the broken members never reached is missing, not a number
+            assert np.all(np.isfinite(values[normal])) and np.all(np.isnan(values[broken])), (name, values)
+        else:
+            assert np.all(np.isfinite(values)), (name, values)
     for values in (mixed.final_flow.alpha, mixed.final_flow.alpha_dot):
         assert np.all(np.isfinite(np.asarray(values)))
     assert set(mixed.metrics) == set(alone.metrics)
