@@ -167,6 +167,13 @@ def test_simulate_sizes_the_delay_and_latency_lines_from_the_values():
     with pytest.raises(ValueError, match=r"channel\.sensing\.latency_samples: must be <= LoopConfig\.max_latency_steps "
                                          r"\(the length of the latency line\) = 0, got 4: .*max_latency_steps=4\)"):
         validate_params(tj.set_leaf(p, "channel.sensing.latency_samples", 4), cfg)
+    with runtime.float64_scope(cfg.dtype):   # the jitted rollout keeps the user's config, and says so
+        with pytest.raises(ValueError, match=r"^actuator\.delay_steps: 3 exceeds LoopConfig\.max_delay_steps = 0 .*"
+                                             r"for rollout, build\(\.\.\., max_delay_steps=3\)$"):
+            tj.rollout(cfg, q)
+        with pytest.raises(ValueError, match=r"^channel\.sensing\.latency_samples: 2 exceeds LoopConfig\.max_latency_steps "
+                                             r"= 0 .*max_latency_steps=2\)$"):
+            tj.rollout(dataclasses.replace(cfg, max_delay_steps=3), q)
     with pytest.raises(ValueError, match=r"actuator\.delay_steps: must be a whole number of samples"):
         tj.simulate(cfg, tj.set_leaf(p, "actuator.delay_steps", 1.5))
     with pytest.raises(ValueError, match=r"max_delay_steps: must be an integer >= 0, got -1"):

@@ -460,16 +460,42 @@ def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
     return RolloutResult(values, carry.status, trajectory, Flow(flow.alpha, flow.alpha_dot), diagnostics)
 
 
-@functools.partial(jax.jit, static_argnums=0)
+_jitted_rollout = jax.jit(_rollout, static_argnums=0)
+
+
 def rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
     """Jitted rollout(config, params) -> RolloutResult; config static, params any pytree of
-    values (new values never recompile). It sees no values, so it neither validates nor sizes
-    the delay and latency lines: ``actuator.delay_steps`` and ``channel.sensing.latency_samples``
-    must be at most ``cfg.max_delay_steps`` / ``cfg.max_latency_steps`` (larger ones are clipped
-    to the line); :func:`simulate` sizes them, and ``build(..., max_delay_steps=N,
+    values (new values never recompile). It does not validate, nor size the delay and latency
+    lines: ``actuator.delay_steps`` and ``channel.sensing.latency_samples`` must be at most
+    ``cfg.max_delay_steps`` / ``cfg.max_latency_steps`` (a ValueError where the values are
+    concrete; under a transformation they cannot be seen and a larger one is clipped to the
+    line); :func:`simulate` sizes them, and ``build(..., max_delay_steps=N,
     max_latency_steps=N)`` makes a config for values up to N. A float64 config needs JAX's 64-bit mode (ValueError when
     it is traced without: see tabjax.sim.runtime); :func:`simulate` enables it for the call."""
-    return _rollout(cfg, params)
+    _check_lines(cfg, params)
+    return _jitted_rollout(cfg, params)
+
+
+rollout._cache_size = _jitted_rollout._cache_size  # (the compiled programs: the tests count them)
+
+
+def _check_lines(cfg: LoopConfig, params: Params) -> None:
+    """ValueError, one line, for a concrete delay or latency longer than its line (a traced one
+    cannot be seen: it is clipped to the line)."""
+    import numpy as np
+
+    lines = [("actuator.delay_steps", params.actuator.delay_steps, cfg.max_delay_steps, "max_delay_steps")]
+    if channel.has_sensing(cfg) and hasattr(params.channel.sensing, "latency_samples"):
+        lines.append(("channel.sensing.latency_samples", params.channel.sensing.latency_samples,
+                      cfg.max_latency_steps, "max_latency_steps"))
+    for leaf, value, length, field in lines:
+        if isinstance(value, jax.core.Tracer):
+            continue
+        largest = float(np.max(np.asarray(value, float), initial=0.0))
+        if largest > length:
+            raise ValueError(f"{leaf}: {largest:g} exceeds LoopConfig.{field} = {length} (the length of its line): "
+                             f"tabjax.simulate sizes the line from the values; for rollout, "
+                             f"build(..., {field}={math.ceil(largest)})")
 
 
 def simulate(cfg: LoopConfig, params: Params) -> RolloutResult:
