@@ -3,6 +3,7 @@ metrics it never reached are NaN, those accumulated to its failure keep their va
 import math
 
 import numpy as np
+import pytest
 
 import tabjax as tj
 from tabjax.sim.experiments import Settings
@@ -100,7 +101,49 @@ def test_diverging_members_do_not_poison_the_batch():
     assert status[0] == "ok" and status[2] == "ok" and status[1] != "ok"
     assert _failed_metrics({k: v[1] for k, v in batch.metrics.items()})
     assert _finite({k: np.asarray(v)[[0, 2]] for k, v in batch.metrics.items()})
+    # what it never reached is null in JSON (no bare NaN) and an empty cell in metrics.csv, which
+    # reads back as NaN; the valid rows' numbers survive both exactly
+    import io
+    import json
+
+    from tabjax.report import files, results, sweep_tables
+
+    metrics = {k: np.asarray(v) for k, v in batch.metrics.items()}
+    text = json.loads(json.dumps(files.jsonable(metrics), allow_nan=False))
+    assert text["final_error_deg"][1] is None and text["itae"][1] == float(metrics["itae"][1])
+    assert text["final_error_deg"][0] == float(metrics["final_error_deg"][0])
+    columns = {"index": np.arange(3), "controller": np.full(3, "afsmc", dtype=object),
+               **{k: v.astype(object) for k, v in metrics.items()},
+               "status": np.array(status, dtype=object)}
+    frame = results.typed_frame(io.StringIO(sweep_tables.to_csv(columns)), "metrics.csv")
+    for name, values in metrics.items():
+        np.testing.assert_array_equal(frame[name].to_numpy(), values, err_msg=name)   # NaN == NaN here
     for i in (0, 2):
         single = tj.simulate(cfg, tj.set_leaf(p, "gains.a", float(gains[i])))
         for name, v in single.metrics.items():
             np.testing.assert_allclose(float(batch.metrics[name][i]), float(v), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_a_failed_members_nan_does_not_reach_the_valid_members_gradient():
+    """The NaN of what a failed member never reached is a select, so reverse mode gives the
+    valid member the derivative that central differences give, and the failed one a zero."""
+    import jax
+    import jax.numpy as jnp
+
+    from tabjax.sim import runtime
+
+    cfg, p = tj.build("tracking_step", "afsmc", Settings(2e-5, 2e-5), final_time_s=0.02)
+
+    def final_error(a):
+        return tj.rollout(cfg, tj.set_leaf(p, "gains.a", a)).metrics["final_error_deg"]
+
+    with runtime.float64_scope(cfg.dtype):
+        a = jnp.array([5.0, 2000.0])   # a = 2000: a T / M ~ 65, unstable
+        value = jax.vmap(final_error)(a)
+        grad = jax.vmap(jax.grad(final_error))(a)
+        h = 1e-4
+        central = (jax.vmap(final_error)(a + h) - jax.vmap(final_error)(a - h)) / (2 * h)
+    assert np.isfinite(float(value[0])) and np.isnan(float(value[1]))
+    assert float(grad[1]) == 0.0 and float(grad[0]) != 0.0
+    np.testing.assert_allclose(float(grad[0]), float(central[0]), rtol=1e-5)

@@ -60,7 +60,7 @@ def _valid(row: dict) -> bool:
 
 
 def _failed(row: dict) -> str:
-    """" (STATUS: metrics up to the failure)" for a rollout that failed, else ""."""
+    """" (STATUS: nan = never reached)" for a rollout that failed, else ""."""
     return "" if _valid(row) else f" ({row['status'].upper()}: nan = never reached)"
 
 
