@@ -140,7 +140,11 @@ def test_same_budget_and_the_tuned_gains_rerun_to_the_same_numbers(compared):
             params = tabjax.set_leaf(params, leaf, values[i])
         result = tabjax.simulate(problem.cfg, params)
         for name in ("itae", "tv_u", "settling_time_s"):
-            assert math.isclose(float(result.metrics[name]), float(rows[i][name]), rel_tol=1e-7), (i, name)
+            value = float(result.metrics[name])
+            if rows[i][name] == "":   # a failed rollout's settling time: never reached, NaN in both
+                assert rows[i]["status"] != "ok" and int(result.status) != 0 and math.isnan(value), (i, name)
+            else:
+                assert math.isclose(value, float(rows[i][name]), rel_tol=1e-7), (i, name)
 
 
 def test_resume_reuses_the_tuning_and_gives_the_same_tables(compared):

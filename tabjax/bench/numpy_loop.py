@@ -158,7 +158,7 @@ def afsmc(amplitudes, period_s: float, n_steps: int, dtype=np.float64, a=5.0, b=
         np.copyto(applied, mu, where=keep)
         np.copyto(mu_prev, mu, where=alive)
         np.copyto(status, new_status, where=alive)
-    return acc.finalize(), status
+    return _unreached(acc.finalize(), status), status
 
 
 LINEAR_LAWS = {
@@ -259,6 +259,16 @@ def continuous(controller: str, amplitudes, period_s: float, n_steps: int, start
         np.copyto(rate, new_rate, where=keep)
         np.copyto(z, new_z, where=keep)
         np.copyto(status, new_status, where=alive)
-    out = acc.finalize()
+    out = _unreached(acc.finalize(), status)
     del out["max_tde_error"]
     return out, status
+
+
+# what a failed rollout never reached (the engine's tabjax.sim.metrics.UNREACHED, written out here)
+UNREACHED = ("overshoot_deg", "settling_time_s", "final_error_deg", "max_error_after_3s_deg",
+             "disturbance_peak_deg", "disturbance_recovery_s")
+
+
+def _unreached(out: dict, status) -> dict:
+    """NaN for the metrics a failed rollout never reached, as the engine reports them."""
+    return {k: np.where(status == 0, v, np.nan).astype(v.dtype) if k in UNREACHED else v for k, v in out.items()}
