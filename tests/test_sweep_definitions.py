@@ -96,7 +96,45 @@ BAD = [
     ("unknown controller", TINY.replace('["afsmc", "pid"]', '["afsmc", "pdi"]'), "did you mean 'pid'?"),
     ("bad TOML", TINY + "\n[[axis\n", "not valid TOML"),
     ("logspace exponents", TINY.replace('logspace = [0.5, 50.0, 6]', 'logspace = [-1.0, 2.0, 6]'), "values, not exponents"),
+    ("a leaf only some controllers have", TINY + '[[axis]]\nleaf = "gains.kp"\nvalues = [1.0, 2.0]\n',
+     "axis[2].leaf: afsmc has no leaf 'gains.kp'; to sweep it for the controllers that have it, add "
+     "controllers = [\"pid\"] to the axis"),
+    ("a listed controller without the leaf", TINY + '[[axis]]\nleaf = "gains.kp"\nvalues = [1.0]\ncontrollers = ["afsmc"]\n',
+     "axis[2].controllers[0]: afsmc has no leaf 'gains.kp'; list only the controllers that have it"),
+    ("axis controllers not a list", TINY + '[[axis]]\nleaf = "gains.kp"\nvalues = [1.0]\ncontrollers = "pid"\n',
+     "axis[2].controllers: must be a non-empty list of this sweep's controllers (afsmc, pid)"),
+    ("axis controller named twice", TINY + '[[axis]]\nleaf = "gains.kp"\nvalues = [1.0]\ncontrollers = ["pid", "pid"]\n',
+     "axis[2].controllers: 'pid' is named twice"),
+    ("axis controller unknown", TINY + '[[axis]]\nleaf = "gains.kp"\nvalues = [1.0]\ncontrollers = ["pdi"]\n',
+     "axis[2].controllers[0]: "),
 ]
+
+
+def test_an_axis_for_some_controllers(tmp_path):
+    """``controllers`` on an axis: its controllers' rows span it, the others' run their base
+    once per point of the other axes, and every controller gets the same draws of the rest."""
+    text = TINY.replace('logspace = [0.5, 50.0, 6]', 'uniform = [0.5, 50.0]\ncount = 3').replace(
+        'seed = 3', 'seed = 3\ncombine = "product"')
+    plan = sweepdef.resolve(str(write(tmp_path, text + '[[axis]]\nleaf = "gains.kp"\nvalues = [1.0, 2.0]\n'
+                                                     'controllers = ["pid"]\n')))
+    jobs = {job.controller: job for job in plan.jobs}
+    assert jobs["pid"].size == 4 * 3 * 2 and jobs["afsmc"].size == 4 * 3
+    assert "gains.kp" in jobs["pid"].coords and "gains.kp" not in jobs["afsmc"].coords
+    assert "gains.kp" not in dict(jobs["afsmc"].assignments)
+    pid = {(a, f) for a, f in zip(jobs["pid"].coords["friction.amplitude"], jobs["pid"].coords["friction.frequency_rad_s"])}
+    afsmc = list(zip(jobs["afsmc"].coords["friction.amplitude"], jobs["afsmc"].coords["friction.frequency_rad_s"]))
+    assert set(afsmc) == pid and len(afsmc) == len(pid)   # the same random draws, each once
+    assert sorted(jobs["pid"].coords["gains.kp"].tolist()) == [1.0] * 12 + [2.0] * 12
+    # a listed controller the run drops (--set controllers=[...]) is passed over
+    dropped = sweepdef.resolve(str(write(tmp_path, text + '[[axis]]\nleaf = "gains.kp"\nvalues = [1.0, 2.0]\n'
+                                                       'controllers = ["pid"]\n')), overrides=[("controllers", ["afsmc"])])
+    assert [job.size for job in dropped.jobs] == [12]
+    # the other kinds' axes apply to their one controller: the key is refused there
+    from tabjax.definitions import axes
+
+    with pytest.raises(DefinitionError, match=r"^axis\[0\]\.controllers: only a sweep's axes take 'controllers'"):
+        axes.parse_axis("axis[0]", {"leaf": "plant.m", "values": [1.0], "controllers": ["pid"]},
+                        plan.jobs[0].params, "zip", 1)
 
 
 @pytest.mark.parametrize("label,text,message", BAD, ids=[b[0] for b in BAD])

@@ -129,8 +129,13 @@ def _axis_controllers(where: str, ax, ctrl_names: list, written: dict, built: di
     key that limits the axis)."""
     if not isinstance(ax, dict):
         return ctrl_names   # parse_axis says what is wrong
-    leaves = [x for x in reading.axis_ids(ax) if x != ax.get("name")] or list(
-        dict.fromkeys(k for table in ax.get("values", ax.get("choice", [])) or [] if isinstance(table, dict) for k in table))
+    leaf = ax.get("leaf")
+    if isinstance(leaf, (str, list)):
+        leaves = [x for x in ([leaf] if isinstance(leaf, str) else leaf) if isinstance(x, str)]
+    else:   # values that are tables of leaf = value
+        tables = ax.get("values", ax.get("choice"))
+        leaves = list(dict.fromkeys(k for t in (tables if isinstance(tables, list) else []) if isinstance(t, dict)
+                                    for k in t))
     has = lambda c, leaf: _has_leaf(built[c][2], leaf)
     if "controllers" not in ax:
         for leaf in leaves:
