@@ -439,6 +439,7 @@ values = [2.0, 6.0]
 """
 
 
+@pytest.mark.slow  # (subprocesses: a fresh registry, as a user's run has)
 def test_an_axis_of_the_users_gain_beside_the_papers_controller(user_dir):
     """An axis with ``controllers = [...]`` varies those controllers' rows only; the others run
     their base value once per point of the other axes, the column empty. Without the key the
@@ -488,6 +489,7 @@ def test_an_axis_of_the_users_gain_beside_the_papers_controller(user_dir):
     assert [r["itae"] for r in dropped] == [r["itae"] for r in paper]   # the same rollouts, bit for bit
 
 
+@pytest.mark.slow  # (subprocesses: a fresh registry, as a user's run has)
 def test_margins_ignore_the_tables_of_a_controller_dropped_by_set(user_dir):
     (user_dir / "margins_both.toml").write_text(textwrap.dedent("""
         description = "margins of PID and the user's law"

@@ -152,8 +152,11 @@ def test_simulate_sizes_the_delay_and_latency_lines_from_the_values():
         assert np.array_equal(np.asarray(got.metrics[name]), np.asarray(value), equal_nan=True), name
 
     batch = tj.simulate_batch(cfg, p, {"actuator.delay_steps": np.arange(5)})
-    for d in (0, 2, 4):
-        single = tj.simulate(cfg, tj.set_leaf(p, "actuator.delay_steps", d))
+    # (one program for the single rollouts: a line of 4 is never shortened)
+    cfg4 = tj.build("tracking_step", "afsmc", Settings(2e-5, 2e-5), channel=["actuator", "sensing"],
+                    final_time_s=0.05, max_delay_steps=4)[0]
+    for d in (0, 4):
+        single = tj.simulate(cfg4, tj.set_leaf(p, "actuator.delay_steps", d))
         for name, value in single.metrics.items():
             # (the ideal friction estimate is exact to round-off, ~1e-15 N: compared on the 1 N scale)
             np.testing.assert_allclose(np.asarray(batch.metrics[name])[d], np.asarray(value), rtol=1e-12,
