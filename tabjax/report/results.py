@@ -19,7 +19,7 @@ from tabjax.definitions.axes import GRID_SAMPLERS
 from tabjax.definitions.schema import leaf_unit
 from tabjax.errors import ResultsError
 from tabjax.report import files
-from tabjax.sim.metrics import METRIC_NAMES, METRIC_UNITS, STATUS_NAMES
+from tabjax.sim.metrics import METRIC_NAMES, METRIC_UNITS, STATUS_NAMES, UNREACHED
 
 RESULTS_DIR = Path("results")
 FORMATS = ("csv", "parquet")
@@ -230,7 +230,12 @@ def _variable_attrs(name: str) -> dict:
     if name == "status":
         return {"description": "rollout status: " + ", ".join(STATUS_NAMES) + " (docs/sweeps.md)"}
     unit = METRIC_UNITS.get(name) if name in METRIC_NAMES else leaf_unit(name)
-    return {"units": unit} if unit else {}
+    attrs = {"units": unit} if unit else {}
+    if name in UNREACHED:
+        attrs["description"] = "NaN where it does not apply or a failed rollout never reached it (docs/results.md)"
+    elif name in METRIC_NAMES:
+        attrs["description"] = "a failed rollout's value up to its failure (docs/results.md)"
+    return attrs
 
 
 def _values(series):
