@@ -177,9 +177,12 @@ def lines(path: Path, columns, mask, controllers, x, metric, x_log=False, title=
         bad = columns["status"][sel] != "ok"
         if bad.any():  # a failed rollout's value where it has one, else on the x axis (never reached)
             reached = np.isfinite(vals[bad])
-            ax.plot(xs[bad][reached], vals[bad][reached], "x", color=style.get("color", "k"), ms=8, label=f"{c}: failed")
-            ax.plot(xs[bad][~reached], np.zeros((~reached).sum()), "x", color=style.get("color", "k"), ms=8,
-                    transform=ax.get_xaxis_transform(), label=None if reached.any() else f"{c}: failed")
+            marks = dict(color=style.get("color", "k"), ms=8, label=f"{c}: failed")
+            if reached.any():
+                ax.plot(xs[bad][reached], vals[bad][reached], "x", **marks)
+                marks["label"] = None
+            if not reached.all():
+                ax.plot(xs[bad][~reached], np.zeros((~reached).sum()), "x", transform=ax.get_xaxis_transform(), **marks)
     ax.set_xscale("log" if x_log else "linear")
     ax.set_xlabel(x)
     ax.set_ylabel(METRIC_LABELS.get(metric, metric))
