@@ -22,11 +22,13 @@ and the same answer to the paper's specification (settled within 3 s, overshoot 
 error <= 0.05 deg), which they all fail; the sweeps' numbers at such points are those of a
 failing, oscillating loop, not converged values (docs/channel.md)."""
 import dataclasses
+import math
 
 import pytest
 
 import tabjax as tj
 from tabjax.definitions import sweep as sweepdef
+from tabjax.sim.metrics import UNREACHED
 
 REL = 0.01
 CHATTER_TV_N = 1e3
@@ -88,6 +90,9 @@ def test_channel_sweep_corner_is_converged_in_the_plant_step(sweep, controller):
         if name == "chattering_power":  # by definition the input's power at the sample rate (test_convergence.py)
             continue
         if chatters and name in INPUT_METRICS:
+            continue
+        if status1 != 0 and name in UNREACHED:  # failed at both steps: never reached, NaN in both
+            assert math.isnan(coarse[name]) and math.isnan(v), (name, coarse[name], v)
             continue
         rel = (CHATTERING_OVERSHOOT_REL if name == "overshoot_deg" else CHATTERING_REL) if chatters else REL
         assert abs(coarse[name] - v) <= max(rel * abs(v), FLOORS[name]), (name, coarse[name], v, fine["tv_u"])
