@@ -175,9 +175,14 @@ def lines(path: Path, columns, mask, controllers, x, metric, x_log=False, title=
         style = CONTROLLER_STYLE.get(c, dict(label=c))
         ax.plot(xs[order], vals[order], marker="o", ms=3, **style)
         bad = columns["status"][sel] != "ok"
-        if bad.any():
-            ax.plot(xs[bad], np.zeros(bad.sum()) if np.isnan(vals[bad]).all() else vals[bad], "x",
-                    color=style.get("color", "k"), ms=8, label=f"{c}: failed")
+        if bad.any():  # a failed rollout's value where it has one, else on the x axis (never reached)
+            reached = np.isfinite(vals[bad])
+            marks = dict(color=style.get("color", "k"), ms=8, label=f"{c}: failed")
+            if reached.any():
+                ax.plot(xs[bad][reached], vals[bad][reached], "x", **marks)
+                marks["label"] = None
+            if not reached.all():
+                ax.plot(xs[bad][~reached], np.zeros((~reached).sum()), "x", transform=ax.get_xaxis_transform(), **marks)
     ax.set_xscale("log" if x_log else "linear")
     ax.set_xlabel(x)
     ax.set_ylabel(METRIC_LABELS.get(metric, metric))
@@ -278,9 +283,14 @@ def sweep_figures(stage: Path, plan, columns) -> list[str]:
         for x, y in pairs:
             if x not in columns or y not in columns:
                 continue
+            # an axis for some controllers only (its `controllers` key): a panel for those that have both
+            gridded = [c for c in controllers if any(v is not None for v in columns[x][mask & (columns["controller"] == c)])
+                       and any(v is not None for v in columns[y][mask & (columns["controller"] == c)])]
+            if not gridded:
+                continue
             for m in wanted:
                 name = f"heatmap_{prefix}{m}.png"
-                heatmaps(stage / name, columns, mask, controllers, x, y, m, log.get(x, False), log.get(y, False),
+                heatmaps(stage / name, columns, mask, gridded, x, y, m, log.get(x, False), log.get(y, False),
                          title=f"{plan.name}{' / ' + part if part else ''}: {METRIC_LABELS.get(m, m)}")
                 names.append(name)
         if len(grid_axes) == 1 and not random:

@@ -22,7 +22,8 @@ With no stage named the loop is the paper's, operation for operation.
 Each rollout carries a status (ok, diverged, left_model, nonfinite). A rollout whose state
 leaves the valid range (alpha <= alpha_min or >= alpha_max), whose rate exceeds max_rate or
 whose state is non-finite is flagged at the first sample where that happens and frozen there:
-its metrics stop accumulating and never produce NaN.
+its metrics stop accumulating; those it never reached (the final error, settling time,
+overshoot, ...: tabjax.sim.metrics.UNREACHED) are NaN, the others count up to the failure.
 """
 from __future__ import annotations
 
@@ -444,7 +445,7 @@ def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
     else:
         carry, trajectory = steps(carry, cfg.n_steps), None
     values = metrics.finalize(carry.acc, params.timing.final_time_s,
-                              params.disturbance.start_s, cfg.metric_names, params.metrics)
+                              params.disturbance.start_s, cfg.metric_names, params.metrics, carry.status)
     flow = carry.flow
     diagnostics = {"max_abs_rate_deg_s": carry.acc.max_abs_rate * metrics.RAD_TO_DEG}
     if cfg.lyapunov and ctrl.diagnostics is not None and cfg.loop == "sampled":
@@ -459,19 +460,53 @@ def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
     return RolloutResult(values, carry.status, trajectory, Flow(flow.alpha, flow.alpha_dot), diagnostics)
 
 
-@functools.partial(jax.jit, static_argnums=0)
+_jitted_rollout = jax.jit(_rollout, static_argnums=0)
+
+
 def rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
     """Jitted rollout(config, params) -> RolloutResult; config static, params any pytree of
-    values (new values never recompile). A float64 config needs JAX's 64-bit mode (ValueError when
+    values (new values never recompile). It does not validate, nor size the delay and latency
+    lines: ``actuator.delay_steps`` and ``channel.sensing.latency_samples`` must be at most
+    ``cfg.max_delay_steps`` / ``cfg.max_latency_steps`` (a ValueError where the values are
+    concrete; under a transformation they cannot be seen and a larger one is clipped to the
+    line); :func:`simulate` sizes them, and ``build(..., max_delay_steps=N,
+    max_latency_steps=N)`` makes a config for values up to N. A float64 config needs JAX's 64-bit mode (ValueError when
     it is traced without: see tabjax.sim.runtime); :func:`simulate` enables it for the call."""
-    return _rollout(cfg, params)
+    _check_lines(cfg, params)
+    return _jitted_rollout(cfg, params)
+
+
+rollout._cache_size = _jitted_rollout._cache_size  # (the compiled programs: the tests count them)
+
+
+def _check_lines(cfg: LoopConfig, params: Params) -> None:
+    """ValueError, one line, for a concrete delay or latency longer than its line (a traced one
+    cannot be seen: it is clipped to the line)."""
+    import numpy as np
+
+    lines = [("actuator.delay_steps", params.actuator.delay_steps, cfg.max_delay_steps, "max_delay_steps")]
+    if channel.has_sensing(cfg) and hasattr(params.channel.sensing, "latency_samples"):
+        lines.append(("channel.sensing.latency_samples", params.channel.sensing.latency_samples,
+                      cfg.max_latency_steps, "max_latency_steps"))
+    for leaf, value, length, field in lines:
+        if isinstance(value, jax.core.Tracer):
+            continue
+        largest = float(np.max(np.asarray(value, float), initial=0.0))
+        if largest > length:
+            raise ValueError(f"{leaf}: {largest:g} exceeds LoopConfig.{field} = {length} (the length of its line): "
+                             f"tabjax.simulate sizes the line from the values; for rollout, "
+                             f"build(..., {field}={math.ceil(largest)})")
 
 
 def simulate(cfg: LoopConfig, params: Params) -> RolloutResult:
     """One rollout with input validation (ValueError naming the field and its range); a float64
-    config runs in 64-bit mode whatever the global setting (see tabjax.sim.runtime)."""
+    config runs in 64-bit mode whatever the global setting (see tabjax.sim.runtime). The delay
+    and latency lines are sized from ``params`` (``actuator.delay_steps``,
+    ``channel.sensing.latency_samples``): lengthened where the values ask for more than ``cfg``
+    holds, never shortened."""
     from tabjax.sim.validation import validate_params
 
+    cfg = channel.lines_for(cfg, params)
     validate_params(params, cfg)
     with runtime.float64_scope(cfg.dtype):
         return rollout(cfg, params)
