@@ -380,12 +380,11 @@ def _lag_plan(*fixed):
 def _direct(tau_s, delay_steps):
     """One rollout by the public API, built here: SMPI at its paper settings with the plant step
     of [channel.smpi], the force path on with a straight sheath and no play, the lag tau_s and
-    delay_steps samples of delay."""
+    delay_steps samples of delay (simulate sizes the delay line from the value)."""
     import dataclasses
 
     settings = dataclasses.replace(tj.PAPER_SETTINGS["smpi"], plant_step_s=1e-5)
     cfg, p = tj.build("tracking_step", "smpi", settings, final_time_s=0.5, channel=("actuator", "capstan", "play"))
-    cfg = dataclasses.replace(cfg, max_delay_steps=delay_steps)
     for leaf, value in {**FORCE_PATH_NEUTRAL, "channel.actuator.time_constant_s": tau_s,
                         "actuator.delay_steps": delay_steps}.items():
         p = tj.set_leaf(p, leaf, value)
