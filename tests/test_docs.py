@@ -1,7 +1,8 @@
 """The documentation: the MkDocs site builds in strict mode, the README keeps its front-door
-shape (length, the two set-up commands first), and every relative link in README.md and docs/
-points to a file that exists."""
+shape (length, the two set-up commands first), `.ci/run` runs the README's test command, and
+every relative link in README.md and docs/ points to a file that exists."""
 import re
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -38,6 +39,52 @@ def test_readme_is_a_front_door():
     assert block, "README.md has no fenced bash block"
     first = [line for line in block.group(1).splitlines() if line.strip()]
     assert first == SETUP_COMMANDS, f"the first bash block holds {first}"
+
+
+def _commands(script: str) -> list[list[str]]:
+    """The simple commands a bash script runs, in order, each as its words: comments and blank
+    lines dropped, a subshell's parentheses removed, ``&&`` and ``;`` chains split."""
+    commands = []
+    for line in script.splitlines():
+        words = shlex.split(line, comments=True)
+        current = []
+        for word in words + [";"]:
+            word = word.strip("()")
+            if word in ("&&", ";", ""):
+                if current:
+                    commands.append(current)
+                current = []
+            else:
+                current.append(word)
+    return commands
+
+
+def _runs(script: str, command_line: str) -> bool:
+    """Whether ``script`` runs the commands of ``command_line`` one after another."""
+    wanted, ran = _commands(command_line), _commands(script)
+    return any(ran[i:i + len(wanted)] == wanted for i in range(len(ran) - len(wanted) + 1))
+
+
+def test_ci_runs_the_readmes_test_command():
+    """CI runs what the README tells a user to run for the tests (its second set-up command),
+    under ``set -e`` so that a failure stops it."""
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    block = re.search(r"^```bash[ \t]*\n(.*?)^```[ \t]*$", text, re.MULTILINE | re.DOTALL)
+    readme = [line for line in block.group(1).splitlines() if line.strip()][1]
+    assert "pytest" in readme, readme
+    script = (ROOT / ".ci" / "run").read_text(encoding="utf-8")
+    assert ["set", "-euo", "pipefail"] in _commands(script)
+    assert _runs(script, readme), f".ci/run does not run the README's test command {readme!r}"
+
+
+def test_the_ci_parser_reads_what_bash_runs():
+    command = 'python -m pip install -e ".[test,docs]" && python -m pytest -q'
+    assert _commands(command) == [["python", "-m", "pip", "install", "-e", ".[test,docs]"],
+                                  ["python", "-m", "pytest", "-q"]]
+    assert _runs(f"set -e\n(cd x && {command})\necho done\n", command)
+    assert not _runs(f"set -e\n# {command}\n", command)                      # a comment runs nothing
+    assert not _runs(command.replace("-q", "-q -m 'not slow'"), command)       # other arguments
+    assert not _runs('python -m pip install -e ".[test,docs]"\necho; python -m pytest -q', command)
 
 
 def _links(path: Path) -> list[str]:
