@@ -12,6 +12,7 @@ import pytest
 
 from tabjax.bench import run as bench, baselines, numpy_loop
 
+import extras
 from cli_helpers import run_command
 
 AMPS = np.array([0.0, 1.3, 2.9])
@@ -81,7 +82,7 @@ def test_vmap_scan_baseline_computes_the_engines_numbers(controller, dtype):
 def test_diffrax_baseline_integrals_agree_with_tabjax_within_1_percent(controller):
     # the accuracy the convergence tests accept, at the bench's tolerances, against the engine in
     # the dtype the bench times (float32) and in float64, at --quick's longest horizon
-    pytest.importorskip("diffrax")
+    extras.require("diffrax", "bench")
     steps = max(QUICK_STEPS)
     cfg, params = bench.problem(controller, baselines.DIFFRAX_DTYPE, steps)
     metrics, stats = baselines.diffrax_program(cfg, params)(AMPS)
@@ -267,12 +268,7 @@ def test_quick_benchmark_writes_its_records(tmp_path):
     # diffrax, where installed: the quick comparators at their batch, solved successfully, its
     # own accepted steps recorded; otherwise one line saying why it was skipped
     diffrax = data["baselines"]["diffrax"]
-    try:
-        import diffrax as _  # noqa: F401
-        installed = True
-    except ImportError:
-        installed = False
-    if installed:
+    if extras.installed("diffrax", "bench"):  # under CI=true a missing diffrax fails here
         assert {(r["controller"], r["batch"]) for r in by_engine["diffrax"]} == {
             (c, b) for c, b in rows if c in bench.QUICK["diffrax_controllers"]}
         for r in by_engine["diffrax"]:

@@ -11,7 +11,9 @@ import time
 
 import pytest
 
-distributed = pytest.importorskip("distributed")
+import extras
+
+distributed = extras.require("distributed", "dask")  # fails under CI=true where missing
 
 from tabjax import cli  # noqa: E402
 from tabjax.definitions import sweep as sweepdef  # noqa: E402

@@ -18,11 +18,13 @@ from tabjax.report import results
 from tabjax.sim.metrics import METRIC_NAMES, METRIC_UNITS, STATUS_NAMES
 from tabjax.studies import sweep
 
+import extras
 from sweep_helpers import ROOT, write
 
-pd = pytest.importorskip("pandas")
-xr = pytest.importorskip("xarray")
-pq = pytest.importorskip("pyarrow.parquet")
+# the analysis extra; under CI=true a missing one fails this file instead of skipping it
+pd = extras.require("pandas", "analysis")
+xr = extras.require("xarray", "analysis")
+pq = extras.require("pyarrow.parquet", "analysis")
 
 # an amplitude grid given out of order, so that "the definition's order" is not sorted order
 GRID = """
