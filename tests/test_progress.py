@@ -77,37 +77,65 @@ def test_a_disabled_bar_draws_nothing_and_prints_lines(capsys):
     assert err == "a message\n" and not _live_threads()
 
 
+class Clock:
+    """Seconds that pass only when the test says so (the bar's ``clock``)."""
+
+    def __init__(self):
+        self.now = 1000.0
+
+    def __call__(self):
+        return self.now
+
+    def advance(self, seconds):
+        self.now += seconds
+
+
 def test_the_bar_shows_done_of_total_the_rate_and_the_eta():
-    out = Stream(False)
-    with progress.Progress(4096, desc="demo", enabled=True, file=out) as bar:
+    out, clock = Stream(False), Clock()
+    with progress.Progress(4096, desc="demo", enabled=True, file=out, clock=clock) as bar:
         for k in range(4):
             bar.begin(1024.0, "pid", f"call {k + 1}/4")
-            time.sleep(0.05)
+            clock.advance(0.5)                   # 1024 rollouts in 0.5 s
             bar.end(1024)
         bar.write("a message")
     text = out.getvalue()
     last = text.rsplit("\r", 1)[-1]
-    assert last.startswith("demo: 100%") and "4096/4096 rollouts" in last and "rollouts/s" in last
-    assert "a message\n" in text and "<?" in text and "<00:00" in text   # no ETA first, then one
-    assert text.endswith("\n") and not _live_threads()
+    assert last.startswith("demo: 100%") and "4096/4096 rollouts [00:02<00:00, 2048 rollouts/s" in last, last
+    assert "a message\n" in text and "<?" in text and "1024/4096 rollouts [00:00<00:01, 2048 rollouts/s" in text
+    assert text.endswith("\n") and not _live_threads()   # no ETA first, then 3072 / 2048 = 1.5 s
+
+
+def _frames(text):
+    return [frame for frame in text.split("\r") if frame]
 
 
 def test_the_bar_is_redrawn_while_a_long_call_runs():
-    out = Stream(False)
-    with progress.Progress(5, unit="step", desc="slow", enabled=True, file=out, refresh_s=0.2) as bar:
+    """What the redraw thread draws every ``refresh_s`` while a call runs: the elapsed time and
+    the ETA move on the bar's clock, with no update (the thread's redraw, called here at known
+    times); the thread itself redraws without an update."""
+    out, clock = Stream(False), Clock()
+    with progress.Progress(5, unit="step", desc="slow", enabled=True, file=out, refresh_s=0.05, clock=clock) as bar:
         bar.begin(1.0, "step", "step 1")
-        time.sleep(0.6)
-        bar.end(1)                           # 0.6 s a step: 2.4 s left
+        clock.advance(0.5)
+        bar.end(1)                           # 0.5 s a step: 4 x 0.5 = 2 s left
         bar.begin(1.0, "step", "step 2")
-        start = len(out.getvalue())
-        time.sleep(1.5)                      # a compiled call that runs long: no update arrives
-        during = out.getvalue()[start:]
+        drawn = []
+        for _ in range(8):                   # a compiled call that runs long: no update arrives
+            clock.advance(0.25)              # (binary fractions: the times are exact)
+            bar._redraw()                    # the thread's redraw, at a known time
+            drawn.append(_frames(out.getvalue())[-1])
+        # and the thread redraws on its own (the clock stands still: the same frame again)
+        frames = len(_frames(out.getvalue()))
+        give_up = time.monotonic() + 30.0
+        while len(_frames(out.getvalue())) == frames and time.monotonic() < give_up:
+            time.sleep(0.01)
+        assert len(_frames(out.getvalue())) > frames, "the thread did not redraw"
         bar.end(1)
-    assert during.count("\r") >= 4, during  # redrawn every 0.2 s
-    assert "step 2 ~" in during and "(est.)" in during   # the in-call estimate, labelled
-    assert "1/5 steps [00:01<" in during     # the elapsed time ticked without an update
-    etas = [int(m) for m in re.findall(r"1/5 steps \[\d\d:\d\d<00:(\d\d)", during)]
-    assert len(set(etas)) >= 2 and etas == sorted(etas, reverse=True), during   # the ETA counts down
+    # elapsed 0.75 ... 2.5 s and the ETA 2 - 0.25 k s, in whole seconds (tqdm rounds down)
+    assert [re.search(r"1/5 steps \[(\d\d:\d\d)<", d).group(1) for d in drawn] == ["00:00"] + ["00:01"] * 4 + ["00:02"] * 3
+    assert [re.search(r"<(\d\d:\d\d),", d).group(1) for d in drawn] == ["00:01"] * 4 + ["00:00"] * 4
+    # the in-call estimate, labelled, from step 1's rate: 0.25 / 0.5 s done, then at most 99 %
+    assert [re.search(r"step 2 ~(\d+) % \(est\.\)", d).group(1) for d in drawn] == ["50"] + ["99"] * 7
     assert not _live_threads()
 
 

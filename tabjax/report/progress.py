@@ -60,11 +60,15 @@ class Progress:
     :meth:`write` prints a message line above the bar; :meth:`begin` / :meth:`end` bracket one
     long call (the in-call estimate). A daemon thread redraws the bar every ``refresh_s`` s.
     ``on``: whether a bar is drawn; ``leave`` (tqdm's): keep the bar on screen when closed (None:
-    unless it is nested in another)."""
+    unless it is nested in another). ``clock``: the seconds every time shown is read from (the
+    rate, the ETA, the elapsed time, the in-call estimate; default ``time.perf_counter``; a test
+    passes its own, so that what is drawn does not depend on the machine's speed)."""
 
     def __init__(self, total: int | None, unit: str = "rollout", desc: str = "", enabled: bool | None = None,
-                 initial: int = 0, refresh_s: float = REFRESH_S, leave: bool | None = None, file=None):
+                 initial: int = 0, refresh_s: float = REFRESH_S, leave: bool | None = None, file=None,
+                 clock=None):
         self.on = enabled_flag(enabled)
+        self._clock = clock or time.perf_counter
         self.bar = None
         self._text, self._call = "", None   # the postfix set by the caller; the call in flight
         self._rates: dict = {}              # key -> (work, seconds) of its latest finished call
@@ -76,7 +80,7 @@ class Progress:
         # every update redraws (they come once a compiled call, not once a rollout)
         self.bar = bar_class()(total=total, unit=unit, desc=desc or None, initial=initial, file=file or sys.stderr,
                                miniters=1, mininterval=0, dynamic_ncols=True, leave=leave, smoothing=0.3,
-                               bar_format=BAR_FORMAT)
+                               bar_format=BAR_FORMAT, clock=self._clock)
         self._thread = threading.Thread(target=self._tick, args=(refresh_s,), name=THREAD_NAME, daemon=True)
         self._thread.start()
 
@@ -112,7 +116,7 @@ class Progress:
     def begin(self, work: float = 0.0, key: str = "", text: str = "") -> None:
         """A call of ``work`` units of work (e.g. rollout-steps) starts; ``key`` names what runs
         it (calls of one key run at one rate); ``text`` is shown while it runs."""
-        self._call = (time.perf_counter(), float(work), key, text)
+        self._call = (self._clock(), float(work), key, text)
         if self.bar is not None:
             self._redraw()
 
@@ -120,7 +124,7 @@ class Progress:
         """The call started by :meth:`begin` finished: it completed ``n`` units."""
         if self._call is not None:
             start, work, key, _ = self._call
-            self._rates[key] = (work, time.perf_counter() - start)   # the latest: a first call may have compiled
+            self._rates[key] = (work, self._clock() - start)   # the latest: a first call may have compiled
             self._call = None
         if self.bar is not None:
             with self._lock:
@@ -138,7 +142,7 @@ class Progress:
         done, seconds = self._rates[key]
         if not (work > 0 and done > 0 and seconds > 0):
             return None
-        return min(0.99, (time.perf_counter() - start) * done / seconds / work)
+        return min(0.99, (self._clock() - start) * done / seconds / work)
 
     def postfix(self) -> str:
         """The text after the rate: the caller's, then the call in flight with its estimate."""
@@ -211,10 +215,18 @@ def bar_class():
     from tqdm import tqdm
 
     class Bar(tqdm):
-        updated_at = None   # time.monotonic() of the last update
+        updated_at = None   # the clock's time of the last update
+
+        def __init__(self, *args, clock=time.perf_counter, **kwargs):
+            self._clock = clock
+            super().__init__(*args, **kwargs)
+
+        # tqdm reads every time (start, elapsed, the rate's intervals) from self._time, which its
+        # __init__ sets to time.time: the bar's clock instead
+        _time = property(lambda self: self._clock, lambda self, value: None)
 
         def update(self, n=1):
-            self.updated_at = time.monotonic()
+            self.updated_at = self._clock()
             return super().update(n)
 
         def display(self, msg=None, pos=None):
@@ -229,7 +241,7 @@ def bar_class():
                 rate = done / d["elapsed"]
             eta = "?"
             if rate and d.get("total") and self.updated_at is not None and done > 0:
-                left = eta_seconds((d["total"] - d["n"]) / rate, time.monotonic() - self.updated_at)
+                left = eta_seconds((d["total"] - d["n"]) / rate, self._clock() - self.updated_at)
                 eta = tqdm.format_interval(left)
             return {**d, "rate_text": rate_text(rate, d.get("unit") or "it"), "eta": eta, "ncols": sized(d.get("ncols")),
                     "nrows": sized(d.get("nrows"))}
