@@ -173,11 +173,19 @@ def user_dir(tmp_path_factory):
     return root
 
 
-def test_sweep_runs_a_users_controller_friction_and_stage_from_a_definition(user_dir):
+@pytest.fixture(scope="module")
+def user_sweep(user_dir):
+    """The user's sweep run from the command line (a subprocess, from another working directory):
+    (its process, its output directory). Every test that reads the sweep's output asks for this
+    fixture, so that each runs alone too (the sweep runs once per module)."""
     definition = user_dir / "mine.toml"
     definition.write_text(SWEEP.format(controller="components/my_laws.py:PD_TDE"))
     out = user_dir / "out_sweep"
-    proc = _run("sweep", definition, "--out", out, cwd=user_dir.parent)  # another working directory
+    return _run("sweep", definition, "--out", out, cwd=user_dir.parent), out
+
+
+def test_sweep_runs_a_users_controller_friction_and_stage_from_a_definition(user_sweep):
+    proc, out = user_sweep
     assert proc.returncode == 0, proc.stderr
     rows = list(csv.DictReader(open(out / "metrics.csv")))
     assert len(rows) == 6 and {r["controller"] for r in rows} == {"pd_tde"}
@@ -205,15 +213,14 @@ def _importable(user_dir):
         sys.modules.pop(module, None)
 
 
-def test_the_command_line_and_python_give_the_same_numbers(user_dir):
+def test_the_command_line_and_python_give_the_same_numbers(user_sweep):
     """The sweep's row (kp = 4, w = 0.05) is tabjax.build + simulate on the objects themselves."""
     import my_friction_for_test
     import my_laws_for_test
     import my_stage_for_test
 
-    out = user_dir / "out_sweep"
-    if not (out / "metrics.csv").exists():
-        pytest.skip("needs the sweep test's output")
+    proc, out = user_sweep
+    assert proc.returncode == 0, proc.stderr
     row = next(r for r in csv.DictReader(open(out / "metrics.csv"))
                if float(r["gains.kp"]) == 4.0 and float(r["channel.transmission.half_width_N"]) == 0.05)
     import dataclasses
