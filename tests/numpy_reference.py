@@ -28,16 +28,17 @@ M_KG, E_PA, D_M, L_M = 0.01, 500.0, 0.003, 0.15
 K_G = 5 * math.pi * E_PA * D_M**4 / (64 * L_M)
 
 
-def inertia(alpha):
-    return M_KG * L_M**2 / (3 * alpha**2)
+def inertia(alpha, m=M_KG):
+    return m * L_M**2 / (3 * alpha**2)
 
 
-def coriolis(alpha, rate):
-    return -M_KG * L_M**2 * rate / (3 * alpha**3)
+def coriolis(alpha, rate, m=M_KG):
+    return -m * L_M**2 * rate / (3 * alpha**3)
 
 
-def accel(alpha, rate, mu, friction):
-    return (mu - friction - coriolis(alpha, rate) * rate - K_G * alpha) / inertia(alpha)
+def accel(alpha, rate, mu, friction, m=M_KG):
+    """The plant's acceleration (eq. 1-2) with tip mass ``m`` [kg] (the nominal model's by default)."""
+    return (mu - friction - coriolis(alpha, rate, m) * rate - K_G * alpha) / inertia(alpha, m)
 
 
 ALPHA_CENTRES = np.array([5 * (9 - math.pi) / 2, 5 * (18 - math.pi) / 4, 22.5, 5 * (18 + math.pi) / 4, 5 * (9 + math.pi) / 2])
@@ -70,8 +71,10 @@ def afsmc_law(theta, mu_prev, alpha_m, rate_m, acc_meas, target, period, a, b, c
 
 def afsmc_rollout(tf=0.05, period=1e-5, substeps=1, delay_steps=0, actuator_gain=1.0, accel_measurement="ideal",
                   alpha_quantum_rad=0.0, rate_quantum_rad_s=0.0, target_deg=20.0, alpha0_deg=5.0, a=5.0, b=2.0,
-                  c=2.0, gain_l=2.0, delta=0.1):
-    """Rollout of the proposed controller on the step experiment with F_f = sin t, every sample.
+                  c=2.0, gain_l=2.0, delta=0.1, plant_m_kg=M_KG, friction_of_t=math.sin):
+    """Rollout of the proposed controller on the step experiment with F_f = sin t (or
+    ``friction_of_t(t)``), every sample; the plant's tip mass ``plant_m_kg`` (the controller's
+    nominal model keeps M_KG).
 
     The controller sees alpha and alpha_dot quantised to their steps; its acceleration is the
     plant's at the sample under the input applied over the last period (``ideal``) or the
@@ -91,10 +94,10 @@ def afsmc_rollout(tf=0.05, period=1e-5, substeps=1, delay_steps=0, actuator_gain
     out = {k: [] for k in ("t", "alpha", "rate", "mu", "applied", "friction", "f_hat")}
     for k in range(n):
         t = k * period
-        friction = math.sin(t)
+        friction = friction_of_t(t)
         alpha_m, rate_m = quantize(alpha, alpha_quantum_rad), quantize(rate, rate_quantum_rad_s)
         if accel_measurement == "ideal":  # the plant's acceleration under the input held over the last period
-            acc_meas = accel(alpha, rate, applied_prev, friction)
+            acc_meas = accel(alpha, rate, applied_prev, friction, plant_m_kg)
         else:
             acc_meas = (rate_m - rate_m_prev) / period if k > 0 else 0.0
         mu, f_hat, theta = afsmc_law(theta, mu_prev, alpha_m, rate_m, acc_meas, target, period, a, b, c, gain_l, delta)
@@ -103,7 +106,7 @@ def afsmc_rollout(tf=0.05, period=1e-5, substeps=1, delay_steps=0, actuator_gain
         for key, v in zip(out, (t, alpha, rate, mu, applied, friction, f_hat)):
             out[key].append(v)
         for i in range(substeps):  # semi-implicit Euler with the input held over the period
-            rate = rate + h * accel(alpha, rate, applied, math.sin(t + i * h))
+            rate = rate + h * accel(alpha, rate, applied, friction_of_t(t + i * h), plant_m_kg)
             alpha = alpha + h * rate
         mu_prev, applied_prev, rate_m_prev = mu, applied, rate_m
     return {k: np.array(v) for k, v in out.items()}
@@ -158,9 +161,11 @@ def _law(law, gains):
     raise ValueError(law)
 
 
-def comparator_step_response(law, t_eval, target_deg=20.0, alpha0_deg=5.0, **gains):
+def comparator_step_response(law, t_eval, target_deg=20.0, alpha0_deg=5.0, plant_m_kg=M_KG, friction_of_t=math.sin,
+                             **gains):
     """Continuous-time comparator ``law`` (pid, smpi, lqr) on the step experiment with F_f = sin t
-    (Radau, rtol 1e-10). Returns alpha [rad] and mu [N] at t_eval."""
+    (or ``friction_of_t(t)``) and the plant's tip mass ``plant_m_kg`` (Radau, rtol 1e-10).
+    Returns alpha [rad] and mu [N] at t_eval."""
     target = target_deg * DEG
     if law == "lqr":
         gains.setdefault("linearization_deg", target_deg)
@@ -173,7 +178,7 @@ def comparator_step_response(law, t_eval, target_deg=20.0, alpha0_deg=5.0, **gai
 
     def rhs(t, y):
         mu, e, e_dot = control(y)
-        d = [y[1], accel(y[0], y[1], mu, math.sin(t))]
+        d = [y[1], accel(y[0], y[1], mu, friction_of_t(t), plant_m_kg)]
         return d + [integrand(e, e_dot)] if integrand else d
 
     def jac(t, y):

@@ -1,6 +1,7 @@
 """Worst-case search and sensitivities (tabjax.studies.worst): a synthetic problem with a known worst
 case, projection onto the declared set, reverse-mode sensitivities against central finite
-differences, and spec-breaking worst cases re-simulated independently at float64."""
+differences, and spec-breaking worst cases re-simulated by the NumPy reference
+(tests/numpy_reference.py)."""
 import json
 import math
 from pathlib import Path
@@ -12,7 +13,8 @@ import pytest
 
 from tabjax.sim import experiments
 from tabjax.studies import worst
-from tabjax.sim.loop import rollout, set_leaf
+from tabjax.sim.loop import rollout
+import numpy_reference as nr
 from cli_helpers import run_command
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -181,33 +183,47 @@ def test_sensitivities_match_central_finite_differences(tmp_path):
             assert np.all(err <= tol), (problem.controller, name, scaled(s["jacobian"][0])[i], scaled(fd)[i])
 
 
-def _independent_rollout(entry: dict, manifest: dict, controller: str, tf: float):
-    """Rebuild the member from worst.json's coordinates with the plain float64 rollout."""
-    settings = {"afsmc": experiments.Settings(1e-4, 1e-4, "semi_implicit_euler", "sampled", "float64"),
-                "pid": None}[controller]
-    if settings is None:
-        settings = experiments.PAPER_SETTINGS["pid"]
-        import dataclasses
+def _numpy_rollout(entry: dict, manifest: dict, controller: str, tf: float):
+    """The member of worst.json's coordinates re-simulated by the NumPy reference
+    (tests/numpy_reference.py, importing nothing of tabjax): the true plant's tip mass, the
+    friction offset + sum_k c_k cos(k w0 t) + s_k sin(k w0 t) with w0 = bandwidth / terms
+    (docs/model.md); the AFSMC as the sampled loop at T = 1e-4 s (the set's settings), the PID as
+    the continuous law (SciPy's Radau). (metrics, whether the loop failed)."""
+    coords, function = entry["coordinates"], manifest["set"]["function"]
+    assert [leaf for ax in manifest["set"]["axes"] for leaf in ax["leaves"]] == ["plant.m", "friction.offset"]
+    terms, w0 = function["terms"], function["bandwidth_rad_s"] / function["terms"]
+    cos = [coords[f"friction.cos_N[{k}]"] for k in range(terms)]
+    sin = [coords[f"friction.sin_N[{k}]"] for k in range(terms)]
 
-        settings = dataclasses.replace(settings, control_period_s=2e-4, plant_step_s=2e-4, startup_steps=400,
-                                       startup_growth=1.01, dtype="float64")
-    exp = experiments.get("tracking_step")
-    import dataclasses
+    def friction(t):
+        return coords["friction.offset"] + sum(c * math.cos((k + 1) * w0 * t) + s_ * math.sin((k + 1) * w0 * t)
+                                              for k, (c, s_) in enumerate(zip(cos, sin)))
 
-    exp = dataclasses.replace(exp, friction="fourier", friction_params=None)
-    cfg, params = experiments.build(exp, controller, settings, final_time_s=tf)
-    coords = entry["coordinates"]
-    for ax in manifest["set"]["axes"]:
-        for leaf in ax["leaves"]:
-            params = set_leaf(params, leaf, coords[ax["column"]])
-    fs = manifest["set"]["function"]
-    terms = fs["terms"]
-    cos = [coords[f"friction.cos_N[{k}]"] for k in range(terms)] + [0.0] * (8 - terms)
-    sin = [coords[f"friction.sin_N[{k}]"] for k in range(terms)] + [0.0] * (8 - terms)
-    params = params._replace(friction=params.friction._replace(
-        fundamental_rad_s=fs["bandwidth_rad_s"] / terms, cos_N=tuple(cos), sin_N=tuple(sin)))
-    r = rollout(cfg, params)
-    return {k: float(v) for k, v in r.metrics.items()}, int(r.status)
+    target, alpha0 = 20 * nr.DEG, 5 * nr.DEG
+    with np.errstate(all="ignore"):
+        if controller == "afsmc":
+            period = 1e-4
+            try:
+                r = nr.afsmc_rollout(tf=tf, period=period, plant_m_kg=coords["plant.m"], friction_of_t=friction)
+            except OverflowError:    # the state grew past a float: the loop failed
+                return {}, True
+            t, dt, alpha, mu = r["t"], np.full(len(r["t"]), period), r["alpha"], r["mu"]
+        else:
+            dt = np.full(int(round(tf / 1e-4)), 1e-4)
+            t = np.arange(len(dt)) * 1e-4
+            try:
+                alpha, mu = nr.comparator_step_response(controller, t, plant_m_kg=coords["plant.m"], friction_of_t=friction)
+            except AssertionError:   # the solver gave up: the loop failed
+                return {}, True
+        rate = r["rate"] if controller == "afsmc" else np.gradient(alpha, t)
+        # a failed rollout as docs/model.md defines it: non-finite, |rate| > 1e4 deg/s, or alpha
+        # out of (0.5 deg, 180 deg)
+        failed = not (np.all(np.isfinite(alpha)) and np.all(np.isfinite(mu)) and np.all(np.abs(rate) <= 1e4 * nr.DEG)
+                      and np.all((alpha > 0.5 * nr.DEG) & (alpha < math.pi)))
+        if failed:
+            return {}, True
+        return nr.metrics_from_samples(t, dt, tf, alpha, np.full_like(alpha, target), mu, target=target,
+                                       alpha0=alpha0), False
 
 
 @pytest.mark.slow
@@ -227,9 +243,9 @@ def test_cli_worst_cases_that_break_the_spec_do_break_it_at_float64(tmp_path):
             entry = c[label]["worst"]
             if not entry["float64"]["breaks_spec"]:
                 continue
-            metrics, status = _independent_rollout(entry, data, c["controller"], 0.4)
-            breaks = status != 0 or any(metrics[k] > v for k, v in c["spec"].items() if k in metrics)
-            assert breaks, (c["controller"], label, metrics, status)
+            metrics, failed = _numpy_rollout(entry, data, c["controller"], 0.4)
+            breaks = failed or any(metrics[k] > v for k, v in c["spec"].items())
+            assert breaks, (c["controller"], label, metrics, entry["float64"])
             checked += 1
         coords = c["search"]["worst"]["coordinates"]  # the reported member lies in the declared set
         assert 0.4 * 0.01 - 1e-12 <= coords["plant.m"] <= 1.3 * 0.01 + 1e-12
@@ -238,6 +254,9 @@ def test_cli_worst_cases_that_break_the_spec_do_break_it_at_float64(tmp_path):
     assert afsmc["search"]["worst"]["float64"]["breaks_spec"]  # the search finds the failure region
     assert afsmc["nominal"]["status"] == 0 and not afsmc["nominal"]["breaks_spec"]
     assert checked >= 2
+    # the re-simulation tells the two apart: the AFSMC's nominal member meets the specification there
+    metrics, failed = _numpy_rollout(afsmc["nominal"], data, "afsmc", 0.4)
+    assert not failed and not any(metrics[k] > v for k, v in afsmc["spec"].items()), metrics
     report = (out / "report.md").read_text()
     assert "worst by search" in report and "worst by Monte Carlo" in report
     header = (out / "sensitivities.csv").read_text().splitlines()[0]
