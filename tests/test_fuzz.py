@@ -17,8 +17,15 @@ but compiles nothing, so thousands of cases take seconds.
 
 The property: every outcome is a successful resolve or a :class:`~tabjax.errors.UsageError`
 (what ``tabjax.cli.main_wrapper`` prints as ``tabjax: error: ...``, exit status 2) whose message
-is one line naming the file (or ``--set``); never another exception, and never an attempt at a
-size above the caps of :mod:`tabjax.definitions.schema` (every case ends within seconds).
+is one line naming the file (or ``--set``); never another exception, and never a draw of more
+coordinates than the caps of :mod:`tabjax.definitions.schema` allow (every draw is checked).
+
+A successful resolve is not a pass by itself: the resolved definition's echo (the definition as
+the manifests write it, with the overrides applied) must give the same digest, as JSON and as a
+TOML file resolved again, and every leaf it sets must exist in the parameters each program runs
+on, hold the value the file gave it, and be in the simulator's range. A sample of the generated
+sweeps that resolve (``test_generated_sweeps_run_end_to_end``) runs from the command line with
+``--quick``: a result, or one error line with exit status 2.
 
 The cases are derandomized (the same in every run) and no Hypothesis database is written. The
 crashes the fuzzing found are explicit regression examples (``REGRESSIONS``, at the end).
@@ -27,20 +34,22 @@ from __future__ import annotations
 
 import atexit
 import copy
+import csv
 import datetime
 import json
 import math
 import shutil
 import tempfile
-import time
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.configuration import set_hypothesis_home_dir
 
+import tabjax as tj
 from tabjax.definitions import axes, reading, schema
 from tabjax.definitions import margins as margins_def
 from tabjax.definitions import sweep as sweep_def
@@ -50,13 +59,15 @@ from tabjax.errors import UsageError
 from tabjax.model import controllers, frictions, references
 from tabjax.sim import experiments, integrators
 from tabjax.sim.loop import DTYPES
+from tabjax.sim.validation import validate_params
+
+from cli_helpers import run_command
 
 _DIR = Path(tempfile.mkdtemp(prefix="tabjax-fuzz-"))
 atexit.register(shutil.rmtree, _DIR, ignore_errors=True)
 set_hypothesis_home_dir(_DIR / "hypothesis")  # its caches too (not only the database) stay out of the repo
 FUZZ = settings(deadline=None, derandomize=True, database=None, print_blob=False,
                 suppress_health_check=list(HealthCheck))
-SECONDS_PER_CASE = 10.0   # a huge size is refused when read, not attempted
 
 # ----------------------------------------------------------------------------- writing TOML
 
@@ -119,26 +130,137 @@ RESOLVE = {
     "worst": lambda path, overrides, quick: worst_def.resolve(str(path), overrides=overrides, quick=quick),
     "margins": lambda path, overrides, quick: margins_def.resolve(path, overrides=overrides, quick=quick),
 }
-CASES = {"count": 0}
+CASES = {"count": 0, "resolved": 0}
+DRAWN: list = []   # the size of every draw of coordinates (axes.sample), in the order drawn
+
+
+@pytest.fixture(autouse=True)
+def draws_within_the_caps(monkeypatch):
+    """Every draw of coordinates a resolve makes is of at most MAX_POINTS values: a huge size is
+    refused when read, never attempted (the sizes drawn are recorded in DRAWN)."""
+    real = axes.sample
+
+    def sample(ax, rng, n):
+        assert 0 < n <= schema.MAX_POINTS, f"a draw of {n} coordinates"
+        DRAWN.append(n)
+        return real(ax, rng, n)
+
+    monkeypatch.setattr(axes, "sample", sample)
+    DRAWN.clear()
 
 
 def outcome(kind: str, definition, items=(), quick: bool = False, text: str | bytes | None = None) -> str:
     """Resolve a definition of ``kind`` (a dict, or the raw file content ``text``) with ``--set``
-    items: "ok", or the message of a clean one-line UsageError; anything else fails the test."""
+    items: "ok" (and the resolved definition's invariants hold: :func:`check_resolved`), or the
+    message of a clean one-line UsageError; anything else fails the test."""
+    return resolved(kind, definition, items, quick, text)[0]
+
+
+def resolved(kind: str, definition, items=(), quick: bool = False, text: str | bytes | None = None):
+    """(:func:`outcome`'s answer, the resolved definition or None)."""
     CASES["count"] += 1
     path = _DIR / FILE_NAMES[kind]
     content = toml_document(definition) if text is None else text
     path.write_bytes(content if isinstance(content, bytes) else content.encode("utf-8"))
-    start = time.perf_counter()
     try:
-        RESOLVE[kind](path, reading.parse_set(list(items)), quick)
-        result = "ok"
+        plan = RESOLVE[kind](path, reading.parse_set(list(items)), quick)
     except UsageError as exc:
         result = str(exc)
         assert result and len(result.splitlines()) == 1 and "\n" not in result, repr(result)
         assert str(path) in result or result.startswith("--set"), result
-    assert time.perf_counter() - start < SECONDS_PER_CASE, "a definition took too long to resolve"
-    return result
+        return result, None
+    CASES["resolved"] += 1
+    check_resolved(kind, plan, quick)
+    return "ok", plan
+
+
+# ----------------------------------------------------------------------------- what a resolve must give
+
+DEG = math.pi / 180.0
+CATEGORICAL_LEAVES = set(schema.CATEGORICAL) | {"experiment"}
+
+
+def digest_of(kind: str, plan) -> str:
+    """The digest a resolved definition carries (the margins plan carries none: its definition's)."""
+    return reading.digest(plan.definition, plan.quick) if kind == "margins" else plan.digest
+
+
+def check_resolved(kind: str, plan, quick: bool) -> None:
+    """The invariants of a resolved definition: its echo gives its digest back, as JSON (what the
+    manifests write) and as a file resolved again; every leaf it sets exists, holds its value
+    and is in range."""
+    assert plan.quick is quick
+    echo = json.loads(json.dumps(plan.definition, default=str))   # the manifests' "definition"
+    assert reading.digest(echo, quick) == digest_of(kind, plan)
+    path = _DIR / FILE_NAMES[kind].replace("fuzz", "echo")
+    path.write_text(toml_document(plan.definition))
+    again = RESOLVE[kind](path, (), quick)   # the overrides are in the echo: none given again
+    assert digest_of(kind, again) == digest_of(kind, plan) and again.definition == plan.definition
+    for controller, params, assignments in programs(kind, plan):
+        check_leaves(kind, plan.definition, controller, params, assignments)
+
+
+def programs(kind: str, plan):
+    """(controller, parameters, [(leaf, values per rollout)]) of every program the plan runs."""
+    if kind == "sweep":
+        return [(job.controller, job.params, job.assignments) for job in plan.jobs]
+    if kind == "tune":
+        return [(plan.controller, plan.params, plan.train), (plan.controller, plan.params, plan.heldout)]
+    if kind == "worst":
+        return [(p.controller, params, [(leaf, np.array([box.lo, box.hi])) for box in plan.uset.axes
+                                        for leaf in box.leaves])
+                for p in plan.problems for params in (p.params, p.params64)]
+    return [(c, tj.build(plan.experiments[0], c, plan.settings[c])[1], []) for c in plan.controllers]
+
+
+def fixed_leaves(definition: dict, controller: str) -> dict:
+    """The fixed leaves of ``[base.set]`` that apply to ``controller``, written independently of
+    the resolver: nested tables flattened to dotted keys, a controller's own table over the
+    common leaves."""
+    def flat(table, prefix=""):
+        for key, value in table.items():
+            if isinstance(value, dict):
+                yield from flat(value, f"{prefix}{key}.")
+            else:
+                yield f"{prefix}{key}", value
+    pairs = dict(flat((definition.get("base") or {}).get("set") or {}))
+    names = set(controllers.CONTROLLERS)
+    common = {k: v for k, v in pairs.items() if k.split(".")[0] not in names}
+    own = {k.split(".", 1)[1]: v for k, v in pairs.items() if k.split(".")[0] == controller}
+    return {**common, **own}
+
+
+def internal(leaf: str, value):
+    """A degree alias's path and value in radians (``*_deg`` -> ``*_rad``, ``*_deg_s`` -> ``*_rad_s``)."""
+    for alias, unit in (("_deg_s", "_rad_s"), ("_deg", "_rad")):
+        if leaf.endswith(alias):
+            return leaf[: -len(alias)] + unit, np.asarray(value, float) * DEG
+    return leaf, value
+
+
+def check_leaves(kind: str, definition: dict, controller: str, params, assignments) -> None:
+    """Every fixed leaf exists in the program's parameters and holds the file's value; every
+    swept leaf exists, gets finite values, and the parameters with them are in range."""
+    for leaf, value in fixed_leaves(definition, controller).items():
+        path, value = internal(leaf, value)
+        node = tj.get_leaf(params, path)           # exists (a ValueError names a missing leaf)
+        if leaf not in CATEGORICAL_LEAVES:
+            np.testing.assert_allclose(np.asarray(node, float), np.asarray(value, float), rtol=1e-12, atol=0,
+                                       err_msg=f"{kind}: base.set.{leaf} of {controller}")
+    validate_params(params)                          # the base, as built, in range
+    batched = params
+    for leaf, values in assignments:
+        tj.get_leaf(params, leaf)
+        numbers = [np.asarray(x) for x in tj_leaves(values)]
+        assert all(np.all(np.isfinite(x)) for x in numbers if x.dtype.kind == "f"), (leaf, values)
+        batched = tj.set_leaf(batched, leaf, values)
+    validate_params(batched)                         # every rollout's values in range
+
+
+def tj_leaves(tree):
+    import jax
+
+    return jax.tree_util.tree_leaves(tree)
 
 
 def shipped_files(kind: str) -> dict:
@@ -596,6 +718,9 @@ REGRESSIONS = [
     ("a controller named twice", "sweep", "gains", ['controllers=["afsmc", "afsmc"]'], None, "'afsmc' is named twice"),
     ("two axes with one column", "sweep", "friction_grid", ['axis.friction.frequency_rad_s.leaf="friction.amplitude"'],
      None, "two axes have the column 'friction.amplitude'"),
+    # junk the resolvers took, found by the resolved definitions' invariants (every leaf in range)
+    ("a box reaching negative lengths", "worst", "step", ["axis.plant.L.uniform=[-0.9, 1.1]"], None,
+     "axis[2]: the box leaves the valid range: plant.L: must be > 0 m"),
     # huge sizes: refused when read, with the cap
     ("linspace of 10^9 points", "sweep", "friction_grid", ["axis.friction.amplitude.linspace=[0, 4, 1000000000]"], None,
      "axis[0].linspace: n: must be at most 10^7 (points of one axis)"),
@@ -622,12 +747,83 @@ def test_regressions(label, kind, name, items, text, expected):
 
 
 def test_caps_refuse_without_drawing():
-    """A size just above a cap is refused; the same size under every cap resolves."""
+    """A size just above a cap is refused before anything is drawn; the same size under every cap
+    resolves, drawing its coordinates."""
     plan = sweep_def.resolve("friction_grid", overrides=reading.parse_set(["axis.friction.amplitude.linspace=[0, 4, 2]",
                                                                            "axis.friction.frequency_rad_s.logspace=[0.1, 1, 3]"]))
-    assert plan.total == 4 * 2 * 3
+    assert plan.total == 4 * 2 * 3 and DRAWN
     assert schema.MAX_POINTS == 10**7 and schema.MAX_ROLLOUTS == 10**8
-    start = time.perf_counter()
+    DRAWN.clear()
     assert "at most 10^7" in outcome("sweep", SHIPPED["sweep"]["friction_grid"],
                                      [f"axis.friction.amplitude.linspace=[0, 4, {schema.MAX_POINTS + 1}]"])
-    assert time.perf_counter() - start < 1.0
+    assert DRAWN == []
+
+
+# ----------------------------------------------------------------------------- end to end
+
+END_TO_END = 50           # generated sweeps run from the command line
+PROGRAMS = 24             # at most this many distinct programs among them (compiling is most of the cost)
+# the runs kept small: a short horizon, few rows (the definition's own shape, axes, parts, groups
+# and figures untouched)
+TINY_RUN = ["quick.final_time_s=0.01", "quick.count=2", "quick.max_points=2"]
+
+
+def _program(job):
+    """What decides a job's compiled program: its controller and its static loop configuration."""
+    return job.controller, repr(job.cfg)
+
+
+def _no_axes(plan) -> bool:
+    return all(not job.coords for job in plan.jobs)
+
+
+@pytest.mark.slow
+def test_generated_sweeps_run_end_to_end(tmp_path):
+    """A fixed sample of the generated sweeps that resolve, run as users run them (``tabjax sweep
+    --quick``, in this process): exit status 0 with every planned row written, or exit status 2
+    with one error line and nothing written; never a traceback. Drawn alternately: files generated
+    from the schema's keys (these resolve almost only without axes: the shape that crashed the
+    runner while every resolve passed) and shipped sweeps with numbers changed (axes, parts,
+    zipped and random axes, groups, figures). The sample is the first definitions drawn that resolve and,
+together, need at most PROGRAMS compiled programs."""
+    sample, programs = {"generated": [], "renumbered": []}, set()
+
+    @settings(FUZZ, max_examples=1500)
+    @given(data=st.data())
+    def collect(data):
+        source = data.draw(st.sampled_from(sorted(sample)))
+        strategy = GENERATED["sweep"] if source == "generated" else _shipped("sweep").flatmap(renumbered)
+        definition = data.draw(strategy)
+        if sum(map(len, sample.values())) < END_TO_END and len(sample[source]) < END_TO_END * 3 // 5:
+            result, plan = resolved("sweep", definition, TINY_RUN, True)
+            new = {_program(job) for job in plan.jobs} - programs if plan is not None else set()
+            if plan is not None and len(programs | new) <= PROGRAMS:   # in the order drawn: a fixed sample
+                programs.update(new)
+                sample[source].append((definition, plan))
+
+    collect()
+    assert sum(map(len, sample.values())) == END_TO_END and min(map(len, sample.values())) >= END_TO_END // 5, \
+        {k: len(v) for k, v in sample.items()}
+    plans = [plan for runs in sample.values() for _, plan in runs]
+    assert any(_no_axes(plan) for plan in plans), "no sweep without axes in the sample"
+    assert sum(not _no_axes(plan) for plan in plans) >= 10, "too few sweeps with axes in the sample"
+    assert any(len({job.part for job in plan.jobs}) > 1 for plan in plans), "no sweep of several parts"
+    outcomes = []
+    for i, (definition, plan) in enumerate(runs for runs_ in sample.values() for runs in runs_):
+        path, out = tmp_path / f"generated_{i}.toml", tmp_path / f"out_{i}"
+        path.write_text(toml_document(definition))
+        args = [path, "--quick", "--no-progress", "--out", out] + [a for item in TINY_RUN for a in ("--set", item)]
+        proc = run_command("sweep", *args)
+        assert "Traceback" not in proc.stderr and proc.returncode in (0, 2), (definition, proc.returncode, proc.stderr)
+        if proc.returncode == 2:
+            line = proc.stderr.strip()
+            assert line.startswith("tabjax: error:") and "\n" not in line, (definition, proc.stderr)
+            assert not out.exists(), (definition, "a refused run wrote", sorted(out.iterdir()))
+            outcomes.append("refused")
+            continue
+        with open(out / "metrics.csv", newline="") as handle:
+            rows = list(csv.DictReader(handle))
+        assert len(rows) == plan.total, (definition, len(rows), plan.total)
+        assert {r["controller"] for r in rows} == {job.controller for job in plan.jobs}
+        outcomes.append("ran")
+    assert outcomes.count("ran") >= END_TO_END // 2, outcomes   # most of what resolves runs

@@ -19,6 +19,7 @@ from tabjax.definitions.schema import check_keys, choice, integer, positive
 from tabjax.errors import DefinitionError
 from tabjax.model import controllers, frictions
 from tabjax.sim.loop import get_leaf, set_leaf
+from tabjax.sim.validation import validate_params
 
 TOP_KEYS = {"description": str, "controllers": list, "seed": int, "base": dict, "axis": list, "function": dict,
             "objective": dict, "search": dict, "sensitivity": dict, "spec": dict, "quick": dict}
@@ -266,6 +267,15 @@ def _box_axis(where, ax, params) -> BoxAxis:
         lo, hi = sorted((lo * base, hi * base))
     if parsed.sampler == "loguniform" and lo <= 0:
         raise DefinitionError(f"{where}.loguniform: bounds must be > 0")
+    # every member of the box must be a valid plant (a box over [-0.9, 1.1] x L held lengths < 0):
+    # its corners, as the parameter checks see them (the range is convex in each leaf)
+    corners = params
+    for leaf in leaves:
+        corners = set_leaf(corners, leaf, np.array([lo, hi]))
+    try:
+        validate_params(corners)
+    except ValueError as exc:
+        raise DefinitionError(f"{where}: the box leaves the valid range: {exc}") from None
     # the column names the internal leaf: worst.json reports absolute values in internal units
     return BoxAxis(ax.get("name") or leaves[0], leaves, lo, hi, parsed.sampler == "loguniform")
 
