@@ -43,9 +43,10 @@ import tempfile
 import tomllib
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, given, seed, settings
 from hypothesis import strategies as st
 from hypothesis.configuration import set_hypothesis_home_dir
 
@@ -251,16 +252,10 @@ def check_leaves(kind: str, definition: dict, controller: str, params, assignmen
     batched = params
     for leaf, values in assignments:
         tj.get_leaf(params, leaf)
-        numbers = [np.asarray(x) for x in tj_leaves(values)]
-        assert all(np.all(np.isfinite(x)) for x in numbers if x.dtype.kind == "f"), (leaf, values)
+        arrays = [np.asarray(x) for x in jax.tree_util.tree_leaves(values)]
+        assert all(np.all(np.isfinite(x)) for x in arrays if x.dtype.kind == "f"), (leaf, values)
         batched = tj.set_leaf(batched, leaf, values)
     validate_params(batched)                         # every rollout's values in range
-
-
-def tj_leaves(tree):
-    import jax
-
-    return jax.tree_util.tree_leaves(tree)
 
 
 def shipped_files(kind: str) -> dict:
@@ -786,8 +781,9 @@ def test_generated_sweeps_run_end_to_end(tmp_path):
     runner while every resolve passed) and shipped sweeps with numbers changed (axes, parts,
     zipped and random axes, groups, figures). The sample is the first definitions drawn that resolve and,
 together, need at most PROGRAMS compiled programs."""
-    sample, programs = {"generated": [], "renumbered": []}, set()
+    sample, compiled = {"generated": [], "renumbered": []}, set()
 
+    @seed(END_TO_END)   # the draws do not depend on this test's source text (as derandomize's do)
     @settings(FUZZ, max_examples=1500)
     @given(data=st.data())
     def collect(data):
@@ -796,9 +792,9 @@ together, need at most PROGRAMS compiled programs."""
         definition = data.draw(strategy)
         if sum(map(len, sample.values())) < END_TO_END and len(sample[source]) < END_TO_END * 3 // 5:
             result, plan = resolved("sweep", definition, TINY_RUN, True)
-            new = {_program(job) for job in plan.jobs} - programs if plan is not None else set()
-            if plan is not None and len(programs | new) <= PROGRAMS:   # in the order drawn: a fixed sample
-                programs.update(new)
+            new = {_program(job) for job in plan.jobs} - compiled if plan is not None else set()
+            if plan is not None and len(compiled | new) <= PROGRAMS:   # in the order drawn: a fixed sample
+                compiled.update(new)
                 sample[source].append((definition, plan))
 
     collect()
