@@ -27,7 +27,8 @@ on, hold the value the file gave it, and be in the simulator's range. A sample o
 sweeps that resolve (``test_generated_sweeps_run_end_to_end``) runs from the command line with
 ``--quick``: a result, or one error line with exit status 2.
 
-The cases are derandomized (the same in every run) and no Hypothesis database is written. The
+The cases are derandomized (the same in every run; the end-to-end sample drawn from a fixed
+seed) and no Hypothesis database is written. The
 crashes the fuzzing found are explicit regression examples (``REGRESSIONS``, at the end).
 """
 from __future__ import annotations
