@@ -759,9 +759,10 @@ def test_caps_refuse_without_drawing():
 
 END_TO_END = 50           # generated sweeps run from the command line
 PROGRAMS = 24             # at most this many distinct programs among them (compiling is most of the cost)
-# the runs kept small: a short horizon, few rows (the definition's own shape, axes, parts, groups
-# and figures untouched)
-TINY_RUN = ["quick.final_time_s=0.01", "quick.count=2", "quick.max_points=2"]
+# the runs kept small: a short horizon, few rows, no heatmaps (drawing them was 60 % of this
+# test's time; test_sweep_report and test_channel_sweeps draw them); the definition's own shape,
+# axes, parts, groups and metric figures untouched
+TINY_RUN = ["quick.final_time_s=0.01", "quick.count=2", "quick.max_points=2", "figures.heatmaps=[]"]
 
 
 def _program(job):
