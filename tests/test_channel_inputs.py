@@ -364,10 +364,10 @@ BATCHED = [
      ["channel.transmission.alpha_bw", "[0, 1]"]),
     ("negative force limit", ["actuator"], {"channel.actuator.force_limit_N": [1.0, -1.0]},
      ["channel.actuator.force_limit_N", ">= 0"]),
-    ("latency beyond the line", ["sensing"], {"channel.sensing.latency_samples": [0.0, 3.0]},
-     ["channel.sensing.latency_samples", "max_latency_steps"]),
     ("a leaf of another stage", ["play"], {"channel.transmission.A": [1.0, 2.0]}, ["A"]),
 ]
+# (a latency beyond the config's line is not refused: simulate_batch lengthens the line to the
+# batch's largest value, tests/test_validation.py)
 
 
 @pytest.mark.parametrize("stages,batched,expected", [c[1:] for c in BATCHED], ids=[c[0] for c in BATCHED])
