@@ -28,7 +28,15 @@ OBJECTIVE_KEYS = {"metric": str, "cvar_weight": (int, float), "cvar_level": (int
                   "chattering_weight": (int, float), "invalid_weight": (int, float)}
 PARAMS_KEYS = {"tune": list, "fuzzy": bool}
 OPTIMIZER_KEYS = {"steps": int, "learning_rate": (int, float), "clip_norm": (int, float), "schedule": str,
-                  "checkpoint_every": int, "gradient": str}
+                  "checkpoint_every": int, "gradient": str, "method": str, "population": int, "generations": int,
+                  "step_size": (int, float), "seed": int, "auto_min_finite": (int, float),
+                  "auto_max_exponent": (int, float)}
+METHODS = ("adam", "cmaes", "es", "auto")
+# auto: Adam where the gradient is informative at the initial gains (at least this fraction of the
+# training members has a finite derivative, and the loop's largest tangent growth rate is at most
+# this many 1/s: a tangent that does not grow over the horizon), CMA-ES elsewhere (docs/tune.md).
+AUTO_MIN_FINITE = 0.9
+AUTO_MAX_EXPONENT = 0.0
 GRADIENT_MODES = ("auto", "forward", "reverse")
 # auto: forward mode up to this many tuned scalars, reverse mode above. Forward mode pushes one
 # tangent per scalar through the scan alongside the primal (vmapped, so the primal runs once);
@@ -36,7 +44,7 @@ GRADIENT_MODES = ("auto", "forward", "reverse")
 # with the count, reverse mode's does not (the bench measures both: results/bench/bench.json).
 FORWARD_MODE_MAX_SCALARS = 20
 RANDOM_KEYS = {"log_range": list}
-QUICK_DEFAULTS = {"final_time_s": 1.0, "train_count": 4, "heldout_count": 16, "steps": 3}
+QUICK_DEFAULTS = {"final_time_s": 1.0, "train_count": 4, "heldout_count": 16, "steps": 3, "generations": 3}
 METRICS = ("itae", "ise", "iae")
 FUZZY_LEAVES = ("gains.fuzzy.alpha_centres_deg", "gains.fuzzy.alpha_sigma_deg",
                 "gains.fuzzy.rate_centres_deg_s", "gains.fuzzy.rate_sigma_deg_s")
@@ -140,6 +148,25 @@ def _resolve(name, source, d, quick) -> TuningProblem:
                  "learning_rate": number("optimizer.learning_rate", opt.get("learning_rate", 0.05), 0, lo_open=True),
                  "clip_norm": number("optimizer.clip_norm", opt.get("clip_norm", 1.0), 0, lo_open=True),
                  "checkpoint_every": every}
+    method = opt.get("method", "adam")
+    choice("optimizer.method", method, METHODS)
+    population = schema.integer("optimizer.population", opt.get("population", 16), 2, schema.MAX_POINTS,
+                                "members of a generation")
+    if method == "es" and population % 2:
+        raise DefinitionError(f"optimizer.population: method 'es' takes an even population (antithetic pairs), "
+                              f"got {population}")
+    generations = schema.integer("optimizer.generations", opt.get("generations", 20), 1, schema.MAX_ITERATIONS,
+                                 "generations")
+    if quick:
+        generations = min(generations, quick_cfg["generations"])
+    # 0.5: one standard deviation is a factor e^0.5 = 1.65 on a positive gain (half the random
+    # search's default range [0.2, 5] = e^+-1.6 in two sigma), and half the spread of the centres
+    optimizer.update(method=method, population=population, generations=generations,
+                     step_size=number("optimizer.step_size", opt.get("step_size", 0.5), 0, lo_open=True),
+                     seed=schema.integer("optimizer.seed", opt.get("seed", seed), 0),
+                     auto_min_finite=number("optimizer.auto_min_finite", opt.get("auto_min_finite", AUTO_MIN_FINITE), 0, 1),
+                     auto_max_exponent=number("optimizer.auto_max_exponent",
+                                              opt.get("auto_max_exponent", AUTO_MAX_EXPONENT)))
 
     obj = d.get("objective", {})
     check_keys("objective", obj, OBJECTIVE_KEYS)

@@ -99,6 +99,14 @@ def per_member(problem: TuningProblem, gains: dict, assignments: list, finite_ta
     paths = tuple(leaf for leaf, _ in assignments)
     values = tuple(v for _, v in assignments)
     m, status, diagnostics = batch.batch(batch.rollout_row(problem.cfg, paths, batch.with_diagnostics))(base, values)
+    terms = member_terms(problem, m, diagnostics)
+    if finite_tangents:
+        return m, status, _finite_tangents()(terms), terms
+    return m, status, terms
+
+
+def member_terms(problem: TuningProblem, m: dict, diagnostics: dict):
+    """The per-rollout loss terms L_i of a batch's metrics and diagnostics."""
     peak_rate = diagnostics["max_abs_rate_deg_s"]
     o = problem.objective
     limit = float(np.asarray(problem.params.limits.max_rate_rad_s)) * 180.0 / math.pi
@@ -109,10 +117,7 @@ def per_member(problem: TuningProblem, gains: dict, assignments: list, finite_ta
         terms = terms + o["effort_weight"] * m["effort"]
     if o["chattering_weight"]:
         terms = terms + o["chattering_weight"] * m["tv_u"]
-    terms = terms + o["invalid_weight"] * (peak_rate / limit) ** 4
-    if finite_tangents:
-        return m, status, _finite_tangents()(terms), terms
-    return m, status, terms
+    return terms + o["invalid_weight"] * (peak_rate / limit) ** 4
 
 
 def robust_loss(problem: TuningProblem, terms, status):
@@ -163,12 +168,14 @@ def forward_value_and_grad(f):
             (value, aux), (derivative, aux_tangent) = jax.jvp(lambda x: f(unravel(x)), (flat,), (tangent,))
             raw = aux_tangent.get("raw_terms") if isinstance(aux_tangent, dict) else None
             dropped = jnp.sum(~jnp.isfinite(raw)) if raw is not None else jnp.zeros((), jnp.int32)
-            return value, aux, derivative, dropped
+            return value, aux, derivative, dropped, (raw if raw is not None else jnp.zeros(0, flat.dtype))
 
-        value, aux, derivatives, dropped = jax.vmap(directional, out_axes=(None, None, 0, 0))(
+        value, aux, derivatives, dropped, members = jax.vmap(directional, out_axes=(None, None, 0, 0, 1))(
             jnp.eye(flat.size, dtype=flat.dtype))
         if isinstance(aux, dict) and "raw_terms" in aux:  # members whose gradient was non-finite
-            aux = {**{k: v for k, v in aux.items() if k != "raw_terms"}, "dropped": jnp.max(dropped)}
+            # members: each training member's own derivative (members x scalars), for the diagnostics
+            aux = {**{k: v for k, v in aux.items() if k != "raw_terms"}, "dropped": jnp.max(dropped),
+                   "member_gradients": members}
         return (value, aux), unravel(derivatives)
 
     return value_and_grad
@@ -253,9 +260,33 @@ def set_size(assignments: list) -> int:
     return int(np.shape(leaves[0])[0]) if leaves else 1
 
 
-def refine(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: bool = True, bar: bool = False):
+def gradient_programs(problem: TuningProblem, theta, bar: bool = False):
+    """(compiled value-and-gradient, jitted tangent program, compile seconds): what an Adam step
+    runs, and what its diagnostics run (tabjax.studies.tune_diagnostics)."""
+    import jax
+
+    from tabjax.studies import tune_diagnostics
+
+    t0 = time.perf_counter()
+    with report_progress.Progress(1, unit="program", desc=f"{problem.name}: compiling", enabled=bar, leave=False):
+        compiled = jax.jit(value_and_grad(problem)).lower(theta).compile()
+    return compiled, tune_diagnostics.tangent_program(problem), time.perf_counter() - t0
+
+
+def diagnose(problem: TuningProblem, aux, tangents, theta) -> dict:
+    """The diagnostic columns of a gradient step at ``theta`` (its aux from the gradient program)."""
+    from tabjax.studies import tune_diagnostics
+
+    t, norms, status = tangents(theta)
+    return tune_diagnostics.summary(aux.get("member_gradients", np.zeros((0, 0))), t, norms, status)
+
+
+def refine(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: bool = True, bar: bool = False,
+           programs=None):
     """Adam through the simulator; checkpoints after every step. Returns (theta, history, timing).
-    ``bar``: a progress bar over the steps (tabjax.report.progress) instead of a line per step."""
+    Every step also records its diagnostics (:func:`diagnose`). ``programs``: those of
+    :func:`gradient_programs`, when already compiled. ``bar``: a progress bar over the steps
+    (tabjax.report.progress) instead of a line per step."""
     import jax
 
     opt = optimizer(problem)
@@ -266,10 +297,7 @@ def refine(problem: TuningProblem, out_dir: Path, resume: bool = False, progress
     if resume and state_path.exists():
         start_step, theta, opt_state, history = _load_state(state_path, problem, opt_state)
     update = jax.jit(opt.update)
-    t0 = time.perf_counter()
-    with report_progress.Progress(1, unit="program", desc=f"{problem.name}: compiling", enabled=bar, leave=False):
-        compiled = jax.jit(value_and_grad(problem)).lower(theta).compile()
-    compile_s = time.perf_counter() - t0
+    compiled, tangents, compile_s = programs if programs is not None else gradient_programs(problem, theta, bar)
     memory = compiled.memory_analysis()
     timing = {"compile_s": compile_s, "step_s": [],
               "peak_memory_mb": (memory.temp_size_in_bytes + memory.argument_size_in_bytes
@@ -281,6 +309,7 @@ def refine(problem: TuningProblem, out_dir: Path, resume: bool = False, progress
             t = time.perf_counter()
             shown.begin(1.0, "step", "this step")
             (loss, aux), grads = compiled(theta)
+            diagnostics = diagnose(problem, aux, tangents, theta)
             if not all(np.all(np.isfinite(np.asarray(g))) for g in grads.values()):
                 raise FloatingPointError(f"non-finite gradient at step {step}: {grads}")
             norm = _norm(grads)
@@ -288,6 +317,7 @@ def refine(problem: TuningProblem, out_dir: Path, resume: bool = False, progress
             if norm > problem.optimizer["clip_norm"]:  # clipped here, where a norm of 1e200 does not overflow
                 grads = {k: np.asarray(v) * (problem.optimizer["clip_norm"] / norm) for k, v in grads.items()}
             history[-1]["dropped_gradients"] = int(aux.get("dropped", 0))
+            history[-1].update(diagnostics)
             updates, opt_state = update(grads, opt_state, theta)
             theta = {k: np.asarray(theta[k] + updates[k]) for k in theta}
             out_dir.mkdir(parents=True, exist_ok=True)
@@ -306,6 +336,7 @@ def refine(problem: TuningProblem, out_dir: Path, resume: bool = False, progress
     (final_loss, final_aux), final_grads = compiled(theta)
     history.append(_row(problem, steps, float(final_loss), _norm(final_grads), theta))
     history[-1]["dropped_gradients"] = int(final_aux.get("dropped", 0))
+    history[-1].update(diagnose(problem, final_aux, tangents, theta))
     return theta, history, timing
 
 
@@ -382,21 +413,38 @@ def response(problem: TuningProblem, theta: dict, record_points: int = 1500):
             "error_deg": (np.asarray(tr.alpha_ref) - np.asarray(tr.alpha)) * rad}
 
 
-def report_markdown(problem, gains_table, evaluations, timing, budget_sets, wall_s) -> str:
-    """report.md: what was tuned, the held-out table with intervals, costs."""
+def report_markdown(problem, gains_table, evaluations, timing, budget_sets, wall_s, result=None) -> str:
+    """report.md: what was tuned, the method (and why), the held-out table with intervals, costs."""
     metric = problem.objective["metric"]
+    result = result or {"method": "adam", "reason": "named by optimizer.method", "outcome": {}}
+    used = result["method"]
+    label = METHOD_LABELS[used]
     lines = [f"# Gain refinement: {problem.name}", "", problem.definition.get("description", ""), "",
              f"Controller `{problem.controller}`; tuned: {', '.join(f'`{x}`' for x in problem.leaves)}; objective "
              f"mean + {problem.objective['cvar_weight']:g} CVaR{problem.objective['cvar_level']:g} of {metric}"
              f" (+ penalties, see tabjax/tune.py). Training set {len(next(iter(problem.train_coords.values())))} "
              f"rollouts (seed {problem.seed}); held-out set {evaluations['initial']['count']} rollouts (another seed). "
-             f"Random search: {budget_sets} gain sets on the training set (the gradient run's rollout budget).",
+             f"Random search: {budget_sets} gain sets on the training set (the refinement's rollout budget).",
+             "", "## Method", "", f"{label}: {result['reason']}."]
+    outcome = result["outcome"]
+    if outcome.get("all_failed"):
+        lines.append("Every member failed on the training set: the initial gains are kept.")
+    elif outcome.get("kept_initial"):
+        lines.append("No member beat the initial gains on the training loss: they are kept.")
+    history = result.get("history") or []
+    if used == "adam" and history and "finite_fraction" in history[0]:
+        d = history[0]
+        lines.append(f"At the initial gains: finite derivative in {d['finite_fraction']:.0%} of the training members, "
+                     f"their gradient norms {d['grad_norm_min']:.3g} / {d['grad_norm_median']:.3g} / "
+                     f"{d['grad_norm_max']:.3g} (min / median / max), largest tangent growth rate "
+                     f"{d['exponent_max']:.4g} 1/s (history.csv has them per step).")
+    lines += [
              "", f"Training set over {', '.join(f'`{c}`' for c in problem.train_coords) or 'no axis'}; held-out set over "
              f"{', '.join(f'`{c}`' for c in problem.heldout_coords) or 'no axis'}.",
              "", "## Held-out results (mean [95 % CI], p95, CVaR95 over the ok rollouts)", "",
              f"| gains | objective | success | {metric} mean [95 % CI] | {metric} p95 | {metric} CVaR95 | settling [s] | overshoot [deg] |",
              "|---|---|---|---|---|---|---|---|"]
-    for label, key in (("paper (initial)", "initial"), ("refined (gradient)", "refined"), ("random search", "random")):
+    for label, key in (("paper (initial)", "initial"), (f"refined ({label})", "refined"), ("random search", "random")):
         e = evaluations[key]
         mm = e["metrics"][metric]
         st = e["metrics"].get("settling_time_s", {})
@@ -411,11 +459,18 @@ def report_markdown(problem, gains_table, evaluations, timing, budget_sets, wall
         lines.append(f"| `{leaf}` | {fmt(gains_table['initial'][leaf])} | {fmt(gains_table['refined'][leaf])} | "
                      f"{fmt(gains_table['random_search'][leaf])} |")
     step_s = timing["step_s"]
-    lines += ["", "## Cost", "",
-              f"- {problem.optimizer['steps']} Adam steps, {np.mean(step_s) if step_s else float('nan'):.2f} s per step "
-              f"(value and gradient over the training set), compile {timing['compile_s']:.1f} s, wall {wall_s:.0f} s;",
-              f"- peak memory of the compiled gradient program: {timing['peak_memory_mb']:.3g} MB "
-              f"({_gradient_words(problem)});",
+    o, mean_s = problem.optimizer, np.mean(step_s) if step_s else float("nan")
+    if used == "adam":
+        cost = [f"- {o['steps']} Adam steps, {mean_s:.2f} s per step (value and gradient over the training set), "
+                f"compile {timing['compile_s']:.1f} s, wall {wall_s:.0f} s;",
+                f"- peak memory of the compiled gradient program: {timing['peak_memory_mb']:.3g} MB "
+                f"({_gradient_words(problem)});"]
+    else:
+        cost = [f"- {o['generations']} generations of {o['population']} members x {set_size(problem.train)} training "
+                f"draws = {o['population'] * set_size(problem.train)} rollouts per generation (one batch), "
+                f"{mean_s:.2f} s per generation, compile {timing['compile_s']:.1f} s, wall {wall_s:.0f} s;",
+                f"- peak memory of the compiled population program: {timing['peak_memory_mb']:.3g} MB;"]
+    lines += ["", "## Cost", "", *cost,
               f"- horizon {float(problem.params.timing.final_time_s):g} s at T = {float(problem.params.timing.control_period_s):g} s, "
               f"dtype {problem.cfg.dtype}."]
     return "\n".join(lines) + "\n"
@@ -436,6 +491,57 @@ def write_history(path: Path, history: list) -> None:
         for row in history) + "\n")
 
 
+def optimise(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: bool = True,
+             bar: bool = False) -> dict:
+    """The problem's method (``optimizer.method``; ``auto`` decides from the gradient diagnostics
+    at the initial gains). Returns {method, reason, probe, theta, history, timing, outcome,
+    budget_sets}; outcome: the training losses of the initial and final gains, and whether every
+    member failed. The final gains are never worse on the training loss than the initial ones."""
+    from tabjax.studies import tune_diagnostics, tune_evolve
+
+    o = problem.optimizer
+    method, reason, probe, programs = o["method"], "named by optimizer.method", None, None
+    if method == "auto":
+        theta0 = {k: np.asarray(v) for k, v in initial_theta(problem).items()}
+        programs = gradient_programs(problem, theta0, bar)
+        (_, aux), _ = programs[0](theta0)
+        probe = diagnose(problem, aux, programs[1], theta0)
+        method, reason = tune_diagnostics.decide(problem, probe)
+        if progress:
+            print(f"{problem.name}: method auto chose {method}: {reason}", file=sys.stderr, flush=True)
+    if method == "adam":
+        theta, history, timing = refine(problem, out_dir, resume, progress, bar, programs)
+        initial, final = history[0]["loss"], history[-1]["loss"]
+        kept = not (math.isfinite(final) and final <= initial)
+        if kept:  # Adam ended worse than it started: the definition's gains stay
+            theta = initial_theta(problem)
+        outcome = {"initial_loss": initial, "final_loss": initial if kept else final, "all_failed": False,
+                   "kept_initial": kept}
+        budget = o["steps"]
+    else:
+        chosen = dataclasses.replace(problem, optimizer={**o, "method": method})
+        theta, history, timing, outcome = tune_evolve.evolve(chosen, out_dir, resume, progress, bar)
+        budget = o["population"] * o["generations"]
+    return {"method": method, "reason": reason, "probe": probe, "theta": theta, "history": history,
+            "timing": timing, "outcome": outcome, "budget_sets": budget}
+
+
+METHOD_LABELS = {"adam": "Adam (gradient)", "cmaes": "CMA-ES", "es": "OpenAI-ES"}
+
+
+def method_record(problem: TuningProblem, result: dict) -> dict:
+    """gains.json's ``method``: what was asked, what ran and why, its seeds and sizes."""
+    o = problem.optimizer
+    record = {"requested": o["method"], "used": result["method"], "reason": result["reason"],
+              "diagnostics_at_initial": result["probe"], "seed": o["seed"], **result["outcome"]}
+    if result["method"] == "adam":
+        record.update(steps=o["steps"], learning_rate=o["learning_rate"], gradient=o["gradient"])
+    else:
+        record.update(population=o["population"], generations=o["generations"], step_size=o["step_size"],
+                      rollouts_per_generation=o["population"] * set_size(problem.train))
+    return record
+
+
 def run(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: bool = True,
         bar: bool | None = None) -> dict:
     """Refine, run the random-search baseline, evaluate on held-out data, write the outputs.
@@ -445,8 +551,8 @@ def run(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: b
     if not resume and (out_dir / STATE_FILE).exists():
         (out_dir / STATE_FILE).unlink()
     on = progress and report_progress.enabled(bar)
-    theta, history, timing = refine(problem, out_dir, resume, progress, on)
-    budget_sets = problem.optimizer["steps"]
+    result = optimise(problem, out_dir, resume, progress, on)
+    theta, history, timing, budget_sets = result["theta"], result["history"], result["timing"], result["budget_sets"]
     rs_theta, rs_loss, rs_curve = random_search(problem, budget_sets, progress, on)
     init = initial_theta(problem)
     evaluations, count = {}, set_size(problem.heldout)
@@ -462,16 +568,20 @@ def run(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: b
         files.write_json(stage / "gains.json", {**gains_table, "controller": problem.controller,
                                               "components": components.provenance(),
                                               "digest": problem.digest, "seed": problem.seed,
-                                              "training_loss": {"initial": history[0]["loss"], "refined": history[-1]["loss"],
+                                              "method": method_record(problem, result),
+                                              "training_loss": {"initial": result["outcome"]["initial_loss"],
+                                                                "refined": result["outcome"]["final_loss"],
                                                                 "random_search": rs_loss},
                                               "heldout": evaluations})
         write_history(stage / "history.csv", history)
-        files.write_text(stage / "report.md", report_markdown(problem, gains_table, evaluations, timing, budget_sets, wall))
+        files.write_text(stage / "report.md", report_markdown(problem, gains_table, evaluations, timing, budget_sets, wall,
+                                                              result))
         figures.loss_curve(stage / "loss_curve.png", [r["loss"] for r in history], rs_curve, problem.name)
         figures.response_figure(stage / "response.png", f"{problem.name}: nominal response, initial vs refined gains",
                               {"initial": response(problem, init), "refined": response(problem, theta)})
     (out_dir / STATE_FILE).unlink(missing_ok=True)
-    return {"gains": gains_table, "heldout": evaluations, "history": history, "timing": timing, "wall_s": wall}
+    return {"gains": gains_table, "heldout": evaluations, "history": history, "timing": timing, "wall_s": wall,
+            "method": result["method"], "reason": result["reason"], "outcome": result["outcome"]}
 
 
 def main(argv=None):

@@ -1,0 +1,220 @@
+"""Derivative-free refinement for ``tabjax tune``: CMA-ES and OpenAI-ES (antithetic Gaussian
+smoothing) from evosax, each generation's population x training draws run as one vmapped batch
+of the rollout runner (one compiled program; new generations reuse it).
+
+Search coordinates: z with theta = theta_0 + scale * z, theta the tuner's own coordinates (log of
+a positive gain, a fuzzy centre as it is), scale 1 for log leaves and the centres' spread for the
+centres, so that one step size means the same for every leaf; z = 0 is the definition's gains,
+member 0 of the first generation. A member's fitness is the training loss Adam minimises
+(tabjax.studies.tune.robust_loss of its draws); a member whose every draw failed, or whose loss
+is not finite, ranks after every other and can never be the result. The result is the best
+member seen over all generations, so never worse on the training loss than the initial gains.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tabjax import cli
+from tabjax.report import files
+from tabjax.report import progress as report_progress
+from tabjax.sim import batch
+from tabjax.sim.loop import rollout
+
+NAMES = {"cmaes": "CMA-ES", "es": "OpenAI-ES"}
+
+
+def _evosax():
+    try:
+        from evosax import algorithms
+    except ImportError:
+        raise cli.UsageError("optimizer.method: the derivative-free methods need evosax; "
+                             "install the tune extra: pip install 'tabjax[tune]'") from None
+    return algorithms
+
+
+def coordinates(problem):
+    """(theta_0 flat, scale flat, unflatten: flat -> {leaf: array}) of the search coordinates."""
+    from tabjax.studies import tune
+
+    theta0 = tune.initial_theta(problem)
+    shapes, flat, scale = {}, [], []
+    for leaf in problem.leaves:
+        v = np.asarray(theta0[leaf], float)
+        shapes[leaf] = v.shape
+        flat.append(np.ravel(v))
+        spread = float(np.ptp(v)) if v.size > 1 else 0.0
+        scale.append(np.full(v.size, 1.0 if problem.transforms[leaf] == "log" else (spread or 1.0)))
+    flat, scale = np.concatenate(flat), np.concatenate(scale)
+
+    def unflatten(x):
+        out, i = {}, 0
+        for leaf in problem.leaves:
+            n = int(np.prod(shapes[leaf], dtype=int))
+            out[leaf] = x[..., i:i + n].reshape(x.shape[:-1] + shapes[leaf])
+            i += n
+        return out
+
+    return flat, scale, unflatten
+
+
+def population_program(problem, population: int):
+    """jit(z (population x scalars) -> (loss, failed, ok draws) per member): the members' gains
+    and the training draws as one batch of population x draws rollouts."""
+    import jax
+    import jax.numpy as jnp
+
+    from tabjax.studies import tune
+
+    theta0, scale, unflatten = coordinates(problem)
+    paths = tuple(leaf for leaf, _ in problem.train)
+    draws = tune.set_size(problem.train)
+    cfg = problem.cfg
+
+    def row(base, r):
+        theta, values = r
+        p = tune._with_gains(problem, batch.set_leaves(base, paths, values), tune.physical(problem, theta))
+        return batch.with_diagnostics(rollout(cfg, p))
+
+    def run(z):
+        theta = unflatten(jnp.asarray(theta0) + jnp.asarray(scale) * z)
+        rows = ({k: jnp.repeat(v, draws, axis=0) for k, v in theta.items()},
+                tuple(jax.tree_util.tree_map(lambda a: jnp.tile(a, (population,) + (1,) * (jnp.ndim(a) - 1)), v)
+                      for _, v in problem.train))
+        m, status, diagnostics = batch.batch(row)(problem.params, rows)
+        terms = tune.member_terms(problem, m, diagnostics).reshape(population, draws)
+        status = status.reshape(population, draws)
+        loss = jax.vmap(lambda t, s: tune.robust_loss(problem, t, s)[0])(terms, status)
+        ok = jnp.sum(status == 0, axis=1)
+        return loss, (ok == 0) | ~jnp.isfinite(loss), ok
+
+    return jax.jit(run)
+
+
+def _ranked(loss, failed):
+    """Fitness as evosax ranks it: a failed member after every other (its order kept)."""
+    finite = np.where(np.isfinite(loss), loss, 0.0)
+    offset = 1e6 * (1.0 + float(np.max(np.abs(finite))))
+    return np.where(failed, offset + np.where(np.isfinite(loss), np.abs(loss), offset), loss)
+
+
+def algorithm(problem, n: int):
+    """(evosax algorithm, its params) of the problem's method."""
+    import jax.numpy as jnp
+    import optax
+
+    ea = _evosax()
+    o = problem.optimizer
+    solution = jnp.zeros(n)
+    if o["method"] == "cmaes":
+        algo = ea.CMA_ES(population_size=o["population"], solution=solution)
+        return algo, algo.default_params.replace(std_init=jnp.asarray(o["step_size"]))
+    algo = ea.Open_ES(population_size=o["population"], solution=solution, use_antithetic_sampling=True,
+                      optimizer=optax.adam(o["learning_rate"]), std_schedule=optax.constant_schedule(o["step_size"]))
+    return algo, algo.default_params
+
+
+def _save(path: Path, problem, generation: int, state, best: dict, history: list) -> None:
+    import jax
+
+    arrays = {f"state_{i}": np.asarray(x) for i, x in enumerate(jax.tree_util.tree_leaves(state))}
+    arrays.update(step=np.asarray(generation), digest=np.asarray(problem.digest), best_z=np.asarray(best["z"]),
+                  best=np.asarray(json.dumps({k: v for k, v in best.items() if k != "z"})),
+                  history=np.asarray(json.dumps(history)))
+    files.write_npz(path, arrays)
+
+
+def _load(path: Path, problem, template):
+    import jax
+
+    data = np.load(path)
+    if str(data["digest"]) != problem.digest or "state_0" not in data:
+        raise cli.UsageError(f"{path.parent}: holds the state of a different definition of {problem.name!r}; "
+                             "rerun without --resume to start over")
+    treedef = jax.tree_util.tree_structure(template)
+    state = jax.tree_util.tree_unflatten(treedef, [np.asarray(data[f"state_{i}"]) for i in range(treedef.num_leaves)])
+    best = {**json.loads(str(data["best"])), "z": np.asarray(data["best_z"])}
+    return int(data["step"]), state, best, json.loads(str(data["history"]))
+
+
+def evolve(problem, out_dir: Path, resume: bool = False, progress: bool = True, bar: bool = False):
+    """The problem's derivative-free method over ``generations``; checkpoints after every
+    generation (``--resume`` continues to the same result). Returns (theta, history, timing,
+    outcome): outcome holds the initial and best training losses and whether every member failed."""
+    import jax
+    import jax.numpy as jnp
+
+    from tabjax.studies import tune
+
+    o = problem.optimizer
+    theta0, scale, unflatten = coordinates(problem)
+    algo, params = algorithm(problem, theta0.size)
+    key = jax.random.PRNGKey(o["seed"])
+    state = algo.init(key, jnp.zeros(theta0.size), params)
+    best = {"z": np.zeros(theta0.size), "loss": None, "failed": True, "generation": 0, "initial_loss": None,
+            "initial_failed": True}
+    history, start = [], 0
+    state_path = out_dir / tune.STATE_FILE
+    if resume and state_path.exists():
+        start, state, best, history = _load(state_path, problem, state)
+    t0 = time.perf_counter()
+    with report_progress.Progress(1, unit="program", desc=f"{problem.name}: compiling", enabled=bar, leave=False):
+        compiled = population_program(problem, o["population"]).lower(jnp.zeros((o["population"], theta0.size))).compile()
+    memory = compiled.memory_analysis()
+    timing = {"compile_s": time.perf_counter() - t0, "step_s": [],
+              "peak_memory_mb": (memory.temp_size_in_bytes + memory.argument_size_in_bytes
+                                 + memory.output_size_in_bytes) / 1e6 if memory is not None else None}
+    generations, name = o["generations"], NAMES[o["method"]]
+    shown = report_progress.Progress(generations, unit="generation", desc=f"{problem.name}: {name}", enabled=bar,
+                                     initial=start)
+    with shown:
+        for g in range(start, generations):
+            t = time.perf_counter()
+            shown.begin(1.0, "generation", "this generation")
+            k_ask, k_tell = jax.random.split(jax.random.fold_in(key, g))
+            z, state = algo.ask(k_ask, state, params)
+            z = np.array(z, dtype=float)
+            if g == 0:  # the definition's gains are a member of the first generation
+                z[0] = 0.0
+            z = np.where(np.isfinite(z), z, 0.0)
+            loss, failed, ok = (np.asarray(x) for x in compiled(z))
+            if g == 0:
+                best.update(initial_loss=float(loss[0]) if math.isfinite(loss[0]) else None,
+                            initial_failed=bool(failed[0]), loss=float(loss[0]) if math.isfinite(loss[0]) else None,
+                            failed=bool(failed[0]))
+            usable = np.flatnonzero(~failed)
+            if usable.size:
+                i = int(usable[np.argmin(loss[usable])])
+                if best["failed"] or loss[i] < best["loss"]:
+                    best.update(z=z[i].copy(), loss=float(loss[i]), failed=False, generation=g)
+            state, _ = algo.tell(k_tell, jnp.asarray(z), jnp.asarray(_ranked(loss, failed)), state, params)
+            theta = {k: np.asarray(v) for k, v in unflatten(theta0 + scale * best["z"]).items()}
+            row = tune._row(problem, g, best["loss"] if best["loss"] is not None else math.nan, math.nan, theta)
+            del row["grad_norm"]
+            good = loss[~failed]
+            row.update(generation_best=float(np.min(good)) if good.size else math.nan,
+                       generation_median=float(np.median(good)) if good.size else math.nan,
+                       failed_members=int(np.count_nonzero(failed)), step_size=float(np.mean(np.asarray(state.std))))
+            history.append(row)
+            out_dir.mkdir(parents=True, exist_ok=True)
+            _save(state_path, problem, g + 1, state, best, history)
+            timing["step_s"].append(time.perf_counter() - t)
+            text = (f"best loss {best['loss']:.5g}" if best["loss"] is not None else "no member succeeded") + \
+                   (f", {row['failed_members']} of {o['population']} failed" if row["failed_members"] else "")
+            if shown.on:
+                shown.set_postfix_str(text)
+                shown.end(1)
+            elif progress:
+                print(f"[{g + 1}/{generations}] {problem.name} {name}: {text}  ({timing['step_s'][-1]:.1f} s)",
+                      file=sys.stderr, flush=True)
+    z = best["z"] if not best["failed"] else np.zeros(theta0.size)
+    theta = {k: np.asarray(v) for k, v in unflatten(theta0 + scale * z).items()}
+    outcome = {"initial_loss": best["initial_loss"], "final_loss": best["loss"] if not best["failed"] else best["initial_loss"],
+               "all_failed": bool(best["failed"]), "best_generation": int(best["generation"]),
+               "kept_initial": bool(best["failed"] or not np.any(best["z"]))}
+    return theta, history, timing, outcome
