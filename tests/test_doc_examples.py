@@ -140,8 +140,9 @@ def _run_page(page, tmp_path, monkeypatch):
 
 
 # pages whose blocks compile and run rollouts (README's and the index's simulate and batch, the
-# recipe's sweep and margins); the others (builds, --list, loading committed results) are fast
-SLOW = {"README.md", "index.md", "recipe_my_robot.md"}
+# recipe's sweep and margins, tune's CMA-ES run); the others (builds, --list, loading committed
+# results) are fast
+SLOW = {"README.md", "index.md", "recipe_my_robot.md", "tune.md"}
 
 
 @pytest.mark.parametrize("page", [pytest.param(p, id=p.relative_to(ROOT).as_posix(),

@@ -444,15 +444,15 @@ def report_markdown(problem, gains_table, evaluations, timing, budget_sets, wall
              "", "## Held-out results (mean [95 % CI], p95, CVaR95 over the ok rollouts)", "",
              f"| gains | objective | success | {metric} mean [95 % CI] | {metric} p95 | {metric} CVaR95 | settling [s] | overshoot [deg] |",
              "|---|---|---|---|---|---|---|---|"]
-    for label, key in (("paper (initial)", "initial"), (f"refined ({label})", "refined"), ("random search", "random")):
+    for label, key in (("paper (initial)", "initial"), (f"refined ({SHORT_LABELS[used]})", "refined"), ("random search", "random")):
         e = evaluations[key]
         mm = e["metrics"][metric]
         st = e["metrics"].get("settling_time_s", {})
         os_ = e["metrics"].get("overshoot_deg", {})
         fmt = lambda d, k: f"{d[k]:.4g}" if d and d.get(k) is not None else "-"
-        lines.append(f"| {label} | {e['objective']:.4g} | {e['ok']}/{e['count']} | {mm['mean']:.4g} "
-                     f"[{mm['ci95'][0]:.4g}, {mm['ci95'][1]:.4g}] | {mm['p95']:.4g} | {mm['cvar95']:.4g} | "
-                     f"{fmt(st, 'mean')} | {fmt(os_, 'mean')} |")
+        ci = f" [{mm['ci95'][0]:.4g}, {mm['ci95'][1]:.4g}]" if mm.get("ci95") else ""  # none: no ok rollout
+        lines.append(f"| {label} | {e['objective']:.4g} | {e['ok']}/{e['count']} | {fmt(mm, 'mean')}{ci} | "
+                     f"{fmt(mm, 'p95')} | {fmt(mm, 'cvar95')} | {fmt(st, 'mean')} | {fmt(os_, 'mean')} |")
     lines += ["", "## Gains", "", "| leaf | initial | refined | random search |", "|---|---|---|---|"]
     for leaf in problem.leaves:
         fmt = lambda v: ", ".join(f"{x:.4g}" for x in np.atleast_1d(v))
@@ -484,11 +484,18 @@ def _gradient_words(problem: TuningProblem) -> str:
 
 
 def write_history(path: Path, history: list) -> None:
-    """history.csv: one row per evaluation of the training loss (step, loss, |grad|, the gains)."""
+    """history.csv: one row per evaluation of the training loss (step, loss, |grad| or the
+    generation's statistics, the gains, the diagnostics); a value that does not exist (no member
+    succeeded, no per-member derivative) is left empty."""
     columns = list(history[0])
-    files.write_text(path, ",".join(columns) + "\n" + "\n".join(
-        ",".join(format(row.get(c, ""), ".17g") if isinstance(row.get(c), float) else str(row.get(c, "")) for c in columns)
-        for row in history) + "\n")
+
+    def cell(value):
+        if isinstance(value, float):
+            return "" if math.isnan(value) else format(value, ".17g")
+        return "" if value is None else str(value)
+
+    files.write_text(path, ",".join(columns) + "\n" + "\n".join(",".join(cell(row.get(c)) for c in columns)
+                                                                for row in history) + "\n")
 
 
 def optimise(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: bool = True,
@@ -527,6 +534,7 @@ def optimise(problem: TuningProblem, out_dir: Path, resume: bool = False, progre
 
 
 METHOD_LABELS = {"adam": "Adam (gradient)", "cmaes": "CMA-ES", "es": "OpenAI-ES"}
+SHORT_LABELS = {"adam": "gradient", "cmaes": "CMA-ES", "es": "OpenAI-ES"}
 
 
 def method_record(problem: TuningProblem, result: dict) -> dict:
@@ -611,8 +619,12 @@ def main(argv=None):
     result = run(problem, out_dir, resume=args.resume, bar=args.progress)
     ev = result["heldout"]
     metric = problem.objective["metric"]
-    print(f"held-out {metric}: initial {ev['initial']['metrics'][metric]['mean']:.4g}, refined "
-          f"{ev['refined']['metrics'][metric]['mean']:.4g}, random search {ev['random']['metrics'][metric]['mean']:.4g}; "
+    mean = lambda key: (f"{ev[key]['metrics'][metric]['mean']:.4g}" if ev[key]["metrics"][metric]["mean"] is not None
+                        else "none ok")
+    if result["outcome"].get("all_failed"):
+        print(f"{problem.name}: every member failed on the training set; the initial gains are kept", file=sys.stderr)
+    print(f"held-out {metric} ({METHOD_LABELS[result['method']]}): initial {mean('initial')}, refined "
+          f"{mean('refined')}, random search {mean('random')}; "
           f"wrote {out_dir}/gains.json, history.csv, report.md and figures in {result['wall_s']:.0f} s")
 
 

@@ -28,19 +28,16 @@ def growth_rate(t, norm) -> float:
     """The growth rate [1/s] of a tangent's norm sampled at times ``t``: the least-squares slope
     of log(norm) over the second half of the horizon (past the reaching phase and the transients
     of the other modes, whose prefactors a ratio log(|v(T)| / |v(0)|) / T would fold in). A tangent
-    that overflowed is fitted up to its last finite sample; with fewer than two usable samples the
-    growth is unbounded (+inf)."""
+    that left floating point (overflowed, or underflowed to 0) is fitted over its samples before
+    that; with fewer than two of them the rate is +-inf."""
     t, norm = np.asarray(t, float), np.asarray(norm, float)
-    bad = np.flatnonzero(~np.isfinite(norm))
-    overflowed = bool(bad.size)
-    end = int(bad[0]) if overflowed else norm.size
-    t, norm = t[:end], norm[:end]
+    bad = np.flatnonzero(~(np.isfinite(norm) & (norm > 0)))
+    truncated = bool(bad.size)
+    end = int(bad[0]) if truncated else norm.size
     if end < 2:
-        return math.inf
-    window = np.ones(end, bool) if overflowed else t >= 0.5 * (t[0] + t[-1])
-    use = window & (norm > 0)
-    if np.count_nonzero(use) < 2:  # a tangent that vanished (0 in floating point) has contracted
-        return math.inf if overflowed else -math.inf
+        return -math.inf if truncated and norm[end] == 0 else math.inf
+    t, norm = t[:end], norm[:end]
+    use = np.ones(end, bool) if truncated else t >= 0.5 * (t[0] + t[-1])
     slope = np.polyfit(t[use], np.log(norm[use]), 1)[0]
     return float(slope)
 

@@ -1,0 +1,212 @@
+"""Derivative-free tuning (CMA-ES, OpenAI-ES from evosax) and the gradient diagnostics that decide
+``method = "auto"``: the tangent growth rate against loops whose exponent is known (the sliding
+loop's e^{-ct}, chattering maps), the population batch against the per-member loss, the defaults
+in the first generation, resume after kill -9, every member failing, bad input."""
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tabjax.studies import tune, tune_diagnostics, tune_evolve
+
+from sweep_helpers import ROOT, write
+from cli_helpers import run_command
+
+pytest.importorskip("evosax")
+
+STABLE = """
+description = "the sliding loop at its defaults"
+controller = "afsmc"
+seed = 2
+[base]
+experiment = "tracking_step"
+final_time_s = {tf}
+dtype = "float64"
+[train]
+count = {count}
+[[train.axis]]
+leaf = "friction.amplitude"
+uniform = [0.0, 2.0]
+[[train.axis]]
+leaf = "plant.m"
+relative = true
+uniform = [{m_lo}, {m_hi}]
+[heldout]
+count = 4
+seed = 9
+[params]
+tune = ["gains.a", "gains.c", "gains.boundary_layer"]
+[optimizer]
+method = "{method}"
+population = {population}
+generations = {generations}
+step_size = {step_size}
+"""
+
+
+def stable(tmp_path, tf=2.0, count=2, m_lo=0.9, m_hi=1.1, method="cmaes", population=4, generations=2,
+           step_size=0.5, name="stable.toml"):
+    return str(write(tmp_path, STABLE.format(tf=tf, count=count, m_lo=m_lo, m_hi=m_hi, method=method,
+                                             population=population, generations=generations, step_size=step_size),
+                     name))
+
+
+def test_the_tangent_of_the_sliding_loop_decays_at_minus_c(tmp_path):
+    """On the sliding surface e decays as e^{-ct} (tests/test_analytic.py), so a perturbation of the
+    initial angle does too: the loop's exponent is -c = -2 1/s."""
+    problem = tune.resolve(stable(tmp_path, tf=0.5, count=1))
+    t, norms, status = tune_diagnostics.tangent_program(problem)(tune.initial_theta(problem))
+    assert np.all(np.asarray(status) == 0)
+    lam = tune_diagnostics.exponents(t, norms, status)
+    c = float(problem.params.gains.c)
+    assert np.all(np.abs(lam - (-c)) <= 0.1 * c), lam
+    diag = tune_diagnostics.summary(np.ones((3, 2)), t, norms, status)
+    assert tune_diagnostics.decide(problem, diag)[0] == "adam"
+    strict = tune.resolve(stable(tmp_path), overrides=[("optimizer.auto_max_exponent", -2.5)])
+    method, reason = tune_diagnostics.decide(strict, diag)
+    assert method == "cmaes" and "-2.5" in reason and f"{diag['exponent_max']:.4g}" in reason
+
+
+@pytest.mark.parametrize("kind", ["growing", "switching"])
+def test_the_growth_rate_of_chattering_maps(kind):
+    """Two sampled loops chattering at the Nyquist frequency, tangent by jax.jvp through the scan:
+    s <- (1 - g) s with g = 2.5 (the sampled high-gain loop: pole -1.5, exponent ln 1.5 / T; it
+    overflows float64 at about step 1750, past which the fit stops), and s <- s / 2 - 0.1 sign(s)
+    (a switching law: the state chatters about 0, its tangent contracts as 2^-k: ln 0.5 / T)."""
+    T, n = 1e-3, 3000
+    step = {"growing": lambda s: (1 - 2.5) * s, "switching": lambda s: 0.5 * s - 0.1 * jnp.sign(s)}[kind]
+    known = {"growing": math.log(1.5) / T, "switching": math.log(0.5) / T}[kind]
+
+    def trajectory(s0):
+        return jax.lax.scan(lambda s, _: (step(s), step(s)), s0, None, length=n)[1]
+
+    with jax.enable_x64(True):
+        states, tangent = jax.jvp(trajectory, (jnp.float64(0.3),), (jnp.float64(1.0),))
+        states, tangent = np.asarray(states), np.asarray(tangent)
+    if kind == "switching":
+        assert np.all(np.abs(states[-100:]) < 0.2) and np.all(np.sign(states[-100:-1]) != np.sign(states[-99:]))
+    else:
+        assert not np.all(np.isfinite(tangent))  # the overflow is part of the test
+    rate = tune_diagnostics.growth_rate(T * np.arange(1, n + 1), np.abs(tangent))
+    assert abs(rate - known) <= 0.1 * abs(known), (rate, known)
+
+
+def test_a_generation_is_one_batch_of_the_members_losses(tmp_path):
+    """Member k's fitness is the training loss Adam minimises at its gains (the per-member path of
+    tabjax.studies.tune.make_loss), with z = 0 the definition's gains."""
+    problem = tune.resolve(stable(tmp_path, tf=0.1, count=3))
+    theta0, scale, unflatten = tune_evolve.coordinates(problem)
+    z = np.zeros((4, theta0.size))
+    z[1] = [0.3, -0.2, 0.1]
+    z[2] = [-0.5, 0.4, 0.0]
+    z[3, 0] = 1.0
+    loss, failed, ok = (np.asarray(x) for x in tune_evolve.population_program(problem, 4)(z))
+    single = jax.jit(lambda th: tune.make_loss(problem)(th)[0])
+    for k in range(4):
+        theta = {leaf: np.asarray(v) for leaf, v in unflatten(theta0 + scale * z[k]).items()}
+        assert abs(loss[k] - float(single(theta))) <= 1e-10 * abs(loss[k]), k
+    assert not failed.any() and np.all(ok == 3)
+    assert np.allclose(unflatten(theta0)["gains.c"], np.log(problem.params.gains.c))
+
+
+def _cli(*args):
+    return subprocess.Popen([sys.executable, "-m", "tabjax.tune", *map(str, args)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+CMAES = ["--set", 'optimizer.method="cmaes"', "--set", "optimizer.population=4"]
+
+
+def test_cmaes_on_the_quick_problem(tmp_path):
+    """tabjax tune --quick with CMA-ES: the defaults are member 0 of the first generation (its
+    training loss is the Adam loss at the definition's gains), the result is the best member seen
+    (never worse than the defaults), and the method, seed and sizes are in gains.json."""
+    out = tmp_path / "out"
+    proc = run_command("tune", "afsmc", "--quick", *CMAES, "--set", "optimizer.generations=2", "--out", out)
+    assert proc.returncode == 0, proc.stderr
+    gains = json.loads((out / "gains.json").read_text())
+    m = gains["method"]
+    assert m["used"] == "cmaes" and m["population"] == 4 and m["generations"] == 2 and m["seed"] == 0
+    problem = tune.resolve("afsmc", quick=True)
+    initial = float(jax.jit(lambda th: tune.make_loss(problem)(th)[0])(tune.initial_theta(problem)))
+    assert abs(gains["training_loss"]["initial"] - initial) <= 1e-10 * initial
+    assert gains["training_loss"]["refined"] <= gains["training_loss"]["initial"]
+    history = (out / "history.csv").read_text().splitlines()
+    assert len(history) == 3 and history[0].split(",")[:2] == ["step", "loss"]
+    losses = [float(r.split(",")[1]) for r in history[1:]]
+    assert losses == sorted(losses, reverse=True) and losses[0] <= initial
+    assert "CMA-ES" in (out / "report.md").read_text() and "rollouts per generation" in (out / "report.md").read_text()
+
+
+@pytest.mark.slow
+def test_cmaes_resume_reproduces_the_uninterrupted_run(tmp_path):
+    args = ["afsmc", "--quick", *CMAES, "--set", "optimizer.generations=6", "--set", "quick.generations=6"]
+    ref = run_command("tune", *args, "--out", tmp_path / "ref")
+    assert ref.returncode == 0, ref.stderr
+    out = tmp_path / "killed"
+    proc = _cli(*args, "--out", out)
+    state = out / tune.STATE_FILE
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        try:
+            if state.exists() and int(np.load(state)["step"]) >= 2:
+                break
+        except (OSError, ValueError, KeyError):  # caught mid-write
+            pass
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    stopped_at = int(np.load(state)["step"])
+    assert 2 <= stopped_at < 6 and not (out / "gains.json").exists()
+    resumed = run_command("tune", *args, "--out", out, "--resume")
+    assert resumed.returncode == 0, resumed.stderr
+    a = json.loads((tmp_path / "ref" / "gains.json").read_text())
+    b = json.loads((out / "gains.json").read_text())
+    assert a["refined"] == b["refined"] and a["training_loss"] == b["training_loss"]
+    assert (tmp_path / "ref" / "history.csv").read_text() == (out / "history.csv").read_text()
+
+
+@pytest.mark.slow
+def test_every_member_failing_keeps_the_defaults(tmp_path):
+    """True mass 0.1-0.15 x nominal: the time-delay estimate is unstable for every draw (it needs
+    m / m_nom > 1/2), whatever the gains near the defaults; the defaults stay, no NaN is written."""
+    out = tmp_path / "out"
+    path = stable(tmp_path, tf=0.3, m_lo=0.1, m_hi=0.15, step_size=0.01, generations=1)
+    proc = run_command("tune", path, "--out", out)
+    assert proc.returncode == 0, proc.stderr
+    gains = json.loads((out / "gains.json").read_text())
+    assert gains["method"]["all_failed"] is True
+    assert gains["refined"] == gains["initial"]
+    assert "Every member failed" in (out / "report.md").read_text()
+    for name in ("gains.json", "history.csv"):
+        assert "nan" not in (out / name).read_text().lower().replace("\"nan\"", ""), name
+
+
+def test_bad_optimizer_keys(tmp_path):
+    for setting, message in [("optimizer.population=1", "optimizer.population"),
+                             ("optimizer.generations=0", "optimizer.generations"),
+                             ('optimizer.method="sideways"', "optimizer.method"),
+                             ("optimizer.step_size=0", "optimizer.step_size"),
+                             ("optimizer.auto_min_finite=2", "optimizer.auto_min_finite")]:
+        proc = run_command("tune", "afsmc", "--set", setting, "--out", tmp_path / "o")
+        assert proc.returncode == 2 and message in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
+    proc = run_command("tune", "afsmc", "--set", 'optimizer.method="es"', "--set", "optimizer.population=5",
+                       "--out", tmp_path / "o")
+    assert proc.returncode == 2 and "even" in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_without_evosax_the_line_names_the_extra(monkeypatch):
+    from tabjax import cli
+
+    monkeypatch.setitem(sys.modules, "evosax", None)
+    with pytest.raises(cli.UsageError, match=r"tabjax\[tune\]"):
+        tune_evolve._evosax()
