@@ -113,11 +113,11 @@ def decide(problem, diag: dict) -> tuple[str, str]:
     """(method, reason) of ``method = "auto"`` from the diagnostics at the initial gains."""
     o = problem.optimizer
     frac, lam = diag["finite_fraction"], diag["exponent_max"]
-    numbers = (f"finite derivative in {frac:.0%} of the training members (threshold {o['auto_min_finite']:.0%}), "
-               f"largest tangent growth rate {lam:.4g} 1/s (threshold {o['auto_max_exponent']:g} 1/s)")
-    if math.isnan(frac):  # reverse mode: no per-member derivatives
-        frac_ok = True
+    rate = f"largest tangent growth rate {lam:.4g} 1/s (threshold {o['auto_max_exponent']:g} 1/s)"
+    if math.isnan(frac):  # reverse mode: no per-member derivatives, the rate alone decides
+        numbers, frac_ok = f"{rate} (reverse mode: no per-member derivatives)", True
     else:
+        numbers = f"finite derivative in {frac:.0%} of the training members (threshold {o['auto_min_finite']:.0%}), {rate}"
         frac_ok = frac >= o["auto_min_finite"]
     if frac_ok and lam <= o["auto_max_exponent"]:
         return "adam", "the gradient is informative: " + numbers
