@@ -117,6 +117,25 @@ def test_a_generation_is_one_batch_of_the_members_losses(tmp_path):
     assert np.allclose(unflatten(theta0)["gains.c"], np.log(problem.params.gains.c))
 
 
+@pytest.mark.slow
+def test_es_and_auto_through_the_study(tmp_path):
+    """OpenAI-ES runs its generations and ends no worse than the defaults; auto picks Adam for the
+    contracting sliding loop and CMA-ES when its threshold asks for faster contraction than -c."""
+    path = stable(tmp_path, tf=0.1, count=2, method="es", population=4, generations=2)
+    es = tune.optimise(tune.resolve(path), tmp_path / "es", progress=False)
+    assert es["method"] == "es" and len(es["history"]) == 2
+    assert es["outcome"]["final_loss"] <= es["outcome"]["initial_loss"]
+    assert all(np.isfinite(np.asarray(v)).all() for v in es["theta"].values())
+    auto = tune.resolve(path, overrides=[("optimizer.method", "auto"), ("optimizer.steps", 1)])
+    chosen = tune.optimise(auto, tmp_path / "auto", progress=False)
+    assert chosen["method"] == "adam" and chosen["probe"]["finite_fraction"] == 1.0
+    assert chosen["probe"]["exponent_max"] < 0 and "informative" in chosen["reason"]
+    assert {"finite_fraction", "grad_norm_median", "exponent_max"} <= set(chosen["history"][0])
+    strict = tune.resolve(path, overrides=[("optimizer.method", "auto"), ("optimizer.auto_max_exponent", -1e3)])
+    chosen = tune.optimise(strict, tmp_path / "strict", progress=False)
+    assert chosen["method"] == "cmaes" and "not informative" in chosen["reason"] and len(chosen["history"]) == 2
+
+
 def _cli(*args):
     return subprocess.Popen([sys.executable, "-m", "tabjax.tune", *map(str, args)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
