@@ -223,9 +223,12 @@ def test_bad_optimizer_keys(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
-def test_without_evosax_the_line_names_the_extra(monkeypatch):
+def test_without_evosax_the_line_names_the_extra(monkeypatch, tmp_path):
     from tabjax import cli
 
     monkeypatch.setitem(sys.modules, "evosax", None)
     with pytest.raises(cli.UsageError, match=r"tabjax\[tune\]"):
         tune_evolve._evosax()
+    proc = run_command("tune", "afsmc", "--quick", "--set", 'optimizer.method="cmaes"', "--out", tmp_path / "o")
+    assert proc.returncode == 2 and "tabjax[tune]" in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
+    assert not (tmp_path / "o").exists()

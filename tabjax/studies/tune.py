@@ -612,6 +612,10 @@ def main(argv=None):
     quick = args.quick or cli.quick_from_env()
     problem = resolve(args.name, quick=quick, overrides=reading.parse_set(args.set), steps=args.steps,
                       lr=args.lr, seed=args.seed)
+    if problem.optimizer["method"] in ("cmaes", "es"):  # before anything is written
+        from tabjax.studies import tune_evolve
+
+        tune_evolve._evosax()
     out_dir = Path(args.out or DEFAULT_OUT / problem.name)
     files.check_writable(out_dir)
     if args.resume and not (out_dir / STATE_FILE).exists():
