@@ -79,7 +79,7 @@ def test_the_tangent_of_the_sliding_loop_decays_at_minus_c(tmp_path):
 def test_the_growth_rate_of_chattering_maps(kind):
     """Two sampled loops chattering at the Nyquist frequency, tangent by jax.jvp through the scan:
     s <- (1 - g) s with g = 2.5 (the sampled high-gain loop: pole -1.5, exponent ln 1.5 / T; it
-    overflows float64 at about step 1750, past which the fit stops), and s <- s / 2 - 0.1 sign(s)
+    overflows float64 at about step 1750, and is measured up to there), and s <- s / 2 - 0.1 sign(s)
     (a switching law: the state chatters about 0, its tangent contracts as 2^-k: ln 0.5 / T)."""
     T, n = 1e-3, 3000
     step = {"growing": lambda s: (1 - 2.5) * s, "switching": lambda s: 0.5 * s - 0.1 * jnp.sign(s)}[kind]
@@ -120,7 +120,8 @@ def test_a_generation_is_one_batch_of_the_members_losses(tmp_path):
 @pytest.mark.slow
 def test_es_and_auto_through_the_study(tmp_path):
     """OpenAI-ES runs its generations and ends no worse than the defaults; auto picks Adam for the
-    contracting sliding loop and CMA-ES when its threshold asks for faster contraction than -c."""
+    contracting sliding loop, CMA-ES for a chattering one and when its threshold asks for faster
+    contraction than -c."""
     path = stable(tmp_path, tf=0.1, count=2, method="es", population=4, generations=2)
     es = tune.optimise(tune.resolve(path), tmp_path / "es", progress=False)
     assert es["method"] == "es" and len(es["history"]) == 2
@@ -131,6 +132,14 @@ def test_es_and_auto_through_the_study(tmp_path):
     assert chosen["method"] == "adam" and chosen["probe"]["finite_fraction"] == 1.0
     assert chosen["probe"]["exponent_max"] < 0 and "informative" in chosen["reason"]
     assert {"finite_fraction", "grad_norm_median", "exponent_max"} <= set(chosen["history"][0])
+    # the shipped problem at 20 kHz with a boundary layer of 0.004 rad/s: b / Delta = 500, the
+    # sampled sliding loop chatters and its tangent grows (its gradient norms reach ~1e70)
+    chattering = tune.resolve("afsmc", quick=True, overrides=[("base.set.gains.boundary_layer", 0.004)])
+    theta = tune.initial_theta(chattering)
+    (_, aux), _ = jax.jit(tune.value_and_grad(chattering))(theta)
+    probe = tune.diagnose(chattering, aux, tune_diagnostics.tangent_program(chattering), theta)
+    assert probe["exponent_max"] > 10 and probe["grad_norm_max"] > 1e20, probe
+    assert tune_diagnostics.decide(chattering, probe)[0] == "cmaes"
     strict = tune.resolve(path, overrides=[("optimizer.method", "auto"), ("optimizer.auto_max_exponent", -1e3)])
     chosen = tune.optimise(strict, tmp_path / "strict", progress=False)
     assert chosen["method"] == "cmaes" and "not informative" in chosen["reason"] and len(chosen["history"]) == 2

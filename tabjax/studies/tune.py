@@ -1,5 +1,9 @@
 """``python -m tabjax.tune NAME``: gain refinement by gradient through the differentiable loop.
 
+``[optimizer] method``: ``adam`` (below), ``cmaes`` or ``es`` (derivative-free, evosax:
+tabjax.studies.tune_evolve), or ``auto``, which picks Adam or CMA-ES from the gradient
+diagnostics at the initial gains (tabjax.studies.tune_diagnostics).
+
 The paper tunes its gains "by trial and error" and names that as its open problem (Remark 2).
 Here a robust loss over a training set of plants and friction profiles (drawn like a sweep's
 axes) is minimised with optax (Adam, gradient clipping, cosine schedule) through the simulator,

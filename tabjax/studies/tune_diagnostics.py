@@ -17,35 +17,29 @@ import numpy as np
 from tabjax.sim import batch
 from tabjax.sim.loop import get_leaf, rollout, set_leaf
 
-# samples of the tangent over the horizon (a decimated trajectory: the fit needs a few dozen)
+# samples of the tangent over the horizon (a decimated trajectory: where it left floating point)
 TANGENT_SAMPLES = 64
-# the tangent's norm: |(d alpha [rad], d alpha_dot [rad/s] x RATE_SCALE_S)|; any fixed weighting
-# gives the same asymptotic rate, this one treats a radian and a radian per second alike
-RATE_SCALE_S = 1.0
 
 
 def growth_rate(t, norm) -> float:
-    """The growth rate [1/s] of a tangent's norm sampled at times ``t``: the least-squares slope
-    of log(norm) over the second half of the horizon (past the reaching phase and the transients
-    of the other modes, whose prefactors a ratio log(|v(T)| / |v(0)|) / T would fold in). A tangent
-    that left floating point (overflowed, or underflowed to 0) is fitted over its samples before
-    that; with fewer than two of them the rate is +-inf."""
+    """The growth rate [1/s] of a tangent's norm sampled at times ``t`` (t[0] its start):
+    log(|v(T)| / |v(0)|) / T, the finite-time Lyapunov exponent over the horizon. A tangent that
+    left floating point (overflowed, or underflowed to 0) is measured up to its last sample before
+    that; with none after the start the rate is +inf (overflow) or -inf (underflow)."""
     t, norm = np.asarray(t, float), np.asarray(norm, float)
     bad = np.flatnonzero(~(np.isfinite(norm) & (norm > 0)))
-    truncated = bool(bad.size)
-    end = int(bad[0]) if truncated else norm.size
+    end = int(bad[0]) if bad.size else norm.size
     if end < 2:
-        return -math.inf if truncated and norm[end] == 0 else math.inf
-    t, norm = t[:end], norm[:end]
-    use = np.ones(end, bool) if truncated else t >= 0.5 * (t[0] + t[-1])
-    slope = np.polyfit(t[use], np.log(norm[use]), 1)[0]
-    return float(slope)
+        return -math.inf if bad.size and norm[end] == 0 else math.inf
+    return float(math.log(norm[end - 1] / norm[0]) / (t[end - 1] - t[0]))
 
 
 def tangent_program(problem):
-    """jit(theta -> (t, tangent norms, status)) over the training members: the forward-mode
-    tangent of the loop's state (alpha, alpha_dot) along a perturbation of the initial angle,
-    through the whole rollout (one jvp, recorded at TANGENT_SAMPLES points)."""
+    """jit(theta -> (t, |tangent|, status)) over the training members: the forward-mode tangent
+    of the angle along a perturbation of the initial angle, through the whole rollout (one jvp,
+    recorded at TANGENT_SAMPLES points). The angle is what the metrics integrate; on the sliding
+    surface its tangent decays exactly as e^{-ct}, where a norm over (alpha, alpha_dot) would carry
+    the prefactor |(1, -c)| into a finite-time rate."""
     import jax
     import jax.numpy as jnp
 
@@ -63,8 +57,8 @@ def tangent_program(problem):
             return (r.trajectory.alpha, r.trajectory.alpha_dot), (r.trajectory.t, r.status)
 
         a0 = jnp.asarray(get_leaf(p, "initial.alpha_rad"), jnp.dtype(cfg.dtype))
-        _, (d_alpha, d_rate), (t, status) = jax.jvp(trajectory, (a0,), (jnp.ones_like(a0),), has_aux=True)
-        return t, jnp.hypot(d_alpha, RATE_SCALE_S * d_rate), status
+        _, (d_alpha, _), (t, status) = jax.jvp(trajectory, (a0,), (jnp.ones_like(a0),), has_aux=True)
+        return t, jnp.abs(d_alpha), status
 
     def run(theta):
         base = tune._with_gains(problem, problem.params, tune.physical(problem, theta))
@@ -102,7 +96,10 @@ def summary(member_gradients, t, norms, status) -> dict:
     """The history's diagnostic columns of one gradient step."""
     lam = exponents(t, norms, status)
     finite = lam[np.isfinite(lam)]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        peak = np.log10(np.nanmax(np.where(np.isfinite(norms), norms, np.inf), axis=1))
     return {**gradient_spread(member_gradients),
+            "tangent_peak_decades": float(np.max(peak)) if peak.size else math.nan,
             "exponent_max": float(np.max(lam)) if lam.size else math.nan,
             "exponent_median": float(np.median(lam)) if lam.size else math.nan,
             "diverged_members": int(np.count_nonzero(np.isinf(lam) & (lam > 0))),
