@@ -434,7 +434,7 @@ def report_markdown(problem, gains_table, evaluations, timing, budget_sets, wall
     if outcome.get("all_failed"):
         lines.append("Every member failed on the training set: the initial gains are kept.")
     elif outcome.get("kept_initial"):
-        lines.append("No member beat the initial gains on the training loss: they are kept.")
+        lines.append("The refinement found nothing better than the initial gains on the training loss: they are kept.")
     history = result.get("history") or []
     if used == "adam" and history and "finite_fraction" in history[0]:
         d = history[0]
