@@ -99,22 +99,30 @@ def test_the_growth_rate_of_chattering_maps(kind):
     assert abs(rate - known) <= 0.1 * abs(known), (rate, known)
 
 
-def test_a_generation_is_one_batch_of_the_members_losses(tmp_path):
+@pytest.mark.parametrize("fuzzy", [False, True])
+def test_a_generation_is_one_batch_of_the_members_losses(tmp_path, fuzzy):
     """Member k's fitness is the training loss Adam minimises at its gains (the per-member path of
-    tabjax.studies.tune.make_loss), with z = 0 the definition's gains."""
-    problem = tune.resolve(stable(tmp_path, tf=0.1, count=3))
+    tabjax.studies.tune.make_loss), with z = 0 the definition's gains; with the fuzzy sets too
+    (their centres searched in units of their spread)."""
+    path = stable(tmp_path, tf=0.1, count=3)
+    if fuzzy:
+        text = open(path).read().replace('tune = ["gains.a", "gains.c", "gains.boundary_layer"]',
+                                         'tune = ["gains.a"]\nfuzzy = true')
+        path = str(write(tmp_path, text, "fuzzy.toml"))
+    problem = tune.resolve(path)
     theta0, scale, unflatten = tune_evolve.coordinates(problem)
-    z = np.zeros((4, theta0.size))
-    z[1] = [0.3, -0.2, 0.1]
-    z[2] = [-0.5, 0.4, 0.0]
-    z[3, 0] = 1.0
+    z = 0.3 * np.random.default_rng(1).standard_normal((4, theta0.size))
+    z[0] = 0.0
     loss, failed, ok = (np.asarray(x) for x in tune_evolve.population_program(problem, 4)(z))
     single = jax.jit(lambda th: tune.make_loss(problem)(th)[0])
     for k in range(4):
         theta = {leaf: np.asarray(v) for leaf, v in unflatten(theta0 + scale * z[k]).items()}
         assert abs(loss[k] - float(single(theta))) <= 1e-10 * abs(loss[k]), k
-    assert not failed.any() and np.all(ok == 3)
-    assert np.allclose(unflatten(theta0)["gains.c"], np.log(problem.params.gains.c))
+    assert not failed.any() and np.all(ok == 3) and len(set(loss.tolist())) == 4
+    assert np.allclose(unflatten(theta0)["gains.a"], np.log(problem.params.gains.a))
+    if fuzzy:
+        centres = np.asarray(tune.initial_theta(problem)["gains.fuzzy.alpha_centres_deg"])
+        assert np.allclose(unflatten(scale)["gains.fuzzy.alpha_centres_deg"], np.ptp(centres))
 
 
 @pytest.mark.slow
