@@ -212,7 +212,11 @@ def programs(kind: str, plan):
         return [(p.controller, params, [(leaf, np.array([box.lo, box.hi])) for box in plan.uset.axes
                                         for leaf in box.leaves])
                 for p in plan.problems for params in (p.params, p.params64)]
-    return [(c, tj.build(plan.experiments[0], c, plan.settings[c])[1], []) for c in plan.controllers]
+    # margins: every candidate starts from the base with [base.set]'s leaves on it
+    from tabjax.definitions import schema
+
+    return [(c, schema.apply_fixed("base.set", tj.build(plan.experiments[0], c, plan.settings[c])[1], plan.fixed.get(c, {})),
+             []) for c in plan.controllers]
 
 
 def fixed_leaves(definition: dict, controller: str) -> dict:
@@ -717,6 +721,8 @@ REGRESSIONS = [
     # junk the resolvers took, found by the resolved definitions' invariants (every leaf in range)
     ("a box reaching negative lengths", "worst", "step", ["axis.plant.L.uniform=[-0.9, 1.1]"], None,
      "axis[2]: the box leaves the valid range: plant.L: must be > 0 m"),
+    ("a fixed mass of zero in margins", "margins", "margins", ["base.set.plant.m=0"], None,
+     "base.set (afsmc): plant.m: must be > 0 kg, got 0"),
     # huge sizes: refused when read, with the cap
     ("linspace of 10^9 points", "sweep", "friction_grid", ["axis.friction.amplitude.linspace=[0, 4, 1000000000]"], None,
      "axis[0].linspace: n: must be at most 10^7 (points of one axis)"),

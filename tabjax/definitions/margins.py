@@ -14,6 +14,7 @@ from tabjax.definitions.schema import check_keys, choice
 from tabjax.errors import DefinitionError
 from tabjax.model import channel as channel_models, controllers
 from tabjax.sim import experiments
+from tabjax.sim.validation import validate_params
 
 DEFINITION = reading.DEFINITIONS_DIR / "margins.toml"
 
@@ -279,9 +280,13 @@ def _resolve(source, d, quick) -> MarginsPlan:
         fixed[c] = base.fixed_for(c)
         # the studies set them on each candidate's parameters: a bad leaf is refused here, once
         schema.check_steps(f"base.settings.{c}", tf, settings[c])
-        schema.apply_fixed("base.set", experiments.build(experiments.batch_structure(exps), c, settings[c],
-                                                         final_time_s=tf, channel=fixed_stages(fixed[c]) or None)[1],
-                           fixed[c])
+        with_fixed = schema.apply_fixed("base.set", experiments.build(
+            experiments.batch_structure(exps), c, settings[c], final_time_s=tf, channel=fixed_stages(fixed[c]) or None)[1],
+            fixed[c])
+        try:  # in range (the lines are sized from the fixed values when the margins run)
+            validate_params(with_fixed)
+        except ValueError as exc:
+            raise DefinitionError(f"base.set ({c}): {exc}") from None
     channel_settings, channel_tf = {}, {}
     for key in d.get("channel", {}):
         choice("channel", key, list(controllers.CONTROLLERS))
