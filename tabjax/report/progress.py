@@ -132,6 +132,15 @@ class Progress:
                     self.bar.set_postfix_str(self.postfix(), refresh=False)
                     self.bar.update(n)
 
+    def finish_step(self, text: str, line: str | None) -> None:
+        """The end of one unit of work: ``text`` after the bar where it is drawn, else ``line``
+        (a progress line on stderr, or None for nothing)."""
+        if self.on:
+            self.set_postfix_str(text)
+            self.end(1)
+        elif line is not None:
+            print(line, file=sys.stderr, flush=True)
+
     def estimate(self) -> float | None:
         """The estimated fraction of the call in flight that is done (at most 0.99), from the rate
         of the latest finished call of its key, or None (no call, or none of its key finished:

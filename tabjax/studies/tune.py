@@ -331,12 +331,8 @@ def refine(problem: TuningProblem, out_dir: Path, resume: bool = False, progress
             dropped = history[-1]["dropped_gradients"]
             text = (f"loss {float(loss):.5g}, |grad| {history[-1]['grad_norm']:.3g}"
                     + (f", {failed} failed" if failed else "") + (f", {dropped} without gradient" if dropped else ""))
-            if shown.on:
-                shown.set_postfix_str(text)
-                shown.end(1)
-            elif progress:
-                print(f"[{step + 1}/{steps}] {problem.name}: {text}  ({timing['step_s'][-1]:.1f} s)",
-                      file=sys.stderr, flush=True)
+            shown.finish_step(text, f"[{step + 1}/{steps}] {problem.name}: {text}  ({timing['step_s'][-1]:.1f} s)"
+                              if progress else None)
     (final_loss, final_aux), final_grads = compiled(theta)
     history.append(_row(problem, steps, float(final_loss), _norm(final_grads), theta))
     history[-1]["dropped_gradients"] = int(final_aux.get("dropped", 0))

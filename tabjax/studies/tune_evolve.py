@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
@@ -206,12 +205,8 @@ def evolve(problem, out_dir: Path, resume: bool = False, progress: bool = True, 
             timing["step_s"].append(time.perf_counter() - t)
             text = (f"best loss {best['loss']:.5g}" if best["loss"] is not None else "no member succeeded") + \
                    (f", {row['failed_members']} of {o['population']} failed" if row["failed_members"] else "")
-            if shown.on:
-                shown.set_postfix_str(text)
-                shown.end(1)
-            elif progress:
-                print(f"[{g + 1}/{generations}] {problem.name} {name}: {text}  ({timing['step_s'][-1]:.1f} s)",
-                      file=sys.stderr, flush=True)
+            shown.finish_step(text, f"[{g + 1}/{generations}] {problem.name} {name}: {text}  ({timing['step_s'][-1]:.1f} s)"
+                              if progress else None)
     z = best["z"] if not best["failed"] else np.zeros(theta0.size)
     theta = {k: np.asarray(v) for k, v in unflatten(theta0 + scale * z).items()}
     outcome = {"initial_loss": best["initial_loss"], "final_loss": best["loss"] if not best["failed"] else best["initial_loss"],
