@@ -58,27 +58,3 @@ def _captured(name, call, args, env, cwd):
             traceback.print_exc(file=err)
             code = 1
     return subprocess.CompletedProcess([*name, *argv], code, out.getvalue(), err.getvalue())
-
-
-TWO_DEVICES = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-
-
-def rerun_on_two_devices(request) -> bool:
-    """For a test of what two host devices do: False where this process has two (the test goes
-    on here); else the test runs again, alone, in a pytest process of two host devices, and this
-    asserts it passed, then returns True (the caller returns). The suite's workers each have one
-    host device (tests/conftest.py), so only these tests pay for a second device's programs."""
-    import sys
-
-    import jax
-
-    if jax.local_device_count() >= 2:
-        return False
-    env = {k: v for k, v in os.environ.items() if k != "PYTEST_XDIST_WORKER"}
-    env.update(TWO_DEVICES)
-    done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-n", "0", request.node.nodeid],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
-    import re
-
-    assert done.returncode == 0 and re.search(r"^1 passed", done.stdout, re.M), (done.stdout[-3000:], done.stderr[-2000:])
-    return True

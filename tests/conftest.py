@@ -18,19 +18,6 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", CACHE)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
-# Each of the suite's xdist workers runs on one host device: the two workers already fill the two
-# cores, and on two devices a sweep compiles its per-device program once per device. A result
-# does not depend on the device count (tests/test_sweep_run.py, test_categorical_split.py and
-# test_runtime.py check it in processes of two devices: cli_helpers.rerun_on_two_devices); the
-# commands' subprocesses inherit the flag. Outside xdist (a developer's single process), the
-# commands' default: one device per core. (The controller process configured itself before the
-# workers started, and they inherit its XLA_FLAGS: the count is replaced, not added.)
-if os.environ.get("PYTEST_XDIST_WORKER"):
-    import re
-
-    _flags = re.sub(r"\s*--xla_force_host_platform_device_count=\d+", "", os.environ.get("XLA_FLAGS", ""))
-    os.environ["XLA_FLAGS"] = (_flags + " --xla_force_host_platform_device_count=1").strip()
-
 from tabjax.cli import configure_process  # noqa: E402
 
 # the tests run in the process the commands run in: the CPU's XLA options and 64-bit mode, set

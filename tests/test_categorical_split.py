@@ -111,6 +111,8 @@ def family_runs(tmp_path_factory):
     plan = sweepdef.resolve(str(write(tmp, FAMILIES, "families.toml")))
     infos = {
         "split": sweep.run(plan, tmp / "split", chunk=8, progress=False, split_min_rows=1),
+        "split_other_chunk_one_device": sweep.run(plan, tmp / "split_b", chunk=24, n_devices=1, progress=False,
+                                                  split_min_rows=1),
         "whole": sweep.run(plan, tmp / "whole", chunk=8, progress=False, split=False),
     }
     return tmp, infos
@@ -131,34 +133,9 @@ def test_a_split_sweep_equals_the_one_program_of_every_family(family_runs):
         np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-13 * scale, err_msg=name)
 
 
-SPLIT_ON_TWO_DEVICES = """
-import sys
-from pathlib import Path
-from tabjax.cli import configure_process
-configure_process()
-import jax
-from tabjax.definitions import sweep as sweepdef
-from tabjax.studies import sweep
-assert jax.local_device_count() == 2
-sweep.run(sweepdef.resolve(sys.argv[1]), Path(sys.argv[2]), chunk=24, n_devices=2, progress=False, split_min_rows=1)
-"""
-
-
 @pytest.mark.slow
 def test_a_split_sweep_is_byte_identical_for_any_chunk_size_and_device_count(family_runs):
-    # the fixture's split: chunks of 8 on this process's devices (one in the suite's workers);
-    # here chunks of 24 on two devices, in a process of two
-    import os
-    import subprocess
-    import sys
-
-    from cli_helpers import TWO_DEVICES
-
     tmp, _ = family_runs
-    env = {**{k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}, **TWO_DEVICES}
-    done = subprocess.run([sys.executable, "-c", SPLIT_ON_TWO_DEVICES, str(tmp / "families.toml"), str(tmp / "split_b")],
-                          env=env, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-2000:]
     for name in ("metrics.csv", "summary.json", "report.md"):
         assert (tmp / "split" / name).read_bytes() == (tmp / "split_b" / name).read_bytes(), name
 

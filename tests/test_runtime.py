@@ -44,11 +44,11 @@ def test_float64_rollouts_work_without_global_configuration():
     assert out["x64_after"] is False
 
 
-def test_simulate_batch_shards_over_devices_with_the_same_results(request):
-    from cli_helpers import rerun_on_two_devices
+def test_simulate_batch_shards_over_devices_with_the_same_results():
+    import jax
 
-    if rerun_on_two_devices(request):
-        return
+    if len(jax.devices()) < 2:
+        pytest.skip("needs two host devices (tabjax.configure_cpu on a one-core machine gives one)")
     cfg, p = tj.build("tracking_step", "afsmc", tj.Settings(2e-5, 2e-5), final_time_s=0.2)
     masses = np.linspace(0.008, 0.014, 4)
     one = tj.simulate_batch(cfg, p, {"plant.m": masses})

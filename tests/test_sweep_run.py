@@ -16,8 +16,9 @@ from tabjax.studies import sweep
 from tabjax.definitions import sweep as sweepdef
 from tabjax.sim.metrics import METRIC_NAMES
 
-from cli_helpers import TWO_DEVICES, rerun_on_two_devices
 from sweep_helpers import ROOT, TINY, files, run_cli, write
+
+TWO_DEVICES = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
 
 
 def _run(path, out, **kw):
@@ -62,9 +63,7 @@ def test_same_seed_identical_files_and_chunk_size_invariance(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
-def test_files_are_byte_identical_for_any_device_count_and_chunk_size(tmp_path, monkeypatch, dtype, request):
-    if rerun_on_two_devices(request):
-        return
+def test_files_are_byte_identical_for_any_device_count_and_chunk_size(tmp_path, monkeypatch, dtype):
     # 8 rows per device program: a job of 24 rollouts runs as 3 calls on one device, as 2 calls
     # (the last one padded) on two, in chunks of 8, 16 or 24 rows
     monkeypatch.setattr(sweep, "DEVICE_ROWS", 8)
