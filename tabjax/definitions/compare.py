@@ -27,7 +27,7 @@ from tabjax.errors import DefinitionError
 
 TOP_KEYS = {"description": str, "controllers": list, "seed": int, "set": str, "base": dict, "train": dict,
             "heldout": dict, "objective": dict, "optimizer": dict, "spec": dict, "tune": dict, "quick": dict,
-            "groups": list}
+            "groups": list, "validation": dict, "grid": dict}
 SPEC_METRICS = ("settling_time_s", "overshoot_deg", "final_error_deg", "itae", "iae", "max_error_after_3s_deg")
 QUICK_DEFAULTS = dict(tune_defs.QUICK_DEFAULTS)
 
@@ -105,6 +105,14 @@ def _resolve(name, source, d, quick) -> ComparisonStudy:
     heldout = d.get("heldout", {})
     check_keys("train", train, {"count": int, "seed": int})
     check_keys("heldout", heldout, {"count": int, "seed": int})
+    validation = d.get("validation", {})
+    check_keys("validation", validation, {"count": int, "seed": int})
+    grid = d.get("grid", {})
+    if not isinstance(grid, dict):
+        raise DefinitionError("grid: must be a table of controller = [one or two tuned leaves], points, decades")
+    for key in grid:
+        if key not in ("points", "decades"):
+            choice("grid", key, list(controllers_mod.CONTROLLERS))
     problems = {}
     refs = d.get("controllers")
     for i, controller in enumerate(controllers):
@@ -117,6 +125,10 @@ def _resolve(name, source, d, quick) -> ComparisonStudy:
             "base": base,
             "train": {**train, "axis": copy.deepcopy(axes)},
             "heldout": {"count": 64, "seed": seed + 1000, **heldout, "axis": copy.deepcopy(axes)},
+            "validation": {"count": 64, "seed": seed + 2000, **validation, "axis": copy.deepcopy(axes)},
+            "spec": d.get("spec", {}),
+            "grid": {**{k: v for k, v in grid.items() if k in ("points", "decades")},
+                     **({"leaves": grid[controller]} if controller in grid else {})},
             "objective": d.get("objective", {}),
             "params": {"tune": table[controller]},
             "optimizer": d.get("optimizer", {}),
@@ -125,7 +137,8 @@ def _resolve(name, source, d, quick) -> ComparisonStudy:
         try:
             problem = tune_defs.resolve_table(f"{name}_{controller}", source, problem_d, quick)
         except DefinitionError as exc:  # the tables are this file's: name them as written here
-            message = str(exc).removeprefix(f"{source}: ").replace("params.tune", f"tune.{controller}")
+            message = (str(exc).removeprefix(f"{source}: ").replace("params.tune", f"tune.{controller}")
+                       .replace("grid.leaves", f"grid.{controller}"))
             raise DefinitionError(message) from None
         problems[controller] = problem
     groups = d.get("groups", set_d.get("groups", []))

@@ -21,17 +21,27 @@ from tabjax.sim.loop import get_leaf, set_leaf
 from tabjax.sim.validation import validate_params
 
 TOP_KEYS = {"description": str, "controller": str, "seed": int, "base": dict, "train": dict, "heldout": dict,
-            "objective": dict, "params": dict, "optimizer": dict, "random_search": dict, "quick": dict}
+            "objective": dict, "params": dict, "optimizer": dict, "random_search": dict, "quick": dict,
+            "validation": dict, "spec": dict, "grid": dict}
 SET_KEYS = {"count": int, "seed": int, "axis": list}
-OBJECTIVE_KEYS = {"metric": str, "cvar_weight": (int, float), "cvar_level": (int, float),
+OBJECTIVE_KEYS = {"kind": str, "temperature": (int, float), "metric": str, "cvar_weight": (int, float), "cvar_level": (int, float),
                   "overshoot_weight": (int, float), "effort_weight": (int, float),
                   "chattering_weight": (int, float), "invalid_weight": (int, float)}
 PARAMS_KEYS = {"tune": list, "fuzzy": bool}
 OPTIMIZER_KEYS = {"steps": int, "learning_rate": (int, float), "clip_norm": (int, float), "schedule": str,
                   "checkpoint_every": int, "gradient": str, "method": str, "population": int, "generations": int,
                   "step_size": (int, float), "seed": int, "auto_min_finite": (int, float),
-                  "auto_max_exponent": (int, float)}
-METHODS = ("adam", "cmaes", "es", "auto")
+                  "auto_max_exponent": (int, float), "start": str}
+METHODS = ("adam", "cmaes", "es", "auto", "grid")
+OBJECTIVE_KINDS = ("metric", "success")
+# success: the surrogate's relative temperature (tabjax.studies.tune_objective): a bound's term is
+# the relative excess beyond it, smoothed over 5 % of the bound
+SUCCESS_TEMPERATURE = 0.05
+SPEC_METRICS = ("settling_time_s", "overshoot_deg", "final_error_deg", "itae", "iae", "max_error_after_3s_deg")
+GRID_KEYS = {"leaves": list, "points": int, "decades": (int, float)}
+# the grid baseline: 7 x 7 log-spaced values, one decade either side of the initial gains
+GRID_POINTS = 7
+GRID_DECADES = 1.0
 # auto: Adam where the gradient is informative at the initial gains (at least this fraction of the
 # training members has a finite derivative, and the loop's largest tangent growth rate is at most
 # this many 1/s: a tangent that does not grow over the horizon), CMA-ES elsewhere (docs/tune.md).
@@ -44,7 +54,8 @@ GRADIENT_MODES = ("auto", "forward", "reverse")
 # with the count, reverse mode's does not (the bench measures both: results/bench/bench.json).
 FORWARD_MODE_MAX_SCALARS = 20
 RANDOM_KEYS = {"log_range": list}
-QUICK_DEFAULTS = {"final_time_s": 1.0, "train_count": 4, "heldout_count": 16, "steps": 3, "generations": 3}
+QUICK_DEFAULTS = {"final_time_s": 1.0, "train_count": 4, "heldout_count": 16, "steps": 3, "generations": 3,
+                  "validation_count": 8, "grid_points": 3}
 METRICS = ("itae", "ise", "iae")
 FUZZY_LEAVES = ("gains.fuzzy.alpha_centres_deg", "gains.fuzzy.alpha_sigma_deg",
                 "gains.fuzzy.rate_centres_deg_s", "gains.fuzzy.rate_sigma_deg_s")
@@ -72,6 +83,10 @@ class TuningProblem:
     random_log_range: tuple
     seed: int
     quick: bool
+    validation: list = dataclasses.field(default_factory=list)   # the keep-the-defaults test's draws
+    validation_coords: dict = dataclasses.field(default_factory=dict)
+    spec: dict = dataclasses.field(default_factory=dict)          # metric -> upper bound ("meets spec")
+    grid: dict = dataclasses.field(default_factory=dict)          # leaves, points, decades of method "grid"
 
 
 def locate(name_or_path: str) -> tuple[str, Path]:
@@ -168,18 +183,34 @@ def _resolve(name, source, d, quick) -> TuningProblem:
                      auto_max_exponent=number("optimizer.auto_max_exponent",
                                               opt.get("auto_max_exponent", AUTO_MAX_EXPONENT)))
 
+    start = opt.get("start", "defaults")
+    choice("optimizer.start", start, ("defaults", "grid"))
+    if start == "grid" and method not in ("cmaes", "es"):
+        raise DefinitionError(f"optimizer.start: 'grid' starts a population method (cmaes, es) from the grid's best; "
+                              f"method is {method!r}")
+    optimizer["start"] = start
+
+    spec = _spec(d.get("spec", {}), cfg)
     obj = d.get("objective", {})
     check_keys("objective", obj, OBJECTIVE_KEYS)
+    kind = obj.get("kind", "metric")
+    choice("objective.kind", kind, OBJECTIVE_KINDS)
+    if kind == "success" and not spec:
+        raise DefinitionError("objective.kind: 'success' needs a [spec] table (metric = upper bound, e.g. "
+                              "settling_time_s = 3.0) to be a surrogate of")
     metric = obj.get("metric", "itae")
     choice("objective.metric", metric, METRICS)
     objective = {
+        "kind": kind,
+        "temperature": number("objective.temperature", obj.get("temperature", SUCCESS_TEMPERATURE), 0, lo_open=True),
         "metric": metric,
-        "cvar_weight": number("objective.cvar_weight", obj.get("cvar_weight", 1.0), 0),
+        "cvar_weight": number("objective.cvar_weight", obj.get("cvar_weight", 0.0 if kind == "success" else 1.0), 0),
         "cvar_level": number("objective.cvar_level", obj.get("cvar_level", 0.9), 0, 1),
         "overshoot_weight": number("objective.overshoot_weight", obj.get("overshoot_weight", 1.0), 0),
         "effort_weight": number("objective.effort_weight", obj.get("effort_weight", 0.0), 0),
         "chattering_weight": number("objective.chattering_weight", obj.get("chattering_weight", 0.0), 0),
-        "invalid_weight": number("objective.invalid_weight", obj.get("invalid_weight", 10.0), 0),
+        "invalid_weight": number("objective.invalid_weight", obj.get("invalid_weight", 1.0 if kind == "success" else 10.0),
+                                 0),
     }
     if objective["overshoot_weight"] and "overshoot_deg" not in cfg.metric_names:
         raise DefinitionError("objective.overshoot_weight: the experiment's reference has no overshoot (not a step); set 0")
@@ -225,7 +256,16 @@ def _resolve(name, source, d, quick) -> TuningProblem:
         raise DefinitionError("heldout.seed: must differ from the training seed (held-out data must be new)")
     heldout, heldout_coords, _ = _draw("heldout", held_table, params, cfg, seed + 1000,
                                        quick_cfg["heldout_count"] if quick else None)
-    for where, drawn in (("train", train), ("heldout", heldout)):  # delay and latency lines the draws need
+    val_table = copy.deepcopy(d.get("validation", {}))
+    val_table.setdefault("axis", d.get("train", {}).get("axis", []))
+    val_table.setdefault("count", 64)
+    val_table.setdefault("seed", seed + 2000)
+    if val_table["seed"] in (d.get("train", {}).get("seed", seed), held_table["seed"]):
+        raise DefinitionError("validation.seed: must differ from the training and held-out seeds "
+                              "(the validation draws are a set of their own)")
+    validation, validation_coords, _ = _draw("validation", val_table, params, cfg, seed + 2000,
+                                             quick_cfg["validation_count"] if quick else None)
+    for where, drawn in (("train", train), ("heldout", heldout), ("validation", validation)):  # delay and latency lines the draws need
         batched = params
         for leaf, values in drawn:
             batched = set_leaf(batched, leaf, values)
@@ -243,7 +283,41 @@ def _resolve(name, source, d, quick) -> TuningProblem:
     lo, hi = (number("random_search.log_range", v, 0, lo_open=True) for v in log_range)
     if lo >= hi:
         raise DefinitionError(f"random_search.log_range: low {lo:g} must be < high {hi:g}")
+    grid = _grid(d.get("grid", {}), leaves, transforms, quick_cfg["grid_points"] if quick else None)
     return TuningProblem(name, source, d, reading.digest(d, quick), controller, cfg, params, train, train_coords,
-                         heldout, heldout_coords, leaves, transforms, objective, optimizer, (lo, hi), seed, quick)
+                         heldout, heldout_coords, leaves, transforms, objective, optimizer, (lo, hi), seed, quick,
+                         validation, validation_coords, spec, grid)
+
+
+def _spec(table, cfg) -> dict:
+    """``[spec]``: metric -> upper bound (> 0: the success surrogate scales each bound by itself)."""
+    if not isinstance(table, dict):
+        raise DefinitionError("spec: must be a table of metric = upper bound")
+    check_keys("spec", table, {k: (int, float) for k in SPEC_METRICS})
+    spec = {k: number(f"spec.{k}", v, 0, lo_open=True) for k, v in table.items()}
+    for k in spec:
+        if k not in cfg.metric_names:
+            raise DefinitionError(f"spec.{k}: the experiment has no such metric; it has {', '.join(cfg.metric_names)}")
+    return spec
+
+
+def _grid(table, leaves, transforms, quick_points) -> dict:
+    """``[grid]``: the baseline grid (method "grid", or optimizer.start = "grid") over at most two
+    positive tuned leaves (default: the first two), ``points`` log-spaced values each over
+    ``decades`` either side of the initial gains."""
+    check_keys("grid", table, GRID_KEYS)
+    positive = [leaf for leaf in leaves if transforms[leaf] == "log"]
+    chosen = list(table.get("leaves", positive[:2]))
+    if not chosen or len(chosen) > 2:
+        raise DefinitionError(f"grid.leaves: one or two tuned leaves, got {schema.shown(chosen)}")
+    for leaf in chosen:
+        if leaf not in positive:
+            raise DefinitionError(f"grid.leaves: {schema.shown(leaf)} is not a positive tuned leaf "
+                                  f"(params.tune's: {', '.join(positive) or 'none'})")
+    points = schema.integer("grid.points", table.get("points", GRID_POINTS), 2, 101, "values per leaf")
+    if quick_points is not None:
+        points = min(points, quick_points)
+    return {"leaves": chosen, "points": points,
+            "decades": number("grid.decades", table.get("decades", GRID_DECADES), 0, lo_open=True)}
 
 

@@ -53,3 +53,44 @@ def summarize(status: np.ndarray, metrics: dict) -> dict:
         "failures": {s: int((np.asarray(status) == s).sum()) for s in sorted(set(np.asarray(status).tolist())) if s != "ok"},
         "metrics": {name: describe(np.asarray(values, float)[ok]) for name, values in metrics.items()},
     }
+
+
+def mcnemar_exact(improved: int, worsened: int) -> float:
+    """Two-sided exact McNemar p-value of paired binary outcomes: ``improved`` pairs where only
+    the second succeeds, ``worsened`` where only the first does; under no difference each
+    discordant pair is a fair coin (1.0 when there is none)."""
+    n = improved + worsened
+    if n == 0:
+        return 1.0
+    k = min(improved, worsened)
+    # P(X <= k) for X ~ Binomial(n, 1/2), summed in logs so that n in the thousands stays exact
+    logs = [math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) - n * math.log(2.0) for i in range(k + 1)]
+    top = max(logs)
+    tail = math.exp(top) * sum(math.exp(v - top) for v in logs)
+    return min(1.0, 2.0 * tail)
+
+
+def paired_difference(first: np.ndarray, second: np.ndarray, statistic=np.mean, resamples: int = 4000,
+                      seed: int = 0, level: float = 0.95) -> dict:
+    """statistic(second) - statistic(first) over paired draws (the same index is the same draw),
+    with its percentile bootstrap interval: the draws resampled jointly, ``resamples`` times from
+    a fixed seed (the same answer on every run)."""
+    a, b = np.asarray(first, float), np.asarray(second, float)
+    if a.shape != b.shape or a.ndim != 1 or a.size == 0:
+        raise ValueError(f"paired_difference: two equal non-empty 1-D samples, got {a.shape} and {b.shape}")
+    rng = np.random.default_rng([seed, 1729])
+    index = rng.integers(0, a.size, size=(resamples, a.size))
+    boot = np.array([statistic(b[i]) - statistic(a[i]) for i in index])
+    lo, hi = np.quantile(boot, [(1 - level) / 2, (1 + level) / 2])
+    return {"difference": float(statistic(b) - statistic(a)), "ci95": [float(lo), float(hi)],
+            "resamples": resamples, "seed": seed}
+
+
+def meets_spec(metrics: dict, status: np.ndarray, spec: dict) -> np.ndarray:
+    """Per rollout: valid (status 0 or "ok") and within every bound of ``spec`` (metric <= bound).
+    A failed rollout's unreached metrics are NaN, and NaN <= bound is False: it never meets it."""
+    status = np.asarray(status)
+    good = (status == "ok") if status.dtype.kind in "US" else (status == 0)
+    for name, bound in spec.items():
+        good = good & (np.asarray(metrics[name], float) <= bound)
+    return good

@@ -1,15 +1,17 @@
 """``python -m tabjax.compare [NAME]``: an equal comparison of controllers.
 
 Every controller in the definition (the paper's four, the literature's comparators, a user's) is
-tuned by :mod:`tabjax.studies.tune` with the same objective, optimiser, training set and number of
-steps: the gradient run (Adam) and tabjax.tune's random search with the same rollout budget. The
-tuned gains are those of the two with the lower training loss (or the defaults, if neither
-improved on them). The budget is therefore the same for all. The tuned gains, and the defaults they
-started from, are then evaluated on a held-out set drawn from the same uncertainty set with
-another seed. One table per controller, and a summary across them, give on the held-out draws:
+tuned by :mod:`tabjax.studies.tune` with the same objective, method, budget and training draws;
+beside it runs the grid baseline (a log grid over the law's two most important gains,
+``[grid]``) on the same draws. Each one's gains replace the defaults only if they beat them on a
+validation set of their own by a paired test (tabjax.studies.tune_select); otherwise the
+defaults are kept. The defaults, the grid's and the tuned gains are then evaluated on a held-out
+set drawn from the same uncertainty set with another seed. One table per controller, and a
+summary across them, give on the held-out draws:
 
-- success: a valid rollout (not diverged, inside the model, finite) within every bound of
-  ``[spec]``, as a rate with its 95 % Wilson interval;
+- meets spec: a valid rollout (not diverged, inside the model, finite) within every bound of
+  ``[spec]``, as a rate with its 95 % Wilson interval, and the paired differences (tuned -
+  default, grid - default, tuned - grid) with a paired bootstrap interval and McNemar's p;
 - ITAE [deg s^2]: median and p95;
 - settling time [s]: median and p95;
 - chattering: TV(u) = sum |mu_k - mu_{k-1}| [N] and its averaged power
@@ -19,8 +21,10 @@ another seed. One table per controller, and a summary across them, give on the h
 The medians and p95 are over the valid rollouts, whose count each table gives: a metric of a
 rollout that failed stopped at its failure. Writes ``summary.md``, ``<controller>.md``,
 ``compare.json`` and ``heldout.csv`` (every held-out rollout's metrics) into ``results/compare/``
-(or ``--out DIR``). Each controller's tuning (tabjax.tune's refinement: gains, loss history, loss
-curve) goes to ``tuning/<controller>/``. ``--resume`` reuses the tuning runs already written for this definition.
+(or ``--out DIR``). Each controller's tuning (gains.json with its tests, history.csv, grid.csv)
+goes to ``tuning/<controller>/``. ``--resume`` reuses the tuning runs already written for this
+definition. Every rollout of one controller (search, grid, validation, held-out) runs through one
+compiled program (tabjax.studies.tune_rows).
 """
 from __future__ import annotations
 
@@ -39,7 +43,7 @@ from tabjax.model import components
 from tabjax.report import files, stats
 from tabjax.report import progress as report_progress
 from tabjax.sim.metrics import STATUS_NAMES
-from tabjax.studies import tune
+from tabjax.studies import compare_report, tune
 
 DEFAULT_OUT = Path("results") / "compare"
 REPORTED = ("itae", "settling_time_s", "overshoot_deg", "final_error_deg", "tv_u", "chattering_power", "effort")
@@ -64,12 +68,8 @@ def heldout_program(problem):
 
 
 def successes(metrics: dict, status: np.ndarray, spec: dict) -> np.ndarray:
-    """Per rollout: valid and within every bound of ``spec``."""
-    ok = status == 0
-    for name, bound in spec.items():
-        if name in metrics:
-            ok = ok & (metrics[name] <= bound)
-    return ok
+    """Per rollout: valid and within every bound of ``spec`` (tabjax.report.stats.meets_spec)."""
+    return stats.meets_spec(metrics, status, {k: v for k, v in spec.items() if k in metrics})
 
 
 def _quantile(values: np.ndarray, q: float):
@@ -92,44 +92,73 @@ def table_row(metrics: dict, status: np.ndarray, spec: dict) -> dict:
     return row
 
 
-def _theta_of(problem, gains: dict) -> dict:
-    """The tuner's unconstrained parameters of physical gains (the inverse of tune.physical)."""
-    return {leaf: np.log(np.asarray(gains[leaf], float)) if problem.transforms[leaf] == "log"
-            else np.asarray(gains[leaf], float) for leaf in problem.leaves}
-
-
 def _reuse(path: Path, problem) -> dict | None:
-    """The gains of an earlier tuning run of this very problem (same digest), if written."""
+    """The record of an earlier tuning run of this very problem (same digest), if written."""
     try:
         saved = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    return saved if saved.get("digest") == problem.digest else None
+    return saved if saved.get("digest") == problem.digest and "z" in saved else None
 
 
-def _tune(problem, out_dir: Path, progress: bool, bar: bool = False) -> tuple[dict, dict]:
-    """tabjax.tune's refinement of one controller (its optimiser on the training set), written to
-    ``out_dir`` (gains.json, history.csv, loss_curve.png); returns (gains, training losses).
-    ``bar``: tabjax.tune's progress bars."""
-    from tabjax.report import figures
+def _tune(problem, out_dir: Path, progress: bool, bar: bool = False) -> tuple[dict, object]:
+    """One controller's tuning: the definition's method (tabjax.tune's optimise), the grid
+    baseline over its two most important gains (from the method's own start, or run here), and
+    each one's keep-the-defaults test on the validation draws. Writes ``out_dir`` (gains.json,
+    history.csv, grid.csv); returns (the record, the Rows program it ran on)."""
+    from tabjax.studies import tune_evolve, tune_rows, tune_select
 
-    theta, history, timing = tune.refine(problem, out_dir, progress=progress, bar=bar)
-    rs_theta, rs_loss, rs_curve = tune.random_search(problem, problem.optimizer["steps"], progress, bar)
-    as_list = lambda th: {k: np.asarray(v).tolist() for k, v in tune.physical(problem, th).items()}
-    gains = {"initial": as_list(tune.initial_theta(problem)), "gradient": as_list(theta), "random_search": as_list(rs_theta)}
-    losses = {"initial": history[0]["loss"], "gradient": history[-1]["loss"], "random_search": rs_loss}
-    # the tuned gains: the lower training loss of tabjax.tune's two searches (the same budget
-    # each), or the defaults if neither improved on them
-    best = min(("initial", "gradient", "random_search"), key=lambda k: (not math.isfinite(losses[k]), losses[k]))
-    gains["refined"], losses["refined"], losses["tuned_by"] = gains[best], losses[best], best
+    result = tune.optimise(problem, out_dir, progress=progress, bar=bar)
+    rows, outcome = result["rows"], result["outcome"]
+    z_search = tune_rows.z_of(problem, tune.physical_numpy(problem, result["theta"]))
+    if "grid" in outcome:
+        grid_outcome, grid_history = outcome["grid"], [r for r in result["history"] if r.get("stage") == "grid"]
+    else:
+        _, grid_history, grid_outcome = tune_evolve.grid(problem, rows, progress, bar)
+    z_grid = np.asarray(grid_outcome["z"], float)
+    zero = np.zeros_like(z_search)
+    default, searched, gridded = rows.candidates(np.stack([zero, z_search, z_grid]), problem.validation)
+    better = lambda o: not o.get("all_failed") and not o.get("kept_initial")
+    selection = tune_select.decide(problem, rows, z_search, better(outcome), (default, searched))
+    grid_selection = tune_select.decide(problem, rows, z_grid, better(grid_outcome), (default, gridded))
+    z = {"default": zero, "search": z_search, "grid_search": z_grid,
+         "tuned": z_search if selection["keep"] == "tuned" else zero,
+         "grid": z_grid if grid_selection["keep"] == "tuned" else zero}
+    gains = {k: {leaf: np.asarray(v).tolist() for leaf, v in tune.physical_numpy(problem, tune_rows.theta_of(problem, zk)).items()}
+             for k, zk in z.items()}
+    record = {"controller": problem.controller, "digest": problem.digest, "seed": problem.seed,
+              "method": tune.method_record(problem, result), "gains": gains, "z": {k: v.tolist() for k, v in z.items()},
+              "training_loss": {"default": outcome.get("initial_loss"), "search": outcome.get("final_loss"),
+                                "grid": grid_outcome.get("final_loss")},
+              "selection": selection, "grid_selection": grid_selection,
+              "budget": {"search_gain_sets": result["budget_sets"] - (len(grid_history) if "grid" in outcome else 0),
+                         "grid_gain_sets": grid_outcome["gain_sets"], "train_draws": tune.set_size(problem.train),
+                         "validation_draws": tune.set_size(problem.validation), "rows_per_call": rows.size},
+              "timing": result["timing"], "components": components.provenance()}
     with files.staged_output(out_dir) as stage:
-        files.write_json(stage / "gains.json", {**gains, "controller": problem.controller, "digest": problem.digest,
-                                                "seed": problem.seed, "training_loss": losses, "timing": timing,
-                                                "components": components.provenance()})
-        tune.write_history(stage / "history.csv", history)
-        figures.loss_curve(stage / "loss_curve.png", [r["loss"] for r in history], rs_curve, problem.name)
+        files.write_json(stage / "gains.json", record)
+        search_history = [r for r in result["history"] if r.get("stage") != "grid"]
+        if search_history:
+            tune.write_history(stage / "history.csv", search_history)
+        tune.write_history(stage / "grid.csv", grid_history)
     (out_dir / tune.STATE_FILE).unlink(missing_ok=True)
-    return gains, losses
+    return record, rows
+
+
+LABELS = ("default", "grid", "tuned")
+
+
+def _differences(good: dict) -> dict:
+    """Paired differences of the meets-spec rate on the held-out draws, with McNemar's p."""
+    from tabjax.studies import tune_select
+
+    out = {}
+    for a, b in (("default", "tuned"), ("default", "grid"), ("grid", "tuned")):
+        x, y = good[a], good[b]
+        out[f"{b}-{a}"] = {**tune_select.paired_rate(x, y), "gained": int(np.count_nonzero(y & ~x)),
+                           "lost": int(np.count_nonzero(x & ~y)),
+                           "p_value": stats.mcnemar_exact(int(np.count_nonzero(y & ~x)), int(np.count_nonzero(x & ~y)))}
+    return out
 
 
 def run(study: ComparisonStudy, out_dir: Path, resume: bool = False, progress: bool = True,
@@ -137,6 +166,8 @@ def run(study: ComparisonStudy, out_dir: Path, resume: bool = False, progress: b
     """Tune every controller, evaluate on the held-out set, write the tables; returns them.
     ``bar``: progress bars (True, False, or None: tabjax.report.progress.enabled decides) over the
     controllers, each one's tuning and its held-out rollouts, instead of a line per controller."""
+    from tabjax.studies import tune_rows
+
     start = time.perf_counter()
     files.check_writable(out_dir)
     out_dir = Path(out_dir)
@@ -153,33 +184,40 @@ def run(study: ComparisonStudy, out_dir: Path, resume: bool = False, progress: b
             t0 = time.perf_counter()
             if saved is None:
                 meter.begin(1.0, "tuning", f"{controller}: tuning")
-                gains, losses = _tune(problem, tuning, progress, on)
+                record, rows = _tune(problem, tuning, progress, on)
             else:
-                gains, losses = saved, saved.get("training_loss", {})
+                record = saved
+                rows = tune_rows.Rows(problem, record["budget"]["rows_per_call"])
             tuning_s = time.perf_counter() - t0
-            sets = {"default": gains["initial"], "tuned": gains["refined"]}
-            rows = {}
             coords = problem.heldout_coords
-            evaluate = heldout_program(problem)
             meter.begin(1.0, "held-out", f"{controller}: held-out")
-            for label, gain_set in sets.items():
-                metrics, status = evaluate(_theta_of(problem, gain_set))
-                rows[label] = table_row(metrics, status, study.spec)
-                good = successes(metrics, status, study.spec)
-                rows[label]["groups"] = {g: {_cell(v): [int(good[_same(coords[g], v)].sum()), int(_same(coords[g], v).sum())]
-                                             for v in _values(coords[g])} for g in study.groups}
+            evaluated = rows.candidates(np.asarray([record["z"][k] for k in LABELS], float), problem.heldout)
+            table, good = {}, {}
+            for label, (metrics, status, _) in zip(LABELS, evaluated):
+                table[label] = table_row(metrics, status, study.spec)
+                good[label] = successes(metrics, status, study.spec)
+                table[label]["groups"] = {g: {_cell(v): [int(good[label][_same(coords[g], v)].sum()),
+                                                         int(_same(coords[g], v).sum())]
+                                              for v in _values(coords[g])} for g in study.groups}
                 for i in range(status.size):
-                    csv_rows.append([controller, label, i, STATUS_NAMES[int(status[i])], int(good[i])]
+                    csv_rows.append([controller, label, i, STATUS_NAMES[int(status[i])], int(good[label][i])]
                                     + [_number(metrics[m][i]) if m in metrics else "" for m in CSV_METRICS]
                                     + [_cell(coords[name][i]) for name in coordinate_names])
-            results[controller] = {"leaves": problem.leaves, "gains": sets, "training_loss": losses,
-                                   "heldout": rows, "tuning_s": tuning_s, "reused": saved is not None,
+            results[controller] = {"leaves": problem.leaves, "gains": {k: record["gains"][k] for k in LABELS},
+                                   "searched_gains": {"search": record["gains"]["search"],
+                                                      "grid": record["gains"]["grid_search"]},
+                                   "grid_leaves": problem.grid["leaves"], "method": record["method"],
+                                   "selection": record["selection"], "grid_selection": record["grid_selection"],
+                                   "training_loss": record["training_loss"], "budget": record["budget"],
+                                   "heldout": table, "differences": _differences(good),
+                                   "tuning_s": tuning_s, "reused": saved is not None,
                                    "settings": {"control_period_s": float(problem.params.timing.control_period_s),
                                                 "loop": problem.cfg.loop, "n_steps": problem.cfg.n_steps,
                                                 "dtype": problem.cfg.dtype}}
-            tuned = rows["tuned"]
-            text = (f"{controller}: tuned success {tuned['success']}/{tuned['rollouts']}, default "
-                    f"{rows['default']['success']}/{rows['default']['rollouts']}")
+            tuned = table["tuned"]
+            text = (f"{controller}: tuned success {tuned['success']}/{tuned['rollouts']}, grid "
+                    f"{table['grid']['success']}/{tuned['rollouts']}, default "
+                    f"{table['default']['success']}/{tuned['rollouts']}")
             if lines:
                 lines.step(text)
             elif on:
@@ -188,10 +226,11 @@ def run(study: ComparisonStudy, out_dir: Path, resume: bool = False, progress: b
     first = next(iter(study.problems.values()))
     payload = {"name": study.name, "source": study.source, "digest": study.digest, "seed": study.seed,
                "quick": study.quick, "set": study.set_name, "spec": study.spec, "groups": study.groups,
-               "objective": first.objective, "optimizer": first.optimizer,
-               "train_count": len(first.train[0][1]) if first.train else 0,
-               "heldout_count": int(next(iter(results.values()))["heldout"]["tuned"]["rollouts"]),
+               "objective": first.objective, "optimizer": first.optimizer, "grid": {k: v for k, v in first.grid.items() if k != "leaves"},
+               "train_count": tune.set_size(first.train), "validation_count": tune.set_size(first.validation),
+               "heldout_count": tune.set_size(first.heldout),
                "heldout_seed": int(study.definition.get("heldout", {}).get("seed", study.seed + 1000)),
+               "validation_seed": int(study.definition.get("validation", {}).get("seed", study.seed + 2000)),
                "final_time_s": float(first.params.timing.final_time_s),
                "components": components.provenance(), "controllers": results,
                "wall_s": time.perf_counter() - start}
@@ -199,9 +238,9 @@ def run(study: ComparisonStudy, out_dir: Path, resume: bool = False, progress: b
         files.write_json(stage / "compare.json", payload)
         header = ["controller", "gains", "index", "status", "success", *CSV_METRICS, *coordinate_names]
         files.write_text(stage / "heldout.csv", "\n".join(",".join(map(str, r)) for r in [header] + csv_rows) + "\n")
-        files.write_text(stage / "summary.md", summary_markdown(payload))
+        files.write_text(stage / "summary.md", compare_report.summary_markdown(payload))
         for controller in study.controllers:
-            files.write_text(stage / f"{controller}.md", controller_markdown(payload, controller))
+            files.write_text(stage / f"{controller}.md", compare_report.controller_markdown(payload, controller))
     return payload
 
 
@@ -228,104 +267,6 @@ def _cell(value) -> str:
     if value.dtype.kind in "iub":
         return str(int(value))
     return str(value.item() if value.ndim == 0 else value.tolist()).replace(",", ";")
-
-
-def _g(value, spec: str = ".3g") -> str:
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
-        return "-"
-    return format(float(value), spec)
-
-
-def _stat(row: dict, name: str, which: str, spec: str = ".3g") -> str:
-    return _g(row.get(name, {}).get(which), spec)
-
-
-def _success(row: dict) -> str:
-    lo, hi = row["success_ci95"]
-    return f"{row['success']}/{row['rollouts']} = {100 * row['success_rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
-
-
-COLUMNS = ("| gains | success [95 % CI] | valid | ITAE median | ITAE p95 | settling median [s] | settling p95 [s] | "
-           "TV(u) median [N] | chattering power median [N²] | effort median [N² s] |")
-
-
-def _row(label: str, row: dict) -> str:
-    return (f"| {label} | {_success(row)} | {row['valid']}/{row['rollouts']} | {_stat(row, 'itae', 'median', '.4g')} | "
-            f"{_stat(row, 'itae', 'p95', '.4g')} | {_stat(row, 'settling_time_s', 'median')} | "
-            f"{_stat(row, 'settling_time_s', 'p95')} | {_stat(row, 'tv_u', 'median')} | "
-            f"{_stat(row, 'chattering_power', 'median')} | {_stat(row, 'effort', 'median')} |")
-
-
-def _preamble(payload: dict) -> list:
-    spec = ", ".join(f"{k} <= {v:g}" for k, v in payload["spec"].items()) or "none"
-    o, opt = payload["objective"], payload["optimizer"]
-    return [f"Held-out set: {payload['heldout_count']} draws of `{payload['set']}` (seed {payload['heldout_seed']}), "
-            f"{payload['final_time_s']:g} s each. Tuning (tabjax.tune): {opt['steps']} Adam steps and a random search of "
-            f"{opt['steps']} gain sets, each over the same {payload['train_count']} training draws (seed {payload['seed']}); "
-            "the tuned gains are the better of the two on the training loss. Objective: mean + "
-            f"{o['cvar_weight']:g} CVaR{o['cvar_level']:g} of "
-            f"{o['metric']} (+ {o['overshoot_weight']:g}/deg overshoot, {o['chattering_weight']:g}/N TV(u), "
-            f"{o['invalid_weight']:g} invalid), the same for every controller."
-            + (" **Quick mode: a small run of the same code, not a result.**" if payload["quick"] else ""),
-            "", f"Success: a valid rollout with {spec}. ITAE [deg s²], settling, TV(u), chattering power and "
-            "effort: medians and p95 over the valid rollouts.", ""]
-
-
-def controller_markdown(payload: dict, controller: str) -> str:
-    """``<controller>.md``: its default and tuned gains on the held-out set."""
-    r = payload["controllers"][controller]
-    lines = [f"# {controller} on `{payload['set']}` (held-out)", "", *_preamble(payload), COLUMNS,
-             "|---|---|---|---|---|---|---|---|---|---|",
-             _row("default", r["heldout"]["default"]), _row("tuned", r["heldout"]["tuned"]), ""]
-    failed = {label: row["failed"] for label, row in r["heldout"].items() if row["failed"]}
-    if failed:
-        lines += ["Invalid rollouts: " + "; ".join(f"{label}: " + ", ".join(f"{n} {k}" for k, n in f.items())
-                                                   for label, f in failed.items()) + ".", ""]
-    s = r["settings"]
-    how = " (tuning reused from an earlier run)" if r["reused"] else f"; tuned in {r['tuning_s']:.0f} s"
-    tl = r["training_loss"]
-    by = {"initial": "neither search improved on the defaults", "gradient": "the gradient run's gains",
-          "random_search": "the random search's gains"}.get(tl.get("tuned_by"), "")
-    lines += [f"Run at T = {s['control_period_s']:g} s ({s['loop']} loop, {s['n_steps']} samples, {s['dtype']}). "
-              f"Training loss: defaults {_g(tl.get('initial'), '.4g')}, gradient (Adam) {_g(tl.get('gradient'), '.4g')}, "
-              f"random search {_g(tl.get('random_search'), '.4g')}; tuned = {by}{how}.",
-              "", "| leaf | default | tuned |", "|---|---|---|"]
-    for leaf in r["leaves"]:
-        lines.append(f"| `{leaf}` | {_g(r['gains']['default'][leaf], '.4g')} | {_g(r['gains']['tuned'][leaf], '.4g')} |")
-    return "\n".join(lines) + "\n"
-
-
-def groups_markdown(payload: dict, order: list) -> list:
-    """Where each law wins: the tuned success rate in each group of every ``groups`` coordinate
-    (the best in bold)."""
-    lines = []
-    first = payload["controllers"][order[0]]["heldout"]["tuned"].get("groups", {})
-    for g, values in first.items():
-        lines += ["", f"Tuned success by `{g}` (successes / draws; the best in bold):", "",
-                  f"| {g} | " + " | ".join(order) + " |", "|---|" + "---|" * len(order)]
-        for v in values:
-            counts = [payload["controllers"][c]["heldout"]["tuned"]["groups"][g][v] for c in order]
-            rates = [k / n if n else 0.0 for k, n in counts]
-            best = max(rates)
-            cells = [(f"**{k}/{n}**" if r == best and best > 0 else f"{k}/{n}") for (k, n), r in zip(counts, rates)]
-            lines.append(f"| {v} | " + " | ".join(cells) + " |")
-    return lines
-
-
-def summary_markdown(payload: dict) -> str:
-    """``summary.md``: every controller's tuned gains on the held-out set, best success first."""
-    order = sorted(payload["controllers"], key=lambda c: (-payload["controllers"][c]["heldout"]["tuned"]["success"],
-                                                         payload["controllers"][c]["heldout"]["tuned"].get("itae", {}).get("median") or math.inf))
-    lines = ["# Equal comparison on `" + payload["set"] + "`", "", *_preamble(payload),
-             COLUMNS.replace("| gains |", "| controller (tuned) |"), "|---|---|---|---|---|---|---|---|---|---|"]
-    lines += [_row(c, payload["controllers"][c]["heldout"]["tuned"]) for c in order]
-    lines += ["", "At their default gains:", "", COLUMNS.replace("| gains |", "| controller (default) |"),
-              "|---|---|---|---|---|---|---|---|---|---|"]
-    lines += [_row(c, payload["controllers"][c]["heldout"]["default"]) for c in order]
-    lines += groups_markdown(payload, order)
-    lines += ["", "Each controller's gains and invalid rollouts: `<controller>.md`; every held-out rollout: "
-              "`heldout.csv`; each tuning run: `tuning/<controller>/`.", ""]
-    return "\n".join(lines)
 
 
 def main(argv=None):

@@ -114,6 +114,10 @@ def member_terms(problem: TuningProblem, m: dict, diagnostics: dict):
     peak_rate = diagnostics["max_abs_rate_deg_s"]
     o = problem.objective
     limit = float(np.asarray(problem.params.limits.max_rate_rad_s)) * 180.0 / math.pi
+    if o.get("kind") == "success":
+        from tabjax.studies import tune_objective
+
+        return tune_objective.spec_terms(problem.spec, o["temperature"], m) + o["invalid_weight"] * (peak_rate / limit) ** 4
     terms = m[o["metric"]]
     if o["overshoot_weight"]:
         terms = terms + o["overshoot_weight"] * m["overshoot_deg"]
@@ -340,57 +344,64 @@ def refine(problem: TuningProblem, out_dir: Path, resume: bool = False, progress
     return theta, history, timing
 
 
-def random_search(problem: TuningProblem, budget_sets: int, progress: bool = True, bar: bool = False):
+def random_search(problem: TuningProblem, budget_sets: int, progress: bool = True, bar: bool = False, rows=None):
     """The best of ``budget_sets`` random gain sets (log-uniform factors of the initial gains in
     random_search.log_range), each evaluated on the whole training set: the same number of
     training-set rollouts as the gradient run. Returns (theta, best training loss, curve).
-    ``bar``: a progress bar over the candidates instead of five lines."""
-    import jax
+    ``bar``: a progress bar over the candidates instead of five lines. ``rows``: the
+    tabjax.studies.tune_rows.Rows to run on (as many gain sets per call as it holds)."""
+    from tabjax.studies import tune_rows
 
     rng = np.random.default_rng([problem.seed, 77])
     lo, hi = problem.random_log_range
     base = initial_theta(problem)
-    loss = jax.jit(lambda th: make_loss(problem)(th)[0])
+    rows = rows or tune_rows.Rows(problem, set_size(problem.train))
+    candidates = []
+    for _ in range(budget_sets):
+        theta = {}
+        for leaf, v in base.items():
+            if problem.transforms[leaf] == "log":
+                theta[leaf] = v + rng.uniform(math.log(lo), math.log(hi), np.shape(v))
+            else:  # centres: shifted by up to +-20 % of their spread
+                spread = float(np.ptp(v)) or 1.0
+                theta[leaf] = v + rng.uniform(-0.2, 0.2, np.shape(v)) * spread
+        candidates.append(theta)
+    per_call = max(1, rows.size // set_size(problem.train))
     best, best_theta, curve = math.inf, base, []
     shown = report_progress.Progress(budget_sets, unit="candidate", desc=f"{problem.name}: random search", enabled=bar)
     with shown:
-        for i in range(budget_sets):
-            theta = {}
-            for leaf, v in base.items():
-                if problem.transforms[leaf] == "log":
-                    theta[leaf] = v + rng.uniform(math.log(lo), math.log(hi), np.shape(v))
-                else:  # centres: shifted by up to +-20 % of their spread
-                    spread = float(np.ptp(v)) or 1.0
-                    theta[leaf] = v + rng.uniform(-0.2, 0.2, np.shape(v)) * spread
-            shown.begin(1.0, "candidate", "this candidate")
-            value = float(loss(theta))
-            if value < best:
-                best, best_theta = value, theta
-            curve.append(best)
+        for start in range(0, budget_sets, per_call):
+            part = candidates[start:start + per_call]
+            shown.begin(float(len(part)), "candidate", "these candidates")
+            losses, failed, _ = rows.losses([tune_rows.z_of(problem, physical_numpy(problem, th)) for th in part],
+                                            problem.train)
+            for theta, value, bad in zip(part, losses, failed):
+                value = math.inf if bad else float(value)
+                if value < best:
+                    best, best_theta = value, theta
+                curve.append(best)
             if shown.on:
                 shown.set_postfix_str(f"best loss {best:.5g}")
-                shown.end(1)
-            elif progress and (i + 1) % max(1, budget_sets // 5) == 0:
-                print(f"random search {i + 1}/{budget_sets}: best loss {best:.5g}", file=sys.stderr, flush=True)
+                shown.end(len(part))
+            elif progress:
+                print(f"random search {len(curve)}/{budget_sets}: best loss {best:.5g}", file=sys.stderr, flush=True)
     return best_theta, best, curve
 
 
-def evaluate(problem: TuningProblem, theta: dict) -> dict:
-    """Held-out statistics of a gain set: per metric mean with a 95 % interval, p95, CVaR95;
-    success rate with its Wilson interval; and the objective on the held-out set."""
-    import jax
+def evaluate(problem: TuningProblem, theta: dict, rows=None, assignments=None) -> dict:
+    """Statistics of a gain set on a set (default the held-out one): per metric mean with a 95 %
+    interval, p95, CVaR95; the valid rate (and with a [spec], the meets-spec rate) with its Wilson
+    interval; and the objective. ``rows``: the tabjax.studies.tune_rows.Rows to run on."""
+    from tabjax.studies import tune_rows
 
-    @jax.jit
-    def run(th):
-        m, status, terms = per_member(problem, physical(problem, th), problem.heldout)
-        value, _ = robust_loss(problem, terms, status)
-        return m, status, value
-
-    m, status, value = run(theta)
-    status = np.asarray(status)
+    assignments = problem.heldout if assignments is None else assignments
+    rows = rows or tune_rows.Rows(problem, set_size(assignments))
+    m, status, terms = rows.candidates(tune_rows.z_of(problem, physical_numpy(problem, theta))[None], assignments)[0]
+    value, _ = robust_loss(problem, terms, status)
     ok = status == 0
     out = {"objective": float(value), "count": int(status.size), "ok": int(ok.sum()),
-           "success_rate_ci95": list(stats.wilson_interval(int(ok.sum()), int(status.size))), "metrics": {}}
+           "success_rate_ci95": list(stats.wilson_interval(int(ok.sum()), int(status.size))),
+           **tune_rows.success_record(problem, m, status), "metrics": {}}
     for name in (problem.objective["metric"], "iae", "settling_time_s", "overshoot_deg", "final_error_deg", "tv_u"):
         if name not in m:
             continue
@@ -399,6 +410,12 @@ def evaluate(problem: TuningProblem, theta: dict) -> dict:
         half = 1.96 * d["std"] / math.sqrt(v.size) if v.size > 1 else 0.0
         out["metrics"][name] = {**d, "ci95": [d["mean"] - half, d["mean"] + half] if d["mean"] is not None else None}
     return out
+
+
+def physical_numpy(problem: TuningProblem, theta: dict) -> dict:
+    """:func:`physical` in NumPy (no JAX array for values that only go back to NumPy)."""
+    return {leaf: (np.exp(np.asarray(v, float)) if problem.transforms[leaf] == "log" else np.asarray(v, float))
+            for leaf, v in theta.items()}
 
 
 def response(problem: TuningProblem, theta: dict, record_points: int = 1500):
@@ -421,8 +438,7 @@ def report_markdown(problem, gains_table, evaluations, timing, budget_sets, wall
     label = METHOD_LABELS[used]
     lines = [f"# Gain refinement: {problem.name}", "", problem.definition.get("description", ""), "",
              f"Controller `{problem.controller}`; tuned: {', '.join(f'`{x}`' for x in problem.leaves)}; objective "
-             f"mean + {problem.objective['cvar_weight']:g} CVaR{problem.objective['cvar_level']:g} of {metric}"
-             f" (+ penalties, see tabjax/tune.py). Training set {len(next(iter(problem.train_coords.values())))} "
+             f"{objective_words(problem)}. Training set {len(next(iter(problem.train_coords.values())))} "
              f"rollouts (seed {problem.seed}); held-out set {evaluations['initial']['count']} rollouts (another seed). "
              f"Random search: {budget_sets} gain sets on the training set (the refinement's rollout budget).",
              "", "## Method", "", f"{label}: {result['reason']}."]
@@ -438,11 +454,23 @@ def report_markdown(problem, gains_table, evaluations, timing, budget_sets, wall
                      f"their gradient norms {d['grad_norm_min']:.3g} / {d['grad_norm_median']:.3g} / "
                      f"{d['grad_norm_max']:.3g} (min / median / max), largest tangent growth rate "
                      f"{d['exponent_max']:.4g} 1/s (history.csv has them per step).")
+    selection = result.get("selection")
+    if selection:
+        val = selection["validation"]
+        lines += ["", "## Selection (never worse than the defaults)", "",
+                  f"Validation set: {set_size(problem.validation)} draws of their own (another seed). "
+                  f"Kept: **{'the refined gains' if selection['keep'] == 'tuned' else 'the defaults'}**: "
+                  f"{selection['reason']}.", ""]
+        if problem.spec:
+            lines += ["| gains | train meets spec | validation meets spec | held-out meets spec |", "|---|---|---|---|"]
+            for label, key, vkey in (("defaults", "initial", "default"), ("refined", "refined", "tuned")):
+                tr, v, h = result.get("train_success", {}).get(key), val.get(vkey), evaluations[key]
+                lines.append(f"| {label} | {_rate(tr)} | {_rate(v)} | {_rate(h)} |")
     lines += [
              "", f"Training set over {', '.join(f'`{c}`' for c in problem.train_coords) or 'no axis'}; held-out set over "
              f"{', '.join(f'`{c}`' for c in problem.heldout_coords) or 'no axis'}.",
              "", "## Held-out results (mean [95 % CI], p95, CVaR95 over the ok rollouts)", "",
-             f"| gains | objective | success | {metric} mean [95 % CI] | {metric} p95 | {metric} CVaR95 | settling [s] | overshoot [deg] |",
+             f"| gains | objective | valid | {metric} mean [95 % CI] | {metric} p95 | {metric} CVaR95 | settling [s] | overshoot [deg] |",
              "|---|---|---|---|---|---|---|---|"]
     for label, key in (("paper (initial)", "initial"), (f"refined ({SHORT_LABELS[used]})", "refined"), ("random search", "random")):
         e = evaluations[key]
@@ -453,14 +481,17 @@ def report_markdown(problem, gains_table, evaluations, timing, budget_sets, wall
         ci = f" [{mm['ci95'][0]:.4g}, {mm['ci95'][1]:.4g}]" if mm.get("ci95") else ""  # none: no ok rollout
         lines.append(f"| {label} | {e['objective']:.4g} | {e['ok']}/{e['count']} | {fmt(mm, 'mean')}{ci} | "
                      f"{fmt(mm, 'p95')} | {fmt(mm, 'cvar95')} | {fmt(st, 'mean')} | {fmt(os_, 'mean')} |")
-    lines += ["", "## Gains", "", "| leaf | initial | refined | random search |", "|---|---|---|---|"]
+    lines += ["", "## Gains", "", "| leaf | initial | refined | random search | tuned (kept) |", "|---|---|---|---|---|"]
     for leaf in problem.leaves:
         fmt = lambda v: ", ".join(f"{x:.4g}" for x in np.atleast_1d(v))
         lines.append(f"| `{leaf}` | {fmt(gains_table['initial'][leaf])} | {fmt(gains_table['refined'][leaf])} | "
-                     f"{fmt(gains_table['random_search'][leaf])} |")
+                     f"{fmt(gains_table['random_search'][leaf])} | {fmt(gains_table.get('tuned', gains_table['refined'])[leaf])} |")
     step_s = timing["step_s"]
     o, mean_s = problem.optimizer, np.mean(step_s) if step_s else float("nan")
-    if used == "adam":
+    if used == "grid":
+        cost = [f"- {budget_sets} gain sets x {set_size(problem.train)} training draws, in batches of "
+                f"{result['rows'].size} rollouts, {mean_s:.2f} s, compile {timing['compile_s']:.1f} s, wall {wall_s:.0f} s;"]
+    elif used == "adam":
         cost = [f"- {o['steps']} Adam steps, {mean_s:.2f} s per step (value and gradient over the training set), "
                 f"compile {timing['compile_s']:.1f} s, wall {wall_s:.0f} s;",
                 f"- peak memory of the compiled gradient program: {timing['peak_memory_mb']:.3g} MB "
@@ -474,6 +505,26 @@ def report_markdown(problem, gains_table, evaluations, timing, budget_sets, wall
               f"- horizon {float(problem.params.timing.final_time_s):g} s at T = {float(problem.params.timing.control_period_s):g} s, "
               f"dtype {problem.cfg.dtype}."]
     return "\n".join(lines) + "\n"
+
+
+def objective_words(problem: TuningProblem) -> str:
+    """The objective in a few words."""
+    o = problem.objective
+    cvar = f" + {o['cvar_weight']:g} CVaR{o['cvar_level']:g}" if o["cvar_weight"] else ""
+    if o["kind"] == "success":
+        bounds = ", ".join(f"{k} <= {v:g}" for k, v in problem.spec.items())
+        return (f"mean{cvar} of the success surrogate of the spec ({bounds}; softplus margins relative to each "
+                f"bound, temperature {o['temperature']:g}, tabjax/studies/tune_objective.py)")
+    return f"mean{cvar} of {o['metric']} (+ penalties, see tabjax/studies/tune.py)"
+
+
+def _rate(record) -> str:
+    """``k/n = p % [lo, hi]`` of a success record's meets-spec count (Wilson 95 %), or "-"."""
+    if not record or "meets_spec" not in record:
+        return "-"
+    k, n = record["meets_spec"], record["count"]
+    lo, hi = record["meets_spec_ci95"]
+    return f"{k}/{n} = {100 * k / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
 
 
 def _gradient_words(problem: TuningProblem) -> str:
@@ -506,8 +557,11 @@ def optimise(problem: TuningProblem, out_dir: Path, resume: bool = False, progre
     member failed. The final gains are never worse on the training loss than the initial ones."""
     from tabjax.studies import tune_diagnostics, tune_evolve
 
+    from tabjax.studies import tune_rows
+
     o = problem.optimizer
     method, reason, probe, programs = o["method"], "named by optimizer.method", None, None
+    rows = tune_rows.Rows(problem, o["population"] * set_size(problem.train))
     if method == "auto":
         theta0 = {k: np.asarray(v) for k, v in initial_theta(problem).items()}
         programs = gradient_programs(problem, theta0, bar)
@@ -525,16 +579,28 @@ def optimise(problem: TuningProblem, out_dir: Path, resume: bool = False, progre
         outcome = {"initial_loss": initial, "final_loss": initial if kept else final, "all_failed": False,
                    "kept_initial": kept}
         budget = o["steps"]
+    elif method == "grid":
+        t0 = time.perf_counter()
+        z, history, outcome = tune_evolve.grid(problem, rows, progress, bar)
+        theta, budget = tune_rows.theta_of(problem, z), outcome["gain_sets"]
+        timing = {"compile_s": rows.compile_s, "step_s": [time.perf_counter() - t0],
+                  "peak_memory_mb": rows.peak_memory_mb}
     else:
         chosen = dataclasses.replace(problem, optimizer={**o, "method": method})
-        theta, history, timing, outcome = tune_evolve.evolve(chosen, out_dir, resume, progress, bar)
-        budget = o["population"] * o["generations"]
+        start_z, grid_history, grid_outcome = None, [], None
+        if o["start"] == "grid":
+            start_z, grid_history, grid_outcome = tune_evolve.grid(problem, rows, progress, bar)
+        theta, history, timing, outcome = tune_evolve.evolve(chosen, out_dir, resume, progress, bar, start_z, rows)
+        budget = o["population"] * o["generations"] + (len(grid_history) if grid_outcome else 0)
+        if grid_outcome:
+            outcome["grid"] = grid_outcome
+            history = [{**r, "stage": "grid"} for r in grid_history] + [{**r, "stage": method} for r in history]
     return {"method": method, "reason": reason, "probe": probe, "theta": theta, "history": history,
-            "timing": timing, "outcome": outcome, "budget_sets": budget}
+            "timing": timing, "outcome": outcome, "budget_sets": budget, "rows": rows}
 
 
-METHOD_LABELS = {"adam": "Adam (gradient)", "cmaes": "CMA-ES", "es": "OpenAI-ES"}
-SHORT_LABELS = {"adam": "gradient", "cmaes": "CMA-ES", "es": "OpenAI-ES"}
+METHOD_LABELS = {"adam": "Adam (gradient)", "cmaes": "CMA-ES", "es": "OpenAI-ES", "grid": "log grid"}
+SHORT_LABELS = {"adam": "gradient", "cmaes": "CMA-ES", "es": "OpenAI-ES", "grid": "grid"}
 
 
 def method_record(problem: TuningProblem, result: dict) -> dict:
@@ -544,9 +610,11 @@ def method_record(problem: TuningProblem, result: dict) -> dict:
               "diagnostics_at_initial": result["probe"], "seed": o["seed"], **result["outcome"]}
     if result["method"] == "adam":
         record.update(steps=o["steps"], learning_rate=o["learning_rate"], gradient=o["gradient"])
+    elif result["method"] == "grid":
+        record.update(grid=problem.grid, rollouts=result["budget_sets"] * set_size(problem.train))
     else:
         record.update(population=o["population"], generations=o["generations"], step_size=o["step_size"],
-                      rollouts_per_generation=o["population"] * set_size(problem.train))
+                      rollouts_per_generation=o["population"] * set_size(problem.train), start=o["start"])
     return record
 
 
@@ -561,22 +629,38 @@ def run(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: b
     on = progress and report_progress.enabled(bar)
     result = optimise(problem, out_dir, resume, progress, on)
     theta, history, timing, budget_sets = result["theta"], result["history"], result["timing"], result["budget_sets"]
-    rs_theta, rs_loss, rs_curve = random_search(problem, budget_sets, progress, on)
-    init = initial_theta(problem)
+    from tabjax.studies import tune_rows, tune_select
+
+    rs_theta, rs_loss, rs_curve = random_search(problem, budget_sets, progress, on, result["rows"])
+    init, rows = initial_theta(problem), result["rows"]
+    outcome = result["outcome"]
+    z_refined = tune_rows.z_of(problem, physical_numpy(problem, theta))
+    trained_better = not outcome.get("all_failed") and not outcome.get("kept_initial")
+    selection = tune_select.decide(problem, rows, z_refined, trained_better)
+    tuned_theta = theta if selection["keep"] == "tuned" else init
+    if progress:
+        print(f"{problem.name}: {selection['reason']}", file=sys.stderr, flush=True)
     evaluations, count = {}, set_size(problem.heldout)
     with report_progress.Progress(3 * count, desc=f"{problem.name}: held-out", enabled=on) as shown:
         for key, th in (("initial", init), ("refined", theta), ("random", rs_theta)):
             shown.begin(count, "held-out", f"{key} gains")
-            evaluations[key] = evaluate(problem, th)
+            evaluations[key] = evaluate(problem, th, rows)
             shown.end(count)
+    evaluations["tuned"] = evaluations["refined" if selection["keep"] == "tuned" else "initial"]
+    train_success = {key: tune_rows.success_record(problem, *rows.candidates(
+        tune_rows.z_of(problem, physical_numpy(problem, th))[None], problem.train)[0][:2])
+        for key, th in (("initial", init), ("refined", theta))}
     as_list = lambda th: {k: np.asarray(v).tolist() for k, v in physical(problem, th).items()}
-    gains_table = {"initial": as_list(init), "refined": as_list(theta), "random_search": as_list(rs_theta)}
+    gains_table = {"initial": as_list(init), "refined": as_list(theta), "random_search": as_list(rs_theta),
+                   "tuned": as_list(tuned_theta)}
+    result = {**result, "selection": selection, "train_success": train_success}
     wall = time.perf_counter() - start
     with files.staged_output(out_dir) as stage:
         files.write_json(stage / "gains.json", {**gains_table, "controller": problem.controller,
                                               "components": components.provenance(),
                                               "digest": problem.digest, "seed": problem.seed,
                                               "method": method_record(problem, result),
+                                              "selection": selection, "train_success": train_success,
                                               "training_loss": {"initial": result["outcome"]["initial_loss"],
                                                                 "refined": result["outcome"]["final_loss"],
                                                                 "random_search": rs_loss},
@@ -589,7 +673,8 @@ def run(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: b
                               {"initial": response(problem, init), "refined": response(problem, theta)})
     (out_dir / STATE_FILE).unlink(missing_ok=True)
     return {"gains": gains_table, "heldout": evaluations, "history": history, "timing": timing, "wall_s": wall,
-            "method": result["method"], "reason": result["reason"], "outcome": result["outcome"]}
+            "method": result["method"], "reason": result["reason"], "outcome": result["outcome"],
+            "selection": selection}
 
 
 def main(argv=None):
@@ -627,8 +712,9 @@ def main(argv=None):
                         else "none ok")
     if result["outcome"].get("all_failed"):
         print(f"{problem.name}: every member failed on the training set; the initial gains are kept", file=sys.stderr)
+    kept = "the refined gains" if result["selection"]["keep"] == "tuned" else "the defaults"
     print(f"held-out {metric} ({METHOD_LABELS[result['method']]}): initial {mean('initial')}, refined "
-          f"{mean('refined')}, random search {mean('random')}; "
+          f"{mean('refined')}, random search {mean('random')}; kept {kept}; "
           f"wrote {out_dir}/gains.json, history.csv, report.md and figures in {result['wall_s']:.0f} s")
 
 

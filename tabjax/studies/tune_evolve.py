@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -22,10 +23,10 @@ import numpy as np
 from tabjax import cli
 from tabjax.report import files
 from tabjax.report import progress as report_progress
-from tabjax.sim import batch
-from tabjax.sim.loop import rollout
+from tabjax.studies import tune_rows
 
-NAMES = {"cmaes": "CMA-ES", "es": "OpenAI-ES"}
+NAMES = {"cmaes": "CMA-ES", "es": "OpenAI-ES", "grid": "grid"}
+coordinates = tune_rows.coordinates
 
 
 def _evosax():
@@ -37,62 +38,13 @@ def _evosax():
     return algorithms
 
 
-def coordinates(problem):
-    """(theta_0 flat, scale flat, unflatten: flat -> {leaf: array}) of the search coordinates."""
-    from tabjax.studies import tune
-
-    theta0 = tune.initial_theta(problem)
-    shapes, flat, scale = {}, [], []
-    for leaf in problem.leaves:
-        v = np.asarray(theta0[leaf], float)
-        shapes[leaf] = v.shape
-        flat.append(np.ravel(v))
-        spread = float(np.ptp(v)) if v.size > 1 else 0.0
-        scale.append(np.full(v.size, 1.0 if problem.transforms[leaf] == "log" else (spread or 1.0)))
-    flat, scale = np.concatenate(flat), np.concatenate(scale)
-
-    def unflatten(x):
-        out, i = {}, 0
-        for leaf in problem.leaves:
-            n = int(np.prod(shapes[leaf], dtype=int))
-            out[leaf] = x[..., i:i + n].reshape(x.shape[:-1] + shapes[leaf])
-            i += n
-        return out
-
-    return flat, scale, unflatten
-
-
 def population_program(problem, population: int):
-    """jit(z (population x scalars) -> (loss, failed, ok draws) per member): the members' gains
-    and the training draws as one batch of population x draws rollouts."""
-    import jax
-    import jax.numpy as jnp
-
+    """z (population x scalars) -> (loss, failed, ok draws) per member: the members' gains and
+    the training draws as one batch of population x draws rollouts (tabjax.studies.tune_rows)."""
     from tabjax.studies import tune
 
-    theta0, scale, unflatten = coordinates(problem)
-    paths = tuple(leaf for leaf, _ in problem.train)
-    draws = tune.set_size(problem.train)
-    cfg = problem.cfg
-
-    def row(base, r):
-        theta, values = r
-        p = tune._with_gains(problem, batch.set_leaves(base, paths, values), tune.physical(problem, theta))
-        return batch.with_diagnostics(rollout(cfg, p))
-
-    def run(z):
-        theta = unflatten(jnp.asarray(theta0) + jnp.asarray(scale) * z)
-        rows = ({k: jnp.repeat(v, draws, axis=0) for k, v in theta.items()},
-                tuple(jax.tree_util.tree_map(lambda a: jnp.tile(a, (population,) + (1,) * (jnp.ndim(a) - 1)), v)
-                      for _, v in problem.train))
-        m, status, diagnostics = batch.batch(row)(problem.params, rows)
-        terms = tune.member_terms(problem, m, diagnostics).reshape(population, draws)
-        status = status.reshape(population, draws)
-        loss = jax.vmap(lambda t, s: tune.robust_loss(problem, t, s)[0])(terms, status)
-        ok = jnp.sum(status == 0, axis=1)
-        return loss, (ok == 0) | ~jnp.isfinite(loss), ok
-
-    return jax.jit(run)
+    rows = tune_rows.Rows(problem, population * tune.set_size(problem.train))
+    return lambda z: rows.losses(z, problem.train)
 
 
 def _ranked(loss, failed):
@@ -141,10 +93,59 @@ def _load(path: Path, problem, template):
     return int(data["step"]), state, best, json.loads(str(data["history"]))
 
 
-def evolve(problem, out_dir: Path, resume: bool = False, progress: bool = True, bar: bool = False):
+def grid_points(problem) -> np.ndarray:
+    """The grid baseline's gain sets as search coordinates: the defaults (z = 0) first, then
+    ``points`` x ``points`` log-spaced factors 10^[-decades, decades] of the grid's leaves (every
+    other tuned leaf at its default)."""
+    theta0, _, unflatten = coordinates(problem)
+    g = problem.grid
+    offsets = np.linspace(-1.0, 1.0, g["points"]) * g["decades"] * np.log(10.0)
+    columns = [unflatten(np.arange(theta0.size, dtype=float))[leaf].astype(int).ravel() for leaf in g["leaves"]]
+    mesh = np.meshgrid(*([offsets] * len(columns)), indexing="ij")
+    zs = np.zeros((mesh[0].size, theta0.size))
+    for cols, values in zip(columns, mesh):
+        zs[:, cols] = values.ravel()[:, None]
+    return np.vstack([np.zeros(theta0.size), zs])
+
+
+def grid(problem, rows, progress: bool = True, bar: bool = False):
+    """The grid baseline on the training set. Returns (z of the best, history, outcome)."""
+    from tabjax.studies import tune
+
+    zs = grid_points(problem)
+    chunk = max(1, rows.size // tune.set_size(problem.train))
+    loss, failed = np.empty(len(zs)), np.empty(len(zs), bool)
+    shown = report_progress.Progress(len(zs), unit="gain set", desc=f"{problem.name}: grid", enabled=bar)
+    history = []
+    with shown:
+        for start in range(0, len(zs), chunk):
+            part = slice(start, min(start + chunk, len(zs)))
+            shown.begin(float(part.stop - part.start), "gain set", "these gain sets")
+            loss[part], failed[part], _ = rows.losses(zs[part], problem.train)
+            shown.end(part.stop - part.start)
+            if progress and not shown.on:
+                print(f"{problem.name} grid: {part.stop}/{len(zs)} gain sets", file=sys.stderr, flush=True)
+    for k, z in enumerate(zs):
+        row = tune._row(problem, k, float(loss[k]), math.nan, tune_rows.theta_of(problem, z))
+        del row["grad_norm"]
+        row["failed"] = bool(failed[k])
+        history.append(row)
+    usable = np.flatnonzero(~failed)
+    best = int(usable[np.argmin(loss[usable])]) if usable.size else 0
+    outcome = {"initial_loss": float(loss[0]) if not failed[0] else None,
+               "final_loss": float(loss[best]) if usable.size else None, "all_failed": not usable.size,
+               "kept_initial": best == 0, "best_index": best, "gain_sets": len(zs), "z": zs[best].tolist()}
+    return zs[best], history, outcome
+
+
+def evolve(problem, out_dir: Path, resume: bool = False, progress: bool = True, bar: bool = False, start_z=None,
+           rows=None):
     """The problem's derivative-free method over ``generations``; checkpoints after every
-    generation (``--resume`` continues to the same result). Returns (theta, history, timing,
-    outcome): outcome holds the initial and best training losses and whether every member failed."""
+    generation (``--resume`` continues to the same result). ``start_z``: the search's initial
+    mean (the grid's best with ``optimizer.start = "grid"``; default the definition's gains),
+    a member of the first generation beside the defaults. ``rows``: the tune_rows.Rows to run on.
+    Returns (theta, history, timing, outcome): outcome holds the initial and best training
+    losses and whether every member failed."""
     import jax
     import jax.numpy as jnp
 
@@ -152,22 +153,21 @@ def evolve(problem, out_dir: Path, resume: bool = False, progress: bool = True, 
 
     o = problem.optimizer
     theta0, scale, unflatten = coordinates(problem)
+    start_z = np.zeros(theta0.size) if start_z is None else np.asarray(start_z, float)
     algo, params = algorithm(problem, theta0.size)
     key = jax.random.PRNGKey(o["seed"])
-    state = algo.init(key, jnp.zeros(theta0.size), params)
+    state = algo.init(key, jnp.asarray(start_z), params)
     best = {"z": np.zeros(theta0.size), "loss": None, "failed": True, "generation": 0, "initial_loss": None,
             "initial_failed": True}
     history, start = [], 0
     state_path = out_dir / tune.STATE_FILE
     if resume and state_path.exists():
         start, state, best, history = _load(state_path, problem, state)
+    rows = rows or tune_rows.Rows(problem, o["population"] * tune.set_size(problem.train))
     t0 = time.perf_counter()
     with report_progress.Progress(1, unit="program", desc=f"{problem.name}: compiling", enabled=bar, leave=False):
-        compiled = population_program(problem, o["population"]).lower(jnp.zeros((o["population"], theta0.size))).compile()
-    memory = compiled.memory_analysis()
-    timing = {"compile_s": time.perf_counter() - t0, "step_s": [],
-              "peak_memory_mb": (memory.temp_size_in_bytes + memory.argument_size_in_bytes
-                                 + memory.output_size_in_bytes) / 1e6 if memory is not None else None}
+        rows.prepare(problem.train)
+    timing = {"compile_s": time.perf_counter() - t0, "step_s": [], "peak_memory_mb": rows.peak_memory_mb}
     generations, name = o["generations"], NAMES[o["method"]]
     shown = report_progress.Progress(generations, unit="generation", desc=f"{problem.name}: {name}", enabled=bar,
                                      initial=start)
@@ -178,10 +178,12 @@ def evolve(problem, out_dir: Path, resume: bool = False, progress: bool = True, 
             k_ask, k_tell = jax.random.split(jax.random.fold_in(key, g))
             z, state = algo.ask(k_ask, state, params)
             z = np.array(z, dtype=float)
-            if g == 0:  # the definition's gains are a member of the first generation
+            if g == 0:  # the definition's gains (and the start) are members of the first generation
                 z[0] = 0.0
+                if np.any(start_z) and len(z) > 1:
+                    z[1] = start_z
             z = np.where(np.isfinite(z), z, 0.0)
-            loss, failed, ok = (np.asarray(x) for x in compiled(z))
+            loss, failed, ok = rows.losses(z, problem.train)
             if g == 0:
                 best.update(initial_loss=float(loss[0]) if math.isfinite(loss[0]) else None,
                             initial_failed=bool(failed[0]), loss=float(loss[0]) if math.isfinite(loss[0]) else None,
