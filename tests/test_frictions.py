@@ -123,3 +123,76 @@ def test_only_the_active_familys_state_moves_in_the_mixture():
                     assert float(got) == 0.0, (family, name)
         lugre_rate = float(jax.tree_util.tree_leaves(rates[mixture.FAMILIES.index("lugre")])[0])
         assert np.isnan(lugre_rate) == (family == "lugre")   # the broken component is NaN only where active
+
+
+def _rollouts(friction, family_params, controller="afsmc", final_time_s=0.1, control_period_s=1e-4):
+    """(cfg, params) of the 20 deg step under ``friction`` alone and under the mixture with that
+    family active (its parameters ``family_params``, every other family's at ``others``)."""
+    import dataclasses
+
+    import tabjax
+
+    settings = dataclasses.replace(tabjax.PAPER_SETTINGS[controller], dtype="float64",
+                                   control_period_s=control_period_s, plant_step_s=control_period_s)
+    cfg, params = tabjax.build("tracking_step", controller, settings, final_time_s=final_time_s)
+    return dataclasses.replace(cfg, friction=friction), params._replace(friction=family_params)
+
+
+def _assert_same_metrics(got, want):
+    """Equal to the rounding of float64 on each metric's scale: its own value, and for forces
+    (the TDE error is rounding, 1e-15 N, where the estimate cancels the friction) 1 N."""
+    from tabjax.sim.metrics import METRIC_UNITS
+
+    assert set(got) == set(want)
+    for name in want:
+        a, b = float(got[name]), float(want[name])
+        if math.isnan(b):
+            assert math.isnan(a), name
+            continue
+        scale = max(abs(b), 1.0 if METRIC_UNITS.get(name) == "N" else 0.0)
+        assert abs(a - b) <= 1e-12 * scale, (name, a, b)
+
+
+# inactive families whose state leaves any range at once under an explicit step (sigma0 |v| h / g
+# >> 2: Euler multiplies the bristle deflection by ~ -1e4 every step once the arm moves), and a
+# LuGre whose force and rate are 0/0 = NaN at every step (g = 0, refused by validation: the
+# jitted rollout does not validate): neither may touch the active family's rollout
+STIFF = dict(lugre=mixture.MixtureParams().lugre._replace(sigma0_N_rad=1e9),
+             dahl=mixture.MixtureParams().dahl._replace(sigma0_N_rad=1e9))
+BROKEN = dict(lugre=mixture.MixtureParams().lugre._replace(coulomb_N=0.0, static_N=0.0))
+
+
+@pytest.mark.parametrize("others", [STIFF, BROKEN], ids=["stiff", "nan"])
+@pytest.mark.parametrize("family", ["sinusoid", "stribeck"])
+def test_an_inactive_family_cannot_fail_the_mixtures_rollout(family, others):
+    from tabjax.sim import loop, runtime
+
+    own_cfg, own_params = _rollouts(family, frictions.get(family).params_type())
+    mix_cfg, mix_params = _rollouts("mixture", mixture.MixtureParams(family=mixture.family_index(family),
+                                                                     **{family: own_params.friction}, **others))
+    if others is STIFF:
+        from tabjax.sim.validation import validate_params
+
+        validate_params(mix_params, mix_cfg)   # valid parameters: a Monte Carlo may draw them
+    with runtime.float64_scope("float64"):
+        own, mixed = loop.rollout(own_cfg, own_params), loop.rollout(mix_cfg, mix_params)
+    assert int(own.status) == int(mixed.status) == loop.STATUS_CODES["ok"]
+    _assert_same_metrics(mixed.metrics, own.metrics)
+
+
+@pytest.mark.parametrize("family", mixture.FAMILIES)
+def test_each_family_under_the_mixture_is_its_own_rollout(family):
+    # on a normal loop (the paper's 1e-5 s step): the mixture's rollout of the active family is
+    # the family's own program's, whatever the other families' parameters
+    from tabjax.sim import loop, runtime
+
+    component = frictions.get(family)
+    defaults = component.params_type()
+    own_cfg, own_params = _rollouts(family, defaults, control_period_s=1e-5)
+    mix_cfg, mix_params = _rollouts("mixture", mixture.MixtureParams(family=mixture.family_index(family),
+                                                                     **{family: defaults}),
+                                    control_period_s=1e-5)
+    with runtime.float64_scope("float64"):
+        own, mixed = loop.rollout(own_cfg, own_params), loop.rollout(mix_cfg, mix_params)
+    assert int(own.status) == int(mixed.status) == loop.STATUS_CODES["ok"]
+    _assert_same_metrics(mixed.metrics, own.metrics)
