@@ -73,7 +73,9 @@ def rate(p, state, t, alpha, alpha_dot):
 
 
 def force(p, state, t, alpha, alpha_dot):
-    """scale * the active component's F_f [N]."""
+    """scale * the active component's F_f [N], selected (select_by_index: a chain of
+    jnp.where), never multiplied by a 0/1 weight: an inactive component's force that is
+    infinite or NaN would make 0 * inf = NaN of the sum."""
     forces = [model.force(getattr(p, name), s, t, alpha, alpha_dot) for (name, model), s in zip(COMPONENTS.items(), state)]
     return p.scale * select_by_index(p.family, forces)
 
