@@ -54,13 +54,6 @@ def locate(name_or_path: str) -> tuple[str, Path]:
     return reading.locate(name_or_path, "compare", "comparison")
 
 
-def _merge(base: dict, over: dict) -> dict:
-    out = copy.deepcopy(base)
-    for key, value in over.items():
-        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
-    return out
-
-
 def resolve(name_or_path: str, *, quick: bool = False, overrides=(), seed=None) -> ComparisonStudy:
     """Parse and validate a comparison definition (one-line DefinitionError on bad input)."""
     name, path = locate(name_or_path)
@@ -78,20 +71,8 @@ def _resolve(name, source, d, quick) -> ComparisonStudy:
     if "set" not in d:
         raise DefinitionError(f"set: missing; name the sweep whose uncertainty set the comparison draws from "
                               f"(shipped: {', '.join(reading.shipped('sweep'))}) or a sweep's TOML path")
-    where = d["set"]
-    if isinstance(where, str) and where.endswith(".toml") and not Path(where).is_absolute():
-        where = str(Path(source).parent / where)  # a path is taken relative to this file
-    try:
-        set_name, set_path = reading.locate(where, "sweep")
-        set_source, set_d = reading.read(set_path, ())
-    except DefinitionError as exc:
-        raise DefinitionError(f"set: {exc}") from None
-    if "part" in set_d:
-        raise DefinitionError(f"set: {d['set']!r} has parts; a comparison draws from one set of axes")
-    axes = set_d.get("axis", [])
-    if not axes:
-        raise DefinitionError(f"set: {d['set']!r} has no axes to draw from")
-    base = _merge(set_d.get("base", {}), d.get("base", {}))
+    set_name, set_d, axes = tune_defs.uncertainty_set(d["set"], source, "a comparison")
+    base = tune_defs.merge(set_d.get("base", {}), d.get("base", {}))
     controllers = schema.controller_names(d)
     table = d.get("tune", {})
     if not isinstance(table, dict):

@@ -20,7 +20,7 @@ from tabjax.sim.channel import lines_for
 from tabjax.sim.loop import get_leaf, set_leaf
 from tabjax.sim.validation import validate_params
 
-TOP_KEYS = {"description": str, "controller": str, "seed": int, "base": dict, "train": dict, "heldout": dict,
+TOP_KEYS = {"description": str, "controller": str, "set": str, "seed": int, "base": dict, "train": dict, "heldout": dict,
             "objective": dict, "params": dict, "optimizer": dict, "random_search": dict, "quick": dict,
             "validation": dict, "spec": dict, "grid": dict}
 SET_KEYS = {"count": int, "seed": int, "axis": list}
@@ -118,6 +118,32 @@ def _draw(where, table, params, cfg, default_seed, quick_count):
     return axes.assignments(drawn, coords, params, cfg), coords, count
 
 
+def merge(base: dict, over: dict) -> dict:
+    """``base`` with ``over``'s keys, tables merged key by key."""
+    out = copy.deepcopy(base)
+    for key, value in over.items():
+        out[key] = merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+def uncertainty_set(where, source: str, what: str) -> tuple[str, dict, list]:
+    """(name, definition, axes) of the sweep named by ``set`` (a shipped name or a TOML path,
+    relative to ``source``'s folder): the uncertainty set a study draws its sets from."""
+    if isinstance(where, str) and where.endswith(".toml") and not Path(where).is_absolute():
+        where = str(Path(source).parent / where)  # a path is taken relative to this file
+    try:
+        set_name, set_path = reading.locate(where, "sweep")
+        _, set_d = reading.read(set_path, ())
+    except DefinitionError as exc:
+        raise DefinitionError(f"set: {exc}") from None
+    if "part" in set_d:
+        raise DefinitionError(f"set: {where!r} has parts; {what} draws from one set of axes")
+    axes = set_d.get("axis", [])
+    if not axes:
+        raise DefinitionError(f"set: {where!r} has no axes to draw from")
+    return set_name, set_d, axes
+
+
 def resolve(name_or_path: str, *, quick: bool = False, overrides=(), steps=None, lr=None, seed=None) -> TuningProblem:
     """Parse and validate a tuning definition (one-line DefinitionError on bad input)."""
     name, path = locate(name_or_path)
@@ -139,6 +165,11 @@ def resolve_table(name: str, source: str, d: dict, quick: bool = False) -> Tunin
 
 def _resolve(name, source, d, quick) -> TuningProblem:
     check_keys("top level", d, TOP_KEYS)
+    if "set" in d:  # the sweep's [base] under this file's, and its axes for every set without its own
+        _, set_d, set_axes = uncertainty_set(d["set"], source, "a tuning problem")
+        d = {**d, "base": merge(set_d.get("base", {}), d.get("base", {}))}
+        for key in ("train", "validation", "heldout"):
+            d[key] = {"axis": copy.deepcopy(set_axes), **d.get(key, {})}
     if "description" not in d:
         raise DefinitionError("description: missing (a one-line description)")
     controller = schema.controller_ref("controller", d.get("controller", "afsmc"))

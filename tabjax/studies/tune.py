@@ -397,6 +397,13 @@ def evaluate(problem: TuningProblem, theta: dict, rows=None, assignments=None) -
     assignments = problem.heldout if assignments is None else assignments
     rows = rows or tune_rows.Rows(problem, set_size(assignments))
     m, status, terms = rows.candidates(tune_rows.z_of(problem, physical_numpy(problem, theta))[None], assignments)[0]
+    return summarise(problem, m, status, terms)
+
+
+def summarise(problem: TuningProblem, m: dict, status: np.ndarray, terms: np.ndarray) -> dict:
+    """:func:`evaluate`'s statistics of one gain set's rollouts over a set."""
+    from tabjax.studies import tune_rows
+
     value, _ = robust_loss(problem, terms, status)
     ok = status == 0
     out = {"objective": float(value), "count": int(status.size), "ok": int(ok.sum()),
@@ -466,6 +473,11 @@ def report_markdown(problem, gains_table, evaluations, timing, budget_sets, wall
             for label, key, vkey in (("defaults", "initial", "default"), ("refined", "refined", "tuned")):
                 tr, v, h = result.get("train_success", {}).get(key), val.get(vkey), evaluations[key]
                 lines.append(f"| {label} | {_rate(tr)} | {_rate(v)} | {_rate(h)} |")
+            d = evaluations.get("tuned_minus_initial")
+            if d:
+                lines += ["", f"Held-out, tuned (kept) - defaults: {100 * d['difference']:+.1f} percentage points "
+                          f"[{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}] (paired bootstrap 95 %), "
+                          f"{d['gained']} draws gained and {d['lost']} lost, McNemar p = {d['p_value']:.2g}."]
     lines += [
              "", f"Training set over {', '.join(f'`{c}`' for c in problem.train_coords) or 'no axis'}; held-out set over "
              f"{', '.join(f'`{c}`' for c in problem.heldout_coords) or 'no axis'}.",
@@ -640,13 +652,21 @@ def run(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: b
     tuned_theta = theta if selection["keep"] == "tuned" else init
     if progress:
         print(f"{problem.name}: {selection['reason']}", file=sys.stderr, flush=True)
-    evaluations, count = {}, set_size(problem.heldout)
+    evaluations, count, good = {}, set_size(problem.heldout), {}
     with report_progress.Progress(3 * count, desc=f"{problem.name}: held-out", enabled=on) as shown:
         for key, th in (("initial", init), ("refined", theta), ("random", rs_theta)):
             shown.begin(count, "held-out", f"{key} gains")
-            evaluations[key] = evaluate(problem, th, rows)
+            m, status, terms = rows.candidates(tune_rows.z_of(problem, physical_numpy(problem, th))[None],
+                                               problem.heldout)[0]
+            evaluations[key] = summarise(problem, m, status, terms)
+            good[key] = stats.meets_spec(m, status, problem.spec) if problem.spec else None
             shown.end(count)
     evaluations["tuned"] = evaluations["refined" if selection["keep"] == "tuned" else "initial"]
+    if problem.spec:  # the paired difference of the meets-spec rate on the held-out draws
+        after = good["refined" if selection["keep"] == "tuned" else "initial"]
+        gained, lost = int(np.sum(after & ~good["initial"])), int(np.sum(good["initial"] & ~after))
+        evaluations["tuned_minus_initial"] = {**tune_select.paired_rate(good["initial"], after), "gained": gained,
+                                              "lost": lost, "p_value": stats.mcnemar_exact(gained, lost)}
     train_success = {key: tune_rows.success_record(problem, *rows.candidates(
         tune_rows.z_of(problem, physical_numpy(problem, th))[None], problem.train)[0][:2])
         for key, th in (("initial", init), ("refined", theta))}
