@@ -1,7 +1,9 @@
 """The equal comparison (`tabjax compare`): every controller tuned with the same objective and
-budget on the same training draws, then evaluated on the same held-out draws. The tables are
-recomputed here from the per-rollout file with NumPy (a separately written Wilson interval), the
-held-out rows of one controller are rerun with tabjax.simulate, and --resume reuses the tuning."""
+budget on the same training draws, beside the grid baseline, each kept only past the validation
+test, then evaluated on the same held-out draws. The tables and the paired differences are
+recomputed here from the per-rollout file with NumPy and SciPy (a separately written Wilson
+interval, SciPy's binomial test for McNemar's p), the held-out rows of one controller are rerun
+with tabjax.simulate, and --resume reuses the tuning."""
 import csv
 import json
 import math
@@ -49,16 +51,21 @@ control_period_s = 2e-5
 plant_step_s = 2e-5
 [train]
 count = 3
+[validation]
+count = 4
 [heldout]
 count = 6
 seed = 99
 [objective]
-metric = "itae"
-overshoot_weight = 1.0
-chattering_weight = 1e-3
+kind = "success"
 [optimizer]
-steps = 2
-learning_rate = 0.1
+method = "cmaes"
+start = "grid"
+population = 4
+generations = 2
+[grid]
+points = 3
+tdc = ["gains.kp", "gains.kd"]
 [spec]
 settling_time_s = 0.25
 overshoot_deg = 0.5
@@ -95,7 +102,7 @@ def test_tables_are_the_statistics_of_the_heldout_rollouts(compared):
     rows = list(csv.DictReader(open(compared / "out" / "heldout.csv")))
     assert {r["controller"] for r in rows} == {"tde_sta", "tdc"}
     for controller in ("tde_sta", "tdc"):
-        for label in ("default", "tuned"):
+        for label in ("default", "grid", "tuned"):
             mine = [r for r in rows if r["controller"] == controller and r["gains"] == label]
             assert len(mine) == 6
             table = payload["controllers"][controller]["heldout"][label]
@@ -117,7 +124,33 @@ def test_tables_are_the_statistics_of_the_heldout_rollouts(compared):
     assert coords
     keys = {(r["controller"], r["gains"]) for r in rows}
     draws = {key: tuple(tuple(r[c] for c in coords) for r in rows if (r["controller"], r["gains"]) == key) for key in keys}
-    assert len(set(draws.values())) == 1 and len(keys) == 4
+    assert len(set(draws.values())) == 1 and len(keys) == 6
+
+
+def test_the_paired_differences_and_the_keep_rule(compared):
+    """tuned - default (and the grid's) on the same held-out draws: the rate difference, the draws
+    gained and lost, and McNemar's p (SciPy's binomial test); gains that were not validated are
+    the defaults."""
+    import scipy.stats
+
+    payload = json.loads((compared / "out" / "compare.json").read_text())
+    rows = list(csv.DictReader(open(compared / "out" / "heldout.csv")))
+    for controller, r in payload["controllers"].items():
+        good = {label: np.array([int(x["success"]) for x in rows if x["controller"] == controller and x["gains"] == label])
+                for label in ("default", "grid", "tuned")}
+        for key, d in r["differences"].items():
+            b, a = key.split("-")
+            assert math.isclose(d["difference"], float(np.mean(good[b] - good[a])), abs_tol=1e-12)
+            gained, lost = int(np.sum((good[b] == 1) & (good[a] == 0))), int(np.sum((good[a] == 1) & (good[b] == 0)))
+            assert (d["gained"], d["lost"]) == (gained, lost)
+            p = 1.0 if gained + lost == 0 else scipy.stats.binomtest(gained, gained + lost, 0.5).pvalue
+            assert math.isclose(d["p_value"], p, rel_tol=1e-9)
+            assert d["ci95"][0] <= d["difference"] <= d["ci95"][1]
+        for label, selection in (("tuned", r["selection"]), ("grid", r["grid_selection"])):
+            if selection["keep"] == "defaults":
+                assert r["gains"][label] == r["gains"]["default"], (controller, label)
+            else:
+                assert selection["test"]["significant"] and selection["test"]["p_value"] < 0.05
 
 
 def test_same_budget_and_the_tuned_gains_rerun_to_the_same_numbers(compared):
@@ -125,9 +158,15 @@ def test_same_budget_and_the_tuned_gains_rerun_to_the_same_numbers(compared):
     from tabjax.definitions import compare
 
     payload = json.loads((compared / "out" / "compare.json").read_text())
+    budgets = [payload["controllers"][c]["budget"] for c in ("tde_sta", "tdc")]
+    assert budgets[0] == budgets[1] == {"search_gain_sets": 8, "grid_gain_sets": 10, "train_draws": 3,
+                                        "validation_draws": 4, "rows_per_call": 12}
     for controller in ("tde_sta", "tdc"):
-        history = list(csv.DictReader(open(compared / "out" / "tuning" / controller / "history.csv")))
-        assert len(history) == 3  # the initial point and 2 Adam steps, for each law
+        tuning = compared / "out" / "tuning" / controller
+        assert len(list(csv.DictReader(open(tuning / "history.csv")))) == 2   # the generations
+        assert len(list(csv.DictReader(open(tuning / "grid.csv")))) == 10     # the defaults and 3 x 3
+    assert payload["controllers"]["tdc"]["grid_leaves"] == ["gains.kp", "gains.kd"]
+    assert payload["controllers"]["tde_sta"]["grid_leaves"] == ["gains.k1", "gains.k2"]  # the first two
     study = compare.resolve(str(compared / "mine.toml"))
     problem = study.problems["tdc"]
     tuned = payload["controllers"]["tdc"]["gains"]["tuned"]
@@ -157,7 +196,7 @@ def test_resume_reuses_the_tuning_and_gives_the_same_tables(compared):
         assert after["controllers"][c]["heldout"] == before["controllers"][c]["heldout"]
     summary = (compared / "out" / "summary.md").read_text()
     assert "| tde_sta |" in summary and "| tdc |" in summary and (compared / "out" / "tdc.md").exists()
-    assert "Tuned success by `actuator.delay_steps`" in summary
+    assert "Tuned, meets spec by `actuator.delay_steps`" in summary and "| tuned - default |" in summary
 
 
 BAD = [
@@ -167,6 +206,10 @@ BAD = [
     (lambda t: t.replace("[spec]\n", "[spec]\nwobble = 1.0\n"), "spec"),
     (lambda t: t.replace('controllers = ["tde_sta", "tdc"]', 'controllers = ["tde_sta", "tdc", "nope.py:X"]'),
      "controllers[2]: controller 'nope.py:X': no such file"),
+    (lambda t: t.replace('tdc = ["gains.kp", "gains.kd"]\n[spec]', 'tdc = ["gains.kp", "gains.nope"]\n[spec]'),
+     "grid.tdc"),
+    (lambda t: t.replace("[validation]\ncount = 4", "[validation]\ncount = 0"), "validation.count"),
+    (lambda t: t.replace("[spec]\nsettling_time_s = 0.25\novershoot_deg = 0.5\n", ""), "objective.kind"),
 ]
 
 
