@@ -21,14 +21,14 @@ import dataclasses
 from pathlib import Path
 
 from tabjax.definitions import reading, schema, tune as tune_defs
-from tabjax.definitions.schema import check_keys, choice, number
+from tabjax.definitions.schema import check_keys, choice
 from tabjax.model import controllers as controllers_mod
 from tabjax.errors import DefinitionError
 
 TOP_KEYS = {"description": str, "controllers": list, "seed": int, "set": str, "base": dict, "train": dict,
             "heldout": dict, "objective": dict, "optimizer": dict, "spec": dict, "tune": dict, "quick": dict,
             "groups": list}
-SPEC_METRICS = ("settling_time_s", "overshoot_deg", "final_error_deg", "itae", "iae", "max_error_after_3s_deg")
+SPEC_METRICS = schema.SPEC_METRICS   # the metrics a [spec] may bound (a sweep's too)
 QUICK_DEFAULTS = dict(tune_defs.QUICK_DEFAULTS)
 
 
@@ -98,9 +98,7 @@ def _resolve(name, source, d, quick) -> ComparisonStudy:
         raise DefinitionError("tune: must be a table of controller = [tuned gains leaves]")
     for key in table:  # a table of a controller the comparison does not run is ignored
         choice("tune", key, list(controllers_mod.CONTROLLERS))
-    spec = d.get("spec", {})
-    check_keys("spec", spec, {k: (int, float) for k in SPEC_METRICS})
-    spec = {k: number(f"spec.{k}", v, 0) for k, v in spec.items()}
+    spec = schema.spec_table(d)
     train = d.get("train", {})
     heldout = d.get("heldout", {})
     check_keys("train", train, {"count": int, "seed": int})

@@ -141,6 +141,30 @@ def positive(where: str, value) -> float:
     return float(value)
 
 
+SPEC_METRICS = ("settling_time_s", "overshoot_deg", "final_error_deg", "itae", "iae", "max_error_after_3s_deg")
+
+
+def spec_table(d: dict) -> dict:
+    """The ``[spec]`` of a comparison or a sweep: metric -> upper bound, each metric one of
+    SPEC_METRICS and each bound a finite number > 0 (a DefinitionError line naming
+    ``spec.<key>`` otherwise). A rollout meets it when it is valid and within every bound
+    (:func:`tabjax.report.stats.meets_spec`)."""
+    table = d.get("spec", {})
+    if not isinstance(table, dict):
+        raise DefinitionError(f"spec: must be a table of metric = upper bound; metrics: {', '.join(SPEC_METRICS)}")
+    out = {}
+    for key, value in table.items():
+        if key not in SPEC_METRICS:
+            hint = difflib.get_close_matches(key, SPEC_METRICS, n=1)
+            extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+            raise DefinitionError(f"spec.{key}: unknown metric{extra}; allowed: {', '.join(SPEC_METRICS)}")
+        if not finite(value) or value <= 0:
+            raise DefinitionError(f"spec.{key}: must be a finite number > 0 (the metric's upper bound), "
+                                  f"got {shown(value)}")
+        out[key] = float(value)
+    return out
+
+
 def integer(where: str, value, lo: int = 1, hi: Optional[int] = None, what: str = "") -> int:
     """An integer >= lo (and <= hi: ``what`` says what the cap bounds)."""
     if not isinstance(value, int) or isinstance(value, bool) or value < lo:

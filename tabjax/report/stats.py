@@ -39,17 +39,67 @@ def describe(values: np.ndarray) -> dict:
             "p5": float(p5), "p50": float(p50), "p95": float(p95), "cvar95": cvar(v)}
 
 
-def summarize(status: np.ndarray, metrics: dict) -> dict:
-    """count, ok count, success rate with its Wilson interval, and per-metric statistics over the
-    ``ok`` rollouts (status == 'ok')."""
-    ok = np.asarray(status) == "ok"
-    n, k = int(ok.size), int(ok.sum())
-    lo, hi = wilson_interval(k, n)
-    return {
-        "count": n,
-        "ok": k,
-        "success_rate": k / n if n else None,
-        "success_rate_ci95": [lo, hi],
-        "failures": {s: int((np.asarray(status) == s).sum()) for s in sorted(set(np.asarray(status).tolist())) if s != "ok"},
-        "metrics": {name: describe(np.asarray(values, float)[ok]) for name, values in metrics.items()},
-    }
+def meets_spec(valid: np.ndarray, metrics: dict, spec: dict, applies: dict | None = None) -> np.ndarray:
+    """Per rollout: valid and within every bound of ``spec`` (metric -> upper bound). The one
+    meaning of meeting a specification, for a comparison's held-out tables and a sweep's report.
+    A NaN metric never meets its bound (a failed rollout's UNREACHED metrics are NaN, and a
+    failed rollout is not valid either); a bound on a metric ``metrics`` does not hold, or on the
+    rows where ``applies[metric]`` is False (a metric that does not apply there, e.g. overshoot
+    of a sine reference), does not bind."""
+    good = np.asarray(valid, bool).copy()
+    for name, bound in spec.items():
+        if name not in metrics:
+            continue
+        values = np.asarray(metrics[name], float)
+        within = ~np.isnan(values) & (values <= bound)   # explicit: NaN is never within a bound
+        if applies is not None and name in applies:
+            within |= ~np.asarray(applies[name], bool)
+        good &= within
+    return good
+
+
+def rate(k: int, n: int, key: str) -> dict:
+    """{key: k, key_rate: k / n, key_rate_ci95: its 95 % Wilson interval}."""
+    return {key: k, f"{key}_rate": k / n if n else None, f"{key}_rate_ci95": list(wilson_interval(k, n))}
+
+
+def summarize(status: np.ndarray, metrics: dict, meets: np.ndarray | None = None) -> dict:
+    """count, the valid rollouts (status == 'ok': their count, rate and Wilson interval), with
+    ``meets`` (per rollout: :func:`meets_spec`) those meeting the specification likewise, and
+    per-metric statistics over the valid rollouts."""
+    status = np.asarray(status)
+    ok = status == "ok"
+    n = int(ok.size)
+    out = {"count": n, **rate(int(ok.sum()), n, "valid")}
+    if meets is not None:
+        out.update(rate(int(np.count_nonzero(meets)), n, "meets_spec"))
+    out["failures"] = {s: int((status == s).sum()) for s in sorted(set(status.tolist())) if s != "ok"}
+    out["metrics"] = {name: describe(np.asarray(values, float)[ok]) for name, values in metrics.items()}
+    return out
+
+
+OLD_KEYS = {"ok": "valid", "success_rate": "valid_rate", "success_rate_ci95": "valid_rate_ci95"}
+
+
+def readable(block: dict) -> dict:
+    """A summary.json block with the current keys: a summary written before sweeps said valid
+    (``ok``, ``success_rate``, ``success_rate_ci95``, all of status ok) gets ``valid``,
+    ``valid_rate`` and ``valid_rate_ci95`` beside them."""
+    if not isinstance(block, dict) or "valid" in block or "ok" not in block:
+        return block
+    return {**block, **{new: block[old] for old, new in OLD_KEYS.items() if old in block}}
+
+
+def readable_summary(summary: dict) -> dict:
+    """Every block of a sweep's summary.json (per controller, part and group) :func:`readable`."""
+    if not isinstance(summary, dict):
+        return summary
+    out = dict(summary)
+    if isinstance(out.get("by_controller"), dict):
+        out["by_controller"] = {c: readable(b) for c, b in out["by_controller"].items()}
+    if isinstance(out.get("by_part"), dict):
+        out["by_part"] = {p: {c: readable(b) for c, b in block.items()} for p, block in out["by_part"].items()}
+    if isinstance(out.get("by_group"), dict):
+        out["by_group"] = {g: {v: {c: readable(b) for c, b in block.items()} for v, block in groups.items()}
+                           for g, groups in out["by_group"].items()}
+    return out

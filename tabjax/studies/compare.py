@@ -64,12 +64,9 @@ def heldout_program(problem):
 
 
 def successes(metrics: dict, status: np.ndarray, spec: dict) -> np.ndarray:
-    """Per rollout: valid and within every bound of ``spec``."""
-    ok = status == 0
-    for name, bound in spec.items():
-        if name in metrics:
-            ok = ok & (metrics[name] <= bound)
-    return ok
+    """Per rollout: valid and within every bound of ``spec`` (:func:`tabjax.report.stats.meets_spec`,
+    what a sweep's report counts as meeting its ``[spec]`` too)."""
+    return stats.meets_spec(np.asarray(status) == 0, metrics, spec)
 
 
 def _quantile(values: np.ndarray, q: float):
