@@ -1,7 +1,8 @@
 """Sweep definitions (``sweeps/*.toml``): the shared schema (:mod:`tabjax.definitions.schema`,
 :mod:`tabjax.definitions.axes`) plus what a sweep adds: ``controllers``, ``combine``
 (product or zip), ``count``, ``part`` tables (sub-sweeps with their own axes), ``groups``
-(columns to summarise by), ``figures`` and ``quick``.
+(columns to summarise by), ``figures``, ``quick`` and ``spec`` (metric -> upper bound: the
+report counts the valid rollouts that meet it, as a comparison's ``[spec]`` does).
 
 :func:`resolve` validates a definition (one-line errors naming the file, the key and the
 allowed values), applies ``--quick`` and ``--set``, draws every coordinate from the seed, and
@@ -42,6 +43,7 @@ class SweepTable:
     part: Optional[list] = None
     figures: Optional[dict] = None
     quick: Optional[dict] = None
+    spec: Optional[dict] = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +96,7 @@ class SweepPlan(reading.Resolved):
     groups: list
     figures: dict
     quick: bool
+    spec: dict = dataclasses.field(default_factory=dict)   # metric -> upper bound ([spec]; empty: none)
 
     @property
     def total(self) -> int:
@@ -191,6 +194,7 @@ def _resolve(name: str, source: str, d: dict, quick: bool) -> SweepPlan:
     for i, pair in enumerate(figures.get("heatmaps", [])):
         if not isinstance(pair, list) or len(pair) != 2 or not all(isinstance(x, str) for x in pair):
             raise DefinitionError(f"figures.heatmaps[{i}]: must be a pair of axis columns [x, y], got {schema.shown(pair)}")
+    spec = schema.spec_table(d)
     groups = d.get("groups", [])
     for i, g in enumerate(groups):
         if not isinstance(g, str):
@@ -267,6 +271,11 @@ def _resolve(name: str, source: str, d: dict, quick: bool) -> SweepPlan:
         except ValueError as exc:
             raise DefinitionError(f"{where}: {exc}") from None
         jobs.append(Job(index, part_name, c, cfg, params, settings.as_dict(), coords, assignments, size, axes))
+    computed = {m for job in jobs for m in job.cfg.metric_names}
+    for key in spec:
+        if key not in computed:
+            raise DefinitionError(f"spec.{key}: no rollout of this sweep has it (overshoot needs a step reference); "
+                                  f"bound one of {', '.join(m for m in schema.SPEC_METRICS if m in computed)}")
     columns = {col for job in jobs for col in job.coords}
     for g in groups:
         if g not in columns:
@@ -276,4 +285,4 @@ def _resolve(name: str, source: str, d: dict, quick: bool) -> SweepPlan:
             if x not in columns:
                 raise DefinitionError(f"figures.heatmaps[{i}]: {x!r} is not an axis column; "
                                       f"columns: {', '.join(sorted(columns)) or 'none'}")
-    return SweepPlan(name, source, d, reading.digest(d, quick), seed, jobs, groups, figures, quick)
+    return SweepPlan(name, source, d, reading.digest(d, quick), seed, jobs, groups, figures, quick, spec)

@@ -192,9 +192,10 @@ def lines(path: Path, columns, mask, controllers, x, metric, x_log=False, title=
     save(fig, path)
 
 
-def cdfs(path: Path, columns, mask, controllers, metric, title="") -> None:
-    """Empirical CDFs of a metric over the ok rollouts, one curve per controller (log x when the
-    values span decades); the legend gives each controller's success rate."""
+def cdfs(path: Path, columns, mask, controllers, metric, title="", meets=None) -> None:
+    """Empirical CDFs of a metric over the valid (status ok) rollouts, one curve per controller
+    (log x when the values span decades); the legend gives each controller's valid rate and,
+    with ``meets`` (per row: meets the sweep's spec), the rate meeting the spec."""
     fig, ax = _subplots(figsize=(7, 4.2))
     spans_decades = False
     for c in controllers:
@@ -207,7 +208,8 @@ def cdfs(path: Path, columns, mask, controllers, metric, title="") -> None:
         positive = vals[vals > 0]
         spans_decades |= bool(positive.size and positive.max() / positive.min() > 1e3)
         style = dict(CONTROLLER_STYLE.get(c, dict(label=c)))
-        style["label"] = f"{style.get('label', c)} ({ok.mean():.0%} ok)"
+        rates = f"{ok.mean():.0%} valid" + (f", {np.mean(meets[sel]):.0%} meet spec" if meets is not None else "")
+        style["label"] = f"{style.get('label', c)} ({rates})"
         ax.step(vals, np.arange(1, vals.size + 1) / sel.sum(), where="post", **style)
     if spans_decades:
         ax.set_xscale("log")
@@ -220,9 +222,10 @@ def cdfs(path: Path, columns, mask, controllers, metric, title="") -> None:
     save(fig, path)
 
 
-def comparison(path: Path, columns, controllers, metric_names, title="") -> None:
-    """Per-controller comparison: success rate with its 95 % Wilson interval, and the median and
-    p95 of each metric over the ok rollouts."""
+def comparison(path: Path, columns, controllers, metric_names, title="", meets=None) -> None:
+    """Per-controller comparison: the valid rate (status ok) with its 95 % Wilson interval, and
+    with ``meets`` (per row: meets the sweep's spec) the rate meeting the spec beside it; the
+    median and p95 of each metric over the valid rollouts."""
     from tabjax.report.stats import wilson_interval
 
     panels = 1 + len(metric_names)
@@ -230,17 +233,29 @@ def comparison(path: Path, columns, controllers, metric_names, title="") -> None
     axes = axes[0]
     xs = np.arange(len(controllers))
     colors = [CONTROLLER_STYLE.get(c, {}).get("color", "0.4") for c in controllers]
-    rates, errs = [], [[], []]
-    for c in controllers:
-        st = columns["status"][columns["controller"] == c]
-        k, n = int((st == "ok").sum()), len(st)
-        lo, hi = wilson_interval(k, n)
-        rates.append(k / n)
-        errs[0].append(max(0.0, k / n - lo))
-        errs[1].append(max(0.0, hi - k / n))
-    axes[0].bar(xs, rates, yerr=errs, color=colors, capsize=4)
+    def rates(counted):
+        out, errs = [], [[], []]
+        for c in controllers:
+            sel = columns["controller"] == c
+            k, n = int(np.count_nonzero(counted[sel])), int(sel.sum())
+            lo, hi = wilson_interval(k, n)
+            out.append(k / n)
+            errs[0].append(max(0.0, k / n - lo))
+            errs[1].append(max(0.0, hi - k / n))
+        return out, errs
+
+    valid, valid_errs = rates(columns["status"] == "ok")
+    if meets is None:
+        axes[0].bar(xs, valid, yerr=valid_errs, color=colors, capsize=4)
+        axes[0].set_title("valid rate (95 % CI)", fontsize=10)
+    else:
+        good, good_errs = rates(meets)
+        axes[0].bar(xs - 0.2, valid, 0.4, yerr=valid_errs, color=colors, capsize=3, label="valid")
+        axes[0].bar(xs + 0.2, good, 0.4, yerr=good_errs, color=colors, alpha=0.45, hatch="//", capsize=3,
+                    label="meets spec")
+        axes[0].set_title("valid / meets spec (95 % CI)", fontsize=10)
+        axes[0].legend(fontsize=8)
     axes[0].set_ylim(0, 1.05)
-    axes[0].set_title("success rate (95 % CI)", fontsize=10)
     for ax, m in zip(axes[1:], metric_names):
         med, p95 = [], []
         for c in controllers:
@@ -263,9 +278,10 @@ def comparison(path: Path, columns, controllers, metric_names, title="") -> None
     save(fig, path)
 
 
-def sweep_figures(stage: Path, plan, columns) -> list[str]:
+def sweep_figures(stage: Path, plan, columns, meets=None) -> list[str]:
     """The figures of a sweep: heatmaps for 2-D grids (failure region marked), lines for 1-D
-    grids, CDFs for random sweeps, and a per-controller comparison. Returns file names."""
+    grids, CDFs for random sweeps, and a per-controller comparison (``meets``: per row, meets the
+    sweep's spec; the CDFs and the comparison then give that rate too). Returns file names."""
     names = []
     wanted = list(plan.figures.get("metrics", DEFAULT_SWEEP_METRICS))
     wanted = [m for m in wanted if m == "status" or m in columns]
@@ -303,10 +319,11 @@ def sweep_figures(stage: Path, plan, columns) -> list[str]:
         if random:
             for m in [m for m in wanted if m != "status"]:
                 name = f"cdf_{prefix}{m}.png"
-                cdfs(stage / name, columns, mask, controllers, m, title=f"{plan.name}{' / ' + part if part else ''}")
+                cdfs(stage / name, columns, mask, controllers, m, title=f"{plan.name}{' / ' + part if part else ''}",
+                     meets=meets)
                 names.append(name)
     comparison(stage / "comparison.png", columns, controllers,
-               [m for m in wanted if m != "status"][:3], title=f"{plan.name}: per-controller comparison")
+               [m for m in wanted if m != "status"][:3], title=f"{plan.name}: per-controller comparison", meets=meets)
     names.append("comparison.png")
     return names
 

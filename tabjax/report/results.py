@@ -18,7 +18,7 @@ import numpy as np
 from tabjax.definitions.axes import GRID_SAMPLERS
 from tabjax.definitions.schema import leaf_unit
 from tabjax.errors import ResultsError
-from tabjax.report import files
+from tabjax.report import files, stats
 from tabjax.sim.metrics import METRIC_NAMES, METRIC_UNITS, STATUS_NAMES, UNREACHED
 
 RESULTS_DIR = Path("results")
@@ -131,7 +131,8 @@ class SweepResults:
         self.directory = Path(directory)
         self.metrics_path = Path(metrics_path)
         self.manifest = manifest
-        self.summary = summary
+        # a summary.json of a run before sweeps said valid (ok, success_rate) reads with the keys of now
+        self.summary = stats.readable_summary(summary) if summary is not None else None
         self.figures = [self.directory / f for f in manifest.get("figures", [])]
         self._frame = None
 

@@ -10,7 +10,7 @@ from pathlib import Path
 from tabjax.definitions.axes import GRID_SAMPLERS, RANDOM_SAMPLERS, quick_length
 from tabjax.definitions.schema import leaf_unit
 from tabjax.definitions.sweep import QUICK_DEFAULTS
-from tabjax.report import files
+from tabjax.report import files, stats
 from tabjax.report.figures import METRIC_LABELS
 from tabjax.sim import experiments
 from tabjax.sim.metrics import METRIC_UNITS, STATUS_NAMES
@@ -67,10 +67,25 @@ def table(header: list, rows: list) -> list[str]:
     return lines + ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
 
 
-def success(stats: dict) -> str:
-    """"p % [lo, hi]": the success rate with its 95 % Wilson interval, from summary.json."""
-    lo, hi = stats.get("success_rate_ci95") or (None, None)
-    return f"{percent(stats.get('success_rate'))} % [{percent(lo)}, {percent(hi)}]"
+def rate(stats: dict, key: str = "valid") -> str:
+    """"p % [lo, hi]": a summary.json block's ``key`` rate (valid, meets_spec) with its 95 %
+    Wilson interval."""
+    lo, hi = stats.get(f"{key}_rate_ci95") or (None, None)
+    return f"{percent(stats.get(f'{key}_rate'))} % [{percent(lo)}, {percent(hi)}]"
+
+
+def count_rate(stats: dict, key: str = "valid") -> str:
+    """"k/n = p % [lo, hi]"."""
+    return f"{stats.get(key, DASH)}/{stats.get('count', DASH)} = {rate(stats, key)}"
+
+
+def has_spec(summary: dict) -> bool:
+    return bool(summary.get("spec"))
+
+
+def spec_text(spec: dict) -> str:
+    """"settling_time_s ≤ 3 s, overshoot_deg ≤ 0.5 deg, ..."."""
+    return ", ".join(f"`{m}` ≤ {num(b)}{with_unit(METRIC_UNITS.get(m))}" for m, b in spec.items())
 
 
 def values_text(values, unit=None, limit: int = 8) -> str:
@@ -266,10 +281,14 @@ def blocks(summary: dict):
         yield from group.values()
 
 
-def controller_tables(block: dict, metrics: list) -> list[str]:
-    """A success table, then one table per headline metric: median, p95, CVaR95."""
-    rows = [[f"`{c}`", s.get("count", DASH), s.get("ok", DASH), success(s)] for c, s in block.items()]
-    lines = table(["controller", "rollouts", "ok", "success [95 % CI]"], rows)
+def controller_tables(block: dict, metrics: list, spec: bool = False) -> list[str]:
+    """A table of the valid rollouts (and, with ``spec``, of those meeting the spec), then one
+    table per headline metric: median, p95, CVaR95."""
+    header = ["controller", "rollouts", "valid", "valid [95 % CI]"] + (["meets spec", "meets spec [95 % CI]"]
+                                                                       if spec else [])
+    rows = [[f"`{c}`", s.get("count", DASH), s.get("valid", DASH), rate(s)]
+            + ([s.get("meets_spec", DASH), rate(s, "meets_spec")] if spec else []) for c, s in block.items()]
+    lines = table(header, rows)
     for m in metrics:
         unit = METRIC_UNITS.get(m)
         header = f"{label(m)} (`{m}`)" + (f" [{unit_text(unit)}]" if unit else "")
@@ -322,15 +341,18 @@ def group_order(column: str, values: list, manifest: dict) -> list:
 
 def group_section(summary: dict, manifest: dict) -> list[str]:
     lines = []
+    kinds = [("valid", "Valid / rollouts = valid rate [95 % CI]:")]
+    if has_spec(summary):
+        kinds.append(("meets_spec", "Meeting the spec / rollouts = rate [95 % CI]:"))
     for column, groups in summary["by_group"].items():
         controllers = list(dict.fromkeys(c for block in groups.values() for c in block))
-        rows = []
-        for value in group_order(column, list(groups), manifest):
-            block = groups[value]
-            rows.append([f"`{value}`"] + [f"{block[c]['ok']}/{block[c]['count']} = {success(block[c])}"
-                                          if c in block else DASH for c in controllers])
-        lines += [f"### By `{column}`", "", "Successes / rollouts = success [95 % CI]:", "",
-                  *table([f"`{column}`", *(f"`{c}`" for c in controllers)], rows), ""]
+        lines += [f"### By `{column}`", ""]
+        for key, intro in kinds:
+            rows = []
+            for value in group_order(column, list(groups), manifest):
+                block = groups[value]
+                rows.append([f"`{value}`"] + [count_rate(block[c], key) if c in block else DASH for c in controllers])
+            lines += [intro, "", *table([f"`{column}`", *(f"`{c}`" for c in controllers)], rows), ""]
     return lines
 
 
@@ -360,15 +382,22 @@ def caption(file: str, parts: list) -> str:
 
 def render(summary: dict, manifest: dict) -> str:
     """report.md of a sweep from its summary.json and manifest.json (as loaded dicts)."""
+    summary = stats.readable_summary(summary)   # a summary.json written before sweeps said valid, too
     name = manifest.get("sweep") or summary.get("sweep") or "sweep"
     metrics = headline_metrics(summary, manifest)
-    over = ("Success is a rollout whose status is `ok`, with its 95 % Wilson score interval; the medians, "
-            "p95 and CVaR95 (the mean of the worst 5 %) are over the rollouts whose status is `ok` "
-            "(— where none is).")
+    spec = has_spec(summary)
+    over = "A rollout is valid when its status is `ok` (it did not fail)"
+    if spec:
+        over += (f"; it meets the spec (the definition's `[spec]`) when it is valid and {spec_text(summary['spec'])}"
+                 " (a failed rollout never meets it)")
+    over += ("; each rate is given with its 95 % Wilson score interval. The medians, p95 and CVaR95 (the mean "
+             "of the worst 5 %) are over the valid rollouts (— where none is).")
+    if not spec:
+        over += " The definition declares no `[spec]`, so no rollout is counted against one."
     lines = [f"# Sweep {name}", "", definition_paragraph(name, manifest), "", "## Per controller", "", over, "",
-             *controller_tables(summary.get("by_controller") or {}, metrics), ""]
+             *controller_tables(summary.get("by_controller") or {}, metrics, spec), ""]
     for part, block in (summary.get("by_part") or {}).items():
-        lines += [f"### Part `{part}`", "", *controller_tables(block, metrics), ""]
+        lines += [f"### Part `{part}`", "", *controller_tables(block, metrics, spec), ""]
     lines += ["## Failures by status", "", *failure_section(summary.get("by_controller") or {}), ""]
     if summary.get("by_group"):
         lines += ["## By group", "", *group_section(summary, manifest)]

@@ -1,6 +1,7 @@
 """A sweep's outputs: metrics.csv and/or metrics.parquet (one row per rollout, empty cells or
-NaN where a metric does not apply or a failed rollout never reached it), summary.json (per controller, part and declared group: success rate with its
-interval, median, p95 and CVaR95 of each metric), manifest.json (definition and digest, seed,
+NaN where a metric does not apply or a failed rollout never reached it), summary.json (per
+controller, part and declared group: the valid rate, and with a ``[spec]`` the rate meeting it,
+each with its interval; median, p95 and CVaR95 of each metric over the valid rollouts), manifest.json (definition and digest, seed,
 versions, devices, timings), the figures and report.md, staged and moved into place together."""
 from __future__ import annotations
 
@@ -89,9 +90,23 @@ def to_csv(columns: dict) -> str:
     return buffer.getvalue()
 
 
+def meets_spec(plan, columns: dict):
+    """Per row: valid (status ok) and within every bound of the sweep's ``[spec]``
+    (:func:`tabjax.report.stats.meets_spec`; a bound does not bind a row its metric does not apply
+    to, and a failed row's unreached metric is NaN, never within it); None without a ``[spec]``."""
+    spec = getattr(plan, "spec", None) or {}
+    if not spec:
+        return None
+    values = {m: np.array([np.nan if v is None else v for v in columns[m]], float) for m in spec if m in columns}
+    applies = {m: np.array([v is not None for v in columns[m]], bool) for m in values}
+    return stats.meets_spec(columns["status"] == "ok", values, spec, applies)
+
+
 def summary(plan, columns: dict) -> dict:
-    """summary.json: per controller, per part and per declared group."""
+    """summary.json: per controller, per part and per declared group (with the ``[spec]`` it
+    counts rollouts against, if the sweep declares one)."""
     metric_cols = [m for m in metrics.METRIC_NAMES if m in columns]
+    meets = meets_spec(plan, columns)
 
     def block(mask):
         out = {}
@@ -103,11 +118,14 @@ def summary(plan, columns: dict) -> dict:
             # a metric is left out where it applies to no row (None), not where only failed rows
             # (NaN: never reached) are selected
             values = {m: v for m, v in values.items() if any(x is not None for x in columns[m][sel])}
-            out[ctrl] = stats.summarize(columns["status"][sel], values)
+            out[ctrl] = stats.summarize(columns["status"][sel], values, None if meets is None else meets[sel])
         return out
 
     everything = np.ones(len(columns["controller"]), bool)
-    result = {"sweep": plan.name, "digest": plan.digest, "by_controller": block(everything)}
+    result = {"sweep": plan.name, "digest": plan.digest}
+    if meets is not None:
+        result["spec"] = dict(plan.spec)
+    result["by_controller"] = block(everything)
     if "part" in columns:
         result["by_part"] = {p: block(columns["part"] == p) for p in dict.fromkeys(columns["part"])}
     if plan.groups:
@@ -175,7 +193,7 @@ def write_results(plan, out_dir: Path, columns: dict, info: dict, fmt: str = "cs
         if "csv" in formats:
             files.write_text(stage / "metrics.csv", table)
         files.write_json(stage / "summary.json", sums)
-        drawn = figures.sweep_figures(stage, plan, columns)
+        drawn = figures.sweep_figures(stage, plan, columns, meets_spec(plan, columns))
         info["figures"] = drawn
         if "parquet" in formats:
             files.write_bytes(stage / "metrics.parquet", results.parquet_bytes(table, info))
