@@ -425,7 +425,7 @@ def test_a_stage_that_breaks_one_rollout_is_flagged_and_harms_no_other():
         return stats.summarize(np.array(names), {k: np.asarray(v) for k, v in result.metrics.items()})
 
     with_broken, without = summary(mixed, status), summary(alone, ["ok"] * 3)
-    assert with_broken["count"] == 5 and with_broken["ok"] == 3 and sum(with_broken["failures"].values()) == 2
+    assert with_broken["count"] == 5 and with_broken["valid"] == 3 and sum(with_broken["failures"].values()) == 2
     for name, described in with_broken["metrics"].items():
         for key, value in described.items():
             assert value is not None and np.isfinite(value), (name, key, value)

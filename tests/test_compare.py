@@ -164,7 +164,9 @@ BAD = [
     (lambda t: t.replace('set = "small_set.toml"', 'set = "nope.toml"'), "set: "),
     (lambda t: t.replace('tdc = ["gains.kp", "gains.kd"]\n', ""), "tune.tdc: missing"),
     (lambda t: t.replace('tdc = ["gains.kp", "gains.kd"]', 'tdc = ["gains.nope"]'), "tune.tdc"),
-    (lambda t: t.replace("[spec]\n", "[spec]\nwobble = 1.0\n"), "spec"),
+    (lambda t: t.replace("[spec]\n", "[spec]\nwobble = 1.0\n"), "spec.wobble: unknown metric; allowed: settling_time_s"),
+    # the table a sweep's [spec] is (tabjax.definitions.schema.spec_table): bounds > 0
+    (lambda t: t.replace("overshoot_deg = 0.5", "overshoot_deg = 0"), "spec.overshoot_deg: must be a finite number > 0"),
     (lambda t: t.replace('controllers = ["tde_sta", "tdc"]', 'controllers = ["tde_sta", "tdc", "nope.py:X"]'),
      "controllers[2]: controller 'nope.py:X': no such file"),
 ]

@@ -107,6 +107,20 @@ BAD = [
      "axis[2].controllers: 'pid' is named twice"),
     ("axis controller unknown", TINY + '[[axis]]\nleaf = "gains.kp"\nvalues = [1.0]\ncontrollers = ["pdi"]\n',
      "axis[2].controllers[0]: "),
+    # [spec]: a comparison's metrics, each bound a finite number > 0 (tabjax.definitions.schema.spec_table)
+    ("spec unknown metric", TINY + "[spec]\nsettling = 3.0\n",
+     "spec.settling: unknown metric (did you mean 'settling_time_s'?); allowed: settling_time_s, overshoot_deg, "
+     "final_error_deg, itae, iae, max_error_after_3s_deg"),
+    ("spec metric no bound may take", TINY + "[spec]\ntv_u = 3.0\n", "spec.tv_u: unknown metric; allowed: settling_time_s"),
+    ("spec bound zero", TINY + "[spec]\niae = 0\n", "spec.iae: must be a finite number > 0 (the metric's upper bound), got 0"),
+    ("spec bound negative", TINY + "[spec]\nfinal_error_deg = -0.05\n",
+     "spec.final_error_deg: must be a finite number > 0 (the metric's upper bound), got -0.05"),
+    ("spec bound a string", TINY + '[spec]\niae = "small"\n', "spec.iae: must be a finite number > 0 (the metric's upper bound), got 'small'"),
+    ("spec bound a boolean", TINY + "[spec]\niae = true\n", "spec.iae: must be a finite number > 0 (the metric's upper bound), got True"),
+    ("spec bound infinite", TINY + "[spec]\niae = inf\n", "spec.iae: must be a finite number > 0 (the metric's upper bound), got inf"),
+    ("spec not a table", TINY.replace("seed = 3", "seed = 3\nspec = 3"), "spec: must be dict"),
+    ("spec overshoot without a step", TINY.replace('"tracking_step"', '"tracking_sine"') + "[spec]\novershoot_deg = 0.5\n",
+     "spec.overshoot_deg: no rollout of this sweep has it (overshoot needs a step reference)"),
 ]
 
 
@@ -143,6 +157,25 @@ def test_bad_definitions_are_one_line_errors(tmp_path, label, text, message):
     with pytest.raises(DefinitionError) as info:
         sweepdef.resolve(str(path))
     assert message in str(info.value) and str(path) in str(info.value) and "\n" not in str(info.value)
+
+
+def test_cli_bad_spec_exit_2_one_line_nothing_written(tmp_path):
+    out = tmp_path / "out"
+    for i, table in enumerate(["[spec]\nitae = -1.0\n", "[spec]\nwobble = 1.0\n"]):
+        proc = run_cli(write(tmp_path, TINY + table, f"bad{i}.toml"), "--out", out)
+        assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr, proc.stderr
+        assert f"bad{i}.toml" in proc.stderr and ("spec.itae: must be a finite number > 0" if i == 0 else
+                                                  "spec.wobble: unknown metric; allowed: ") in proc.stderr, proc.stderr
+        assert not out.exists()
+
+
+def test_a_sweeps_spec_is_resolved_and_shipped_with_the_papers_bounds(tmp_path):
+    plan = sweepdef.resolve(str(write(tmp_path, TINY + "[spec]\nsettling_time_s = 3\niae = 0.5\n")))
+    assert plan.spec == {"settling_time_s": 3.0, "iae": 0.5} and isinstance(plan.spec["settling_time_s"], float)
+    assert sweepdef.resolve(str(write(tmp_path))).spec == {}
+    paper = {"settling_time_s": 3.0, "overshoot_deg": 0.5, "final_error_deg": 0.05}
+    for name in ("hardware_monte_carlo", "monte_carlo"):
+        assert sweepdef.resolve(name, quick=True).spec == paper, name
 
 
 @pytest.mark.slow

@@ -1,6 +1,6 @@
 """report.md of a sweep (tabjax.report.sweep_report) against the committed results: the counts,
-success intervals, medians and p95 it prints are recomputed here from metrics.csv with plain
-NumPy and an independently written Wilson interval, not copied from summary.json."""
+valid and meets-spec intervals, medians and p95 it prints are recomputed here from metrics.csv with
+plain NumPy and an independently written Wilson interval, not copied from summary.json."""
 import copy
 import csv
 import json
@@ -18,7 +18,8 @@ from tabjax.report import sweep_report
 ROOT = Path(__file__).resolve().parents[1]
 SWEEPS = ["friction_grid", "hardware_monte_carlo", "actuator_grid", "sensing_grid", "transmission_grid"]
 DEFAULT_HEADLINE = ["itae", "settling_time_s", "final_error_deg", "tv_u"]
-SUCCESS_HEADER = ["controller", "rollouts", "ok", "success [95 % CI]"]
+VALID_HEADER = ["controller", "rollouts", "valid", "valid [95 % CI]"]
+SPEC_HEADER = ["meets spec", "meets spec [95 % CI]"]
 
 
 def load(name):
@@ -97,15 +98,23 @@ def test_report_numbers_equal_a_recomputation_from_metrics_csv(name):
     wanted = [m for m in (manifest["definition"].get("figures", {}).get("metrics") or DEFAULT_HEADLINE) if m != "status"]
     headline = [m for m in wanted if m in fields]
     assert headline, "the committed sweeps all have headline metrics"
-    success = by_controller(next(r for h, r in tables(text) if h == SUCCESS_HEADER))
+    spec = manifest["definition"].get("spec") or {}
+    assert "success" not in text.lower()   # valid is status ok; meeting the spec is the other rate
+    header, valid = next((h, r) for h, r in tables(text) if h[:4] == VALID_HEADER)
+    assert header == VALID_HEADER + (SPEC_HEADER if spec else [])
+    valid = by_controller(valid)
     controllers = list(dict.fromkeys(row["controller"] for row in rows))
-    assert list(success) == controllers
+    assert list(valid) == controllers
     for c in controllers:
         mine = [row for row in rows if row["controller"] == c]
         ok = [row for row in mine if row["status"] == "ok"]
         n, k = len(mine), len(ok)
         lo, hi = wilson(k, n)
-        assert success[c][1:] == [str(n), str(k), f"{fmt(100 * k / n)} % [{fmt(100 * lo)}, {fmt(100 * hi)}]"], c
+        assert valid[c][1:4] == [str(n), str(k), f"{fmt(100 * k / n)} % [{fmt(100 * lo)}, {fmt(100 * hi)}]"], c
+        if spec:   # a row with an empty (failed: never reached) bounded metric never meets it
+            good = sum(all(row[m] != "" and float(row[m]) <= b for m, b in spec.items()) for row in ok)
+            lo, hi = wilson(good, n)
+            assert valid[c][4:] == [str(good), f"{fmt(100 * good / n)} % [{fmt(100 * lo)}, {fmt(100 * hi)}]"], c
         for m in headline:
             _, table = metric_table(text, m)
             values = np.array([float(row[m]) if row[m] != "" else np.nan for row in ok])
@@ -122,7 +131,7 @@ def test_metric_headers_carry_the_unit():
     assert metric_table(text, "itae")[0][0] == "ITAE (`itae`) [deg s²]"
     assert metric_table(text, "settling_time_s")[0][0].endswith("[s]")
     assert metric_table(text, "tv_u")[0][0].endswith("[N]")
-    assert "over the rollouts whose status is `ok`" in text
+    assert "are over the valid rollouts" in text and "valid when its status is `ok`" in text
 
 
 def handmade(failures, count=10, parts=None, groups=None):
@@ -130,7 +139,7 @@ def handmade(failures, count=10, parts=None, groups=None):
     def stats(n, fails):
         k = n - sum(fails.values())
         lo, hi = wilson(k, n)
-        return {"count": n, "ok": k, "success_rate": k / n, "success_rate_ci95": [lo, hi], "failures": dict(fails),
+        return {"count": n, "valid": k, "valid_rate": k / n, "valid_rate_ci95": [lo, hi], "failures": dict(fails),
                 "metrics": {"itae": {"mean": 1.0, "std": 0.0, "p5": 1.0, "p50": 1.25, "p95": 2.5, "cvar95": 3.0}}}
 
     block = {"a": stats(count, failures), "b": stats(count, {})}
@@ -157,7 +166,7 @@ def handmade(failures, count=10, parts=None, groups=None):
 def test_failure_table_counts_and_shares():
     text = sweep_report.render(*handmade({"diverged": 3, "nonfinite": 1}))
     header, rows = next((h, r) for h, r in tables(text) if h[:2] == ["controller", "rollouts"] and len(h) > 2
-                        and h[2] != "ok")
+                        and h[2] != "valid")
     assert header == ["controller", "rollouts", "`diverged`", "`nonfinite`"]  # no left_model: none failed so
     rows = by_controller(rows)
     assert rows["a"] == ["`a`", "10", "3 (30 %)", "1 (10 %)"]
@@ -180,12 +189,12 @@ def test_parts_give_one_table_per_part():
         assert f"### Part `{part}`" in text
         after = text.split(f"### Part `{part}`")[1]
         header, rows = tables(after)[0]
-        assert header == SUCCESS_HEADER and by_controller(rows)["a"][1:3] == ["10", "8"]
-    assert sum(h == SUCCESS_HEADER for h, _ in tables(text)) == 3  # all, a_b, delta
+        assert header == VALID_HEADER and by_controller(rows)["a"][1:3] == ["10", "8"]
+    assert sum(h == VALID_HEADER for h, _ in tables(text)) == 3  # all, a_b, delta
     assert "16 × 16 grid" in text and "32 points" in text and "part `delta`" in text
 
 
-def test_groups_give_a_success_table_per_group():
+def test_groups_give_a_valid_table_per_group():
     summary, _ = handmade({})
     groups = {"friction.family": {"lugre": copy.deepcopy(summary["by_controller"]),
                                   "dahl": handmade({"diverged": 5})[0]["by_controller"]}}
@@ -198,6 +207,47 @@ def test_groups_give_a_success_table_per_group():
     lo, hi = wilson(5, 10)
     assert rows["dahl"][1] == f"5/10 = 50 % [{fmt(100 * lo)}, {fmt(100 * hi)}]"
     assert rows["lugre"][2] == f"10/10 = 100 % [{fmt(100 * wilson(10, 10)[0])}, 100]"
+
+
+def with_spec(summary, meets):
+    """summary with a [spec] and ``meets`` rows of controller "a" meeting it (all of "b"'s)."""
+    summary = copy.deepcopy(summary)
+    summary["spec"] = {"settling_time_s": 3.0, "final_error_deg": 0.05}
+    for block in [summary["by_controller"]] + [g for groups in (summary.get("by_group") or {}).values()
+                                               for g in groups.values()]:
+        for c, stats in block.items():
+            k, n = (meets if c == "a" else stats["valid"]), stats["count"]
+            stats.update({"meets_spec": k, "meets_spec_rate": k / n, "meets_spec_rate_ci95": list(wilson(k, n))})
+    return summary
+
+
+def test_a_spec_gives_meets_spec_beside_valid_per_controller_and_group():
+    summary, _ = handmade({"diverged": 3})
+    groups = {"friction.family": {"lugre": copy.deepcopy(summary["by_controller"])}}
+    summary, manifest = handmade({"diverged": 3}, groups=groups)
+    text = sweep_report.render(with_spec(summary, 4), manifest)
+    header, rows = next((h, r) for h, r in tables(text) if h[:4] == VALID_HEADER)
+    assert header == VALID_HEADER + SPEC_HEADER
+    lo, hi = wilson(4, 10)
+    assert by_controller(rows)["a"][1:] == ["10", "7", f"70 % [{fmt(100 * wilson(7, 10)[0])}, {fmt(100 * wilson(7, 10)[1])}]",
+                                            "4", f"40 % [{fmt(100 * lo)}, {fmt(100 * hi)}]"]
+    assert "`settling_time_s` ≤ 3 s, `final_error_deg` ≤ 0.05 deg (a failed rollout never meets it)" in text
+    group = text.split("### By `friction.family`")[1]
+    assert "Valid / rollouts" in group and "Meeting the spec / rollouts" in group
+    spec_rows = by_controller(tables(group.split("Meeting the spec")[1])[0][1])
+    assert spec_rows["lugre"][1] == f"4/10 = 40 % [{fmt(100 * lo)}, {fmt(100 * hi)}]"
+    assert "success" not in text.lower()
+
+
+def test_a_summary_written_before_sweeps_said_valid_renders_the_same():
+    """An older summary.json (ok, success_rate, success_rate_ci95) renders as one with the keys of now."""
+    summary, manifest = handmade({"nonfinite": 2}, parts=["a_b", "delta"])
+    old = copy.deepcopy(summary)
+    for block in [old["by_controller"], *old["by_part"].values()]:
+        for stats in block.values():
+            stats["ok"], stats["success_rate"], stats["success_rate_ci95"] = (
+                stats.pop("valid"), stats.pop("valid_rate"), stats.pop("valid_rate_ci95"))
+    assert sweep_report.render(old, manifest) == sweep_report.render(summary, manifest)
 
 
 @pytest.mark.parametrize("name", SWEEPS)

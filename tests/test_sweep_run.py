@@ -39,7 +39,7 @@ def test_output_schema(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     for ctrl in ("afsmc", "pid"):
         block = summary["by_controller"][ctrl]
-        assert block["count"] == 24 and 0 <= block["success_rate_ci95"][0] <= block["success_rate_ci95"][1] <= 1
+        assert block["count"] == 24 and 0 <= block["valid_rate_ci95"][0] <= block["valid_rate_ci95"][1] <= 1
         for values in block["metrics"].values():
             assert set(values) == {"mean", "std", "p5", "p50", "p95", "cvar95"}
     manifest = json.loads((out / "manifest.json").read_text())
@@ -161,13 +161,77 @@ values = [3.0, 5.0, 300.0, 8.0, 2000.0]
     status = frame["status"]
     assert list(status == "ok") == [True, True, False, True, False]
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())["by_controller"]["afsmc"]
-    assert summary["count"] == 5 and summary["ok"] == 3 and sum(summary["failures"].values()) == 2
+    assert summary["count"] == 5 and summary["valid"] == 3 and sum(summary["failures"].values()) == 2
     ok_iae = frame["iae"][status == "ok"]
     assert np.all(np.isfinite(frame["iae"]))
     assert summary["metrics"]["iae"]["mean"] == pytest.approx(ok_iae.mean(), rel=1e-12)
     assert summary["metrics"]["iae"]["p95"] == pytest.approx(np.percentile(ok_iae, 95), rel=1e-12)
     lo, hi = stats.wilson_interval(3, 5)
-    assert summary["success_rate_ci95"] == pytest.approx([lo, hi])
+    assert summary["valid_rate_ci95"] == pytest.approx([lo, hi])
+
+
+SPEC_SWEEP = """
+description = "some members diverge, some meet the spec"
+controllers = ["afsmc", "pid"]
+groups = ["friction.amplitude"]
+[base]
+final_time_s = 0.5
+dtype = "float64"
+[base.settings.afsmc]
+control_period_s = 2e-5
+plant_step_s = 2e-5
+[[axis]]
+leaf = "gains.a"
+values = [3.0, 5.0, 300.0, 8.0, 2000.0]
+controllers = ["afsmc"]
+[[axis]]
+leaf = "friction.amplitude"
+linspace = [0.0, 3.0, 3]
+# iae splits the afsmc's valid rows (4.7472 / 4.7460 / 4.7448) and is small on its diverged ones
+# (0.0018, 2.08: a failure stops accumulating it), overshoot splits the PID's (3.22 / 3.20 / 3.18)
+[spec]
+iae = 4.7462
+overshoot_deg = 3.2
+"""
+
+
+def test_a_spec_counts_the_valid_rows_within_every_bound(tmp_path):
+    """meets spec in summary.json and report.md equals a count from the metrics table with
+    pandas: status ok and every bounded metric <= its bound; a failed row never meets it, even
+    where its (accumulated up to the failure) iae is within the bound."""
+    out = tmp_path / "out"
+    _run(write(tmp_path, SPEC_SWEEP, "spec.toml"), out)
+    frame = results.load(out).to_pandas()
+    spec = {"iae": 4.7462, "overshoot_deg": 3.2}
+    meets = (frame["status"] == "ok") & (frame["iae"] <= spec["iae"]) & (frame["overshoot_deg"] <= spec["overshoot_deg"])
+    failed_within = (frame["status"] != "ok") & (frame["iae"] <= spec["iae"])
+    assert failed_within.sum() == 6 and frame["overshoot_deg"][frame["status"] != "ok"].isna().all()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["spec"] == spec
+    text = (out / "report.md").read_text()
+    for c, block in summary["by_controller"].items():
+        mine = frame["controller"] == c
+        k, n, valid = int(meets[mine].sum()), int(mine.sum()), int((frame["status"][mine] == "ok").sum())
+        assert 0 < k < valid, (c, k, valid)   # the bounds split the valid rows
+        assert (block["count"], block["valid"], block["meets_spec"]) == (n, valid, k), c
+        assert block["meets_spec_rate"] == k / n and block["meets_spec_rate_ci95"] == pytest.approx(
+            list(stats.wilson_interval(k, n)))
+        lo, hi = stats.wilson_interval(k, n)
+        assert (f"| `{c}` | {n} | {valid} | {100 * valid / n:.4g} % [" in text
+                and f"| {k} | {100 * k / n:.4g} % [{100 * lo:.4g}, {100 * hi:.4g}] |" in text), c
+    for value, groups in summary["by_group"]["friction.amplitude"].items():
+        for c, block in groups.items():
+            mine = (frame["controller"] == c) & (frame["friction.amplitude"] == float(value))
+            assert block["meets_spec"] == int(meets[mine].sum()) and block["count"] == int(mine.sum()), (value, c)
+    assert "Meeting the spec / rollouts" in text and "`iae` ≤ 4.746 deg s, `overshoot_deg` ≤ 3.2 deg" in text
+    assert "success" not in text.lower()
+    # without a [spec]: valid only, and no meets-spec keys
+    plain = tmp_path / "plain"
+    _run(write(tmp_path, SPEC_SWEEP.split("# iae splits")[0], "plain.toml"), plain)
+    summary = json.loads((plain / "summary.json").read_text())
+    assert "spec" not in summary and all("meets_spec" not in b for b in summary["by_controller"].values())
+    text = (plain / "report.md").read_text()
+    assert "meets spec" not in text and "declares no `[spec]`" in text and "success" not in text.lower()
 
 
 @pytest.mark.slow

@@ -120,7 +120,7 @@ def test_a_member_driven_nonfinite_leaves_the_others_statistics_unchanged():
     alone = tj.simulate_batch(cfg, p, {"friction.offset": amplitudes[keep]})
     with_failure = stats.summarize(status, {k: np.asarray(v) for k, v in batch.metrics.items()})
     without = stats.summarize(status[keep], {k: np.asarray(v) for k, v in alone.metrics.items()})
-    assert with_failure["count"] == 4 and with_failure["ok"] == 3 and with_failure["failures"] == {"nonfinite": 1}
+    assert with_failure["count"] == 4 and with_failure["valid"] == 3 and with_failure["failures"] == {"nonfinite": 1}
     for name, block in without["metrics"].items():
         for key, value in block.items():
             assert with_failure["metrics"][name][key] == pytest.approx(value, rel=1e-12, abs=1e-300), (name, key)
