@@ -94,10 +94,10 @@ def test_the_success_surrogate_is_its_formula():
 
 def test_meets_spec_never_counts_a_failed_rollout():
     m = {"settling_time_s": np.array([1.0, np.nan, 1.0, 4.0])}
-    got = stats.meets_spec(m, np.array([0, 2, 1, 0]), {"settling_time_s": 3.0})
+    got = stats.meets_spec(np.array([0, 2, 1, 0]) == 0, m, {"settling_time_s": 3.0})
     assert got.tolist() == [True, False, False, False]
-    assert stats.meets_spec(m, np.array(["ok", "diverged", "ok", "ok"]), {"settling_time_s": 3.0}).tolist() == \
-        [True, False, True, False]
+    got = stats.meets_spec(np.ones(4, bool), m, {"settling_time_s": 3.0})
+    assert got.tolist() == [True, False, True, False]   # NaN is never within a bound
 
 
 def test_the_grid_is_log_spaced_about_the_defaults_with_the_defaults_first(tmp_path):

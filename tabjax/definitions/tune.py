@@ -37,7 +37,6 @@ OBJECTIVE_KINDS = ("metric", "success")
 # success: the surrogate's relative temperature (tabjax.studies.tune_objective): a bound's term is
 # the relative excess beyond it, smoothed over 5 % of the bound
 SUCCESS_TEMPERATURE = 0.05
-SPEC_METRICS = ("settling_time_s", "overshoot_deg", "final_error_deg", "itae", "iae", "max_error_after_3s_deg")
 GRID_KEYS = {"leaves": list, "points": int, "decades": (int, float)}
 # the grid baseline: 7 x 7 log-spaced values, one decade either side of the initial gains
 GRID_POINTS = 7
@@ -221,7 +220,7 @@ def _resolve(name, source, d, quick) -> TuningProblem:
                               f"method is {method!r}")
     optimizer["start"] = start
 
-    spec = _spec(d.get("spec", {}), cfg)
+    spec = _spec(d, cfg)
     obj = d.get("objective", {})
     check_keys("objective", obj, OBJECTIVE_KEYS)
     kind = obj.get("kind", "metric")
@@ -320,12 +319,9 @@ def _resolve(name, source, d, quick) -> TuningProblem:
                          validation, validation_coords, spec, grid)
 
 
-def _spec(table, cfg) -> dict:
-    """``[spec]``: metric -> upper bound (> 0: the success surrogate scales each bound by itself)."""
-    if not isinstance(table, dict):
-        raise DefinitionError("spec: must be a table of metric = upper bound")
-    check_keys("spec", table, {k: (int, float) for k in SPEC_METRICS})
-    spec = {k: number(f"spec.{k}", v, 0, lo_open=True) for k, v in table.items()}
+def _spec(d: dict, cfg) -> dict:
+    """``[spec]`` (tabjax.definitions.schema.spec_table), each metric one the experiment has."""
+    spec = schema.spec_table(d)
     for k in spec:
         if k not in cfg.metric_names:
             raise DefinitionError(f"spec.{k}: the experiment has no such metric; it has {', '.join(cfg.metric_names)}")

@@ -50,26 +50,10 @@ REPORTED = ("itae", "settling_time_s", "overshoot_deg", "final_error_deg", "tv_u
 CSV_METRICS = REPORTED + ("iae", "max_abs_u")
 
 
-def heldout_program(problem):
-    """theta (the tuner's unconstrained parameters) -> (metrics, status) of every held-out
-    rollout: one compiled program for every gain set of the problem."""
-    import jax
-
-    @jax.jit
-    def run(th):
-        m, status, _ = tune.per_member(problem, tune.physical(problem, th), problem.heldout)
-        return m, status
-
-    def evaluate(theta):
-        m, status = run(theta)
-        return {k: np.asarray(v, float) for k, v in m.items()}, np.asarray(status)
-
-    return evaluate
-
-
 def successes(metrics: dict, status: np.ndarray, spec: dict) -> np.ndarray:
-    """Per rollout: valid and within every bound of ``spec`` (tabjax.report.stats.meets_spec)."""
-    return stats.meets_spec(metrics, status, {k: v for k, v in spec.items() if k in metrics})
+    """Per rollout: valid and within every bound of ``spec`` (:func:`tabjax.report.stats.meets_spec`,
+    what a sweep's report counts as meeting its ``[spec]`` too)."""
+    return stats.meets_spec(np.asarray(status) == 0, metrics, spec)
 
 
 def _quantile(values: np.ndarray, q: float):

@@ -659,7 +659,7 @@ def run(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: b
             m, status, terms = rows.candidates(tune_rows.z_of(problem, physical_numpy(problem, th))[None],
                                                problem.heldout)[0]
             evaluations[key] = summarise(problem, m, status, terms)
-            good[key] = stats.meets_spec(m, status, problem.spec) if problem.spec else None
+            good[key] = stats.meets_spec(status == 0, m, problem.spec) if problem.spec else None
             shown.end(count)
     evaluations["tuned"] = evaluations["refined" if selection["keep"] == "tuned" else "initial"]
     if problem.spec:  # the paired difference of the meets-spec rate on the held-out draws

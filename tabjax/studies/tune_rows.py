@@ -162,6 +162,6 @@ def success_record(problem, metrics: dict, status: np.ndarray) -> dict:
     n, valid = int(status.size), int(np.count_nonzero(status == 0))
     record = {"count": n, "valid": valid, "valid_ci95": list(stats.wilson_interval(valid, n))}
     if problem.spec:
-        good = int(np.count_nonzero(stats.meets_spec(metrics, status, problem.spec)))
+        good = int(np.count_nonzero(stats.meets_spec(status == 0, metrics, problem.spec)))
         record.update(meets_spec=good, meets_spec_ci95=list(stats.wilson_interval(good, n)))
     return record

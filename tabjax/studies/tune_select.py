@@ -40,7 +40,7 @@ def compare_on(problem, default, tuned) -> dict:
     """The paired test of two gain sets' (metrics, status, terms) on the same draws."""
     (m0, s0, t0), (m1, s1, t1) = default, tuned
     if problem.objective["kind"] == "success":
-        a, b = stats.meets_spec(m0, s0, problem.spec), stats.meets_spec(m1, s1, problem.spec)
+        a, b = stats.meets_spec(np.asarray(s0) == 0, m0, problem.spec), stats.meets_spec(np.asarray(s1) == 0, m1, problem.spec)
         improved, worsened = int(np.count_nonzero(b & ~a)), int(np.count_nonzero(a & ~b))
         p = stats.mcnemar_exact(improved, worsened)
         return {"test": "McNemar (exact), meets spec", "default": int(a.sum()), "tuned": int(b.sum()),
