@@ -407,7 +407,6 @@ def summarise(problem: TuningProblem, m: dict, status: np.ndarray, terms: np.nda
     value, _ = robust_loss(problem, terms, status)
     ok = status == 0
     out = {"objective": float(value), "count": int(status.size), "ok": int(ok.sum()),
-           "success_rate_ci95": list(stats.wilson_interval(int(ok.sum()), int(status.size))),
            **tune_rows.success_record(problem, m, status), "metrics": {}}
     for name in (problem.objective["metric"], "iae", "settling_time_s", "overshoot_deg", "final_error_deg", "tv_u"):
         if name not in m:
