@@ -183,8 +183,12 @@ def test_cmaes_on_the_quick_problem(tmp_path):
 
 
 @pytest.mark.slow
-def test_cmaes_resume_reproduces_the_uninterrupted_run(tmp_path):
-    args = ["afsmc", "--quick", *CMAES, "--set", "optimizer.generations=6", "--set", "quick.generations=6"]
+@pytest.mark.parametrize("start", ["defaults", "grid"])
+def test_cmaes_resume_reproduces_the_uninterrupted_run(tmp_path, start):
+    """kill -9 after two generations, then --resume: the same gains and history.csv as a run
+    never interrupted; from the grid's best too (the grid runs again, the same)."""
+    args = ["afsmc", "--quick", *CMAES, "--set", "optimizer.generations=6", "--set", "quick.generations=6",
+            "--set", f'optimizer.start="{start}"']
     ref = run_command("tune", *args, "--out", tmp_path / "ref")
     assert ref.returncode == 0, ref.stderr
     out = tmp_path / "killed"
@@ -207,7 +211,10 @@ def test_cmaes_resume_reproduces_the_uninterrupted_run(tmp_path):
     a = json.loads((tmp_path / "ref" / "gains.json").read_text())
     b = json.loads((out / "gains.json").read_text())
     assert a["refined"] == b["refined"] and a["training_loss"] == b["training_loss"]
+    assert a["selection"] == b["selection"] and a["tuned"] == b["tuned"]
     assert (tmp_path / "ref" / "history.csv").read_text() == (out / "history.csv").read_text()
+    if start == "grid":
+        assert a["method"]["start"] == "grid" and "grid" in (out / "history.csv").read_text()
 
 
 @pytest.mark.slow
