@@ -335,16 +335,17 @@ def test_lyapunov_diagnostics_against_the_recorded_trajectory():
     d, tr = _diagnosed(cfg, p)
     assert d["sufficient_condition_slack_N"] == pytest.approx(2.0 - d["max_fuzzy_residual_N"] - d["max_tde_error_after_N"])
     # the fractions, recomputed from the recorded alpha, alpha_dot and the reference:
-    # s = e_dot + c e, s_dot = (s_k - s_{k-1}) / T with s_{-1} = 0, violated: |s| > Delta and
-    # s s_dot > -eta |s|
+    # s = e_dot + c e, s_dot = (s_k - s_{k-1}) / T, violated: |s| > Delta and s s_dot > -eta |s|,
+    # judged from the second sample on (the first has no previous s)
     T, g = p.timing.control_period_s, p.gains
     ref = references.get(cfg.reference).evaluate(p.reference, tr["t"])
     s = (np.asarray(ref.alpha_dot) - tr["alpha_dot"]) + g.c * (tr["alpha_ref"] - tr["alpha"])
     outside = np.abs(s) > g.boundary_layer
-    violated = outside & (s * np.diff(s, prepend=0.0) / T > -p.metrics.reaching_rate_eta * np.abs(s))
-    assert len(s) == cfg.n_steps and 0 < outside.sum() < len(s)
-    assert d["outside_layer_fraction"] == pytest.approx(outside.sum() / cfg.n_steps, abs=1.5 / cfg.n_steps)
-    assert d["reaching_violation_fraction"] == pytest.approx(violated.sum() / outside.sum(), abs=1.5 / outside.sum())
+    violated = outside[1:] & (s[1:] * np.diff(s) / T > -p.metrics.reaching_rate_eta * np.abs(s[1:]))
+    assert len(s) == cfg.n_steps and 0 < outside.sum() < len(s) and outside[0]
+    assert d["outside_layer_fraction"] == pytest.approx(outside.sum() / cfg.n_steps, abs=0.5 / cfg.n_steps)
+    # exact counts: the first sample (outside the layer, s_prev undefined) is not judged
+    assert d["reaching_violation_fraction"] == pytest.approx(violated.sum() / outside[1:].sum(), abs=0.5 / outside.sum())
     # a boundary layer wider than any |s| on the way: never outside it, so neither fraction counts
     wide, _ = _diagnosed(cfg, tj.set_leaf(p, "gains.boundary_layer", 10 * np.abs(s).max()))
     assert wide["outside_layer_fraction"] == 0.0 and wide["reaching_violation_fraction"] == 0.0

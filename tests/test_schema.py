@@ -81,3 +81,23 @@ def test_degree_aliases_convert_once():
     assert schema.internal_path("gains.fuzzy.rate_sigma_deg_s") == "gains.fuzzy.rate_sigma_rad_s"
     np.testing.assert_allclose(schema.to_internal("initial.alpha_deg", np.array([180.0])), [np.pi])
     assert schema.to_internal("plant.m", np.array([2.0]))[0] == 2.0
+
+
+def test_a_leaf_written_in_degrees_is_that_leaf_not_an_alias(tmp_path):
+    """The fuzzy sets' own leaves are in degrees (gains.fuzzy.alpha_sigma_deg): fixed and swept as
+    written, with their values as given; initial.alpha_deg, which is not a leaf, stays an alias."""
+    import tabjax
+
+    _, params = tabjax.build("tracking_step", "afsmc")
+    assert schema.internal_path("gains.fuzzy.alpha_sigma_deg", params) == "gains.fuzzy.alpha_sigma_deg"
+    assert schema.internal_path("initial.alpha_deg", params) == "initial.alpha_rad"
+    assert schema.to_internal("gains.fuzzy.alpha_sigma_deg", np.array([7.0]), params)[0] == 7.0
+    afsmc = TINY.replace('controllers = ["afsmc", "pid"]', 'controllers = ["afsmc"]')
+    fixed = afsmc + '\n[base.set]\n"gains.fuzzy.alpha_sigma_deg" = 7.0\n'
+    plan = sweep.resolve(str(write(tmp_path, fixed, "fixed.toml")))
+    job = plan.jobs[0]
+    assert float(np.asarray(tabjax.get_leaf(job.params, "gains.fuzzy.alpha_sigma_deg"))) == 7.0
+    swept = afsmc.replace('leaf = "friction.amplitude"', 'leaf = "gains.fuzzy.alpha_sigma_deg"')
+    plan = sweep.resolve(str(write(tmp_path, swept, "swept.toml")))
+    (leaf, values), = [(k, v) for k, v in plan.jobs[0].assignments if "fuzzy" in k]
+    assert leaf == "gains.fuzzy.alpha_sigma_deg" and np.allclose(np.unique(values), np.linspace(0.0, 3.0, 4))

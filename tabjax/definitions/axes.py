@@ -407,9 +407,9 @@ def assignments(axes: list[Axis], coords: dict, params: Params, cfg: LoopConfig)
                     per_table = [CATEGORICAL[leaf].index(t.get(leaf, default)) for t in ax.args]
                     out.append((leaf, np.array(per_table, np.int64)[rows]))
                 else:
-                    internal = internal_path(leaf)
+                    internal = internal_path(leaf, params)
                     default = float(np.asarray(get_leaf(params, internal)))
-                    per_table = [float(to_internal(leaf, np.asarray(t[leaf], float))) if leaf in t else default
+                    per_table = [float(to_internal(leaf, np.asarray(t[leaf], float), params)) if leaf in t else default
                                  for t in ax.args]
                     out.append((internal, np.array(per_table, float)[rows]))
             elif ax.sampler == "keys":
@@ -418,8 +418,8 @@ def assignments(axes: list[Axis], coords: dict, params: Params, cfg: LoopConfig)
             elif ax.categorical is not None:
                 out.append((leaf, _indices(values, ax.categorical)))
             else:
-                internal = internal_path(leaf)
-                v = to_internal(leaf, np.asarray(values, float))
+                internal = internal_path(leaf, params)
+                v = to_internal(leaf, np.asarray(values, float), params)
                 if ax.relative:
                     v = v * np.asarray(get_leaf(params, internal), float)
                 out.append((internal, v))

@@ -232,8 +232,12 @@ def quick_table(d: dict, defaults: dict, zero_allowed=()) -> dict:
 
 # ----------------------------------------------------------------------------- units of leaves
 
-def internal_path(leaf: str) -> str:
-    """Degree aliases: ``*_deg`` -> ``*_rad`` and ``*_deg_s`` -> ``*_rad_s`` (values converted)."""
+def internal_path(leaf: str, params=None) -> str:
+    """Degree aliases: ``*_deg`` -> ``*_rad`` and ``*_deg_s`` -> ``*_rad_s`` (values converted),
+    only where the path as written is not a leaf of ``params`` itself (the fuzzy sets' own leaves
+    are in degrees: ``gains.fuzzy.alpha_sigma_deg`` is that leaf, not an alias)."""
+    if params is not None and _exists(params, leaf):
+        return leaf
     if leaf.endswith("_deg_s"):
         return leaf[: -len("_deg_s")] + "_rad_s"
     if leaf.endswith("_deg"):
@@ -264,9 +268,17 @@ def leaf_unit(leaf: str) -> str | None:
     return None
 
 
-def to_internal(leaf: str, values: np.ndarray) -> np.ndarray:
+def _exists(params, leaf: str) -> bool:
+    try:
+        get_leaf(params, leaf)
+    except ValueError:
+        return False
+    return True
+
+
+def to_internal(leaf: str, values: np.ndarray, params=None) -> np.ndarray:
     """Values of ``leaf`` in internal units (degrees -> radians for the degree aliases)."""
-    return values * DEG if internal_path(leaf) != leaf else values
+    return values * DEG if internal_path(leaf, params) != leaf else values
 
 
 def check_leaf(where: str, params: Params, leaf: str, scalar: bool = False):
@@ -277,7 +289,7 @@ def check_leaf(where: str, params: Params, leaf: str, scalar: bool = False):
     if not leaf.isprintable():
         raise DefinitionError(f"{where}: {leaf!r} is not a parameter path")
     try:
-        node = get_leaf(params, internal_path(leaf))
+        node = get_leaf(params, internal_path(leaf, params))
     except ValueError as exc:
         raise DefinitionError(f"{where}: {exc}") from None
     if leaf in CATEGORICAL:
@@ -328,8 +340,8 @@ def apply_fixed(where: str, params: Params, fixed: dict) -> Params:
         elif not finite(value):
             raise DefinitionError(f"{key}: must be a finite number, got {shown(value)}")
         values = np.asarray(value, float)
-        params = set_leaf(params, internal_path(leaf),
-                          to_internal(leaf, values) if values.ndim == 0 else tuple(to_internal(leaf, values)))
+        params = set_leaf(params, internal_path(leaf, params), to_internal(leaf, values, params) if values.ndim == 0
+                          else tuple(to_internal(leaf, values, params)))
     return params
 
 

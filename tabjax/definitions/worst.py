@@ -258,8 +258,8 @@ def _box_axis(where, ax, params) -> BoxAxis:
         raise DefinitionError(f"{where}.leaf: {parsed.leaves[0]!r} is not a continuous parameter")
     if ax.get("count") is not None:
         raise DefinitionError(f"{where}.count: a box axis takes no count (the search and Monte Carlo sizes are in [search])")
-    leaves = tuple(schema.internal_path(leaf) for leaf in parsed.leaves)
-    lo, hi = (float(schema.to_internal(parsed.leaves[0], np.asarray(v, float))) for v in parsed.args)
+    leaves = tuple(schema.internal_path(leaf, params) for leaf in parsed.leaves)
+    lo, hi = (float(schema.to_internal(parsed.leaves[0], np.asarray(v, float), params)) for v in parsed.args)
     if parsed.relative:
         base = float(np.asarray(get_leaf(params, leaves[0]), float))
         if base == 0:

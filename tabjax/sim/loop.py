@@ -77,7 +77,9 @@ class RolloutResult(NamedTuple):
 
 class _Lyapunov(NamedTuple):
     s_prev: Any
+    seen: Any        # 1 once a sample has set s_prev (the first sample has no backward difference)
     outside: Any
+    judged: Any      # samples outside the layer with a previous sample: the violations' denominator
     violations: Any
     max_residual: Any
     max_tde_error: Any
@@ -364,14 +366,17 @@ def _lyapunov_update(lyap: _Lyapunov, d: dict, params: Params, y, ref, friction_
     s_now = d["sliding_surface"]
     s_dot = (s_now - lyap.s_prev) / T
     outside = (jnp.abs(s_now) > d["boundary_layer"]) & active
+    judged = outside & (lyap.seen > 0)
     settings = params.metrics
-    violated = outside & (s_now * s_dot > -settings.reaching_rate_eta * jnp.abs(s_now))
+    violated = judged & (s_now * s_dot > -settings.reaching_rate_eta * jnp.abs(s_now))
     p_true = (plant.inertia(params.plant, y.alpha) * d["alpha_ddot_a"]
               + plant.coriolis(params.plant, y.alpha, y.alpha_dot) * d["alpha_dot_a"] + plant.elastic(params.plant, y.alpha))
     late = active & (t >= settings.lyapunov_after_s)
     return _Lyapunov(
         s_prev=s_now,
+        seen=jnp.where(active, jnp.ones_like(lyap.seen), lyap.seen),
         outside=lyap.outside + jnp.where(outside, 1.0, 0.0),
+        judged=lyap.judged + jnp.where(judged, 1.0, 0.0),
         violations=lyap.violations + jnp.where(violated, 1.0, 0.0),
         max_residual=jnp.where(late, jnp.maximum(lyap.max_residual, jnp.abs(p_true - d["fuzzy_term"])), lyap.max_residual),
         max_tde_error=jnp.where(late, jnp.maximum(lyap.max_tde_error, jnp.abs(friction_error)), lyap.max_tde_error),
@@ -452,7 +457,7 @@ def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
         lyap = carry.lyapunov
         diagnostics.update({
             "outside_layer_fraction": lyap.outside / cfg.n_steps,
-            "reaching_violation_fraction": lyap.violations / jnp.maximum(lyap.outside, 1.0),
+            "reaching_violation_fraction": lyap.violations / jnp.maximum(lyap.judged, 1.0),
             "max_fuzzy_residual_N": lyap.max_residual,
             "max_tde_error_after_N": lyap.max_tde_error,
             "sufficient_condition_slack_N": lyap.robust_gain - (lyap.max_residual + lyap.max_tde_error),
