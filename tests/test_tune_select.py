@@ -190,3 +190,19 @@ def test_the_keep_rule_on_the_loss_is_a_paired_bootstrap(tmp_path):
     noise = np.random.default_rng(0).normal(0, 1, 50)
     same = tune_select.compare_on(problem, (m, s, 5 + noise), (m, s, 5 + noise[::-1]))
     assert not same["significant"] and same["difference"]["ci95"][0] < 0 < same["difference"]["ci95"][1]
+
+
+def test_a_tuning_problem_draws_from_a_sweeps_set():
+    """``set = "hardware_monte_carlo"``: the sweep's [base] (its channel, friction mixture, dtype)
+    and its random axes for the training, validation and held-out draws, each with its own seed."""
+    from tabjax.definitions import reading
+
+    problem = tune.resolve("afsmc_hardware", quick=True)
+    _, sweep_d = reading.read(reading.locate("hardware_monte_carlo", "sweep")[1], ())
+    assert set(problem.train_coords) == set(problem.heldout_coords) == set(problem.validation_coords)
+    assert len(problem.train_coords) == len(sweep_d["axis"])
+    assert "friction.family" in problem.train_coords and "channel.sensing.latency_samples" in problem.train_coords
+    assert problem.cfg.dtype == "float32" and problem.spec == {"settling_time_s": 3.0, "overshoot_deg": 0.5,
+                                                               "final_error_deg": 0.05}
+    first = {k: np.asarray(v)[:2].tolist() for k, v in problem.train_coords.items()}
+    assert first != {k: np.asarray(v)[:2].tolist() for k, v in problem.validation_coords.items()}
