@@ -469,8 +469,8 @@ def run(quick: bool, progress: bool = True, bar: bool | None = None) -> dict:
                             plan.append((ctrl, dtype, b, steps, devices))
     if cfg["short_horizon"] is not None:
         plan = [m for m in plan if m[3] == longest or m[:3] in cfg["short_horizon"]]
-    # the baselines, each measured right after the first tabjax record it is compared with (this
-    # VM's speed drifts over minutes): NumPy in both dtypes per (controller, batch), plain
+    # the baselines, each measured right after the first tabjax record it is compared with (a
+    # shared machine's speed drifts): NumPy in both dtypes per (controller, batch), plain
     # vmap(scan) per (controller, dtype, batch) and diffrax per comparator and batch at the
     # longest horizon
     numpy_plan = {}

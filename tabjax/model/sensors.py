@@ -55,8 +55,8 @@ def quantize(x, quantum):
 def standard_normals(key, k, dtype):
     """Two N(0, 1) draws of ``dtype`` for sample k of the stream ``key`` (a uint32 pair): the
     bits of ``jax.random.normal(jax.random.fold_in(key, k), (2,), dtype)``, computed with the
-    unrolled hash of :mod:`tabjax.model.threefry` (JAX's own loops on the CPU over the hash's
-    rounds, and with a key per rollout that loop was most of the step) and on scalars, so that a
+    unrolled hash of :mod:`tabjax.model.threefry` (JAX's own is a loop over the hash's rounds on
+    the CPU, a pass over the batch per iteration) and on scalars, so that a
     batch's arithmetic is vectors over its rows; the uniform on (-1, 1) from the mantissa bits and
     sqrt(2) erfinv are ``jax.random.normal``'s."""
     dtype = jnp.dtype(dtype)

@@ -2,9 +2,9 @@
 round by round on arrays of any shape.
 
 JAX lowers its hash on the CPU as a loop of five iterations of four rounds: inside a rollout's
-step that is a loop within the loop, whose every iteration is a pass over the batch (the sensor
-noise of a batch with one key per rollout took most of its step). Unrolled, the rounds fuse
-with the rest of the step. The words are those of ``jax.extend.random.threefry_2x32`` (tested
+step that is a loop within the loop, whose every iteration is a pass over the batch, so that
+noise drawn with one key per rollout would cost more than the rest of the step. Unrolled, the
+rounds fuse with the rest of the step. The words are those of ``jax.extend.random.threefry_2x32`` (tested
 bit for bit), so :func:`fold_in` and :func:`random_bits` reproduce ``jax.random`` exactly.
 """
 from __future__ import annotations
@@ -51,9 +51,9 @@ def _hash_rows(axis_size, in_batched, k1, k2, x1, x2):
 def hash_2x32(k1, k2, x1, x2):
     """The Threefry-2x32 hash of the counter words (x1, x2) under the key (k1, k2): two uint32
     words, elementwise over the arguments' broadcast shape. Under ``vmap`` with any argument
-    batched, the unrolled rounds; otherwise JAX's own (with every lane holding the same words,
-    LLVM's loop vectoriser ran for more than ten minutes over the unrolled rounds inside a
-    rollout, in ``llvm::vputils::isUniformAcrossVFsAndUFs``)."""
+    batched, the unrolled rounds; otherwise JAX's own: with every lane holding the same words,
+    the unrolled rounds inside a rollout stall LLVM's loop vectoriser
+    (``llvm::vputils::isUniformAcrossVFsAndUFs``), so the program does not compile in useful time."""
     args = jnp.broadcast_arrays(*(jnp.asarray(a, jnp.uint32) for a in (k1, k2, x1, x2)))
     return _hash(*args)
 
