@@ -30,6 +30,7 @@ nav:
       - Gain tuning: notebooks/03_gain_tuning.ipynb
       - Margins: notebooks/04_margins.ipynb
       - Your own controller: notebooks/05_your_own_controller.ipynb
+  - Architecture: architecture.md
   - Performance: performance.md
   - Testing: testing.md
   - API reference: api.md

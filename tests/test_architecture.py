@@ -1,5 +1,6 @@
-"""The tree shows the architecture: each layer imports only the layers below it, no module
-imports a private name of another, and importing tabjax changes no global state."""
+"""The tree shows the architecture (docs/architecture.md): each layer imports only the layers below
+it, no module imports a private name of another, importing tabjax changes no global state, and
+the docs' table of layers is LAYERS."""
 import ast
 import json
 import os
@@ -53,6 +54,37 @@ def test_every_module_sits_in_a_known_layer():
             continue
         assert _layer(name) in LAYERS, f"{name}: not in a layer ({', '.join(LAYERS)})"
 
+
+
+def _layer_table(page: Path) -> dict[str, str]:
+    """layer -> the rest of its row, in order, from the page's table whose first column is 'layer'."""
+    rows, inside = {}, False
+    for line in page.read_text(encoding="utf-8").splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")] if line.startswith("|") else None
+        if cells and cells[0] == "layer":
+            inside = True
+        elif inside and cells is None:
+            break
+        elif inside and not set(cells[0]) <= set("-: "):
+            rows[cells[0].strip("`")] = " ".join(cells[1:])
+    return rows
+
+
+@pytest.mark.parametrize("page", ["docs/architecture.md", "README.md"])
+def test_the_docs_layer_table_is_this_tests(page):
+    """The layer table of docs/architecture.md and of the README names the layers of LAYERS,
+    bottom up, and every top-level module and package of tabjax/ sits in a layer; the
+    architecture page's row of each names it."""
+    table = _layer_table(ROOT / page)
+    assert list(table) == LAYERS, f"{page}: the layer table names {list(table)}, LAYERS is {LAYERS}"
+    for path in sorted(PACKAGE.iterdir()):
+        if path.name == "__init__.py" or not (path.suffix == ".py" or (path / "__init__.py").is_file()):
+            continue   # the public API (no layer), caches, data
+        layer = _layer(f"tabjax.{path.stem}")
+        assert layer in LAYERS, f"tabjax/{path.name}: in no layer of LAYERS ({', '.join(LAYERS)})"
+        name = path.name + ("" if path.suffix == ".py" else "/")
+        if page == "docs/architecture.md":
+            assert f"`{name}`" in table[layer], f"{page}: the row of {layer!r} does not name `{name}`"
 
 def test_layers_import_only_the_layers_below():
     offences = []
