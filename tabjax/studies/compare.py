@@ -43,7 +43,8 @@ from tabjax.model import components
 from tabjax.report import files, stats
 from tabjax.report import progress as report_progress
 from tabjax.sim.metrics import STATUS_NAMES
-from tabjax.studies import compare_report, tune
+from tabjax.report import compare_report
+from tabjax.studies import tune, tune_evolve, tune_rows, tune_select
 
 DEFAULT_OUT = Path("results") / "compare"
 REPORTED = ("itae", "settling_time_s", "overshoot_deg", "final_error_deg", "tv_u", "chattering_power", "effort")
@@ -90,8 +91,6 @@ def _tune(problem, out_dir: Path, progress: bool, bar: bool = False) -> tuple[di
     baseline over its two most important gains (from the method's own start, or run here), and
     each one's keep-the-defaults test on the validation draws. Writes ``out_dir`` (gains.json,
     history.csv, grid.csv); returns (the record, the Rows program it ran on)."""
-    from tabjax.studies import tune_evolve, tune_rows, tune_select
-
     result = tune.optimise(problem, out_dir, progress=progress, bar=bar)
     rows, outcome = result["rows"], result["outcome"]
     z_search = tune_rows.z_of(problem, tune.physical_numpy(problem, result["theta"]))
@@ -134,8 +133,6 @@ LABELS = ("default", "grid", "tuned")
 
 def _differences(good: dict) -> dict:
     """Paired differences of the meets-spec rate on the held-out draws, with McNemar's p."""
-    from tabjax.studies import tune_select
-
     out = {}
     for a, b in (("default", "tuned"), ("default", "grid"), ("grid", "tuned")):
         x, y = good[a], good[b]
@@ -150,8 +147,6 @@ def run(study: ComparisonStudy, out_dir: Path, resume: bool = False, progress: b
     """Tune every controller, evaluate on the held-out set, write the tables; returns them.
     ``bar``: progress bars (True, False, or None: tabjax.report.progress.enabled decides) over the
     controllers, each one's tuning and its held-out rollouts, instead of a line per controller."""
-    from tabjax.studies import tune_rows
-
     start = time.perf_counter()
     files.check_writable(out_dir)
     out_dir = Path(out_dir)

@@ -29,8 +29,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
-import json
 import math
 import sys
 import time
@@ -43,305 +41,16 @@ from tabjax.model import components
 from tabjax.report import figures, files, stats
 from tabjax.report import progress as report_progress
 from tabjax.definitions import reading
-from tabjax.definitions.tune import TuningProblem, resolve
-from tabjax.sim import batch
-from tabjax.sim.loop import get_leaf, rollout, set_leaf
+from tabjax.definitions.tune import TuningProblem, resolve  # noqa: F401  (the study's public names)
+from tabjax.report.tune_report import METHOD_LABELS, report_markdown, write_history  # noqa: F401
+from tabjax.sim.loop import rollout
+from tabjax.studies import tune_diagnostics, tune_evolve, tune_rows, tune_select
+from tabjax.studies.tune_adam import diagnose, gradient_programs, optimizer, refine  # noqa: F401  (re-exported)
+from tabjax.studies.tune_objective import (STATE_FILE, history_row, initial_theta, make_loss, member_terms,  # noqa: F401
+                                           per_member, physical, physical_numpy, robust_loss, set_size,
+                                           value_and_grad, with_gains)
 
-STATE_FILE = ".tune_state.npz"
 DEFAULT_OUT = Path("results") / "tune"
-
-
-# ----------------------------------------------------------------------------- the objective
-
-def initial_theta(problem: TuningProblem) -> dict:
-    """Unconstrained parameters at the definition's gains: log for positive leaves."""
-    theta = {}
-    for leaf in problem.leaves:
-        value = np.asarray(get_leaf(problem.params, leaf), float)
-        theta[leaf] = np.log(value) if problem.transforms[leaf] == "log" else value
-    return theta
-
-
-def physical(problem: TuningProblem, theta: dict) -> dict:
-    """Gains in their own units from unconstrained parameters."""
-    import jax.numpy as jnp
-
-    return {leaf: (jnp.exp(v) if problem.transforms[leaf] == "log" else v) for leaf, v in theta.items()}
-
-
-def _with_gains(problem: TuningProblem, params, gains: dict):
-    for leaf, value in gains.items():
-        original = get_leaf(problem.params, leaf)
-        params = set_leaf(params, leaf, tuple(value[i] for i in range(len(original)))
-                          if isinstance(original, tuple) else value)
-    return params
-
-
-@functools.cache
-def _finite_tangents():
-    import jax
-    import jax.numpy as jnp
-
-    @jax.custom_jvp
-    def finite_tangents(x):
-        """x; in forward mode, its tangent with every non-finite entry replaced by 0."""
-        return x
-
-    @finite_tangents.defjvp
-    def _(primals, tangents):
-        return primals[0], jnp.where(jnp.isfinite(tangents[0]), tangents[0], 0.0)
-
-    return finite_tangents
-
-
-def per_member(problem: TuningProblem, gains: dict, assignments: list, finite_tangents: bool = False):
-    """Metrics, status and the per-member loss terms over a batch of assignments.
-    ``finite_tangents`` (forward mode): a member whose loss term has a non-finite derivative (its
-    rollout's tangents overflowed: a loop that chatters at kN) contributes no gradient instead of
-    making every gradient NaN; its value still counts."""
-    base = _with_gains(problem, problem.params, gains)
-    paths = tuple(leaf for leaf, _ in assignments)
-    values = tuple(v for _, v in assignments)
-    m, status, diagnostics = batch.batch(batch.rollout_row(problem.cfg, paths, batch.with_diagnostics))(base, values)
-    terms = member_terms(problem, m, diagnostics)
-    if finite_tangents:
-        return m, status, _finite_tangents()(terms), terms
-    return m, status, terms
-
-
-def member_terms(problem: TuningProblem, m: dict, diagnostics: dict):
-    """The per-rollout loss terms L_i of a batch's metrics and diagnostics."""
-    peak_rate = diagnostics["max_abs_rate_deg_s"]
-    o = problem.objective
-    limit = float(np.asarray(problem.params.limits.max_rate_rad_s)) * 180.0 / math.pi
-    if o.get("kind") == "success":
-        from tabjax.studies import tune_objective
-
-        return tune_objective.spec_terms(problem.spec, o["temperature"], m) + o["invalid_weight"] * (peak_rate / limit) ** 4
-    terms = m[o["metric"]]
-    if o["overshoot_weight"]:
-        terms = terms + o["overshoot_weight"] * m["overshoot_deg"]
-    if o["effort_weight"]:
-        terms = terms + o["effort_weight"] * m["effort"]
-    if o["chattering_weight"]:
-        terms = terms + o["chattering_weight"] * m["tv_u"]
-    return terms + o["invalid_weight"] * (peak_rate / limit) ** 4
-
-
-def robust_loss(problem: TuningProblem, terms, status):
-    """mean + lambda CVaR_beta of the member losses; failed members count as a constant."""
-    import jax
-    import jax.numpy as jnp
-
-    ok = status == 0
-    worst_ok = jax.lax.stop_gradient(jnp.max(jnp.where(ok, terms, -jnp.inf)))
-    worst_ok = jnp.where(jnp.isfinite(worst_ok), worst_ok, 0.0)
-    failed_value = jax.lax.stop_gradient(2.0 * worst_ok + problem.objective["invalid_weight"])
-    losses = jnp.where(ok, terms, failed_value)
-    n = losses.shape[0]
-    k = max(1, int(math.ceil((1.0 - problem.objective["cvar_level"]) * n - 1e-9)))
-    tail = jnp.mean(jnp.sort(losses)[-k:])
-    return jnp.mean(losses) + problem.objective["cvar_weight"] * tail, losses
-
-
-def make_loss(problem: TuningProblem, assignments=None):
-    """loss(theta) -> (loss, aux) over the training set (or ``assignments``)."""
-    assignments = problem.train if assignments is None else assignments
-
-    forward = problem.optimizer["gradient"] == "forward"
-
-    def loss(theta):
-        out = per_member(problem, physical(problem, theta), assignments, finite_tangents=forward)
-        m, status, terms = out[:3]
-        value, losses = robust_loss(problem, terms, status)
-        aux = {"losses": losses, "status": status, "metric": m[problem.objective["metric"]]}
-        return value, ({**aux, "raw_terms": out[3]} if forward else aux)
-
-    return loss
-
-
-def forward_value_and_grad(f):
-    """Like ``jax.value_and_grad(f, has_aux=True)`` for a scalar f of a small pytree, by forward
-    mode: one Jacobian-vector product per input scalar, vmapped over the unit tangents (the
-    primal and aux do not depend on the tangent, so they are computed once). Memory does not
-    grow with the scan length."""
-    import jax
-    import jax.numpy as jnp
-    from jax.flatten_util import ravel_pytree
-
-    def value_and_grad(theta):
-        flat, unravel = ravel_pytree(theta)
-
-        def directional(tangent):
-            (value, aux), (derivative, aux_tangent) = jax.jvp(lambda x: f(unravel(x)), (flat,), (tangent,))
-            raw = aux_tangent.get("raw_terms") if isinstance(aux_tangent, dict) else None
-            dropped = jnp.sum(~jnp.isfinite(raw)) if raw is not None else jnp.zeros((), jnp.int32)
-            return value, aux, derivative, dropped, (raw if raw is not None else jnp.zeros(0, flat.dtype))
-
-        value, aux, derivatives, dropped, members = jax.vmap(directional, out_axes=(None, None, 0, 0, 1))(
-            jnp.eye(flat.size, dtype=flat.dtype))
-        if isinstance(aux, dict) and "raw_terms" in aux:  # members whose gradient was non-finite
-            # members: each training member's own derivative (members x scalars), for the diagnostics
-            aux = {**{k: v for k, v in aux.items() if k != "raw_terms"}, "dropped": jnp.max(dropped),
-                   "member_gradients": members}
-        return (value, aux), unravel(derivatives)
-
-    return value_and_grad
-
-
-def value_and_grad(problem: TuningProblem, assignments=None):
-    """theta -> ((loss, aux), gradient) of :func:`make_loss` in the problem's gradient mode
-    (``optimizer.gradient``: forward or reverse)."""
-    import jax
-
-    loss = make_loss(problem, assignments)
-    if problem.optimizer["gradient"] == "forward":
-        return forward_value_and_grad(loss)
-    return jax.value_and_grad(loss, has_aux=True)
-
-
-# ----------------------------------------------------------------------------- optimisation
-
-def optimizer(problem: TuningProblem):
-    """optax: global-norm clipping, then Adam on a cosine (or constant) schedule."""
-    import optax
-
-    o = problem.optimizer
-    lr = (optax.cosine_decay_schedule(o["learning_rate"], o["steps"], alpha=0.1) if o["schedule"] == "cosine"
-          else o["learning_rate"])
-    return optax.chain(optax.clip_by_global_norm(o["clip_norm"]), optax.adam(lr))
-
-
-def _save_state(path: Path, problem: TuningProblem, step: int, theta, opt_state, history: list) -> None:
-    import jax
-
-    leaves = jax.tree_util.tree_leaves(opt_state)
-    arrays = {f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)}
-    arrays.update({f"theta_{i}": np.asarray(theta[leaf]) for i, leaf in enumerate(problem.leaves)})
-    arrays["step"] = np.asarray(step)
-    arrays["digest"] = np.asarray(problem.digest)
-    arrays["history"] = np.asarray(json.dumps(history))
-    files.write_npz(path, arrays)
-
-
-def _load_state(path: Path, problem: TuningProblem, opt_state_template):
-    import jax
-
-    data = np.load(path)
-    if str(data["digest"]) != problem.digest:
-        raise cli.UsageError(f"{path.parent}: holds the state of a different definition of {problem.name!r}; "
-                             "rerun without --resume to start over")
-    treedef = jax.tree_util.tree_structure(opt_state_template)
-    n = treedef.num_leaves
-    opt_state = jax.tree_util.tree_unflatten(treedef, [np.asarray(data[f"opt_{i}"]) for i in range(n)])
-    theta = {leaf: np.asarray(data[f"theta_{i}"]) for i, leaf in enumerate(problem.leaves)}
-    return int(data["step"]), theta, opt_state, json.loads(str(data["history"]))
-
-
-def _norm(tree) -> float:
-    """The global 2-norm, scaled by the largest entry first (finite gradients of 1e200 stay finite)."""
-    flat = np.concatenate([np.ravel(np.asarray(v, float)) for v in tree.values()])
-    scale = float(np.max(np.abs(flat))) if flat.size else 0.0
-    if not math.isfinite(scale) or scale == 0.0:
-        return scale
-    return scale * float(np.sqrt(np.sum((flat / scale) ** 2)))
-
-
-def _row(problem: TuningProblem, step: int, loss: float, grad_norm: float, theta) -> dict:
-    gains = {leaf: np.asarray(v) for leaf, v in physical(problem, theta).items()}
-    row = {"step": step, "loss": loss, "grad_norm": grad_norm}
-    for leaf, value in gains.items():
-        flat = np.atleast_1d(value)
-        if flat.size == 1:
-            row[leaf] = float(flat[0])
-        else:
-            for i, v in enumerate(flat):
-                row[f"{leaf}[{i}]"] = float(v)
-    return row
-
-
-def set_size(assignments: list) -> int:
-    """Rollouts of a training or held-out set (its assignments' batch axis)."""
-    import jax
-
-    leaves = [leaf for _, values in assignments for leaf in jax.tree_util.tree_leaves(values)]
-    return int(np.shape(leaves[0])[0]) if leaves else 1
-
-
-def gradient_programs(problem: TuningProblem, theta, bar: bool = False):
-    """(compiled value-and-gradient, jitted tangent program, compile seconds): what an Adam step
-    runs, and what its diagnostics run (tabjax.studies.tune_diagnostics)."""
-    import jax
-
-    from tabjax.studies import tune_diagnostics
-
-    t0 = time.perf_counter()
-    with report_progress.Progress(1, unit="program", desc=f"{problem.name}: compiling", enabled=bar, leave=False):
-        compiled = jax.jit(value_and_grad(problem)).lower(theta).compile()
-    return compiled, tune_diagnostics.tangent_program(problem), time.perf_counter() - t0
-
-
-def diagnose(problem: TuningProblem, aux, tangents, theta) -> dict:
-    """The diagnostic columns of a gradient step at ``theta`` (its aux from the gradient program)."""
-    from tabjax.studies import tune_diagnostics
-
-    t, norms, status = tangents(theta)
-    return tune_diagnostics.summary(aux.get("member_gradients", np.zeros((0, 0))), t, norms, status)
-
-
-def refine(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: bool = True, bar: bool = False,
-           programs=None):
-    """Adam through the simulator; checkpoints after every step. Returns (theta, history, timing).
-    Every step also records its diagnostics (:func:`diagnose`). ``programs``: those of
-    :func:`gradient_programs`, when already compiled. ``bar``: a progress bar over the steps
-    (tabjax.report.progress) instead of a line per step."""
-    import jax
-
-    opt = optimizer(problem)
-    theta = {k: np.asarray(v) for k, v in initial_theta(problem).items()}
-    opt_state = opt.init(theta)
-    history, start_step = [], 0
-    state_path = out_dir / STATE_FILE
-    if resume and state_path.exists():
-        start_step, theta, opt_state, history = _load_state(state_path, problem, opt_state)
-    update = jax.jit(opt.update)
-    compiled, tangents, compile_s = programs if programs is not None else gradient_programs(problem, theta, bar)
-    memory = compiled.memory_analysis()
-    timing = {"compile_s": compile_s, "step_s": [],
-              "peak_memory_mb": (memory.temp_size_in_bytes + memory.argument_size_in_bytes
-                                 + memory.output_size_in_bytes) / 1e6 if memory is not None else None}
-    steps = problem.optimizer["steps"]
-    shown = report_progress.Progress(steps, unit="step", desc=f"{problem.name}: Adam", enabled=bar, initial=start_step)
-    with shown:
-        for step in range(start_step, steps):
-            t = time.perf_counter()
-            shown.begin(1.0, "step", "this step")
-            (loss, aux), grads = compiled(theta)
-            diagnostics = diagnose(problem, aux, tangents, theta)
-            if not all(np.all(np.isfinite(np.asarray(g))) for g in grads.values()):
-                raise FloatingPointError(f"non-finite gradient at step {step}: {grads}")
-            norm = _norm(grads)
-            history.append(_row(problem, step, float(loss), norm, theta))
-            if norm > problem.optimizer["clip_norm"]:  # clipped here, where a norm of 1e200 does not overflow
-                grads = {k: np.asarray(v) * (problem.optimizer["clip_norm"] / norm) for k, v in grads.items()}
-            history[-1]["dropped_gradients"] = int(aux.get("dropped", 0))
-            history[-1].update(diagnostics)
-            updates, opt_state = update(grads, opt_state, theta)
-            theta = {k: np.asarray(theta[k] + updates[k]) for k in theta}
-            out_dir.mkdir(parents=True, exist_ok=True)
-            _save_state(state_path, problem, step + 1, theta, opt_state, history)
-            timing["step_s"].append(time.perf_counter() - t)
-            failed = int(np.count_nonzero(np.asarray(aux["status"])))
-            dropped = history[-1]["dropped_gradients"]
-            text = (f"loss {float(loss):.5g}, |grad| {history[-1]['grad_norm']:.3g}"
-                    + (f", {failed} failed" if failed else "") + (f", {dropped} without gradient" if dropped else ""))
-            shown.finish_step(text, f"[{step + 1}/{steps}] {problem.name}: {text}  ({timing['step_s'][-1]:.1f} s)"
-                              if progress else None)
-    (final_loss, final_aux), final_grads = compiled(theta)
-    history.append(_row(problem, steps, float(final_loss), _norm(final_grads), theta))
-    history[-1]["dropped_gradients"] = int(final_aux.get("dropped", 0))
-    history[-1].update(diagnose(problem, final_aux, tangents, theta))
-    return theta, history, timing
 
 
 def random_search(problem: TuningProblem, budget_sets: int, progress: bool = True, bar: bool = False, rows=None):
@@ -350,8 +59,6 @@ def random_search(problem: TuningProblem, budget_sets: int, progress: bool = Tru
     training-set rollouts as the gradient run. Returns (theta, best training loss, curve).
     ``bar``: a progress bar over the candidates instead of five lines. ``rows``: the
     tabjax.studies.tune_rows.Rows to run on (as many gain sets per call as it holds)."""
-    from tabjax.studies import tune_rows
-
     rng = np.random.default_rng([problem.seed, 77])
     lo, hi = problem.random_log_range
     base = initial_theta(problem)
@@ -392,8 +99,6 @@ def evaluate(problem: TuningProblem, theta: dict, rows=None, assignments=None) -
     """Statistics of a gain set on a set (default the held-out one): per metric mean with a 95 %
     interval, p95, CVaR95; the valid rate (and with a [spec], the meets-spec rate) with its Wilson
     interval; and the objective. ``rows``: the tabjax.studies.tune_rows.Rows to run on."""
-    from tabjax.studies import tune_rows
-
     assignments = problem.heldout if assignments is None else assignments
     rows = rows or tune_rows.Rows(problem, set_size(assignments))
     m, status, terms = rows.candidates(tune_rows.z_of(problem, physical_numpy(problem, theta))[None], assignments)[0]
@@ -402,8 +107,6 @@ def evaluate(problem: TuningProblem, theta: dict, rows=None, assignments=None) -
 
 def summarise(problem: TuningProblem, m: dict, status: np.ndarray, terms: np.ndarray) -> dict:
     """:func:`evaluate`'s statistics of one gain set's rollouts over a set."""
-    from tabjax.studies import tune_rows
-
     value, _ = robust_loss(problem, terms, status)
     ok = status == 0
     out = {"objective": float(value), "count": int(status.size), "ok": int(ok.sum()),
@@ -418,146 +121,16 @@ def summarise(problem: TuningProblem, m: dict, status: np.ndarray, terms: np.nda
     return out
 
 
-def physical_numpy(problem: TuningProblem, theta: dict) -> dict:
-    """:func:`physical` in NumPy (no JAX array for values that only go back to NumPy)."""
-    return {leaf: (np.exp(np.asarray(v, float)) if problem.transforms[leaf] == "log" else np.asarray(v, float))
-            for leaf, v in theta.items()}
-
-
 def response(problem: TuningProblem, theta: dict, record_points: int = 1500):
     """Trajectory of the nominal member (the definition's base plant and friction) [deg]."""
     cfg = dataclasses.replace(problem.cfg, checkpoint_every=0,
                               record_every=max(1, problem.cfg.n_steps // record_points))
-    p = _with_gains(problem, problem.params, {k: np.asarray(v) for k, v in physical(problem, theta).items()})
+    p = with_gains(problem, problem.params, {k: np.asarray(v) for k, v in physical(problem, theta).items()})
     tr = rollout(cfg, p).trajectory
     rad = 180.0 / math.pi
     return {"t": np.asarray(tr.t), "alpha_deg": np.asarray(tr.alpha) * rad,
             "alpha_ref_deg": np.asarray(tr.alpha_ref) * rad,
             "error_deg": (np.asarray(tr.alpha_ref) - np.asarray(tr.alpha)) * rad}
-
-
-def report_markdown(problem, gains_table, evaluations, timing, budget_sets, wall_s, result=None) -> str:
-    """report.md: what was tuned, the method (and why), the held-out table with intervals, costs."""
-    metric = problem.objective["metric"]
-    result = result or {"method": "adam", "reason": "named by optimizer.method", "outcome": {}}
-    used = result["method"]
-    label = METHOD_LABELS[used]
-    lines = [f"# Gain refinement: {problem.name}", "", problem.definition.get("description", ""), "",
-             f"Controller `{problem.controller}`; tuned: {', '.join(f'`{x}`' for x in problem.leaves)}; objective "
-             f"{objective_words(problem)}. Training set {len(next(iter(problem.train_coords.values())))} "
-             f"rollouts (seed {problem.seed}); held-out set {evaluations['initial']['count']} rollouts (another seed). "
-             f"Random search: {budget_sets} gain sets on the training set (the refinement's rollout budget).",
-             "", "## Method", "", f"{label}: {result['reason']}."]
-    outcome = result["outcome"]
-    if outcome.get("all_failed"):
-        lines.append("Every member failed on the training set: the initial gains are kept.")
-    elif outcome.get("kept_initial"):
-        lines.append("The refinement found nothing better than the initial gains on the training loss: they are kept.")
-    history = result.get("history") or []
-    if used == "adam" and history and "finite_fraction" in history[0]:
-        d = history[0]
-        lines.append(f"At the initial gains: finite derivative in {d['finite_fraction']:.0%} of the training members, "
-                     f"their gradient norms {d['grad_norm_min']:.3g} / {d['grad_norm_median']:.3g} / "
-                     f"{d['grad_norm_max']:.3g} (min / median / max), largest tangent growth rate "
-                     f"{d['exponent_max']:.4g} 1/s (history.csv has them per step).")
-    selection = result.get("selection")
-    if selection:
-        val = selection["validation"]
-        lines += ["", "## Selection (never worse than the defaults)", "",
-                  f"Validation set: {set_size(problem.validation)} draws of their own (another seed). "
-                  f"Kept: **{'the refined gains' if selection['keep'] == 'tuned' else 'the defaults'}**: "
-                  f"{selection['reason']}.", ""]
-        if problem.spec:
-            lines += ["| gains | train meets spec | validation meets spec | held-out meets spec |", "|---|---|---|---|"]
-            for label, key, vkey in (("defaults", "initial", "default"), ("refined", "refined", "tuned")):
-                tr, v, h = result.get("train_success", {}).get(key), val.get(vkey), evaluations[key]
-                lines.append(f"| {label} | {_rate(tr)} | {_rate(v)} | {_rate(h)} |")
-            d = evaluations.get("tuned_minus_initial")
-            if d:
-                lines += ["", f"Held-out, tuned (kept) - defaults: {100 * d['difference']:+.1f} percentage points "
-                          f"[{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}] (paired bootstrap 95 %), "
-                          f"{d['gained']} draws gained and {d['lost']} lost, McNemar p = {d['p_value']:.2g}."]
-    lines += [
-             "", f"Training set over {', '.join(f'`{c}`' for c in problem.train_coords) or 'no axis'}; held-out set over "
-             f"{', '.join(f'`{c}`' for c in problem.heldout_coords) or 'no axis'}.",
-             "", "## Held-out results (mean [95 % CI], p95, CVaR95 over the ok rollouts)", "",
-             f"| gains | objective | valid | {metric} mean [95 % CI] | {metric} p95 | {metric} CVaR95 | settling [s] | overshoot [deg] |",
-             "|---|---|---|---|---|---|---|---|"]
-    for label, key in (("paper (initial)", "initial"), (f"refined ({SHORT_LABELS[used]})", "refined"), ("random search", "random")):
-        e = evaluations[key]
-        mm = e["metrics"][metric]
-        st = e["metrics"].get("settling_time_s", {})
-        os_ = e["metrics"].get("overshoot_deg", {})
-        fmt = lambda d, k: f"{d[k]:.4g}" if d and d.get(k) is not None else "-"
-        ci = f" [{mm['ci95'][0]:.4g}, {mm['ci95'][1]:.4g}]" if mm.get("ci95") else ""  # none: no ok rollout
-        lines.append(f"| {label} | {e['objective']:.4g} | {e['ok']}/{e['count']} | {fmt(mm, 'mean')}{ci} | "
-                     f"{fmt(mm, 'p95')} | {fmt(mm, 'cvar95')} | {fmt(st, 'mean')} | {fmt(os_, 'mean')} |")
-    lines += ["", "## Gains", "", "| leaf | initial | refined | random search | tuned (kept) |", "|---|---|---|---|---|"]
-    for leaf in problem.leaves:
-        fmt = lambda v: ", ".join(f"{x:.4g}" for x in np.atleast_1d(v))
-        lines.append(f"| `{leaf}` | {fmt(gains_table['initial'][leaf])} | {fmt(gains_table['refined'][leaf])} | "
-                     f"{fmt(gains_table['random_search'][leaf])} | {fmt(gains_table.get('tuned', gains_table['refined'])[leaf])} |")
-    step_s = timing["step_s"]
-    o, mean_s = problem.optimizer, np.mean(step_s) if step_s else float("nan")
-    if used == "grid":
-        cost = [f"- {budget_sets} gain sets x {set_size(problem.train)} training draws, in batches of "
-                f"{result['rows'].size} rollouts, {mean_s:.2f} s, compile {timing['compile_s']:.1f} s, wall {wall_s:.0f} s;"]
-    elif used == "adam":
-        cost = [f"- {o['steps']} Adam steps, {mean_s:.2f} s per step (value and gradient over the training set), "
-                f"compile {timing['compile_s']:.1f} s, wall {wall_s:.0f} s;",
-                f"- peak memory of the compiled gradient program: {timing['peak_memory_mb']:.3g} MB "
-                f"({_gradient_words(problem)});"]
-    else:
-        cost = [f"- {o['generations']} generations of {o['population']} members x {set_size(problem.train)} training "
-                f"draws = {o['population'] * set_size(problem.train)} rollouts per generation (one batch), "
-                f"{mean_s:.2f} s per generation, compile {timing['compile_s']:.1f} s, wall {wall_s:.0f} s;",
-                f"- peak memory of the compiled population program: {timing['peak_memory_mb']:.3g} MB;"]
-    lines += ["", "## Cost", "", *cost,
-              f"- horizon {float(problem.params.timing.final_time_s):g} s at T = {float(problem.params.timing.control_period_s):g} s, "
-              f"dtype {problem.cfg.dtype}."]
-    return "\n".join(lines) + "\n"
-
-
-def objective_words(problem: TuningProblem) -> str:
-    """The objective in a few words."""
-    o = problem.objective
-    cvar = f" + {o['cvar_weight']:g} CVaR{o['cvar_level']:g}" if o["cvar_weight"] else ""
-    if o["kind"] == "success":
-        bounds = ", ".join(f"{k} <= {v:g}" for k, v in problem.spec.items())
-        return (f"mean{cvar} of the success surrogate of the spec ({bounds}; softplus margins relative to each "
-                f"bound, temperature {o['temperature']:g}, tabjax/studies/tune_objective.py)")
-    return f"mean{cvar} of {o['metric']} (+ penalties, see tabjax/studies/tune.py)"
-
-
-def _rate(record) -> str:
-    """``k/n = p % [lo, hi]`` of a success record's meets-spec count (Wilson 95 %), or "-"."""
-    if not record or "meets_spec" not in record:
-        return "-"
-    k, n = record["meets_spec"], record["count"]
-    lo, hi = record["meets_spec_ci95"]
-    return f"{k}/{n} = {100 * k / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
-
-
-def _gradient_words(problem: TuningProblem) -> str:
-    o = problem.optimizer
-    if o["gradient"] == "forward":
-        return f"forward mode, {o['tuned_scalars']} tangents, {problem.cfg.n_steps} steps"
-    return f"reverse mode, jax.checkpoint every {o['checkpoint_every']} of {problem.cfg.n_steps} steps"
-
-
-def write_history(path: Path, history: list) -> None:
-    """history.csv: one row per evaluation of the training loss (step, loss, |grad| or the
-    generation's statistics, the gains, the diagnostics); a value that does not exist (no member
-    succeeded, no per-member derivative) is left empty."""
-    columns = list(history[0])
-
-    def cell(value):
-        if isinstance(value, float):
-            return "" if math.isnan(value) else format(value, ".17g")
-        return "" if value is None else str(value)
-
-    files.write_text(path, ",".join(columns) + "\n" + "\n".join(",".join(cell(row.get(c)) for c in columns)
-                                                                for row in history) + "\n")
 
 
 def optimise(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: bool = True,
@@ -566,10 +139,6 @@ def optimise(problem: TuningProblem, out_dir: Path, resume: bool = False, progre
     at the initial gains). Returns {method, reason, probe, theta, history, timing, outcome,
     budget_sets}; outcome: the training losses of the initial and final gains, and whether every
     member failed. The final gains are never worse on the training loss than the initial ones."""
-    from tabjax.studies import tune_diagnostics, tune_evolve
-
-    from tabjax.studies import tune_rows
-
     o = problem.optimizer
     method, reason, probe, programs = o["method"], "named by optimizer.method", None, None
     rows = tune_rows.Rows(problem, o["population"] * set_size(problem.train))
@@ -610,10 +179,6 @@ def optimise(problem: TuningProblem, out_dir: Path, resume: bool = False, progre
             "timing": timing, "outcome": outcome, "budget_sets": budget, "rows": rows}
 
 
-METHOD_LABELS = {"adam": "Adam (gradient)", "cmaes": "CMA-ES", "es": "OpenAI-ES", "grid": "log grid"}
-SHORT_LABELS = {"adam": "gradient", "cmaes": "CMA-ES", "es": "OpenAI-ES", "grid": "grid"}
-
-
 def method_record(problem: TuningProblem, result: dict) -> dict:
     """gains.json's ``method``: what was asked, what ran and why, its seeds and sizes."""
     o = problem.optimizer
@@ -640,8 +205,6 @@ def run(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: b
     on = progress and report_progress.enabled(bar)
     result = optimise(problem, out_dir, resume, progress, on)
     theta, history, timing, budget_sets = result["theta"], result["history"], result["timing"], result["budget_sets"]
-    from tabjax.studies import tune_rows, tune_select
-
     rs_theta, rs_loss, rs_curve = random_search(problem, budget_sets, progress, on, result["rows"])
     init, rows = initial_theta(problem), result["rows"]
     outcome = result["outcome"]
@@ -717,8 +280,6 @@ def main(argv=None):
     problem = resolve(args.name, quick=quick, overrides=reading.parse_set(args.set), steps=args.steps,
                       lr=args.lr, seed=args.seed)
     if problem.optimizer["method"] in ("cmaes", "es"):  # before anything is written
-        from tabjax.studies import tune_evolve
-
         tune_evolve._evosax()
     out_dir = Path(args.out or DEFAULT_OUT / problem.name)
     files.check_writable(out_dir)

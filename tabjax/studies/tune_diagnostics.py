@@ -16,6 +16,7 @@ import numpy as np
 
 from tabjax.sim import batch
 from tabjax.sim.loop import get_leaf, rollout, set_leaf
+from tabjax.studies import tune_objective
 
 # samples of the tangent over the horizon (a decimated trajectory: where it left floating point)
 TANGENT_SAMPLES = 64
@@ -43,8 +44,6 @@ def tangent_program(problem):
     import jax
     import jax.numpy as jnp
 
-    from tabjax.studies import tune
-
     cfg = dataclasses.replace(problem.cfg, checkpoint_every=0,
                               record_every=max(1, problem.cfg.n_steps // TANGENT_SAMPLES))
     paths = tuple(leaf for leaf, _ in problem.train)
@@ -61,7 +60,7 @@ def tangent_program(problem):
         return t, jnp.abs(d_alpha), status
 
     def run(theta):
-        base = tune._with_gains(problem, problem.params, tune.physical(problem, theta))
+        base = tune_objective.with_gains(problem, problem.params, tune_objective.physical(problem, theta))
         return batch.batch(row)(base, tuple(v for _, v in problem.train))
 
     return jax.jit(run)

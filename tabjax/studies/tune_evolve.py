@@ -6,7 +6,7 @@ Search coordinates: z with theta = theta_0 + scale * z, theta the tuner's own co
 a positive gain, a fuzzy centre as it is), scale 1 for log leaves and the centres' spread for the
 centres, so that one step size means the same for every leaf; z = 0 is the definition's gains,
 member 0 of the first generation. A member's fitness is the training loss Adam minimises
-(tabjax.studies.tune.robust_loss of its draws); a member whose every draw failed, or whose loss
+(tabjax.studies.tune_objective.robust_loss of its draws); a member whose every draw failed, or whose loss
 is not finite, ranks after every other and can never be the result. The result is the best
 member seen over all generations, so never worse on the training loss than the initial gains.
 """
@@ -23,7 +23,7 @@ import numpy as np
 from tabjax import cli
 from tabjax.report import files
 from tabjax.report import progress as report_progress
-from tabjax.studies import tune_rows
+from tabjax.studies import tune_objective, tune_rows
 
 NAMES = {"cmaes": "CMA-ES", "es": "OpenAI-ES", "grid": "grid"}
 coordinates = tune_rows.coordinates
@@ -41,9 +41,7 @@ def _evosax():
 def population_program(problem, population: int):
     """z (population x scalars) -> (loss, failed, ok draws) per member: the members' gains and
     the training draws as one batch of population x draws rollouts (tabjax.studies.tune_rows)."""
-    from tabjax.studies import tune
-
-    rows = tune_rows.Rows(problem, population * tune.set_size(problem.train))
+    rows = tune_rows.Rows(problem, population * tune_objective.set_size(problem.train))
     return lambda z: rows.losses(z, problem.train)
 
 
@@ -110,10 +108,8 @@ def grid_points(problem) -> np.ndarray:
 
 def grid(problem, rows, progress: bool = True, bar: bool = False):
     """The grid baseline on the training set. Returns (z of the best, history, outcome)."""
-    from tabjax.studies import tune
-
     zs = grid_points(problem)
-    chunk = max(1, rows.size // tune.set_size(problem.train))
+    chunk = max(1, rows.size // tune_objective.set_size(problem.train))
     loss, failed = np.empty(len(zs)), np.empty(len(zs), bool)
     shown = report_progress.Progress(len(zs), unit="gain set", desc=f"{problem.name}: grid", enabled=bar)
     history = []
@@ -126,7 +122,7 @@ def grid(problem, rows, progress: bool = True, bar: bool = False):
             if progress and not shown.on:
                 print(f"{problem.name} grid: {part.stop}/{len(zs)} gain sets", file=sys.stderr, flush=True)
     for k, z in enumerate(zs):
-        row = tune._row(problem, k, float(loss[k]), math.nan, tune_rows.theta_of(problem, z))
+        row = tune_objective.history_row(problem, k, float(loss[k]), math.nan, tune_rows.theta_of(problem, z))
         del row["grad_norm"]
         row["failed"] = bool(failed[k])
         history.append(row)
@@ -149,8 +145,6 @@ def evolve(problem, out_dir: Path, resume: bool = False, progress: bool = True, 
     import jax
     import jax.numpy as jnp
 
-    from tabjax.studies import tune
-
     o = problem.optimizer
     theta0, scale, unflatten = coordinates(problem)
     start_z = np.zeros(theta0.size) if start_z is None else np.asarray(start_z, float)
@@ -160,10 +154,10 @@ def evolve(problem, out_dir: Path, resume: bool = False, progress: bool = True, 
     best = {"z": np.zeros(theta0.size), "loss": None, "failed": True, "generation": 0, "initial_loss": None,
             "initial_failed": True}
     history, start = [], 0
-    state_path = out_dir / tune.STATE_FILE
+    state_path = out_dir / tune_objective.STATE_FILE
     if resume and state_path.exists():
         start, state, best, history = _load(state_path, problem, state)
-    rows = rows or tune_rows.Rows(problem, o["population"] * tune.set_size(problem.train))
+    rows = rows or tune_rows.Rows(problem, o["population"] * tune_objective.set_size(problem.train))
     t0 = time.perf_counter()
     with report_progress.Progress(1, unit="program", desc=f"{problem.name}: compiling", enabled=bar, leave=False):
         rows.prepare(problem.train)
@@ -195,7 +189,7 @@ def evolve(problem, out_dir: Path, resume: bool = False, progress: bool = True, 
                     best.update(z=z[i].copy(), loss=float(loss[i]), failed=False, generation=g)
             state, _ = algo.tell(k_tell, jnp.asarray(z), jnp.asarray(_ranked(loss, failed)), state, params)
             theta = {k: np.asarray(v) for k, v in unflatten(theta0 + scale * best["z"]).items()}
-            row = tune._row(problem, g, best["loss"] if best["loss"] is not None else math.nan, math.nan, theta)
+            row = tune_objective.history_row(problem, g, best["loss"] if best["loss"] is not None else math.nan, math.nan, theta)
             del row["grad_norm"]
             good = loss[~failed]
             row.update(generation_best=float(np.min(good)) if good.size else math.nan,

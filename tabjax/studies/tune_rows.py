@@ -17,15 +17,14 @@ import numpy as np
 from tabjax.report import stats
 from tabjax.sim import batch
 from tabjax.sim.loop import rollout
+from tabjax.studies import tune_objective
 
 
 def coordinates(problem):
     """(theta_0 flat, scale flat, unflatten: flat -> {leaf: array}) of the search coordinates:
     scale 1 for log leaves, the centres' spread for the fuzzy centres, so that one step means the
     same for every leaf."""
-    from tabjax.studies import tune
-
-    theta0 = tune.initial_theta(problem)
+    theta0 = tune_objective.initial_theta(problem)
     shapes, flat, scale = {}, [], []
     for leaf in problem.leaves:
         v = np.asarray(theta0[leaf], float)
@@ -53,7 +52,7 @@ def theta_of(problem, z) -> dict:
 
 
 def z_of(problem, gains: dict) -> np.ndarray:
-    """The search coordinates of physical gains (the inverse of :func:`theta_of` then tune.physical)."""
+    """The search coordinates of physical gains (the inverse of :func:`theta_of` then tune_objective.physical)."""
     theta0, scale, _ = coordinates(problem)
     flat = np.concatenate([np.ravel(np.log(np.asarray(gains[leaf], float)) if problem.transforms[leaf] == "log"
                                     else np.asarray(gains[leaf], float)) for leaf in problem.leaves])
@@ -72,19 +71,17 @@ class Rows:
         import jax
         import jax.numpy as jnp
 
-        from tabjax.studies import tune
-
         problem, cfg = self.problem, self.problem.cfg
         theta0, scale, unflatten = jnp.asarray(self.theta0), jnp.asarray(self.scale), self.unflatten
 
         def row(base, r):
             z, values = r
-            p = tune._with_gains(problem, batch.set_leaves(base, paths, values), tune.physical(problem, unflatten(theta0 + scale * z)))
+            p = tune_objective.with_gains(problem, batch.set_leaves(base, paths, values), tune_objective.physical(problem, unflatten(theta0 + scale * z)))
             return batch.with_diagnostics(rollout(cfg, p))
 
         def run(z, values):
             m, status, diagnostics = batch.batch(row)(problem.params, (z, values))
-            return m, status, tune.member_terms(problem, m, diagnostics)
+            return m, status, tune_objective.member_terms(problem, m, diagnostics)
 
         return jax.jit(run)
 
@@ -136,22 +133,18 @@ class Rows:
 
     def candidates(self, zs, assignments: list) -> list:
         """Per gain set of ``zs`` (candidates x scalars): (metrics, status, terms) over every draw."""
-        from tabjax.studies import tune
-
         zs = np.atleast_2d(np.asarray(zs, float))
-        draws = tune.set_size(assignments)
+        draws = tune_objective.set_size(assignments)
         metrics, status, terms = self.run(np.repeat(zs, draws, axis=0), assignments, np.tile(np.arange(draws), len(zs)))
         cut = lambda a, k: a[k * draws:(k + 1) * draws]
         return [({n: cut(v, k) for n, v in metrics.items()}, cut(status, k), cut(terms, k)) for k in range(len(zs))]
 
     def losses(self, zs, assignments: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(training loss, failed, ok draws) per gain set of ``zs``: tune.robust_loss over the draws;
+        """(training loss, failed, ok draws) per gain set of ``zs``: tune_objective.robust_loss over the draws;
         failed: every draw failed, or the loss is not finite."""
-        from tabjax.studies import tune
-
         loss, failed, ok = [], [], []
         for _, status, terms in self.candidates(zs, assignments):
-            value = float(tune.robust_loss(self.problem, terms, status)[0])
+            value = float(tune_objective.robust_loss(self.problem, terms, status)[0])
             n_ok = int(np.count_nonzero(status == 0))
             loss.append(value), ok.append(n_ok), failed.append(n_ok == 0 or not np.isfinite(value))
         return np.asarray(loss), np.asarray(failed), np.asarray(ok)

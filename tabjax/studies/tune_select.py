@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from tabjax.report import stats
+from tabjax.studies import tune_rows
 
 LEVEL = 0.05
 
@@ -65,8 +66,6 @@ def decide(problem, rows, z_tuned, trained_better: bool, evaluated=None) -> dict
     draws (``rows``: a tabjax.studies.tune_rows.Rows; ``evaluated``: the (defaults, tuned)
     validation results when already run). Returns {keep: "tuned" | "defaults", reason, test,
     validation: each gain set's success record}."""
-    from tabjax.studies import tune_rows
-
     zero = np.zeros_like(np.asarray(z_tuned, float))
     if not trained_better or not np.any(z_tuned):
         default = evaluated[0] if evaluated else rows.candidates(zero[None], problem.validation)[0]
