@@ -239,7 +239,7 @@ def _resolve(name, source, d, quick) -> TuningProblem:
         "overshoot_weight": number("objective.overshoot_weight", obj.get("overshoot_weight", 1.0), 0),
         "effort_weight": number("objective.effort_weight", obj.get("effort_weight", 0.0), 0),
         "chattering_weight": number("objective.chattering_weight", obj.get("chattering_weight", 0.0), 0),
-        "invalid_weight": number("objective.invalid_weight", obj.get("invalid_weight", 1.0 if kind == "success" else 10.0),
+        "invalid_weight": number("objective.invalid_weight", obj.get("invalid_weight", 0.1 if kind == "success" else 10.0),
                                  0),
     }
     if objective["overshoot_weight"] and "overshoot_deg" not in cfg.metric_names:

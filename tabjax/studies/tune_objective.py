@@ -14,8 +14,9 @@ with tau = ``objective.temperature``. Far inside every bound S_i ~ 0 (L_i ~ 0, a
 meets the spec, and a little reward for a wider margin); a draw just outside one bound counts its
 relative excess (10 % beyond: L_i ~ 0.1); a draw far outside counts ~1, like the failure it is,
 so that the mean over draws tracks the rate of draws that miss the spec rather than how far the
-worst ones miss it. A rollout that failed outright counts as a constant above every valid one
-(tabjax.studies.tune.robust_loss: 2 x the worst valid loss + the invalid weight), and the loss
+worst ones miss it. A rollout that failed outright counts 1 + w_invalid: a miss, and a little
+worse than a valid one (w_invalid = 0.1 by default), so that the search does not trade draws that
+meet the spec for fewer divergences (:func:`robust_loss`), and the loss
 over the draws is their mean, plus ``cvar_weight`` times the CVaR of the worst (1 - cvar_level)
 fraction when asked for.
 """
@@ -107,14 +108,19 @@ def member_terms(problem: TuningProblem, m: dict, diagnostics: dict):
 
 
 def robust_loss(problem: TuningProblem, terms, status):
-    """mean + lambda CVaR_beta of the member losses; failed members count as a constant."""
+    """mean + lambda CVaR_beta of the member losses; failed members count as a constant: for
+    ``kind = "metric"`` 2 x the worst valid loss + the invalid weight, for ``kind = "success"``
+    1 + the invalid weight (a miss, and a little worse than a valid one)."""
     import jax
     import jax.numpy as jnp
 
     ok = status == 0
-    worst_ok = jax.lax.stop_gradient(jnp.max(jnp.where(ok, terms, -jnp.inf)))
-    worst_ok = jnp.where(jnp.isfinite(worst_ok), worst_ok, 0.0)
-    failed_value = jax.lax.stop_gradient(2.0 * worst_ok + problem.objective["invalid_weight"])
+    if problem.objective.get("kind") == "success":
+        failed_value = 1.0 + problem.objective["invalid_weight"]
+    else:
+        worst_ok = jax.lax.stop_gradient(jnp.max(jnp.where(ok, terms, -jnp.inf)))
+        worst_ok = jnp.where(jnp.isfinite(worst_ok), worst_ok, 0.0)
+        failed_value = jax.lax.stop_gradient(2.0 * worst_ok + problem.objective["invalid_weight"])
     losses = jnp.where(ok, terms, failed_value)
     n = losses.shape[0]
     k = max(1, int(math.ceil((1.0 - problem.objective["cvar_level"]) * n - 1e-9)))

@@ -23,7 +23,7 @@ LEVEL = 0.05
 
 
 def _losses(problem, terms, status, worst: float) -> np.ndarray:
-    failed = 2.0 * worst + problem.objective["invalid_weight"]
+    failed = (1.0 if problem.objective["kind"] == "success" else 2.0 * worst) + problem.objective["invalid_weight"]
     return np.where(np.asarray(status) == 0, np.asarray(terms, float), failed)
 
 
