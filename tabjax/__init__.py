@@ -22,6 +22,8 @@ from tabjax.model.controllers import (Controller, Measurement, get as get_contro
                                       sampled_from_continuous, tracking_errors)
 from tabjax.model.frictions import FrictionModel, no_rate, no_state
 from tabjax.model.references import ReferenceSample
+from tabjax.sim.metrics import STATUS_NAMES
+from tabjax.report.results import load as load_results
 
 __version__ = "0.1.0"
 __all__ = [
@@ -29,5 +31,5 @@ __all__ = [
     "Params", "RolloutResult", "configure_cpu", "get_leaf", "rollout", "set_leaf", "simulate", "simulate_batch",
     "ChannelParams", "ChannelStage", "StageContext", "ChannelPreset", "CHANNEL_PRESETS",
     "plant", "get_controller", "Controller", "Measurement", "identity_prepare", "sampled_from_continuous", "tracking_errors",
-    "FrictionModel", "no_rate", "no_state", "ReferenceSample",
+    "FrictionModel", "no_rate", "no_state", "ReferenceSample", "STATUS_NAMES", "load_results",
 ]
