@@ -21,6 +21,8 @@ from tabjax.model import controllers, frictions
 from tabjax.sim.loop import get_leaf, set_leaf
 from tabjax.sim.validation import validate_params
 
+SURROGATE = {"settling_time_s": "settling_time_smooth_s"}  # climbed instead of the piecewise-constant metric
+
 TOP_KEYS = {"description": str, "controllers": list, "seed": int, "base": dict, "axis": list, "function": dict,
             "objective": dict, "search": dict, "sensitivity": dict, "spec": dict, "quick": dict}
 FUNCTION_KEYS = {"leaf": str, "radius_N": (int, float), "bandwidth_rad_s": (int, float), "terms": int}

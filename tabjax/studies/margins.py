@@ -23,7 +23,7 @@ or channel leaf runs on its line or stage (docs/margins.md, "Margins given fixed
 
 ``--check`` reruns the committed baseline's deciding points instead of searching again
 (:mod:`tabjax.studies.margins_check`); ``--check --full`` searches and compares (:func:`check`).
-report.md is :mod:`tabjax.studies.margins_report`'s.
+report.md is :mod:`tabjax.report.margins_report`'s.
 """
 from __future__ import annotations
 
@@ -47,7 +47,7 @@ from tabjax.definitions.margins import (  # noqa: F401  (the study's public name
     resolve, stages_for, swept_fixed,
 )
 from tabjax.model import channel as channel_models, components
-from tabjax.studies.margins_report import (  # noqa: F401  (the study's public names)
+from tabjax.report.margins_report import (  # noqa: F401  (the study's public names)
     RUN_ENDS, decided_text, non_monotone_markdown, report_markdown,
 )
 from tabjax.sim import batch

@@ -13,7 +13,7 @@ import numpy as np
 from tabjax.definitions.margins import Margin, MarginsPlan, swept_fixed
 from tabjax.report import progress as report_progress
 from tabjax.studies.margins import decisions, passes, prepare, run_rows
-from tabjax.studies.margins_report import decided_text
+from tabjax.report.margins_report import decided_text
 
 
 def leaf_values(margin: Margin, values, period_s=None) -> np.ndarray:
