@@ -161,7 +161,8 @@ def evolve(problem, out_dir: Path, resume: bool = False, progress: bool = True, 
     t0 = time.perf_counter()
     with report_progress.Progress(1, unit="program", desc=f"{problem.name}: compiling", enabled=bar, leave=False):
         rows.prepare(problem.train)
-    timing = {"compile_s": time.perf_counter() - t0, "step_s": [], "peak_memory_mb": rows.peak_memory_mb}
+    # the run's one program: compiled here, or already by the grid that ran first on the same rows
+    timing = {"compile_s": rows.compile_s, "step_s": [], "peak_memory_mb": rows.peak_memory_mb}
     generations, name = o["generations"], NAMES[o["method"]]
     shown = report_progress.Progress(generations, unit="generation", desc=f"{problem.name}: {name}", enabled=bar,
                                      initial=start)
