@@ -158,7 +158,6 @@ def evolve(problem, out_dir: Path, resume: bool = False, progress: bool = True, 
     if resume and state_path.exists():
         start, state, best, history = _load(state_path, problem, state)
     rows = rows or tune_rows.Rows(problem, o["population"] * tune_objective.set_size(problem.train))
-    t0 = time.perf_counter()
     with report_progress.Progress(1, unit="program", desc=f"{problem.name}: compiling", enabled=bar, leave=False):
         rows.prepare(problem.train)
     # the run's one program: compiled here, or already by the grid that ran first on the same rows
