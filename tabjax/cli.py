@@ -25,6 +25,7 @@ COMMANDS = {
     "worst": ("tabjax.studies.worst", "worst case over an uncertainty set, and sensitivities"),
     "margins": ("tabjax.studies.margins", "empirical stability margins, checked against a baseline"),
     "compare": ("tabjax.studies.compare", "every controller tuned alike, compared on held-out draws"),
+    "identify": ("tabjax.studies.identify", "the model that explains a robot's log, with its uncertainty"),
     "bench": ("tabjax.bench.run", "throughput against a NumPy loop of the same step"),
 }
 

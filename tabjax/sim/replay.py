@@ -48,63 +48,107 @@ def delayed_command(command, k, delay):
     return jnp.where(k >= lag, command[jnp.maximum(k - lag, 0)], jnp.zeros_like(command[0]))
 
 
-def replay(cfg: LoopConfig, params: Params, command, delay, starts, segment_samples: int) -> Replay:
-    """Replay ``command`` ((n,) [N], one value per control period T = ``timing.control_period_s``)
-    with computation delay ``delay`` (integer samples, may be traced), restarting the plant at
-    every ``segment_samples`` samples from ``starts`` ((segments, 2): alpha [rad], alpha_dot
-    [rad/s]). Differentiable in every float leaf of ``params`` and in ``starts``."""
-    check_replayable(cfg)
-    params = params._replace(friction=cfg.friction_model.prepare(params.friction))
+def _rhs_for(cfg, params, force_path, mem, u_command, t_step):
+    fmodel = cfg.friction_model
+
+    def rhs(tt, z, linearized=False):
+        if force_path.stages:
+            u = channel.apply(force_path, params, mem, u_command, channel.context(tt, z, tt - t_step, linearized))
+        else:
+            u = params.actuator.gain * u_command
+        friction = fmodel.force(params.friction, z.extra, tt, z.alpha, z.alpha_dot)
+        a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, u, friction)
+        return Flow(z.alpha_dot, a, fmodel.rate(params.friction, z.extra, tt, z.alpha, z.alpha_dot))
+    return integrators.Linearized(rhs, functools.partial(rhs, linearized=True)) if force_path.stages else rhs
+
+
+def _period(cfg, params, force_path, y, mem, u_command, t, h):
+    """The plant and the channel's memory over one control period under a held command."""
+    increment = integrators.INTEGRATORS[cfg.integrator]
+
+    def sub(i, state):
+        z, m = state
+        t_step = t + i * h
+        z_new = integrators.add(z, increment(_rhs_for(cfg, params, force_path, m, u_command, t_step), t_step, z, h))
+        if force_path.stages:
+            m = channel.advance(force_path, params, m, u_command, channel.context(t_step + h, z_new, h))
+        return z_new, m
+
+    return lax.fori_loop(0, cfg.substeps, sub, (y, mem), unroll=True)
+
+
+def channel_memory(cfg, params, command, delay, alpha, alpha_dot, segment_samples: int):
+    """The channel's memory at each segment's first sample (a tree with a leading axis of
+    segments): the stages run alone on the delayed command over the whole log, advanced one
+    period at a time (exact for a held command: the drive's exponential and ramp compose, and
+    the hysteresis operators are rate-independent) with the plant's state in their context
+    taken from ``alpha``, ``alpha_dot`` (n,) (the log's: only the sheath's capstan reads it)."""
+    force_path = channel.path(cfg)
+    if not force_path.stages:
+        return ()
+    T = params.timing.control_period_s
+    dtype = command.dtype
+    zero = jnp.zeros((), dtype)
+    ctx0 = channel.StageContext(zero, alpha[0], alpha_dot[0], zero)
+    memory0 = channel.init(force_path, params, delayed_command(command, 0, delay), ctx0)
+
+    def body(mem, k):
+        t_end = (k + 1).astype(dtype) * T
+        ctx = channel.StageContext(t_end, alpha[k], alpha_dot[k], T)
+        return channel.advance(force_path, params, mem, delayed_command(command, k, delay), ctx), mem
+
+    _, history = lax.scan(body, memory0, jnp.arange(command.shape[0]))
+    starts = jnp.arange(segment_count(command.shape[0], segment_samples)) * segment_samples
+    return jax.tree_util.tree_map(lambda x: x[starts], history)
+
+
+def segment(cfg: LoopConfig, params: Params, command, delay, start, memory, j, segment_samples: int):
+    """Segment j of a replay: (the angle [rad] at its ``segment_samples`` samples, the state
+    (alpha, alpha_dot) it reaches after them), from ``start`` (alpha [rad], alpha_dot [rad/s])
+    and the channel's ``memory`` there. ``params`` must be prepared (:func:`prepared`)."""
     fmodel = cfg.friction_model
     force_path = channel.path(cfg)
-    increment = integrators.INTEGRATORS[cfg.integrator]
     T = params.timing.control_period_s
     h = T / cfg.substeps
     n = command.shape[0]
     dtype = command.dtype
-    zero = jnp.zeros((), dtype)
-    y0 = Flow(starts[0, 0], starts[0, 1], fmodel.init(params.friction))
-    ctx0 = channel.context(zero, y0, zero)
-    memory0 = channel.init(force_path, params, delayed_command(command, 0, delay), ctx0)
+    y0 = Flow(start[0], start[1], fmodel.init(params.friction))
 
-    def rhs_for(mem, u_command, t_step):
-        def rhs(tt, z, linearized=False):
-            if force_path.stages:
-                u = channel.apply(force_path, params, mem, u_command, channel.context(tt, z, tt - t_step, linearized))
-            else:
-                u = params.actuator.gain * u_command
-            friction = fmodel.force(params.friction, z.extra, tt, z.alpha, z.alpha_dot)
-            a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, u, friction)
-            return Flow(z.alpha_dot, a, fmodel.rate(params.friction, z.extra, tt, z.alpha, z.alpha_dot))
-        return integrators.Linearized(rhs, functools.partial(rhs, linearized=True)) if force_path.stages else rhs
+    def body(carry, i):
+        y, m = carry
+        k = j * segment_samples + i
+        u_command = delayed_command(command, jnp.minimum(k, n - 1), delay)
+        y_next, m_next = _period(cfg, params, force_path, y, m, u_command, k.astype(dtype) * T, h)
+        return (y_next, m_next), y.alpha
 
-    def one_period(y, mem, u_command, t):
-        def sub(i, state):
-            z, m = state
-            t_step = t + i * h
-            z_new = integrators.add(z, increment(rhs_for(m, u_command, t_step), t_step, z, h))
-            if force_path.stages:
-                m = channel.advance(force_path, params, m, u_command,
-                                    channel.context(t_step + h, z_new, h))
-            return z_new, m
-        if cfg.substeps == 1:
-            return sub(0, (y, mem))
-        return lax.fori_loop(0, cfg.substeps, sub, (y, mem))
+    (y_end, _), path_alpha = lax.scan(body, (y0, memory), jnp.arange(segment_samples))
+    return path_alpha, jnp.stack([y_end.alpha, y_end.alpha_dot])
 
-    def body(carry, k):
-        y, mem = carry
-        restart = (k % segment_samples) == 0
-        s = starts[k // segment_samples]
-        before = jnp.stack([y.alpha, y.alpha_dot])
-        y = y._replace(alpha=jnp.where(restart, s[0], y.alpha), alpha_dot=jnp.where(restart, s[1], y.alpha_dot))
-        u_command = delayed_command(command, k, delay)
-        t = k.astype(dtype) * T
-        y_next, mem_next = one_period(y, mem, u_command, t)
-        return (y_next, mem_next), (y.alpha, before)
 
-    _, (alpha, before) = lax.scan(body, (y0, memory0), jnp.arange(n))
-    boundaries = jnp.arange(1, starts.shape[0]) * segment_samples
-    return Replay(alpha, before[boundaries])
+def prepared(cfg: LoopConfig, params: Params) -> Params:
+    """``params`` with the friction family's once-per-rollout values computed."""
+    check_replayable(cfg)
+    return params._replace(friction=cfg.friction_model.prepare(params.friction))
+
+
+def replay(cfg: LoopConfig, params: Params, command, delay, starts, segment_samples: int,
+           alpha=None, alpha_dot=None) -> Replay:
+    """Replay ``command`` ((n,) [N], one value per control period T = ``timing.control_period_s``)
+    with computation delay ``delay`` (integer samples, may be traced), each segment of
+    ``segment_samples`` samples started from ``starts`` ((segments, 2): alpha [rad], alpha_dot
+    [rad/s]) and from the channel's memory there (:func:`channel_memory`, whose context is
+    ``alpha``, ``alpha_dot`` (n,), by default the starts held over each segment). The segments
+    run side by side (vmapped). A friction family with a state starts each segment from its
+    initial state. Differentiable in every float leaf of ``params`` and in ``starts``."""
+    params = prepared(cfg, params)
+    n = command.shape[0]
+    if alpha is None:
+        alpha = jnp.repeat(starts[:, 0], segment_samples)[:n]
+        alpha_dot = jnp.repeat(starts[:, 1], segment_samples)[:n]
+    memory = channel_memory(cfg, params, command, delay, alpha, alpha_dot, segment_samples)
+    run = functools.partial(segment, cfg, params, command, delay, segment_samples=segment_samples)
+    path_alpha, ends = jax.vmap(run)(starts, memory, jnp.arange(starts.shape[0]))
+    return Replay(path_alpha.reshape(-1)[:n], ends[:-1])
 
 
 def segment_count(n: int, segment_samples: int) -> int:

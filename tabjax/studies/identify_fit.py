@@ -1,0 +1,271 @@
+"""The least-squares fit of ``tabjax identify``: multiple shooting through the replay
+(:mod:`tabjax.sim.replay`), optimistix's Levenberg-Marquardt, the delay profiled over its
+integer range, several starts as one vmapped batch, and the Gauss-Newton covariance.
+
+The unknowns z are the fitted leaves (the logarithm of each positive one) followed by each
+segment's initial state (its angle [deg] and its rate [deg/s] / 100, scaled to be of the order
+of the other unknowns). The residuals, in degrees, are the measured minus the predicted angle at
+every sample, then the continuity terms: at each boundary between segments, ``weight`` times
+the jump in angle [deg] and in rate [deg/s] times the segment's duration [s], between the state
+the earlier segment reaches and the later one's own start.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tabjax.sim import replay as replay_mod
+from tabjax.sim.params import LoopConfig, Params, set_leaf
+
+DEG = math.pi / 180.0
+RATE_SCALE = 100.0   # a segment's initial rate is fitted in units of 100 deg/s
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """What one fit needs. ``leaves``: the continuous leaves fitted; ``log_space``: which are
+    fitted in log space (the positive ones); ``initial``, ``lower``, ``upper``: their initial
+    values and the bounds starts are drawn in; ``delays``: the delay range profiled (one value:
+    the delay is fixed); ``command`` [N] and ``angle_deg`` per sample."""
+
+    cfg: LoopConfig
+    params: Params
+    leaves: tuple
+    log_space: tuple
+    initial: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    delays: tuple
+    command: np.ndarray
+    angle_deg: np.ndarray
+    period_s: float
+    segment_samples: int
+    weight: float = 1.0
+
+    @property
+    def segments(self) -> int:
+        return replay_mod.segment_count(len(self.command), self.segment_samples)
+
+    @property
+    def n_theta(self) -> int:
+        return len(self.leaves)
+
+
+def to_z(problem: Problem, theta) -> np.ndarray:
+    """Physical leaf values -> the fitted coordinates (log for the positive leaves)."""
+    theta = np.asarray(theta, float)
+    return np.where(problem.log_space, np.log(np.where(problem.log_space, theta, 1.0)), theta)
+
+
+def to_theta(problem: Problem, z):
+    """The fitted coordinates -> physical values (works on JAX and NumPy arrays)."""
+    log = jnp.asarray(problem.log_space)
+    return jnp.where(log, jnp.exp(z), z)
+
+
+def rate_estimate(angle_deg: np.ndarray, period_s: float, half: int = 5) -> np.ndarray:
+    """The rate [deg/s] at each sample: the slope of a least-squares line over 2 half + 1 samples
+    (one-sided at the ends)."""
+    n = len(angle_deg)
+    out = np.empty(n)
+    for k in range(n):
+        lo, hi = max(0, k - half), min(n, k + half + 1)
+        t = np.arange(lo, hi) * period_s
+        out[k] = np.polyfit(t, angle_deg[lo:hi], 1)[0] if hi - lo > 1 else 0.0
+    return out
+
+
+def initial_starts(problem: Problem) -> np.ndarray:
+    """Each segment's initial state from the log (angle, rate estimate), in z's units: (segments * 2,)."""
+    idx = np.arange(problem.segments) * problem.segment_samples
+    rate = np.array([rate_estimate(problem.angle_deg[max(0, i - 5): i + 6], problem.period_s)[min(i, 5)] for i in idx])
+    return np.stack([problem.angle_deg[idx], rate / RATE_SCALE], axis=1).reshape(-1)
+
+
+def with_leaves(problem: Problem, params: Params, theta) -> Params:
+    """``params`` with the fitted leaves set to ``theta`` (physical values)."""
+    for i, leaf in enumerate(problem.leaves):
+        params = set_leaf(params, leaf, theta[i])
+    return params
+
+
+class _Pieces:
+    """The residual in two parts that the Jacobian follows: the channel's memory at each
+    segment's start (a function of the leaves), and each segment (a function of the leaves,
+    its own start and that memory)."""
+
+    def __init__(self, problem: Problem):
+        self.problem = problem
+        self.command = jnp.asarray(problem.command)
+        self.alpha_log = jnp.asarray(problem.angle_deg * DEG)
+        self.rate_log = jnp.asarray(rate_estimate(problem.angle_deg, problem.period_s) * DEG)
+        self.p = problem.n_theta
+        self.seg_dur = problem.segment_samples * problem.period_s
+
+    def params(self, z_theta):
+        return replay_mod.prepared(self.problem.cfg, with_leaves(self.problem, self.problem.params,
+                                                                 to_theta(self.problem, z_theta)))
+
+    def memory(self, z_theta, delay):
+        """(segments, m): the memory's scalars at each segment's start, and its tree structure."""
+        mem = replay_mod.channel_memory(self.problem.cfg, self.params(z_theta), self.command, delay,
+                                        self.alpha_log, self.rate_log, self.problem.segment_samples)
+        leaves, tree = jax.tree_util.tree_flatten(mem)
+        flat = jnp.stack(leaves, axis=1) if leaves else jnp.zeros((self.problem.segments, 0))
+        return flat, tree
+
+    def segment(self, z_theta, z_start, mem_flat, j, delay, tree):
+        """(angle [deg] at the segment's samples, end state in the starts' units)."""
+        start = jnp.stack([z_start[0] * DEG, z_start[1] * RATE_SCALE * DEG])
+        mem = jax.tree_util.tree_unflatten(tree, list(mem_flat))
+        alpha, end = replay_mod.segment(self.problem.cfg, self.params(z_theta), self.command, delay, start, mem, j,
+                                        self.problem.segment_samples)
+        return alpha / DEG, jnp.stack([end[0] / DEG, end[1] / DEG / RATE_SCALE])
+
+    def assemble(self, measured, predicted, ends, starts):
+        """The residual vector from the segments' predictions and ends."""
+        n = measured.shape[0]
+        w = self.problem.weight
+        jump = ends[:-1, 0] - starts[1:, 0]
+        jump_rate = (ends[:-1, 1] - starts[1:, 1]) * RATE_SCALE * self.seg_dur
+        return jnp.concatenate([measured - predicted.reshape(-1)[:n], w * jump, w * jump_rate])
+
+
+def residual_fn(problem: Problem):
+    """r(z, (delay, measured_deg)): the residual vector (module docstring) against the angle
+    ``measured_deg`` (n,) (the log's, or a bootstrap replicate's), whose forward derivative is
+    :func:`jacobian`'s (the solver's linearisation costs one pass of the segments with p + 2 + m
+    tangents each: the leaves, the segment's own start and the channel's memory)."""
+    pieces = _Pieces(problem)
+    p = problem.n_theta
+
+    def plain(z, args):
+        delay, measured = args
+        starts = z[p:].reshape(-1, 2)
+        mem, tree = pieces.memory(z[:p], delay)
+        run = lambda zs, m, j: pieces.segment(z[:p], zs, m, j, delay, tree)
+        predicted, ends = jax.vmap(run)(starts, mem, jnp.arange(problem.segments))
+        return pieces.assemble(measured, predicted, ends, starts)
+
+    @jax.custom_jvp
+    def residual(z, args):
+        return plain(z, args)
+
+    @residual.defjvp
+    def _jvp(primals, tangents):
+        z, args = primals
+        value, jac = _value_and_jacobian(pieces, z, args)
+        return value, jac @ tangents[0]
+
+    residual.plain = plain
+    return residual
+
+
+def _value_and_jacobian(pieces: _Pieces, z, args):
+    """(r, dr/dz) with the block structure of multiple shooting: each segment's rows depend on the
+    leaves (directly and through the channel's memory) and on its own start; each continuity
+    row on the leaves, one segment's start and the next one's."""
+    problem = pieces.problem
+    delay, measured = args
+    p, nseg, L = problem.n_theta, problem.segments, problem.segment_samples
+    n = measured.shape[0]
+    z_theta, starts = z[:p], z[p:].reshape(-1, 2)
+    mem, tree = pieces.memory(z_theta, delay)
+    dmem = jax.jacfwd(lambda zt: pieces.memory(zt, delay)[0])(z_theta)            # (nseg, m, p)
+
+    def one(zs, m, j, dm):
+        f = lambda zt, zs_, m_: pieces.segment(zt, zs_, m_, j, delay, tree)
+        out = f(z_theta, zs, m)
+        (a_t, a_s, a_m), (e_t, e_s, e_m) = jax.jacfwd(f, argnums=(0, 1, 2))(z_theta, zs, m)
+        return out, (a_t + a_m @ dm, a_s), (e_t + e_m @ dm, e_s)
+
+    (predicted, ends), (a_theta, a_start), (e_theta, e_start) = jax.vmap(one)(starts, mem, jnp.arange(nseg), dmem)
+    value = pieces.assemble(measured, predicted, ends, starts)
+    w, rate_w = problem.weight, problem.weight * RATE_SCALE * pieces.seg_dur
+    zcols = p + 2 * nseg
+    # measurement rows: -(d predicted)
+    rows_theta = -a_theta.reshape(nseg * L, p)[:n]
+    rows_start = -a_start.reshape(nseg * L, 2)[:n]
+    seg_of_row = jnp.arange(n) // L
+    jac_meas = jnp.zeros((n, zcols)).at[:, :p].set(rows_theta)
+    cols = p + 2 * seg_of_row
+    jac_meas = jac_meas.at[jnp.arange(n), cols].set(rows_start[:, 0]).at[jnp.arange(n), cols + 1].set(rows_start[:, 1])
+    # continuity rows: w (end_j - start_{j+1}) in angle, then in rate
+    blocks = []
+    for comp, scale in ((0, w), (1, rate_w)):
+        j = jnp.arange(nseg - 1)
+        rows = jnp.zeros((nseg - 1, zcols)).at[:, :p].set(scale * e_theta[:-1, comp])
+        rows = rows.at[j, p + 2 * j].add(scale * e_start[:-1, comp, 0]).at[j, p + 2 * j + 1].add(scale * e_start[:-1, comp, 1])
+        rows = rows.at[j, p + 2 * (j + 1) + comp].add(-scale)
+        blocks.append(rows)
+    return value, jnp.concatenate([jac_meas] + blocks, axis=0)
+
+
+def predicted_deg(problem: Problem, z, delay: int) -> np.ndarray:
+    """The fitted model's angle [deg] at every sample (the measured angle minus the residual)."""
+    r = jax.jit(residual_fn(problem).plain)(jnp.asarray(z), (delay, jnp.asarray(problem.angle_deg)))
+    return problem.angle_deg - np.asarray(r)[: len(problem.angle_deg)]
+
+
+def jacobian(problem: Problem, z, delay: int, measured=None) -> tuple[np.ndarray, np.ndarray]:
+    """(r, dr/dz) at ``z`` (NumPy)."""
+    measured = jnp.asarray(problem.angle_deg if measured is None else measured)
+    value, jac = jax.jit(lambda zz: _value_and_jacobian(_Pieces(problem), zz, (delay, measured)))(jnp.asarray(z))
+    return np.asarray(value), np.asarray(jac)
+
+
+def make_solver(problem: Problem, max_steps: int = 80, rtol: float = 1e-6, scales=None):
+    """f(z0s (B, Z), delays (B,), measured (B, n)) -> (z, cost = sum of squared residuals,
+    steps, converged) per row: Levenberg-Marquardt from each row, one vmapped batch, compiled
+    once for the problem (the same B serves every call without recompiling)."""
+    import lineax as lx
+    import optimistix as optx
+
+    plain = residual_fn(problem)
+    scale = jnp.ones(problem.n_theta + 2 * problem.segments) if scales is None else jnp.asarray(scales)
+    residual = lambda u, args: plain(u / scale, args)
+    # the damped step by the normal equations (Cholesky of an (unknowns)^2 matrix): a QR of the
+    # (residuals x unknowns) Jacobian costs several Jacobians on a CPU
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=rtol, linear_solver=lx.Normal(lx.Cholesky()))
+
+    def one(z0, delay, measured):
+        sol = optx.least_squares(residual, solver, z0 * scale, args=(delay, measured), max_steps=max_steps, throw=False)
+        z = sol.value / scale
+        r = plain(z, (delay, measured))
+        return z, jnp.sum(r**2), sol.stats["num_steps"], sol.result == optx.RESULTS.successful
+
+    batched = jax.jit(jax.vmap(one))
+
+    def run(z0s, delays, measured):
+        out = batched(jnp.asarray(z0s), jnp.asarray(delays, jnp.int32), jnp.asarray(measured))
+        return tuple(np.asarray(x) for x in out)
+
+    return run
+
+
+def covariance(problem: Problem, z: np.ndarray, delay: int) -> dict:
+    """The Gauss-Newton covariance at ``z``: s^2 (J^T J)^-1 with s^2 = RSS / (N - P) over every
+    residual; the fitted leaves' block, their correlation matrix, and the singular values of
+    their column-scaled information (the Schur complement of the segments' initial states)."""
+    r, jac = jacobian(problem, z, delay)
+    n_all, n_z = jac.shape
+    s2 = float(r @ r) / max(n_all - n_z, 1)
+    info = jac.T @ jac
+    cov = s2 * np.linalg.pinv(info, rcond=1e-14, hermitian=True)
+    p = problem.n_theta
+    block = cov[:p, :p]
+    se = np.sqrt(np.maximum(np.diag(block), 0.0))
+    corr = block / np.maximum(np.outer(se, se), 1e-300)
+    # the information about the leaves once the initial states are profiled out, column-scaled
+    schur = info[:p, :p] - info[:p, p:] @ np.linalg.pinv(info[p:, p:], rcond=1e-14, hermitian=True) @ info[p:, :p]
+    scale = np.sqrt(np.maximum(np.diag(schur), 1e-300))
+    sv, vectors = np.linalg.eigh(schur / np.outer(scale, scale))
+    order = np.argsort(sv)[::-1]
+    n_meas = len(problem.angle_deg)
+    return {"se_z": se, "cov_z": block, "corr": corr, "s2": s2,
+            "singular_values": np.sqrt(np.maximum(sv[order], 0.0)), "singular_vectors": vectors[:, order],
+            "residual_rms_deg": float(np.sqrt(np.mean(r[:n_meas] ** 2))), "dof": n_all - n_z}
