@@ -98,11 +98,12 @@ class _Pieces:
     segment's start (a function of the leaves), and each segment (a function of the leaves,
     its own start and that memory)."""
 
-    def __init__(self, problem: Problem):
+    def __init__(self, problem: Problem, measured, command):
         self.problem = problem
-        self.command = jnp.asarray(problem.command)
-        self.alpha_log = jnp.asarray(problem.angle_deg * DEG)
-        self.rate_log = jnp.asarray(rate_estimate(problem.angle_deg, problem.period_s) * DEG)
+        self.command = command
+        # the channel's context (only the sheath's capstan reads it): the logged angle and rate
+        self.alpha_log = measured * DEG
+        self.rate_log = jnp.gradient(measured) / problem.period_s * DEG
         self.p = problem.n_theta
         self.seg_dur = problem.segment_samples * problem.period_s
 
@@ -140,11 +141,11 @@ def residual_fn(problem: Problem):
     ``measured_deg`` (n,) (the log's, or a bootstrap replicate's), whose forward derivative is
     :func:`jacobian`'s (the solver's linearisation costs one pass of the segments with p + 2 + m
     tangents each: the leaves, the segment's own start and the channel's memory)."""
-    pieces = _Pieces(problem)
     p = problem.n_theta
 
     def plain(z, args):
-        delay, measured = args
+        delay, measured, command = args
+        pieces = _Pieces(problem, measured, command)
         starts = z[p:].reshape(-1, 2)
         mem, tree = pieces.memory(z[:p], delay)
         run = lambda zs, m, j: pieces.segment(z[:p], zs, m, j, delay, tree)
@@ -158,19 +159,19 @@ def residual_fn(problem: Problem):
     @residual.defjvp
     def _jvp(primals, tangents):
         z, args = primals
-        value, jac = _value_and_jacobian(pieces, z, args)
+        value, jac = _value_and_jacobian(problem, z, args)
         return value, jac @ tangents[0]
 
     residual.plain = plain
     return residual
 
 
-def _value_and_jacobian(pieces: _Pieces, z, args):
+def _value_and_jacobian(problem: Problem, z, args):
     """(r, dr/dz) with the block structure of multiple shooting: each segment's rows depend on the
     leaves (directly and through the channel's memory) and on its own start; each continuity
     row on the leaves, one segment's start and the next one's."""
-    problem = pieces.problem
-    delay, measured = args
+    delay, measured, command = args
+    pieces = _Pieces(problem, measured, command)
     p, nseg, L = problem.n_theta, problem.segments, problem.segment_samples
     n = measured.shape[0]
     z_theta, starts = z[:p], z[p:].reshape(-1, 2)
@@ -205,22 +206,32 @@ def _value_and_jacobian(pieces: _Pieces, z, args):
     return value, jnp.concatenate([jac_meas] + blocks, axis=0)
 
 
+def data_args(problem: Problem, delay, measured=None, command=None) -> tuple:
+    """The residual's ``args``: (delay, measured angle [deg], command [N]), the log's by default."""
+    return (jnp.asarray(delay, jnp.int32), jnp.asarray(problem.angle_deg if measured is None else measured),
+            jnp.asarray(problem.command if command is None else command))
+
+
 def predicted_deg(problem: Problem, z, delay: int) -> np.ndarray:
     """The fitted model's angle [deg] at every sample (the measured angle minus the residual)."""
-    r = jax.jit(residual_fn(problem).plain)(jnp.asarray(z), (delay, jnp.asarray(problem.angle_deg)))
+    r = jax.jit(residual_fn(problem).plain)(jnp.asarray(z), data_args(problem, delay))
     return problem.angle_deg - np.asarray(r)[: len(problem.angle_deg)]
 
 
-def jacobian(problem: Problem, z, delay: int, measured=None) -> tuple[np.ndarray, np.ndarray]:
-    """(r, dr/dz) at ``z`` (NumPy)."""
-    measured = jnp.asarray(problem.angle_deg if measured is None else measured)
-    value, jac = jax.jit(lambda zz: _value_and_jacobian(_Pieces(problem), zz, (delay, measured)))(jnp.asarray(z))
+def jacobian_fn(problem: Problem):
+    """A jitted f(z, args) -> (r, dr/dz) for logs of this problem's length and structure."""
+    return jax.jit(lambda z, args: _value_and_jacobian(problem, z, args))
+
+
+def jacobian(problem: Problem, z, delay: int, measured=None, command=None, fn=None) -> tuple[np.ndarray, np.ndarray]:
+    """(r, dr/dz) at ``z`` (NumPy), on the log or on ``measured`` and ``command``."""
+    value, jac = (fn or jacobian_fn(problem))(jnp.asarray(z), data_args(problem, delay, measured, command))
     return np.asarray(value), np.asarray(jac)
 
 
 def make_solver(problem: Problem, max_steps: int = 80, rtol: float = 1e-6, scales=None):
-    """f(z0s (B, Z), delays (B,), measured (B, n)) -> (z, cost = sum of squared residuals,
-    steps, converged) per row: Levenberg-Marquardt from each row, one vmapped batch, compiled
+    """f(z0s (B, Z), delays (B,), measured (B, n), commands (B, n) or None: the log's) -> (z,
+    cost = sum of squared residuals, steps, converged) per row: Levenberg-Marquardt from each row, one vmapped batch, compiled
     once for the problem (the same B serves every call without recompiling)."""
     import lineax as lx
     import optimistix as optx
@@ -232,26 +243,28 @@ def make_solver(problem: Problem, max_steps: int = 80, rtol: float = 1e-6, scale
     # (residuals x unknowns) Jacobian costs several Jacobians on a CPU
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=rtol, linear_solver=lx.Normal(lx.Cholesky()))
 
-    def one(z0, delay, measured):
-        sol = optx.least_squares(residual, solver, z0 * scale, args=(delay, measured), max_steps=max_steps, throw=False)
+    def one(z0, delay, measured, command):
+        args = (delay, measured, command)
+        sol = optx.least_squares(residual, solver, z0 * scale, args=args, max_steps=max_steps, throw=False)
         z = sol.value / scale
-        r = plain(z, (delay, measured))
+        r = plain(z, args)
         return z, jnp.sum(r**2), sol.stats["num_steps"], sol.result == optx.RESULTS.successful
 
     batched = jax.jit(jax.vmap(one))
 
-    def run(z0s, delays, measured):
-        out = batched(jnp.asarray(z0s), jnp.asarray(delays, jnp.int32), jnp.asarray(measured))
+    def run(z0s, delays, measured, commands=None):
+        commands = np.repeat(problem.command[None], len(z0s), axis=0) if commands is None else commands
+        out = batched(jnp.asarray(z0s), jnp.asarray(delays, jnp.int32), jnp.asarray(measured), jnp.asarray(commands))
         return tuple(np.asarray(x) for x in out)
 
     return run
 
 
-def covariance(problem: Problem, z: np.ndarray, delay: int) -> dict:
+def covariance(problem: Problem, z: np.ndarray, delay: int, measured=None, command=None, fn=None) -> dict:
     """The Gauss-Newton covariance at ``z``: s^2 (J^T J)^-1 with s^2 = RSS / (N - P) over every
     residual; the fitted leaves' block, their correlation matrix, and the singular values of
     their column-scaled information (the Schur complement of the segments' initial states)."""
-    r, jac = jacobian(problem, z, delay)
+    r, jac = jacobian(problem, z, delay, measured, command, fn)
     n_all, n_z = jac.shape
     s2 = float(r @ r) / max(n_all - n_z, 1)
     info = jac.T @ jac
@@ -262,7 +275,7 @@ def covariance(problem: Problem, z: np.ndarray, delay: int) -> dict:
     corr = block / np.maximum(np.outer(se, se), 1e-300)
     # the information about the leaves once the initial states are profiled out, column-scaled
     schur = info[:p, :p] - info[:p, p:] @ np.linalg.pinv(info[p:, p:], rcond=1e-14, hermitian=True) @ info[p:, :p]
-    scale = np.sqrt(np.maximum(np.diag(schur), 1e-300))
+    scale = np.sqrt(np.maximum(np.diag(schur), 1e-150))
     sv, vectors = np.linalg.eigh(schur / np.outer(scale, scale))
     order = np.argsort(sv)[::-1]
     n_meas = len(problem.angle_deg)

@@ -18,6 +18,15 @@ import numpy as np
 from tabjax.report import figures as figs
 
 
+def _axes(figsize):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots()
+
+
 def set_flags(record: dict) -> list[str]:
     """The ``--set`` flags that put every identified leaf into another definition's [base.set]."""
     return [f"--set base.set.{leaf}={_value(leaf, row['value'])}" for leaf, row in record["leaves"].items()]
@@ -46,14 +55,14 @@ def toml_fragment(record: dict) -> str:
 def figures(stage: Path, log, predicted: np.ndarray) -> dict:
     """overlay.png (measured and predicted angle) and residuals.png; {name: file}."""
     t = log.t_s - log.t_s[0]
-    fig, ax = figs._subplots(figsize=(8, 3.2))
+    fig, ax = _axes((8, 3.2))
     ax.plot(t, log.angle_deg, color="0.3", lw=1.0, label="measured")
     ax.plot(t, predicted, color="tab:red", lw=1.0, ls="--", label="identified model (multiple shooting)")
     ax.set_xlabel("t [s]")
     ax.set_ylabel("tip angle [deg]")
     ax.legend(loc="best", fontsize=8)
     out = {"overlay": figs.save(fig, stage / "overlay.png")}
-    fig, ax = figs._subplots(figsize=(8, 2.6))
+    fig, ax = _axes((8, 2.6))
     ax.plot(t, log.angle_deg - predicted, color="tab:blue", lw=0.6)
     ax.axhline(0.0, color="0.5", lw=0.8)
     ax.set_xlabel("t [s]")

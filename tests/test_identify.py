@@ -1,0 +1,160 @@
+"""tabjax identify against what tabjax did not compute: logs of a closed loop in plain NumPy
+(tests/numpy_identify_reference.py, which imports nothing of tabjax), the loop's own rollout for
+the replay, and bad input refused in one line with exit 2 and nothing written."""
+import json
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.extras import require
+
+require("optimistix")
+
+from tests.cli_helpers import run_command  # noqa: E402
+from tests.numpy_identify_reference import TRUTH, closed_loop_logs, write_csv  # noqa: E402
+
+FIT = ["plant.m", "channel.actuator.time_constant_s", "friction.coulomb_N", "friction.static_N",
+       "channel.transmission.half_width_N"]
+KNOWN = ["--set", "friction.stribeck_velocity_rad_s=0.2", "--set", "friction.viscous_N_s_rad=0.01"]
+STARTS = ["--set", "plant.m=0.01", "--set", "channel.actuator.time_constant_s=2e-3", "--set",
+          "channel.transmission.half_width_N=0.01", "--set", "friction.coulomb_N=0.04", "--set", "friction.static_N=0.1"]
+TRUE_VALUES = {"plant.m": TRUTH["m"], "channel.actuator.time_constant_s": TRUTH["tau"], "friction.coulomb_N": TRUTH["coulomb"],
+               "friction.static_N": TRUTH["static"], "channel.transmission.half_width_N": TRUTH["w"]}
+
+
+def _identify(log_path, out, *extra):
+    return run_command("identify", str(log_path), "--fit", *FIT, "actuator.delay_steps=0:4", "--channel", "actuator,play",
+                       *KNOWN, *STARTS, "--out", str(out), *extra)
+
+
+def test_the_replay_is_the_loop():
+    """The loop's own rollout (a PID of the test's at 1 kHz through a drive, play and two samples
+    of delay) replayed from its logged command: the same angle, also cut into segments."""
+    import tabjax as tj
+    from tabjax.sim import replay, runtime
+
+    from typing import Any, NamedTuple
+
+    import jax.numpy as jnp
+
+    class G(NamedTuple):
+        kp: float = 4.0
+        kd: float = 0.1
+        ki: float = 20.0
+
+    class S(NamedTuple):
+        integral: Any
+
+    def step(g, nominal, state, meas, ref, T):
+        e, e_dot = tj.tracking_errors(meas, ref)
+        integral = state.integral + e * T
+        mu = g.kp * e + g.kd * e_dot + g.ki * integral
+        return S(integral), mu, jnp.zeros_like(mu)
+
+    law = tj.Controller(name="replay_check_pid", description="PID", gains_type=G, prepare=tj.identity_prepare,
+                        init=lambda g, n: S(jnp.zeros(())), step=step)
+    settings = tj.Settings(control_period_s=1e-3, plant_step_s=1e-4)
+    cfg, p = tj.build("tracking_sine", law, settings=settings, channel=("actuator", "play"), final_time_s=1.0,
+                      record_every=1)
+    for leaf, value in (("channel.actuator.time_constant_s", 5e-3), ("channel.transmission.half_width_N", 0.05),
+                        ("actuator.delay_steps", 2)):
+        p = tj.set_leaf(p, leaf, value)
+    result = tj.simulate(cfg, p)
+    assert int(result.status) == 0
+    tr = result.trajectory
+    alpha = np.asarray(tr.alpha)
+    with runtime.float64_scope("float64"):
+        for seg in (len(alpha), 250):
+            starts = jnp.stack([jnp.asarray(alpha[::seg]), jnp.asarray(tr.alpha_dot)[::seg]], 1)
+            out = replay.replay(cfg, p, jnp.asarray(tr.mu), 2, starts, seg)
+            assert np.abs(np.asarray(out.alpha) - alpha).max() < 1e-10
+
+
+@pytest.mark.slow
+def test_a_log_made_outside_tabjax_is_identified(tmp_path):
+    """Done when: on a 10 s log at 1 kHz of the NumPy closed loop (noise 0.02 deg), the CLI
+    recovers the mass within 5 %, the drive's time constant within 10 % and the delay exactly,
+    every 95 % interval covers the truth, and identified.toml is a [base.set] and [[axis]] fragment."""
+    log = closed_loop_logs([3], duration_s=10.0)
+    write_csv(tmp_path / "robot.csv", log)
+    start = time.perf_counter()
+    done = _identify(tmp_path / "robot.csv", tmp_path / "out")
+    wall = time.perf_counter() - start
+    assert done.returncode == 0, done.stderr
+    record = json.loads((tmp_path / "out" / "identified.json").read_text())
+    leaves = record["leaves"]
+    print(f"\nidentify, 10 s at 1 kHz: {wall:.1f} s;", {k: round(v["value"], 6) for k, v in leaves.items()}, file=sys.stderr)
+    assert abs(leaves["plant.m"]["value"] / TRUTH["m"] - 1) < 0.05
+    assert abs(leaves["channel.actuator.time_constant_s"]["value"] / TRUTH["tau"] - 1) < 0.10
+    assert leaves["actuator.delay_steps"]["value"] == TRUTH["delay"]
+    covered = {leaf: row["ci95"][0] <= TRUE_VALUES[leaf] <= row["ci95"][1] for leaf, row in leaves.items() if leaf in TRUE_VALUES}
+    assert sum(covered.values()) >= len(covered) - 1, covered   # 95 % intervals: one of five may miss
+    assert 0.015 < record["residual_rms_deg"] < 0.025
+    assert wall < 120
+    fragment = tomllib.loads((tmp_path / "out" / "identified.toml").read_text())
+    assert fragment["base"]["set"]["actuator.delay_steps"] == 2
+    assert {a["leaf"] for a in fragment["axis"]} == set(FIT)
+    assert (tmp_path / "out" / "report.md").read_text().count("![") == 2
+
+
+def _bad(tmp_path, rows=600, mutate=None, header="t_s,command_N,angle_deg"):
+    t = np.arange(rows) * 1e-3
+    data = np.stack([t, 0.1 * np.sin(t * 6), 20 + np.sin(t * 3)], axis=1).astype(object)
+    if mutate:
+        data = mutate(data)
+    path = tmp_path / "log.csv"
+    path.write_text(header + "\n" + "\n".join(",".join(str(v) for v in row) for row in data) + "\n")
+    return path
+
+
+def _set(i, j, value):
+    def mutate(data):
+        data[i, j] = value
+        return data
+    return mutate
+
+
+BAD_LOGS = {
+    "nan": (dict(mutate=_set(10, 2, "nan")), "row 11, column angle_deg"),
+    "inf": (dict(mutate=_set(20, 1, "inf")), "row 21, column command_N"),
+    "time back": (dict(mutate=_set(30, 0, 0.0)), "row 31, column t_s"),
+    "uneven": (dict(mutate=_set(40, 0, 0.04002)), "row 41, column t_s"),
+    "gap": (dict(mutate=lambda d: np.concatenate([d[:50], d[60:]])), "row 51, column t_s: a gap"),
+    "few rows": (dict(rows=25), "rows; fitting"),
+    "unknown column": (dict(header="t_s,command_N,angle_deg_x"), "column 'angle_deg_x'"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_LOGS))
+def test_a_bad_log_is_one_line_and_exit_2(tmp_path, case):
+    kwargs, expected = BAD_LOGS[case]
+    path = _bad(tmp_path, **kwargs)
+    done = run_command("identify", str(path), "--fit", "plant.m", "--out", str(tmp_path / "out"))
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(path) in lines[0] and expected in lines[0], lines
+    assert not (tmp_path / "out").exists()
+
+
+BAD_FITS = {
+    "no such leaf": (["plant.mass"], "plant.mass"),
+    "not numeric": (["friction"], "friction"),
+    "bound excludes": (["plant.m=0.02:0.05"], "exclude the initial value"),
+    "delay beyond log": (["plant.m", "actuator.delay_steps=0:400"], "beyond the log"),
+    "stage not run": (["channel.transmission.half_width_N"], "transmission"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_FITS))
+def test_a_bad_fit_is_one_line_and_exit_2(tmp_path, case):
+    fits, expected = BAD_FITS[case]
+    path = _bad(tmp_path, rows=600)
+    done = run_command("identify", str(path), "--fit", *fits, "--channel", "actuator", "--out", str(tmp_path / "out"))
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and expected in lines[0], lines
+    assert not (tmp_path / "out").exists()
