@@ -24,6 +24,7 @@ nav:
       - Worst case and sensitivities: worst.md
       - Stability margins: margins.md
       - Equal comparison: compare.md
+      - Identify the model from logs: identify.md
   - Notebooks:
       - Paper reproduction: notebooks/01_paper_reproduction.ipynb
       - Robustness sweeps: notebooks/02_robustness_sweeps.ipynb

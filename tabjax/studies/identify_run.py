@@ -3,7 +3,7 @@ profiled over its range, several starts as one vmapped batch at the best delay, 
 Gauss-Newton intervals, the identifiability table and, on request, a parametric bootstrap.
 
 - The delay: Levenberg-Marquardt from the initial values at every delay of the range, side by
-  side; the delay of the lowest cost is kept (it is an integer: reported exactly, without an
+  side, then again from the best of those fits; the delay of the lowest cost is kept (it is an integer: reported exactly, without an
   interval; the profile's costs are in the output).
 - The starts: the initial values, and ``starts - 1`` draws within the bounds (log-uniform for
   the positive leaves), fitted side by side at that delay; the best is reported, with how many
@@ -51,6 +51,17 @@ def _batch(rows: np.ndarray, size: int) -> np.ndarray:
     return np.concatenate([rows, np.repeat(rows[:1], size - len(rows), axis=0)]) if len(rows) < size else rows
 
 
+def profile_delays(solver, z_init, delays, size, measured) -> np.ndarray:
+    """The lowest cost at each delay: fitted from the initial values, then again from the best
+    fit of the first pass (a fit stuck at the right delay would otherwise pick a wrong one)."""
+    n = len(delays)
+    z, cost, _, _ = solver(_batch(z_init[None], size), _batch(delays, size), measured)
+    best = z[int(np.nanargmin(np.where(np.isfinite(cost[:n]), cost[:n], np.inf)))]
+    _, again, _, _ = solver(_batch(best[None], size), _batch(delays, size), measured)
+    both = np.stack([cost[:n], again[:n]])
+    return np.min(np.where(np.isfinite(both), both, np.inf), axis=0)
+
+
 def run(problem: fit.Problem, starts: int = 4, bootstrap: int = 0, seed: int = 0, say=None) -> dict:
     """The identification (module docstring) as a dict of NumPy values (see ``summary``)."""
     say = say or (lambda text: None)
@@ -64,9 +75,9 @@ def run(problem: fit.Problem, starts: int = 4, bootstrap: int = 0, seed: int = 0
     profile = None
     if len(delays) > 1:
         say(f"profiling the delay over {delays[0]}..{delays[-1]} samples ({len(delays)} fits side by side)")
-        z, cost, steps, ok = solver(_batch(z_init[None], size), _batch(delays, size), measured)
-        profile = {"delays": delays.tolist(), "cost": cost[: len(delays)].tolist()}
-        delay = int(delays[int(np.argmin(cost[: len(delays)]))])
+        cost = profile_delays(solver, z_init, delays, size, measured)
+        profile = {"delays": delays.tolist(), "cost": cost.tolist()}
+        delay = int(delays[int(np.argmin(cost))])
     else:
         delay = int(delays[0])
     say(f"delay {delay} samples; {starts} starts side by side")
