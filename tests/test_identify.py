@@ -82,7 +82,7 @@ def test_a_log_made_outside_tabjax_is_identified(tmp_path):
     log = closed_loop_logs([3], duration_s=10.0)
     write_csv(tmp_path / "robot.csv", log)
     start = time.perf_counter()
-    done = _identify(tmp_path / "robot.csv", tmp_path / "out")
+    done = _identify(tmp_path / "robot.csv", tmp_path / "out", "--bootstrap", "8")
     wall = time.perf_counter() - start
     assert done.returncode == 0, done.stderr
     record = json.loads((tmp_path / "out" / "identified.json").read_text())
@@ -94,7 +94,10 @@ def test_a_log_made_outside_tabjax_is_identified(tmp_path):
     covered = {leaf: row["ci95"][0] <= TRUE_VALUES[leaf] <= row["ci95"][1] for leaf, row in leaves.items() if leaf in TRUE_VALUES}
     assert sum(covered.values()) >= len(covered) - 1, covered   # 95 % intervals: one of five may miss
     assert 0.015 < record["residual_rms_deg"] < 0.025
-    assert wall < 120
+    assert wall < 180   # with the bootstrap's 8 refits; the fit alone: docs/identify.md
+    for leaf in FIT:   # the parametric bootstrap beside the Gauss-Newton interval: of the same width to a factor 3
+        boot = leaves[leaf]["bootstrap"]
+        assert 1 / 3 < boot["se"] / leaves[leaf]["se"] < 3, (leaf, boot, leaves[leaf]["se"])
     fragment = tomllib.loads((tmp_path / "out" / "identified.toml").read_text())
     assert fragment["base"]["set"]["actuator.delay_steps"] == 2
     assert {a["leaf"] for a in fragment["axis"]} == set(FIT)
@@ -157,4 +160,31 @@ def test_a_bad_fit_is_one_line_and_exit_2(tmp_path, case):
     assert done.returncode == 2, done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and expected in lines[0], lines
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_definition_file_names_its_file_and_key(tmp_path):
+    """A definition file: [log] with a renamed column, [fit] with bounds; a bound that excludes
+    the initial value is one line naming the file, and nothing is written."""
+    _bad(tmp_path, rows=600, header="t_s,command_N,theta_deg")
+    (tmp_path / "id.toml").write_text('[log]\npath = "log.csv"\ncolumns = { angle_deg = "theta_deg" }\n'
+                                      '[base]\nchannel = ["actuator"]\n'
+                                      '[fit]\n"plant.m" = { initial = 0.01, bounds = [0.02, 0.05] }\n')
+    done = run_command("identify", str(tmp_path / "id.toml"), "--out", str(tmp_path / "out"))
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "id.toml" in lines[0] and "plant.m" in lines[0] and "exclude" in lines[0], lines
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_parquet_log_is_read_and_checked(tmp_path):
+    pa = require("pyarrow")
+    import pyarrow.parquet as pq
+
+    t = np.arange(600) * 1e-3
+    angle = 20 + np.sin(3 * t)
+    angle[7] = np.nan
+    pq.write_table(pa.table({"t_s": t, "command_N": 0.1 * np.sin(6 * t), "angle_deg": angle}), tmp_path / "log.parquet")
+    done = run_command("identify", str(tmp_path / "log.parquet"), "--fit", "plant.m", "--out", str(tmp_path / "out"))
+    assert done.returncode == 2 and "row 8, column angle_deg" in done.stderr, done.stderr
     assert not (tmp_path / "out").exists()

@@ -26,7 +26,7 @@ LEAVES = ("plant.m", "channel.actuator.time_constant_s", "friction.coulomb_N", "
           "channel.transmission.half_width_N")
 TRUE = np.array([TRUTH["m"], TRUTH["tau"], TRUTH["coulomb"], TRUTH["static"], TRUTH["w"]])
 INITIAL = np.array([0.01, 2e-3, 0.04, 0.1, 0.01])
-SEGMENT = int(__import__("os").environ.get("IDENTIFY_SEGMENT", "125"))
+SEGMENT = 125   # samples: 0.125 s (shorter segments converge from farther; the CLI default is 0.25 s)
 
 
 def _problem(log, row=0, delays=(0, 1, 2, 3), segment=250):

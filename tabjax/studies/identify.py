@@ -84,7 +84,12 @@ def payload(spec: spec_mod.Spec, log: identify_log.Log, result: dict) -> dict:
 def run(spec: spec_mod.Spec, out_dir: Path | None, bar=None) -> tuple[dict, Path]:
     """Read, fit, write; returns (identified.json's content, the output directory)."""
     log = read_log(spec)
-    problem = problem_of(spec, log)
+    try:
+        problem = problem_of(spec, log)
+    except DefinitionError as exc:
+        if spec.source == "command line" or str(exc).startswith(spec.source):
+            raise
+        raise DefinitionError(f"{spec.source}: {exc}") from None
     out_dir = Path(out_dir) if out_dir else DEFAULT_OUT / Path(log.path).stem
     files.check_writable(out_dir)
     on = report_progress.enabled(bar)
@@ -103,7 +108,7 @@ def run(spec: spec_mod.Spec, out_dir: Path | None, bar=None) -> tuple[dict, Path
 
 def main(argv=None):
     """Entry point of ``python -m tabjax.identify``."""
-    parser = argparse.ArgumentParser(prog=cli.prog("identify"), description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog=cli.prog("identify"), description=cli.COMMANDS["identify"][1])
     parser.add_argument("log", nargs="?", help="the log (CSV or Parquet: t_s, command_N, angle_deg) or a TOML definition")
     parser.add_argument("--fit", nargs="+", default=[], metavar="LEAF", help="leaves to fit: LEAF, LEAF=INITIAL or LEAF=LO:HI")
     parser.add_argument("--friction", default=None, metavar="FAMILY", help="the friction family (default stribeck)")
