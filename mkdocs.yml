@@ -31,6 +31,7 @@ nav:
       - Gain tuning: notebooks/03_gain_tuning.ipynb
       - Margins: notebooks/04_margins.ipynb
       - Your own controller: notebooks/05_your_own_controller.ipynb
+      - Identify, then sweep: notebooks/06_identify_then_sweep.ipynb
   - Performance: performance.md
   - Testing: testing.md
   - API reference: api.md
