@@ -188,3 +188,22 @@ def test_a_parquet_log_is_read_and_checked(tmp_path):
     done = run_command("identify", str(tmp_path / "log.parquet"), "--fit", "plant.m", "--out", str(tmp_path / "out"))
     assert done.returncode == 2 and "row 8, column angle_deg" in done.stderr, done.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_a_study_includes_the_identified_model(tmp_path):
+    """identified.toml is included by any definition (``include = "..."`` or ``--set
+    include="..."``): its [base.set] wins over the file's, and the file's axis over a leaf it
+    fixes is dropped."""
+    from tabjax.definitions import reading
+
+    (tmp_path / "identified.toml").write_text('[base.set]\n"plant.m" = 0.012\n"actuator.delay_steps" = 2\n'
+                                              '\n[[axis]]\nleaf = "plant.m"\nloguniform = [0.0119, 0.0121]\n')
+    (tmp_path / "study.toml").write_text('description = "d"\n[base.set]\n"plant.m" = 0.01\n"plant.E" = 600.0\n'
+                                         '[[axis]]\nleaf = "plant.m"\nuniform = [0.005, 0.02]\n'
+                                         '[[axis]]\nleaf = "channel.actuator.force_limit_N"\nuniform = [5.0, 20.0]\n')
+    for overrides in ([("include", "identified.toml")], [("include", str(tmp_path / "identified.toml"))]):
+        _, d = reading.read(tmp_path / "study.toml", overrides)
+        assert d["base"]["set"] == {"plant.m": 0.012, "plant.E": 600.0, "actuator.delay_steps": 2}
+        assert [ax["leaf"] for ax in d["axis"]] == ["channel.actuator.force_limit_N"]
+    with pytest.raises(reading.DefinitionError, match="include 'nope.toml': cannot read"):
+        reading.read(tmp_path / "study.toml", [("include", "nope.toml")])

@@ -64,7 +64,7 @@ def test_intervals_cover_the_truth_over_noise_seeds():
             rows.append(i)
             z0s.append(z0)
             d_rows.append(d)
-    rows = np.asarray(rows)
+    rows, d_rows = np.asarray(rows), np.asarray(d_rows)
     start = time.perf_counter()
     solver = fit.make_solver(problem)
     z, cost, _, _ = solver(np.stack(z0s), np.asarray(d_rows), log["angle_deg"][rows], log["command_N"][rows])
@@ -74,19 +74,30 @@ def test_intervals_cover_the_truth_over_noise_seeds():
                              log["command_N"][rows])
     better = np.nan_to_num(cost2, nan=np.inf) < np.nan_to_num(cost, nan=np.inf)
     z, cost = np.where(better[:, None], z2, z), np.where(better, cost2, cost)
+    # the starts of tabjax.studies.identify_run.run: at each seed's best delay, three more starts within the bounds
+    best_delay = {i: d_rows[np.flatnonzero(rows == i)][np.argmin(cost[rows == i])] for i in range(len(seeds))}
+    extra = [(i, t) for i in range(len(seeds)) for t in run.start_points(problem, 4, seed=seeds[i])[1:]]
+    z_extra = np.stack([np.concatenate([fit.to_z(problem, t), best_of[i][problem.n_theta:]]) for i, t in extra])
+    rows_extra = np.asarray([i for i, _ in extra])
+    z3, cost3, _, _ = solver(z_extra, np.asarray([best_delay[i] for i in rows_extra]), log["angle_deg"][rows_extra],
+                             log["command_N"][rows_extra])
+    rows, d_rows = np.concatenate([rows, rows_extra]), np.concatenate([np.asarray(d_rows), [best_delay[i] for i in rows_extra]])
+    z, cost = np.concatenate([z, z3]), np.concatenate([cost, cost3])
     jac = fit.jacobian_fn(problem)
     covered = np.zeros((len(seeds), len(LEAVES)), bool)
-    found = []
+    found, best_costs = [], []
     for i in range(len(seeds)):
         mine = np.flatnonzero(rows == i)
-        best = mine[np.argmin(cost[mine])]
+        best = mine[np.argmin(np.nan_to_num(cost[mine], nan=np.inf))]
         found.append(int(d_rows[best]))
+        best_costs.append(float(cost[best]))
         each = dataclasses.replace(problem, command=log["command_N"][i], angle_deg=log["angle_deg"][i])
         cov = fit.covariance(each, z[best], int(d_rows[best]), fn=jac)
         result = {"z": z[best], "covariance": cov, "delay": int(d_rows[best])}
         table = run.summary(dataclasses.replace(each, delays=(int(d_rows[best]),)), result)
         covered[i] = [table[leaf]["ci95"][0] <= t <= table[leaf]["ci95"][1] for leaf, t in zip(LEAVES, TRUE)]
     rate = covered.mean(axis=0)
+    print("cost of each seed's best fit (sum of squares):", np.round(best_costs, 3).tolist(), file=sys.stderr)
     print("seeds not covered per leaf:", {leaf: [seeds[i] for i in np.flatnonzero(~covered[:, k])]
                                           for k, leaf in enumerate(LEAVES)}, file=sys.stderr)
     print(f"\ncoverage over {len(seeds)} seeds ({time.perf_counter() - start:.0f} s):",

@@ -199,11 +199,45 @@ def read(path: Path, overrides=()) -> tuple[str, dict]:
         raw = None
     if raw is None or too_deep(raw):
         raise DefinitionError(f"{source}: not a definition: lists or tables nested more than {MAX_DEPTH} deep")
-    definition = apply_set(raw, list(overrides), source)
+    definition = with_includes(apply_set(raw, list(overrides), source), Path(path).parent, source)
     if too_deep(definition):
         raise DefinitionError(f"--set: the overrides nest tables more than {MAX_DEPTH} deep in {source}")
     _know_dropped(source, raw, definition)
     return source, definition
+
+
+def with_includes(definition: dict, directory: Path, source: str) -> dict:
+    """The definition with the model fragments its ``include`` names (a path or a list of paths,
+    relative to the definition's directory, else to the working directory; also ``--set
+    include="..."``) applied: each
+    fragment's ``[base.set]`` leaves are set in the definition's ``[base.set]`` (the fragment's
+    value wins: it is the model to run around), and an axis of the definition over a leaf the
+    fragment fixes is dropped. A fragment is what ``tabjax identify`` writes (identified.toml);
+    its ``[[axis]]`` ranges are not taken (copy them to sweep what the log left uncertain)."""
+    if "include" not in definition:
+        return definition
+    d = copy.deepcopy(definition)
+    names = d.pop("include")
+    for name in [names] if isinstance(names, str) else names if isinstance(names, list) else [None]:
+        if not isinstance(name, str):
+            raise DefinitionError(f"{source}: include: must be a path or a list of paths, got {names!r}")
+        path = Path(name)
+        if not path.is_absolute() and (directory / name).exists():
+            path = directory / name     # relative to the definition's directory, else to the working one
+        try:
+            fragment = tomllib.loads(path.read_text())
+        except OSError as exc:
+            raise DefinitionError(f"{source}: include {name!r}: cannot read {path}: {exc.strerror or exc}") from None
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise DefinitionError(f"{source}: include {name!r}: not valid TOML: {one_line(exc)}") from None
+        fixed = fragment.get("base", {}).get("set", {}) if isinstance(fragment.get("base"), dict) else {}
+        if not isinstance(fixed, dict) or not fixed:
+            raise DefinitionError(f"{source}: include {name!r}: no [base.set] table to include")
+        base = d.setdefault("base", {})
+        base["set"] = {**base.get("set", {}), **fixed}
+        if isinstance(d.get("axis"), list):
+            d["axis"] = [ax for ax in d["axis"] if not (isinstance(ax, dict) and ax.get("leaf") in fixed)]
+    return d
 
 
 def _know_dropped(source: str, raw: dict, definition: dict) -> None:

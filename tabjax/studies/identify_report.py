@@ -2,9 +2,10 @@
 
 identified.toml carries the identified model in the form every definition file reads:
 
-- ``[base.set]``: each fitted leaf at its identified value (the delay as an integer). A study
-  runs around the identified model by copying the table into its file, or by the ``--set``
-  flags the file lists in its first comment, one ``--set base.set.LEAF=VALUE`` per leaf;
+- ``[base.set]``: each fitted leaf at its identified value (the delay as an integer). Any
+  definition runs around the identified model with ``include = "identified.toml"`` or one
+  ``--set include="..."`` (tabjax.definitions.reading.with_includes), or with the ``--set
+  base.set.LEAF=VALUE`` flags the file lists in its first comment;
 - ``[[axis]]``: each continuous leaf's 95 % interval as a ``uniform`` range (``loguniform`` for a
   leaf fitted in log space), to paste into a sweep whose axes should cover what the log could
   not pin down.
@@ -39,7 +40,8 @@ def _value(leaf: str, value) -> str:
 def toml_fragment(record: dict) -> str:
     """identified.toml (module docstring)."""
     lines = ["# the model identified from " + record["log"]["path"] + " by tabjax identify",
-             "# run a study around it:  tabjax sweep NAME " + " ".join(set_flags(record)), "", "[base.set]"]
+             "# run a study around it:  tabjax sweep NAME --set include='\"PATH/identified.toml\"'",
+             "# or:  tabjax sweep NAME " + " ".join(set_flags(record)), "", "[base.set]"]
     for leaf, row in record["leaves"].items():
         lines.append(f'"{leaf}" = {_value(leaf, row["value"])}')
     for leaf, row in record["leaves"].items():
