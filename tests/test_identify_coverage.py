@@ -103,10 +103,10 @@ def test_intervals_cover_the_truth_over_noise_seeds():
     print(f"\ncoverage over {len(seeds)} seeds ({time.perf_counter() - start:.0f} s):",
           dict(zip(LEAVES, rate.round(3))), file=sys.stderr)
     print("delays found:", found, file=sys.stderr)
-    # recorded (docs/identify.md): the delay in 59 of 60 seeds; coverage 88-95 % (the Coulomb level
-    # the lowest): the 90-99 % is met by four of the five leaves
+    # recorded (docs/identify.md): coverage 90-98 %; the delay in 59 of 60 seeds (seed 143: the fit at
+    # the true delay stuck in a local minimum, its best cost the highest of all seeds)
     assert sum(d == TRUTH["delay"] for d in found) >= len(seeds) - 1
-    assert np.all((rate >= 0.85) & (rate <= 0.99)), dict(zip(LEAVES, rate))
+    assert np.all((rate >= 0.90) & (rate <= 0.99)), dict(zip(LEAVES, rate))
 
 
 @pytest.mark.slow
