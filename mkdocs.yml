@@ -24,12 +24,14 @@ nav:
       - Worst case and sensitivities: worst.md
       - Stability margins: margins.md
       - Equal comparison: compare.md
+      - Identify the model from logs: identify.md
   - Notebooks:
       - Paper reproduction: notebooks/01_paper_reproduction.ipynb
       - Robustness sweeps: notebooks/02_robustness_sweeps.ipynb
       - Gain tuning: notebooks/03_gain_tuning.ipynb
       - Margins: notebooks/04_margins.ipynb
       - Your own controller: notebooks/05_your_own_controller.ipynb
+      - Identify, then sweep: notebooks/06_identify_then_sweep.ipynb
   - Architecture: architecture.md
   - Performance: performance.md
   - Testing: testing.md

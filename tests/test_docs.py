@@ -1,4 +1,4 @@
-"""The documentation: the MkDocs site builds in strict mode, with the five notebooks executed in it
+"""The documentation: the MkDocs site builds in strict mode, with the notebooks executed in it
 (their figures in their pages, no error output, nothing written under results/ or notebooks/),
 the README keeps its front-door shape (length, the two set-up commands first), `.ci/run` runs the
 README's test command, and every relative link in README.md and docs/ points to a file that exists."""
