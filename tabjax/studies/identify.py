@@ -27,7 +27,8 @@ from tabjax.definitions import reading
 from tabjax.errors import DefinitionError
 from tabjax.report import files
 from tabjax.report import progress as report_progress
-from tabjax.studies import identify_fit, identify_log, identify_report, identify_run
+from tabjax.report import identify_report
+from tabjax.studies import identify_fit, identify_log, identify_run
 
 DEFAULT_OUT = Path("results") / "identify"
 
