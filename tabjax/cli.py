@@ -86,10 +86,13 @@ def main_wrapper(run, argv=None) -> int:
     a read-only file system, permission denied, disk full), becomes one line on stderr and exit
     status 2; SIGINT and SIGTERM stop it with 130 and 143, after the ``finally`` blocks ran
     (resumable state stays, partial outputs do not)."""
-    previous = signal.getsignal(signal.SIGTERM)
+    previous = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
     in_main = threading.current_thread() is threading.main_thread()
     if in_main:
         signal.signal(signal.SIGTERM, _terminate)
+        # explicitly: a process started in the background inherits SIGINT ignored, and would
+        # otherwise run on through `kill -INT`
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         run(argv)
     except UsageError as exc:
@@ -107,7 +110,9 @@ def main_wrapper(run, argv=None) -> int:
         return 143
     finally:
         if in_main:
-            signal.signal(signal.SIGTERM, previous)
+            signal.signal(signal.SIGTERM, previous[0])
+            if previous[1] is not None:  # (None: a handler not installed from Python)
+                signal.signal(signal.SIGINT, previous[1])
     return 0
 
 
