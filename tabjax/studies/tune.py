@@ -95,18 +95,10 @@ def random_search(problem: TuningProblem, budget_sets: int, progress: bool = Tru
     return best_theta, best, curve
 
 
-def evaluate(problem: TuningProblem, theta: dict, rows=None, assignments=None) -> dict:
-    """Statistics of a gain set on a set (default the held-out one): per metric mean with a 95 %
-    interval, p95, CVaR95; the valid rate (and with a [spec], the meets-spec rate) with its Wilson
-    interval; and the objective. ``rows``: the tabjax.studies.tune_rows.Rows to run on."""
-    assignments = problem.heldout if assignments is None else assignments
-    rows = rows or tune_rows.Rows(problem, set_size(assignments))
-    m, status, terms = rows.candidates(tune_rows.z_of(problem, physical_numpy(problem, theta))[None], assignments)[0]
-    return summarise(problem, m, status, terms)
-
-
 def summarise(problem: TuningProblem, m: dict, status: np.ndarray, terms: np.ndarray) -> dict:
-    """:func:`evaluate`'s statistics of one gain set's rollouts over a set."""
+    """Statistics of one gain set's rollouts over a set: per metric mean with a 95 % interval, p95,
+    CVaR95; the valid rate (and with a [spec], the meets-spec rate) with its Wilson interval; and
+    the objective."""
     value, _ = robust_loss(problem, terms, status)
     ok = status == 0
     out = {"objective": float(value), "count": int(status.size), "ok": int(ok.sum()),

@@ -107,6 +107,13 @@ def member_terms(problem: TuningProblem, m: dict, diagnostics: dict):
     return terms + o["invalid_weight"] * (peak_rate / limit) ** 4
 
 
+def failed_value(problem: TuningProblem, worst_ok):
+    """What a failed draw counts (NumPy or JAX): for ``kind = "metric"`` 2 x the worst valid loss
+    + the invalid weight, for ``kind = "success"`` 1 + the invalid weight."""
+    w = problem.objective["invalid_weight"]
+    return 1.0 + w if problem.objective.get("kind") == "success" else 2.0 * worst_ok + w
+
+
 def robust_loss(problem: TuningProblem, terms, status):
     """mean + lambda CVaR_beta of the member losses; failed members count as a constant: for
     ``kind = "metric"`` 2 x the worst valid loss + the invalid weight, for ``kind = "success"``
@@ -115,13 +122,9 @@ def robust_loss(problem: TuningProblem, terms, status):
     import jax.numpy as jnp
 
     ok = status == 0
-    if problem.objective.get("kind") == "success":
-        failed_value = 1.0 + problem.objective["invalid_weight"]
-    else:
-        worst_ok = jax.lax.stop_gradient(jnp.max(jnp.where(ok, terms, -jnp.inf)))
-        worst_ok = jnp.where(jnp.isfinite(worst_ok), worst_ok, 0.0)
-        failed_value = jax.lax.stop_gradient(2.0 * worst_ok + problem.objective["invalid_weight"])
-    losses = jnp.where(ok, terms, failed_value)
+    worst_ok = jax.lax.stop_gradient(jnp.max(jnp.where(ok, terms, -jnp.inf)))
+    worst_ok = jnp.where(jnp.isfinite(worst_ok), worst_ok, 0.0)
+    losses = jnp.where(ok, terms, jax.lax.stop_gradient(failed_value(problem, worst_ok)))
     n = losses.shape[0]
     k = max(1, int(math.ceil((1.0 - problem.objective["cvar_level"]) * n - 1e-9)))
     tail = jnp.mean(jnp.sort(losses)[-k:])

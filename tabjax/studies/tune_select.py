@@ -17,14 +17,13 @@ from __future__ import annotations
 import numpy as np
 
 from tabjax.report import stats
-from tabjax.studies import tune_rows
+from tabjax.studies import tune_objective, tune_rows
 
 LEVEL = 0.05
 
 
 def _losses(problem, terms, status, worst: float) -> np.ndarray:
-    failed = (1.0 if problem.objective["kind"] == "success" else 2.0 * worst) + problem.objective["invalid_weight"]
-    return np.where(np.asarray(status) == 0, np.asarray(terms, float), failed)
+    return np.where(np.asarray(status) == 0, np.asarray(terms, float), tune_objective.failed_value(problem, worst))
 
 
 def _statistic(problem):
