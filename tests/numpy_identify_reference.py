@@ -3,8 +3,9 @@
 Written from docs/model.md and docs/channel.md alone. A PID at 1 kHz tracks a sum of two sines
 from the noisy measured angle; its command passes a computation delay of ``delay`` samples (0
 before the first command), a drive with first-order lag tau (advanced by its exact exponential
-over each plant step, at rest before the first command) and play of half-width w (the play
-operator, its memory the last output, 0 at the start), into the Euler-Lagrange plant
+over each plant step, at rest before the first command), optionally the sheath's capstan gain
+exp(-mu_s Theta tanh(a' / v_eps) sign(u)) (mu_s = 0 by default: none) and play of half-width w
+(the play operator, its memory the last output, 0 at the start), into the Euler-Lagrange plant
 
     M(a) a'' + C(a, a') a' + G(a) = mu_p - F_f,   M = m L^2 / (3 a^2),  C = -m L^2 a' / (3 a^3),
     G = 5 pi E D^4 a / (64 L),
@@ -22,7 +23,8 @@ import numpy as np
 
 DEG = math.pi / 180.0
 TRUTH = {"m": 0.012, "L": 0.15, "E": 500.0, "D": 0.003, "tau": 4e-3, "w": 0.02, "delay": 2,
-         "coulomb": 0.05, "static": 0.08, "v_s": 0.2, "v_eps": 0.05, "viscous": 0.01}
+         "coulomb": 0.05, "static": 0.08, "v_s": 0.2, "v_eps": 0.05, "viscous": 0.01,
+         "mu_s": 0.0, "wrap": math.pi, "v_eps_s": 0.05}
 GAINS = {"kp": 4.0, "ki": 20.0, "kd": 0.05}
 
 
@@ -32,6 +34,11 @@ def reference_deg(t, reversals: bool = True):
     if not reversals:
         return 14.0 + 1.2 * t
     return 20.0 + 5.0 * np.sin(math.pi * t) + 2.0 * np.sin(3.4 * math.pi * t)
+
+
+def sheath(truth, u, v):
+    """The capstan: u exp(-mu_s Theta tanh(v / v_eps_s) sign(u)) (mu_s = 0: no sheath)."""
+    return u * np.exp(-truth["mu_s"] * truth["wrap"] * np.tanh(v / truth["v_eps_s"]) * np.sign(u))
 
 
 def friction(truth, v):
@@ -79,11 +86,13 @@ def closed_loop_logs(seeds, duration_s: float = 10.0, period_s: float = 1e-3, su
         commands[:, k], measured[:, k], true[:, k] = mu, meas / DEG, a / DEG
         cmd = commands[:, k - delay] if k >= delay else np.zeros(s)
         for _ in range(substeps):
-            force = np.maximum(u_drive - truth["w"], np.minimum(u_drive + truth["w"], mu_p))
+            pulled = sheath(truth, u_drive, v)
+            force = np.maximum(pulled - truth["w"], np.minimum(pulled + truth["w"], mu_p))
             v = v + h * accel(truth, a, v, force)
             a = a + h * v
             u_drive = cmd + (u_drive - cmd) * decay
-            mu_p = np.maximum(u_drive - truth["w"], np.minimum(u_drive + truth["w"], mu_p))
+            pulled = sheath(truth, u_drive, v)
+            mu_p = np.maximum(pulled - truth["w"], np.minimum(pulled + truth["w"], mu_p))
     return {"t_s": t, "command_N": commands, "angle_deg": measured, "true_angle_deg": true}
 
 

@@ -74,6 +74,24 @@ def test_the_replay_is_the_loop():
             assert np.abs(np.asarray(out.alpha) - alpha).max() < 1e-10
 
 
+def test_the_rate_estimate_is_the_least_squares_slope():
+    """The segments' initial rates and the capstan's context: at every sample the slope of
+    numpy.polyfit's line through the 11 samples around it (one-sided at the ends)."""
+    from tabjax.sim import runtime
+    from tabjax.studies.identify_fit import rate_estimate
+
+    rng = np.random.default_rng(3)
+    with runtime.float64_scope("float64"):
+        for n in (2, 7, 11, 12, 22, 23, 40):
+            angle = np.cumsum(rng.standard_normal(n))
+            expected = []
+            for k in range(n):
+                lo, hi = max(0, k - 5), min(n, k + 6)
+                expected.append(np.polyfit(np.arange(lo, hi) * 1e-3, angle[lo:hi], 1)[0])
+            np.testing.assert_allclose(np.asarray(rate_estimate(angle, 1e-3)), expected,
+                                       rtol=1e-10, atol=1e-10 * np.max(np.abs(expected)))
+
+
 @pytest.mark.slow
 def test_a_log_made_outside_tabjax_is_identified(tmp_path):
     """Done when: on a 10 s log at 1 kHz of the NumPy closed loop (noise 0.02 deg), the CLI
@@ -149,6 +167,7 @@ BAD_FITS = {
     "bound excludes": (["plant.m=0.02:0.05"], "exclude the initial value"),
     "delay beyond log": (["plant.m", "actuator.delay_steps=0:400"], "beyond the log"),
     "stage not run": (["channel.transmission.half_width_N"], "transmission"),
+    "zero without bounds": (["channel.actuator.time_constant_s"], "the initial value is 0"),
 }
 
 

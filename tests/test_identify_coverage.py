@@ -26,10 +26,12 @@ LEAVES = ("plant.m", "channel.actuator.time_constant_s", "friction.coulomb_N", "
           "channel.transmission.half_width_N")
 TRUE = np.array([TRUTH["m"], TRUTH["tau"], TRUTH["coulomb"], TRUTH["static"], TRUTH["w"]])
 INITIAL = np.array([0.01, 2e-3, 0.04, 0.1, 0.01])
+SUBSTEPS = 5    # plant steps per period of the logs and of the fit (2e-4 s; the CLI's default is 1e-4 s)
+STARTS = 2      # starts at every delay (the CLI's default is 4)
 SEGMENT = 125   # samples: 0.125 s (shorter segments converge from farther; the CLI default is 0.25 s)
 
 
-def _problem(log, row=0, delays=(0, 1, 2, 3), segment=250):
+def _problem(log, row=0, delays=(0, 1, 2, 3), segment=250, plant_step_s=1e-4, channel=("actuator", "play")):
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -37,10 +39,10 @@ def _problem(log, row=0, delays=(0, 1, 2, 3), segment=250):
     from tabjax.studies import identify_fit as fit
 
     exp = dataclasses.replace(tj.EXPERIMENTS["tracking_step"], friction="stribeck", friction_params=None)
-    cfg, p = tj.build(exp, "afsmc", settings=tj.Settings(control_period_s=1e-3, plant_step_s=1e-4),
-                      channel=("actuator", "play"), final_time_s=1.0)
+    cfg, p = tj.build(exp, "afsmc", settings=tj.Settings(control_period_s=1e-3, plant_step_s=plant_step_s),
+                      channel=channel, final_time_s=1.0)
     for leaf, v in (("friction.stribeck_velocity_rad_s", TRUTH["v_s"]), ("friction.viscous_N_s_rad", TRUTH["viscous"]),
-                    ("friction.smoothing_velocity_rad_s", TRUTH["v_eps"])):
+                    ("friction.smoothing_velocity_rad_s", TRUTH["v_eps"]), ("friction.static_N", TRUTH["static"])):
         p = tj.set_leaf(p, leaf, v)
     cfg = dataclasses.replace(cfg, max_delay_steps=0)
     return fit.Problem(cfg, p, LEAVES, (True,) * 5, INITIAL, INITIAL / 4, INITIAL * 4, delays,
@@ -53,59 +55,34 @@ def test_intervals_cover_the_truth_over_noise_seeds():
     from tabjax.studies import identify_run as run
 
     seeds = list(range(100, 160))
-    log = closed_loop_logs(seeds, duration_s=2.0)
-    problem = _problem(log, segment=SEGMENT)
-    delays = np.asarray(problem.delays)
-    rows, z0s, d_rows = [], [], []
-    for i in range(len(seeds)):
-        each = dataclasses.replace(problem, command=log["command_N"][i], angle_deg=log["angle_deg"][i])
-        z0 = np.concatenate([fit.to_z(each, INITIAL), fit.initial_starts(each)])
-        for d in delays:
-            rows.append(i)
-            z0s.append(z0)
-            d_rows.append(d)
-    rows, d_rows = np.asarray(rows), np.asarray(d_rows)
+    log = closed_loop_logs(seeds, duration_s=2.0, substeps=SUBSTEPS)
+    problem = _problem(log, segment=SEGMENT, plant_step_s=1e-3 / SUBSTEPS)
+    logs = [dataclasses.replace(problem, command=log["command_N"][i], angle_deg=log["angle_deg"][i])
+            for i in range(len(seeds))]
     start = time.perf_counter()
-    solver = fit.make_solver(problem)
-    z, cost, _, _ = solver(np.stack(z0s), np.asarray(d_rows), log["angle_deg"][rows], log["command_N"][rows])
-    # the second pass of tabjax.studies.identify_run.profile_delays: every delay again from the seed's best fit
-    best_of = {i: z[np.flatnonzero(rows == i)][np.argmin(cost[rows == i])] for i in range(len(seeds))}
-    z2, cost2, _, _ = solver(np.stack([best_of[i] for i in rows]), np.asarray(d_rows), log["angle_deg"][rows],
-                             log["command_N"][rows])
-    better = np.nan_to_num(cost2, nan=np.inf) < np.nan_to_num(cost, nan=np.inf)
-    z, cost = np.where(better[:, None], z2, z), np.where(better, cost2, cost)
-    # the starts of tabjax.studies.identify_run.run: at each seed's best delay, three more starts within the bounds
-    best_delay = {i: d_rows[np.flatnonzero(rows == i)][np.argmin(cost[rows == i])] for i in range(len(seeds))}
-    extra = [(i, t) for i in range(len(seeds)) for t in run.start_points(problem, 4, seed=seeds[i])[1:]]
-    z_extra = np.stack([np.concatenate([fit.to_z(problem, t), best_of[i][problem.n_theta:]]) for i, t in extra])
-    rows_extra = np.asarray([i for i, _ in extra])
-    z3, cost3, _, _ = solver(z_extra, np.asarray([best_delay[i] for i in rows_extra]), log["angle_deg"][rows_extra],
-                             log["command_N"][rows_extra])
-    rows, d_rows = np.concatenate([rows, rows_extra]), np.concatenate([np.asarray(d_rows), [best_delay[i] for i in rows_extra]])
-    z, cost = np.concatenate([z, z3]), np.concatenate([cost, cost3])
+    # the command's own search (tabjax.studies.identify_run.search): STARTS starts at every delay,
+    # then every delay again from each log's best, all logs side by side
+    found = run.search(fit.make_solver(problem), problem, log["angle_deg"], log["command_N"],
+                       np.stack([fit.initial_starts(each) for each in logs]),
+                       np.stack([run.start_points(problem, STARTS, seed=s) for s in seeds]))
     jac = fit.jacobian_fn(problem)
     covered = np.zeros((len(seeds), len(LEAVES)), bool)
-    found, best_costs = [], []
-    for i in range(len(seeds)):
-        mine = np.flatnonzero(rows == i)
-        best = mine[np.argmin(np.nan_to_num(cost[mine], nan=np.inf))]
-        found.append(int(d_rows[best]))
-        best_costs.append(float(cost[best]))
-        each = dataclasses.replace(problem, command=log["command_N"][i], angle_deg=log["angle_deg"][i])
-        cov = fit.covariance(each, z[best], int(d_rows[best]), fn=jac)
-        result = {"z": z[best], "covariance": cov, "delay": int(d_rows[best])}
-        table = run.summary(dataclasses.replace(each, delays=(int(d_rows[best]),)), result)
+    found_delays = []
+    for i, each in enumerate(logs):
+        delay = int(found["delay"][i])
+        found_delays.append(delay)
+        cov = fit.covariance(each, found["z"][i], delay, fn=jac)
+        result = {"z": found["z"][i], "covariance": cov, "delay": delay}
+        table = run.summary(dataclasses.replace(each, delays=(delay,)), result)
         covered[i] = [table[leaf]["ci95"][0] <= t <= table[leaf]["ci95"][1] for leaf, t in zip(LEAVES, TRUE)]
     rate = covered.mean(axis=0)
-    print("cost of each seed's best fit (sum of squares):", np.round(best_costs, 3).tolist(), file=sys.stderr)
+    print("cost of each seed's best fit (sum of squares):", np.round(found["cost"], 3).tolist(), file=sys.stderr)
     print("seeds not covered per leaf:", {leaf: [seeds[i] for i in np.flatnonzero(~covered[:, k])]
                                           for k, leaf in enumerate(LEAVES)}, file=sys.stderr)
     print(f"\ncoverage over {len(seeds)} seeds ({time.perf_counter() - start:.0f} s):",
           dict(zip(LEAVES, rate.round(3))), file=sys.stderr)
-    print("delays found:", found, file=sys.stderr)
-    # recorded (docs/identify.md): coverage 90-98 %; the delay in 59 of 60 seeds (seed 143: the fit at
-    # the true delay stuck in a local minimum, its best cost the highest of all seeds)
-    assert sum(d == TRUTH["delay"] for d in found) >= len(seeds) - 1
+    print("delays found:", found_delays, file=sys.stderr)
+    assert found_delays == [TRUTH["delay"]] * len(seeds)
     assert np.all((rate >= 0.90) & (rate <= 0.99)), dict(zip(LEAVES, rate))
 
 
@@ -158,3 +135,32 @@ def test_a_log_without_motion_reversal_flags_play():
     print("\nflags without reversal:", result["flags"], file=sys.stderr)
     play = "channel.transmission.half_width_N"
     assert {"friction.coulomb_N", play} in named or not result["leaves"][play]["identifiable"]
+
+
+@pytest.mark.slow
+def test_a_sheath_between_the_drive_and_the_play_is_identified():
+    """The capstan's friction coefficient fitted with the drive, the mass, the Coulomb level and
+    the play behind it, on a 2 s log of the NumPy loop with a sheath (mu_s = 0.1 over a wrap of
+    pi): the residual is the noise's, each value within 5 % of the truth, and at most one of the
+    five 95 % intervals misses it. The memory of the play behind the capstan is fitted per
+    segment (it reads the tip's rate; from the log's rate alone the fit is biased beyond its
+    intervals)."""
+    from tabjax.studies import identify_run as run
+
+    log = closed_loop_logs([7], duration_s=2.0, truth={"mu_s": 0.1}, substeps=SUBSTEPS)
+    leaves = ("plant.m", "channel.actuator.time_constant_s", "channel.sheath.friction_coefficient",
+              "friction.coulomb_N", "channel.transmission.half_width_N")
+    true = np.array([TRUTH["m"], TRUTH["tau"], 0.1, TRUTH["coulomb"], TRUTH["w"]])
+    initial = np.array([0.01, 2e-3, 0.05, 0.04, 0.01])
+    problem = dataclasses.replace(_problem(log, delays=(2,), segment=SEGMENT, plant_step_s=1e-3 / SUBSTEPS,
+                                           channel=("actuator", "capstan", "play")),
+                                  leaves=leaves, initial=initial, lower=initial / 4, upper=initial * 4)
+    assert problem.start_width == 3          # angle, rate and the play's memory
+    result = run.run(problem, starts=4)
+    values = np.array([result["leaves"][leaf]["value"] for leaf in leaves])
+    covered = [result["leaves"][leaf]["ci95"][0] <= t <= result["leaves"][leaf]["ci95"][1] for leaf, t in zip(leaves, true)]
+    print("\nsheath fit:", dict(zip(leaves, values.round(6))), "covered:", covered,
+          "rms", result["covariance"]["residual_rms_deg"], file=sys.stderr)
+    assert abs(result["covariance"]["residual_rms_deg"] / 0.02 - 1) < 0.1
+    np.testing.assert_allclose(values, true, rtol=0.05)
+    assert sum(covered) >= len(leaves) - 1

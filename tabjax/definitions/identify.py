@@ -157,6 +157,13 @@ def resolve_leaves(spec: Spec, cfg, params, rows: int) -> dict:
         if bounds is not None and not bounds[0] <= value <= bounds[1]:
             raise DefinitionError(f"{where} {leaf}: the bounds [{bounds[0]:g}, {bounds[1]:g}] exclude the initial "
                                   f"value {value:g}")
+        if value == 0 and bounds is None:
+            # [v / 4, 4 v] is empty, and a zero time constant, play or level is usually one that
+            # must stay positive: the fit needs to be told where to look
+            how = (f"{leaf}=INITIAL, --set {leaf}=V or {leaf}=LO:HI" if where == "--fit"
+                   else "{ initial = V } or { bounds = [LO, HI] }")
+            raise DefinitionError(f"{where} {leaf}: the initial value is 0 (the base model's); give an initial "
+                                  f"value or bounds ({how})")
         positive = value > 0 and (bounds is None or bounds[0] >= 0)
         lo, hi = bounds if bounds is not None else ((value / 4, value * 4) if positive else (value - 1, value + 1))
         if positive and lo <= 0:

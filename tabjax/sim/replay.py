@@ -8,8 +8,10 @@ configuration's integrator in steps of T / substeps with the command held over e
 
 Multiple shooting: the log is cut into segments of ``segment_samples`` samples, and at the first
 sample of segment j the plant's state is replaced by the given (alpha_0j, alpha_dot_0j); the
-channel's memory and any friction state run on across the boundary (they are driven by the
-command, and carry no drift). :func:`replay` returns the predicted angle at every sample and,
+channel's memory runs on across the boundary (it is driven by the command, and carries no
+drift), and a friction family with a state starts each segment from its initial state (an
+approximation for LuGre and Dahl: the bristle state rebuilds within a displacement of about
+F / sigma_0, 1e-4 rad at 0.1 N and the default sigma_0 = 1000 N/rad). :func:`replay` returns the predicted angle at every sample and,
 for each segment but the last, the state its prediction reaches at the next segment's first
 sample: the continuity terms compare it with that segment's own start.
 """
@@ -104,8 +106,9 @@ def channel_memory(cfg, params, command, delay, alpha, alpha_dot, segment_sample
 
 def segment(cfg: LoopConfig, params: Params, command, delay, start, memory, j, segment_samples: int):
     """Segment j of a replay: (the angle [rad] at its ``segment_samples`` samples, the state
-    (alpha, alpha_dot) it reaches after them), from ``start`` (alpha [rad], alpha_dot [rad/s])
-    and the channel's ``memory`` there. ``params`` must be prepared (:func:`prepared`)."""
+    (alpha, alpha_dot) it reaches after them, the channel's memory then), from ``start`` (alpha
+    [rad], alpha_dot [rad/s]) and the channel's ``memory`` there. ``params`` must be prepared
+    (:func:`prepared`)."""
     fmodel = cfg.friction_model
     force_path = channel.path(cfg)
     T = params.timing.control_period_s
@@ -121,8 +124,8 @@ def segment(cfg: LoopConfig, params: Params, command, delay, start, memory, j, s
         y_next, m_next = _period(cfg, params, force_path, y, m, u_command, k.astype(dtype) * T, h)
         return (y_next, m_next), y.alpha
 
-    (y_end, _), path_alpha = lax.scan(body, (y0, memory), jnp.arange(segment_samples))
-    return path_alpha, jnp.stack([y_end.alpha, y_end.alpha_dot])
+    (y_end, m_end), path_alpha = lax.scan(body, (y0, memory), jnp.arange(segment_samples))
+    return path_alpha, jnp.stack([y_end.alpha, y_end.alpha_dot]), m_end
 
 
 def prepared(cfg: LoopConfig, params: Params) -> Params:
@@ -147,7 +150,7 @@ def replay(cfg: LoopConfig, params: Params, command, delay, starts, segment_samp
         alpha_dot = jnp.repeat(starts[:, 1], segment_samples)[:n]
     memory = channel_memory(cfg, params, command, delay, alpha, alpha_dot, segment_samples)
     run = functools.partial(segment, cfg, params, command, delay, segment_samples=segment_samples)
-    path_alpha, ends = jax.vmap(run)(starts, memory, jnp.arange(starts.shape[0]))
+    path_alpha, ends, _ = jax.vmap(run)(starts, memory, jnp.arange(starts.shape[0]))
     return Replay(path_alpha.reshape(-1)[:n], ends[:-1])
 
 

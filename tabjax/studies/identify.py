@@ -45,17 +45,17 @@ def problem_of(spec: spec_mod.Spec, log: identify_log.Log) -> identify_fit.Probl
         raise DefinitionError(f"{spec.source}: {exc}") from None
     leaves = spec_mod.resolve_leaves(spec, cfg, params, log.rows)
     segment = max(2, int(round(float(spec.options["segment_s"]) / log.period_s)))
-    segments = -(-log.rows // segment)
-    unknowns = len(leaves["leaves"]) + 2 * segments
+    cfg = dataclasses.replace(cfg, max_delay_steps=0)
+    problem = identify_fit.Problem(cfg=cfg, params=params, leaves=leaves["leaves"], log_space=leaves["log_space"],
+                                   initial=leaves["initial"], lower=leaves["lower"], upper=leaves["upper"],
+                                   delays=leaves["delays"], command=log.command_N, angle_deg=log.angle_deg,
+                                   period_s=log.period_s, segment_samples=segment,
+                                   weight=float(spec.options["continuity_weight"]))
+    unknowns = problem.n_unknowns
     if log.rows < 10 * unknowns:
         raise DefinitionError(f"{log.path}: {log.rows} rows; fitting {unknowns} unknowns ({len(leaves['leaves'])} "
-                              f"leaves and {segments} segments' initial states) needs at least {10 * unknowns}")
-    cfg = dataclasses.replace(cfg, max_delay_steps=0)
-    return identify_fit.Problem(cfg=cfg, params=params, leaves=leaves["leaves"], log_space=leaves["log_space"],
-                                initial=leaves["initial"], lower=leaves["lower"], upper=leaves["upper"],
-                                delays=leaves["delays"], command=log.command_N, angle_deg=log.angle_deg,
-                                period_s=log.period_s, segment_samples=segment,
-                                weight=float(spec.options["continuity_weight"]))
+                              f"leaves and {problem.segments} segments' initial states) needs at least {10 * unknowns}")
+    return problem
 
 
 def read_log(spec: spec_mod.Spec) -> identify_log.Log:

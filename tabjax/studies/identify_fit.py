@@ -4,14 +4,21 @@ integer range, several starts as one vmapped batch, and the Gauss-Newton covaria
 
 The unknowns z are the fitted leaves (the logarithm of each positive one) followed by each
 segment's initial state (its angle [deg] and its rate [deg/s] / 100, scaled to be of the order
-of the other unknowns). The residuals, in degrees, are the measured minus the predicted angle at
-every sample, then the continuity terms: at each boundary between segments, ``weight`` times
-the jump in angle [deg] and in rate [deg/s] times the segment's duration [s], between the state
-the earlier segment reaches and the later one's own start.
+of the other unknowns) and, behind a sheath stage, the memory of the stages after it there (in
+units of 10 mN). The residuals, in degrees, are the measured
+minus the predicted angle at every sample, then the continuity terms: at each boundary between
+segments, ``weight`` times the jump in angle [deg], in rate [deg/s] times the segment's duration
+[s] and in those stages' memory [10 mN], between what the earlier segment reaches and the
+later one's own start.
+
+The channel's memory is otherwise a function of the leaves: the stages run on the delayed
+command alone. A stage after the sheath sees the capstan's gain, which reads the tip's rate;
+from the log's noisy rate its memory would be biased, so it is fitted like the segments' states.
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -23,6 +30,7 @@ from tabjax.sim.params import LoopConfig, Params, set_leaf
 
 DEG = math.pi / 180.0
 RATE_SCALE = 100.0   # a segment's initial rate is fitted in units of 100 deg/s
+MEMORY_SCALE = 100.0  # a fitted channel memory in units of 10 mN (a force in N times 100)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,6 +62,39 @@ class Problem:
     def n_theta(self) -> int:
         return len(self.leaves)
 
+    @functools.cached_property
+    def free_memory(self) -> np.ndarray:
+        """Indices of the channel memory's scalars that are fitted: those of the stages after a
+        sheath stage (the capstan reads the tip's rate)."""
+        return free_memory_indices(self.cfg, self.params)
+
+    @property
+    def start_width(self) -> int:
+        """The unknowns of each segment's start: angle, rate and the fitted memory."""
+        return 2 + len(self.free_memory)
+
+    @property
+    def n_unknowns(self) -> int:
+        return self.n_theta + self.start_width * self.segments
+
+
+def free_memory_indices(cfg: LoopConfig, params: Params) -> np.ndarray:
+    """The flat memory's scalars (:meth:`_Pieces.memory`'s columns) of the stages after a sheath."""
+    from tabjax.sim import channel
+
+    force_path = channel.path(cfg)
+    if not force_path.stages:
+        return np.zeros(0, int)
+    states = channel.init(force_path, params, jnp.zeros(()), channel.StageContext(*(jnp.zeros(()),) * 4))
+    out, k, after = [], 0, False
+    for (kind, _), state in zip(force_path.stages, states):
+        count = len(jax.tree_util.tree_leaves(state))
+        if after:
+            out.extend(range(k, k + count))
+        k += count
+        after = after or kind == "sheath"
+    return np.asarray(out, int)
+
 
 def to_z(problem: Problem, theta) -> np.ndarray:
     """Physical leaf values -> the fitted coordinates (log for the positive leaves)."""
@@ -67,23 +108,46 @@ def to_theta(problem: Problem, z):
     return jnp.where(log, jnp.exp(z), z)
 
 
-def rate_estimate(angle_deg: np.ndarray, period_s: float, half: int = 5) -> np.ndarray:
-    """The rate [deg/s] at each sample: the slope of a least-squares line over 2 half + 1 samples
-    (one-sided at the ends)."""
-    n = len(angle_deg)
-    out = np.empty(n)
-    for k in range(n):
-        lo, hi = max(0, k - half), min(n, k + half + 1)
+def rate_estimate(angle_deg, period_s: float, half: int = 5):
+    """The rate [deg/s] at each sample: the slope of the least-squares line through the 2 half + 1
+    samples around it (the window cut at the log's ends, as numpy.polyfit would see it). Linear in
+    the angle and traceable (the capstan's context reads it from a bootstrap replicate too)."""
+    x = jnp.asarray(angle_deg)
+    n = x.shape[0]
+    width = 2 * half + 1
+
+    def window_weights(lo, hi, at, size):
         t = np.arange(lo, hi) * period_s
-        out[k] = np.polyfit(t, angle_deg[lo:hi], 1)[0] if hi - lo > 1 else 0.0
-    return out
+        w = np.zeros(size)
+        if hi - lo > 1:
+            w[lo - at: hi - at] = (t - t.mean()) / np.sum((t - t.mean()) ** 2)
+        return w
+
+    if n <= 2 * width:           # a short log: one small matrix of every sample's weights
+        dense = np.stack([window_weights(max(0, k - half), min(n, k + half + 1), 0, n) for k in range(n)])
+        return jnp.asarray(dense) @ x
+    # row k: the weights over the window's 2 half + 1 samples
+    head = np.stack([window_weights(0, k + half + 1, 0, width) for k in range(half)])
+    tail = np.stack([window_weights(k - half, n, n - width, width) for k in range(n - half, n)])
+    offsets = np.arange(-half, half + 1)
+    kernel = offsets / np.sum(offsets**2) / period_s
+    interior = jnp.convolve(x, jnp.asarray(kernel[::-1]), mode="valid")           # samples half .. n - half - 1
+    return jnp.concatenate([jnp.asarray(head) @ x[:width], interior, jnp.asarray(tail) @ x[n - width:]])
 
 
 def initial_starts(problem: Problem) -> np.ndarray:
-    """Each segment's initial state from the log (angle, rate estimate), in z's units: (segments * 2,)."""
+    """Each segment's initial state from the log (angle, rate estimate) and, behind a sheath,
+    the memory of the stages after it (run on the log's rate at the initial leaves and the
+    first delay of the range), in z's units: (segments * start_width,)."""
     idx = np.arange(problem.segments) * problem.segment_samples
-    rate = np.array([rate_estimate(problem.angle_deg[max(0, i - 5): i + 6], problem.period_s)[min(i, 5)] for i in idx])
-    return np.stack([problem.angle_deg[idx], rate / RATE_SCALE], axis=1).reshape(-1)
+    rate = np.asarray(rate_estimate(problem.angle_deg, problem.period_s))[idx]
+    columns = [problem.angle_deg[idx], rate / RATE_SCALE]
+    free = problem.free_memory
+    if free.size:
+        pieces = _Pieces(problem, jnp.asarray(problem.angle_deg), jnp.asarray(problem.command))
+        mem, _ = pieces.memory(jnp.asarray(to_z(problem, problem.initial)), int(problem.delays[0]))
+        columns += list(np.asarray(mem)[:, free].T * MEMORY_SCALE)
+    return np.stack(columns, axis=1).reshape(-1)
 
 
 def with_leaves(problem: Problem, params: Params, theta) -> Params:
@@ -103,7 +167,7 @@ class _Pieces:
         self.command = command
         # the channel's context (only the sheath's capstan reads it): the logged angle and rate
         self.alpha_log = measured * DEG
-        self.rate_log = jnp.gradient(measured) / problem.period_s * DEG
+        self.rate_log = rate_estimate(measured, problem.period_s) * DEG
         self.p = problem.n_theta
         self.seg_dur = problem.segment_samples * problem.period_s
 
@@ -120,20 +184,29 @@ class _Pieces:
         return flat, tree
 
     def segment(self, z_theta, z_start, mem_flat, j, delay, tree):
-        """(angle [deg] at the segment's samples, end state in the starts' units)."""
+        """(angle [deg] at the segment's samples, end state in the starts' units: angle, rate and
+        the fitted memory, which replaces those scalars of ``mem_flat``)."""
         start = jnp.stack([z_start[0] * DEG, z_start[1] * RATE_SCALE * DEG])
+        free = self.problem.free_memory
+        if free.size:
+            mem_flat = mem_flat.at[free].set(z_start[2:] / MEMORY_SCALE)
         mem = jax.tree_util.tree_unflatten(tree, list(mem_flat))
-        alpha, end = replay_mod.segment(self.problem.cfg, self.params(z_theta), self.command, delay, start, mem, j,
-                                        self.problem.segment_samples)
-        return alpha / DEG, jnp.stack([end[0] / DEG, end[1] / DEG / RATE_SCALE])
+        alpha, end, mem_end = replay_mod.segment(self.problem.cfg, self.params(z_theta), self.command, delay, start,
+                                                 mem, j, self.problem.segment_samples)
+        end_mem = jnp.stack(jax.tree_util.tree_leaves(mem_end))[free] * MEMORY_SCALE if free.size else jnp.zeros(0)
+        return alpha / DEG, jnp.concatenate([jnp.stack([end[0] / DEG, end[1] / DEG / RATE_SCALE]), end_mem])
+
+    def jump_scales(self):
+        """The continuity terms' weights per start component: angle, rate times the segment's
+        duration, memory."""
+        w = self.problem.weight
+        return [w, w * RATE_SCALE * self.seg_dur] + [w] * len(self.problem.free_memory)
 
     def assemble(self, measured, predicted, ends, starts):
         """The residual vector from the segments' predictions and ends."""
         n = measured.shape[0]
-        w = self.problem.weight
-        jump = ends[:-1, 0] - starts[1:, 0]
-        jump_rate = (ends[:-1, 1] - starts[1:, 1]) * RATE_SCALE * self.seg_dur
-        return jnp.concatenate([measured - predicted.reshape(-1)[:n], w * jump, w * jump_rate])
+        jumps = [scale * (ends[:-1, c] - starts[1:, c]) for c, scale in enumerate(self.jump_scales())]
+        return jnp.concatenate([measured - predicted.reshape(-1)[:n]] + jumps)
 
 
 def residual_fn(problem: Problem):
@@ -146,7 +219,7 @@ def residual_fn(problem: Problem):
     def plain(z, args):
         delay, measured, command = args
         pieces = _Pieces(problem, measured, command)
-        starts = z[p:].reshape(-1, 2)
+        starts = z[p:].reshape(-1, problem.start_width)
         mem, tree = pieces.memory(z[:p], delay)
         run = lambda zs, m, j: pieces.segment(z[:p], zs, m, j, delay, tree)
         predicted, ends = jax.vmap(run)(starts, mem, jnp.arange(problem.segments))
@@ -172,9 +245,9 @@ def _value_and_jacobian(problem: Problem, z, args):
     row on the leaves, one segment's start and the next one's."""
     delay, measured, command = args
     pieces = _Pieces(problem, measured, command)
-    p, nseg, L = problem.n_theta, problem.segments, problem.segment_samples
+    p, nseg, L, k = problem.n_theta, problem.segments, problem.segment_samples, problem.start_width
     n = measured.shape[0]
-    z_theta, starts = z[:p], z[p:].reshape(-1, 2)
+    z_theta, starts = z[:p], z[p:].reshape(-1, k)
     mem, tree = pieces.memory(z_theta, delay)
     dmem = jax.jacfwd(lambda zt: pieces.memory(zt, delay)[0])(z_theta)            # (nseg, m, p)
 
@@ -186,23 +259,22 @@ def _value_and_jacobian(problem: Problem, z, args):
 
     (predicted, ends), (a_theta, a_start), (e_theta, e_start) = jax.vmap(one)(starts, mem, jnp.arange(nseg), dmem)
     value = pieces.assemble(measured, predicted, ends, starts)
-    w, rate_w = problem.weight, problem.weight * RATE_SCALE * pieces.seg_dur
-    zcols = p + 2 * nseg
-    # measurement rows: -(d predicted)
-    rows_theta = -a_theta.reshape(nseg * L, p)[:n]
-    rows_start = -a_start.reshape(nseg * L, 2)[:n]
-    seg_of_row = jnp.arange(n) // L
-    jac_meas = jnp.zeros((n, zcols)).at[:, :p].set(rows_theta)
-    cols = p + 2 * seg_of_row
-    jac_meas = jac_meas.at[jnp.arange(n), cols].set(rows_start[:, 0]).at[jnp.arange(n), cols + 1].set(rows_start[:, 1])
-    # continuity rows: w (end_j - start_{j+1}) in angle, then in rate
+    zcols = p + k * nseg
+    # measurement rows: -(d predicted); a sample's start columns are its segment's
+    rows = jnp.arange(n)
+    first = p + k * (rows // L)
+    jac_meas = jnp.zeros((n, zcols)).at[:, :p].set(-a_theta.reshape(nseg * L, p)[:n])
+    rows_start = -a_start.reshape(nseg * L, k)[:n]
+    for c in range(k):
+        jac_meas = jac_meas.at[rows, first + c].set(rows_start[:, c])
+    # continuity rows: scale (end_j - start_{j+1}), per component of the start
     blocks = []
-    for comp, scale in ((0, w), (1, rate_w)):
-        j = jnp.arange(nseg - 1)
-        rows = jnp.zeros((nseg - 1, zcols)).at[:, :p].set(scale * e_theta[:-1, comp])
-        rows = rows.at[j, p + 2 * j].add(scale * e_start[:-1, comp, 0]).at[j, p + 2 * j + 1].add(scale * e_start[:-1, comp, 1])
-        rows = rows.at[j, p + 2 * (j + 1) + comp].add(-scale)
-        blocks.append(rows)
+    j = jnp.arange(nseg - 1)
+    for comp, scale in enumerate(pieces.jump_scales()):
+        block = jnp.zeros((nseg - 1, zcols)).at[:, :p].set(scale * e_theta[:-1, comp])
+        for c in range(k):
+            block = block.at[j, p + k * j + c].add(scale * e_start[:-1, comp, c])
+        blocks.append(block.at[j, p + k * (j + 1) + comp].add(-scale))
     return value, jnp.concatenate([jac_meas] + blocks, axis=0)
 
 
@@ -237,7 +309,7 @@ def make_solver(problem: Problem, max_steps: int = 80, rtol: float = 1e-6, scale
     import optimistix as optx
 
     plain = residual_fn(problem)
-    scale = jnp.ones(problem.n_theta + 2 * problem.segments) if scales is None else jnp.asarray(scales)
+    scale = jnp.ones(problem.n_unknowns) if scales is None else jnp.asarray(scales)
     residual = lambda u, args: plain(u / scale, args)
     # the damped step by the normal equations (Cholesky of an (unknowns)^2 matrix): a QR of the
     # (residuals x unknowns) Jacobian costs several Jacobians on a CPU

@@ -1,13 +1,13 @@
 """What ``tabjax identify`` computes from a Problem (tabjax.studies.identify_fit): the delay
-profiled over its range, several starts as one vmapped batch at the best delay, the
+profiled over its range with several starts at each delay, all as one vmapped batch, the
 Gauss-Newton intervals, the identifiability table and, on request, a parametric bootstrap.
 
-- The delay: Levenberg-Marquardt from the initial values at every delay of the range, side by
-  side, then again from the best of those fits; the delay of the lowest cost is kept (it is an integer: reported exactly, without an
-  interval; the profile's costs are in the output).
 - The starts: the initial values, and ``starts - 1`` draws within the bounds (log-uniform for
-  the positive leaves), fitted side by side at that delay; the best is reported, with how many
-  starts reached its cost to 1e-6 relative.
+  the positive leaves).
+- The delay: Levenberg-Marquardt from every start at every delay of the range, side by side,
+  then every delay again from the best of those fits; the delay of the lowest cost is kept (it
+  is an integer: reported exactly, without an interval; the profile's lowest cost at each
+  delay is in the output), with how many starts reached the best cost at it to 1e-6 relative.
 - The intervals: z +- 1.96 se in the fitted coordinates, mapped back (exp for the log-space
   leaves); se from s^2 (J^T J)^-1, s^2 the residual variance.
 - Identifiability: a pair of leaves whose correlation exceeds 0.95 in magnitude cannot be told
@@ -46,20 +46,50 @@ def start_points(problem: fit.Problem, starts: int, seed: int) -> np.ndarray:
     return np.stack(rows)
 
 
-def _batch(rows: np.ndarray, size: int) -> np.ndarray:
-    """``rows`` padded to ``size`` rows with copies of the first (one compiled batch size)."""
-    return np.concatenate([rows, np.repeat(rows[:1], size - len(rows), axis=0)]) if len(rows) < size else rows
+def search(solver, problem: fit.Problem, measured: np.ndarray, command: np.ndarray, states: np.ndarray,
+           thetas: np.ndarray) -> dict:
+    """The delay and the leaves of L logs at once: every start at every delay of the range in one
+    vmapped batch, then every delay again from each log's best fit of that batch (a start stuck in
+    a local minimum at the right delay would otherwise leave the delay to a wrong one); the delay
+    of the lowest cost is kept.
+
+    ``measured`` and ``command`` (L, n): the logs; ``states`` (L, 2 segments): each log's segment
+    starts; ``thetas`` (L, S, n_theta): each log's starts (physical values). Returns per log
+    ``delay``, ``z`` and ``cost`` of the best fit, ``profile`` (L, D) the lowest cost at each
+    delay, and the S starts' ``costs``, ``steps`` and ``converged`` at the delay kept."""
+    delays = np.asarray(problem.delays, int)
+    n_logs, n_starts = thetas.shape[:2]
+    n_delays = len(delays)
+    z_starts = np.stack([np.stack([fit.to_z(problem, t) for t in each]) for each in thetas])   # (L, S, p)
+    z0 = np.concatenate([z_starts, np.repeat(states[:, None], n_starts, axis=1)], axis=2)       # (L, S, Z)
+    # rows ordered (log, delay, start)
+    rows_z = np.repeat(z0[:, None], n_delays, axis=1).reshape(-1, z0.shape[-1])
+    rows_d = np.tile(np.repeat(delays, n_starts), n_logs)
+    rows_log = np.repeat(np.arange(n_logs), n_delays * n_starts)
+    z, cost, steps, ok = solver(rows_z, rows_d, measured[rows_log], command[rows_log])
+    shape = (n_logs, n_delays, n_starts)
+    z, cost, steps, ok = z.reshape(shape + (-1,)), _finite(cost).reshape(shape), steps.reshape(shape), ok.reshape(shape)
+    flat = cost.reshape(n_logs, -1)
+    best = np.argmin(flat, axis=1)
+    z_best = z.reshape(n_logs, n_delays * n_starts, -1)[np.arange(n_logs), best]                 # (L, Z)
+    again_z, again_cost, _, _ = solver(np.repeat(z_best, n_delays, axis=0), np.tile(delays, n_logs),
+                                       np.repeat(measured, n_delays, axis=0), np.repeat(command, n_delays, axis=0))
+    again_z, again_cost = again_z.reshape(n_logs, n_delays, -1), _finite(again_cost).reshape(n_logs, n_delays)
+    first = np.argmin(cost, axis=2)                                                               # (L, D)
+    first_cost = np.take_along_axis(cost, first[..., None], axis=2)[..., 0]
+    first_z = np.take_along_axis(z, first[..., None, None], axis=2)[:, :, 0]
+    use_again = again_cost < first_cost
+    profile = np.where(use_again, again_cost, first_cost)
+    profile_z = np.where(use_again[..., None], again_z, first_z)
+    kept = np.argmin(profile, axis=1)
+    logs = np.arange(n_logs)
+    return {"delay": delays[kept], "z": profile_z[logs, kept], "cost": profile[logs, kept], "profile": profile,
+            "costs": cost[logs, kept], "steps": steps[logs, kept], "converged": ok[logs, kept]}
 
 
-def profile_delays(solver, z_init, delays, size, measured) -> np.ndarray:
-    """The lowest cost at each delay: fitted from the initial values, then again from the best
-    fit of the first pass (a fit stuck at the right delay would otherwise pick a wrong one)."""
-    n = len(delays)
-    z, cost, _, _ = solver(_batch(z_init[None], size), _batch(delays, size), measured)
-    best = z[int(np.nanargmin(np.where(np.isfinite(cost[:n]), cost[:n], np.inf)))]
-    _, again, _, _ = solver(_batch(best[None], size), _batch(delays, size), measured)
-    both = np.stack([cost[:n], again[:n]])
-    return np.min(np.where(np.isfinite(both), both, np.inf), axis=0)
+def _finite(cost: np.ndarray) -> np.ndarray:
+    """A failed fit's cost as +inf (it never wins)."""
+    return np.where(np.isfinite(cost), cost, np.inf)
 
 
 def run(problem: fit.Problem, starts: int = 4, bootstrap: int = 0, seed: int = 0, say=None) -> dict:
@@ -68,31 +98,26 @@ def run(problem: fit.Problem, starts: int = 4, bootstrap: int = 0, seed: int = 0
     t0 = time.perf_counter()
     solver = fit.make_solver(problem)
     delays = np.asarray(problem.delays, int)
-    size = max(len(delays), starts)
-    z_states = fit.initial_starts(problem)
-    z_init = np.concatenate([fit.to_z(problem, problem.initial), z_states])
-    measured = np.repeat(problem.angle_deg[None], size, axis=0)
-    profile = None
-    if len(delays) > 1:
-        say(f"profiling the delay over {delays[0]}..{delays[-1]} samples ({len(delays)} fits side by side)")
-        cost = profile_delays(solver, z_init, delays, size, measured)
-        profile = {"delays": delays.tolist(), "cost": cost.tolist()}
-        delay = int(delays[int(np.argmin(cost))])
-    else:
-        delay = int(delays[0])
-    say(f"delay {delay} samples; {starts} starts side by side")
     thetas = start_points(problem, starts, seed)
-    z0s = np.concatenate([np.stack([fit.to_z(problem, t) for t in thetas]), np.tile(z_states, (starts, 1))], axis=1)
-    z, cost, steps, ok = solver(_batch(z0s, size), np.full(size, delay), measured)
-    z, cost, steps, ok = z[:starts], cost[:starts], steps[:starts], ok[:starts]
-    best = int(np.nanargmin(np.where(np.isfinite(cost), cost, np.inf)))
-    reached = int(np.sum(np.abs(cost - cost[best]) <= REACHED * cost[best]))
-    z_best = z[best]
-    say("the covariance at the best fit")
+    if len(delays) > 1:
+        say(f"{starts} starts at each delay of {delays[0]}..{delays[-1]} samples ({starts * len(delays)} fits side by side), "
+            f"then every delay again from the best")
+    else:
+        say(f"{starts} starts side by side at a delay of {delays[0]} samples")
+    found = search(solver, problem, problem.angle_deg[None], problem.command[None], fit.initial_starts(problem)[None],
+                   thetas[None])
+    delay = int(found["delay"][0])
+    cost = found["costs"][0]
+    best_cost = float(found["cost"][0])
+    reached = int(np.sum(np.abs(cost - best_cost) <= REACHED * best_cost))
+    profile = {"delays": delays.tolist(), "cost": found["profile"][0].tolist()} if len(delays) > 1 else None
+    z_best = found["z"][0]
+    say(f"delay {delay} samples; the covariance at the best fit")
     cov = fit.covariance(problem, z_best, delay)
-    result = {"problem": problem, "delay": delay, "profile": profile, "z": z_best, "cost": float(cost[best]),
+    result = {"problem": problem, "delay": delay, "profile": profile, "z": z_best, "cost": best_cost,
               "starts": {"count": starts, "reached_best": reached, "costs": cost.tolist(),
-                         "steps": steps.tolist(), "converged": ok.tolist(), "best": best},
+                         "steps": found["steps"][0].tolist(), "converged": found["converged"][0].tolist(),
+                         "best": int(np.argmin(cost))},
               "covariance": cov}
     if bootstrap:
         say(f"parametric bootstrap: {bootstrap} refits side by side")
