@@ -10,7 +10,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from tabjax.bench import run as bench, baselines, numpy_loop
+from tabjax.bench import run as bench, baselines, harness, numpy_loop
 
 import extras
 from cli_helpers import run_command
@@ -21,8 +21,8 @@ QUICK_STEPS = bench.QUICK["steps"]  # the two horizons of --quick
 
 def _engine(controller, steps, dtype="float64"):
     """The program the benchmark times (float64 unless asked)."""
-    cfg, params = bench.problem(controller, dtype, steps)
-    metrics, status = bench.engine_batch(cfg, params)((), (AMPS,))
+    cfg, params = harness.problem(controller, dtype, steps)
+    metrics, status = harness.engine_batch(cfg, params)((), (AMPS,))
     return {k: np.asarray(v) for k, v in metrics.items()}, np.asarray(status)
 
 
@@ -40,7 +40,7 @@ def test_numpy_afsmc_loop_matches_the_engine():
 def test_numpy_comparator_loops_match_the_engine(controller):
     # the same ROS2 steps with a hand-written Jacobian: agreement to 1e-8 relative
     m_jax, s_jax = _engine(controller, 1200)
-    s = bench.SETTINGS[controller]
+    s = harness.SETTINGS[controller]
     m_np, s_np = numpy_loop.continuous(controller, AMPS, s["control_period_s"], 1200, s["startup_steps"], s["startup_growth"])
     assert set(m_jax) == set(m_np)
     np.testing.assert_array_equal(s_np, s_jax)
@@ -54,7 +54,7 @@ def test_numpy_float32_loop_stays_in_float32_and_near_the_engine(controller):
     # the engine's float32 program to float32 accuracy
     steps = 3000 if controller == "afsmc" else 1200
     m_jax, s_jax = _engine(controller, steps, "float32")
-    m_np, s_np = bench.run_numpy(controller, "float32", 3, steps)
+    m_np, s_np = harness.run_numpy(controller, "float32", 3, steps)
     np.testing.assert_array_equal(s_np, s_jax)
     for name, v in m_np.items():
         assert v.dtype == np.float32, (name, v.dtype)
@@ -66,7 +66,7 @@ def test_numpy_float32_loop_stays_in_float32_and_near_the_engine(controller):
 @pytest.mark.parametrize("controller", ["afsmc", "pid"])
 def test_vmap_scan_baseline_computes_the_engines_numbers(controller, dtype):
     # plain jit(vmap(rollout)) of the same step: the engine's metrics and status to rounding
-    cfg, params = bench.problem(controller, dtype, 400)
+    cfg, params = harness.problem(controller, dtype, 400)
     m_engine, s_engine = _engine(controller, 400, dtype)
     metrics, status = baselines.vmap_scan_program(cfg, params)(AMPS)
     assert set(metrics) == set(m_engine)
@@ -84,7 +84,7 @@ def test_diffrax_baseline_integrals_agree_with_tabjax_within_1_percent(controlle
     # the dtype the bench times (float32) and in float64, at --quick's longest horizon
     extras.require("diffrax", "bench")
     steps = max(QUICK_STEPS)
-    cfg, params = bench.problem(controller, baselines.DIFFRAX_DTYPE, steps)
+    cfg, params = harness.problem(controller, baselines.DIFFRAX_DTYPE, steps)
     metrics, stats = baselines.diffrax_program(cfg, params)(AMPS)
     assert np.all(np.asarray(stats["successful"]))
     accepted = np.asarray(stats["accepted_steps"])
@@ -101,7 +101,7 @@ def test_diffrax_baseline_covers_the_engines_horizon():
     # the ODE is solved over the interval tabjax's samples cover: the whole horizon past the
     # graded start, the graded start's covered part before it ends
     for steps in QUICK_STEPS:
-        cfg, params = bench.problem("pid", "float64", steps)
+        cfg, params = harness.problem("pid", "float64", steps)
         covered = baselines.covered_time(cfg, params)
         if steps > cfg.startup_steps:
             assert math.isclose(covered, params.timing.final_time_s, rel_tol=1e-12)
@@ -119,7 +119,7 @@ def test_numpy_is_timed_uninstrumented_and_its_memory_measured_apart(monkeypatch
         tracing.append(tracemalloc.is_tracing())
         return loop(*args, **kwargs)
 
-    monkeypatch.setattr(bench.numpy_loop, "afsmc", spy)
+    monkeypatch.setattr(numpy_loop, "afsmc", spy)
     rows, steps = 1024, 3
     r = bench.measure_numpy("afsmc", "float32", rows, steps, repeats=2)
     assert tracing == [False, False, False, True]  # a warm run, two timed runs, the memory run

@@ -1,6 +1,6 @@
 """``tabjax bench --profile``: where one step of the batched loop spends its time, from XLA's trace.
 
-The bench's program (:func:`tabjax.bench.run.engine_batch`) runs once under ``jax.profiler``; the
+The bench's program (:func:`tabjax.bench.harness.engine_batch`) runs once under ``jax.profiler``; the
 trace holds one event per executed kernel (a fusion, a copy, ...) on each device's thread. Per
 step and device this gives the number of kernels, the time inside them and the time between
 them (dispatch), and the time by kind of kernel, each kind named with the JAX operation XLA
@@ -17,7 +17,6 @@ import re
 import tempfile
 from pathlib import Path
 
-import numpy as np
 
 DEFAULT = {"controller": "afsmc", "dtype": "float32", "batch": 4096, "steps": 400}
 QUICK = {"controller": "afsmc", "dtype": "float32", "batch": 4096, "steps": 40}
@@ -107,18 +106,18 @@ def profile(controller: str, dtype: str, batch: int, steps: int, devices: int | 
     cost analysis per rollout-step and the rates achieved."""
     import jax
 
-    from tabjax.bench import run as bench
+    from tabjax.bench import harness
     from tabjax.sim import batch as batches
 
     devices = devices or len(jax.local_devices())
-    cfg, params = bench.problem(controller, dtype, steps)
-    amps = np.linspace(0.0, 3.0, batch)   # the bench's friction amplitudes
+    cfg, params = harness.problem(controller, dtype, steps)
+    amps = harness.amplitudes(batch)
     if batch % devices:
         devices = 1
     # as a sweep runs it: the one-device program compiled for each device
-    run, per_device = batches.on_devices(bench.engine_batch(cfg, params), (), (amps,), jax.local_devices()[:devices])
+    run, per_device = batches.on_devices(harness.engine_batch(cfg, params), (), (amps,), jax.local_devices()[:devices])
     compiled = per_device[0]
-    best = bench.best_time(lambda: run((amps,)), 3)
+    best = harness.best_time(lambda: run((amps,)), 3)
     with tempfile.TemporaryDirectory() as tmp:
         jax.profiler.start_trace(tmp)
         jax.block_until_ready(run((amps,)))

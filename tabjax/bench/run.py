@@ -22,7 +22,6 @@ import os
 import platform
 import sys
 import time
-import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +30,7 @@ import tabjax
 from tabjax import cli
 from tabjax.report import files
 from tabjax.report import progress as report_progress
-from tabjax.bench import baselines, numpy_loop
+from tabjax.bench import baselines, harness
 from tabjax.bench.mixture import mixture_split
 from tabjax.definitions import sweep as sweepdef
 from tabjax.sim import batch, channel_presets
@@ -47,12 +46,6 @@ def default_out(platform_name: str) -> Path:
     return DEFAULT_OUT if platform_name == "cpu" else DEFAULT_OUT.with_name(f"bench-{platform_name}")
 
 
-SETTINGS = {  # the sweeps' converged settings (sweeps/friction_grid.toml)
-    "afsmc": dict(control_period_s=2e-5, plant_step_s=2e-5),
-    "pid": dict(control_period_s=2e-4, plant_step_s=2e-4, startup_steps=400, startup_growth=1.01),
-    "smpi": dict(control_period_s=2e-4, plant_step_s=2e-4, startup_steps=400, startup_growth=1.01),
-    "lqr": dict(control_period_s=2e-4, plant_step_s=2e-4, startup_steps=400, startup_growth=1.01),
-}
 FULL = {"afsmc_batches": [1, 16, 256, 1024, 4096, 16384, 65536], "comparator_batches": [1, 1024, 16384],
         "steps": [1000, 4000], "numpy_steps": 100, "numpy_max_batch": 65536, "repeats": 3,
         "diffrax_controllers": ["pid", "smpi", "lqr"], "one_device": True, "short_horizon": None}
@@ -61,149 +54,53 @@ FULL = {"afsmc_batches": [1, 16, 256, 1024, 4096, 16384, 65536], "comparator_bat
 QUICK = {"afsmc_batches": [1, 64, 1024], "comparator_batches": [256], "steps": [200, 800], "numpy_steps": 50,
          "numpy_max_batch": 1024, "repeats": 1, "diffrax_controllers": ["pid"], "one_device": False,
          "short_horizon": [("afsmc", "float32", 64)]}
-NUMPY_DTYPES = {"float32": np.float32, "float64": np.float64}
-
-
-def _settings(controller: str, dtype: str):
-    base = tabjax.PAPER_SETTINGS[controller]
-    return dataclasses.replace(base, dtype=dtype, **SETTINGS[controller])
-
-
-def problem(controller: str, dtype: str, steps: int, channel=None):
-    """The step experiment over exactly ``steps`` samples (tf = steps T, after any graded start),
-    through the input ``channel`` (tabjax.build's argument; its control rate is not applied: the
-    settings are the sweeps')."""
-    from tabjax.sim.loop import startup_duration
-
-    settings = _settings(controller, dtype)
-    T, K = settings.control_period_s, settings.startup_steps
-    tf = float(startup_duration(K, settings.startup_growth, T)) + (steps - K) * T if K and steps > K else steps * T
-    if channel is not None:
-        channel = dataclasses.replace(channel_presets.resolve(channel), control_period_s=None)
-    cfg, params = tabjax.build("tracking_step", controller, settings, final_time_s=tf, channel=channel)
-    return dataclasses.replace(cfg, n_steps=steps), params
-
-
-def _amplitudes(batch: int):
-    return np.linspace(0.0, 3.0, batch)
-
-
-def _memory_mb(compiled) -> float | None:
-    m = compiled.memory_analysis()
-    if m is None:
-        return None
-    return (m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes) / 1e6
-
-
-def _flops(compiled) -> tuple[float | None, float | None]:
-    try:
-        cost = compiled.cost_analysis()
-        if isinstance(cost, list):
-            cost = cost[0]
-        return float(cost.get("flops", float("nan"))), float(cost.get("transcendentals", float("nan")))
-    except Exception:  # noqa: BLE001 - cost analysis is optional per backend
-        return None, None
-
-
-def engine_batch(cfg, params, block_rows=None):
-    """The program the benchmark times, built as a sweep builds its jobs' programs
-    (tabjax.sim.batch.program: the base folded in, vmapped and blocked; a sweep compiles it for
-    each device, tabjax.sim.batch.on_devices): ``run((), (amplitudes,))`` -> (metrics, status)
-    over friction amplitudes. Every
-    metric and the status are returned, what the NumPy loop computes (a program that returned
-    one metric would let XLA drop the others' accumulation)."""
-    return batch.program(cfg, ("friction.amplitude",), batch.metrics_and_status, fixed=params,
-                         block_rows=block_rows)
-
-
 def measure_tabjax(controller: str, dtype: str, batch_size: int, steps: int, devices: int, repeats: int,
                    channel=None) -> dict:
     """Compile and time engine_batch over ``batch_size`` friction amplitudes."""
     import jax
 
-    cfg, params = problem(controller, dtype, steps, channel)
-    amps = _amplitudes(batch_size)
+    cfg, params = harness.problem(controller, dtype, steps, channel)
+    amps = harness.amplitudes(batch_size)
     if devices > 1 and batch_size % devices == 0:   # as a sweep runs it: the one-device program on each device
         t0 = time.perf_counter()
-        run, per_device = batch.on_devices(engine_batch(cfg, params), (), (amps,), jax.local_devices()[:devices])
+        run, per_device = batch.on_devices(harness.engine_batch(cfg, params), (), (amps,), jax.local_devices()[:devices])
         compile_s = time.perf_counter() - t0
-        best = best_time(lambda: run((amps,)), repeats)
+        best = harness.best_time(lambda: run((amps,)), repeats)
         compiled = per_device[0]
     else:
         devices = 1
-        compiled, compile_s, best = _compile_and_time(engine_batch(cfg, params), ((), (amps,)), repeats)
-    flops, transcendentals = _flops(compiled)
+        compiled, compile_s, best = harness.compile_and_time(harness.engine_batch(cfg, params), ((), (amps,)), repeats)
+    flops, transcendentals = harness.flops(compiled)
     return {"engine": "tabjax", "controller": controller, "dtype": dtype, "batch": batch_size, "steps": steps,
             "devices": devices, "block_rows": default_block_rows(), "rollout_steps_per_s": batch_size * steps / best, "compile_s": compile_s,
-            "peak_memory_mb": _memory_mb(compiled), "wall_s": best, "program_flops": flops,
+            "peak_memory_mb": harness.memory_mb(compiled), "wall_s": best, "program_flops": flops,
             "program_transcendentals": transcendentals}
-
-
-def _compile_and_time(program, args: tuple, repeats: int):
-    """(compiled program, compile time [s], best wall time [s] of ``repeats`` calls after a warm one)."""
-    t0 = time.perf_counter()
-    compiled = program.lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    return compiled, compile_s, best_time(lambda: compiled(*args), repeats)
-
-
-def best_time(call, repeats: int) -> float:
-    """The best wall time [s] of ``repeats`` calls of ``call`` after a warm one."""
-    import jax
-
-    jax.block_until_ready(call())
-    best = math.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(call())
-        best = min(best, time.perf_counter() - t)
-    return best
-
-
-def run_numpy(controller: str, dtype: str, batch: int, steps: int):
-    """One run of the NumPy loop (the same algorithm) over the bench's rows: (metrics, status)."""
-    settings = SETTINGS[controller]
-    if controller == "afsmc":
-        return numpy_loop.afsmc(_amplitudes(batch), settings["control_period_s"], steps, NUMPY_DTYPES[dtype])
-    return numpy_loop.continuous(controller, _amplitudes(batch), settings["control_period_s"], steps,
-                                 settings["startup_steps"], settings["startup_growth"], NUMPY_DTYPES[dtype])
-
-
-def numpy_peak_memory_mb(controller: str, dtype: str, batch: int, steps: int) -> float:
-    """Peak memory [MB] the NumPy loop allocates in one run, from ``tracemalloc`` (NumPy reports
-    its arrays' buffers to it). Never timed: tracing every temporary slows the loop."""
-    tracemalloc.start()
-    try:
-        run_numpy(controller, dtype, batch, steps)
-        return tracemalloc.get_traced_memory()[1] / 1e6
-    finally:
-        tracemalloc.stop()
 
 
 def measure_numpy(controller: str, dtype: str, batch: int, steps: int, repeats: int = 1) -> dict:
     """Time the NumPy loop uninstrumented (best of ``repeats`` runs after a warm one), then
     measure its peak memory in a separate, untimed run (:func:`numpy_peak_memory_mb`)."""
-    run_numpy(controller, dtype, batch, steps)
+    harness.run_numpy(controller, dtype, batch, steps)
     wall = math.inf
     for _ in range(repeats):
         t = time.perf_counter()
-        run_numpy(controller, dtype, batch, steps)
+        harness.run_numpy(controller, dtype, batch, steps)
         wall = min(wall, time.perf_counter() - t)
     return {"engine": "numpy", "controller": controller, "dtype": dtype, "batch": batch, "steps": steps,
             "devices": 1, "rollout_steps_per_s": batch * steps / wall, "compile_s": 0.0,
-            "peak_memory_mb": numpy_peak_memory_mb(controller, dtype, batch, steps),
+            "peak_memory_mb": harness.numpy_peak_memory_mb(controller, dtype, batch, steps),
             "memory_source": "tracemalloc, separate untimed run", "wall_s": wall, "timed_runs": repeats}
 
 
 def measure_vmap_scan(controller: str, dtype: str, batch_size: int, steps: int, repeats: int) -> dict:
     """Compile and time plain ``jit(vmap(rollout))`` (baselines.vmap_scan_program) over the same
     rows as engine_batch, on the default device."""
-    cfg, params = problem(controller, dtype, steps)
-    compiled, compile_s, best = _compile_and_time(baselines.vmap_scan_program(cfg, params),
-                                                  (_amplitudes(batch_size),), repeats)
+    cfg, params = harness.problem(controller, dtype, steps)
+    compiled, compile_s, best = harness.compile_and_time(baselines.vmap_scan_program(cfg, params),
+                                                  (harness.amplitudes(batch_size),), repeats)
     return {"engine": "vmap_scan", "controller": controller, "dtype": dtype, "batch": batch_size, "steps": steps,
             "devices": 1, "rollout_steps_per_s": batch_size * steps / best, "compile_s": compile_s,
-            "peak_memory_mb": _memory_mb(compiled), "wall_s": best}
+            "peak_memory_mb": harness.memory_mb(compiled), "wall_s": best}
 
 
 def diffrax_setup() -> dict:
@@ -223,14 +120,14 @@ def measure_diffrax(controller: str, batch_size: int, steps: int, repeats: int) 
     rollout-steps per second: tabjax's step count times the rows over the time; diffrax's own
     step counts are in the record."""
     dtype = baselines.DIFFRAX_DTYPE
-    cfg, params = problem(controller, dtype, steps)
-    amps = _amplitudes(batch_size)
-    compiled, compile_s, best = _compile_and_time(baselines.diffrax_program(cfg, params), (amps,), repeats)
+    cfg, params = harness.problem(controller, dtype, steps)
+    amps = harness.amplitudes(batch_size)
+    compiled, compile_s, best = harness.compile_and_time(baselines.diffrax_program(cfg, params), (amps,), repeats)
     _, stats = compiled(amps)
     accepted = np.asarray(stats["accepted_steps"])
     return {"engine": "diffrax", "controller": controller, "dtype": dtype, "batch": batch_size, "steps": steps,
             "devices": 1, "rollout_steps_per_s": batch_size * steps / best, "compile_s": compile_s,
-            "peak_memory_mb": _memory_mb(compiled), "wall_s": best, "solver": baselines.SOLVER,
+            "peak_memory_mb": harness.memory_mb(compiled), "wall_s": best, "solver": baselines.SOLVER,
             "rtol": baselines.DIFFRAX_RTOL, "atol": baselines.DIFFRAX_ATOL, "t1_s": baselines.covered_time(cfg, params),
             "accepted_steps_mean": float(accepted.mean()), "accepted_steps_max": int(accepted.max()),
             "rejected_steps_max": int(np.asarray(stats["rejected_steps"]).max()),
@@ -305,9 +202,9 @@ def gradient_cost(quick: bool) -> dict:
             "gradient_mode": problem.optimizer["gradient"], "tuned_scalars": problem.optimizer["tuned_scalars"],
             "train_count": len(next(iter(problem.train_coords.values()))), "steps": problem.cfg.n_steps,
             "reverse_checkpoint_every": reverse.cfg.checkpoint_every,
-            "peak_memory_mb_gradient": _memory_mb(programs["value_and_grad_s"]),
-            "peak_memory_mb_reverse": _memory_mb(programs["reverse_value_and_grad_s"]),
-            "peak_memory_mb_forward": _memory_mb(programs["forward_s"])}
+            "peak_memory_mb_gradient": harness.memory_mb(programs["value_and_grad_s"]),
+            "peak_memory_mb_reverse": harness.memory_mb(programs["reverse_value_and_grad_s"]),
+            "peak_memory_mb_forward": harness.memory_mb(programs["forward_s"])}
 
 
 def sweep_compile_times(quick: bool) -> dict:
@@ -430,7 +327,7 @@ def ratios(records: list) -> list:
     for (engine, ctrl, dtype, rows), rate in sorted(best.items()):
         if engine != "tabjax":
             continue
-        numpy_rates = {d: best.get(("numpy", ctrl, d, rows)) for d in NUMPY_DTYPES}
+        numpy_rates = {d: best.get(("numpy", ctrl, d, rows)) for d in harness.NUMPY_DTYPES}
         faster = max((d for d in numpy_rates if numpy_rates[d]), key=numpy_rates.get, default=None)
         vmap_scan = best.get(("vmap_scan", ctrl, dtype, rows))
         diffrax = {d: v for (e, c, d, b), v in best.items() if (e, c, b) == ("diffrax", ctrl, rows)}
@@ -495,7 +392,7 @@ def run(quick: bool, progress: bool = True, bar: bool | None = None) -> dict:
     def baselines_after(ctrl, dtype, b, steps):
         if (ctrl, b) in numpy_plan:
             numpy_steps = numpy_plan.pop((ctrl, b))
-            for numpy_dtype in NUMPY_DTYPES:
+            for numpy_dtype in harness.NUMPY_DTYPES:
                 report(measure_numpy(ctrl, numpy_dtype, b, numpy_steps, cfg["repeats"]))
         if steps == longest and (ctrl, dtype, b) in vmap_plan:
             vmap_plan.discard((ctrl, dtype, b))
@@ -525,7 +422,7 @@ def run(quick: bool, progress: bool = True, bar: bool | None = None) -> dict:
     result = {
         "records": records,
         "ratios": ratios(records),
-        "baselines": {"numpy": {"dtypes": list(NUMPY_DTYPES), "ratio_to": "the faster dtype",
+        "baselines": {"numpy": {"dtypes": list(harness.NUMPY_DTYPES), "ratio_to": "the faster dtype",
                                 "memory": "tracemalloc, in a separate untimed run"},
                       "vmap_scan": {"program": "jax.jit(jax.vmap(tabjax.rollout)) over the same rows", "devices": 1},
                       "diffrax": diffrax},
