@@ -23,8 +23,8 @@ from tabjax.model.frictions import mixture as friction_mixture
 from tabjax.sim import channel_presets, experiments, integrators
 from tabjax.sim.channel import lines_for
 from tabjax.sim.loop import DTYPES, LOOPS, LoopConfig, Params, get_leaf, set_leaf
+from tabjax.model.units import DEG
 
-DEG = math.pi / 180.0
 
 # categorical leaves: set by name, stored as the index of the name
 CATEGORICAL = {

@@ -21,8 +21,8 @@ import jax
 import jax.numpy as jnp
 
 from tabjax.model.arrays import materialize
+from tabjax.model.units import RAD_TO_DEG
 
-RAD_TO_DEG = 180.0 / math.pi
 
 PAPER_ALPHA_CENTRES_DEG = (
     5 * (9 - math.pi) / 2,

@@ -6,14 +6,13 @@ at time t [s]. Parameters are SI (radians); the defaults are the paper's section
 """
 from __future__ import annotations
 
-import math
 from typing import Any, Callable, NamedTuple
 
 import jax.numpy as jnp
 
 from tabjax.model.arrays import select_by_index
+from tabjax.model.units import DEG
 
-DEG = math.pi / 180.0
 
 
 class ReferenceSample(NamedTuple):

@@ -17,7 +17,6 @@ from tabjax.sim.loop import Actuator, InitialState, Limits, LoopConfig, Params, 
 from tabjax.model.sensors import SensorParams
 from tabjax.sim.validation import require, validate_params
 
-DEG = math.pi / 180.0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -46,7 +46,6 @@ from tabjax.sim.params import (  # noqa: F401  (the loop's types, public here to
     startup_duration,
 )
 
-DEG = math.pi / 180.0
 STATUS_CODES = {name: code for code, name in enumerate(metrics.STATUS_NAMES)}
 
 

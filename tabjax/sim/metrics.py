@@ -31,14 +31,13 @@ and keep that value (a lower bound of what the full horizon would give).
 """
 from __future__ import annotations
 
-import math
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-DEG = math.pi / 180.0
-RAD_TO_DEG = 180.0 / math.pi
+from tabjax.model.units import DEG, RAD_TO_DEG
+
 
 METRIC_NAMES = (
     "iae", "ise", "itae", "overshoot_deg", "settling_time_s", "final_error_deg",

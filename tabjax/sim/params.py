@@ -5,7 +5,6 @@ the graded start of continuous loops."""
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
@@ -17,8 +16,8 @@ from tabjax.model.plant import PlantParams
 from tabjax.model.sensors import SensorParams
 from tabjax.sim import integrators, metrics
 from tabjax.sim.metrics import MetricSettings
+from tabjax.model.units import DEG
 
-DEG = math.pi / 180.0
 
 
 class Pulse(NamedTuple):

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 
 import jax
 import jax.numpy as jnp
@@ -27,8 +26,8 @@ import numpy as np
 
 from tabjax.sim import replay as replay_mod
 from tabjax.sim.params import LoopConfig, Params, set_leaf
+from tabjax.model.units import DEG
 
-DEG = math.pi / 180.0
 RATE_SCALE = 100.0   # a segment's initial rate is fitted in units of 100 deg/s
 MEMORY_SCALE = 100.0  # a fitted channel memory in units of 10 mN (a force in N times 100)
 

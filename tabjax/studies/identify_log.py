@@ -18,9 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from tabjax.errors import DefinitionError
+from tabjax.model.units import RAD_TO_DEG
 
 REQUIRED = ("t_s", "command_N")
-ANGLES = {"angle_deg": 1.0, "angle_rad": 180.0 / math.pi}
+ANGLES = {"angle_deg": 1.0, "angle_rad": RAD_TO_DEG}
 OPTIONAL = ("rate_deg_s", "drive_force_N")
 TOLERANCE = 0.01
 

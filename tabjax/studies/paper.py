@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import sys
 import time
 from pathlib import Path
@@ -24,8 +23,8 @@ from tabjax.report import figures
 from tabjax.model import channel as channel_models
 from tabjax.model.controllers import PAPER_ORDER
 from tabjax.sim import batch
+from tabjax.model.units import RAD_TO_DEG
 
-RAD_TO_DEG = 180.0 / math.pi
 TRAJECTORY_POINTS = 2000
 QUICK_FINAL_TIME_S = 4.0
 

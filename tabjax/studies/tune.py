@@ -42,6 +42,7 @@ from tabjax.report import figures, files, stats
 from tabjax.report import progress as report_progress
 from tabjax.definitions import reading
 from tabjax.definitions.tune import TuningProblem, resolve  # noqa: F401  (the study's public names)
+from tabjax.model.units import RAD_TO_DEG
 from tabjax.report.tune_report import METHOD_LABELS, report_markdown, write_history  # noqa: F401
 from tabjax.sim.loop import rollout
 from tabjax.studies import tune_diagnostics, tune_evolve, tune_rows, tune_select
@@ -119,10 +120,9 @@ def response(problem: TuningProblem, theta: dict, record_points: int = 1500):
                               record_every=max(1, problem.cfg.n_steps // record_points))
     p = with_gains(problem, problem.params, {k: np.asarray(v) for k, v in physical(problem, theta).items()})
     tr = rollout(cfg, p).trajectory
-    rad = 180.0 / math.pi
-    return {"t": np.asarray(tr.t), "alpha_deg": np.asarray(tr.alpha) * rad,
-            "alpha_ref_deg": np.asarray(tr.alpha_ref) * rad,
-            "error_deg": (np.asarray(tr.alpha_ref) - np.asarray(tr.alpha)) * rad}
+    return {"t": np.asarray(tr.t), "alpha_deg": np.asarray(tr.alpha) * RAD_TO_DEG,
+            "alpha_ref_deg": np.asarray(tr.alpha_ref) * RAD_TO_DEG,
+            "error_deg": (np.asarray(tr.alpha_ref) - np.asarray(tr.alpha)) * RAD_TO_DEG}
 
 
 def optimise(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: bool = True,

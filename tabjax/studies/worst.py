@@ -46,6 +46,7 @@ from tabjax.definitions.worst import SURROGATE
 from tabjax.report.worst_report import report_markdown, sensitivity_rows  # noqa: F401  (re-exported)
 from tabjax.sim import batch
 from tabjax.sim.loop import rollout
+from tabjax.model.units import RAD_TO_DEG
 
 DEFAULT_OUT = Path("results") / "worst"
 
@@ -280,9 +281,8 @@ def _response(plan: WorstCaseStudy, problem: WorstCaseProblem, x, points: int = 
     cfg = dataclasses.replace(problem.cfg64, record_every=max(1, problem.cfg64.n_steps // points))
     params = plan.uset.apply(problem.params64, plan.uset.physical({k: np.asarray(v, float) for k, v in x.items()}))
     tr = rollout(cfg, params).trajectory
-    rad = 180.0 / math.pi
-    return {"t": np.asarray(tr.t), "alpha_deg": np.asarray(tr.alpha) * rad, "alpha_ref_deg": np.asarray(tr.alpha_ref) * rad,
-            "error_deg": (np.asarray(tr.alpha_ref) - np.asarray(tr.alpha)) * rad}
+    return {"t": np.asarray(tr.t), "alpha_deg": np.asarray(tr.alpha) * RAD_TO_DEG, "alpha_ref_deg": np.asarray(tr.alpha_ref) * RAD_TO_DEG,
+            "error_deg": (np.asarray(tr.alpha_ref) - np.asarray(tr.alpha)) * RAD_TO_DEG}
 
 
 def study(plan: WorstCaseStudy, problem: WorstCaseProblem, progress: bool = True, bar: bool | None = None) -> dict:
