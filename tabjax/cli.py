@@ -14,7 +14,6 @@ import os
 import signal
 import sys
 import threading
-import time
 
 from tabjax.errors import DefinitionError, OutputError, UsageError  # noqa: F401  (re-exported)
 
@@ -156,18 +155,3 @@ def main(argv=None) -> int:
         print(f"tabjax: error: unknown command {command!r}; commands: {', '.join(COMMANDS)}", file=sys.stderr)
         return 2
     return run_command(command, rest)
-
-
-class Progress:
-    """Progress lines on stderr: ``[i/n] label  (elapsed s, ETA s)``."""
-
-    def __init__(self, total: int, label: str = ""):
-        self.total, self.label, self.done, self.start = total, label, 0, time.perf_counter()
-
-    def step(self, text: str = "") -> None:
-        """Count one unit of work and print a line."""
-        self.done += 1
-        elapsed = time.perf_counter() - self.start
-        left = elapsed / self.done * (self.total - self.done) if self.done < self.total else 0.0
-        print(f"[{self.done}/{self.total}] {self.label}{text}  ({elapsed:.1f} s, ETA {left:.0f} s)",
-              file=sys.stderr, flush=True)

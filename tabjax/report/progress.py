@@ -51,6 +51,22 @@ def say(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
+class Lines:
+    """Progress as lines on stderr, one per unit of work done: ``[i/n] label  (elapsed s, ETA s)``
+    (where a command counts a few long units, and no bar is drawn)."""
+
+    def __init__(self, total: int, label: str = ""):
+        self.total, self.label, self.done, self.start = total, label, 0, time.perf_counter()
+
+    def step(self, text: str = "") -> None:
+        """Count one unit of work and print a line."""
+        self.done += 1
+        elapsed = time.perf_counter() - self.start
+        left = elapsed / self.done * (self.total - self.done) if self.done < self.total else 0.0
+        print(f"[{self.done}/{self.total}] {self.label}{text}  ({elapsed:.1f} s, ETA {left:.0f} s)",
+              file=sys.stderr, flush=True)
+
+
 class Progress:
     """A progress bar over ``total`` units (a context manager: closed on exit, also when the body
     raises). ``enabled``: True, False, or None (:func:`enabled` decides). ``initial``: units

@@ -151,7 +151,7 @@ def run(study: ComparisonStudy, out_dir: Path, resume: bool = False, progress: b
     files.check_writable(out_dir)
     out_dir = Path(out_dir)
     on = progress and report_progress.enabled(bar)
-    lines = cli.Progress(len(study.controllers), "compare ") if progress and not on else None
+    lines = report_progress.Lines(len(study.controllers), "compare ") if progress and not on else None
     meter = report_progress.Progress(len(study.controllers), unit="controller", desc="compare", enabled=on)
     results, csv_rows = {}, []
     coordinate_names = list(next(iter(study.problems.values())).heldout_coords)

@@ -20,6 +20,7 @@ from tabjax.report import claims as claims_mod, files
 from tabjax import cli
 from tabjax.sim import channel_presets, experiments, metrics
 from tabjax.report import figures
+from tabjax.report import progress as report_progress
 from tabjax.model import channel as channel_models
 from tabjax.model.controllers import PAPER_ORDER
 from tabjax.sim import batch
@@ -92,7 +93,7 @@ def run_all(final_time_s=None, progress=True, channel=None):
     """All experiments x controllers: (metrics, settings, trajectories) nested dicts."""
     names = list(experiments.EXPERIMENTS)
     batches = groups(names)
-    bar = cli.Progress(len(batches) * len(PAPER_ORDER), "paper: ") if progress else None
+    bar = report_progress.Lines(len(batches) * len(PAPER_ORDER), "paper: ") if progress else None
     all_metrics = {n: {} for n in names}
     all_settings = {n: {} for n in names}
     all_traj = {n: {} for n in names}

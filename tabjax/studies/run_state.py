@@ -17,7 +17,6 @@ import json
 import os
 import shutil
 import socket
-import sys
 import time
 import zipfile
 from pathlib import Path
@@ -27,6 +26,7 @@ import numpy as np
 
 from tabjax.errors import UsageError
 from tabjax.report import files
+from tabjax.report.progress import say
 
 STATE_DIR = files.STATE_DIR
 STATE_FILE = "state.json"
@@ -111,11 +111,6 @@ def _alive(pid: int) -> bool:
     except PermissionError:  # another user's process
         return True
     return True
-
-
-def say(text: str) -> None:
-    """One line on stderr."""
-    print(text, file=sys.stderr, flush=True)
 
 
 @contextlib.contextmanager

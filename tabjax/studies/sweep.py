@@ -239,7 +239,7 @@ def prepare_state(plan, out_dir: Path, chunk: int, fresh: bool) -> Path:
     if marker.exists():
         previous = run_state.read_state(marker)
         if previous is None:
-            run_state.say(f"{marker}: corrupt (checksum mismatch or unreadable); discarding its chunks")
+            report_progress.say(f"{marker}: corrupt (checksum mismatch or unreadable); discarding its chunks")
             shutil.rmtree(state)
         else:
             _check_state(plan, out_dir, previous, chunk)
@@ -268,7 +268,7 @@ def _finished(plan, state: Path, job, c: int, lo: int, hi: int) -> bool:
         return False
     data, why = run_state.read_chunk(path, hi - lo, keys=("status",))
     if data is None:
-        run_state.say(f"{path.name}: {why}; recomputing it")
+        report_progress.say(f"{path.name}: {why}; recomputing it")
         path.unlink(missing_ok=True)
         return False
     return True
@@ -479,7 +479,7 @@ def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None =
     with run_state.lock(out_dir):
         removed = run_state.remove_temporaries(out_dir)
         if removed and progress:
-            run_state.say(f"{out_dir}: removed {removed} temporary file(s) of an interrupted run")
+            report_progress.say(f"{out_dir}: removed {removed} temporary file(s) of an interrupted run")
         state = prepare_state(plan, out_dir, chunk, fresh)
         if progress:
             _header(plan, chunk, n_devices, executor)
