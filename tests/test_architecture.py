@@ -168,3 +168,14 @@ def test_configure_cpu_is_opt_in_and_keeps_the_users_flags():
     assert ok == "True" and again == "False"  # the second call comes after the backend started
     assert flags.startswith("--xla_cpu_use_thunk_runtime=true") and "--xla_force_host_platform_device_count=3" in flags
     assert devices == "3"
+
+
+def test_a_study_run_as_a_module_starts_as_its_command():
+    """``python -m tabjax.studies.<x>`` (or tabjax.bench.run) configures the process as
+    ``tabjax <x>`` does: its ``__main__`` block goes through cli.run_command, not straight to main."""
+    for name, tree in _modules():
+        for node in tree.body:
+            if (isinstance(node, ast.If) and isinstance(node.test, ast.Compare)
+                    and getattr(node.test.left, "id", None) == "__name__"):
+                calls = {ast.unparse(n.func) for n in ast.walk(node) if isinstance(n, ast.Call)}
+                assert "cli.run_command" in calls or "run_command" in calls, f"{name}: its __main__ block skips cli.run_command"

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from tabjax.report import results, stats
-from tabjax.studies import sweep
+from tabjax.studies import chunks, sweep
 from tabjax.definitions import sweep as sweepdef
 from tabjax.sim.metrics import METRIC_NAMES
 
@@ -48,7 +48,7 @@ def test_output_schema(tmp_path):
         assert key in manifest
     assert manifest["versions"]["jax"] and manifest["seed"] == 3
     assert {"heatmap_iae.png", "heatmap_status.png", "comparison.png"} <= set(manifest["figures"])
-    assert not (out / sweep.STATE_DIR).exists()
+    assert not (out / chunks.STATE_DIR).exists()
 
 
 @pytest.mark.slow
@@ -66,14 +66,14 @@ def test_same_seed_identical_files_and_chunk_size_invariance(tmp_path):
 def test_files_are_byte_identical_for_any_device_count_and_chunk_size(tmp_path, monkeypatch, dtype):
     # 8 rows per device program: a job of 24 rollouts runs as 3 calls on one device, as 2 calls
     # (the last one padded) on two, in chunks of 8, 16 or 24 rows
-    monkeypatch.setattr(sweep, "DEVICE_ROWS", 8)
+    monkeypatch.setattr(chunks, "DEVICE_ROWS", 8)
     plan = sweepdef.resolve(str(write(tmp_path)), overrides=[("base.dtype", dtype)])
-    assert sweep.rows_per_device(plan) == 8 and sweep.chunk_size_for(plan, 5) == 8
+    assert chunks.rows_per_device(plan) == 8 and chunks.chunk_size_for(plan, 5) == 8
     runs = {}
     for devices, chunk in [(1, 512), (2, 512), (2, 5), (1, 16)]:
         out = tmp_path / f"d{devices}c{chunk}"
         info = sweep.run(plan, out, chunk=chunk, n_devices=devices, progress=False)
-        assert info["rows_per_device"] == 8 and info["chunk_size"] == sweep.chunk_size_for(plan, chunk)
+        assert info["rows_per_device"] == 8 and info["chunk_size"] == chunks.chunk_size_for(plan, chunk)
         runs[(devices, chunk)] = files(out)
     first = runs[(1, 512)]
     assert all(r == first for r in runs.values()), [k for k, r in runs.items() if r != first]
@@ -114,7 +114,7 @@ def test_resume_after_kill_equals_an_uninterrupted_run(tmp_path):
     out = tmp_path / "killed"
     proc = subprocess.Popen([sys.executable, "-m", "tabjax.sweep", str(path), "--out", str(out), "--chunk-size", "8"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    state = out / sweep.STATE_DIR
+    state = out / chunks.STATE_DIR
     deadline = time.time() + 300
     while time.time() < deadline and len(list(state.glob("job*_chunk*.npz"))) < 2:
         time.sleep(0.05)

@@ -10,7 +10,7 @@ import tabjax
 from tabjax.model import controllers, frictions
 from tabjax.sim import loop
 from tabjax.report import results
-from tabjax.studies import sweep
+from tabjax.studies import chunks, sweep
 from tabjax.definitions import sweep as sweepdef
 from tabjax.model.controllers import switch
 
@@ -70,12 +70,12 @@ def test_only_continuous_laws_without_estimates_can_share():
 
 
 def test_shipped_sweeps_share_the_comparators_program():
-    labels = {name: [sweep.program_label(g) for g in sweep.programs(sweepdef.resolve(name))]
+    labels = {name: [chunks.program_label(g) for g in chunks.programs(sweepdef.resolve(name))]
               for name in ("monte_carlo", "friction_grid", "mass_modulus")}
     for name, programs in labels.items():
         assert programs == ["all/afsmc", "all/pid|smpi|lqr"], name
     plan = sweepdef.resolve("monte_carlo")
-    assert [sweep.program_label(g) for g in sweep.programs(plan, share=False)] == [
+    assert [chunks.program_label(g) for g in chunks.programs(plan, share=False)] == [
         "all/afsmc", "all/pid", "all/smpi", "all/lqr"]
 
 
@@ -110,7 +110,7 @@ lognormal = [1.0, 0.25]
 @pytest.mark.slow
 def test_a_sweep_on_shared_programs_equals_one_program_per_job(tmp_path):
     plan = sweepdef.resolve(str(write(tmp_path, COMPARATOR_SWEEP, "comparators.toml")))
-    assert [len(g) for g in sweep.programs(plan)] == [3]
+    assert [len(g) for g in chunks.programs(plan)] == [3]
     shared = sweep.run(plan, tmp_path / "shared", chunk=4, progress=False)
     separate = sweep.run(plan, tmp_path / "separate", chunk=4, progress=False, share=False)
     assert list(shared["compile_time_per_program_s"]) == ["all/pid|smpi|lqr"]
@@ -132,5 +132,5 @@ def test_parts_mixing_sampled_and_continuous_laws_group_without_error(tmp_path):
     parts = "".join(f'[[part]]\nname = "p{j}"\n[[part.axis]]\nleaf = "friction.amplitude"\nvalues = [0.5, 1.5]\n'
                     for j in range(2))
     plan = sweepdef.resolve(str(write(tmp_path, TINY.split("[[axis]]")[0] + parts)))
-    groups = sweep.programs(plan)
+    groups = chunks.programs(plan)
     assert [[job.controller for job in g] for g in groups] == [["afsmc"], ["pid"], ["afsmc"], ["pid"]]

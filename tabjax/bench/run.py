@@ -209,7 +209,7 @@ def gradient_cost(quick: bool) -> dict:
 
 def sweep_compile_times(quick: bool) -> dict:
     """Compile time of every shipped sweep as ``python -m tabjax.sweep`` compiles it (every job's
-    program at a real run's chunk shape, concurrently: sweep.compile_jobs), each in a fresh
+    program at a real run's chunk shape, concurrently: chunks.compile_jobs), each in a fresh
     Python process as a user's run starts (in this process, after the benchmark's hundred other
     programs, the same compilations take up to 30 % longer): the wall time, and the sum of the
     per-program times (what one thread would take); --quick measures the main job's sweep only."""
@@ -232,12 +232,12 @@ def compile_sweep(name: str, quick: bool) -> dict:
     :func:`sweep_compile_times`)."""
     import jax
 
-    from tabjax.studies import sweep
+    from tabjax.studies import chunks, sweep
 
     plan = sweepdef.resolve(name, quick=quick)
     devices = len(jax.local_devices())
     mesh = batch.mesh_of(devices) if devices > 1 else None
-    _, timing = sweep.compile_jobs(plan, mesh)
+    _, timing = chunks.compile_jobs(plan, mesh)
     return {"compile_s": timing["wall_s"], "sum_per_program_s": sum(timing["per_program_s"].values()),
             "per_program_s": timing["per_program_s"], "jobs": len(plan.jobs), "programs": len(timing["programs"])}
 
@@ -535,5 +535,5 @@ def main(argv=None):
     print(f"wrote {out_dir}/bench.json in {result['wall_s']:.0f} s")
 
 
-if __name__ == "__main__":
-    sys.exit(cli.main_wrapper(main))
+if __name__ == "__main__":   # the same as `tabjax bench`: the process configured first
+    sys.exit(cli.run_command("bench", sys.argv[1:]))

@@ -9,7 +9,7 @@ runtime (its own object store and raylet) than a few hundred chunks of numbers n
 The driver (the ``tabjax sweep`` process) owns the output directory: it takes the lock, submits
 the missing chunks, writes each chunk file as its result arrives (so a restarted driver resumes
 from them, as a local run does) and merges them into the same files as a local run. A worker
-computes a chunk with the same functions as a local run (:func:`tabjax.studies.sweep.compute_chunk`)
+computes a chunk with the same functions as a local run (:func:`tabjax.studies.chunks.compute_chunk`)
 and the same per-device program shape, so the files are byte-identical. Every task carries the
 driver's fingerprint (tabjax's code, jax, jaxlib and numpy versions) and chunk size; a worker that
 runs another tabjax refuses it and the run stops with one line naming the worker.
@@ -29,7 +29,7 @@ from tabjax.errors import UsageError
 from tabjax.report import progress as report_progress
 from tabjax.studies import run_state
 from tabjax.sim import batch
-from tabjax.studies import sweep as sweeps
+from tabjax.studies import chunks
 
 INSTALL_HINT = "pip install 'tabjax[dask]'"
 DEFAULT_WORKERS = 2
@@ -114,15 +114,15 @@ def worker_chunk(shipped: bytes, digest: str, expected: dict, chunk: int, job_in
     mesh = batch.mesh_of(devices) if devices > 1 else None
     plan = _plan(shipped, digest)
     job = plan.jobs[job_index]
-    key = (plan.digest, sweeps.layout(plan), share, devices, job_index)
+    key = (plan.digest, chunks.layout(plan), share, devices, job_index)
     compile_s = 0.0
     if key not in _COMPILED:
-        compiled, timing = sweeps.compile_jobs(plan, mesh, {job_index}, share=share)
+        compiled, timing = chunks.compile_jobs(plan, mesh, {job_index}, share=share)
         for index, program in compiled.items():
             _COMPILED[key[:-1] + (index,)] = program
         compile_s = timing["wall_s"]
     start = time.perf_counter()
-    out = sweeps.compute_chunk(_COMPILED[key], job, lo, hi, sweeps.call_rows(plan, mesh))
+    out = chunks.compute_chunk(_COMPILED[key], job, lo, hi, chunks.call_rows(plan, mesh))
     name = _worker_name()
     return out, time.perf_counter() - start, compile_s, name, [f"{name} {d}" for d in jax.local_devices()[:devices]]
 
@@ -146,7 +146,7 @@ class Cluster:
     @classmethod
     @contextlib.contextmanager
     def connect(cls, address: str | None = None, workers: int | None = None,
-                worker_timeout_s: float = sweeps.WORKER_TIMEOUT_S, n_devices: int | None = None):
+                worker_timeout_s: float = chunks.WORKER_TIMEOUT_S, n_devices: int | None = None):
         """The cluster at ``address`` (a scheduler's HOST:PORT or tcp://HOST:PORT), or, without one,
         a cluster of ``workers`` processes started on this machine (each with cores / workers host
         devices) and shut down on exit. UsageError when the scheduler cannot be reached."""
@@ -182,12 +182,12 @@ class Cluster:
     def run_chunks(self, plan, state: Path, chunk: int, n_devices, progress: bool = True, share: bool = True,
                    bar: bool | None = None):
         """Compute the missing chunks of ``plan`` on the cluster, writing each chunk file into
-        ``state`` as it arrives. Returns (timing as :func:`tabjax.studies.sweep.run_chunks`
+        ``state`` as it arrives. Returns (timing as :func:`tabjax.studies.chunks.run_chunks`
         returns it, the executor's record for the manifest)."""
         distributed = _need_distributed()
-        timing = sweeps.new_timing()
-        label_of = {job.index: sweeps.program_label(g) for g in sweeps.programs(plan, share) for job in g}
-        todo, timing["chunks_reused"] = sweeps.missing_chunks(plan, state, chunk)
+        timing = chunks.new_timing()
+        label_of = {job.index: chunks.program_label(g) for g in chunks.programs(plan, share) for job in g}
+        todo, timing["chunks_reused"] = chunks.missing_chunks(plan, state, chunk)
         record = {"kind": "dask", "address": None if self.started is not None else self.address,
                   "workers_seen": [], "devices": []}
         if not todo:
@@ -217,9 +217,9 @@ class Cluster:
                 for future in done:
                     job, c, lo, hi = pending.pop(future)
                     out, seconds, compile_s, worker, on_devices = self._result(future, pending, job, c)
-                    run_state.write_chunk(sweeps.chunk_path(state, job.index, c), out)
+                    run_state.write_chunk(chunks.chunk_path(state, job.index, c), out)
                     label = label_of[job.index]
-                    sweeps.count_chunk(timing, label, job, hi - lo, seconds)
+                    chunks.count_chunk(timing, label, job, hi - lo, seconds)
                     if compile_s:
                         timing["compile_s"][label] = max(timing["compile_s"].get(label, 0.0), compile_s)
                     workers.add(worker)
@@ -230,7 +230,7 @@ class Cluster:
                         shown.update(hi - lo)
                         shown.set_postfix_str(f"{failed} failed" if failed else "")
                     elif progress:
-                        print(sweeps.chunk_line(n_done, len(todo), plan, job, lo, hi, seconds, fails, f" on {worker}"),
+                        print(chunks.chunk_line(n_done, len(todo), plan, job, lo, hi, seconds, fails, f" on {worker}"),
                               file=sys.stderr, flush=True)
         timing["run_s"] = time.perf_counter() - start
         timing["compile_wall_s"] = max(timing["compile_s"].values(), default=0.0)
@@ -247,13 +247,13 @@ class Cluster:
         except WorkerMismatch as exc:
             self._stop(pending, f"a worker {exc}: install the driver's tabjax on every worker", resumable=False)
         except distributed.client.FutureCancelledError:
-            self._stop(pending, f"chunk {c} of {sweeps.chunk_label(job)} was cancelled on the cluster")
+            self._stop(pending, f"chunk {c} of {chunks.chunk_label(job)} was cancelled on the cluster")
         except distributed.KilledWorker as exc:
-            self._stop(pending, f"chunk {c} of {sweeps.chunk_label(job)} was lost with its worker more often than "
+            self._stop(pending, f"chunk {c} of {chunks.chunk_label(job)} was lost with its worker more often than "
                                 f"distributed.scheduler.allowed-failures allows ({exc})")
         except Exception as exc:  # noqa: BLE001 - the worker's error, on one line, the finished chunks kept
             first = (str(exc).strip().splitlines() or [""])[0]
-            self._stop(pending, f"chunk {c} of {sweeps.chunk_label(job)} failed on its worker: "
+            self._stop(pending, f"chunk {c} of {chunks.chunk_label(job)} failed on its worker: "
                                 f"{type(exc).__name__}: {first}")
 
     def _stop(self, pending, why: str, resumable: bool = True):

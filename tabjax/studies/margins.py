@@ -608,5 +608,5 @@ def main(argv=None):
               f"({results['wall_time_s']:.0f} s)")
 
 
-if __name__ == "__main__":
-    sys.exit(cli.main_wrapper(main))
+if __name__ == "__main__":   # the same as `tabjax margins`: the process configured first
+    sys.exit(cli.run_command("margins", sys.argv[1:]))

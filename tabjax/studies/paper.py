@@ -159,5 +159,5 @@ def main(argv=None):
     print(f"wrote {out_dir}/metrics.json, figures and claims.md in {time.perf_counter() - start:.1f} s")
 
 
-if __name__ == "__main__":
-    sys.exit(cli.main_wrapper(main))
+if __name__ == "__main__":   # the same as `tabjax paper`: the process configured first
+    sys.exit(cli.run_command("paper", sys.argv[1:]))

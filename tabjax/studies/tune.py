@@ -290,5 +290,5 @@ def main(argv=None):
           f"wrote {out_dir}/gains.json, history.csv, report.md and figures in {result['wall_s']:.0f} s")
 
 
-if __name__ == "__main__":
-    sys.exit(cli.main_wrapper(main))
+if __name__ == "__main__":   # the same as `tabjax tune`: the process configured first
+    sys.exit(cli.run_command("tune", sys.argv[1:]))

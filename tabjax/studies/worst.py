@@ -376,5 +376,5 @@ def main(argv=None):
     print(f"wrote {out_dir}/worst.json, sensitivities.csv, report.md and figures in {result['wall_s']:.0f} s")
 
 
-if __name__ == "__main__":
-    sys.exit(cli.main_wrapper(main))
+if __name__ == "__main__":   # the same as `tabjax worst`: the process configured first
+    sys.exit(cli.run_command("worst", sys.argv[1:]))
