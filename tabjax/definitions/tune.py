@@ -176,11 +176,33 @@ def _resolve(name, source, d, quick) -> TuningProblem:
     quick_cfg = schema.quick_table(d, QUICK_DEFAULTS)
     base = schema.parse_base(d, quick_final_time_s=quick_cfg["final_time_s"] if quick else None)
     cfg, params = base.build(controller)
+    optimizer = _optimizer(d, cfg, seed, quick_cfg if quick else None)
+    spec = _spec(d, cfg)
+    objective = _objective(d, cfg, spec)
+    leaves, transforms, scalars = _tuned_leaves(d, params)
+    gradient = optimizer["gradient"]
+    if gradient == "auto":
+        gradient = "forward" if scalars <= FORWARD_MODE_MAX_SCALARS else "reverse"
+    if gradient == "forward":  # no stored trajectory to rematerialise
+        optimizer["checkpoint_every"] = 0
+    optimizer.update(gradient=gradient, tuned_scalars=scalars)
+    cfg = dataclasses.replace(cfg, checkpoint_every=optimizer["checkpoint_every"])
+    cfg, draws = _draws(d, params, cfg, seed, quick_cfg if quick else None)
+    (train, train_coords), (heldout, heldout_coords), (validation, validation_coords) = draws
+    lo, hi = _random_search(d)
+    grid = _grid(d.get("grid", {}), leaves, transforms, quick_cfg["grid_points"] if quick else None)
+    return TuningProblem(name, source, d, reading.digest(d, quick), controller, cfg, params, train, train_coords,
+                         heldout, heldout_coords, leaves, transforms, objective, optimizer, (lo, hi), seed, quick,
+                         validation, validation_coords, spec, grid)
 
+
+def _optimizer(d: dict, cfg, seed: int, quick_cfg) -> dict:
+    """``[optimizer]``: the gradient method's and the population methods' settings (``quick_cfg``:
+    the [quick] caps, or None). ``gradient`` is still the file's ("auto" resolved by the caller)."""
     opt = d.get("optimizer", {})
     check_keys("optimizer", opt, OPTIMIZER_KEYS)
     steps = schema.integer("optimizer.steps", opt.get("steps", 60), 1, schema.MAX_ITERATIONS, "optimizer steps")
-    if quick:
+    if quick_cfg:
         steps = min(steps, quick_cfg["steps"])
     schedule = opt.get("schedule", "cosine")
     choice("optimizer.schedule", schedule, ("cosine", "constant"))
@@ -202,7 +224,7 @@ def _resolve(name, source, d, quick) -> TuningProblem:
                               f"got {population}")
     generations = schema.integer("optimizer.generations", opt.get("generations", 20), 1, schema.MAX_ITERATIONS,
                                  "generations")
-    if quick:
+    if quick_cfg:
         generations = min(generations, quick_cfg["generations"])
     # 0.5: one standard deviation is a factor e^0.5 = 1.65 on a positive gain (half the random
     # search's default range [0.2, 5] = e^+-1.6 in two sigma), and half the spread of the centres
@@ -220,7 +242,12 @@ def _resolve(name, source, d, quick) -> TuningProblem:
                               f"method is {method!r}")
     optimizer["start"] = start
 
-    spec = _spec(d, cfg)
+    optimizer["gradient"] = gradient
+    return optimizer
+
+
+def _objective(d: dict, cfg, spec: dict) -> dict:
+    """``[objective]``: the loss each draw counts (kind success needs ``spec``)."""
     obj = d.get("objective", {})
     check_keys("objective", obj, OBJECTIVE_KEYS)
     kind = obj.get("kind", "metric")
@@ -245,6 +272,11 @@ def _resolve(name, source, d, quick) -> TuningProblem:
     if objective["overshoot_weight"] and "overshoot_deg" not in cfg.metric_names:
         raise DefinitionError("objective.overshoot_weight: the experiment's reference has no overshoot (not a step); set 0")
 
+    return objective
+
+
+def _tuned_leaves(d: dict, params) -> tuple[list, dict, int]:
+    """``[params]``: (the tuned gains leaves, each one's transform, the scalars they hold)."""
     par = d.get("params", {})
     check_keys("params", par, PARAMS_KEYS)
     leaves = list(par.get("tune", []))
@@ -269,14 +301,13 @@ def _resolve(name, source, d, quick) -> TuningProblem:
         if transforms[leaf] == "log" and np.any(value <= 0):
             raise DefinitionError(f"params.tune: {leaf} = {value} must be > 0 to be tuned in log space")
     scalars = sum(int(np.size(get_leaf(params, leaf))) for leaf in leaves)
-    if gradient == "auto":
-        gradient = "forward" if scalars <= FORWARD_MODE_MAX_SCALARS else "reverse"
-    if gradient == "forward":  # no stored trajectory to rematerialise
-        every = optimizer["checkpoint_every"] = 0
-    optimizer.update(gradient=gradient, tuned_scalars=scalars)
-    cfg = dataclasses.replace(cfg, checkpoint_every=every)
+    return leaves, transforms, scalars
 
-    qc = quick_cfg["train_count"] if quick else None
+
+def _draws(d: dict, params, cfg, seed: int, quick_cfg):
+    """The training, held-out and validation draws ((assignments, coordinates) each, seeds of
+    their own) and ``cfg`` with the delay and latency lines they need."""
+    qc = quick_cfg["train_count"] if quick_cfg else None
     train, train_coords, _ = _draw("train", d.get("train", {"count": 8}), params, cfg, seed, qc)
     held_table = copy.deepcopy(d.get("heldout", {}))
     held_table.setdefault("axis", d.get("train", {}).get("axis", []))
@@ -285,7 +316,7 @@ def _resolve(name, source, d, quick) -> TuningProblem:
     if held_table["seed"] == d.get("train", {}).get("seed", seed):
         raise DefinitionError("heldout.seed: must differ from the training seed (held-out data must be new)")
     heldout, heldout_coords, _ = _draw("heldout", held_table, params, cfg, seed + 1000,
-                                       quick_cfg["heldout_count"] if quick else None)
+                                       quick_cfg["heldout_count"] if quick_cfg else None)
     val_table = copy.deepcopy(d.get("validation", {}))
     val_table.setdefault("axis", d.get("train", {}).get("axis", []))
     val_table.setdefault("count", 64)
@@ -294,7 +325,7 @@ def _resolve(name, source, d, quick) -> TuningProblem:
         raise DefinitionError("validation.seed: must differ from the training and held-out seeds "
                               "(the validation draws are a set of their own)")
     validation, validation_coords, _ = _draw("validation", val_table, params, cfg, seed + 2000,
-                                             quick_cfg["validation_count"] if quick else None)
+                                             quick_cfg["validation_count"] if quick_cfg else None)
     for where, drawn in (("train", train), ("heldout", heldout), ("validation", validation)):  # delay and latency lines the draws need
         batched = params
         for leaf, values in drawn:
@@ -305,6 +336,11 @@ def _resolve(name, source, d, quick) -> TuningProblem:
             validate_params(batched, cfg)
         except ValueError as exc:
             raise DefinitionError(f"{where}.axis: {exc}") from None
+    return cfg, ((train, train_coords), (heldout, heldout_coords), (validation, validation_coords))
+
+
+def _random_search(d: dict) -> tuple[float, float]:
+    """``[random_search] log_range``: the factors a random search draws each gain within."""
     rs = d.get("random_search", {})
     check_keys("random_search", rs, RANDOM_KEYS)
     log_range = rs.get("log_range", [0.2, 5.0])
@@ -313,10 +349,7 @@ def _resolve(name, source, d, quick) -> TuningProblem:
     lo, hi = (number("random_search.log_range", v, 0, lo_open=True) for v in log_range)
     if lo >= hi:
         raise DefinitionError(f"random_search.log_range: low {lo:g} must be < high {hi:g}")
-    grid = _grid(d.get("grid", {}), leaves, transforms, quick_cfg["grid_points"] if quick else None)
-    return TuningProblem(name, source, d, reading.digest(d, quick), controller, cfg, params, train, train_coords,
-                         heldout, heldout_coords, leaves, transforms, objective, optimizer, (lo, hi), seed, quick,
-                         validation, validation_coords, spec, grid)
+    return lo, hi
 
 
 def _spec(d: dict, cfg) -> dict:
