@@ -188,12 +188,7 @@ def _resolve(name: str, source: str, d: dict, quick: bool) -> SweepPlan:
     if count is not None:
         schema.integer("count", count, 1, schema.MAX_POINTS, "draws of one random axis")
     quick_cfg = schema.quick_table(d, QUICK_DEFAULTS)
-    figures = schema.section(d, "figures", FIGURES_KEYS)
-    for i, m in enumerate(figures.get("metrics", [])):
-        choice(f"figures.metrics[{i}]", m, list(metrics_mod.METRIC_NAMES) + ["status"])
-    for i, pair in enumerate(figures.get("heatmaps", [])):
-        if not isinstance(pair, list) or len(pair) != 2 or not all(isinstance(x, str) for x in pair):
-            raise DefinitionError(f"figures.heatmaps[{i}]: must be a pair of axis columns [x, y], got {schema.shown(pair)}")
+    figures = _figures(d)
     spec = schema.spec_table(d)
     groups = d.get("groups", [])
     for i, g in enumerate(groups):
@@ -202,12 +197,32 @@ def _resolve(name: str, source: str, d: dict, quick: bool) -> SweepPlan:
     uses_experiment = any("experiment" in reading.axis_ids(ax) for _, ax in reading.axis_tables(d))
     base = schema.parse_base(d, quick_final_time_s=quick_cfg["final_time_s"] if quick else None,
                              swept_experiments=axes_mod.swept_experiments(d) if uses_experiment else None)
-
-    written = dict(zip(ctrl_names, d.get("controllers") or ctrl_names))   # as the file names them
     built = {}
     for c in ctrl_names:
         settings = base.settings(c)
         built[c] = (settings, *base.build(c, settings=settings))
+    planned = _plan_parts(d, ctrl_names, built, combine, count, quick_cfg if quick else None)
+    jobs = _jobs(planned, seed)
+    _check_columns(jobs, spec, groups, figures)
+    return SweepPlan(name, source, d, reading.digest(d, quick), seed, jobs, groups, figures, quick, spec)
+
+
+def _figures(d: dict) -> dict:
+    """``[figures]``: metrics that exist, heatmaps as pairs of columns (checked once the columns are known)."""
+    figures = schema.section(d, "figures", FIGURES_KEYS)
+    for i, m in enumerate(figures.get("metrics", [])):
+        choice(f"figures.metrics[{i}]", m, list(metrics_mod.METRIC_NAMES) + ["status"])
+    for i, pair in enumerate(figures.get("heatmaps", [])):
+        if not isinstance(pair, list) or len(pair) != 2 or not all(isinstance(x, str) for x in pair):
+            raise DefinitionError(f"figures.heatmaps[{i}]: must be a pair of axis columns [x, y], got {schema.shown(pair)}")
+    return figures
+
+
+def _plan_parts(d: dict, ctrl_names, built: dict, combine: str, count, quick_cfg) -> list:
+    """Each (part, controller): its parsed axes and its size, refused beyond MAX_ROLLOUTS before
+    anything is drawn (``quick_cfg``: the [quick] caps, or None)."""
+    written = dict(zip(ctrl_names, d.get("controllers") or ctrl_names))   # as the file names them
+    quick = quick_cfg is not None
     parts_raw = d.get("part") or [{"name": "", "axis": d.get("axis", []), "combine": combine, "count": count}]
     planned, total, part_names = [], 0, []
     for j, part in enumerate(parts_raw):
@@ -255,6 +270,12 @@ def _resolve(name: str, source: str, d: dict, quick: bool) -> SweepPlan:
                     f"{where}: too many rollouts: {' x '.join(map(str, lengths))} = {size:.3g} for {c} here, {total:.3g} "
                     f"over the parts and controllers so far; a sweep has at most {schema.cap(schema.MAX_ROLLOUTS)}")
             planned.append((j, where, part_name, part_combine, c, settings, cfg, params, axes))
+    return planned
+
+
+def _jobs(planned: list, seed: int) -> list:
+    """The jobs: each planned (part, controller) drawn (the same draws for every controller of a
+    part), its assignments checked and its delay and latency lines sized."""
     jobs = []
     for index, (j, where, part_name, part_combine, c, settings, cfg, params, axes) in enumerate(planned):
         part_rng = np.random.default_rng([seed, j])  # the same draws for every controller
@@ -271,6 +292,11 @@ def _resolve(name: str, source: str, d: dict, quick: bool) -> SweepPlan:
         except ValueError as exc:
             raise DefinitionError(f"{where}: {exc}") from None
         jobs.append(Job(index, part_name, c, cfg, params, settings.as_dict(), coords, assignments, size, axes))
+    return jobs
+
+
+def _check_columns(jobs: list, spec: dict, groups: list, figures: dict) -> None:
+    """What names a metric or a column: the spec's metrics, the groups, the heatmaps."""
     computed = {m for job in jobs for m in job.cfg.metric_names}
     for key in spec:
         if key not in computed:
@@ -285,4 +311,3 @@ def _resolve(name: str, source: str, d: dict, quick: bool) -> SweepPlan:
             if x not in columns:
                 raise DefinitionError(f"figures.heatmaps[{i}]: {x!r} is not an axis column; "
                                       f"columns: {', '.join(sorted(columns)) or 'none'}")
-    return SweepPlan(name, source, d, reading.digest(d, quick), seed, jobs, groups, figures, quick, spec)
