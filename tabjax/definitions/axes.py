@@ -107,49 +107,67 @@ def parse_axis(where: str, ax: dict, base: Params, combine: str, count: Optional
     spec = ax[sampler]
     bundle = sampler in ("values", "choice") and isinstance(spec, list) and bool(spec) and all(isinstance(v, dict) for v in spec)
     if bundle:  # each value sets several leaves
-        if "leaf" in ax:
-            raise DefinitionError(f"{where}: an axis whose values are tables sets the leaves they name; drop 'leaf'")
-        if "name" not in ax:
-            raise DefinitionError(f"{where}: an axis whose values are tables needs a 'name' for its column")
-        for i, table in enumerate(spec):
-            if not table:
-                raise DefinitionError(f"{where}.{sampler}[{i}]: empty table")
-            for leaf, value in table.items():
-                if leaf == "experiment":
-                    raise DefinitionError(f"{where}.{sampler}[{i}]: 'experiment' is an axis of its own "
-                                          "(leaf = 'experiment'), not a leaf of a table")
-                check_leaf(f"{where}.{sampler}[{i}]", base, leaf, scalar=True)
-                check_scalar(f"{where}.{sampler}[{i}].{leaf}", leaf, value)
-        leaves = tuple(dict.fromkeys(leaf for table in spec for leaf in table))
-        labels = ax.get("labels", [", ".join(f"{k}={v}" for k, v in t.items()) for t in spec])
-        if not isinstance(labels, list) or len(labels) != len(spec) or not all(isinstance(x, str) for x in labels):
-            raise DefinitionError(f"{where}.labels: must be a list of {len(spec)} strings")
-        if "labels" in ax and len(set(labels)) < len(labels):
-            raise DefinitionError(f"{where}.labels: must differ (each names one table), got {labels!r}")
-        args, categorical = list(spec), tuple(labels)
+        leaves, args, categorical = _bundle_leaves(where, ax, sampler, spec, base)
     else:
-        if "leaf" not in ax:
-            raise DefinitionError(f"{where}: missing key 'leaf' (a parameter path such as 'friction.amplitude')")
-        leaves = ax["leaf"] if isinstance(ax["leaf"], list) else [ax["leaf"]]
-        if not leaves or not all(isinstance(x, str) for x in leaves):
-            raise DefinitionError(f"{where}.leaf: must be a leaf path or a list of them")
-        for leaf in leaves:
-            check_leaf(f"{where}.leaf", base, leaf, scalar=True)
-        if "labels" in ax:
-            raise DefinitionError(f"{where}.labels: only for axes whose values are tables")
-        categorical = CATEGORICAL.get(leaves[0])
-        if len(leaves) > 1 and any(CATEGORICAL.get(x) != categorical for x in leaves):
-            raise DefinitionError(f"{where}.leaf: a categorical leaf cannot share an axis with others")
-        if sampler == "keys" and not all(leaf.endswith("key") for leaf in leaves):
-            raise DefinitionError(f"{where}.keys: only for PRNG key leaves (such as 'sensor.key'), got {leaves}")
-        if leaves and any(leaf.endswith("key") for leaf in leaves) and sampler != "keys":
-            raise DefinitionError(f"{where}: a PRNG key leaf takes 'keys = true'")
-        if categorical is not None and sampler not in ("values", "choice"):
-            raise DefinitionError(f"{where}: categorical leaf {leaves[0]!r} takes 'values' or 'choice' from {', '.join(categorical)}")
+        leaves, categorical = _axis_leaves(where, ax, sampler, base)
         args = None
     relative = bool(ax.get("relative", False))
     column = ax.get("name") or (leaves[0] + ("_ratio" if relative else ""))
-    n = ax.get("count")
+    args = _sampler_args(where, sampler, spec, bundle, categorical, leaves, args)
+    n = _draw_count(where, sampler, ax.get("count"), combine, count)
+    return Axis(column, tuple(leaves), sampler, args, n, relative, categorical, bundle, controllers)
+
+
+def _bundle_leaves(where: str, ax: dict, sampler: str, spec: list, base: Params):
+    """An axis whose values are tables: (the leaves they set, the tables, their labels)."""
+    if "leaf" in ax:
+        raise DefinitionError(f"{where}: an axis whose values are tables sets the leaves they name; drop 'leaf'")
+    if "name" not in ax:
+        raise DefinitionError(f"{where}: an axis whose values are tables needs a 'name' for its column")
+    for i, table in enumerate(spec):
+        if not table:
+            raise DefinitionError(f"{where}.{sampler}[{i}]: empty table")
+        for leaf, value in table.items():
+            if leaf == "experiment":
+                raise DefinitionError(f"{where}.{sampler}[{i}]: 'experiment' is an axis of its own "
+                                      "(leaf = 'experiment'), not a leaf of a table")
+            check_leaf(f"{where}.{sampler}[{i}]", base, leaf, scalar=True)
+            check_scalar(f"{where}.{sampler}[{i}].{leaf}", leaf, value)
+    leaves = tuple(dict.fromkeys(leaf for table in spec for leaf in table))
+    labels = ax.get("labels", [", ".join(f"{k}={v}" for k, v in t.items()) for t in spec])
+    if not isinstance(labels, list) or len(labels) != len(spec) or not all(isinstance(x, str) for x in labels):
+        raise DefinitionError(f"{where}.labels: must be a list of {len(spec)} strings")
+    if "labels" in ax and len(set(labels)) < len(labels):
+        raise DefinitionError(f"{where}.labels: must differ (each names one table), got {labels!r}")
+    return leaves, list(spec), tuple(labels)
+
+
+def _axis_leaves(where: str, ax: dict, sampler: str, base: Params):
+    """An axis over ``leaf`` (one path or a list): (the leaves, their categories or None)."""
+    if "leaf" not in ax:
+        raise DefinitionError(f"{where}: missing key 'leaf' (a parameter path such as 'friction.amplitude')")
+    leaves = ax["leaf"] if isinstance(ax["leaf"], list) else [ax["leaf"]]
+    if not leaves or not all(isinstance(x, str) for x in leaves):
+        raise DefinitionError(f"{where}.leaf: must be a leaf path or a list of them")
+    for leaf in leaves:
+        check_leaf(f"{where}.leaf", base, leaf, scalar=True)
+    if "labels" in ax:
+        raise DefinitionError(f"{where}.labels: only for axes whose values are tables")
+    categorical = CATEGORICAL.get(leaves[0])
+    if len(leaves) > 1 and any(CATEGORICAL.get(x) != categorical for x in leaves):
+        raise DefinitionError(f"{where}.leaf: a categorical leaf cannot share an axis with others")
+    if sampler == "keys" and not all(leaf.endswith("key") for leaf in leaves):
+        raise DefinitionError(f"{where}.keys: only for PRNG key leaves (such as 'sensor.key'), got {leaves}")
+    if leaves and any(leaf.endswith("key") for leaf in leaves) and sampler != "keys":
+        raise DefinitionError(f"{where}: a PRNG key leaf takes 'keys = true'")
+    if categorical is not None and sampler not in ("values", "choice"):
+        raise DefinitionError(f"{where}: categorical leaf {leaves[0]!r} takes 'values' or 'choice' from {', '.join(categorical)}")
+    return leaves, categorical
+
+
+def _sampler_args(where: str, sampler: str, spec, bundle: bool, categorical, leaves, args):
+    """The sampler's arguments, checked: the values, [low, high, n] of a spaced grid, or the two
+    numbers of a random sampler."""
     if sampler in ("values", "choice"):
         if not isinstance(spec, list) or not spec:
             raise DefinitionError(f"{where}.{sampler}: must be a non-empty list")
@@ -189,6 +207,12 @@ def parse_axis(where: str, ax: dict, base: Params, combine: str, count: Optional
         if sampler == "lognormal" and a <= 0:
             raise DefinitionError(f"{where}.lognormal: the median must be > 0, got {a:g}")
         args = [a, b]
+    return args
+
+
+def _draw_count(where: str, sampler: str, n, combine: str, count):
+    """The draws of a random sampler (the axis's, or the file's ``count`` under zip); None for
+    the others, which take none."""
     if sampler in RANDOM_SAMPLERS:
         if combine == "product":
             if n is None:
@@ -200,7 +224,7 @@ def parse_axis(where: str, ax: dict, base: Params, combine: str, count: Optional
         integer(f"{where}.count", n, 1, MAX_POINTS, "draws of one random axis")
     elif n is not None:
         raise DefinitionError(f"{where}.count: only random samplers ({', '.join(RANDOM_SAMPLERS)}) take a count")
-    return Axis(column, tuple(leaves), sampler, args, n, relative, categorical, bundle, controllers)
+    return n
 
 
 
