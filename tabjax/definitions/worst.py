@@ -282,8 +282,39 @@ def _box_axis(where, ax, params) -> BoxAxis:
     return BoxAxis(ax.get("name") or leaves[0], leaves, lo, hi, parsed.sampler == "loguniform")
 
 
-def _resolve(name, source, d, quick) -> WorstCaseStudy:
+def _function_space(f: dict, params) -> FunctionSpace:
+    """``[function]``: a ball of Fourier friction profiles (the friction family must be Fourier's)."""
+    check_keys("function", f, FUNCTION_KEYS)
+    leaf = f.get("leaf", "friction")
+    try:
+        node = get_leaf(params, leaf) if leaf == "friction" or leaf.startswith("friction.") else None
+    except ValueError as exc:
+        raise DefinitionError(f"function.leaf: {exc}") from None
+    if node is None or type(node).__name__ != "FourierParams":
+        raise DefinitionError(f"function.leaf: {leaf!r} must hold Fourier friction parameters "
+                              "(set base.friction = 'fourier')")
+    terms = integer("function.terms", f.get("terms", len(node.cos_N)))
+    if terms > len(node.cos_N):
+        raise DefinitionError(f"function.terms: must be <= {len(node.cos_N)}, got {terms}")
+    return FunctionSpace(leaf, positive("function.radius_N", f.get("radius_N", 1.0)),
+                         positive("function.bandwidth_rad_s", f.get("bandwidth_rad_s", float(terms))), terms)
 
+
+def _spec_of(c: str, plan_m, spec_table: dict) -> dict:
+    """Controller ``c``'s specification: the margins' (its own, else the shared one), then this
+    file's shared [spec], then its own [spec.<c>]."""
+    spec = dict(plan_m.specs.get(c, {k: v for k, v in plan_m.definition.get("spec", {}).items()
+                                     if not isinstance(v, dict)}))
+    own = {k: v for k, v in spec_table.items() if not isinstance(v, dict)}
+    check_spec("spec", own)
+    spec.update(own)
+    if isinstance(spec_table.get(c), dict):
+        check_spec(f"spec.{c}", spec_table[c])
+        spec.update(spec_table[c])
+    return spec
+
+
+def _resolve(name, source, d, quick) -> WorstCaseStudy:
     check_keys("top level", d, TOP_KEYS)
     if "description" not in d:
         raise DefinitionError("description: missing (a one-line description of the set)")
@@ -332,23 +363,7 @@ def _resolve(name, source, d, quick) -> WorstCaseStudy:
                                       f"choose from {', '.join(x for x in METRICS if x in cfg.metric_names)}")
         cfg64, params64 = base.build(c, settings=dataclasses.replace(settings, dtype="float64"))
         box = tuple(_box_axis(f"axis[{i}]", ax, params) for i, ax in enumerate(d.get("axis", [])))
-        function = None
-        if "function" in d:
-            f = d["function"]
-            check_keys("function", f, FUNCTION_KEYS)
-            leaf = f.get("leaf", "friction")
-            try:
-                node = get_leaf(params, leaf) if leaf == "friction" or leaf.startswith("friction.") else None
-            except ValueError as exc:
-                raise DefinitionError(f"function.leaf: {exc}") from None
-            if node is None or type(node).__name__ != "FourierParams":
-                raise DefinitionError(f"function.leaf: {leaf!r} must hold Fourier friction parameters "
-                                      "(set base.friction = 'fourier')")
-            terms = integer("function.terms", f.get("terms", len(node.cos_N)))
-            if terms > len(node.cos_N):
-                raise DefinitionError(f"function.terms: must be <= {len(node.cos_N)}, got {terms}")
-            function = FunctionSpace(leaf, positive("function.radius_N", f.get("radius_N", 1.0)),
-                                     positive("function.bandwidth_rad_s", f.get("bandwidth_rad_s", float(terms))), terms)
+        function = _function_space(d["function"], params) if "function" in d else None
         columns = [ax.column for ax in box]
         if len(set(columns)) != len(columns):
             raise DefinitionError(f"axis: two axes share a column name: {columns}")
@@ -356,14 +371,7 @@ def _resolve(name, source, d, quick) -> WorstCaseStudy:
             raise DefinitionError("axis: declare at least one [[axis]] or a [function] space")
         uset = UncertaintySet(box, function)
         uset.nominal(params)  # the set must contain the nominal point
-        spec = dict(plan_m.specs.get(c, {k: v for k, v in plan_m.definition.get("spec", {}).items()
-                                         if not isinstance(v, dict)}))
-        own = {k: v for k, v in spec_table.items() if not isinstance(v, dict)}
-        check_spec("spec", own)
-        spec.update(own)
-        if isinstance(spec_table.get(c), dict):
-            check_spec(f"spec.{c}", spec_table[c])
-            spec.update(spec_table[c])
+        spec = _spec_of(c, plan_m, spec_table)
         problems.append(WorstCaseProblem(c, cfg, params, cfg64, params64, {k: float(v) for k, v in spec.items()}))
     for key, value in spec_table.items():
         if isinstance(value, dict):
