@@ -232,7 +232,7 @@ def compile_sweep(name: str, quick: bool) -> dict:
     :func:`sweep_compile_times`)."""
     import jax
 
-    from tabjax.studies import chunks, sweep
+    from tabjax.studies import chunks
 
     plan = sweepdef.resolve(name, quick=quick)
     devices = len(jax.local_devices())
@@ -345,13 +345,10 @@ def ratios(records: list) -> list:
     return out
 
 
-def run(quick: bool, progress: bool = True, bar: bool | None = None) -> dict:
-    """Every measurement of the benchmark; ``bar``: a progress bar over the throughput
-    measurements (None: when stderr is a terminal) in place of a line per measurement."""
-    import jax
-
-    cfg = QUICK if quick else FULL
-    all_devices = len(jax.local_devices())
+def throughput_plan(cfg: dict, all_devices: int, quick: bool) -> list:
+    """The tabjax measurements, (controller, dtype, batch, steps, devices) each: the AFSMC over
+    every batch size on all devices in float32, a batch of 1024 (64 quick) otherwise; the
+    comparators in float32."""
     longest = max(cfg["steps"])
     plan = []
     for dtype in ("float32", "float64"):
@@ -366,16 +363,31 @@ def run(quick: bool, progress: bool = True, bar: bool | None = None) -> dict:
                             plan.append((ctrl, dtype, b, steps, devices))
     if cfg["short_horizon"] is not None:
         plan = [m for m in plan if m[3] == longest or m[:3] in cfg["short_horizon"]]
-    # the baselines, each measured right after the first tabjax record it is compared with (a
-    # shared machine's speed drifts): NumPy in both dtypes per (controller, batch), plain
-    # vmap(scan) per (controller, dtype, batch) and diffrax per comparator and batch at the
-    # longest horizon
+    return plan
+
+
+def baseline_plans(cfg: dict, plan: list) -> tuple[dict, set]:
+    """The baselines, each measured right after the first tabjax record it is compared with (a
+    shared machine's speed drifts): NumPy in both dtypes per (controller, batch) ({key: its
+    steps}), and plain vmap(scan) per (controller, dtype, batch) at the longest horizon."""
     numpy_plan = {}
     for ctrl in ("afsmc", "pid", "smpi", "lqr"):
         for b in cfg["afsmc_batches"] if ctrl == "afsmc" else cfg["comparator_batches"]:
             if b <= cfg["numpy_max_batch"]:
                 numpy_plan[(ctrl, b)] = cfg["numpy_steps"] if b <= 16384 else max(10, cfg["numpy_steps"] // 5)
-    vmap_plan = {(ctrl, dtype, b) for ctrl, dtype, b, _, _ in plan}
+    return numpy_plan, {(ctrl, dtype, b) for ctrl, dtype, b, _, _ in plan}
+
+
+def run(quick: bool, progress: bool = True, bar: bool | None = None) -> dict:
+    """Every measurement of the benchmark; ``bar``: a progress bar over the throughput
+    measurements (None: when stderr is a terminal) in place of a line per measurement."""
+    import jax
+
+    cfg = QUICK if quick else FULL
+    all_devices = len(jax.local_devices())
+    longest = max(cfg["steps"])
+    plan = throughput_plan(cfg, all_devices, quick)
+    numpy_plan, vmap_plan = baseline_plans(cfg, plan)
     diffrax = diffrax_setup()
     diffrax_plan = set() if "skipped" in diffrax else {
         (ctrl, b) for ctrl, dtype, b, _, _ in plan if ctrl in cfg["diffrax_controllers"]}
