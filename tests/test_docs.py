@@ -79,6 +79,32 @@ def test_notebook_page_is_executed_with_its_figures(site, notebook):
     assert not ERROR_OUTPUT.search(html), f"{notebook.name}: its page has an error output"
 
 
+# the docs' lists use "-" and "1."; a "+" or "*" at a line's start is the continuation of a formula
+# in an indented code block (docs/tune.md's loss), not an item
+LIST_ITEM = re.compile(r"^\s*(?:-|\d+\.)\s+\S", re.MULTILINE)
+ARTICLE = re.compile(r'<article class="md-content__inner[^"]*">(.*?)</article>', re.DOTALL)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("page", sorted((ROOT / "docs").glob("*.md")), ids=lambda p: p.stem)
+def test_each_built_page_has_the_lists_its_source_has(site, page):
+    """As a reader opens it: every list item of the source (outside code blocks) is a list item of
+    the built page. Python-Markdown runs an item into its neighbour's paragraph when the item
+    follows an indented paragraph without a blank line, and ends a list at a continuation indented
+    by fewer than four spaces after a blank line."""
+    proc, out, _ = site
+    assert proc.returncode == 0, "the site did not build (test_mkdocs_build_strict says why)"
+    built = out / ("index.html" if page.stem == "index" else f"{page.stem}/index.html")
+    article = ARTICLE.search(built.read_text(encoding="utf-8"))
+    assert article, f"{built}: no article in the page"
+    source = FENCE.sub("", re.sub(r"<!--.*?-->", "", page.read_text(encoding="utf-8"), flags=re.DOTALL))
+    built_items, source_items = article.group(1).count("<li"), len(LIST_ITEM.findall(source))
+    if "\n::: " in source:  # mkdocstrings' generated sections carry lists of their own
+        assert built_items >= source_items, page.name
+    else:
+        assert built_items == source_items, (page.name, built_items, source_items)
+
+
 def test_readme_is_a_front_door():
     text = (ROOT / "README.md").read_text(encoding="utf-8")
     lines = text.splitlines()
