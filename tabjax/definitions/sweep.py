@@ -84,8 +84,6 @@ class Job:
     assignments: list     # (leaf path, np.ndarray of internal values)
     size: int
     axes: list            # the part's Axis objects
-    source: Optional[int] = None               # a run's unit of a job: the job's index ...
-    source_rows: Optional[np.ndarray] = None   # ... and its rows in that job (tabjax.studies.sweep.split_plan)
 
 
 @dataclasses.dataclass

@@ -18,11 +18,12 @@ import shutil
 import sys
 import time
 from pathlib import Path
-from typing import Protocol
+from typing import Optional, Protocol
 
 import numpy as np
 
 from tabjax import cli
+from tabjax.definitions.sweep import Job
 from tabjax.model.controllers import switch
 from tabjax.report import progress as report_progress
 from tabjax.report import sweep_tables
@@ -37,9 +38,35 @@ DEVICE_BLOCKS = 8      # the largest job spans 8 per-device programs: up to 8 de
 EFFICIENT_ROWS = 32    # fewer rows per device run several times slower per row (docs/performance.md)
 
 
+@dataclasses.dataclass
+class Unit(Job):
+    """What a run executes of a job: the job's rows ``source_rows`` (None: all of them) of the
+    job whose index is ``source``, as a Job of its own (:func:`tabjax.studies.sweep.split_plan`)."""
+
+    source: int = 0
+    source_rows: Optional[np.ndarray] = None
+
+
+def unit_of(job: Job, source: int, source_rows: Optional[np.ndarray] = None, **changes) -> Unit:
+    """``job`` (with ``changes``) as the unit of job ``source``'s rows ``source_rows``."""
+    values = {f.name: getattr(job, f.name) for f in dataclasses.fields(Job)}
+    return Unit(**{**values, **changes}, source=source, source_rows=source_rows)
+
+
+def job_of(unit: Job, **changes) -> Job:
+    """A unit (with ``changes``) as a job of its own."""
+    values = {f.name: getattr(unit, f.name) for f in dataclasses.fields(Job)}
+    return Job(**{**values, **changes})
+
+
+def source_of(job: Job) -> tuple[int, Optional[np.ndarray]]:
+    """(the index of the job whose rows ``job`` computes, those rows or None for all)."""
+    return (job.source, job.source_rows) if isinstance(job, Unit) else (job.index, None)
+
+
 def is_split(plan) -> bool:
     """True when some job of ``plan`` runs as units of one friction family each."""
-    return any(job.source_rows is not None for job in plan.jobs)
+    return any(source_of(job)[1] is not None for job in plan.jobs)
 
 
 class Executor(Protocol):
@@ -72,7 +99,7 @@ def layout(plan) -> str | None:
         return None
     import hashlib
 
-    text = ";".join(f"{j.source}:{j.cfg.friction_family}:{j.size}" for j in plan.jobs)
+    text = ";".join(f"{source_of(j)[0]}:{j.cfg.friction_family}:{j.size}" for j in plan.jobs)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -420,14 +447,14 @@ def collect(plan, state: Path, chunk: int, executed=None) -> dict:
         per_unit.append({key: np.concatenate([p[key] for p in pieces]) for key in pieces[0]})
     per_job = []
     for job in plan.jobs:
-        units = [(u, data) for u, data in zip(executed.jobs, per_unit) if (u.source if u.source is not None else u.index) == job.index]
-        if len(units) == 1 and units[0][0].source_rows is None:
+        units = [(u, data) for u, data in zip(executed.jobs, per_unit) if source_of(u)[0] == job.index]
+        if len(units) == 1 and source_of(units[0][0])[1] is None:
             per_job.append(units[0][1])
             continue
         merged = {key: np.empty((job.size,), units[0][1][key].dtype) for key in units[0][1]}
         for unit, data in units:
             for key, values in data.items():
-                merged[key][unit.source_rows] = values
+                merged[key][source_of(unit)[1]] = values
         per_job.append(merged)
     return sweep_tables.columns(plan, per_job)
 

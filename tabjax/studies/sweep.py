@@ -40,16 +40,17 @@ def split_plan(plan, split: bool = True, min_rows: int = SPLIT_MIN_ROWS):
     ``friction.family`` (and that has at least ``min_rows`` rows: below that, compiling a
     program per family costs more than evaluating every family) becomes one unit per family
     present, on a program that computes only that family's force
-    (``LoopConfig.friction_family``); other jobs stay whole. Units are Jobs with ``source``
-    (the job's index) and ``source_rows`` (their rows in it); :func:`chunks.collect` puts the rows
-    back in the job's order. The split depends on the plan alone."""
+    (``LoopConfig.friction_family``); other jobs stay whole. Each is a
+    :class:`tabjax.studies.chunks.Unit`: a Job with ``source`` (the job's index) and
+    ``source_rows`` (its rows in it, None for all); :func:`tabjax.studies.chunks.collect` puts
+    the rows back in the job's order. The split depends on the plan alone."""
     from tabjax.model.frictions import mixture
 
     units = []
     for job in plan.jobs:
         family = dict(job.assignments).get("friction.family")
         if not split or job.cfg.friction != "mixture" or family is None or job.size < min_rows:
-            units.append(dataclasses.replace(job, index=len(units), source=job.index))
+            units.append(chunks.unit_of(job, job.index, index=len(units)))
             continue
         family = np.asarray(family)
         for name in mixture.FAMILIES:
@@ -62,11 +63,10 @@ def split_plan(plan, split: bool = True, min_rows: int = SPLIT_MIN_ROWS):
 def _unit(job, rows: np.ndarray, family: str, index: int):
     import jax
 
-    return dataclasses.replace(
-        job, index=index, cfg=dataclasses.replace(job.cfg, friction_family=family), size=int(rows.size),
+    return chunks.unit_of(
+        job, job.index, rows, index=index, cfg=dataclasses.replace(job.cfg, friction_family=family), size=int(rows.size),
         coords={c: np.asarray(v)[rows] for c, v in job.coords.items()},
-        assignments=[(leaf, jax.tree_util.tree_map(lambda a: np.asarray(a)[rows], values)) for leaf, values in job.assignments],
-        source=job.index, source_rows=rows)
+        assignments=[(leaf, jax.tree_util.tree_map(lambda a: np.asarray(a)[rows], values)) for leaf, values in job.assignments])
 
 
 def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None = None, fresh: bool = False,
