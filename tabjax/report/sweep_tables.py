@@ -145,13 +145,14 @@ def git_commit() -> str | None:
         return None
 
 
-def manifest(plan, timing: dict, wall_s: float, chunk: int, n_devices: int, executor: dict | None = None) -> dict:
+def manifest(plan, timing, wall_s: float, chunk: int, n_devices: int, executor: dict | None = None) -> dict:
     """manifest.json: definition and hash, seed, versions, devices, timings and throughput.
+    ``timing``: what the executor measured (:class:`tabjax.studies.chunks.RunTiming`);
     ``executor``: where the chunks ran (None: this process, on ``n_devices`` devices)."""
     import jax
     import jaxlib
 
-    run_s = timing["run_s"] or float("nan")
+    run_s = timing.run_s or float("nan")
     return {
         "sweep": plan.name,
         "source": plan.source,
@@ -171,13 +172,13 @@ def manifest(plan, timing: dict, wall_s: float, chunk: int, n_devices: int, exec
         "chunk_size": chunk,
         "dtype": sorted({j.settings["dtype"] for j in plan.jobs}),
         "wall_time_s": wall_s,
-        "compile_time_s": timing.get("compile_wall_s", sum(timing["compile_s"].values())),  # wall, concurrent
-        "compile_time_per_program_s": timing["compile_s"],  # part/controller; "pid|smpi|lqr": one shared program
-        "run_time_s": timing["run_s"],
-        "chunks_run": timing["chunks_run"],
-        "chunks_reused": timing["chunks_reused"],
-        "rollouts_per_s": timing["rollouts"] / run_s if timing["rollouts"] else None,
-        "rollout_steps_per_s": timing["rollout_steps"] / run_s if timing["rollouts"] else None,
+        "compile_time_s": timing.compile_wall_s,  # wall, concurrent
+        "compile_time_per_program_s": timing.compile_s,  # part/controller; "pid|smpi|lqr": one shared program
+        "run_time_s": timing.run_s,
+        "chunks_run": timing.chunks_run,
+        "chunks_reused": timing.chunks_reused,
+        "rollouts_per_s": timing.rollouts / run_s if timing.rollouts else None,
+        "rollout_steps_per_s": timing.rollout_steps / run_s if timing.rollouts else None,
     }
 
 

@@ -75,7 +75,7 @@ class Executor(Protocol):
     def describe(self) -> str: ...
 
     def run_chunks(self, plan, state: Path, chunk: int, n_devices, progress: bool = True, share: bool = True,
-                   bar: bool | None = None) -> tuple[dict, object]: ...
+                   bar: bool | None = None) -> tuple[RunTiming, object]: ...
 
 
 class Local:
@@ -88,7 +88,7 @@ class Local:
         return f"{self.n_devices} device(s)"
 
     def run_chunks(self, plan, state: Path, chunk: int, n_devices, progress: bool = True, share: bool = True,
-                   bar: bool | None = None) -> tuple[dict, None]:
+                   bar: bool | None = None) -> tuple[RunTiming, None]:
         return run_chunks(plan, state, chunk, n_devices, progress, share, bar), None
 
 
@@ -366,21 +366,30 @@ def compute_chunk(run, job, lo: int, hi: int, rows: int, shown=None, label: str 
     return out
 
 
-def new_timing() -> dict:
-    """The counters :func:`run_chunks` (and the cluster executor) fill."""
-    return {"compile_s": {}, "compile_wall_s": 0.0, "run_s": 0.0, "rollouts": 0, "rollout_steps": 0, "chunks_run": 0,
-            "chunks_reused": 0, "per_program": {}}
+@dataclasses.dataclass
+class RunTiming:
+    """What a run's executor measured: compile time per program [s] and the wall time the
+    compilation took, the run time [s] of the chunks it computed, the rollouts and rollout-steps
+    in them, chunks computed and reused, and per program {rollouts, rollout_steps, run_s}."""
 
+    compile_s: dict = dataclasses.field(default_factory=dict)
+    compile_wall_s: float = 0.0
+    run_s: float = 0.0
+    rollouts: int = 0
+    rollout_steps: int = 0
+    chunks_run: int = 0
+    chunks_reused: int = 0
+    per_program: dict = dataclasses.field(default_factory=dict)
 
-def count_chunk(timing: dict, program: str, job, rows: int, seconds: float) -> None:
-    """Add one computed chunk of ``rows`` rollouts of ``job`` (program ``program``) to ``timing``."""
-    timing["rollouts"] += rows
-    timing["rollout_steps"] += rows * job.cfg.n_steps
-    timing["chunks_run"] += 1
-    counted = timing["per_program"].setdefault(program, {"rollouts": 0, "rollout_steps": 0, "run_s": 0.0})
-    counted["rollouts"] += rows
-    counted["rollout_steps"] += rows * job.cfg.n_steps
-    counted["run_s"] += seconds
+    def count(self, program: str, job, rows: int, seconds: float) -> None:
+        """Add one computed chunk of ``rows`` rollouts of ``job`` (program ``program``)."""
+        self.rollouts += rows
+        self.rollout_steps += rows * job.cfg.n_steps
+        self.chunks_run += 1
+        counted = self.per_program.setdefault(program, {"rollouts": 0, "rollout_steps": 0, "run_s": 0.0})
+        counted["rollouts"] += rows
+        counted["rollout_steps"] += rows * job.cfg.n_steps
+        counted["run_s"] += seconds
 
 
 def chunk_line(n_done: int, n_todo: int, plan, job, lo: int, hi: int, elapsed: float, fails: int, where: str = "") -> str:
@@ -398,18 +407,18 @@ def missing_chunks(plan, state: Path, chunk: int) -> tuple[list, int]:
 
 
 def run_chunks(plan, state: Path, chunk: int, n_devices: int, progress: bool = True, share: bool = True,
-               bar: bool | None = None) -> dict:
-    """Compute the missing chunks on this process. Returns timing: compile_s per job, run_s, rollouts.
+               bar: bool | None = None) -> RunTiming:
+    """Compute the missing chunks on this process; returns what it measured.
     With ``progress``, a progress bar (``bar``: tabjax.report.progress.enabled) counts the rollouts
     after every compiled call; without a bar, one line per chunk."""
     mesh = device_mesh(n_devices) if n_devices > 1 else None
-    timing = new_timing()
+    timing = RunTiming()
     label_of = {job.index: program_label(g) for g in programs(plan, share) for job in g}
-    todo, timing["chunks_reused"] = missing_chunks(plan, state, chunk)
+    todo, timing.chunks_reused = missing_chunks(plan, state, chunk)
     on = progress and bool(todo) and report_progress.enabled(bar)
     compiled, compile_timing = compile_jobs(plan, mesh, {job.index for job, *_ in todo}, progress, share, on)
     rows = call_rows(plan, mesh)
-    timing["compile_s"], timing["compile_wall_s"] = compile_timing["per_program_s"], compile_timing["wall_s"]
+    timing.compile_s, timing.compile_wall_s = compile_timing["per_program_s"], compile_timing["wall_s"]
     total = plan.total
     missing = sum(hi - lo for _, _, lo, hi in todo)
     with report_progress.Progress(total, desc=plan.name, enabled=on, initial=total - missing) as shown:
@@ -420,8 +429,8 @@ def run_chunks(plan, state: Path, chunk: int, n_devices: int, progress: bool = T
                                 f"{chunk_label(job)} chunk {n_done}/{len(todo)}")
             elapsed = time.perf_counter() - start
             run_state.write_chunk(chunk_path(state, job.index, c), out)
-            timing["run_s"] += elapsed
-            count_chunk(timing, label_of[job.index], job, hi - lo, elapsed)
+            timing.run_s += elapsed
+            timing.count(label_of[job.index], job, hi - lo, elapsed)
             fails = int(np.count_nonzero(out["status"]))
             failed += fails
             if shown.on:
@@ -459,15 +468,15 @@ def collect(plan, state: Path, chunk: int, executed=None) -> dict:
     return sweep_tables.columns(plan, per_job)
 
 
-def program_rates(plan, timing: dict, share: bool = True) -> list:
+def program_rates(plan, timing: RunTiming, share: bool = True) -> list:
     """Per compiled program of this run: its label, the rollouts and rollout-steps it computed
     (this run's chunks, not reused ones), its run time and its rate."""
     out = []
     for group in programs(plan, share):
         label = program_label(group)
-        done = timing["per_program"].get(label, {"rollouts": 0, "rollout_steps": 0, "run_s": 0.0})
+        done = timing.per_program.get(label, {"rollouts": 0, "rollout_steps": 0, "run_s": 0.0})
         out.append({"program": label, "jobs": [job_name(j) for j in group],
                     "rollouts": sum(j.size for j in group), "rollouts_run": done["rollouts"], "run_s": done["run_s"],
-                    "compile_s": timing["compile_s"].get(label),
+                    "compile_s": timing.compile_s.get(label),
                     "rollout_steps_per_s": done["rollout_steps"] / done["run_s"] if done["run_s"] else None})
     return out

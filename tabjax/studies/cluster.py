@@ -185,9 +185,9 @@ class Cluster:
         ``state`` as it arrives. Returns (timing as :func:`tabjax.studies.chunks.run_chunks`
         returns it, the executor's record for the manifest)."""
         distributed = _need_distributed()
-        timing = chunks.new_timing()
+        timing = chunks.RunTiming()
         label_of = {job.index: chunks.program_label(g) for g in chunks.programs(plan, share) for job in g}
-        todo, timing["chunks_reused"] = chunks.missing_chunks(plan, state, chunk)
+        todo, timing.chunks_reused = chunks.missing_chunks(plan, state, chunk)
         record = {"kind": "dask", "address": None if self.started is not None else self.address,
                   "workers_seen": [], "devices": []}
         if not todo:
@@ -219,9 +219,9 @@ class Cluster:
                     out, seconds, compile_s, worker, on_devices = self._result(future, pending, job, c)
                     run_state.write_chunk(chunks.chunk_path(state, job.index, c), out)
                     label = label_of[job.index]
-                    chunks.count_chunk(timing, label, job, hi - lo, seconds)
+                    timing.count(label, job, hi - lo, seconds)
                     if compile_s:
-                        timing["compile_s"][label] = max(timing["compile_s"].get(label, 0.0), compile_s)
+                        timing.compile_s[label] = max(timing.compile_s.get(label, 0.0), compile_s)
                     workers.add(worker)
                     devices.update(on_devices)
                     fails = int(np.count_nonzero(out["status"]))
@@ -232,8 +232,8 @@ class Cluster:
                     elif progress:
                         print(chunks.chunk_line(n_done, len(todo), plan, job, lo, hi, seconds, fails, f" on {worker}"),
                               file=sys.stderr, flush=True)
-        timing["run_s"] = time.perf_counter() - start
-        timing["compile_wall_s"] = max(timing["compile_s"].values(), default=0.0)
+        timing.run_s = time.perf_counter() - start
+        timing.compile_wall_s = max(timing.compile_s.values(), default=0.0)
         record["workers_seen"], record["devices"] = sorted(workers), sorted(devices)
         return timing, record
 
