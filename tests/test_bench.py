@@ -428,7 +428,7 @@ def test_a_gpus_records_go_beside_the_cpus_not_over_them(monkeypatch, tmp_path):
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(bench, "run", lambda quick, bar=None: {"wall_s": 0.0, "records": []})
-    monkeypatch.setattr(bench, "table", lambda result: "")
+    monkeypatch.setattr(bench.bench_report, "table", lambda result: "")
     bench.main([])
     assert (tmp_path / "results" / "bench-gpu" / "bench.json").exists()
     assert not (tmp_path / "results" / "bench").exists()
