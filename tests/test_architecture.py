@@ -131,9 +131,34 @@ def test_no_private_name_is_imported_across_modules():
     assert not offences, "\n".join(offences)
 
 
+# the modules and functions still over the limits (lines of ast.unparse: comments and blank lines
+# aside), each at most as long as it is: the list only shrinks (issue 37: no module over 400
+# lines, no function over 80)
+MODULE_LINES, FUNCTION_LINES = 400, 80
+LONG_MODULES = {"tabjax.studies.margins": 506, "tabjax.definitions.schema": 461, "tabjax.sim.loop": 416,
+                "tabjax.studies.chunks": 415}
+LONG_FUNCTIONS = {"tabjax.sim.loop._make_body": 134, "tabjax.sim.loop.body": 119,
+                  "tabjax.definitions.margins._resolve": 104, "tabjax.studies.margins.search": 82}
+
+
 def test_no_module_is_a_grab_bag():
+    """No module over MODULE_LINES lines but the listed ones, and those no longer than listed."""
     sizes = {name: len(ast.unparse(tree).splitlines()) for name, tree in _modules()}
-    assert all(n <= 520 for n in sizes.values()), {k: v for k, v in sizes.items() if v > 520}
+    over = {k: v for k, v in sizes.items() if v > min(LONG_MODULES.get(k, MODULE_LINES), 520)}
+    assert not over, f"modules over {MODULE_LINES} lines (or longer than listed in LONG_MODULES): {over}"
+
+
+def test_no_function_is_a_grab_bag():
+    """No function over FUNCTION_LINES lines but the listed ones, and those no longer than listed."""
+    over = {}
+    for name, tree in _modules():
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                lines = len(ast.unparse(node).splitlines())
+                key = f"{name}.{node.name}"
+                if lines > LONG_FUNCTIONS.get(key, FUNCTION_LINES):
+                    over[key] = lines
+    assert not over, f"functions over {FUNCTION_LINES} lines (or longer than listed in LONG_FUNCTIONS): {over}"
 
 
 SNAPSHOT = """
@@ -179,3 +204,80 @@ def test_a_study_run_as_a_module_starts_as_its_command():
                     and getattr(node.test.left, "id", None) == "__name__"):
                 calls = {ast.unparse(n.func) for n in ast.walk(node) if isinstance(n, ast.Call)}
                 assert "cli.run_command" in calls or "run_command" in calls, f"{name}: its __main__ block skips cli.run_command"
+
+
+# import cycles left, each a package and the modules it discovers (issue 37: none); the list only shrinks
+KNOWN_CYCLES = [
+    {"tabjax.model.channel", "tabjax.model.channel.actuator", "tabjax.model.channel.capstan",
+     "tabjax.model.channel.sensing"},
+    {"tabjax.model.controllers", "tabjax.model.controllers.switch"},
+    {"tabjax.studies.margins", "tabjax.studies.margins_check"},
+]
+
+
+def _import_graph() -> dict:
+    """module -> the tabjax modules it imports anywhere in its text (function-level imports too)."""
+    modules = dict(_modules())
+    graph = {}
+    for name, tree in modules.items():
+        deps = set()
+        for module, names in _imports(tree, name):
+            for target in [module] + [f"{module}.{n}" for n in names]:
+                if target in modules and target != name:
+                    deps.add(target)
+        graph[name] = deps
+    return graph
+
+
+def _cycles(graph: dict) -> list:
+    """The strongly connected components of more than one module (Tarjan's algorithm, iterative)."""
+    index, low, on_stack, stack, out, counter = {}, {}, set(), [], [], [0]
+    for root in graph:
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = counter[0]
+        counter[0] += 1
+        stack.append(root)
+        on_stack.add(root)
+        while work:
+            v, children = work[-1]
+            w = next(children, None)
+            if w is not None:
+                if w not in index:
+                    index[w] = low[w] = counter[0]
+                    counter[0] += 1
+                    stack.append(w)
+                    on_stack.add(w)
+                    work.append((w, iter(sorted(graph[w]))))
+                elif w in on_stack:
+                    low[v] = min(low[v], index[w])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[v])
+            if low[v] == index[v]:
+                component = set()
+                while True:
+                    w = stack.pop()
+                    on_stack.discard(w)
+                    component.add(w)
+                    if w == v:
+                        break
+                if len(component) > 1:
+                    out.append(component)
+    return out
+
+
+def test_the_cycle_finder_finds_a_cycle():
+    """The check below on a graph with a known cycle (a -> b -> c -> a) and a tail (d -> a)."""
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [{"a", "b", "c"}]
+    assert _cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_no_import_cycle():
+    """No module imports, directly or through others, a module that imports it back (function-level
+    imports included), but the cycles listed in KNOWN_CYCLES."""
+    found = _cycles(_import_graph())
+    new = [sorted(c) for c in found if c not in KNOWN_CYCLES]
+    assert not new, f"import cycles: {new}"
