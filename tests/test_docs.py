@@ -105,6 +105,16 @@ def test_each_built_page_has_the_lists_its_source_has(site, page):
         assert built_items == source_items, (page.name, built_items, source_items)
 
 
+def test_the_api_page_documents_the_public_names_and_only_them():
+    """docs/api.md renders every name of tabjax.__all__ (``::: tabjax.NAME``) and no internal
+    module (``::: tabjax.sim.loop`` and the like)."""
+    import tabjax
+
+    page = (ROOT / "docs" / "api.md").read_text(encoding="utf-8")
+    rendered = re.findall(r"^::: (\S+)", page, re.MULTILINE)
+    assert sorted(r for r in rendered if r != "tabjax") == sorted(f"tabjax.{n}" for n in tabjax.__all__)
+
+
 def test_readme_is_a_front_door():
     text = (ROOT / "README.md").read_text(encoding="utf-8")
     lines = text.splitlines()
