@@ -16,6 +16,7 @@ import numpy as np
 import tabjax
 from tabjax.bench import numpy_loop
 from tabjax.sim import batch, channel_presets
+from tabjax.sim.loop import startup_duration
 
 SETTINGS = {  # the sweeps' converged settings (sweeps/friction_grid.toml)
     "afsmc": dict(control_period_s=2e-5, plant_step_s=2e-5),
@@ -35,7 +36,6 @@ def problem(controller: str, dtype: str, steps: int, channel=None):
     """The step experiment over exactly ``steps`` samples (tf = steps T, after any graded start),
     through the input ``channel`` (tabjax.build's argument; its control rate is not applied: the
     settings are the sweeps')."""
-    from tabjax.sim.loop import startup_duration
 
     settings = settings_of(controller, dtype)
     T, K = settings.control_period_s, settings.startup_steps

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from tabjax.definitions import sweep as sweepdef
 from tabjax.studies import chunks
+from tabjax.studies import sweep
 
 
 def single_family_plan(plan):
@@ -80,7 +81,6 @@ def mixture_split(quick: bool, progress: bool = True) -> dict:
     """``monte_carlo`` one program per law, split by family, and each family alone (module
     docstring), with the rate of each program; its horizon is shortened (rollout-steps/s does not
     depend on it) and quick runs split their small jobs too (below 512 rows a sweep would not)."""
-    from tabjax.studies import sweep
 
     overrides = [("base.final_time_s", 0.5 if quick else 5.0)]
     if quick:  # two families, one law: the same code at a fraction of the compile time

@@ -17,6 +17,9 @@ import re
 import tempfile
 from pathlib import Path
 
+from tabjax.bench import harness
+from tabjax.sim import batch as batches
+
 
 DEFAULT = {"controller": "afsmc", "dtype": "float32", "batch": 4096, "steps": 400}
 QUICK = {"controller": "afsmc", "dtype": "float32", "batch": 4096, "steps": 40}
@@ -105,9 +108,6 @@ def profile(controller: str, dtype: str, batch: int, steps: int, devices: int | 
     devices (default all), time it, trace one run and summarize it (:func:`summarize`), with XLA's
     cost analysis per rollout-step and the rates achieved."""
     import jax
-
-    from tabjax.bench import harness
-    from tabjax.sim import batch as batches
 
     devices = devices or len(jax.local_devices())
     cfg, params = harness.problem(controller, dtype, steps)

@@ -35,6 +35,9 @@ from tabjax.bench.mixture import mixture_split
 from tabjax.definitions import sweep as sweepdef
 from tabjax.sim import batch, channel_presets
 from tabjax.sim.batch import default_block_rows
+from tabjax.studies import tune
+from tabjax.studies import chunks
+from tabjax.bench import profile
 
 DEFAULT_OUT = Path("results") / "bench"
 
@@ -176,8 +179,6 @@ def gradient_cost(quick: bool) -> dict:
     every ~sqrt(n) steps), each over the forward pass alone (the plain metric-only scan)."""
     import jax
 
-    from tabjax.studies import tune
-
     overrides = [("base.final_time_s", 1.0 if quick else 2.0)]
     problem = tune.resolve("afsmc", quick=quick, overrides=overrides)
     reverse = tune.resolve("afsmc", quick=quick, overrides=overrides + [("optimizer.gradient", "reverse")])
@@ -231,8 +232,6 @@ def compile_sweep(name: str, quick: bool) -> dict:
     """Compile the programs of one shipped sweep as ``python -m tabjax.sweep`` does (see
     :func:`sweep_compile_times`)."""
     import jax
-
-    from tabjax.studies import chunks
 
     plan = sweepdef.resolve(name, quick=quick)
     devices = len(jax.local_devices())
@@ -490,7 +489,6 @@ def main(argv=None):
         out_dir = Path(args.out)
     files.check_writable(out_dir)
     if args.profile:
-        from tabjax.bench import profile
 
         found = profile.profile(**(profile.QUICK if quick else profile.DEFAULT))
         with files.staged_output(out_dir) as stage:

@@ -10,6 +10,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from tabjax.report.stats import wilson_interval
+
 
 def _subplots(nrows: int = 1, ncols: int = 1, *, figsize=None, layout=None, **kw):
     """(figure, axes) as ``plt.subplots`` gives them (``kw``: sharex, squeeze, gridspec_kw, ...),
@@ -226,7 +228,6 @@ def comparison(path: Path, columns, controllers, metric_names, title="", meets=N
     """Per-controller comparison: the valid rate (status ok) with its 95 % Wilson interval, and
     with ``meets`` (per row: meets the sweep's spec) the rate meeting the spec beside it; the
     median and p95 of each metric over the valid rollouts."""
-    from tabjax.report.stats import wilson_interval
 
     panels = 1 + len(metric_names)
     fig, axes = _subplots(1, panels, figsize=(3.3 * panels, 3.6), squeeze=False)

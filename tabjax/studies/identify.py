@@ -29,6 +29,7 @@ from tabjax.report import files
 from tabjax.report import progress as report_progress
 from tabjax.report import identify_report
 from tabjax.studies import identify_fit, identify_log, identify_run
+from tabjax.sim import replay
 
 DEFAULT_OUT = Path("results") / "identify"
 
@@ -37,7 +38,6 @@ def problem_of(spec: spec_mod.Spec, log: identify_log.Log) -> identify_fit.Probl
     """The fit problem of a resolved spec on a checked log (DefinitionError for bad leaves)."""
     duration = log.rows * log.period_s
     cfg, params = spec_mod.build_base(spec, log.period_s, duration)
-    from tabjax.sim import replay
 
     try:
         replay.check_replayable(cfg)

@@ -27,6 +27,7 @@ import numpy as np
 from tabjax.sim import replay as replay_mod
 from tabjax.sim.params import LoopConfig, Params, set_leaf
 from tabjax.model.units import DEG
+from tabjax.sim import channel
 
 RATE_SCALE = 100.0   # a segment's initial rate is fitted in units of 100 deg/s
 MEMORY_SCALE = 100.0  # a fitted channel memory in units of 10 mN (a force in N times 100)
@@ -79,7 +80,6 @@ class Problem:
 
 def free_memory_indices(cfg: LoopConfig, params: Params) -> np.ndarray:
     """The flat memory's scalars (:meth:`_Pieces.memory`'s columns) of the stages after a sheath."""
-    from tabjax.sim import channel
 
     force_path = channel.path(cfg)
     if not force_path.stages:

@@ -29,6 +29,7 @@ from tabjax.report import progress as report_progress
 from tabjax.definitions import reading
 from tabjax.definitions import sweep as sweepdef
 from tabjax.studies import chunks, run_state
+from tabjax.model.frictions import mixture
 
 DEFAULT_SWEEP = "friction_grid"
 DEFAULT_CHUNK = 2048
@@ -44,7 +45,6 @@ def split_plan(plan, split: bool = True, min_rows: int = SPLIT_MIN_ROWS):
     :class:`tabjax.studies.chunks.Unit`: a Job with ``source`` (the job's index) and
     ``source_rows`` (its rows in it, None for all); :func:`tabjax.studies.chunks.collect` puts
     the rows back in the job's order. The split depends on the plan alone."""
-    from tabjax.model.frictions import mixture
 
     units = []
     for job in plan.jobs:

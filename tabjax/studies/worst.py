@@ -47,6 +47,7 @@ from tabjax.report.worst_report import report_markdown, sensitivity_rows  # noqa
 from tabjax.sim import batch
 from tabjax.sim.loop import rollout
 from tabjax.model.units import RAD_TO_DEG
+from tabjax.sim.loop import STATUS_CODES
 
 DEFAULT_OUT = Path("results") / "worst"
 
@@ -215,7 +216,6 @@ def monte_carlo_worst(plan: WorstCaseStudy, problem: WorstCaseProblem, budget: i
 
 def resimulate(plan: WorstCaseStudy, problem: WorstCaseProblem, x) -> dict:
     """The member re-simulated by the plain rollout at float64 and checked against the spec."""
-    from tabjax.sim.loop import STATUS_CODES
 
     x = {k: np.asarray(v, float) for k, v in x.items()}
     params = plan.uset.apply(problem.params64, plan.uset.physical(x))
