@@ -21,9 +21,9 @@ from tabjax.errors import DefinitionError
 DEFINITIONS_DIR = Path(__file__).resolve().parents[2] / "sweeps"
 
 # sweeps/ holds every file kind: tune_*.toml (tuning problems), worst_*.toml (uncertainty sets),
-# compare_*.toml (equal comparisons),
+# compare_*.toml (equal comparisons), rare_*.toml (rare-event studies),
 # margins.toml, and the sweeps (every other file)
-KIND_PREFIXES = {"tune": "tune_", "worst": "worst_", "compare": "compare_"}
+KIND_PREFIXES = {"tune": "tune_", "worst": "worst_", "compare": "compare_", "rare": "rare_"}
 NOT_SWEEPS = ("margins",)
 
 
