@@ -25,6 +25,7 @@ nav:
       - Stability margins: margins.md
       - Equal comparison: compare.md
       - Identify the model from logs: identify.md
+      - Rare failure probabilities: rare.md
   - Notebooks:
       - Paper reproduction: notebooks/01_paper_reproduction.ipynb
       - Robustness sweeps: notebooks/02_robustness_sweeps.ipynb

@@ -26,6 +26,7 @@ COMMANDS = {
     "margins": ("tabjax.studies.margins", "empirical stability margins, checked against a baseline"),
     "compare": ("tabjax.studies.compare", "every controller tuned alike, compared on held-out draws"),
     "identify": ("tabjax.studies.identify", "the model that explains a robot's log, with its uncertainty"),
+    "rare": ("tabjax.studies.rare", "failure probabilities too small for Monte Carlo (subset simulation, CE-IS)"),
     "bench": ("tabjax.bench.run", "throughput against a NumPy loop of the same step"),
 }
 

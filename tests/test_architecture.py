@@ -17,7 +17,7 @@ PACKAGE = ROOT / "tabjax"
 # "entry" is the `python -m tabjax.<command>` modules; "comparators" are plugins built on the
 # public API alone (see test_comparators_use_only_the_public_api)
 LAYERS = ["errors", "model", "sim", "definitions", "report", "cli", "studies", "bench", "comparators", "entry"]
-COMMANDS = ("sweep", "paper", "tune", "worst", "margins", "compare", "identify")
+COMMANDS = ("sweep", "paper", "tune", "worst", "margins", "compare", "identify", "rare")
 
 
 def _layer(module: str) -> str | None:

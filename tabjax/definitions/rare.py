@@ -12,6 +12,7 @@ log) is median exp(sigma u); ``uniform = [low, high]`` is low + (high - low) Phi
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 from typing import Any, Optional
 
@@ -76,9 +77,9 @@ class RandomInput:
         mean, sd, lo, hi = a
         za, zb = (lo - mean) / sd, (hi - mean) / sd
         if za > 0:  # the interval in the upper tail: its mirror image in the lower one keeps the digits
-            pa, pb = float(ndtr(-zb)), float(ndtr(-za))
+            pa, pb = _phi(-zb), _phi(-za)
             return mean - sd * ndtri(pa + ndtr(-u) * (pb - pa))
-        pa, pb = float(ndtr(za)), float(ndtr(zb))
+        pa, pb = _phi(za), _phi(zb)
         return mean + sd * ndtri(pa + ndtr(u) * (pb - pa))
 
     def support(self) -> tuple:
@@ -88,12 +89,15 @@ class RandomInput:
         return float(self.value(-TAIL)), float(self.value(TAIL))
 
 
+def _phi(z: float) -> float:
+    """The standard normal CDF of a number (constants of the transforms, outside any trace)."""
+    return 0.5 * math.erfc(-z / math.sqrt(2.0))
+
+
 def truncated_mass(mean: float, sd: float, lo: float, hi: float) -> float:
     """P(lo <= X <= hi) for X ~ N(mean, sd^2), computed in the tail nearer the interval."""
-    from jax.scipy.special import ndtr
-
     za, zb = (lo - mean) / sd, (hi - mean) / sd
-    return float(ndtr(-za) - ndtr(-zb)) if za > 0 else float(ndtr(zb) - ndtr(za))
+    return _phi(-za) - _phi(-zb) if za > 0 else _phi(zb) - _phi(za)
 
 
 def parse_input(where: str, table: dict, params) -> RandomInput:

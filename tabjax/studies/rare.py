@@ -47,13 +47,21 @@ SEARCH_FILE = "search.npz"
 
 # ----------------------------------------------------------------------------- the limit state
 
+TIE_BREAK = 0.1  # the relative spread of g that the mean margin adds on a plateau of the nearest one
+
+
 def limit_state_of(metrics: dict, status, failure: dict) -> np.ndarray:
-    """g per rollout from its metrics and status: min over the bounds of 1 - metric / bound
-    (a [limit_state]: its one threshold), -inf where the rollout is invalid or a metric NaN."""
+    """g per rollout from its metrics and status: m = min over the bounds of the margin
+    1 - metric / bound (a [limit_state]: its one threshold), -inf where the rollout is invalid or
+    a metric NaN. With several bounds, a passing rollout's m is scaled by 1 + 0.1 tanh(mean
+    margin): the same sign (the same failure event), but a bound whose margin barely moves (the
+    settling time, far from its 3 s) no longer ties every draw at one value, and the levels of
+    subset simulation move toward the bounds that do."""
     bounds = failure["spec"] if "spec" in failure else {failure["metric"]: failure["threshold"]}
-    g = np.full(np.shape(status), np.inf)
-    for name, bound in bounds.items():
-        g = np.minimum(g, 1.0 - np.asarray(metrics[name], float) / bound)
+    margins = np.stack([1.0 - np.asarray(metrics[name], float) / bound for name, bound in bounds.items()])
+    g = margins.min(axis=0)
+    if len(bounds) > 1:
+        g = np.where(g > 0, g * (1.0 + TIE_BREAK * np.tanh(margins.mean(axis=0))), g)
     return np.where((np.asarray(status) != 0) | np.isnan(g), -np.inf, g)
 
 
