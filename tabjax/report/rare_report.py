@@ -90,6 +90,11 @@ def report_markdown(plan, payload: dict) -> str:
         lines += ["", "| input | u | value |", "|---|---|---|"]
         for (name, value), u in zip(point["inputs"].items(), point["u"]):
             lines.append(f"| {name} | {u:+.3f} | {value:.6g} |")
+        metrics = point.get("metrics")
+        if metrics:
+            shown = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if k != "status")
+            lines += ["", f"Its rollout: status {metrics['status']} ({'valid' if metrics['status'] == 0 else 'invalid'}); "
+                      f"{shown}."]
     search = payload["search"]
     if search is not None:
         lines += ["", f"The cross-entropy proposal started at the gradient search's failing point "

@@ -235,8 +235,13 @@ def run(plan: RareStudy, out_dir: Path, bar: bool | None = None, progress: bool 
         result = estimate(plan, g, on, progress)
         if progress and g.reused:
             report_progress.say(f"{plan.name}: reused {g.reused} finished batch(es) from {state_dir}")
+        mpp = estimators.most_probable_point(result["estimates"])
+        at_mpp = None
+        if mpp is not None:  # every metric of the most probable failure, not only the failure's
+            m, status = g.rollouts(np.asarray(mpp[0], float)[None])
+            at_mpp = {"status": int(status[0]), **{k: float(v[0]) for k, v in m.items()}}
         wall = time.perf_counter() - start
-        payload = summary(plan, result, wall)
+        payload = summary(plan, result, wall, at_mpp)
         with files.staged_output(out_dir) as stage:
             files.write_json(stage / "estimate.json", payload)
             files.write_text(stage / "report.md", rare_report.report_markdown(plan, payload))
@@ -244,9 +249,10 @@ def run(plan: RareStudy, out_dir: Path, bar: bool | None = None, progress: bool 
     return {"payload": payload, "wall_s": wall}
 
 
-def summary(plan: RareStudy, result: dict, wall: float) -> dict:
-    """estimate.json: the manifest, each estimate, the most probable failure point and what plain
-    Monte Carlo would need for the same coefficient of variation."""
+def summary(plan: RareStudy, result: dict, wall: float, at_mpp=None) -> dict:
+    """estimate.json: the manifest, each estimate, the most probable failure point (with
+    ``at_mpp``, its rollout's metrics and status) and what plain Monte Carlo would need for the
+    same coefficient of variation."""
     ests = result["estimates"]
     mpp = estimators.most_probable_point(ests)
     rows = []
@@ -260,7 +266,8 @@ def summary(plan: RareStudy, result: dict, wall: float) -> dict:
     if mpp is not None:
         u, g = mpp
         point = {"u": u.tolist(), "distance": float(np.sqrt((u ** 2).sum())), "g": g,
-                 "inputs": {x.column: float(np.asarray(x.value(np.asarray(u[i])))) for i, x in enumerate(plan.inputs)}}
+                 "inputs": {x.column: float(np.asarray(x.value(np.asarray(u[i])))) for i, x in enumerate(plan.inputs)},
+                 "metrics": at_mpp}
     search = result.get("search")
     return {"name": plan.name, "source": plan.source, "digest": plan.digest, "seed": plan.seed, "quick": plan.quick,
             "description": plan.description, "controller": plan.controller,

@@ -36,6 +36,7 @@ import numpy as np
 from tabjax.report.stats import Z95, wilson_interval
 
 METHOD_IDS = {"subset": 1, "cross_entropy": 2, "monte_carlo": 3}
+REFIT_TOLERANCE = 0.25   # cross-entropy: at level 0, stop refitting once the mean moves less (in u)
 
 
 @dataclasses.dataclass
@@ -242,7 +243,11 @@ def cross_entropy(limit_state: Callable, d: int, n: int, rho: float, seed: int, 
         # lighter tails than it there, and the weights phi / q an infinite variance
         vals, vecs = np.linalg.eigh(0.5 * (cov + cov.T))
         cov = (vecs * np.maximum(vals, 1.0)) @ vecs.T
-        if level == 0.0:
+        moved = float(np.sqrt(((mean - np.asarray(stages[-1]["mean"])) ** 2).sum()))
+        stages[-1]["moved"] = moved
+        # at level 0 the elite are the failures: refit until the mean settles (a start far inside
+        # the failure region, as the gradient search's can be, needs more than one refit)
+        if level == 0.0 and moved < REFIT_TOLERANCE:
             break
     chol = np.linalg.cholesky(cov)
     u = mean + _rng(seed, "cross_entropy", 1, 0).standard_normal((final_samples, d)) @ chol.T
