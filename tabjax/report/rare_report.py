@@ -128,7 +128,7 @@ def figures(stage, plan, estimates, payload: dict) -> list:
         stages = list(dict.fromkeys(s for s, _, _ in e.samples))
         for s, u, g in e.samples:
             k = stages.index(s)
-            label = (f"level {s}" if e.method == "subset" else f"iteration {s}")
+            label = f"level {s}" if e.method == "subset" else ("final proposal" if s == "final" else f"iteration {s}")
             seen = ax.get_legend_handles_labels()[1]
             ax.scatter(u[:, i], u[:, j] if j != i else np.zeros(len(u)), s=3, color=f"C{k % 10}", alpha=0.35,
                        label=None if label in seen else label)

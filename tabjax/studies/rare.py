@@ -81,6 +81,7 @@ class RolloutLimitState:
         self.paths = tuple(x.leaf for x in plan.inputs)
         self.program = batch.program(plan.cfg, self.paths)
         self.computed = self.reused = 0
+        self.reused_seconds = 0.0
         self.stop_after = stop_after
 
     def rollouts(self, u):
@@ -98,15 +99,18 @@ class RolloutLimitState:
             arrays, why = run_state.read_chunk(path, len(u), ("u", "g"))
             if arrays is not None and np.array_equal(arrays["u"], u):
                 self.reused += 1
+                self.reused_seconds += float(arrays.get("seconds", np.zeros(1))[0])
                 return arrays["g"]
             if self.say:
                 self.say(f"{path.name}: {why or 'other draws'}; recomputed")
         if self.stop_after is not None and self.computed >= self.stop_after:
             raise KeyboardInterrupt
+        t0 = time.perf_counter()
         m, s = self.rollouts(u)
         g = limit_state_of(m, s, self.plan.failure)
-        if path is not None:
-            run_state.write_chunk(path, {"u": np.asarray(u, float), "g": g})
+        if path is not None:  # (its time: a resumed run's wall times count the batches it reuses)
+            run_state.write_chunk(path, {"u": np.asarray(u, float), "g": g,
+                                         "seconds": np.full(len(u), time.perf_counter() - t0)})
         self.computed += 1
         return g
 
@@ -187,6 +191,7 @@ def estimate(plan: RareStudy, limit_state, bar: bool = False, progress: bool = T
               "cross_entropy": est["ce_samples"] * est["ce_max_iterations"] + est["ce_final_samples"],
               "monte_carlo": est["mc_samples"]}
     for method in est["methods"]:
+        reused_before = getattr(limit_state, "reused_seconds", 0.0)
         shown = report_progress.Progress(totals[method], desc=f"{plan.name}: {method} (at most)", enabled=bar)
         with shown:
             def step(n, text):
@@ -210,6 +215,7 @@ def estimate(plan: RareStudy, limit_state, bar: bool = False, progress: bool = T
                                              est["ce_max_iterations"], est["ce_final_samples"], start, step)
             else:
                 e = estimators.monte_carlo(limit_state, d, est["mc_samples"], plan.seed, est["batch"], step)
+        e.wall_s += getattr(limit_state, "reused_seconds", 0.0) - reused_before  # the reused batches' own time
         out.append(e)
     return {"estimates": out, "search": search}
 

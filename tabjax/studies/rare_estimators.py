@@ -253,7 +253,7 @@ def cross_entropy(limit_state: Callable, d: int, n: int, rho: float, seed: int, 
     u = mean + _rng(seed, "cross_entropy", 1, 0).standard_normal((final_samples, d)) @ chol.T
     g = _evaluate(limit_state, u, "ce-final")
     rollouts += final_samples
-    samples.append((len(stages), u, g))
+    samples.append(("final", u, g))
     fails = g <= 0
     w = np.where(fails, np.exp(_log_phi(u) - _log_gauss(u, mean, chol)), 0.0)
     stages.append({"iteration": "final", "threshold": 0.0, "mean": mean.tolist(), "rollouts": rollouts,
