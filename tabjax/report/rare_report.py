@@ -7,7 +7,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from tabjax.report.figures import _subplots, save
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from tabjax.report.figures import save
 
 LABELS = {"subset": "subset simulation", "cross_entropy": "cross-entropy IS", "monte_carlo": "plain Monte Carlo"}
 
@@ -112,6 +115,13 @@ def _phi_minus(beta: float) -> float:
     return 0.5 * math.erfc(beta / math.sqrt(2))
 
 
+def _axes(figsize):
+    """One axes on a new figure with its own Agg canvas (no pyplot, as tabjax.report.figures)."""
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots()
+
+
 def figures(stage, plan, estimates, payload: dict) -> list:
     """levels.png (subset simulation), proposal.png (cross-entropy) and convergence.png."""
     names = [x.column for x in plan.inputs]
@@ -124,7 +134,7 @@ def figures(stage, plan, estimates, payload: dict) -> list:
     for e in estimates:
         if e.method == "monte_carlo" or not e.samples:
             continue
-        fig, ax = _subplots(figsize=(6.5, 5.5))
+        fig, ax = _axes((6.5, 5.5))
         stages = list(dict.fromkeys(s for s, _, _ in e.samples))
         for s, u, g in e.samples:
             k = stages.index(s)
@@ -144,7 +154,7 @@ def figures(stage, plan, estimates, payload: dict) -> list:
         ax.set_title(f"{payload['name']}: {LABELS[e.method]}")
         ax.legend(fontsize=7, markerscale=2, loc="best")
         written.append(save(fig, stage / ("levels.png" if e.method == "subset" else "proposal.png")))
-    fig, ax = _subplots(figsize=(6.5, 4.5))
+    fig, ax = _axes((6.5, 4.5))
     for row in payload["estimates"]:
         pts = [(n, p) for n, p in row["history"] if p is not None]
         if pts:
