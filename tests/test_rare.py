@@ -13,10 +13,11 @@ import math
 import numpy as np
 import pytest
 
+from extras import require
 from tabjax import cli
 from tabjax.studies import rare
 
-scipy_stats = pytest.importorskip("scipy.stats")
+scipy_stats = require("scipy.stats")
 
 D = 4
 MEANS = np.array([1.0, -2.0, 0.5, 3.0])
@@ -133,7 +134,7 @@ def test_quadratic_limit_state_intervals_cover_the_noncentral_chi_square(tmp_pat
 
 
 def _openturns_subset(make_g, seed):
-    ot = pytest.importorskip("openturns")
+    ot = require("openturns")
 
     class Limit(ot.OpenTURNSPythonFunction):
         def __init__(self):
