@@ -71,8 +71,8 @@ def report_markdown(plan, payload: dict) -> str:
         lines.append(f"| {LABELS[row['method']]} | {row['probability']:.3g} | [{lo:.3g}, {hi:.3g}] | {row['cov']:.2f} | "
                      f"{row['rollouts']} | {row['wall_s']:.0f} | {_g(n_mc)} | {_g(row.get('rollouts_fraction_of_plain_mc'))} |")
     lines += ["", "No estimate is a probability of 0: where no failure is seen, the row gives the bound the rollouts "
-              "support (3 / n for Monte Carlo; the product of the levels' probabilities times 3 / N for subset "
-              "simulation) and says so. The interval of subset simulation and of importance sampling is symmetric "
+              "support (3 / n for Monte Carlo; for subset simulation the upper end of the last level's "
+              "95 % interval times 3 / N) and says so. The interval of subset simulation and of importance sampling is symmetric "
               "in log P with the estimator's coefficient of variation (Au & Beck's, with the chains' correlation, "
               "for subset simulation; the weights' sample variance for importance sampling); Monte Carlo's is "
               "Wilson's.", "", "## Convergence against rollouts", ""]

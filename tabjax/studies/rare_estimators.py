@@ -161,8 +161,8 @@ def subset_simulation(limit_state: Callable, d: int, n: int, p0: float, seed: in
         if last or threshold == 0.0:
             failures = int(fails.sum())
             wall = time.perf_counter() - t0
-            if failures == 0:
-                bound = math.exp(log_p) * 3.0 / n
+            if failures == 0:  # P <= P(last level) P(F | last level): the first at its 95 % upper end
+                bound = lognormal_interval(math.exp(log_p), math.sqrt(delta2))[1] * 3.0 / n
                 history.append((rollouts, None))
                 return Estimate("subset", None, None, (0.0, bound), rollouts, wall, 0, bound, history, stages, samples)
             p = math.exp(log_p) * p_level
