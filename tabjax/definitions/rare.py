@@ -133,6 +133,9 @@ def parse_input(where: str, table: dict, params) -> RandomInput:
     scale = float(np.asarray(get_leaf(params, path), float)) if relative else 1.0
     if relative and scale == 0:
         raise DefinitionError(f"{where}.relative: the base value of {leaf} is 0; give absolute values")
+    if relative and scale < 0 and dist == "lognormal":
+        raise DefinitionError(f"{where}.relative: the base value of {leaf} is {scale:g} < 0, and a lognormal "
+                              "value must be > 0; give absolute values")
     if not relative:  # units of the leaf (degrees to radians) for every argument but a log's sigma
         args = [v if (dist == "lognormal" and k == 1) else float(schema.to_internal(leaf, np.asarray(v, float), params))
                 for k, v in enumerate(args)]

@@ -5,7 +5,8 @@ lognormal, uniform or truncated normal distribution) and the failure event: an i
 or one outside the specification (``[spec]``, default that of sweeps/margins.toml), or beyond a
 ``[limit_state]`` metric's threshold. The limit state of a draw u (standard normal, one
 coordinate per input) is g = min over the bounds of (1 - metric / bound), -inf for an invalid
-rollout: failure is g <= 0. Its estimators (tabjax.studies.rare_estimators) run the rollouts of
+rollout (ties on a plateau broken without changing its sign: :func:`limit_state_of`): failure
+is g <= 0. Its estimators (tabjax.studies.rare_estimators) run the rollouts of
 each batch through the batch runner (tabjax.sim.batch):
 
 - subset simulation (Au & Beck 2001), the chains of a level stepping in one batch;
