@@ -309,5 +309,5 @@ def main(argv=None):
     print(f"wrote {out_dir}/estimate.json, report.md and figures in {result['wall_s']:.0f} s")
 
 
-if __name__ == "__main__":
-    sys.exit(cli.main_wrapper(main))
+if __name__ == "__main__":   # the same as `tabjax rare`: the process configured first
+    sys.exit(cli.run_command("rare", sys.argv[1:]))
