@@ -41,6 +41,25 @@ def has_sensing(cfg) -> bool:
     return any(channel_models.get(n).kind == "sensing" for n in cfg.channel)
 
 
+def measures_drive(cfg) -> bool:
+    """True when ``cfg``'s loop measures the drive's force (``Measurement.drive_force``): a
+    sampled loop with the actuator stage."""
+    return cfg.loop == "sampled" and any(kind == "actuator" for kind, _ in path(cfg).stages)
+
+
+def has_force_sensing(cfg) -> bool:
+    """True when ``cfg`` names the force-sensing stage (the drive's force with its own period,
+    latency, noise and quantisation)."""
+    return any(channel_models.get(n).kind == "force_sensing" for n in cfg.channel)
+
+
+def drive_force(p: Path, params, states: tuple, command, ctx):
+    """The drive's output force [N]: the actuator stage's output (the first stage) times the
+    actuator gain, the force that enters the sheath."""
+    kind, stage = p.stages[0]
+    return params.actuator.gain * stage.output(_stage_params(params, kind), states[0], command, ctx)
+
+
 def context(t, flow, elapsed, linearized: bool = False) -> StageContext:
     """The context of a stage at time t [s] on the plant state ``flow``."""
     return StageContext(t, flow.alpha, flow.alpha_dot, elapsed, linearized)
@@ -131,9 +150,15 @@ def lines_for(cfg, params):
     delay = np.max(np.asarray(params.actuator.delay_steps, float), initial=0.0)
     if delay > cfg.max_delay_steps:
         updates["max_delay_steps"] = int(delay)
-    if (has_sensing(cfg) and hasattr(params.channel.sensing, "latency_samples")
-            and not traced(params.channel.sensing.latency_samples)):
-        latency = np.max(np.asarray(params.channel.sensing.latency_samples, float), initial=0.0)
-        if latency > cfg.max_latency_steps:
+    latencies = []
+    if has_sensing(cfg) and hasattr(params.channel.sensing, "latency_samples"):
+        latencies.append(params.channel.sensing.latency_samples)
+    if has_force_sensing(cfg) and hasattr(params.channel.force_sensing, "latency_samples"):
+        latencies.append(params.channel.force_sensing.latency_samples)
+    for value in latencies:
+        if traced(value):
+            continue
+        latency = np.max(np.asarray(value, float), initial=0.0)
+        if latency > updates.get("max_latency_steps", cfg.max_latency_steps):
             updates["max_latency_steps"] = int(latency)
     return dataclasses.replace(cfg, **updates) if updates else cfg

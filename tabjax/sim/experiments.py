@@ -210,6 +210,8 @@ def build(experiment: str | Experiment, controller, settings: Optional[Settings]
         startup_steps=settings.startup_steps, startup_growth=float(settings.startup_growth),
         channel=preset.stages, max_delay_steps=max(int(preset.delay_steps), _line("max_delay_steps", max_delay_steps)),
         max_latency_steps=max(int(getattr(preset.params.sensing, "latency_samples", 0)) if "sensing" in preset.stages else 0,
+                              int(getattr(preset.params.force_sensing, "latency_samples", 0))
+                              if "force_sensing" in preset.stages else 0,
                               _line("max_latency_steps", max_latency_steps)),
     )
     params = Params(

@@ -17,7 +17,9 @@ sits between the command and the plant: the computation delay (a ring buffer), t
 actuator, the sheath and the transmission, whose memory is advanced after every plant step
 (sampled loops: exactly over the held command) or, for the actuator in continuous loops,
 integrated with the plant; the sensing stage samples and delays what the controller measures.
-With no stage named the loop is the paper's, operation for operation.
+With the actuator stage, a sampled loop also measures the drive's output force
+(``Measurement.drive_force``: the force at the end of the last period, sampled like the tip or by
+the force-sensing stage). With no stage named the loop is the paper's, operation for operation.
 
 Each rollout carries a status (ok, diverged, left_model, nonfinite). A rollout whose state
 leaves the valid range (alpha <= alpha_min or >= alpha_max), whose rate exceeds max_rate or
@@ -33,9 +35,11 @@ from typing import Any, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
-from tabjax.model import controllers, plant, references, sensors
+from tabjax.model import controllers, plant, references, sensors, threefry
+from tabjax.model.channel import force_sensing
 from tabjax.model.channel.sensing import is_sampling_instant
 from tabjax.sim import channel, integrators, metrics, runtime
 from tabjax.model.controllers import Measurement
@@ -99,11 +103,18 @@ class _Carry(NamedTuple):
     lyapunov: Any
     channel: Any = ()   # the channel stages' memory (tabjax.sim.channel), () without a force path
     sensing: Any = ()   # _Sensing with the sensing stage, else ()
+    drive: Any = ()     # sampled loops with the actuator: its output force at the end of the last period [N]
+    force_sensing: Any = ()  # _ForceSensing where the drive's force is sampled (either sensing stage), else ()
 
 
 class _Sensing(NamedTuple):
     truth: Any      # (max_latency_steps + 1, 3) ring buffer of the true (alpha, alpha_dot, alpha_ddot)
     held: Any       # (3,) the measurement the controller sees: alpha, alpha_dot, alpha_ddot
+
+
+class _ForceSensing(NamedTuple):
+    truth: Any      # (max_latency_steps + 1,) ring buffer of the drive's true force [N]
+    held: Any       # the drive force the controller sees [N]
 
 
 def _total_friction(cfg, model, params, fstate, t, alpha, alpha_dot):
@@ -177,6 +188,22 @@ def _sense(cfg, params, c, y, true_accel, T):
     return held, _Sensing(truth, held)
 
 
+def _sense_force(cfg, params, c):
+    """The drive's force at sample k as sensed: its true value recorded, a new (latent) sample
+    every N_f periods, held; with the force-sensing stage, its noise and quantisation."""
+    own = params.channel.force_sensing if channel.has_force_sensing(cfg) else None
+    period, latency = force_sensing.resolved(own, params.channel.sensing if channel.has_sensing(cfg) else None)
+    size = cfg.max_latency_steps + 1
+    truth = c.force_sensing.truth.at[c.k % size].set(c.drive)
+    seen = truth[(c.k - jnp.clip(latency, 0, cfg.max_latency_steps)) % size]
+    if own is not None:
+        key = jnp.stack(threefry.fold_in(params.sensor.key, np.uint32(force_sensing.NOISE_STREAM)))
+        noise = sensors.standard_normals(key, c.k, jnp.result_type(seen))[0]
+        seen = sensors.quantize(seen + own.noise_std_N * noise, own.quantum_N)
+    held = jnp.where((c.k % period) == 0, seen, c.force_sensing.held)
+    return held, _ForceSensing(truth, held)
+
+
 def _make_body(cfg: LoopConfig, params: Params, prepared):
     ctrl = controllers.get(cfg.controller)
     fmodel = cfg.friction_model
@@ -190,6 +217,8 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
     force_path = channel.path(cfg)
     integrated = any(force_path.integrated)
     sensing = channel.has_sensing(cfg)
+    drive_measured = channel.measures_drive(cfg)
+    drive_sensed = drive_measured and (sensing or channel.has_force_sensing(cfg))
 
     def body(c: _Carry):
         t, dt = sample_time(cfg.startup_steps, cfg.startup_growth, c.k, T)
@@ -211,7 +240,11 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
                     plant.acceleration(params.plant, y.alpha, y.alpha_dot, c.mu, force),
                 )
                 sensing_state = c.sensing
-            meas = Measurement(t, alpha_m, rate_m, accel)
+            if drive_sensed:
+                drive_m, force_state = _sense_force(cfg, params, c)
+            else:
+                drive_m, force_state = c.drive, c.force_sensing
+            meas = Measurement(t, alpha_m, rate_m, accel, drive_m) if drive_measured else Measurement(t, alpha_m, rate_m, accel)
             cstate, mu, f_hat = ctrl.step(prepared, params.nominal, c.controller, meas, ref, T)
             mu, f_hat, force = materialize((mu, f_hat, force))
             if cfg.max_delay_steps:  # a ring buffer: O(1) per step whatever its length
@@ -237,6 +270,8 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
                     _advance(cfg, f, t, y, c.alpha_compensation, T, memory, commit))
                 applied = channel.apply(force_path, params, new_memory, command,
                                         channel.context(t + T, new_flow, 0.0 * t))
+                new_drive = (channel.drive_force(force_path, params, new_memory, command,
+                                                 channel.context(t + T, new_flow, 0.0 * t)) if drive_measured else c.drive)
             else:
                 applied, new_memory = params.actuator.gain * command, c.channel
 
@@ -245,6 +280,7 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
                     return Flow(z.alpha_dot, a, fmodel.rate(params.friction, z.extra, tt, z.alpha, z.alpha_dot))
 
                 new_flow, new_comp, _ = materialize(_advance(cfg, f, t, y, c.alpha_compensation, T))
+                new_drive = c.drive
             new_cstate = cstate
         else:
             fstate, cstate0 = y.extra[0], y.extra[1]
@@ -310,6 +346,7 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
                 new_memory = c.channel
             applied = params.actuator.gain * held_command  # (carry.mu: read by sampled loops only)
             new_cstate = c.controller
+            new_drive, force_state = c.drive, c.force_sensing
 
         e = materialize(ref.alpha - y.alpha)
         active = alive & (t < tf)
@@ -344,6 +381,8 @@ def _make_body(cfg: LoopConfig, params: Params, prepared):
             lyapunov=lyap,
             channel=_where_tree(keep, new_memory, c.channel),
             sensing=_where_tree(alive, sensing_state, c.sensing),
+            drive=_where_tree(keep, new_drive, c.drive),
+            force_sensing=_where_tree(alive, force_state, c.force_sensing),
         )
         return carry, record
 
@@ -410,10 +449,13 @@ def _initial_carry(cfg, params, prepared):
     if channel.has_sensing(cfg):
         first = jnp.stack([jnp.asarray(alpha0, dtype), jnp.asarray(rate0, dtype), zero])
         sensing = _Sensing(jnp.tile(first, (cfg.max_latency_steps + 1, 1)), first)
+    drive = zero if channel.measures_drive(cfg) else ()
+    sensed = channel.measures_drive(cfg) and (channel.has_sensing(cfg) or channel.has_force_sensing(cfg))
+    force = _ForceSensing(jnp.zeros((cfg.max_latency_steps + 1,), dtype), zero) if sensed else ()
     return _Carry(k=jnp.zeros((), jnp.int32), flow=flow, alpha_compensation=zero, controller=cstate, mu=zero,
                   rate_prev=zero, status=jnp.zeros((), jnp.int32), acc=metrics.init(dtype),
                   delay_line=jnp.zeros((cfg.max_delay_steps + 1 if cfg.max_delay_steps else 0,), dtype),
-                  lyapunov=lyap, channel=memory, sensing=sensing)
+                  lyapunov=lyap, channel=memory, sensing=sensing, drive=drive, force_sensing=force)
 
 
 def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
@@ -492,6 +534,9 @@ def _check_lines(cfg: LoopConfig, params: Params) -> None:
     lines = [("actuator.delay_steps", params.actuator.delay_steps, cfg.max_delay_steps, "max_delay_steps")]
     if channel.has_sensing(cfg) and hasattr(params.channel.sensing, "latency_samples"):
         lines.append(("channel.sensing.latency_samples", params.channel.sensing.latency_samples,
+                      cfg.max_latency_steps, "max_latency_steps"))
+    if channel.has_force_sensing(cfg) and hasattr(params.channel.force_sensing, "latency_samples"):
+        lines.append(("channel.force_sensing.latency_samples", params.channel.force_sensing.latency_samples,
                       cfg.max_latency_steps, "max_latency_steps"))
     for leaf, value, length, field in lines:
         if isinstance(value, jax.core.Tracer):

@@ -157,8 +157,8 @@ class LoopConfig:
                              f"{', '.join(channel.ordered(self.channel))}; got {', '.join(self.channel)}")
         if not isinstance(self.max_latency_steps, int) or self.max_latency_steps < 0:
             raise ValueError(f"max_latency_steps: must be an integer >= 0, got {self.max_latency_steps!r}")
-        if self.max_latency_steps and "sensing" not in {channel.get(n).kind for n in self.channel}:
-            raise ValueError("max_latency_steps: only a channel with a sensing stage has a latency line")
+        if self.max_latency_steps and not {"sensing", "force_sensing"} & {channel.get(n).kind for n in self.channel}:
+            raise ValueError("max_latency_steps: only a channel with a sensing stage (tip or force) has a latency line")
         if not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 0:
             raise ValueError(f"checkpoint_every: must be an integer >= 0, got {self.checkpoint_every!r}")
         if not isinstance(self.record_every, int) or self.record_every < 0:

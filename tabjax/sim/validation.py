@@ -93,6 +93,9 @@ def validate_params(params, cfg=None) -> None:
         if _is_concrete(law) and not np.all(np.isin(np.asarray(law), np.arange(count))):
             raise ValueError(f"gains.law: must be an integer in [0, {count - 1}] (index into "
                              f"{', '.join(params.gains._fields[1:])}), got {np.asarray(law).tolist()}")
+    for name, unit in (("drive_time_constant_s", "s"), ("drive_force_limit_N", "N")):  # a drive model's beliefs
+        if hasattr(params.gains, name):
+            require(f"gains.{name}", getattr(params.gains, name), ge=0.0, unit=unit)
     if hasattr(params.gains, "r"):
         require("gains.r", params.gains.r, gt=0.0, unit="1/N^2")
     _check_friction("friction", params.friction)
@@ -103,6 +106,23 @@ def validate_params(params, cfg=None) -> None:
             raise ValueError(f"friction.family: a program restricted to {family!r} (LoopConfig.friction_family) "
                              f"got rows of {', '.join(mixture.FAMILIES[i] for i in sorted(found) if 0 <= i < len(mixture.FAMILIES))}")
     _check_channel(params.channel, cfg)
+    _check_requires(cfg)
+
+
+def _check_requires(cfg) -> None:
+    """ValueError where the loop lacks a stage whose measurement the controller reads."""
+    from tabjax.model import channel as channel_models, controllers
+
+    if cfg is None or not getattr(cfg, "controller", None):
+        return
+    ctrl = controllers.get(cfg.controller)
+    kinds = {channel_models.get(n).kind for n in getattr(cfg, "channel", ())}
+    for kind in ctrl.requires:
+        if kind not in kinds or cfg.loop != "sampled":
+            raise ValueError(f"controller {ctrl.name}: reads the {kind} stage's measurement (Measurement.drive_force): "
+                             f"it needs a sampled loop whose channel names the {kind} stage "
+                             f"(e.g. channel = \"hardware\" or [\"{kind}\"]), got "
+                             f"{', '.join(cfg.channel) or 'no stage'} in a {cfg.loop} loop")
 
 
 def _whole(field: str, value, lo: int, hi=None, hi_name: str = "") -> None:
@@ -153,6 +173,15 @@ def _check_channel(node, cfg=None) -> None:
                 longest = cfg.max_latency_steps if uses else None
                 _whole("channel.sensing.latency_samples", slot.latency_samples, 0, longest,
                        "LoopConfig.max_latency_steps (the length of the latency line)")
+            if stage.name == "force_sensing":
+                uses = cfg is not None and "force_sensing" in getattr(cfg, "channel", ())
+                for field, lo in (("period_samples", 1), ("latency_samples", 0)):
+                    value = getattr(slot, field)
+                    if _is_concrete(value):  # -1: the tip sensing's
+                        value = np.where(_values(value) == -1, lo, _values(value))
+                    _whole(f"channel.force_sensing.{field} (or -1: the tip sensing's)", value, lo,
+                           cfg.max_latency_steps if uses and field == "latency_samples" else None,
+                           "LoopConfig.max_latency_steps (the length of the latency line)")
 
 
 def _check_friction(prefix: str, node) -> None:

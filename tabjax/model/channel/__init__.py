@@ -6,7 +6,10 @@ loop), an **actuator** (saturation, first-order lag, rate limit), the **sheath**
 direction-dependent capstan gain, a **transmission** hysteresis from the proximal to the distal
 end (play operator, backlash-like hysteresis, Bouc-Wen), and the **sensing** of the tip angle
 (sample period, latency). Each stage is off unless the loop names it (``LoopConfig.channel``);
-all off is the paper, bit for bit.
+all off is the paper, bit for bit. With the actuator on, the drive's output force (after the
+actuator and its gain, before the sheath: what a load cell at the motor end reads) is a
+measurement too, ``Measurement.drive_force``, sampled like the tip or by the **force_sensing**
+stage's own period, latency, noise and quantisation (:mod:`tabjax.model.channel.force_sensing`).
 
 A force-path stage (kinds ``actuator``, ``sheath``, ``transmission``) is a :class:`ChannelStage`:
 a params pytree type plus pure functions of (params, state, input u [N], context):
@@ -30,7 +33,8 @@ Adding a stage is one new module in this package that defines ``STAGE = ChannelS
 it is found by name; outside the package, a file or module defining one is named by reference
 (``my_stage.py:DEADZONE``) or installed as a ``tabjax.transmissions`` entry point
 (:mod:`tabjax.model.components`). The sensing stage (kind ``sensing``) has parameters only: sampling and
-latency are applied by the loop to the measured state (:mod:`tabjax.model.channel.sensing`).
+latency are applied by the loop to the measured state (:mod:`tabjax.model.channel.sensing`), and
+so is the force-sensing stage (kind ``force_sensing``) to the drive's force.
 """
 from __future__ import annotations
 
@@ -40,7 +44,7 @@ from typing import Any, Callable, NamedTuple, Optional
 
 from tabjax.model import components
 
-KINDS = ("actuator", "sheath", "transmission", "sensing")
+KINDS = ("actuator", "sheath", "transmission", "sensing", "force_sensing")
 FORCE_KINDS = ("actuator", "sheath", "transmission")
 
 
@@ -76,12 +80,14 @@ class ChannelStage(NamedTuple):
 class ChannelParams(NamedTuple):
     """The parameters of each kind of stage: ``actuator``, ``sheath``, ``transmission`` and
     ``sensing`` each hold the params of the stage of that kind the loop runs, or those of the
-    shipped default (the transmission slot: () until one is chosen). Unused slots are ignored."""
+    shipped default (the transmission slot: () until one is chosen); ``force_sensing``: the
+    force-sensing stage's params, None until it is named. Unused slots are ignored."""
 
     actuator: Any = None
     sheath: Any = None
     transmission: Any = ()
     sensing: Any = None
+    force_sensing: Any = None
 
 
 def slope_one(value, u):
@@ -120,7 +126,7 @@ def check(stage: ChannelStage) -> None:
         params = stage.params_type()
     except TypeError as exc:
         raise ValueError(f"params_type() must build the default parameters (every field with a default): {exc}") from None
-    if stage.kind == "sensing":
+    if stage.kind in ("sensing", "force_sensing"):
         return
     for field in ("init", "output", "advance"):
         if not callable(getattr(stage, field)):

@@ -37,12 +37,16 @@ from tabjax.model import components
 
 class Measurement(NamedTuple):
     """What the controller sees at a sample: t [s], alpha [rad], alpha_dot [rad/s] and the
-    acceleration alpha_ddot [rad/s^2] of the configured acceleration measurement."""
+    acceleration alpha_ddot [rad/s^2] of the configured acceleration measurement; drive_force
+    [N]: the drive's output force (after the actuator stage, before the sheath) as sensed
+    (:mod:`tabjax.model.channel.force_sensing`), where a sampled loop runs the actuator stage;
+    0 otherwise."""
 
     t: Any
     alpha: Any
     alpha_dot: Any
     alpha_ddot: Any
+    drive_force: Any = 0.0
 
 
 class Controller(NamedTuple):
@@ -53,7 +57,9 @@ class Controller(NamedTuple):
     sampled law at the proposed controller's converged period (``DEFAULT_SETTINGS``).
     ``follows``: (gains leaf, params leaf) pairs, e.g. ``("gains.known_delay_samples",
     "actuator.delay_steps")``: at the start of each rollout a negative value of the gains leaf is
-    replaced by the other leaf's (a law that knows the loop's own computation delay)."""
+    replaced by the other leaf's (a law that knows the loop's own computation delay).
+    ``requires``: the channel stage kinds the law reads a measurement of (``("actuator",)``:
+    ``Measurement.drive_force``); a sampled loop without them is refused by the validation."""
 
     name: str
     description: str
@@ -67,6 +73,7 @@ class Controller(NamedTuple):
     diagnostics: Optional[Callable[..., Any]] = None
     settings: Optional[dict] = None
     follows: tuple = ()
+    requires: tuple = ()
 
     @property
     def continuous(self) -> bool:
@@ -128,6 +135,11 @@ def check(ctrl: Controller) -> None:
     if not (isinstance(follows, tuple) and all(isinstance(p, tuple) and len(p) == 2 and all(isinstance(x, str) for x in p)
                                                and p[0].startswith("gains.") for p in follows)):
         raise ValueError(f"follows must be a tuple of ('gains.LEAF', 'PARAMS.LEAF') pairs, got {follows!r}")
+    from tabjax.model import channel
+
+    if not (isinstance(ctrl.requires, tuple) and all(k in channel.KINDS for k in ctrl.requires)):
+        raise ValueError(f"requires must be a tuple of channel stage kinds ({', '.join(channel.KINDS)}), "
+                         f"got {ctrl.requires!r}")
     if ctrl.settings is not None and not isinstance(ctrl.settings, dict):
         raise ValueError(f"settings must be a dict of tabjax.Settings fields or None, got {type(ctrl.settings).__name__}")
     try:
