@@ -238,3 +238,78 @@ def test_force_sensing_latency_beyond_its_line_is_refused():
     with pytest.raises(ValueError, match=r"^channel\.force_sensing\.latency_samples: 4 exceeds LoopConfig\.max_latency_steps"):
         tj.rollout(cfg, q)
     assert lines_for(cfg, q).max_latency_steps == 4  # what simulate runs: the line sized from the values
+
+
+# ---------------------------------------------------------------------------------------------
+# the sampled sliding loop through a first-order drive (docs/comparators.md)
+
+
+def _radius(g, r, d, r_hat=None):
+    """Spectral radius of the in-layer loop at g = (a + b / Delta) T / M, tau_a / T = r and a
+    computation delay of d samples: the known drive (r_hat None) or a drive model of
+    tau_hat / T = r_hat (docs/comparators.md, "The sampled sliding loop through a first-order drive")."""
+    g, r = float(g), float(r)  # (a NumPy scalar times a poly1d is an array of its coefficients)
+    beta = math.exp(-1.0 / r) if r > 0 else 0.0
+    gamma = r * (1.0 - beta) if r > 0 else 0.0
+    z, zd = np.poly1d([1.0, 0.0]), np.poly1d([1.0] + [0.0] * d)
+    if r_hat is None:
+        poly = (z - 1) * (z - beta) * zd + g * (gamma * (1 - beta) + (1 - gamma) * (z - beta))
+    else:
+        bh = math.exp(-1.0 / r_hat) if r_hat > 0 else 0.0
+        poly = ((z - 1) * ((z - beta) * (z - bh) * zd - (1 - bh) * (z - beta) + (1 - beta) * (z - bh))
+                + g * (z - bh) * (gamma * (1 - beta) + (1 - gamma) * (z - beta)))
+    return np.abs(np.roots(poly.coeffs)).max()
+
+
+def _critical_g(r, d):
+    """The g at which the known-drive loop's spectral radius reaches 1 (bisection on a log grid)."""
+    lo, hi = 1e-4, 1e-4
+    while _radius(hi, r, d) < 1.0:
+        lo, hi = hi, hi * 1.1
+    for _ in range(60):
+        mid = math.sqrt(lo * hi)
+        lo, hi = (mid, hi) if _radius(mid, r, d) < 1.0 else (lo, mid)
+    return lo
+
+
+def test_drive_loop_bounds_reduce_to_the_delay_bound_and_tend_to_two_over_2d_plus_1():
+    # no lag: the delay-aware TDE's z^d (z - 1) + g = 0, bound 2 sin(pi / (2 (2 d + 1))); a slow
+    # drive: the bound the docs state, 2 / (2 d + 1), to 0.2 % at tau_a / T = 1000 (beyond, the
+    # roots near z = 1 are too close for np.roots to place them against the unit circle); and the
+    # model's characteristic equation is the known drive's at tau_hat = tau_a (equal radii)
+    for d in range(5):
+        assert _critical_g(0.0, d) == pytest.approx(2 * math.sin(math.pi / (2 * (2 * d + 1))), rel=1e-6)
+        assert _critical_g(1e3, d) == pytest.approx(2 / (2 * d + 1), rel=2e-3)
+    for g, r, d in ((0.227, 50.0, 1), (0.5, 2.0, 2), (0.1, 0.3, 0)):
+        assert _radius(g, r, d, r_hat=r) == pytest.approx(_radius(g, r, d), rel=1e-9)
+
+
+@pytest.mark.slow
+def test_predicted_lag_boundary_is_where_the_margins_search_finds_it():
+    # tde_force made linear (b = 0: mu = theta^T phi + F_hat + a s, no layer) with a = 0.75 M(20
+    # deg) / T: g = 0.75 at the step's final angle (the smallest inertia of the run), d = 1 (the
+    # shipped [given] of its lag margin), T = 2e-5 s. g is above the slow-drive bound 2/3 and
+    # below the no-lag bound 1, so the polynomial puts the instability at one tau_a / T = r*
+    # (1.9), beyond which the radius stays above 1; unstable, the rollout diverges, so the margins
+    # search on validity alone (a stability-only specification) finds r* T. Bound 15 %: the
+    # search's bracket after two rounds of 12 log points and a 10 % probe lattice, and the
+    # inertia's variation over the approach to 20 deg
+    from tabjax.definitions import reading
+    from tabjax.definitions.margins import DEFINITION, resolve
+    from tabjax.studies import margins
+
+    import numpy_reference as nr
+
+    period = 2e-5
+    a = 0.75 * nr.inertia(20 * DEG) / period
+    rs = np.geomspace(0.1, 100.0, 4000)
+    unstable = np.array([_radius(0.75, r, 1) > 1.0 for r in rs])
+    r_star = rs[np.argmax(unstable)]
+    assert not unstable[0] and unstable[np.argmax(unstable):].all()
+    loose = 'settling_time_s=1e9', 'overshoot_deg=1e9', 'final_error_deg=1e9'
+    plan = resolve(DEFINITION, quick=True, overrides=reading.parse_set([
+        'controllers=["tde_force"]', 'margins=["actuator_time_constant_s"]', 'experiments=["tracking_step"]',
+        f"base.set.tde_force.gains.a={a!r}", "base.set.tde_force.gains.b=0.0", "channel.tde_force.final_time_s=1.0",
+        "quick.rounds=2", *(f"spec.tde_force.{x}" for x in loose)]))
+    found = margins.empirical(plan, progress=False)["tde_force"]["actuator_time_constant_s"]
+    assert found["margin"] == pytest.approx(r_star * period, rel=0.15), (found["margin"], r_star * period)

@@ -39,6 +39,7 @@ class Margin:
 
 FORCE_PATH = ("actuator", "capstan", "play")
 CHANNEL = FORCE_PATH + ("sensing",)
+STAGES = CHANNEL + ("force_sensing",)  # every stage a margin may run, in the channel's order
 MARGINS = (
     Margin("control_period_s", "largest control period T", "timing.control_period_s", +1, 1e-2, "s",
            relative=False, sampled=True),
@@ -65,13 +66,23 @@ MARGINS = (
            +1, 64, "s", relative=False, integer=True, stages=CHANNEL, start=1.0, fine_step=True),
     Margin("sensing_latency_s", "longest tip-sensing latency l T", "channel.sensing.latency_samples",
            +1, 64, "s", relative=False, integer=True, stages=CHANNEL, fine_step=True),
+    # the drive-aware TDEs (docs/comparators.md): the noise of the drive-force measurement, and the
+    # drive model's time constant as a ratio to its nominal value (tau_hat / tau_a where the margin
+    # is given tau_a = the nominal tau_hat: [given] in sweeps/margins.toml)
+    Margin("force_noise_std_N", "largest drive-force sensing noise std", "channel.force_sensing.noise_std_N",
+           +1, 10.0, "N", relative=False, stages=FORCE_PATH + ("force_sensing",), start=0.0, fine_step=True),
+    Margin("drive_time_constant_ratio_lower", "smallest drive-model time-constant ratio tau_hat / tau_a",
+           "gains.drive_time_constant_s", -1, 1e-3, "ratio", stages=FORCE_PATH, fine_step=True),
+    Margin("drive_time_constant_ratio_upper", "largest drive-model time-constant ratio tau_hat / tau_a",
+           "gains.drive_time_constant_s", +1, 1e3, "ratio", stages=FORCE_PATH, fine_step=True),
 )
 # the channel's leaves at their neutral values: a channel margin's rollouts set all of those of
 # its stages, so the channel margins of a controller share three compiled programs (backlash
 # and wrap; the actuator's two at the [channel] plant step; the sensing ones)
 CHANNEL_NEUTRAL = {"channel.actuator.time_constant_s": 0.0, "channel.actuator.force_limit_N": 0.0,
                    "channel.sheath.wrap_rad": 0.0, "channel.transmission.half_width_N": 0.0,
-                   "channel.sensing.period_samples": 1, "channel.sensing.latency_samples": 0}
+                   "channel.sensing.period_samples": 1, "channel.sensing.latency_samples": 0,
+                   "channel.force_sensing.noise_std_N": 0.0, "channel.force_sensing.quantum_N": 0.0}
 BY_NAME = {m.name: m for m in MARGINS}
 
 
@@ -80,13 +91,24 @@ def fixed_stages(fixed: dict) -> tuple:
     so that a fixed channel leaf changes every margin (a margin with no channel stages of its own
     runs only these; a channel margin, its own and these)."""
     kinds = {leaf.split(".")[1] for leaf in fixed if leaf.startswith("channel.") and leaf.count(".") >= 2}
-    return tuple(n for n in CHANNEL if channel_models.get(n).kind in kinds)
+    return tuple(n for n in STAGES if channel_models.get(n).kind in kinds)
 
 
 def stages_for(margin: "Margin", fixed: dict) -> tuple:
     """The channel stages a margin's rollouts run: its own and those of the fixed leaves."""
     extra = fixed_stages(fixed)
-    return tuple(n for n in CHANNEL if n in margin.stages or n in extra)
+    return tuple(n for n in STAGES if n in margin.stages or n in extra)
+
+
+def applies(margin: "Margin", controller: str) -> bool:
+    """Whether ``margin`` is one of ``controller``'s: a gains leaf it has, a drive-force sensing
+    margin for a law that reads the drive's force (``requires`` the actuator)."""
+    ctrl = controllers.get(controller)
+    if margin.leaf.startswith("gains."):
+        return margin.leaf.split(".", 1)[1] in ctrl.gains_type._fields
+    if "force_sensing" in margin.stages:
+        return "actuator" in ctrl.requires
+    return True
 
 
 def swept_fixed(margin: "Margin", fixed: dict):
@@ -99,7 +121,7 @@ def swept_fixed(margin: "Margin", fixed: dict):
 
 TOP_KEYS = {"description": str, "controllers": list, "experiments": list, "base": dict, "spec": dict,
             "search": dict, "sampled": dict, "channel": dict, "limits": dict, "lyapunov": dict, "margins": list, "check": dict,
-            "quick": dict, "only": dict}
+            "quick": dict, "only": dict, "given": dict}
 QUICK_DEFAULTS = {"rounds": 1, "final_time_s": 0.0, "probe_step": 0.1}  # final_time_s 0: keep the horizon
 # [base] keys of the sweeps that margins does not take: the experiments are a list of their own,
 # and the margins perturb the plant and the actuator of each experiment as the paper runs it
@@ -202,6 +224,11 @@ class MarginsPlan:
     channel_settings: dict = dataclasses.field(default_factory=dict)  # controller -> Settings of its channel margins
     channel_tf: dict = dataclasses.field(default_factory=dict)        # controller -> their horizon [s]
     only: dict = dataclasses.field(default_factory=dict)              # controller -> the margins it is searched on
+    given: dict = dataclasses.field(default_factory=dict)             # controller -> margin -> {leaf: value}
+
+    def fixed_for(self, controller: str, margin: str = "") -> dict:
+        """The leaves fixed for ``controller``'s ``margin``: [base.set]'s, then [given]'s for it."""
+        return {**self.fixed.get(controller, {}), **self.given.get(controller, {}).get(margin, {})}
 
 
 def resolve(path: Path = DEFINITION, *, quick: bool = False, overrides=()) -> MarginsPlan:
@@ -315,6 +342,26 @@ def _resolve(source, d, quick) -> MarginsPlan:
         margins_listed = schema.names_list(f"only.{key}", listed, list(BY_NAME), "margin")
         if key in ctrls:
             only[key] = [m for m in margins_listed if m in names]
+    given = {}
+    for key, tables in d.get("given", {}).items():  # [given.CONTROLLER.MARGIN]: leaves fixed for one margin
+        choice("given", key, list(controllers.CONTROLLERS))
+        if not isinstance(tables, dict):
+            raise DefinitionError(f"given.{key}: must be a table of margins")
+        for margin, leaves in tables.items():
+            choice(f"given.{key}", margin, list(BY_NAME))
+            if not isinstance(leaves, dict):
+                raise DefinitionError(f"given.{key}.{margin}: must be a table of leaf = value")
+            if key not in ctrls:
+                continue
+            both = {**fixed[key], **leaves}
+            with_given = schema.apply_fixed(f"given.{key}.{margin}", experiments.build(
+                experiments.batch_structure(exps), key, settings[key], final_time_s=tf,
+                channel=fixed_stages(both) or None)[1], both)
+            try:
+                validate_params(with_given)
+            except ValueError as exc:
+                raise DefinitionError(f"given.{key}.{margin}: {exc}") from None
+            given.setdefault(key, {})[margin] = dict(leaves)
     lyap = schema.section(d, "lyapunov", LYAP_KEYS)
     for key, value in lyap.items():
         schema.number(f"lyapunov.{key}", value, 0)
@@ -324,4 +371,4 @@ def _resolve(source, d, quick) -> MarginsPlan:
     return MarginsPlan(d, source, ctrls, exps, tf, dtype, specs, points, rounds, settings, sampled, sampled_tf, fixed, limits,
                 {"eta": float(lyap.get("eta", 0.01)), "after_s": float(lyap.get("after_s", 1.0))},
                 [BY_NAME[n] for n in names], float(check.get("tolerance", 0.1)), quick, probe_span, probe_step,
-                channel_settings, channel_tf, only)
+                channel_settings, channel_tf, only, given)

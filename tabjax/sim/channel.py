@@ -43,8 +43,13 @@ def has_sensing(cfg) -> bool:
 
 def measures_drive(cfg) -> bool:
     """True when ``cfg``'s loop measures the drive's force (``Measurement.drive_force``): a
-    sampled loop with the actuator stage."""
-    return cfg.loop == "sampled" and any(kind == "actuator" for kind, _ in path(cfg).stages)
+    sampled loop with the actuator stage whose controller reads it (``requires`` the actuator);
+    for every other law the loop is the one it was without the measurement, operation for
+    operation."""
+    from tabjax.model import controllers
+
+    return (cfg.loop == "sampled" and "actuator" in controllers.get(cfg.controller).requires
+            and any(kind == "actuator" for kind, _ in path(cfg).stages))
 
 
 def has_force_sensing(cfg) -> bool:

@@ -17,9 +17,9 @@ sits between the command and the plant: the computation delay (a ring buffer), t
 actuator, the sheath and the transmission, whose memory is advanced after every plant step
 (sampled loops: exactly over the held command) or, for the actuator in continuous loops,
 integrated with the plant; the sensing stage samples and delays what the controller measures.
-With the actuator stage, a sampled loop also measures the drive's output force
-(``Measurement.drive_force``: the force at the end of the last period, sampled like the tip or by
-the force-sensing stage). With no stage named the loop is the paper's, operation for operation.
+With the actuator stage, a sampled loop whose law reads it (``Controller.requires``) also measures
+the drive's output force (``Measurement.drive_force``: the force at the end of the last period,
+sampled like the tip or by the force-sensing stage). With no stage named the loop is the paper's, operation for operation.
 
 Each rollout carries a status (ok, diverged, left_model, nonfinite). A rollout whose state
 leaves the valid range (alpha <= alpha_min or >= alpha_max), whose rate exceeds max_rate or

@@ -43,8 +43,8 @@ from tabjax.sim import experiments
 from tabjax.model import linear
 from tabjax.definitions import reading, schema
 from tabjax.definitions.margins import (  # noqa: F401  (the study's public names)
-    BY_NAME, CHANNEL, CHANNEL_NEUTRAL, DEFINITION, MARGINS, PROBE_DEFAULTS, Margin, MarginsPlan, fixed_stages,
-    resolve, stages_for, swept_fixed,
+    BY_NAME, CHANNEL, CHANNEL_NEUTRAL, DEFINITION, MARGINS, PROBE_DEFAULTS, STAGES, Margin, MarginsPlan, applies,
+    fixed_stages, resolve, stages_for, swept_fixed,
 )
 from tabjax.model import channel as channel_models, components
 from tabjax.report.margins_report import (  # noqa: F401  (the study's public names)
@@ -65,12 +65,13 @@ PERTURBED = ("plant.m", "plant.E", "friction.amplitude", "actuator.gain", "actua
 
 
 def _problem(plan: MarginsPlan, controller: str, settings, tf: float, max_delay: int = 0, lyapunov: bool = False,
-             stages: tuple = (), max_latency: int = 0):
+             stages: tuple = (), max_latency: int = 0, fixed: dict | None = None):
     """(cfg, params, experiment rows) of one margin's rollouts: ``stages`` on (with those that
-    the leaves fixed in [base.set] set), the fixed leaves applied, and delay and latency lines
-    at least ``max_delay`` and ``max_latency`` long and as long as the fixed values need."""
-    fixed = plan.fixed.get(controller, {})
-    stages = tuple(n for n in CHANNEL if n in stages or n in fixed_stages(fixed))
+    the fixed leaves set), the fixed leaves applied (``fixed``, default [base.set]'s), and delay
+    and latency lines at least ``max_delay`` and ``max_latency`` long and as long as the fixed
+    values need."""
+    fixed = plan.fixed.get(controller, {}) if fixed is None else fixed
+    stages = tuple(n for n in STAGES if n in stages or n in fixed_stages(fixed))
     structure = experiments.batch_structure(plan.experiments)
     cfg, params = experiments.build(structure, controller, settings, final_time_s=tf, channel=stages or None)
     cfg = dataclasses.replace(cfg, max_delay_steps=max_delay, lyapunov=lyapunov,
@@ -173,10 +174,10 @@ def prepare(plan: MarginsPlan, controller: str, margin: Margin, values: np.ndarr
     tf = plan.sampled_tf.get(controller, plan.final_time_s) if margin.sampled else plan.final_time_s
     if margin.stages:
         tf = plan.channel_tf.get(controller, tf)
-    fixed = plan.fixed.get(controller, {})
+    fixed = plan.fixed_for(controller, margin.name)
     stages = stages_for(margin, fixed)
     cfg, params, rows = _problem(plan, controller, settings, tf, max_delay=max_delay, stages=stages,
-                                 max_latency=max_latency)
+                                 max_latency=max_latency, fixed=fixed)
     if margin.name == "control_period_s":
         cfg = dataclasses.replace(cfg, substeps=1)  # the plant step follows each candidate T
     base_value = float(np.asarray(get_leaf(params, margin.leaf), float)) if margin.relative else 1.0
@@ -373,14 +374,15 @@ def _batched_evaluate(plan: MarginsPlan, controller: str, margin: Margin, meter=
 def empirical(plan: MarginsPlan, progress: bool = True, bar: bool | None = None) -> dict:
     """Every declared margin of every controller (``bar``: a progress bar over them, or not)."""
     out = {c: {} for c in plan.controllers}  # [only]: a controller searched on some margins only
-    pairs = [(c, m) for c in plan.controllers for m in plan.margins if c not in plan.only or m.name in plan.only[c]]
+    pairs = [(c, m) for c in plan.controllers for m in plan.margins
+             if (c not in plan.only or m.name in plan.only[c]) and applies(m, c)]
     with report_progress.Progress(len(pairs), unit="margin", desc="margins",
                                   enabled=progress and report_progress.enabled(bar)) as meter:
         for c, margin in meter.iterate(pairs):
             if margin.sampled and c not in plan.sampled:
                 out[c][margin.name] = {"margin": None, "not_applicable": f"{c} has no sampled form declared in [sampled.{c}]"}
                 continue
-            if (why := swept_fixed(margin, plan.fixed.get(c, {}))) is not None:
+            if (why := swept_fixed(margin, plan.fixed_for(c, margin.name))) is not None:
                 out[c][margin.name] = {"margin": None, "not_applicable": why}
                 if progress:
                     meter.write(f"{c} {margin.name}: {why}")

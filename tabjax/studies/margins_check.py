@@ -98,7 +98,7 @@ def check_points(plan: MarginsPlan, baseline: dict, progress: bool = True, bar: 
             entry = table.get(margin.name)
             if entry is None or (c in plan.only and margin.name not in plan.only[c]):
                 continue
-            if (margin.sampled and c not in plan.sampled) or swept_fixed(margin, plan.fixed.get(c, {})):
+            if (margin.sampled and c not in plan.sampled) or swept_fixed(margin, plan.fixed_for(c, margin.name)):
                 continue
             must = [("the committed margin", entry["margin"])]
             if entry.get("stable_to") is not None:

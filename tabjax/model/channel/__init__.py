@@ -8,7 +8,7 @@ end (play operator, backlash-like hysteresis, Bouc-Wen), and the **sensing** of 
 (sample period, latency). Each stage is off unless the loop names it (``LoopConfig.channel``);
 all off is the paper, bit for bit. With the actuator on, the drive's output force (after the
 actuator and its gain, before the sheath: what a load cell at the motor end reads) is a
-measurement too, ``Measurement.drive_force``, sampled like the tip or by the **force_sensing**
+measurement too for a law that reads it, ``Measurement.drive_force``, sampled like the tip or by the **force_sensing**
 stage's own period, latency, noise and quantisation (:mod:`tabjax.model.channel.force_sensing`).
 
 A force-path stage (kinds ``actuator``, ``sheath``, ``transmission``) is a :class:`ChannelStage`:

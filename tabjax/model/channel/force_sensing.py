@@ -1,7 +1,7 @@
 """Sensing of the drive's force: a load cell at the motor end, after the actuator stage and its
 gain, before the sheath (``Measurement.drive_force`` [N]).
 
-With the actuator stage on, the loop records the drive's force at every sample (its value at the
+With the actuator stage on and a law that reads it (``Controller.requires``), the loop records the drive's force at every sample (its value at the
 end of the last period, the force the tip's ``ideal`` acceleration at that sample was produced
 under) and measures it like the tip: every N_s control periods a new sample of the force of l
 periods ago is taken and held. Without this stage the force is sampled with the tip sensing's

@@ -39,8 +39,8 @@ class Measurement(NamedTuple):
     """What the controller sees at a sample: t [s], alpha [rad], alpha_dot [rad/s] and the
     acceleration alpha_ddot [rad/s^2] of the configured acceleration measurement; drive_force
     [N]: the drive's output force (after the actuator stage, before the sheath) as sensed
-    (:mod:`tabjax.model.channel.force_sensing`), where a sampled loop runs the actuator stage;
-    0 otherwise."""
+    (:mod:`tabjax.model.channel.force_sensing`), where a sampled loop runs the actuator stage
+    and the law declares it reads it (``Controller.requires``); 0 otherwise."""
 
     t: Any
     alpha: Any
