@@ -287,13 +287,18 @@ def test_drive_loop_bounds_reduce_to_the_delay_bound_and_tend_to_two_over_2d_plu
 @pytest.mark.slow
 def test_predicted_lag_boundary_is_where_the_margins_search_finds_it():
     # tde_force made linear (b = 0: mu = theta^T phi + F_hat + a s, no layer) with a = 0.75 M(20
-    # deg) / T: g = 0.75 at the step's final angle (the smallest inertia of the run), d = 1 (the
-    # shipped [given] of its lag margin), T = 2e-5 s. g is above the slow-drive bound 2/3 and
-    # below the no-lag bound 1, so the polynomial puts the instability at one tau_a / T = r*
-    # (1.9), beyond which the radius stays above 1; unstable, the rollout diverges, so the margins
-    # search on validity alone (a stability-only specification) finds r* T. Bound 15 %: the
-    # search's bracket after two rounds of 12 log points and a 10 % probe lattice, and the
-    # inertia's variation over the approach to 20 deg
+    # deg) / T: g = 0.75 with the tip held at 20 deg (it starts there, so the inertia is that of
+    # 20 deg throughout and only the loop's own modes move it), d = 1 (the shipped [given] of its
+    # lag margin), T = 2e-5 s. g lies between the slow-drive bound 2/3 and the no-lag bound 1, so
+    # the polynomial puts the instability at one tau_a / T = r* (1.9), beyond which the radius
+    # stays above 1 (searched up to 2e-4 s: at larger lags the growth is too slow to break the
+    # specification within the 1 s horizon). Unstable, the input oscillates at kilonewtons and the
+    # final error breaks the specification. The analysis integrates the drive's exponential
+    # exactly; the plant holds each step's starting force, a delay of half a plant step, so the
+    # plant step here is T / 40 (measured onsets: 2.9e-5 s at T / 10, 3.5e-5 s at T / 40, against
+    # r* T = 3.8e-5 s; near g = 0.75 the bound is flat in r and a 2 % change of g moves r* by 25 %).
+    # Bound 15 %: that remaining half step, the search's bracket after two rounds of 12 log points
+    # and a 10 % probe lattice
     from tabjax.definitions import reading
     from tabjax.definitions.margins import DEFINITION, resolve
     from tabjax.studies import margins
@@ -306,10 +311,10 @@ def test_predicted_lag_boundary_is_where_the_margins_search_finds_it():
     unstable = np.array([_radius(0.75, r, 1) > 1.0 for r in rs])
     r_star = rs[np.argmax(unstable)]
     assert not unstable[0] and unstable[np.argmax(unstable):].all()
-    loose = 'settling_time_s=1e9', 'overshoot_deg=1e9', 'final_error_deg=1e9'
     plan = resolve(DEFINITION, quick=True, overrides=reading.parse_set([
         'controllers=["tde_force"]', 'margins=["actuator_time_constant_s"]', 'experiments=["tracking_step"]',
         f"base.set.tde_force.gains.a={a!r}", "base.set.tde_force.gains.b=0.0", "channel.tde_force.final_time_s=1.0",
-        "quick.rounds=2", *(f"spec.tde_force.{x}" for x in loose)]))
+        "channel.tde_force.plant_step_s=5e-7", f"base.set.tde_force.initial.alpha_rad={20.0 * DEG!r}",
+        "limits.actuator_time_constant_s=2e-4", "quick.rounds=2"]))
     found = margins.empirical(plan, progress=False)["tde_force"]["actuator_time_constant_s"]
     assert found["margin"] == pytest.approx(r_star * period, rel=0.15), (found["margin"], r_star * period)

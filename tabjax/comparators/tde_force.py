@@ -32,7 +32,6 @@ Default gains: those of the delay-aware TDE (the paper's a, b, c, L and fuzzy se
 """
 from __future__ import annotations
 
-import functools
 from typing import Any, NamedTuple
 
 import tabjax
@@ -58,22 +57,16 @@ def afsmc_gains(gains: ForceTDEGains):
     return AFSMC.gains_type(**{f: getattr(gains, f) for f in AFSMC.gains_type._fields})
 
 
-@functools.cache
-def _state_type():
-    """The proposed controller's state type, AFSMCState(theta, mu_prev) (from its init)."""
-    return type(AFSMC.init(_PAPER, tabjax.PlantParams()))
-
-
 def init(gains: ForceTDEGains, nominal):
-    """The proposed controller's initial state (theta = 0, no previous input)."""
+    """The proposed controller's own state (theta = 0, no previous input): its mu_prev is kept
+    but unused, the measured force takes its place in the step."""
     return AFSMC.init(afsmc_gains(gains), nominal)
 
 
 def step(gains: ForceTDEGains, nominal, state, meas, ref, period_s):
     """One control sample: the proposed controller's step with mu_prev replaced by the measured
     drive force. Returns (new state, mu [N], F_hat [N])."""
-    paired = _state_type()(theta=state.theta, mu_prev=meas.drive_force)
-    return AFSMC.step(afsmc_gains(gains), nominal, paired, meas, ref, period_s)
+    return AFSMC.step(afsmc_gains(gains), nominal, state._replace(mu_prev=meas.drive_force), meas, ref, period_s)
 
 
 def diagnostics(gains: ForceTDEGains, nominal, state, meas, ref) -> dict:
