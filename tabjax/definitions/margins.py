@@ -249,6 +249,28 @@ def _resolve(source, d, quick) -> MarginsPlan:
     base = schema.parse_base(d, quick_final_time_s=quick_cfg["final_time_s"] or None if quick else None,
                              exclude=NOT_BASE_KEYS)
     tf, dtype = base.final_time_s, base.dtype
+    specs = _specs(d, ctrls)
+    points, rounds, probe_span, probe_step = _search(d, quick_cfg if quick else None, quick_cfg)
+    settings, sampled, fixed, sampled_tf = _controller_settings(d, ctrls, base, exps, tf, dtype)
+    channel_settings, channel_tf = _channel_settings(d, ctrls, settings, tf)
+    limits = _limits(d, ctrls, settings, sampled)
+    names = schema.names_list("margins", d.get("margins", [m.name for m in MARGINS]), list(BY_NAME), "margin")
+    only = _only(d, ctrls, names)
+    given = _given(d, ctrls, fixed, settings, exps, tf)
+    lyap = schema.section(d, "lyapunov", LYAP_KEYS)
+    for key, value in lyap.items():
+        schema.number(f"lyapunov.{key}", value, 0)
+    check = schema.section(d, "check", CHECK_KEYS)
+    if "tolerance" in check:
+        schema.number("check.tolerance", check["tolerance"], 0, 1)
+    return MarginsPlan(d, source, ctrls, exps, tf, dtype, specs, points, rounds, settings, sampled, sampled_tf, fixed, limits,
+                {"eta": float(lyap.get("eta", 0.01)), "after_s": float(lyap.get("after_s", 1.0))},
+                [BY_NAME[n] for n in names], float(check.get("tolerance", 0.1)), quick, probe_span, probe_step,
+                channel_settings, channel_tf, only, given)
+
+
+def _specs(d: dict, ctrls: list) -> dict:
+    """Each controller's [spec]: the shared bounds, then its own [spec.<c>]."""
     spec_table = d.get("spec", {})
     specs = {}
     base_spec = {k: v for k, v in spec_table.items() if not isinstance(v, dict)}
@@ -262,6 +284,12 @@ def _resolve(source, d, quick) -> MarginsPlan:
     for key in spec_table:
         if isinstance(spec_table[key], dict):
             choice("spec", key, list(controllers.CONTROLLERS))
+    return specs
+
+
+def _search(d: dict, quick, quick_cfg: dict) -> tuple:
+    """``[search]``: (points, rounds, probe_span, probe_step), capped by [quick] when ``quick``
+    (the [quick] table, or None) is given."""
     search = schema.section(d, "search", SEARCH_KEYS)
     points, rounds = search.get("points", 8), search.get("rounds", 3)
     if points < 2 or rounds < 1:
@@ -278,9 +306,15 @@ def _resolve(source, d, quick) -> MarginsPlan:
     if math.log(probe_span) / math.log1p(probe_step) > MAX_PROBE_POINTS:
         raise DefinitionError(f"search: probe_span {probe_span:g} in steps of {probe_step:g} is more than "
                               f"{MAX_PROBE_POINTS} candidates per probe; take a larger probe_step or a smaller span")
-    if quick:
+    if quick is not None:
         rounds = min(rounds, int(quick_cfg["rounds"]))
         probe_step = max(probe_step, float(quick_cfg["probe_step"]))
+    return points, rounds, probe_span, probe_step
+
+
+def _controller_settings(d: dict, ctrls: list, base, exps: list, tf: float, dtype: str) -> tuple:
+    """Per controller: its settings, its sampled form (a continuous law's [sampled.<c>]) and that
+    form's horizon, and its fixed leaves (``[base.set]``), each checked on a built rollout."""
     settings, sampled, fixed, sampled_tf = {}, {}, {}, {}
     for key in d.get("sampled", {}):
         choice("sampled", key, list(controllers.CONTROLLERS))
@@ -314,6 +348,11 @@ def _resolve(source, d, quick) -> MarginsPlan:
             validate_params(with_fixed)
         except ValueError as exc:
             raise DefinitionError(f"base.set ({c}): {exc}") from None
+    return settings, sampled, fixed, sampled_tf
+
+
+def _channel_settings(d: dict, ctrls: list, settings: dict, tf: float) -> tuple:
+    """``[channel.<c>]``: the plant step and horizon of the channel margins per controller."""
     channel_settings, channel_tf = {}, {}
     for key in d.get("channel", {}):
         choice("channel", key, list(controllers.CONTROLLERS))
@@ -329,19 +368,33 @@ def _resolve(source, d, quick) -> MarginsPlan:
         if "final_time_s" in table:
             channel_tf[c] = min(schema.positive(f"channel.{c}.final_time_s", table["final_time_s"]), tf)
         schema.check_steps(f"channel.{c}", channel_tf.get(c, tf), channel_settings[c])
+    return channel_settings, channel_tf
+
+
+def _limits(d: dict, ctrls: list, settings: dict, sampled: dict) -> dict:
+    """``[limits]``: each margin's search limit, checked at the longest and shortest period."""
     limits = dict(d.get("limits", {}))
     for key, value in limits.items():
         choice("limits", key, list(BY_NAME))
         periods = [(sampled.get(c) or settings[c]).control_period_s for c in ctrls]
         for period in (max(periods), min(periods)):  # the search starts from each controller's own
             limits[key] = check_limit(BY_NAME[key], value, period)
-    names = schema.names_list("margins", d.get("margins", [m.name for m in MARGINS]), list(BY_NAME), "margin")
+    return limits
+
+
+def _only(d: dict, ctrls: list, names: list) -> dict:
+    """``[only]``: the margins a controller of this run is searched on (others ignored)."""
     only = {}
     for key, listed in d.get("only", {}).items():  # (a controller not in this run is ignored)
         choice("only", key, list(controllers.CONTROLLERS))
         margins_listed = schema.names_list(f"only.{key}", listed, list(BY_NAME), "margin")
         if key in ctrls:
             only[key] = [m for m in margins_listed if m in names]
+    return only
+
+
+def _given(d: dict, ctrls: list, fixed: dict, settings: dict, exps: list, tf: float) -> dict:
+    """``[given.CONTROLLER.MARGIN]``: leaves fixed for one margin, each checked on a built rollout."""
     given = {}
     for key, tables in d.get("given", {}).items():  # [given.CONTROLLER.MARGIN]: leaves fixed for one margin
         choice("given", key, list(controllers.CONTROLLERS))
@@ -362,13 +415,4 @@ def _resolve(source, d, quick) -> MarginsPlan:
             except ValueError as exc:
                 raise DefinitionError(f"given.{key}.{margin}: {exc}") from None
             given.setdefault(key, {})[margin] = dict(leaves)
-    lyap = schema.section(d, "lyapunov", LYAP_KEYS)
-    for key, value in lyap.items():
-        schema.number(f"lyapunov.{key}", value, 0)
-    check = schema.section(d, "check", CHECK_KEYS)
-    if "tolerance" in check:
-        schema.number("check.tolerance", check["tolerance"], 0, 1)
-    return MarginsPlan(d, source, ctrls, exps, tf, dtype, specs, points, rounds, settings, sampled, sampled_tf, fixed, limits,
-                {"eta": float(lyap.get("eta", 0.01)), "after_s": float(lyap.get("after_s", 1.0))},
-                [BY_NAME[n] for n in names], float(check.get("tolerance", 0.1)), quick, probe_span, probe_step,
-                channel_settings, channel_tf, only, given)
+    return given
