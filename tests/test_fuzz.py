@@ -212,10 +212,13 @@ def programs(kind: str, plan):
         return [(p.controller, params, [(leaf, np.array([box.lo, box.hi])) for box in plan.uset.axes
                                         for leaf in box.leaves])
                 for p in plan.problems for params in (p.params, p.params64)]
-    # margins: every candidate starts from the base with [base.set]'s leaves on it
-    from tabjax.definitions import schema
+    # margins: every candidate starts from the base with [base.set]'s leaves on it, through the
+    # stages those leaves turn on (a drive-aware TDE's fixed drive)
+    from tabjax.definitions import margins as margins_def, schema
 
-    return [(c, schema.apply_fixed("base.set", tj.build(plan.experiments[0], c, plan.settings[c])[1], plan.fixed.get(c, {})),
+    return [(c, schema.apply_fixed("base.set", tj.build(plan.experiments[0], c, plan.settings[c],
+                                                        channel=margins_def.fixed_stages(plan.fixed.get(c, {})) or None)[1],
+                                   plan.fixed.get(c, {})),
              []) for c in plan.controllers]
 
 
