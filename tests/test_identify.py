@@ -122,6 +122,34 @@ def test_a_log_made_outside_tabjax_is_identified(tmp_path):
     assert (tmp_path / "out" / "report.md").read_text().count("![") == 2
 
 
+def test_quick_fits_the_first_seconds_of_the_log_from_two_starts(tmp_path, monkeypatch):
+    """--quick (and TABJAX_QUICK=1) hand the fit the log's first QUICK_DURATION_S seconds and two
+    starts; the fit itself is the same code (stopped here, once the problem is built)."""
+    from tabjax.studies import identify as command
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def fit(problem, starts, bootstrap, seed, say):
+        seen.append((len(problem.command), len(problem.angle_deg), starts))
+        raise Stop
+
+    monkeypatch.setattr(command.identify_run, "run", fit)
+    write_csv(tmp_path / "robot.csv", closed_loop_logs([3], duration_s=4.0))
+    for flag, env in ((["--quick"], {}), ([], {"TABJAX_QUICK": "1"}), ([], {})):
+        monkeypatch.delenv("TABJAX_QUICK", raising=False)
+        for k, v in env.items():
+            monkeypatch.setenv(k, v)
+        with pytest.raises(Stop):
+            command.main([str(tmp_path / "robot.csv"), "--fit", *FIT, "--channel", "actuator,play", *KNOWN, *STARTS,
+                          "--out", str(tmp_path / "out"), *flag])
+    rows = int(round(command.QUICK_DURATION_S / 1e-3))
+    assert seen == [(rows, rows, 2), (rows, rows, 2), (4000, 4000, 4)]
+    assert not (tmp_path / "out").exists()
+
+
 def _bad(tmp_path, rows=600, mutate=None, header="t_s,command_N,angle_deg"):
     t = np.arange(rows) * 1e-3
     data = np.stack([t, 0.1 * np.sin(t * 6), 20 + np.sin(t * 3)], axis=1).astype(object)

@@ -32,6 +32,7 @@ from tabjax.studies import identify_fit, identify_log, identify_run
 from tabjax.sim import replay
 
 DEFAULT_OUT = Path("results") / "identify"
+QUICK_DURATION_S = 3.0   # --quick fits the log's first seconds, from two starts
 
 
 def problem_of(spec: spec_mod.Spec, log: identify_log.Log) -> identify_fit.Problem:
@@ -82,9 +83,12 @@ def payload(spec: spec_mod.Spec, log: identify_log.Log, result: dict) -> dict:
             "wall_s": result["wall_s"]}
 
 
-def run(spec: spec_mod.Spec, out_dir: Path | None, bar=None) -> tuple[dict, Path]:
-    """Read, fit, write; returns (identified.json's content, the output directory)."""
+def run(spec: spec_mod.Spec, out_dir: Path | None, bar=None, quick: bool = False) -> tuple[dict, Path]:
+    """Read, fit, write; returns (identified.json's content, the output directory). ``quick``:
+    the log's first QUICK_DURATION_S seconds only."""
     log = read_log(spec)
+    if quick:
+        log = log.head(QUICK_DURATION_S)
     try:
         problem = problem_of(spec, log)
     except DefinitionError as exc:
@@ -130,7 +134,8 @@ def main(argv=None):
         value = getattr(args, name)
         if value is not None and value < (1 if name == "starts" else 0):
             raise cli.UsageError(f"--{name}: must be an integer >= {1 if name == 'starts' else 0}, got {value}")
-    if args.quick or cli.quick_from_env():
+    quick = args.quick or cli.quick_from_env()
+    if quick:
         args.starts = args.starts or 2
     path = Path(args.log)
     if path.suffix.lower() == ".toml":
@@ -142,7 +147,7 @@ def main(argv=None):
     else:
         spec = spec_mod.from_args(args.log, args.fit, args.friction, args.channel, reading.parse_set(args.set),
                                   args.plant_step, args.segment, args.starts, args.bootstrap, args.seed)
-    record, out_dir = run(spec, args.out, bar=args.progress)
+    record, out_dir = run(spec, args.out, bar=args.progress, quick=quick)
     rms = record["residual_rms_deg"]
     print(f"wrote {out_dir}/identified.json, identified.toml and report.md: residual RMS {rms:.4g} deg, "
           f"{record['starts']['reached_best']}/{record['starts']['count']} starts reached the best fit, "

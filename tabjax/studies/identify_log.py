@@ -42,6 +42,13 @@ class Log:
     def rows(self) -> int:
         return len(self.t_s)
 
+    def head(self, duration_s: float) -> "Log":
+        """The log's first ``duration_s`` seconds (all of it if shorter); the file's hash stays."""
+        rows = min(self.rows, max(1, int(round(duration_s / self.period_s))))
+        return dataclasses.replace(self, t_s=self.t_s[:rows], command_N=self.command_N[:rows],
+                                   angle_deg=self.angle_deg[:rows],
+                                   extra={k: np.asarray(v)[:rows] for k, v in self.extra.items()})
+
     def record(self) -> dict:
         """What identified.json says about the log."""
         return {"path": self.path, "sha256": self.sha256, "rows": self.rows, "period_s": self.period_s,
