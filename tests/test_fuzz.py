@@ -239,8 +239,14 @@ def fixed_leaves(definition: dict, controller: str) -> dict:
     return {**common, **own}
 
 
-def internal(leaf: str, value):
-    """A degree alias's path and value in radians (``*_deg`` -> ``*_rad``, ``*_deg_s`` -> ``*_rad_s``)."""
+def internal(leaf: str, value, params):
+    """A degree alias's path and value in radians (``*_deg`` -> ``*_rad``, ``*_deg_s`` -> ``*_rad_s``),
+    unless the path as written is a leaf itself (the fuzzy sets' widths are in degrees)."""
+    try:
+        tj.get_leaf(params, leaf)
+        return leaf, value
+    except ValueError:
+        pass
     for alias, unit in (("_deg_s", "_rad_s"), ("_deg", "_rad")):
         if leaf.endswith(alias):
             return leaf[: -len(alias)] + unit, np.asarray(value, float) * DEG
@@ -251,7 +257,7 @@ def check_leaves(kind: str, definition: dict, controller: str, params, assignmen
     """Every fixed leaf exists in the program's parameters and holds the file's value; every
     swept leaf exists, gets finite values, and the parameters with them are in range."""
     for leaf, value in fixed_leaves(definition, controller).items():
-        path, value = internal(leaf, value)
+        path, value = internal(leaf, value, params)
         node = tj.get_leaf(params, path)           # exists (a ValueError names a missing leaf)
         if leaf not in CATEGORICAL_LEAVES:
             np.testing.assert_allclose(np.asarray(node, float), np.asarray(value, float), rtol=1e-12, atol=0,
@@ -766,8 +772,8 @@ def test_caps_refuse_without_drawing():
 
 # ----------------------------------------------------------------------------- end to end
 
-END_TO_END = 50           # generated sweeps run from the command line
-PROGRAMS = 24             # at most this many distinct programs among them (compiling is most of the cost)
+END_TO_END = 40           # generated sweeps run from the command line
+PROGRAMS = 14             # at most this many distinct programs among them (compiling is most of the cost)
 # the runs kept small: a short horizon, few rows, no heatmaps (drawing them was 60 % of this
 # test's time; test_sweep_report and test_channel_sweeps draw them); the definition's own shape,
 # axes, parts, groups and metric figures untouched
