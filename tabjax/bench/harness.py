@@ -11,6 +11,7 @@ import math
 import time
 import tracemalloc
 
+import jax
 import numpy as np
 
 import tabjax
@@ -88,8 +89,6 @@ def compile_and_time(program, args: tuple, repeats: int):
 
 def best_time(call, repeats: int) -> float:
     """The best wall time [s] of ``repeats`` calls of ``call`` after a warm one."""
-    import jax
-
     jax.block_until_ready(call())
     best = math.inf
     for _ in range(repeats):

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import collections
 import gzip
+import jax
 import json
 import re
 import tempfile
@@ -107,8 +108,6 @@ def profile(controller: str, dtype: str, batch: int, steps: int, devices: int | 
     """Compile the bench's program for ``batch`` rollouts of ``steps`` steps on ``devices``
     devices (default all), time it, trace one run and summarize it (:func:`summarize`), with XLA's
     cost analysis per rollout-step and the rates achieved."""
-    import jax
-
     devices = devices or len(jax.local_devices())
     cfg, params = harness.problem(controller, dtype, steps)
     amps = harness.amplitudes(batch)

@@ -24,7 +24,10 @@ import sys
 import time
 from pathlib import Path
 
+import jax
+import json
 import numpy as np
+import subprocess
 
 import tabjax
 from tabjax import cli
@@ -60,8 +63,6 @@ QUICK = {"afsmc_batches": [1, 64, 1024], "comparator_batches": [256], "steps": [
 def measure_tabjax(controller: str, dtype: str, batch_size: int, steps: int, devices: int, repeats: int,
                    channel=None) -> dict:
     """Compile and time engine_batch over ``batch_size`` friction amplitudes."""
-    import jax
-
     cfg, params = harness.problem(controller, dtype, steps, channel)
     amps = harness.amplitudes(batch_size)
     if devices > 1 and batch_size % devices == 0:   # as a sweep runs it: the one-device program on each device
@@ -177,8 +178,6 @@ def gradient_cost(quick: bool) -> dict:
     """Time of value-and-gradient of the tuning objective (tune_afsmc) as the tuner computes it
     (its automatic gradient mode: forward mode for its 5 gains), and in reverse mode (jax.checkpoint
     every ~sqrt(n) steps), each over the forward pass alone (the plain metric-only scan)."""
-    import jax
-
     overrides = [("base.final_time_s", 1.0 if quick else 2.0)]
     problem = tune.resolve("afsmc", quick=quick, overrides=overrides)
     reverse = tune.resolve("afsmc", quick=quick, overrides=overrides + [("optimizer.gradient", "reverse")])
@@ -214,9 +213,6 @@ def sweep_compile_times(quick: bool) -> dict:
     Python process as a user's run starts (in this process, after the benchmark's hundred other
     programs, the same compilations take up to 30 % longer): the wall time, and the sum of the
     per-program times (what one thread would take); --quick measures the main job's sweep only."""
-    import json
-    import subprocess
-
     out = {}
     for name in (["friction_grid"] if quick else sweepdef.shipped()):
         code = ("import json; from tabjax.cli import configure_process; configure_process(); "  # as a command starts
@@ -231,8 +227,6 @@ def sweep_compile_times(quick: bool) -> dict:
 def compile_sweep(name: str, quick: bool) -> dict:
     """Compile the programs of one shipped sweep as ``python -m tabjax.sweep`` does (see
     :func:`sweep_compile_times`)."""
-    import jax
-
     plan = sweepdef.resolve(name, quick=quick)
     devices = len(jax.local_devices())
     mesh = batch.mesh_of(devices) if devices > 1 else None
@@ -247,8 +241,6 @@ XLA_VECTOR_LANES_FLOAT32 = 8   # float32 lanes of the 256-bit vectors XLA's CPU 
 def machine_peak() -> dict:
     """Peak arithmetic rate of this machine from what it reports: CPU cores x clock x SIMD lanes
     x 2 (FMA) x 2 (FMA ports); a table for known GPUs."""
-    import jax
-
     device = jax.devices()[0]
     info = {"platform": device.platform, "device_kind": device.device_kind}
     if device.platform == "cpu":
@@ -380,8 +372,6 @@ def baseline_plans(cfg: dict, plan: list) -> tuple[dict, set]:
 def run(quick: bool, progress: bool = True, bar: bool | None = None) -> dict:
     """Every measurement of the benchmark; ``bar``: a progress bar over the throughput
     measurements (None: when stderr is a terminal) in place of a line per measurement."""
-    import jax
-
     cfg = QUICK if quick else FULL
     all_devices = len(jax.local_devices())
     longest = max(cfg["steps"])
@@ -482,8 +472,6 @@ def main(argv=None):
         raise cli.UsageError(f"--out: must be a directory path, got {args.out!r}")
     quick = args.quick or cli.quick_from_env()
     if args.out is None:
-        import jax
-
         out_dir = default_out(jax.default_backend())
     else:
         out_dir = Path(args.out)

@@ -16,7 +16,9 @@ import math
 from pathlib import Path
 from typing import Any, Optional
 
+import jax.numpy as jnp
 import numpy as np
+from jax.scipy.special import ndtr, ndtri
 
 from tabjax.definitions import reading, schema
 from tabjax.definitions.margins import check_spec
@@ -26,6 +28,7 @@ from tabjax.errors import DefinitionError
 from tabjax.model import frictions
 from tabjax.sim.loop import get_leaf, set_leaf
 from tabjax.sim.validation import validate_params
+from tabjax.definitions.axes import number_list
 
 DISTRIBUTIONS = {"normal": 2, "lognormal": 2, "uniform": 2, "truncnormal": 4}
 TOP_KEYS = {"description": str, "controller": str, "seed": int, "base": dict, "input": list, "spec": dict,
@@ -64,9 +67,6 @@ class RandomInput:
 
     def value(self, u):
         """The physical value at standard normal coordinate(s) u (NumPy or JAX arrays)."""
-        import jax.numpy as jnp
-        from jax.scipy.special import ndtr, ndtri
-
         a = self.args
         if self.distribution == "normal":
             return a[0] + a[1] * u
@@ -126,7 +126,6 @@ def parse_input(where: str, table: dict, params) -> RandomInput:
                               f"(normal = [mean, sd], lognormal = [median, sigma of the log], uniform = [low, high], "
                               f"truncnormal = [mean, sd, low, high]); got {given or 'none'}")
     dist = given[0]
-    from tabjax.definitions.axes import number_list
 
     args = number_list(f"{where}.{dist}", table[dist], DISTRIBUTIONS[dist])
     relative = table.get("relative", False)

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from tabjax.errors import DefinitionError
+from tabjax.model import components, controllers
 
 DEFINITIONS_DIR = Path(__file__).resolve().parents[2] / "sweeps"
 
@@ -245,8 +246,6 @@ def _know_dropped(source: str, raw: dict, definition: dict) -> None:
     that their per-controller tables (``[base.settings.NAME]``, ``[base.set.NAME]``, ``spec``,
     ...) are known names, ignored like those of any controller the run does not use; a
     reference that no longer loads is left alone (its tables then read as unknown names)."""
-    from tabjax.model import components, controllers
-
     before, after = raw.get("controllers"), definition.get("controllers")
     if not isinstance(before, list) or before == after:
         return
@@ -264,8 +263,6 @@ def in_source(source: str, resolve_fn: Callable, *args):
     """``resolve_fn(*args)`` with every DefinitionError or ValueError prefixed by the file name,
     as one line; component references (``file.py:ATTR``) inside are relative to the file's directory. Numerical warnings are not printed: the resolvers report bad values themselves
     (a warning on stderr would add lines to the one-line error)."""
-    from tabjax.model import components
-
     try:
         with warnings.catch_warnings(), components.relative_to(Path(source).parent):
             warnings.simplefilter("ignore", RuntimeWarning)

@@ -29,6 +29,7 @@ from tabjax.definitions.leaves import (  # noqa: F401  (re-exported)
     CATEGORICAL, internal_path, LEAF_UNITS, LEAF_SUFFIX_UNITS, leaf_unit, to_internal, check_leaf,
     check_scalar, flatten, apply_fixed,
 )
+from tabjax.model import channel
 
 
 # ----------------------------------------------------------------------------- [base]
@@ -123,8 +124,6 @@ class Base:
 def check_channel_leaves(where: str, cfg: LoopConfig, leaves) -> None:
     """DefinitionError for a ``channel.<kind>.*`` leaf whose kind of stage the channel does not
     run (its value would change nothing)."""
-    from tabjax.model import channel
-
     kinds = {channel.get(n).kind for n in cfg.channel}
     for leaf in leaves:
         parts = leaf.split(".")

@@ -10,7 +10,9 @@ import math
 from pathlib import Path
 from typing import Any, Optional
 
+import jax.numpy as jnp
 import numpy as np
+from optax import projections
 
 from tabjax.definitions import axes, reading, schema
 from tabjax.definitions.margins import check_spec
@@ -49,8 +51,6 @@ class BoxAxis:
 
     def value(self, u):
         """Physical value at normalised coordinate u in [0, 1]."""
-        import jax.numpy as jnp
-
         if self.log:
             return jnp.exp(math.log(self.lo) + u * (math.log(self.hi) - math.log(self.lo)))
         return self.lo + u * (self.hi - self.lo)
@@ -109,25 +109,18 @@ class UncertaintySet:
 
     def project(self, x):
         """The nearest member of the set to one point (Euclidean in the normalised coordinates)."""
-        import jax.numpy as jnp
-        from optax import projections
-
         out = {"u": jnp.clip(x["u"], 0.0, 1.0)}
         out["z"] = projections.projection_l1_ball(x["z"], 1.0) if self.function else x["z"]
         return out
 
     def physical(self, x) -> dict:
         """{"box": values of the box axes, "coefficients": Fourier coefficients [N]} (internal units)."""
-        import jax.numpy as jnp
-
         box = jnp.stack([ax.value(x["u"][i]) for i, ax in enumerate(self.axes)]) if self.axes else jnp.zeros((0,))
         coef = self.function.radius_N * x["z"] if self.function else jnp.zeros((0,))
         return {"box": box, "coefficients": coef}
 
     def apply(self, params, physical: dict):
         """``params`` with the set's leaves replaced by physical values."""
-        import jax.numpy as jnp
-
         for i, ax in enumerate(self.axes):
             for leaf in ax.leaves:
                 params = set_leaf(params, leaf, physical["box"][i])
@@ -143,8 +136,6 @@ class UncertaintySet:
 
     def flat(self, physical: dict):
         """One vector of every scalar parameter (box values, then coefficients)."""
-        import jax.numpy as jnp
-
         return jnp.concatenate([physical["box"], physical["coefficients"]])
 
     def unflat(self, vector):

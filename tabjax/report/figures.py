@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import LogNorm, Normalize
+from matplotlib.colors import BoundaryNorm, ListedColormap
 from matplotlib.figure import Figure
 
 from tabjax.report.stats import wilson_interval
@@ -119,8 +121,6 @@ def _edges(v, log):
 
 def _norm(values):
     """Log colour scale when positive values span more than two decades, else linear."""
-    from matplotlib.colors import LogNorm, Normalize
-
     finite = values[np.isfinite(values)]
     if finite.size == 0:
         return Normalize(0.0, 1.0)
@@ -136,8 +136,6 @@ def _norm(values):
 def heatmaps(path: Path, columns, mask, controllers, x, y, metric, x_log=False, y_log=False, title="") -> None:
     """One panel per controller, each with its own colour scale: the metric over the (x, y) grid
     (median over ok rollouts); cells with any failed rollout are grey (the failure region)."""
-    from matplotlib.colors import BoundaryNorm, ListedColormap
-
     n = len(controllers)
     fig, axes = _subplots(1, n, figsize=(4.4 * n, 3.9), squeeze=False, sharey=True, layout="constrained")
     for ax, c in zip(axes[0], controllers):

@@ -20,6 +20,7 @@ import os
 import sys
 import threading
 import time
+from tqdm import tqdm
 
 ENV = "TABJAX_PROGRESS"
 REFRESH_S = 2.0          # the bar is redrawn at least this often
@@ -237,8 +238,6 @@ def sized(value):
 def bar_class():
     """tqdm's bar with the ``rate_text`` and ``eta`` fields of :data:`BAR_FORMAT` (tqdm is imported
     when a bar is drawn)."""
-    from tqdm import tqdm
-
     class Bar(tqdm):
         updated_at = None   # the clock's time of the last update
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
+import math
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
@@ -110,8 +111,6 @@ def report_markdown(plan, payload: dict) -> str:
 
 
 def _phi_minus(beta: float) -> float:
-    import math
-
     return 0.5 * math.erfc(beta / math.sqrt(2))
 
 

@@ -13,6 +13,7 @@ import json
 from pathlib import Path
 from typing import Optional
 
+import importlib
 import numpy as np
 
 from tabjax.definitions.axes import GRID_SAMPLERS
@@ -37,8 +38,6 @@ INSTALL_HINT = "pip install 'tabjax[analysis]'"
 
 def need(module: str, what: str):
     """Import an optional module of the analysis extra, or fail with one line saying how to get it."""
-    import importlib
-
     try:
         return importlib.import_module(module)
     except ImportError:

@@ -11,6 +11,8 @@ import platform
 import subprocess
 from pathlib import Path
 
+import jax
+import jaxlib
 import numpy as np
 
 import tabjax
@@ -149,9 +151,6 @@ def manifest(plan, timing, wall_s: float, chunk: int, n_devices: int, executor: 
     """manifest.json: definition and hash, seed, versions, devices, timings and throughput.
     ``timing``: what the executor measured (:class:`tabjax.studies.chunks.RunTiming`);
     ``executor``: where the chunks ran (None: this process, on ``n_devices`` devices)."""
-    import jax
-    import jaxlib
-
     run_s = timing.run_s or float("nan")
     return {
         "sweep": plan.name,

@@ -23,11 +23,16 @@ import functools
 from typing import Callable, NamedTuple, Optional, Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec
 
 from tabjax.sim import runtime
 from tabjax.sim.loop import LoopConfig, Params, RolloutResult, rollout, set_leaf
+from tabjax.sim.channel import lines_for
+from tabjax.sim.validation import validate_params
 
 BLOCK_ROWS = 2048  # CPU: the ~55 carried arrays of 2048 values (AFSMC) fit a core's L2 cache
 AXIS = "batch"
@@ -84,8 +89,6 @@ def whole_result(result: RolloutResult):
 
 def mesh_of(devices: int):
     """A one-axis mesh over the first ``devices`` local devices (ValueError if there are fewer)."""
-    from jax.sharding import Mesh
-
     local = jax.local_devices()
     if devices > len(local):
         raise ValueError(f"devices: {devices} requested but only {len(local)} local devices ({local[0].platform}); "
@@ -105,7 +108,6 @@ def batch(row_fn: Callable, block_rows: Optional[int] = None, mesh=None) -> Call
 
     if mesh is None or mesh.size == 1:
         return local
-    from jax.sharding import PartitionSpec
 
     return jax.shard_map(local, mesh=mesh, in_specs=(PartitionSpec(), PartitionSpec(AXIS)),
                          out_specs=PartitionSpec(AXIS), check_vma=False)
@@ -199,11 +201,6 @@ def simulate_batch(cfg: LoopConfig, params: Params, batched: dict, block_rows: O
     64-bit mode whatever the global setting. The delay and latency lines are sized from the
     values (the batch's largest ``actuator.delay_steps`` and ``channel.sensing.latency_samples``),
     never shorter than ``cfg``'s."""
-    import jax.numpy as jnp
-
-    from tabjax.sim.channel import lines_for
-    from tabjax.sim.validation import validate_params
-
     sizes = {path: len(values) for path, values in batched.items()}
     if len(set(sizes.values())) > 1:
         raise ValueError(f"batched: all arrays must have the same length, got {sizes}")

@@ -13,11 +13,13 @@ from __future__ import annotations
 import dataclasses
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from tabjax.model import channel as channel_models
 from tabjax.model.channel import StageContext
+from tabjax.model import controllers
 
 
 class Path(NamedTuple):
@@ -46,8 +48,6 @@ def measures_drive(cfg) -> bool:
     sampled loop with the actuator stage whose controller reads it (``requires`` the actuator);
     for every other law the loop is the one it was without the measurement, operation for
     operation."""
-    from tabjax.model import controllers
-
     return (cfg.loop == "sampled" and "actuator" in controllers.get(cfg.controller).requires
             and any(kind == "actuator" for kind, _ in path(cfg).stages))
 
@@ -146,8 +146,6 @@ def join(p: Path, integrated: tuple, memory: tuple) -> tuple:
 def lines_for(cfg, params):
     """``cfg`` with delay and latency lines long enough for the values in ``params`` (concrete
     arrays: a batch's largest delay_steps and latency_samples); never shorter than they were."""
-    import jax
-
     traced = lambda x: isinstance(x, jax.core.Tracer)  # values unseen (under jit): cfg as given
     updates = {}
     if traced(params.actuator.delay_steps):

@@ -5,7 +5,9 @@
 from __future__ import annotations
 
 import dataclasses
+import jax
 import math
+import numpy as np
 from typing import Any, Optional
 
 from tabjax.model import controllers, frictions, references, sensors
@@ -16,6 +18,7 @@ from tabjax.sim import channel_presets
 from tabjax.sim.loop import Actuator, InitialState, Limits, LoopConfig, Params, Pulse, Timing, startup_duration
 from tabjax.model.sensors import SensorParams
 from tabjax.sim.validation import require, validate_params
+from tabjax.model.frictions import mixture as friction_mixture
 
 
 
@@ -255,8 +258,6 @@ def common_friction(names) -> str:
 
 def friction_params_in(exp: Experiment, family: str):
     """The friction parameters of experiment ``exp`` expressed in ``family`` (see common_friction)."""
-    from tabjax.model.frictions import mixture as friction_mixture
-
     if family == exp.friction:
         return exp.friction_params if exp.friction_params is not None else frictions.get(family).params_type()
     if family == "piecewise_sinusoid" and exp.friction == "sinusoid":
@@ -292,9 +293,6 @@ def batch_structure(names) -> Experiment:
 def batch_rows(names, structure: Experiment, controller: str) -> dict:
     """Per-experiment leaf values (leading axis: the experiments in ``names``) that make each row
     of a batch built on ``structure`` one of the experiments."""
-    import jax
-    import numpy as np
-
     rows = []
     for name in names:
         exp = get(name)

@@ -5,6 +5,9 @@ import numpy as np
 import jax
 
 from tabjax.model.frictions import mixture
+from tabjax.model import channel as channel_models, controllers
+from tabjax.model import channel
+from tabjax.model import frictions
 
 
 def _is_concrete(x) -> bool:
@@ -111,8 +114,6 @@ def validate_params(params, cfg=None) -> None:
 
 def _check_requires(cfg) -> None:
     """ValueError where the loop lacks a stage whose measurement the controller reads."""
-    from tabjax.model import channel as channel_models, controllers
-
     if cfg is None or not getattr(cfg, "controller", None):
         return
     ctrl = controllers.get(cfg.controller)
@@ -143,8 +144,6 @@ def _whole(field: str, value, lo: int, hi=None, hi_name: str = "") -> None:
 def _check_channel(node, cfg=None) -> None:
     """Each channel slot's ranges (every slot whose params are a stage's, used or not), and what
     only the structure decides: the latency fits the latency line."""
-    from tabjax.model import channel
-
     for kind in channel.KINDS:
         slot = getattr(node, kind)
         for stage in channel.STAGES.values():
@@ -186,8 +185,6 @@ def _check_channel(node, cfg=None) -> None:
 
 def _check_friction(prefix: str, node) -> None:
     """The friction family's ``positive`` fields (the mixture's families, each under its name)."""
-    from tabjax.model import frictions
-
     for model in frictions.MODELS.values():
         if model.positive and isinstance(node, model.params_type):
             for field in model.positive:

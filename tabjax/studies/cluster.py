@@ -23,6 +23,9 @@ import sys
 import time
 from pathlib import Path
 
+import jax
+import jaxlib
+import logging
 import numpy as np
 
 from tabjax.errors import UsageError
@@ -30,6 +33,8 @@ from tabjax.report import progress as report_progress
 from tabjax.studies import run_state
 from tabjax.sim import batch
 from tabjax.studies import chunks
+from tabjax.model import components
+from tabjax import cli
 
 INSTALL_HINT = "pip install 'tabjax[dask]'"
 DEFAULT_WORKERS = 2
@@ -47,9 +52,6 @@ def fingerprint() -> dict:
     """What a worker must share with the driver for its chunks to be the driver's: the SHA-256 of
     tabjax's source files and the versions of jax, jaxlib and numpy."""
     if not _FINGERPRINT:
-        import jax
-        import jaxlib
-
         root = Path(__file__).resolve().parents[1]
         h = hashlib.sha256()
         for path in sorted(root.rglob("*.py")):
@@ -73,7 +75,6 @@ def shippable(plan) -> bytes:
     runs the driver's copy of them."""
     import cloudpickle
 
-    from tabjax.model import components
 
     for name, module in list(sys.modules.items()):
         if name.startswith(components.USER_MODULE_PREFIX):
@@ -85,7 +86,6 @@ def _plan(shipped: bytes, digest: str):
     if digest not in _PLANS:
         import cloudpickle
 
-        from tabjax.model import components
 
         plan, found = cloudpickle.loads(shipped)
         components.adopt(found)   # the definition names them: register them here as the driver did
@@ -99,8 +99,6 @@ def worker_chunk(shipped: bytes, digest: str, expected: dict, chunk: int, job_in
     """On a worker: rows lo..hi of job ``job_index`` of the plan ``shipped`` (:func:`shippable`;
     ``digest``: its definition's). Returns (columns -> arrays, run s, compile s, worker name,
     devices). The worker's compiled programs are kept across chunks."""
-    from tabjax import cli
-
     mine = fingerprint()
     if mine != expected:
         field = next(k for k in sorted(set(mine) | set(expected)) if mine.get(k) != expected.get(k))
@@ -108,7 +106,6 @@ def worker_chunk(shipped: bytes, digest: str, expected: dict, chunk: int, job_in
     if hi - lo > chunk or lo % chunk:
         raise WorkerMismatch(f"was sent rows {lo}-{hi - 1}, not a chunk of {chunk}")
     cli.configure_process()   # XLA options and 64-bit mode, as in the driver (before the first computation)
-    import jax
 
     devices = n_devices or len(jax.local_devices())
     mesh = batch.mesh_of(devices) if devices > 1 else None
@@ -151,7 +148,6 @@ class Cluster:
         a cluster of ``workers`` processes started on this machine (each with cores / workers host
         devices) and shut down on exit. UsageError when the scheduler cannot be reached."""
         distributed = _need_distributed()
-        import logging
 
         for name in ("distributed", "distributed.nanny", "distributed.scheduler", "distributed.worker"):
             logging.getLogger(name).setLevel(logging.ERROR)   # a killed worker is the engine's business

@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from tabjax.report import claims as claims_mod, files
@@ -63,8 +64,6 @@ def groups(names) -> list[list[str]]:
 def run_group(names: list, controller: str, final_time_s=None, channel=None):
     """The experiments ``names`` for one controller in one vmapped rollout with decimated
     trajectories: {experiment: (metrics, status name, trajectory [deg], settings)}."""
-    import jax
-
     structure = experiments.batch_structure(names)
     cfg, params = experiments.build(structure, controller, final_time_s=final_time_s, channel=channel)
     cfg = dataclasses.replace(cfg, record_every=max(1, cfg.n_steps // TRAJECTORY_POINTS))

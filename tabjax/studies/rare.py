@@ -28,6 +28,8 @@ import sys
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from tabjax import cli
@@ -41,6 +43,7 @@ from tabjax.sim import batch, runtime
 from tabjax.studies import rare_estimators as estimators
 from tabjax.studies import run_state
 from tabjax.studies.worst import projected_ascent
+from tabjax.sim.loop import rollout, set_leaf
 
 DEFAULT_OUT = Path("results") / "rare"
 SEARCH_FILE = "search.npz"
@@ -87,8 +90,6 @@ class RolloutLimitState:
 
     def rollouts(self, u):
         """(metrics, status) of the rollouts at draws u (n, d)."""
-        import jax.numpy as jnp
-
         with runtime.float64_scope(self.plan.cfg.dtype):
             rows = tuple(jnp.asarray(np.asarray(v), self.plan.cfg.dtype) for v in physical(self.plan, u))
             m, s = self.program(self.plan.params, rows)
@@ -124,9 +125,6 @@ def search_seed(plan: RareStudy, state_dir=None) -> dict:
     nominal point (u = 0; further starts at small random offsets): the failing iterate nearest
     the origin, if any. Settling time is climbed through its smooth surrogate. Kept in
     ``state_dir`` for a rerun."""
-    import jax
-    import jax.numpy as jnp
-
     est = plan.estimator
     path = Path(state_dir) / SEARCH_FILE if state_dir else None
     if path is not None and path.exists():
@@ -141,8 +139,6 @@ def search_seed(plan: RareStudy, state_dir=None) -> dict:
     bounds = failure["spec"] if "spec" in failure else {failure["metric"]: failure["threshold"]}
 
     def one(u):
-        from tabjax.sim.loop import rollout, set_leaf
-
         params = plan.params
         for i, x in enumerate(plan.inputs):
             params = set_leaf(params, x.leaf, x.value(u[i]))

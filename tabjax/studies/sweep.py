@@ -21,6 +21,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from tabjax import cli
@@ -30,6 +31,7 @@ from tabjax.definitions import reading
 from tabjax.definitions import sweep as sweepdef
 from tabjax.studies import chunks, run_state
 from tabjax.model.frictions import mixture
+from tabjax.studies import cluster
 
 DEFAULT_SWEEP = "friction_grid"
 DEFAULT_CHUNK = 2048
@@ -61,8 +63,6 @@ def split_plan(plan, split: bool = True, min_rows: int = SPLIT_MIN_ROWS):
 
 
 def _unit(job, rows: np.ndarray, family: str, index: int):
-    import jax
-
     return chunks.unit_of(
         job, job.index, rows, index=index, cfg=dataclasses.replace(job.cfg, friction_family=family), size=int(rows.size),
         coords={c: np.asarray(v)[rows] for c, v in job.coords.items()},
@@ -80,8 +80,6 @@ def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None =
     ``executor``: None computes the chunks here (:class:`tabjax.studies.chunks.Local`); a
     :class:`tabjax.studies.cluster.Cluster` computes them on a Dask cluster's workers (this
     process writes the same files)."""
-    import jax
-
     start = time.perf_counter()
     source_plan, plan = plan, split_plan(plan, split, split_min_rows)
     if executor is None:
@@ -184,8 +182,6 @@ def main(argv=None):
     out_dir = Path(args.out or Path("results") / plan.name)
     files.check_writable(out_dir)
     if args.executor == "dask":
-        from tabjax.studies import cluster
-
         with cluster.Cluster.connect(args.address, args.workers, args.worker_timeout, args.devices) as executor:
             info = run(plan, out_dir, args.chunk_size, args.devices, args.fresh, fmt=args.format, bar=args.progress,
                        executor=executor)

@@ -9,7 +9,9 @@ import math
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
+import optax
 
 from tabjax import cli
 from tabjax.definitions.tune import TuningProblem
@@ -21,8 +23,6 @@ from tabjax.studies.tune_objective import STATE_FILE, history_row, initial_theta
 
 def optimizer(problem: TuningProblem):
     """optax: global-norm clipping, then Adam on a cosine (or constant) schedule."""
-    import optax
-
     o = problem.optimizer
     lr = (optax.cosine_decay_schedule(o["learning_rate"], o["steps"], alpha=0.1) if o["schedule"] == "cosine"
           else o["learning_rate"])
@@ -30,8 +30,6 @@ def optimizer(problem: TuningProblem):
 
 
 def _save_state(path: Path, problem: TuningProblem, step: int, theta, opt_state, history: list) -> None:
-    import jax
-
     leaves = jax.tree_util.tree_leaves(opt_state)
     arrays = {f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)}
     arrays.update({f"theta_{i}": np.asarray(theta[leaf]) for i, leaf in enumerate(problem.leaves)})
@@ -42,8 +40,6 @@ def _save_state(path: Path, problem: TuningProblem, step: int, theta, opt_state,
 
 
 def _load_state(path: Path, problem: TuningProblem, opt_state_template):
-    import jax
-
     data = np.load(path)
     if str(data["digest"]) != problem.digest:
         raise cli.UsageError(f"{path.parent}: holds the state of a different definition of {problem.name!r}; "
@@ -67,8 +63,6 @@ def _norm(tree) -> float:
 def gradient_programs(problem: TuningProblem, theta, bar: bool = False):
     """(compiled value-and-gradient, jitted tangent program, compile seconds): what an Adam step
     runs, and what its diagnostics run (tabjax.studies.tune_diagnostics)."""
-    import jax
-
     t0 = time.perf_counter()
     with report_progress.Progress(1, unit="program", desc=f"{problem.name}: compiling", enabled=bar, leave=False):
         compiled = jax.jit(value_and_grad(problem)).lower(theta).compile()
@@ -87,8 +81,6 @@ def refine(problem: TuningProblem, out_dir: Path, resume: bool = False, progress
     Every step also records its diagnostics (:func:`diagnose`). ``programs``: those of
     :func:`gradient_programs`, when already compiled. ``bar``: a progress bar over the steps
     (tabjax.report.progress) instead of a line per step."""
-    import jax
-
     opt = optimizer(problem)
     theta = {k: np.asarray(v) for k, v in initial_theta(problem).items()}
     opt_state = opt.init(theta)

@@ -12,6 +12,8 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from tabjax.sim import batch
@@ -41,9 +43,6 @@ def tangent_program(problem):
     recorded at TANGENT_SAMPLES points). The angle is what the metrics integrate; on the sliding
     surface its tangent decays exactly as e^{-ct}, where a norm over (alpha, alpha_dot) would carry
     the prefactor |(1, -c)| into a finite-time rate."""
-    import jax
-    import jax.numpy as jnp
-
     cfg = dataclasses.replace(problem.cfg, checkpoint_every=0,
                               record_every=max(1, problem.cfg.n_steps // TANGENT_SAMPLES))
     paths = tuple(leaf for leaf, _ in problem.train)

@@ -18,7 +18,10 @@ import sys
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
 
 from tabjax import cli
 from tabjax.report import files
@@ -54,9 +57,6 @@ def _ranked(loss, failed):
 
 def algorithm(problem, n: int):
     """(evosax algorithm, its params) of the problem's method."""
-    import jax.numpy as jnp
-    import optax
-
     ea = _evosax()
     o = problem.optimizer
     solution = jnp.zeros(n)
@@ -69,8 +69,6 @@ def algorithm(problem, n: int):
 
 
 def _save(path: Path, problem, generation: int, state, best: dict, history: list) -> None:
-    import jax
-
     arrays = {f"state_{i}": np.asarray(x) for i, x in enumerate(jax.tree_util.tree_leaves(state))}
     arrays.update(step=np.asarray(generation), digest=np.asarray(problem.digest), best_z=np.asarray(best["z"]),
                   best=np.asarray(json.dumps({k: v for k, v in best.items() if k != "z"})),
@@ -79,8 +77,6 @@ def _save(path: Path, problem, generation: int, state, best: dict, history: list
 
 
 def _load(path: Path, problem, template):
-    import jax
-
     data = np.load(path)
     if str(data["digest"]) != problem.digest or "state_0" not in data:
         raise cli.UsageError(f"{path.parent}: holds the state of a different definition of {problem.name!r}; "
@@ -142,9 +138,6 @@ def evolve(problem, out_dir: Path, resume: bool = False, progress: bool = True, 
     a member of the first generation beside the defaults. ``rows``: the tune_rows.Rows to run on.
     Returns (theta, history, timing, outcome): outcome holds the initial and best training
     losses and whether every member failed."""
-    import jax
-    import jax.numpy as jnp
-
     o = problem.optimizer
     theta0, scale, unflatten = coordinates(problem)
     start_z = np.zeros(theta0.size) if start_z is None else np.asarray(start_z, float)

@@ -25,7 +25,10 @@ from __future__ import annotations
 import functools
 import math
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+from jax.flatten_util import ravel_pytree
 
 from tabjax.definitions.tune import TuningProblem
 from tabjax.sim import batch
@@ -45,8 +48,6 @@ def initial_theta(problem: TuningProblem) -> dict:
 
 def physical(problem: TuningProblem, theta: dict) -> dict:
     """Gains in their own units from unconstrained parameters."""
-    import jax.numpy as jnp
-
     return {leaf: (jnp.exp(v) if problem.transforms[leaf] == "log" else v) for leaf, v in theta.items()}
 
 
@@ -60,9 +61,6 @@ def with_gains(problem: TuningProblem, params, gains: dict):
 
 @functools.cache
 def _finite_tangents():
-    import jax
-    import jax.numpy as jnp
-
     @jax.custom_jvp
     def finite_tangents(x):
         """x; in forward mode, its tangent with every non-finite entry replaced by 0."""
@@ -118,9 +116,6 @@ def robust_loss(problem: TuningProblem, terms, status):
     """mean + lambda CVaR_beta of the member losses; failed members count as a constant: for
     ``kind = "metric"`` 2 x the worst valid loss + the invalid weight, for ``kind = "success"``
     1 + the invalid weight (a miss, and a little worse than a valid one)."""
-    import jax
-    import jax.numpy as jnp
-
     ok = status == 0
     worst_ok = jax.lax.stop_gradient(jnp.max(jnp.where(ok, terms, -jnp.inf)))
     worst_ok = jnp.where(jnp.isfinite(worst_ok), worst_ok, 0.0)
@@ -152,10 +147,6 @@ def forward_value_and_grad(f):
     mode: one Jacobian-vector product per input scalar, vmapped over the unit tangents (the
     primal and aux do not depend on the tangent, so they are computed once). Memory does not
     grow with the scan length."""
-    import jax
-    import jax.numpy as jnp
-    from jax.flatten_util import ravel_pytree
-
     def value_and_grad(theta):
         flat, unravel = ravel_pytree(theta)
 
@@ -179,8 +170,6 @@ def forward_value_and_grad(f):
 def value_and_grad(problem: TuningProblem, assignments=None):
     """theta -> ((loss, aux), gradient) of :func:`make_loss` in the problem's gradient mode
     (``optimizer.gradient``: forward or reverse)."""
-    import jax
-
     loss = make_loss(problem, assignments)
     if problem.optimizer["gradient"] == "forward":
         return forward_value_and_grad(loss)
@@ -195,8 +184,6 @@ def physical_numpy(problem: TuningProblem, theta: dict) -> dict:
 
 def set_size(assignments: list) -> int:
     """Rollouts of a training or held-out set (its assignments' batch axis)."""
-    import jax
-
     leaves = [leaf for _, values in assignments for leaf in jax.tree_util.tree_leaves(values)]
     return int(np.shape(leaves[0])[0]) if leaves else 1
 
@@ -216,9 +203,6 @@ def history_row(problem: TuningProblem, step: int, loss: float, grad_norm: float
 
 def spec_terms(spec: dict, temperature: float, m: dict):
     """The surrogate 1 - exp(-S_i) of a batch's metrics (an array over rollouts)."""
-    import jax
-    import jax.numpy as jnp
-
     total = 0.0
     for name, bound in spec.items():
         margin = (m[name] - bound) / (bound * temperature)

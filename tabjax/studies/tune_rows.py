@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import time
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from tabjax.report import stats
@@ -68,9 +70,6 @@ class Rows:
         self.compiled, self.compile_s, self.peak_memory_mb = {}, 0.0, None
 
     def _program(self, paths: tuple):
-        import jax
-        import jax.numpy as jnp
-
         problem, cfg = self.problem, self.problem.cfg
         theta0, scale, unflatten = jnp.asarray(self.theta0), jnp.asarray(self.scale), self.unflatten
 
@@ -99,8 +98,6 @@ class Rows:
         return self.compiled[key]
 
     def _chunk(self, z, values, draws, padded):
-        import jax
-
         zc = np.asarray(z, float)[padded].astype(np.dtype(self.problem.cfg.dtype))
         return zc, jax.tree_util.tree_map(lambda a: np.asarray(a)[np.asarray(draws)[padded]], values)
 

@@ -32,7 +32,10 @@ import sys
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
 
 from tabjax import cli
 from tabjax.model import components
@@ -65,10 +68,6 @@ def projected_ascent(value_and_grad, project, x0, steps: int, learning_rate: flo
     a linear objective (Adam's sign-like steps would stop inside the L1 ball). Members whose
     ``alive`` is false stop moving. Returns (iterates, values, alive, aux) stacked over the
     steps + 1 evaluations."""
-    import jax
-    import jax.numpy as jnp
-    import optax
-
     schedule = optax.cosine_decay_schedule(learning_rate, max(steps, 1), alpha=0.1)
     opt = optax.multi_transform({"adam": optax.adam(schedule), "sgd": optax.sgd(schedule)}, {"u": "adam", "z": "sgd"})
     state = opt.init(x0)
@@ -126,9 +125,6 @@ def _rank(metric_values, status) -> np.ndarray:
 def search_worst(plan: WorstCaseStudy, problem: WorstCaseProblem, progress: bool = True, bar: bool = False) -> dict:
     """Projected gradient ascent from ``starts`` members (the nominal point and random draws).
     ``bar``: a progress bar over the evaluations (tabjax.report.progress) instead of a line each."""
-    import jax
-    import jax.numpy as jnp
-
     one = _member_fn(plan, problem)
     objective = SURROGATE.get(plan.metric, plan.metric)
 
@@ -186,9 +182,6 @@ def _running_worst(values_per_round, failed_per_round):
 def monte_carlo_worst(plan: WorstCaseStudy, problem: WorstCaseProblem, budget: int, chunk: int = 256,
                       bar: bool = False) -> dict:
     """The worst of ``budget`` Monte Carlo draws from the same set (``bar``: a progress bar)."""
-    import jax
-    import jax.numpy as jnp
-
     run = jax.jit(_members(_member_fn(plan, problem)))
     x = plan.uset.sample(np.random.default_rng([plan.seed, 2]), budget)
     t0 = time.perf_counter()
@@ -235,9 +228,6 @@ def sensitivities(plan: WorstCaseStudy, problem: WorstCaseProblem, bar: bool = F
     """d metric / d parameter (reverse mode) at the nominal point and over ``count`` Monte Carlo
     members; elasticities and half-range-normalised sensitivities (``bar``: a progress bar over
     the one batched call: its elapsed time)."""
-    import jax
-    import jax.numpy as jnp
-
     uset, names = plan.uset, plan.sensitivity_metrics
     keys = [SURROGATE.get(m, m) for m in names]
 
