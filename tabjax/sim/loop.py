@@ -12,6 +12,10 @@ Loops:
 - ``continuous``: a continuous-time controller (the comparators) is integrated together with the
   plant as one ODE, ``substeps`` integrator steps per sample; metrics are sampled every T.
 
+Each is a step (:mod:`tabjax.sim.loop_steps`) from sample k to k + 1; the body here ends every
+sample alike from what the step gives: status, metrics, Lyapunov diagnostics, the trajectory's
+record, and the next carry, frozen where the rollout has failed.
+
 The input channel (``LoopConfig.channel``, :mod:`tabjax.model.channel`, :mod:`tabjax.sim.channel`)
 sits between the command and the plant: the computation delay (a ring buffer), then the
 actuator, the sheath and the transmission, whose memory is advanced after every plant step
@@ -29,22 +33,18 @@ overshoot, ...: tabjax.sim.metrics.UNREACHED) are NaN, the others count up to th
 """
 from __future__ import annotations
 
-import functools
 import math
 from typing import Any, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax import lax
 
-from tabjax.model import controllers, plant, references, sensors, threefry
-from tabjax.model.channel import force_sensing
-from tabjax.model.channel.sensing import is_sampling_instant
-from tabjax.sim import channel, integrators, metrics, runtime
-from tabjax.model.controllers import Measurement
+from tabjax.model import controllers, plant, references
 from tabjax.model.arrays import materialize
+from tabjax.sim import channel, loop_steps, metrics, runtime
 from tabjax.sim.integrators import Flow
+from tabjax.sim.loop_steps import Carry, ForceSensing, Sensing, Step, where_tree
 from tabjax.sim.params import (  # noqa: F401  (the loop's types, public here too)
     DTYPES, LOOPS, Actuator, InitialState, Limits, LoopConfig, Params, Pulse, Timing, get_leaf, sample_time, set_leaf,
     startup_duration,
@@ -89,41 +89,6 @@ class _Lyapunov(NamedTuple):
     robust_gain: Any
 
 
-class _Carry(NamedTuple):
-    k: Any
-    flow: Flow
-    alpha_compensation: Any
-    controller: Any
-    mu: Any          # sampled loops: the input the plant received at the end of the last period [N]
-    rate_prev: Any
-    status: Any
-    acc: metrics.Accumulator
-    delay_line: Any  # ring buffer of the last max_delay_steps + 1 commands (slot k mod length)
-    lyapunov: Any
-    channel: Any = ()   # the channel stages' memory (tabjax.sim.channel), () without a force path
-    sensing: Any = ()   # _Sensing with the sensing stage, else ()
-    drive: Any = ()     # sampled loops with the actuator: its output force at the end of the last period [N]
-    force_sensing: Any = ()  # _ForceSensing where the drive's force is sampled (either sensing stage), else ()
-
-
-class _Sensing(NamedTuple):
-    truth: Any      # (max_latency_steps + 1, 3) ring buffer of the true (alpha, alpha_dot, alpha_ddot)
-    held: Any       # (3,) the measurement the controller sees: alpha, alpha_dot, alpha_ddot
-
-
-class _ForceSensing(NamedTuple):
-    truth: Any      # (max_latency_steps + 1,) ring buffer of the drive's true force [N]
-    held: Any       # the drive force the controller sees [N]
-
-
-def _total_friction(cfg, model, params, fstate, t, alpha, alpha_dot):
-    force = model.force(params.friction, fstate, t, alpha, alpha_dot)
-    if cfg.disturbance:
-        d = params.disturbance
-        force = force + jnp.where((t >= d.start_s) & (t < d.start_s + d.duration_s), d.magnitude, 0.0)
-    return force
-
-
 def _status(params, flow, mu, memory=()):
     leaves = jax.tree_util.tree_leaves((flow, mu, memory))
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
@@ -139,262 +104,77 @@ def _finite_or_zero(x):
     return jnp.where(jnp.isfinite(x), x, jnp.zeros_like(x))
 
 
-def _where_tree(cond, new, old):
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(cond, a, b), new, old)
-
-
-def _advance(cfg, f, t, flow, compensation, period, memory=(), commit=None):
-    """Integrate over one sample: ``substeps`` steps of period / substeps. alpha is summed with
-    Kahan compensation in float32 (``compensation`` is its running term). With a ``commit``,
-    ``f`` is ``f(memory, t_step)`` -> the right-hand side of one step that starts at t_step with
-    the channel's ``memory``, and ``commit(memory, t_step, t_end, y_end)`` the memory after it."""
-    increment = integrators.INTEGRATORS[cfg.integrator]
-    h = period / cfg.substeps
-    compensated = cfg.dtype == "float32"
-
-    def one(i, state):
-        y, comp, mem = state
-        t_step = t + i * h
-        rhs = f if commit is None else f(mem, t_step)
-        dy = increment(rhs, t_step, y, h)
-        if compensated:
-            y_new, comp = integrators.add(y, dy, comp)
-        else:
-            y_new = integrators.add(y, dy)
-        if commit is not None:
-            mem = materialize(commit(mem, t_step, t_step + h, y_new))
-        return y_new, comp, mem
-
-    if cfg.substeps == 1:
-        return one(0, (flow, compensation, memory))
-    return lax.fori_loop(0, cfg.substeps, one, (flow, compensation, memory))
-
-
-def _sense(cfg, params, c, y, true_accel, T):
-    """The sensing stage at sample k: record the true state, take a new (latent) sample every
-    N_s periods and hold it; noise and quantisation on each new sample."""
-    p = params.channel.sensing
-    size = cfg.max_latency_steps + 1
-    truth = c.sensing.truth.at[c.k % size].set(jnp.stack([y.alpha, y.alpha_dot, true_accel]))
-    latency = jnp.clip(jnp.asarray(p.latency_samples).astype(jnp.int32), 0, cfg.max_latency_steps)
-    seen = truth[(c.k - latency) % size]
-    alpha_m, rate_m = sensors.measure(params.sensor, c.k, seen[0], seen[1], cfg.sensor_noise)
-    spacing = jnp.maximum(jnp.round(jnp.asarray(p.period_samples, jnp.result_type(T))), 1.0) * T
-    accel_m = jnp.where(params.sensor.accel_measurement == sensors.BACKWARD_DIFFERENCE,
-                        jnp.where(c.k > 0, (rate_m - c.sensing.held[1]) / spacing, 0.0), seen[2])
-    new = is_sampling_instant(p, c.k)
-    held = jnp.where(new, jnp.stack([alpha_m, rate_m, accel_m]), c.sensing.held)
-    return held, _Sensing(truth, held)
-
-
-def _sense_force(cfg, params, c):
-    """The drive's force at sample k as sensed: its true value recorded, a new (latent) sample
-    every N_f periods, held; with the force-sensing stage, its noise and quantisation."""
-    own = params.channel.force_sensing if channel.has_force_sensing(cfg) else None
-    period, latency = force_sensing.resolved(own, params.channel.sensing if channel.has_sensing(cfg) else None)
-    size = cfg.max_latency_steps + 1
-    truth = c.force_sensing.truth.at[c.k % size].set(c.drive)
-    seen = truth[(c.k - jnp.clip(latency, 0, cfg.max_latency_steps)) % size]
-    if own is not None:
-        key = jnp.stack(threefry.fold_in(params.sensor.key, np.uint32(force_sensing.NOISE_STREAM)))
-        noise = sensors.standard_normals(key, c.k, jnp.result_type(seen))[0]
-        seen = sensors.quantize(seen + own.noise_std_N * noise, own.quantum_N)
-    held = jnp.where((c.k % period) == 0, seen, c.force_sensing.held)
-    return held, _ForceSensing(truth, held)
-
-
-def _make_body(cfg: LoopConfig, params: Params, prepared):
+def _make_finish(cfg: LoopConfig, params: Params, prepared):
+    """``finish(carry, t, dt, ref, alive, step) -> (carry, record)``: the end of every sample,
+    whichever step (tabjax.sim.loop_steps) gave ``step``: the metrics and the Lyapunov
+    diagnostics of sample k, the status after the step, and the next carry, frozen where the
+    rollout has failed or passed its horizon."""
     ctrl = controllers.get(cfg.controller)
-    fmodel = cfg.friction_model
     rmodel = references.get(cfg.reference)
     dtype = jnp.dtype(cfg.dtype)
     T = params.timing.control_period_s
     tf = params.timing.final_time_s
     target = rmodel.set_point(params.reference) if rmodel.is_step else jnp.zeros((), dtype)
     overshoot_sign = jnp.sign(target - params.initial.alpha_rad)
-    friction = lambda fstate, t, a, v: _total_friction(cfg, fmodel, params, fstate, t, a, v)
-    force_path = channel.path(cfg)
-    integrated = any(force_path.integrated)
-    sensing = channel.has_sensing(cfg)
-    drive_measured = channel.measures_drive(cfg)
-    drive_sensed = drive_measured and (sensing or channel.has_force_sensing(cfg))
+    lyapunov = cfg.lyapunov and ctrl.diagnostics is not None and cfg.loop == "sampled"
 
-    def body(c: _Carry):
-        t, dt = sample_time(cfg.startup_steps, cfg.startup_growth, c.k, T)
-        alive = c.status == STATUS_CODES["ok"]
-        ref = rmodel.evaluate(params.reference, t)
+    def finish(c: Carry, t, dt, ref, alive, s: Step):
         y = c.flow
-        if cfg.loop == "sampled":
-            fstate = y.extra
-            force = friction(fstate, t, y.alpha, y.alpha_dot)
-            if sensing:
-                true_accel = plant.acceleration(params.plant, y.alpha, y.alpha_dot, c.mu, force)
-                held, sensing_state = _sense(cfg, params, c, y, true_accel, T)
-                alpha_m, rate_m, accel = held[0], held[1], held[2]
-            else:
-                alpha_m, rate_m = sensors.measure(params.sensor, c.k, y.alpha, y.alpha_dot, cfg.sensor_noise)
-                accel = jnp.where(
-                    params.sensor.accel_measurement == sensors.BACKWARD_DIFFERENCE,
-                    jnp.where(c.k > 0, (rate_m - c.rate_prev) / T, 0.0),
-                    plant.acceleration(params.plant, y.alpha, y.alpha_dot, c.mu, force),
-                )
-                sensing_state = c.sensing
-            if drive_sensed:
-                drive_m, force_state = _sense_force(cfg, params, c)
-            else:
-                drive_m, force_state = c.drive, c.force_sensing
-            meas = Measurement(t, alpha_m, rate_m, accel, drive_m) if drive_measured else Measurement(t, alpha_m, rate_m, accel)
-            cstate, mu, f_hat = ctrl.step(prepared, params.nominal, c.controller, meas, ref, T)
-            mu, f_hat, force = materialize((mu, f_hat, force))
-            if cfg.max_delay_steps:  # a ring buffer: O(1) per step whatever its length
-                delay_line, command = _delayed(cfg, params, c, mu)
-            else:
-                command, delay_line = mu, c.delay_line
-            if force_path.stages:
-                memory = _where_tree(c.k == 0, channel.init(force_path, params, command, channel.context(t, y, 0.0 * t)),
-                                     c.channel)
-
-                def f(mem, t_step):
-                    def rhs(tt, z, linearized=False):
-                        ctx = channel.context(tt, z, tt - t_step, linearized)
-                        u = channel.apply(force_path, params, mem, command, ctx)
-                        a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, u, friction(z.extra, tt, z.alpha, z.alpha_dot))
-                        return Flow(z.alpha_dot, a, fmodel.rate(params.friction, z.extra, tt, z.alpha, z.alpha_dot))
-                    return integrators.Linearized(rhs, functools.partial(rhs, linearized=True))
-
-                def commit(mem, t_step, t_end, z):
-                    return channel.advance(force_path, params, mem, command, channel.context(t_end, z, t_end - t_step))
-
-                new_flow, new_comp, new_memory = materialize(
-                    _advance(cfg, f, t, y, c.alpha_compensation, T, memory, commit))
-                applied = channel.apply(force_path, params, new_memory, command,
-                                        channel.context(t + T, new_flow, 0.0 * t))
-                new_drive = (channel.drive_force(force_path, params, new_memory, command,
-                                                 channel.context(t + T, new_flow, 0.0 * t)) if drive_measured else c.drive)
-            else:
-                applied, new_memory = params.actuator.gain * command, c.channel
-
-                def f(tt, z):
-                    a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, applied, friction(z.extra, tt, z.alpha, z.alpha_dot))
-                    return Flow(z.alpha_dot, a, fmodel.rate(params.friction, z.extra, tt, z.alpha, z.alpha_dot))
-
-                new_flow, new_comp, _ = materialize(_advance(cfg, f, t, y, c.alpha_compensation, T))
-                new_drive = c.drive
-            new_cstate = cstate
-        else:
-            fstate, cstate0 = y.extra[0], y.extra[1]
-            force = friction(fstate, t, y.alpha, y.alpha_dot)
-            if sensing:
-                held, sensing_state = _sense(cfg, params, c, y, jnp.zeros_like(t), T)
-                seen_alpha, seen_rate = held[0], held[1]
-            else:
-                seen_alpha, seen_rate, sensing_state = y.alpha, y.alpha_dot, c.sensing
-            rate_m = seen_rate
-            meas = Measurement(t, seen_alpha, seen_rate, jnp.zeros_like(t))
-            mu = ctrl.output(prepared, params.nominal, cstate0, meas, ref)
-            mu, force = materialize((mu, force))
-            f_hat = force
-            if cfg.max_delay_steps:
-                delay_line, held_command = _delayed(cfg, params, c, mu)
-                delayed = params.actuator.delay_steps > 0
-            else:
-                delay_line, held_command, delayed = c.delay_line, mu, False
-
-            def command_at(tt, z):
-                """(command, measurement, reference, friction state, controller state) at (tt, z)."""
-                fs, cs = z.extra[0], z.extra[1]
-                r = rmodel.evaluate(params.reference, tt)
-                m = Measurement(tt, seen_alpha if sensing else z.alpha, seen_rate if sensing else z.alpha_dot,
-                                jnp.zeros_like(tt))
-                live = ctrl.output(prepared, params.nominal, cs, m, r)
-                return jnp.where(delayed, held_command, live) if cfg.max_delay_steps else live, m, r, fs, cs
-
-            def stage_states(mem, z):
-                return channel.join(force_path, z.extra[2], mem) if integrated else mem
-
-            def f(mem, t_step):
-                def rhs(tt, z, linearized=False):
-                    command, m, r, fs, cs = command_at(tt, z)
-                    if force_path.stages:
-                        states = stage_states(mem, z)
-                        ctx = channel.context(tt, z, 0.0 * tt, linearized)
-                        u, inputs = channel.chain(force_path, params, states, command, ctx)
-                    else:
-                        u = params.actuator.gain * command
-                    a = plant.acceleration(params.plant, z.alpha, z.alpha_dot, u, friction(fs, tt, z.alpha, z.alpha_dot))
-                    extra = (fmodel.rate(params.friction, fs, tt, z.alpha, z.alpha_dot),
-                             ctrl.rate(prepared, params.nominal, cs, m, r))
-                    if integrated:
-                        extra = extra + (channel.rates(force_path, params, states, inputs, ctx),)
-                    return Flow(z.alpha_dot, a, extra)
-                return integrators.Linearized(rhs, functools.partial(rhs, linearized=True)) if force_path.stages else rhs
-
-            def commit(mem, t_step, t_end, z):
-                command = command_at(t_end, z)[0]
-                states = channel.advance(force_path, params, stage_states(mem, z), command,
-                                         channel.context(t_end, z, 0.0 * t_end))
-                return channel.split(force_path, states)[1]
-
-            if force_path.stages:
-                first = channel.init(force_path, params, command_at(t, y)[0], channel.context(t, y, 0.0 * t))
-                memory = _where_tree(c.k == 0, channel.split(force_path, first)[1], c.channel)
-                new_flow, new_comp, new_memory = materialize(
-                    _advance(cfg, f, t, y, c.alpha_compensation, dt, memory, commit))
-            else:
-                new_flow, new_comp, _ = materialize(_advance(cfg, f((), t), t, y, c.alpha_compensation, dt))
-                new_memory = c.channel
-            applied = params.actuator.gain * held_command  # (carry.mu: read by sampled loops only)
-            new_cstate = c.controller
-            new_drive, force_state = c.drive, c.force_sensing
-
         e = materialize(ref.alpha - y.alpha)
         active = alive & (t < tf)
         # the sample at which a rollout fails may compute a non-finite input from its last valid
         # state (an overflowing friction estimate): it is not accumulated, so no metric is NaN
         acc = metrics.update(c.acc, params.metrics, active, t, dt, tf, e, overshoot_sign, y.alpha, target,
-                             _finite_or_zero(mu), _finite_or_zero(force - f_hat), params.disturbance.start_s,
-                             y.alpha_dot, smooth_settling=cfg.smooth_settling)
+                             _finite_or_zero(s.mu), _finite_or_zero(s.friction - s.friction_estimate),
+                             params.disturbance.start_s, y.alpha_dot, smooth_settling=cfg.smooth_settling)
         lyap = c.lyapunov
-        if cfg.lyapunov and ctrl.diagnostics is not None and cfg.loop == "sampled":
-            lyap = _lyapunov_update(c.lyapunov, ctrl.diagnostics(prepared, params.nominal, c.controller, meas, ref),
-                                    params, y, ref, force - f_hat, T, t, active)
-        new_status = _status(params, new_flow, mu, new_memory)
+        if lyapunov:
+            lyap = _lyapunov_update(c.lyapunov, ctrl.diagnostics(prepared, params.nominal, c.controller, s.measurement, ref),
+                                    params, y, ref, s.friction - s.friction_estimate, T, t, active)
+        new_status = _status(params, s.flow, s.mu, s.channel)
         new_status = materialize(new_status)
         # a rollout ends at its horizon: past tf (a batch whose rows have different T runs the
         # longest horizon) its state is frozen and its status no longer checked
         keep = active & (new_status == STATUS_CODES["ok"])
-        record = Trajectory(t, y.alpha, ref.alpha, y.alpha_dot, mu, force, f_hat)
-        carry = _Carry(
+        record = Trajectory(t, y.alpha, ref.alpha, y.alpha_dot, s.mu, s.friction, s.friction_estimate)
+        carry = Carry(
             k=c.k + 1,
-            flow=_where_tree(keep, new_flow, y),
-            alpha_compensation=jnp.where(keep, new_comp, c.alpha_compensation),
+            flow=where_tree(keep, s.flow, y),
+            alpha_compensation=jnp.where(keep, s.alpha_compensation, c.alpha_compensation),
             # gated by the status before the step: the controller's update at the failing sample is
             # computed from a valid state and harmless, and a predicate that needs this step's
             # plant update would be fused (recomputed) into every element of the 5 x 5 weights
-            controller=_where_tree(alive, new_cstate, c.controller),
-            mu=jnp.where(keep, applied, c.mu),
-            rate_prev=rate_m,
+            controller=where_tree(alive, s.controller, c.controller),
+            mu=jnp.where(keep, s.applied, c.mu),
+            rate_prev=s.rate,
             status=jnp.where(active, new_status, c.status),
             acc=acc,
-            delay_line=_where_tree(alive, delay_line, c.delay_line),
+            delay_line=where_tree(alive, s.delay_line, c.delay_line),
             lyapunov=lyap,
-            channel=_where_tree(keep, new_memory, c.channel),
-            sensing=_where_tree(alive, sensing_state, c.sensing),
-            drive=_where_tree(keep, new_drive, c.drive),
-            force_sensing=_where_tree(alive, force_state, c.force_sensing),
+            channel=where_tree(keep, s.channel, c.channel),
+            sensing=where_tree(alive, s.sensing, c.sensing),
+            drive=where_tree(keep, s.drive, c.drive),
+            force_sensing=where_tree(alive, s.force_sensing, c.force_sensing),
         )
         return carry, record
 
+    return finish
+
+
+def _make_body(cfg: LoopConfig, params: Params, prepared):
+    """``body(carry) -> (carry, record)``: one sample, the loop's step then the shared finish."""
+    rmodel = references.get(cfg.reference)
+    T = params.timing.control_period_s
+    finish = _make_finish(cfg, params, prepared)
+    step = (loop_steps.sampled_step if cfg.loop == "sampled" else loop_steps.continuous_step)(cfg, params, prepared)
+
+    def body(c: Carry):
+        t, dt = sample_time(cfg.startup_steps, cfg.startup_growth, c.k, T)
+        alive = c.status == STATUS_CODES["ok"]
+        ref = rmodel.evaluate(params.reference, t)
+        return finish(c, t, dt, ref, alive, step(c, t, dt, ref))
+
     return body
-
-
-def _delayed(cfg, params, c, mu):
-    """(delay line with mu in slot k, the command of delay_steps samples ago): before the first
-    command the line holds 0."""
-    size = cfg.max_delay_steps + 1
-    delay_line = c.delay_line.at[c.k % size].set(mu)
-    lag = jnp.clip(jnp.asarray(params.actuator.delay_steps).astype(jnp.int32), 0, cfg.max_delay_steps)
-    return delay_line, delay_line[(c.k - lag) % size]
 
 
 def _lyapunov_update(lyap: _Lyapunov, d: dict, params: Params, y, ref, friction_error, T, t, active):
@@ -447,14 +227,14 @@ def _initial_carry(cfg, params, prepared):
     sensing = ()
     if channel.has_sensing(cfg):
         first = jnp.stack([jnp.asarray(alpha0, dtype), jnp.asarray(rate0, dtype), zero])
-        sensing = _Sensing(jnp.tile(first, (cfg.max_latency_steps + 1, 1)), first)
+        sensing = Sensing(jnp.tile(first, (cfg.max_latency_steps + 1, 1)), first)
     drive = zero if channel.measures_drive(cfg) else ()
     sensed = channel.measures_drive(cfg) and (channel.has_sensing(cfg) or channel.has_force_sensing(cfg))
-    force = _ForceSensing(jnp.zeros((cfg.max_latency_steps + 1,), dtype), zero) if sensed else ()
-    return _Carry(k=jnp.zeros((), jnp.int32), flow=flow, alpha_compensation=zero, controller=cstate, mu=zero,
-                  rate_prev=zero, status=jnp.zeros((), jnp.int32), acc=metrics.init(dtype),
-                  delay_line=jnp.zeros((cfg.max_delay_steps + 1 if cfg.max_delay_steps else 0,), dtype),
-                  lyapunov=lyap, channel=memory, sensing=sensing, drive=drive, force_sensing=force)
+    force = ForceSensing(jnp.zeros((cfg.max_latency_steps + 1,), dtype), zero) if sensed else ()
+    return Carry(k=jnp.zeros((), jnp.int32), flow=flow, alpha_compensation=zero, controller=cstate, mu=zero,
+                 rate_prev=zero, status=jnp.zeros((), jnp.int32), acc=metrics.init(dtype),
+                 delay_line=jnp.zeros((cfg.max_delay_steps + 1 if cfg.max_delay_steps else 0,), dtype),
+                 lyapunov=lyap, channel=memory, sensing=sensing, drive=drive, force_sensing=force)
 
 
 def _rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
