@@ -3,11 +3,12 @@ sliding-mode control (Ren, Wang, Yu, Han, Front. Neurosci. 18:1330634, 2024) and
 
 Importing tabjax changes no global state (no XLA flags, no 64-bit mode): see
 :mod:`tabjax.sim.runtime` and :func:`configure_cpu` for the CPU options the command-line tools
-use. The layers, bottom up (docs/architecture.md): ``errors`` -> ``model`` (plant, sensors,
-references, fuzzy basis, frictions, controllers, input-channel stages) -> ``sim`` (integrators,
-loop, metrics, batch runner, experiments, validation) -> ``definitions`` (definition files) ->
-``report`` (files, statistics, claims, figures) -> ``cli`` -> ``studies`` (what each command
-computes) -> ``bench``; the ``comparators`` use this module's public names only.
+use. The layers, bottom up (docs/architecture.md): ``errors`` -> ``registry`` (where components
+come from) -> ``model`` (plant, sensors, references, fuzzy basis, frictions, controllers,
+input-channel stages) -> ``sim`` (integrators, loop, metrics, batch runner, experiments,
+validation) -> ``definitions`` (definition files) -> ``report`` (files, statistics, claims,
+figures) -> ``cli`` -> ``studies`` (what each command computes) -> ``bench``; the
+``comparators`` use this module's public names only.
 """
 from tabjax.sim.experiments import EXPERIMENTS, PAPER_SETTINGS, Experiment, Settings, build
 from tabjax.model.plant import PlantParams

@@ -14,9 +14,10 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "tabjax"
 # bottom up; a module may import its own layer and the ones before it. cli holds the flags the
 # commands share (the studies' mains use them; it starts a study by name, never by import);
-# "entry" is the `python -m tabjax.<command>` modules; "comparators" are plugins built on the
+# "registry" is where components come from (under the component packages of model); "entry" is
+# the `python -m tabjax.<command>` modules; "comparators" are plugins built on the
 # public API alone (see test_comparators_use_only_the_public_api)
-LAYERS = ["errors", "model", "sim", "definitions", "report", "cli", "studies", "bench", "comparators", "entry"]
+LAYERS = ["errors", "registry", "model", "sim", "definitions", "report", "cli", "studies", "bench", "comparators", "entry"]
 COMMANDS = ("sweep", "paper", "tune", "worst", "margins", "compare", "identify", "rare")
 
 
@@ -204,11 +205,8 @@ def test_a_study_run_as_a_module_starts_as_its_command():
                 assert "cli.run_command" in calls or "run_command" in calls, f"{name}: its __main__ block skips cli.run_command"
 
 
-# import cycles left, each a package and the modules it discovers (issue 37: none); the list only shrinks
+# import cycles left (issue 37: none); the list only shrinks
 KNOWN_CYCLES = [
-    {"tabjax.model.channel", "tabjax.model.channel.actuator", "tabjax.model.channel.capstan",
-     "tabjax.model.channel.sensing"},
-    {"tabjax.model.controllers", "tabjax.model.controllers.switch"},
     {"tabjax.studies.margins", "tabjax.studies.margins_check"},
 ]
 

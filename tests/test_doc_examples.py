@@ -26,7 +26,7 @@ from sybil import Sybil
 from sybil.parsers.markdown import CodeBlockParser, PythonCodeBlockParser, SkipParser
 
 from cli_helpers import run_console_script
-from tabjax.model import components
+from tabjax import registry
 
 ROOT = Path(__file__).resolve().parent.parent
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -117,7 +117,7 @@ def _run_page(page, tmp_path, monkeypatch):
     # a page's components (the recipe's law, extending.md's examples) are registered by name in
     # this process: they are dropped after the page, with the programs compiled under their names,
     # so that another page or test file may use the same names
-    saved = [(r, dict(r._registered), dict(r._origins)) for r in components.REGISTRIES]
+    saved = [(r, dict(r._registered), dict(r._origins)) for r in registry.REGISTRIES]
     ran, skipped = 0, []
     try:
         for example in SYBIL.parse(page):

@@ -245,13 +245,14 @@ def _know_dropped(source: str, raw: dict, definition: dict) -> None:
     that their per-controller tables (``[base.settings.NAME]``, ``[base.set.NAME]``, ``spec``,
     ...) are known names, ignored like those of any controller the run does not use; a
     reference that no longer loads is left alone (its tables then read as unknown names)."""
-    from tabjax.model import components, controllers
+    import tabjax.registry as registry
+    from tabjax.model import controllers
 
     before, after = raw.get("controllers"), definition.get("controllers")
     if not isinstance(before, list) or before == after:
         return
     kept = set(after) if isinstance(after, list) else set()
-    with components.relative_to(Path(source).parent):
+    with registry.relative_to(Path(source).parent):
         for ref in before:
             if isinstance(ref, str) and ref not in kept:
                 try:
@@ -264,10 +265,10 @@ def in_source(source: str, resolve_fn: Callable, *args):
     """``resolve_fn(*args)`` with every DefinitionError or ValueError prefixed by the file name,
     as one line; component references (``file.py:ATTR``) inside are relative to the file's directory. Numerical warnings are not printed: the resolvers report bad values themselves
     (a warning on stderr would add lines to the one-line error)."""
-    from tabjax.model import components
+    import tabjax.registry as registry
 
     try:
-        with warnings.catch_warnings(), components.relative_to(Path(source).parent):
+        with warnings.catch_warnings(), registry.relative_to(Path(source).parent):
             warnings.simplefilter("ignore", RuntimeWarning)
             return resolve_fn(*args)
     except DefinitionError as exc:

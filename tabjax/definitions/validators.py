@@ -172,7 +172,7 @@ def names_list(where: str, names, allowed, what: str) -> list:
 
 def controller_ref(where: str, ref) -> str:
     """The registered name of one controller reference (a name, ``file.py:ATTR`` relative to the
-    definition file, ``module:ATTR``): :mod:`tabjax.model.components`."""
+    definition file, ``module:ATTR``): :mod:`tabjax.registry`."""
     if not isinstance(ref, str):
         raise DefinitionError(f"{where}: must be a controller name or a 'file.py:ATTR' / 'module:ATTR' reference, "
                               f"got {shown(ref)}")

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 import tabjax
-from tabjax.model import components, references
+from tabjax import registry
+from tabjax.model import references
 from tabjax.report import figures, files, results, stats, sweep_report
 from tabjax.sim import metrics
 
@@ -163,7 +164,7 @@ def manifest(plan, timing, wall_s: float, chunk: int, n_devices: int, executor: 
         "rollouts": plan.total,
         "jobs": [{"part": j.part, "controller": j.controller, "rollouts": j.size, "n_steps": j.cfg.n_steps,
                   "loop": j.cfg.loop, "settings": j.settings} for j in plan.jobs],
-        "components": components.provenance(),  # the user's controllers, frictions, stages: file and hash
+        "components": registry.provenance(),  # the user's controllers, frictions, stages: file and hash
         "versions": {"tabjax": tabjax.__version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__,
                      "numpy": np.__version__, "python": platform.python_version()},
         "git_commit": git_commit(),

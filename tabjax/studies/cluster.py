@@ -73,22 +73,22 @@ def shippable(plan) -> bytes:
     runs the driver's copy of them."""
     import cloudpickle
 
-    from tabjax.model import components
+    from tabjax import registry
 
     for name, module in list(sys.modules.items()):
-        if name.startswith(components.USER_MODULE_PREFIX):
+        if name.startswith(registry.USER_MODULE_PREFIX):
             cloudpickle.register_pickle_by_value(module)
-    return cloudpickle.dumps((plan, components.registered()))
+    return cloudpickle.dumps((plan, registry.registered()))
 
 
 def _plan(shipped: bytes, digest: str):
     if digest not in _PLANS:
         import cloudpickle
 
-        from tabjax.model import components
+        from tabjax import registry
 
         plan, found = cloudpickle.loads(shipped)
-        components.adopt(found)   # the definition names them: register them here as the driver did
+        registry.adopt(found)   # the definition names them: register them here as the driver did
         _PLANS.clear()   # one sweep at a time: the previous sweep's arrays go
         _PLANS[digest] = plan
     return _PLANS[digest]

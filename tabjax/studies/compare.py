@@ -36,10 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from tabjax import cli
+from tabjax import cli, registry
 from tabjax.definitions import reading
 from tabjax.definitions.compare import ComparisonStudy, resolve  # noqa: F401  (the study's public names)
-from tabjax.model import components
 from tabjax.report import files, stats
 from tabjax.report import progress as report_progress
 from tabjax.sim.metrics import STATUS_NAMES
@@ -117,7 +116,7 @@ def _tune(problem, out_dir: Path, progress: bool, bar: bool = False) -> tuple[di
               "budget": {"search_gain_sets": result["budget_sets"] - (len(grid_history) if "grid" in outcome else 0),
                          "grid_gain_sets": grid_outcome["gain_sets"], "train_draws": tune.set_size(problem.train),
                          "validation_draws": tune.set_size(problem.validation), "rows_per_call": rows.size},
-              "timing": result["timing"], "components": components.provenance()}
+              "timing": result["timing"], "components": registry.provenance()}
     with files.staged_output(out_dir) as stage:
         files.write_json(stage / "gains.json", record)
         search_history = [r for r in result["history"] if r.get("stage") != "grid"]
@@ -211,7 +210,7 @@ def run(study: ComparisonStudy, out_dir: Path, resume: bool = False, progress: b
                "heldout_seed": int(study.definition.get("heldout", {}).get("seed", study.seed + 1000)),
                "validation_seed": int(study.definition.get("validation", {}).get("seed", study.seed + 2000)),
                "final_time_s": float(first.params.timing.final_time_s),
-               "components": components.provenance(), "controllers": results,
+               "components": registry.provenance(), "controllers": results,
                "wall_s": time.perf_counter() - start}
     with files.staged_output(out_dir) as stage:
         files.write_json(stage / "compare.json", payload)

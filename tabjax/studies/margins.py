@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tabjax import cli
+from tabjax import cli, registry
 from tabjax.report import files
 from tabjax.report import progress as report_progress
 from tabjax.sim import experiments
@@ -46,7 +46,7 @@ from tabjax.definitions.margins import (  # noqa: F401  (the study's public name
     BY_NAME, CHANNEL, CHANNEL_NEUTRAL, DEFINITION, MARGINS, PROBE_DEFAULTS, STAGES, Margin, MarginsPlan, applies,
     fixed_stages, resolve, stages_for, swept_fixed,
 )
-from tabjax.model import channel as channel_models, components
+from tabjax.model import channel as channel_models
 from tabjax.report.margins_report import (  # noqa: F401  (the study's public names)
     RUN_ENDS, decided_text, non_monotone_markdown, report_markdown,
 )
@@ -503,7 +503,7 @@ def run(plan: MarginsPlan, progress: bool = True, bar: bool | None = None) -> di
                                                "probe_span": plan.probe_span, "probe_step": plan.probe_step},
                "nominal": nominal(plan), "empirical": empirical(plan, progress, bar), "linear": linear_margins(plan)}
     results["wall_time_s"] = time.perf_counter() - start
-    results["components"] = components.provenance()
+    results["components"] = registry.provenance()
     return results
 
 

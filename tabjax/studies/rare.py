@@ -30,11 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
-from tabjax import cli
+from tabjax import cli, registry
 from tabjax.definitions import reading
 from tabjax.definitions.rare import TAIL, RareStudy, resolve  # noqa: F401  (the study's public names)
 from tabjax.definitions.worst import SURROGATE
-from tabjax.model import components
 from tabjax.report import files, rare_report
 from tabjax.report import progress as report_progress
 from tabjax.sim import batch, runtime
@@ -286,7 +285,7 @@ def summary(plan: RareStudy, result: dict, wall: float, at_mpp=None) -> dict:
                                                    "point_u": None if search["point"] is None else search["point"].tolist(),
                                                    "rollouts_with_gradient": search["rollouts"],
                                                    "wall_s": search["wall_s"]},
-            "wall_s": wall, "components": components.provenance()}
+            "wall_s": wall, "components": registry.provenance()}
 
 
 def main(argv=None):

@@ -36,8 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tabjax import cli
-from tabjax.model import components
+from tabjax import cli, registry
 from tabjax.report import figures, files, stats
 from tabjax.report import progress as report_progress
 from tabjax.definitions import reading
@@ -231,7 +230,7 @@ def run(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: b
     wall = time.perf_counter() - start
     with files.staged_output(out_dir) as stage:
         files.write_json(stage / "gains.json", {**gains_table, "controller": problem.controller,
-                                              "components": components.provenance(),
+                                              "components": registry.provenance(),
                                               "digest": problem.digest, "seed": problem.seed,
                                               "method": method_record(problem, result),
                                               "selection": selection, "train_success": train_success,

@@ -34,8 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tabjax import cli
-from tabjax.model import components
+from tabjax import cli, registry
 from tabjax.report import figures, files
 from tabjax.report import progress as report_progress
 from tabjax.definitions import reading
@@ -332,7 +331,7 @@ def run(plan: WorstCaseStudy, out_dir: Path, progress: bool = True, bar: bool | 
                 "metric": plan.metric, "starts": plan.starts, "steps": plan.steps, "learning_rate": plan.learning_rate,
                 "set": {"axes": [dataclasses.asdict(ax) for ax in plan.uset.axes],
                         "function": dataclasses.asdict(plan.uset.function) if plan.uset.function else None},
-                "wall_s": wall, "components": components.provenance()}
+                "wall_s": wall, "components": registry.provenance()}
     payload = {**manifest, "controllers": [
         {k: v for k, v in r.items() if k not in ("sensitivity", "_responses")} for r in results]}
     with files.staged_output(out_dir) as stage:

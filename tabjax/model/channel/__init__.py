@@ -32,80 +32,15 @@ integrator step in both loops. ``positive`` / ``nonnegative`` name the params fi
 Adding a stage is one new module in this package that defines ``STAGE = ChannelStage(...)``;
 it is found by name; outside the package, a file or module defining one is named by reference
 (``my_stage.py:DEADZONE``) or installed as a ``tabjax.transmissions`` entry point
-(:mod:`tabjax.model.components`). The sensing stage (kind ``sensing``) has parameters only: sampling and
+(:mod:`tabjax.registry`). The sensing stage (kind ``sensing``) has parameters only: sampling and
 latency are applied by the loop to the measured state (:mod:`tabjax.model.channel.sensing`), and
 so is the force-sensing stage (kind ``force_sensing``) to the drive's force.
 """
 from __future__ import annotations
 
-import importlib
-import pkgutil
-from typing import Any, Callable, NamedTuple, Optional
-
-from tabjax.model import components
-
-KINDS = ("actuator", "sheath", "transmission", "sensing", "force_sensing")
-FORCE_KINDS = ("actuator", "sheath", "transmission")
-
-
-class StageContext(NamedTuple):
-    """Where a stage is evaluated: t [s], alpha [rad], alpha_dot [rad/s], and ``elapsed`` [s],
-    the time since the stage's state was last advanced (0 in continuous loops). ``linearized``
-    (a Python bool) is True where an implicit integrator takes its Jacobian: a piecewise stage
-    may then return its value with the slope of its active branch replaced by the one beyond
-    its kink (:func:`slope_one`), so that a stiff loop through it stays in the matrix."""
-
-    t: Any
-    alpha: Any
-    alpha_dot: Any
-    elapsed: Any
-    linearized: bool = False
-
-
-class ChannelStage(NamedTuple):
-    """A stage of the input channel; see the module docstring for each function's signature."""
-
-    name: str
-    kind: str
-    description: str
-    params_type: type
-    init: Optional[Callable[..., Any]] = None
-    output: Optional[Callable[..., Any]] = None
-    advance: Optional[Callable[..., Any]] = None
-    rate: Optional[Callable[..., Any]] = None
-    positive: tuple = ()
-    nonnegative: tuple = ()
-
-
-class ChannelParams(NamedTuple):
-    """The parameters of each kind of stage: ``actuator``, ``sheath``, ``transmission`` and
-    ``sensing`` each hold the params of the stage of that kind the loop runs, or those of the
-    shipped default (the transmission slot: () until one is chosen); ``force_sensing``: the
-    force-sensing stage's params, None until it is named. Unused slots are ignored."""
-
-    actuator: Any = None
-    sheath: Any = None
-    transmission: Any = ()
-    sensing: Any = None
-    force_sensing: Any = None
-
-
-def slope_one(value, u):
-    """``value`` with the derivative of ``u`` (slope 1 in the input): for the Jacobian of an
-    implicit integrator through a stage whose slope is 0 on a branch (saturated, inside the band)."""
-    import jax
-
-    return u + jax.lax.stop_gradient(value - u)
-
-
-def _discover() -> dict[str, ChannelStage]:
-    found = {}
-    for info in pkgutil.iter_modules(__path__):
-        module = importlib.import_module(f"{__name__}.{info.name}")
-        stage = getattr(module, "STAGE", None)
-        if isinstance(stage, ChannelStage):
-            found[stage.name] = stage
-    return dict(sorted(found.items()))
+import tabjax.registry as registry
+from tabjax.model.channel.base import (  # noqa: F401  (re-exported: the channel's types)
+    FORCE_KINDS, KINDS, ChannelParams, ChannelStage, StageContext, slope_one)
 
 
 def check(stage: ChannelStage) -> None:
@@ -113,19 +48,11 @@ def check(stage: ChannelStage) -> None:
     (``jax.eval_shape``) with its default parameters."""
     import jax
 
-    from tabjax.model import components
-
     if stage.kind not in KINDS:
         raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {stage.kind!r}")
-    if not isinstance(stage.params_type, type) or not hasattr(stage.params_type, "_fields"):
-        raise ValueError(f"params_type must be a NamedTuple class, got {stage.params_type!r}")
-    missing = [f for f in stage.positive + stage.nonnegative if f not in stage.params_type._fields]
-    if missing:
-        raise ValueError(f"positive/nonnegative name {', '.join(missing)}, not fields of {stage.params_type.__name__}")
-    try:
-        params = stage.params_type()
-    except TypeError as exc:
-        raise ValueError(f"params_type() must build the default parameters (every field with a default): {exc}") from None
+    registry.named_tuple_class(stage, "params_type")
+    registry.fields_of(stage.positive + stage.nonnegative, stage.params_type, "positive/nonnegative name")
+    params = registry.defaults(stage, "params_type", "parameters")
     if stage.kind in ("sensing", "force_sensing"):
         return
     for field in ("init", "output", "advance"):
@@ -139,18 +66,19 @@ def check(stage: ChannelStage) -> None:
         return out + ((stage.rate(params, state, u, ctx),) if stage.rate is not None else ())
 
     out = jax.eval_shape(probe, params, 1.0, 0.0, 0.35, 0.0, 1e-5)
-    components.scalar("output", out[1])
-    components.same_structure("advance's state", out[2], out[0])
+    registry.scalar("output", out[1])
+    registry.same_structure("advance's state", out[2], out[0])
     if stage.rate is not None:
-        components.same_structure("rate", out[3], out[0])
+        registry.same_structure("rate", out[3], out[0])
 
 
-STAGES = components.Registry("channel", "tabjax.transmissions", ChannelStage, _discover(), check, noun="stage")
+STAGES = registry.Registry("channel", "tabjax.transmissions", ChannelStage,
+                           registry.discover(__name__, "STAGE", ChannelStage), check, noun="stage")
 
 
 def get(name) -> ChannelStage:
     """The stage ``name`` refers to (a name, ``file.py:ATTR``, ``module:ATTR`` or a ChannelStage:
-    :mod:`tabjax.model.components`); one-line ValueError otherwise."""
+    :mod:`tabjax.registry`); one-line ValueError otherwise."""
     return STAGES.get(name)
 
 

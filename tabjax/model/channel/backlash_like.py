@@ -16,7 +16,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from tabjax.model.channel import ChannelStage
+from tabjax.model.channel.base import ChannelStage
 
 
 class BacklashLikeParams(NamedTuple):

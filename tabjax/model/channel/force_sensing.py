@@ -20,7 +20,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from tabjax.model.channel import ChannelStage
+from tabjax.model.channel.base import ChannelStage
 
 #: the value of ``period_samples`` / ``latency_samples`` that means "the tip sensing's"
 FOLLOW_TIP = -1

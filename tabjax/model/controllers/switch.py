@@ -23,8 +23,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from tabjax.model import controllers
-from tabjax.model.controllers import Controller
+import tabjax.registry as registry
+from tabjax.model.controllers.base import Controller, sampled_from_continuous
 from tabjax.model.arrays import select_by_index
 
 SEPARATOR = "|"
@@ -41,7 +41,7 @@ def build(name: str) -> Controller:
     """The switch over the laws named in ``name`` (``"pid|smpi|lqr"``), in that order; ``gains.law``
     is the index of the active one. ValueError naming the laws that cannot take part."""
     names = tuple(name.split(SEPARATOR))
-    laws = [controllers.get(n) for n in names]
+    laws = [registry.of_kind("controller").get(n) for n in names]  # by kind: the package imports this module
     if len(set(names)) != len(names) or len(names) < 2:
         raise ValueError(f"controller: {name!r}: a switch needs two or more different laws")
     sampled = [law.name for law in laws if not law.continuous or law.estimates_friction or law.diagnostics]
@@ -90,7 +90,7 @@ def build(name: str) -> Controller:
         gains_type=gains_type,
         prepare=prepare,
         init=init,
-        step=controllers.sampled_from_continuous(output, rate),
+        step=sampled_from_continuous(output, rate),
         output=output,
         rate=rate,
     )

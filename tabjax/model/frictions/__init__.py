@@ -13,15 +13,13 @@ divides by. Dynamic models (LuGre, Dahl) keep their internal
 state in the rollout carry and integrate it with the plant. Adding a model is one new module in
 this package that defines ``MODEL = FrictionModel(...)``; it is found by name automatically. Outside
 the package, a file or module defining one is named by reference (``my_friction.py:COULOMB``) or
-installed as a ``tabjax.frictions`` entry point (:mod:`tabjax.model.components`).
+installed as a ``tabjax.frictions`` entry point (:mod:`tabjax.registry`).
 """
 from __future__ import annotations
 
-import importlib
-import pkgutil
 from typing import Any, Callable, NamedTuple
 
-from tabjax.model import components
+import tabjax.registry as registry
 
 
 class FrictionModel(NamedTuple):
@@ -47,35 +45,15 @@ def no_rate(params, state, t, alpha, alpha_dot):
     return ()
 
 
-def _discover() -> dict[str, FrictionModel]:
-    models = {}
-    for info in pkgutil.iter_modules(__path__):
-        module = importlib.import_module(f"{__name__}.{info.name}")
-        model = getattr(module, "MODEL", None)
-        if isinstance(model, FrictionModel):
-            models[model.name] = model
-    return dict(sorted(models.items()))
-
-
 def check(model: FrictionModel) -> None:
     """ValueError unless ``model``'s functions return what the loop expects, by one traced call
     (``jax.eval_shape``) with its default parameters."""
     import jax
 
-    from tabjax.model import components
-
-    for field in ("init", "force", "rate", "prepare"):
-        if not callable(getattr(model, field)):
-            raise ValueError(f"{field} must be a function, got {type(getattr(model, field)).__name__}")
-    if not isinstance(model.params_type, type) or not hasattr(model.params_type, "_fields"):
-        raise ValueError(f"params_type must be a NamedTuple class, got {model.params_type!r}")
-    missing = [f for f in model.positive if f not in model.params_type._fields]
-    if missing:
-        raise ValueError(f"positive names {', '.join(missing)}, not fields of {model.params_type.__name__}")
-    try:
-        params = model.params_type()
-    except TypeError as exc:
-        raise ValueError(f"params_type() must build the default parameters (every field with a default): {exc}") from None
+    registry.functions(model, ("init", "force", "rate", "prepare"))
+    registry.named_tuple_class(model, "params_type")
+    registry.fields_of(model.positive, model.params_type, "positive names")
+    params = registry.defaults(model, "params_type", "parameters")
 
     def probe(params, t, alpha, alpha_dot):
         prepared = model.prepare(params)
@@ -83,16 +61,17 @@ def check(model: FrictionModel) -> None:
         return prepared, state, model.force(prepared, state, t, alpha, alpha_dot), model.rate(prepared, state, t, alpha, alpha_dot)
 
     prepared, state, force, rate = jax.eval_shape(probe, params, 0.0, 0.35, 0.0)
-    components.scalar("force", force)
-    components.same_structure("rate", rate, state)
+    registry.scalar("force", force)
+    registry.same_structure("rate", rate, state)
 
 
-MODELS = components.Registry("friction", "tabjax.frictions", FrictionModel, _discover(), check, noun="model")
+MODELS = registry.Registry("friction", "tabjax.frictions", FrictionModel,
+                           registry.discover(__name__, "MODEL", FrictionModel), check, noun="model")
 
 
 def get(name) -> FrictionModel:
     """The friction model ``name`` refers to (a name, ``file.py:ATTR``, ``module:ATTR`` or a
-    FrictionModel: :mod:`tabjax.model.components`); one-line ValueError otherwise."""
+    FrictionModel: :mod:`tabjax.registry`); one-line ValueError otherwise."""
     return MODELS.get(name)
 
 

@@ -9,31 +9,16 @@ paper's experiments as one sweep). Only the active component's state moves.
 from __future__ import annotations
 
 import functools
-import importlib
-import pkgutil
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-
-import tabjax.model.frictions as _pkg
+import tabjax.registry as registry
 from tabjax.model.frictions import FrictionModel
 from tabjax.model.arrays import select_by_index
 
-
-def _components() -> dict[str, FrictionModel]:
-    found = {}
-    for info in pkgutil.iter_modules(_pkg.__path__):
-        if info.name == __name__.rsplit(".", 1)[-1]:
-            continue
-        model = getattr(importlib.import_module(f"{_pkg.__name__}.{info.name}"), "MODEL", None)
-        if isinstance(model, FrictionModel):
-            found[model.name] = model
-    return dict(sorted(found.items()))
-
-
-COMPONENTS = _components()
+COMPONENTS = registry.discover(__package__, "MODEL", FrictionModel, skip=(__name__.rpartition(".")[2],))  # all but itself
 FAMILIES = tuple(COMPONENTS)
 
 MixtureParams = NamedTuple("MixtureParams", [("family", int), ("scale", float)]

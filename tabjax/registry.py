@@ -1,5 +1,11 @@
 """Where components come from: the package's own, a user's file or module, an installed plugin.
 
+The machinery under the component packages (:mod:`tabjax.model.controllers`, ``frictions``,
+``channel``), none of it specific to one: :func:`discover` finds a package's own components, a
+:class:`Registry` holds them with the others, and the small checks (:func:`functions`,
+:func:`named_tuple_class`, :func:`fields_of`, :func:`defaults`, :func:`same_structure`,
+:func:`scalar`) are what each package's ``check`` is made of.
+
 A controller, a friction family or an input-channel stage is named by a *reference*:
 
 - a name: a shipped component (a module of :mod:`tabjax.model.controllers`, ``frictions`` or
@@ -25,6 +31,7 @@ import hashlib
 import importlib
 import importlib.metadata
 import importlib.util
+import pkgutil
 import re
 import sys
 from collections.abc import Mapping
@@ -96,7 +103,28 @@ def _attribute(module, attr: str, where: str):
     return obj
 
 
+def discover(package: str, attribute: str, type_: type, skip: tuple = ()) -> dict:
+    """The components of type ``type_`` that the modules of ``package`` (a package's name) define
+    as ``attribute``, by name in sorted order; the modules named in ``skip`` are not imported."""
+    found = {}
+    for info in pkgutil.iter_modules(importlib.import_module(package).__path__):
+        if info.name in skip:
+            continue
+        component = getattr(importlib.import_module(f"{package}.{info.name}"), attribute, None)
+        if isinstance(component, type_):
+            found[component.name] = component
+    return dict(sorted(found.items()))
+
+
 REGISTRIES: list = []  # every Registry, for provenance()
+
+
+def of_kind(what: str) -> Registry:
+    """The Registry of the components of one kind (``"controller"``, ``"friction"``, ``"channel"``)."""
+    for registry in REGISTRIES:
+        if registry.what == what:
+            return registry
+    raise KeyError(what)
 
 
 def provenance() -> dict:
@@ -328,3 +356,34 @@ def scalar(what: str, value) -> None:
     leaves = jax.tree_util.tree_leaves(value)
     if len(leaves) != 1 or tuple(getattr(leaves[0], "shape", ())) != ():
         raise ValueError(f"{what} must be one scalar [N], got {describe_tree(value)}")
+
+
+def functions(component, fields) -> None:
+    """ValueError unless each of the ``fields`` of ``component`` holds a function."""
+    for field in fields:
+        if not callable(getattr(component, field)):
+            raise ValueError(f"{field} must be a function, got {type(getattr(component, field)).__name__}")
+
+
+def named_tuple_class(component, field: str) -> None:
+    """ValueError unless ``component``'s ``field`` (``params_type``, ``gains_type``) is a NamedTuple class."""
+    value = getattr(component, field)
+    if not isinstance(value, type) or not hasattr(value, "_fields"):
+        raise ValueError(f"{field} must be a NamedTuple class, got {value!r}")
+
+
+def fields_of(names, params_type: type, what: str) -> None:
+    """ValueError unless every one of ``names`` is a field of ``params_type``; ``what`` starts the
+    message (``"positive names"``)."""
+    missing = [f for f in names if f not in params_type._fields]
+    if missing:
+        raise ValueError(f"{what} {', '.join(missing)}, not fields of {params_type.__name__}")
+
+
+def defaults(component, field: str, what: str):
+    """``component``'s ``field`` called with no argument: its default ``what`` (``"parameters"``,
+    ``"gains"``); ValueError when a field of it has no default."""
+    try:
+        return getattr(component, field)()
+    except TypeError as exc:
+        raise ValueError(f"{field}() must build the default {what} (every field with a default): {exc}") from None
