@@ -17,7 +17,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 from tabjax.errors import DefinitionError
-from tabjax.model import components, controllers
+import tabjax.registry as registry
+from tabjax.model import controllers
 
 DEFINITIONS_DIR = Path(__file__).resolve().parents[2] / "sweeps"
 
@@ -250,7 +251,7 @@ def _know_dropped(source: str, raw: dict, definition: dict) -> None:
     if not isinstance(before, list) or before == after:
         return
     kept = set(after) if isinstance(after, list) else set()
-    with components.relative_to(Path(source).parent):
+    with registry.relative_to(Path(source).parent):
         for ref in before:
             if isinstance(ref, str) and ref not in kept:
                 try:
@@ -264,7 +265,7 @@ def in_source(source: str, resolve_fn: Callable, *args):
     as one line; component references (``file.py:ATTR``) inside are relative to the file's directory. Numerical warnings are not printed: the resolvers report bad values themselves
     (a warning on stderr would add lines to the one-line error)."""
     try:
-        with warnings.catch_warnings(), components.relative_to(Path(source).parent):
+        with warnings.catch_warnings(), registry.relative_to(Path(source).parent):
             warnings.simplefilter("ignore", RuntimeWarning)
             return resolve_fn(*args)
     except DefinitionError as exc:
