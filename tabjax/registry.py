@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import difflib
 import hashlib
 import importlib
 import importlib.metadata
@@ -37,6 +38,8 @@ import sys
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Callable, Optional
+
+import jax
 
 NAME_PATTERN = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 _BASE_DIR: contextvars.ContextVar = contextvars.ContextVar("tabjax_reference_base_dir", default=None)
@@ -244,7 +247,6 @@ class Registry(Mapping):
             if ref in self:
                 self[ref]  # a plugin is loaded and checked here
                 return ref
-            import difflib
 
             hint = difflib.get_close_matches(ref, list(self), n=1)
             extra = f" (did you mean {hint[0]!r}?)" if hint else ""
@@ -312,7 +314,6 @@ class Registry(Mapping):
         self._registered[name] = obj
         self._origins[name] = origin
         if replaces:  # compiled programs are keyed by the name: drop those traced with the old one
-            import jax
 
             jax.clear_caches()
         return name
@@ -329,8 +330,6 @@ def _source_file(obj) -> Optional[str]:
 
 def describe_tree(tree) -> str:
     """A short description of a pytree of shapes (for messages)."""
-    import jax
-
     leaves, treedef = jax.tree_util.tree_flatten(tree)
     shapes = ", ".join(f"{tuple(getattr(x, 'shape', ()))}" for x in leaves[:6])
     return f"{treedef} with leaf shapes [{shapes}{', ...' if len(leaves) > 6 else ''}]"
@@ -338,8 +337,6 @@ def describe_tree(tree) -> str:
 
 def same_structure(what: str, got, expected) -> None:
     """ValueError unless ``got`` has the tree structure and leaf shapes of ``expected``."""
-    import jax
-
     g_leaves, g_def = jax.tree_util.tree_flatten(got)
     e_leaves, e_def = jax.tree_util.tree_flatten(expected)
     if g_def != e_def:
@@ -351,8 +348,6 @@ def same_structure(what: str, got, expected) -> None:
 
 def scalar(what: str, value) -> None:
     """ValueError unless ``value`` is one scalar (a traced shape ())."""
-    import jax
-
     leaves = jax.tree_util.tree_leaves(value)
     if len(leaves) != 1 or tuple(getattr(leaves[0], "shape", ())) != ():
         raise ValueError(f"{what} must be one scalar [N], got {describe_tree(value)}")

@@ -38,6 +38,7 @@ from typing import Any, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from tabjax.model import controllers, plant, references
@@ -49,6 +50,7 @@ from tabjax.sim.params import (  # noqa: F401  (the loop's types, public here to
     DTYPES, LOOPS, Actuator, InitialState, Limits, LoopConfig, Params, Pulse, Timing, get_leaf, sample_time, set_leaf,
     startup_duration,
 )
+from tabjax.sim.validation import validate_params
 
 STATUS_CODES = {name: code for code, name in enumerate(metrics.STATUS_NAMES)}
 
@@ -308,8 +310,6 @@ rollout._cache_size = _jitted_rollout._cache_size  # (the compiled programs: the
 def _check_lines(cfg: LoopConfig, params: Params) -> None:
     """ValueError, one line, for a concrete delay or latency longer than its line (a traced one
     cannot be seen: it is clipped to the line)."""
-    import numpy as np
-
     lines = [("actuator.delay_steps", params.actuator.delay_steps, cfg.max_delay_steps, "max_delay_steps")]
     if channel.has_sensing(cfg) and hasattr(params.channel.sensing, "latency_samples"):
         lines.append(("channel.sensing.latency_samples", params.channel.sensing.latency_samples,
@@ -333,8 +333,6 @@ def simulate(cfg: LoopConfig, params: Params) -> RolloutResult:
     and latency lines are sized from ``params`` (``actuator.delay_steps``,
     ``channel.sensing.latency_samples``): lengthened where the values ask for more than ``cfg``
     holds, never shortened."""
-    from tabjax.sim.validation import validate_params
-
     cfg = channel.lines_for(cfg, params)
     validate_params(params, cfg)
     with runtime.float64_scope(cfg.dtype):

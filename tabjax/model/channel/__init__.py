@@ -38,7 +38,10 @@ so is the force-sensing stage (kind ``force_sensing``) to the drive's force.
 """
 from __future__ import annotations
 
+import jax
+
 import tabjax.registry as registry
+from tabjax.model.channel import actuator, capstan, sensing
 from tabjax.model.channel.base import (  # noqa: F401  (re-exported: the channel's types)
     FORCE_KINDS, KINDS, ChannelParams, ChannelStage, StageContext, slope_one)
 
@@ -46,8 +49,6 @@ from tabjax.model.channel.base import (  # noqa: F401  (re-exported: the channel
 def check(stage: ChannelStage) -> None:
     """ValueError unless ``stage``'s functions return what the loop expects, by one traced call
     (``jax.eval_shape``) with its default parameters."""
-    import jax
-
     if stage.kind not in KINDS:
         raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {stage.kind!r}")
     registry.named_tuple_class(stage, "params_type")
@@ -89,8 +90,6 @@ def resolve(ref) -> str:
 
 def default_params() -> ChannelParams:
     """Every slot at its shipped stage's defaults (the transmission: none chosen)."""
-    from tabjax.model.channel import actuator, capstan, sensing
-
     return ChannelParams(actuator.ActuatorParams(), capstan.CapstanParams(), (), sensing.SensingParams())
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any, Callable, NamedTuple, Optional
 
+import jax
+
 KINDS = ("actuator", "sheath", "transmission", "sensing", "force_sensing")
 FORCE_KINDS = ("actuator", "sheath", "transmission")
 
@@ -53,6 +55,4 @@ class ChannelParams(NamedTuple):
 def slope_one(value, u):
     """``value`` with the derivative of ``u`` (slope 1 in the input): for the Jacobian of an
     implicit integrator through a stage whose slope is 0 on a branch (saturated, inside the band)."""
-    import jax
-
     return u + jax.lax.stop_gradient(value - u)

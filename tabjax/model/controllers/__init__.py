@@ -26,9 +26,15 @@ or installed as a ``tabjax.controllers`` entry point (:mod:`tabjax.registry`).
 """
 from __future__ import annotations
 
+import jax
+
 import tabjax.registry as registry
+from tabjax.model import channel
+from tabjax.model.controllers import switch
 from tabjax.model.controllers.base import (  # noqa: F401  (re-exported: the laws' types)
     Controller, Measurement, identity_prepare, sampled_from_continuous, tracking_errors)
+from tabjax.model.plant import PlantParams
+from tabjax.model.references import ReferenceSample
 
 
 DIAGNOSTIC_KEYS = ("sliding_surface", "boundary_layer", "fuzzy_term", "alpha_dot_a", "alpha_ddot_a", "robust_gain")
@@ -37,10 +43,6 @@ DIAGNOSTIC_KEYS = ("sliding_surface", "boundary_layer", "fuzzy_term", "alpha_dot
 def check(ctrl: Controller) -> None:
     """ValueError unless ``ctrl``'s functions return what the loop expects, by one traced call
     (``jax.eval_shape``, nothing computed) with its default gains and the paper's nominal model."""
-    import jax
-
-    from tabjax.model.plant import PlantParams
-    from tabjax.model.references import ReferenceSample
 
     registry.functions(ctrl, ("prepare", "init", "step"))
     if (ctrl.output is None) != (ctrl.rate is None):
@@ -50,7 +52,6 @@ def check(ctrl: Controller) -> None:
     if not (isinstance(follows, tuple) and all(isinstance(p, tuple) and len(p) == 2 and all(isinstance(x, str) for x in p)
                                                and p[0].startswith("gains.") for p in follows)):
         raise ValueError(f"follows must be a tuple of ('gains.LEAF', 'PARAMS.LEAF') pairs, got {follows!r}")
-    from tabjax.model import channel
 
     if not (isinstance(ctrl.requires, tuple) and all(k in channel.KINDS for k in ctrl.requires)):
         raise ValueError(f"requires must be a tuple of channel stage kinds ({', '.join(channel.KINDS)}), "
@@ -94,7 +95,6 @@ def get(name) -> Controller:
     object: :mod:`tabjax.registry`), or the switch between laws ``"pid|smpi|lqr"`` (see
     :mod:`tabjax.model.controllers.switch`); one-line ValueError otherwise."""
     if isinstance(name, str) and "|" in name:  # a switch between laws, built on first use
-        from tabjax.model.controllers import switch
 
         return switch.build(name)
     return CONTROLLERS.get(name)

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 from typing import Any, Callable, NamedTuple
 
+import jax
+
 import tabjax.registry as registry
 
 
@@ -48,8 +50,6 @@ def no_rate(params, state, t, alpha, alpha_dot):
 def check(model: FrictionModel) -> None:
     """ValueError unless ``model``'s functions return what the loop expects, by one traced call
     (``jax.eval_shape``) with its default parameters."""
-    import jax
-
     registry.functions(model, ("init", "force", "rate", "prepare"))
     registry.named_tuple_class(model, "params_type")
     registry.fields_of(model.positive, model.params_type, "positive names")
