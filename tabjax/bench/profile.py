@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import collections
 import gzip
-import jax
 import json
 import re
 import tempfile
 from pathlib import Path
+
+import jax
 
 from tabjax.bench import harness
 from tabjax.sim import batch as batches

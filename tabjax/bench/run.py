@@ -17,17 +17,17 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import os
 import platform
+import subprocess
 import sys
 import time
 from pathlib import Path
 
 import jax
-import json
 import numpy as np
-import subprocess
 
 import tabjax
 from tabjax import cli

@@ -20,6 +20,7 @@ import os
 import sys
 import threading
 import time
+
 from tqdm import tqdm
 
 ENV = "TABJAX_PROGRESS"

@@ -5,9 +5,9 @@ proposal against the failure samples, in the two inputs the failure point moves 
 estimate against rollouts), from estimate.json's payload (tabjax.studies.rare)."""
 from __future__ import annotations
 
-import numpy as np
-
 import math
+
+import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 

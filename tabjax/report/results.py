@@ -8,12 +8,12 @@ number read from the CSV, from the Parquet file and from the Dataset is the same
 """
 from __future__ import annotations
 
+import importlib
 import io
 import json
 from pathlib import Path
 from typing import Optional
 
-import importlib
 import numpy as np
 
 from tabjax.definitions.axes import GRID_SAMPLERS

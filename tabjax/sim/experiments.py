@@ -5,10 +5,11 @@
 from __future__ import annotations
 
 import dataclasses
-import jax
 import math
-import numpy as np
 from typing import Any, Optional
+
+import jax
+import numpy as np
 
 from tabjax.model import controllers, frictions, references, sensors
 from tabjax.sim.metrics import MetricSettings

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import logging
 import os
 import sys
 import time
@@ -25,7 +26,6 @@ from pathlib import Path
 
 import jax
 import jaxlib
-import logging
 import numpy as np
 
 from tabjax.errors import UsageError
