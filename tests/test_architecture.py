@@ -277,3 +277,56 @@ def test_no_import_cycle():
     found = _cycles(_import_graph())
     new = [sorted(c) for c in found if c not in KNOWN_CYCLES]
     assert not new, f"import cycles: {new}"
+
+
+# an import inside a function is for an optional extra (its command says which to install when
+# it is missing), or one of these, each for the reason given; the list only shrinks
+OPTIONAL_EXTRAS = {"diffrax", "evosax", "optimistix", "lineax", "pyarrow", "distributed", "dask", "cloudpickle"}
+LAZY_IMPORTS = {
+    # the console script answers --help and a usage error without starting JAX
+    "tabjax.cli": {"jax", "tabjax.sim"},
+    # configure_cpu runs before JAX is imported, and backend_started must not import it
+    "tabjax.sim.runtime": {"jax", "jax._src", "sys", "importlib.metadata"},
+    # not yet moved
+    "tabjax.studies.chunks": {"jax", "hashlib", "concurrent.futures"},
+    "tabjax.studies.margins": {"jax", "tabjax.sim.metrics", "tabjax.report", "tabjax.definitions.margins",
+                               "tabjax.studies.margins_check"},
+    "tabjax.studies.margins_check": {"jax"},
+}
+
+
+def test_function_level_imports_are_for_optional_extras_only():
+    """No module imports inside a function what it could import at its top: a core dependency,
+    the standard library or a tabjax module with no cycle to break (LAZY_IMPORTS aside)."""
+    found = {}
+    for name, tree in _modules():
+        for func in ast.walk(tree):
+            if not isinstance(func, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            for node in ast.walk(func):
+                if isinstance(node, ast.Import):
+                    modules = [alias.name for alias in node.names]
+                elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                    modules = [node.module]
+                else:
+                    continue
+                for module in modules:
+                    if module.split(".")[0] not in OPTIONAL_EXTRAS and module not in LAZY_IMPORTS.get(name, set()):
+                        found.setdefault(name, set()).add(f"{func.name}: {module}")
+    assert not found, f"function-level imports to move to their module's top: {found}"
+
+
+def test_the_lazy_imports_listed_are_still_there():
+    """LAZY_IMPORTS names only imports that exist (an entry outlives its import otherwise)."""
+    present = {}
+    for name, tree in _modules():
+        for func in ast.walk(tree):
+            if isinstance(func, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                for node in ast.walk(func):
+                    if isinstance(node, ast.Import):
+                        present.setdefault(name, set()).update(alias.name for alias in node.names)
+                    elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                        present.setdefault(name, set()).add(node.module)
+    stale = {name: modules - present.get(name, set()) for name, modules in LAZY_IMPORTS.items()
+             if modules - present.get(name, set())}
+    assert not stale, f"LAZY_IMPORTS entries with no such import: {stale}"
