@@ -2,6 +2,8 @@
 
     TABJAX_SUITE_PROFILE=/tmp/profile python -m pytest -q   # one JSON per worker (tests/conftest.py loads this)
     python tests/suite_profile.py /tmp/profile              # the summary
+    python tests/suite_profile.py /tmp/profile --record results/suite/DATE.json --wall S --ci-run S
+                                                            # the dated record docs/testing.md cites
 
 Per test: its wall time and JAX's compile events (``jax.monitoring``: tracing, lowering, XLA's
 backend compiling, the persistent cache's hits). Per program built (compiled, or loaded from
@@ -124,5 +126,58 @@ def summary(directory: str) -> str:
     return "\n".join(lines)
 
 
+def _read(directory: str) -> dict:
+    tests = {}
+    for name in sorted(os.listdir(directory)):
+        if name.endswith(".json"):
+            with open(os.path.join(directory, name)) as f:
+                tests.update(json.load(f)["tests"])
+    return tests
+
+
+def record(directory: str, suite_wall_s: float, ci_run_s: float | None = None, slowest: int = 15) -> dict:
+    """The dated record of one suite run: the machine, the wall times (the suite, and the whole
+    `.ci/run` where given), the tests' own time per file (wall and XLA backend) and the slowest
+    tests, from the profile's JSON files."""
+    import datetime
+    import platform
+    import subprocess
+
+    tests = _read(directory)
+    files = collections.defaultdict(collections.Counter)
+    for test, events in tests.items():
+        files[test.split("::")[0]].update({"wall_s": events.get("wall_s", 0.0), "backend_s": events.get(BACKEND, 0.0)})
+    cpu = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "")
+    except OSError:
+        pass
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    return {"date": datetime.date.today().isoformat(), "commit": commit,
+            "machine": {"cpu": cpu or platform.processor(), "cores": os.cpu_count()},
+            "suite_wall_s": suite_wall_s, "ci_run_s": ci_run_s, "tests": len(tests),
+            "test_time_s": round(sum(c["wall_s"] for c in files.values()), 1),
+            "by_file": {name: {k: round(v, 1) for k, v in c.items()}
+                        for name, c in sorted(files.items(), key=lambda kv: -kv[1]["wall_s"])},
+            "slowest_tests": [{"test": t, "wall_s": round(e.get("wall_s", 0.0), 1)}
+                              for t, e in sorted(tests.items(), key=lambda kv: -kv[1].get("wall_s", 0.0))[:slowest]]}
+
+
 if __name__ == "__main__":
-    print(summary(sys.argv[1]))
+    import argparse
+
+    parser = argparse.ArgumentParser(description="the suite profile's summary, or its dated record")
+    parser.add_argument("directory")
+    parser.add_argument("--record", metavar="FILE", help="write the dated record (JSON) here")
+    parser.add_argument("--wall", type=float, metavar="S", help="the suite's wall time [s] (with --record)")
+    parser.add_argument("--ci-run", type=float, default=None, metavar="S", help="the whole .ci/run's wall time [s]")
+    args = parser.parse_args()
+    if args.record:
+        if args.wall is None:
+            parser.error("--record needs --wall")
+        with open(args.record, "w") as f:
+            json.dump(record(args.directory, args.wall, args.ci_run), f, indent=1)
+            f.write("\n")
+    else:
+        print(summary(args.directory))
