@@ -330,3 +330,28 @@ def test_the_lazy_imports_listed_are_still_there():
     stale = {name: modules - present.get(name, set()) for name, modules in LAZY_IMPORTS.items()
              if modules - present.get(name, set())}
     assert not stale, f"LAZY_IMPORTS entries with no such import: {stale}"
+
+
+def test_public_functions_that_document_their_arguments_use_the_google_style():
+    """A function of tabjax.__all__ whose docstring speaks of its arguments (names one as
+    ``code``) documents every one under ``Args:``, the style mkdocs.yml declares."""
+    import inspect
+    import re
+
+    import tabjax
+
+    missing = {}
+    for name in tabjax.__all__:
+        obj = getattr(tabjax, name)
+        if not inspect.isfunction(obj):
+            continue
+        doc = inspect.getdoc(obj) or ""
+        params = [p for p in inspect.signature(obj).parameters if p not in ("self", "cls")]
+        if not any(f"``{p}``" in doc for p in params) and "Args:" not in doc:
+            continue   # short, the name says enough
+        args = doc.split("Args:", 1)[1] if "Args:" in doc else ""
+        args = re.split(r"\n(?:Returns|Raises|Yields|Examples?):", args)[0]
+        absent = [p for p in params if not re.search(rf"^\s+{p}( \(.*\))?:", args, re.MULTILINE)]
+        if absent:
+            missing[name] = absent
+    assert not missing, f"arguments not under Args: {missing}"

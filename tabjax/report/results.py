@@ -316,9 +316,20 @@ def _read_json(path: Path, what: str) -> dict:
 
 
 def load(name_or_path: str | Path, results_dir: Optional[Path] = None) -> SweepResults:
-    """The outputs of ``tabjax sweep NAME``: a directory, a sweep name under ``results_dir``
-    (default results/), or a ``metrics.parquet`` file on its own. A missing or unfinished
-    directory raises :class:`tabjax.errors.ResultsError` with one line naming the problem."""
+    """The outputs of ``tabjax sweep NAME`` as pandas and xarray objects.
+
+    Args:
+        name_or_path: an output directory, a sweep name under ``results_dir``, or a
+            ``metrics.parquet`` file on its own.
+        results_dir: where sweep names are looked up (default ``results/``).
+
+    Returns:
+        The SweepResults: its manifest, summary and figures, and the metrics read by
+        ``to_pandas()`` and ``to_xarray()``.
+
+    Raises:
+        tabjax.errors.ResultsError: one line for a missing, unfinished or corrupt directory.
+    """
     path = Path(name_or_path)
     if path.suffix == ".parquet" and path.is_file():
         return _load_parquet_file(path)

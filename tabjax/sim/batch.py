@@ -193,14 +193,25 @@ def run_batch(base: Params, rows, *, cfg: LoopConfig, paths: tuple, outputs: Cal
 
 def simulate_batch(cfg: LoopConfig, params: Params, batched: dict, block_rows: Optional[int] = None,
                    devices: int = 1) -> RolloutResult:
-    """Rollouts over a batch: ``batched`` maps dotted leaf paths to arrays of equal length (one
-    value per rollout); every other leaf is shared. Returns a RolloutResult whose arrays have a
-    leading batch axis; the results do not depend on ``block_rows`` (see :func:`blocked`).
-    ``devices`` > 1 shards the rows over that many local devices (their count must divide the
-    batch). Validates the values first (ValueError naming the field); a float64 config runs in
-    64-bit mode whatever the global setting. The delay and latency lines are sized from the
-    values (the batch's largest ``actuator.delay_steps`` and ``channel.sensing.latency_samples``),
-    never shorter than ``cfg``'s."""
+    """Rollouts over a batch, every value validated first; a float64 config runs in 64-bit mode
+    whatever the global setting. The delay and latency lines are sized from the values (the
+    batch's largest ``actuator.delay_steps`` and ``channel.sensing.latency_samples``), never
+    shorter than ``cfg``'s.
+
+    Args:
+        cfg: the static configuration (:func:`tabjax.build`).
+        params: the parameters every rollout shares but the batched leaves.
+        batched: dotted leaf paths (``"plant.m"``, ``"gains.a"``) to arrays of equal length, one
+            value per rollout.
+        block_rows: rows per block of the scan (default: the runner's); the results do not
+            depend on it (see :func:`blocked`).
+        devices: shard the rows over this many local devices (their count must divide the batch).
+
+    Returns:
+        A RolloutResult whose arrays have a leading batch axis.
+
+    Raises:
+        ValueError: one line naming the invalid field and its range."""
     sizes = {path: len(values) for path, values in batched.items()}
     if len(set(sizes.values())) > 1:
         raise ValueError(f"batched: all arrays must have the same length, got {sizes}")

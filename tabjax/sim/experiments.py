@@ -185,17 +185,41 @@ def build(experiment: str | Experiment, controller, settings: Optional[Settings]
           initial: Optional[InitialState] = None, final_time_s: Optional[float] = None,
           record_every: int = 0, channel=None, max_delay_steps: Optional[int] = None,
           max_latency_steps: Optional[int] = None) -> tuple[LoopConfig, Params]:
-    """(LoopConfig, Params) of ``controller`` on ``experiment``; defaults are the paper's values
-    (eq. 33-35 and the converged PAPER_SETTINGS). ``channel``: the input channel, a preset name
-    (``"ideal"``, ``"hardware"``: :mod:`tabjax.sim.channel_presets`), a ChannelPreset, or stage
-    names (:mod:`tabjax.model.channel`); a preset with a control rate sets the control period
-    (the plant step stays where it divides it). ``controller``: a name, a reference
-    (``"my_laws.py:PD_TDE"``, ``"mypkg.laws:STA"``) or a :class:`tabjax.Controller` object; its
-    default settings are :func:`settings_for`'s. The delay and latency lines fit the channel's
-    values; ``max_delay_steps`` / ``max_latency_steps`` lengthen them for larger values set later
-    and run by the jitted :func:`tabjax.rollout` (:func:`tabjax.simulate` and
-    :func:`tabjax.simulate_batch` size them from the values they get). Raises ValueError on
-    invalid input."""
+    """The static configuration and the parameters of one closed loop; every default is the
+    paper's (eq. 33-35 and the converged PAPER_SETTINGS).
+
+    Args:
+        experiment: a name of ``EXPERIMENTS`` (``"tracking_step"``, ...) or an Experiment.
+        controller: a name, a reference (``"my_laws.py:PD_TDE"``, ``"mypkg.laws:STA"``) or a
+            :class:`tabjax.Controller`.
+        settings: how the law runs (control period, plant step, integrator, loop, dtype); by
+            default the law's own (:func:`settings_for`).
+        plant: the true plant (default: the paper's).
+        nominal: the controller's model of the plant (default: the paper's).
+        gains: the law's gains (default: its defaults for this experiment).
+        friction_params: the friction family's parameters (default: the experiment's).
+        sensor: noise, quantisation and the acceleration measurement.
+        sensor_noise: draw the sensor noise (``sensor.key`` seeds it).
+        limits: the valid range of the angle [rad] and rate [rad/s]; beyond it a rollout is flagged.
+        metric_settings: settling band, windows and thresholds of the metrics.
+        initial: the initial state (default: the experiment's).
+        final_time_s: the horizon [s] (default: the experiment's).
+        record_every: keep every N-th sample as a trajectory (0: metrics only).
+        channel: the input channel: a preset name (``"ideal"``, ``"hardware"``:
+            :mod:`tabjax.sim.channel_presets`), a ChannelPreset, or stage names
+            (:mod:`tabjax.model.channel`); a preset with a control rate sets the control period
+            (the plant step stays where it divides it).
+        max_delay_steps: lengthen the computation delay's line for larger values set later
+            and run by the jitted :func:`tabjax.rollout` (:func:`tabjax.simulate` and
+            :func:`tabjax.simulate_batch` size the lines from the values they get).
+        max_latency_steps: the same for the sensing latency's line.
+
+    Returns:
+        ``(cfg, params)``: the LoopConfig (static) and the Params pytree (every number a leaf).
+
+    Raises:
+        ValueError: one line naming the invalid field and its range.
+    """
     exp = get(experiment) if isinstance(experiment, str) else experiment
     controller = controllers.resolve(controller)
     settings = settings or settings_for(controller)

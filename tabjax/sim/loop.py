@@ -292,14 +292,26 @@ _jitted_rollout = jax.jit(_rollout, static_argnums=0)
 
 
 def rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
-    """Jitted rollout(config, params) -> RolloutResult; config static, params any pytree of
-    values (new values never recompile). It does not validate, nor size the delay and latency
-    lines: ``actuator.delay_steps`` and ``channel.sensing.latency_samples`` must be at most
-    ``cfg.max_delay_steps`` / ``cfg.max_latency_steps`` (a ValueError where the values are
-    concrete; under a transformation they cannot be seen and a larger one is clipped to the
-    line); :func:`simulate` sizes them, and ``build(..., max_delay_steps=N,
-    max_latency_steps=N)`` makes a config for values up to N. A float64 config needs JAX's 64-bit mode (ValueError when
-    it is traced without: see tabjax.sim.runtime); :func:`simulate` enables it for the call."""
+    """The jitted rollout: ``cfg`` static, ``params`` any pytree of values (new values never
+    recompile), to use under ``jax.vmap``, ``jax.grad`` and the like.
+
+    It does not validate, nor size the delay and latency lines: ``actuator.delay_steps`` and
+    ``channel.sensing.latency_samples`` must be at most ``cfg.max_delay_steps`` /
+    ``cfg.max_latency_steps`` (under a transformation the values cannot be seen, and a larger
+    one is clipped to the line); :func:`simulate` sizes them, and ``build(...,
+    max_delay_steps=N, max_latency_steps=N)`` makes a config for values up to N.
+
+    Args:
+        cfg: the static configuration (:func:`tabjax.build`).
+        params: the parameters, concrete or traced.
+
+    Returns:
+        The RolloutResult.
+
+    Raises:
+        ValueError: a concrete delay or latency longer than its line, or a float64 config
+            traced in 32-bit mode (see tabjax.sim.runtime; :func:`simulate` enables it).
+    """
     _check_lines(cfg, params)
     return _jitted_rollout(cfg, params)
 
@@ -328,11 +340,20 @@ def _check_lines(cfg: LoopConfig, params: Params) -> None:
 
 
 def simulate(cfg: LoopConfig, params: Params) -> RolloutResult:
-    """One rollout with input validation (ValueError naming the field and its range); a float64
-    config runs in 64-bit mode whatever the global setting (see tabjax.sim.runtime). The delay
-    and latency lines are sized from ``params`` (``actuator.delay_steps``,
-    ``channel.sensing.latency_samples``): lengthened where the values ask for more than ``cfg``
-    holds, never shortened."""
+    """One rollout, its input validated first; a float64 config runs in 64-bit mode whatever
+    the global setting (see tabjax.sim.runtime). The delay and latency lines are sized from
+    ``params`` (``actuator.delay_steps``, ``channel.sensing.latency_samples``): lengthened where
+    the values ask for more than ``cfg`` holds, never shortened.
+
+    Args:
+        cfg: the static configuration (:func:`tabjax.build`).
+        params: the parameters.
+
+    Returns:
+        The RolloutResult: metrics, status and, with ``record_every``, the trajectory.
+
+    Raises:
+        ValueError: one line naming the invalid field and its range."""
     cfg = channel.lines_for(cfg, params)
     validate_params(params, cfg)
     with runtime.float64_scope(cfg.dtype):

@@ -229,7 +229,15 @@ def _check_choice(field, value, allowed):
 
 
 def get_leaf(tree, path: str):
-    """The leaf (or sub-tree) of ``tree`` at a dotted path such as ``"gains.a"`` or ``"plant.m"``."""
+    """The leaf (or sub-tree) of ``tree`` at a dotted ``path`` such as ``"gains.a"`` or ``"plant.m"``.
+
+    Args:
+        tree: a Params or any NamedTuple pytree.
+        path: the dotted path.
+
+    Raises:
+        ValueError: the path does not exist (the message lists the fields known there).
+    """
     node = tree
     for part in path.split("."):
         if not hasattr(node, "_fields") or part not in node._fields:
@@ -240,7 +248,16 @@ def get_leaf(tree, path: str):
 
 
 def set_leaf(tree, path: str, value):
-    """A copy of ``tree`` with the leaf at dotted ``path`` replaced by ``value``."""
+    """A copy of ``tree`` with the leaf at dotted ``path`` replaced by ``value``.
+
+    Args:
+        tree: a Params or any NamedTuple pytree.
+        path: the dotted path of an existing leaf (or sub-tree).
+        value: its new value (a number, an array, a tracer or a sub-tree).
+
+    Raises:
+        ValueError: the path does not exist.
+    """
     get_leaf(tree, path)  # names the whole path if it does not exist
 
     def replace(node, parts):

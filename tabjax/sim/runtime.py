@@ -56,8 +56,15 @@ def backend_started() -> bool:
 
 def configure_cpu(device_count: int | None = None) -> bool:
     """Add :func:`cpu_flags` to ``XLA_FLAGS`` (flags already there win). Must run before JAX's
-    first computation; returns False (and changes nothing) if the backend has already started or
-    ``TABJAX_XLA_FLAGS=0``. Only XLA's CPU backend reads these flags."""
+    first computation. Only XLA's CPU backend reads these flags.
+
+    Args:
+        device_count: host devices to start (default: one per core).
+
+    Returns:
+        False (and nothing changed) if the backend has already started or ``TABJAX_XLA_FLAGS=0``;
+        True otherwise.
+    """
     if os.environ.get("TABJAX_XLA_FLAGS", "1") == "0" or backend_started():
         return False
     current = os.environ.get("XLA_FLAGS", "")

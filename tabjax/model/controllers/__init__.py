@@ -91,9 +91,16 @@ CONTROLLERS = registry.Registry("controller", "tabjax.controllers", Controller,
 
 
 def get(name) -> Controller:
-    """The controller ``name`` refers to (a name, ``file.py:ATTR``, ``module:ATTR``, a Controller
-    object: :mod:`tabjax.registry`), or the switch between laws ``"pid|smpi|lqr"`` (see
-    :mod:`tabjax.model.controllers.switch`); one-line ValueError otherwise."""
+    """The controller ``name`` refers to.
+
+    Args:
+        name: a registered name, a reference ``file.py:ATTR`` or ``module:ATTR``
+            (:mod:`tabjax.registry`), a Controller object, or the switch between laws
+            ``"pid|smpi|lqr"`` (:mod:`tabjax.model.controllers.switch`).
+
+    Raises:
+        ValueError: one line (with the closest known name, where there is one).
+    """
     if isinstance(name, str) and "|" in name:  # a switch between laws, built on first use
 
         return switch.build(name)
