@@ -135,8 +135,8 @@ def test_no_private_name_is_imported_across_modules():
 # aside), each at most as long as it is: the list only shrinks (issue 37: no module over 400
 # lines, no function over 80)
 MODULE_LINES, FUNCTION_LINES = 400, 80
-LONG_MODULES = {"tabjax.studies.margins": 507, "tabjax.sim.loop": 455, "tabjax.studies.chunks": 415}
-LONG_FUNCTIONS = {"tabjax.sim.loop._make_body": 143, "tabjax.sim.loop.body": 126, "tabjax.studies.margins.search": 82}
+LONG_MODULES = {"tabjax.sim.loop": 455, "tabjax.studies.chunks": 415}
+LONG_FUNCTIONS = {"tabjax.sim.loop._make_body": 143, "tabjax.sim.loop.body": 126}
 
 
 def test_no_module_is_a_grab_bag():
@@ -209,7 +209,6 @@ KNOWN_CYCLES = [
     {"tabjax.model.channel", "tabjax.model.channel.actuator", "tabjax.model.channel.capstan",
      "tabjax.model.channel.sensing"},
     {"tabjax.model.controllers", "tabjax.model.controllers.switch"},
-    {"tabjax.studies.margins", "tabjax.studies.margins_check"},
 ]
 
 

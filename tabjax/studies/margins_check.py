@@ -1,7 +1,6 @@
-"""``tabjax margins --check``: rerun the points of a committed baseline that decide each margin
-(:func:`check_points`; the baseline is :func:`tabjax.studies.margins.baseline_from`'s, and
-``--check --full`` compares a new search with it instead, :func:`tabjax.studies.margins.check`).
-See docs/margins.md, "The CI check"."""
+"""``tabjax margins --check``: the committed baseline (:func:`baseline_from`) and its check:
+rerun the points that decide each margin (:func:`check_points`), or with ``--check --full``
+compare a new search's margins with it (:func:`check`). See docs/margins.md, "The CI check"."""
 from __future__ import annotations
 
 import os
@@ -10,14 +9,14 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from tabjax.definitions.margins import Margin, MarginsPlan, swept_fixed
+from tabjax.definitions.margins import BY_NAME, Margin, MarginsPlan, swept_fixed
 from tabjax.report import progress as report_progress
-from tabjax.studies.margins import decisions, passes, prepare, run_rows
+from tabjax.studies.margins_eval import decisions, passes, prepare, run_rows
 from tabjax.report.margins_report import decided_text
 
 
 def leaf_values(margin: Margin, values, period_s=None) -> np.ndarray:
-    """Values in the margin's units -> the values :func:`tabjax.studies.margins.prepare` takes
+    """Values in the margin's units -> the values :func:`tabjax.studies.margins_eval.prepare` takes
     (samples for the margins counted in samples)."""
     values = np.asarray(values, float)
     return np.round(values / period_s) if margin.integer else values
@@ -140,3 +139,49 @@ def check_points(plan: MarginsPlan, baseline: dict, progress: bool = True, bar: 
     return {"failures": failures, "notes": notes, "checked": len(tasks), "batches": batches,
             "rollouts": sum(len(t[2]) for t in tasks) * len(plan.experiments),
             "wall_time_s": time.perf_counter() - t0}
+
+
+def baseline_from(results: dict, tolerance: float) -> dict:
+    """The baseline file's content: every margin that exists, with the tolerance, and the points
+    that decide it (``points``: the margin and the first failure beyond it, in the margin's units;
+    on an axis that is not monotone ``stable_to``, the last pass before the earliest failure; for
+    the margins counted in samples, the period that converts them), which ``--check`` reruns."""
+    floors, points = {}, {}
+    for c, table in results["empirical"].items():
+        floors[c] = {name: r["margin"] for name, r in table.items() if r.get("margin") is not None}
+        points[c] = {name: {"margin": r["margin"], "first_fail": r.get("first_fail"),
+                            **({"stable_to": stable_to(r)} if r.get("non_monotone") else {}),
+                            **({"period_s": r["period_s"]} if "period_s" in r else {})}
+                     for name, r in table.items() if r.get("margin") is not None}
+    return {"tolerance": tolerance, "margins": floors, "points": points,
+            "note": "margins may fall by this relative tolerance (rise, for lower margins) before --check fails; "
+                    "--check reruns the points: the margin must pass (else a point between it and the floor), "
+                    "the first failure beyond it is expected to fail"}
+
+
+def stable_to(r: dict):
+    """On an axis that is not monotone: the last passing point before the earliest failure (the
+    stretch the law keeps its specification over, from the nominal value on), or None."""
+    d = r.get("direction", +1)
+    before = [p["value"] for p in r.get("points", []) if p["passes"] and (p["value"] - r["earliest_fail"]) * d < 0]
+    return (max(before) if d > 0 else min(before)) if before else None
+
+
+def check(results: dict, baseline: dict) -> list[str]:
+    """Margins that fell below their floor: 'controller margin: value < floor'."""
+    tol = float(baseline.get("tolerance", 0.1))
+    failures = []
+    for c, table in baseline["margins"].items():
+        for name, base in table.items():
+            r = results["empirical"].get(c, {}).get(name)
+            if r is None:
+                continue
+            value = r.get("margin")
+            direction = BY_NAME[name].direction
+            if value is None:
+                failures.append(f"{c} {name}: fails at nominal (baseline {base:.4g})")
+            elif direction > 0 and value < base * (1 - tol):
+                failures.append(f"{c} {name}: {value:.4g} below the floor {base * (1 - tol):.4g} (baseline {base:.4g})")
+            elif direction < 0 and value > base * (1 + tol):
+                failures.append(f"{c} {name}: {value:.4g} above the ceiling {base * (1 + tol):.4g} (baseline {base:.4g})")
+    return failures
