@@ -135,7 +135,7 @@ def test_no_private_name_is_imported_across_modules():
 # aside), each at most as long as it is: the list only shrinks (issue 37: no module over 400
 # lines, no function over 80)
 MODULE_LINES, FUNCTION_LINES = 400, 80
-LONG_MODULES = {"tabjax.sim.loop": 455, "tabjax.studies.chunks": 415}
+LONG_MODULES = {"tabjax.sim.loop": 455}
 LONG_FUNCTIONS = {"tabjax.sim.loop._make_body": 143, "tabjax.sim.loop.body": 126}
 
 

@@ -16,7 +16,7 @@ from tabjax.model.frictions import mixture
 from tabjax.report import results
 from tabjax.sim.metrics import METRIC_NAMES, METRIC_UNITS
 from tabjax.sim.validation import validate_params
-from tabjax.studies import chunks, run_state, sweep
+from tabjax.studies import chunks, job_units, run_state, sweep
 
 from sweep_helpers import write
 
@@ -77,7 +77,7 @@ def test_the_restricted_mixture_computes_the_mixtures_force_and_carries_one_stat
 def test_split_plan_makes_one_unit_per_family_present(tmp_path):
     plan = sweepdef.resolve("monte_carlo")
     units = sweep.split_plan(plan)
-    assert chunks.is_split(units) and units.digest == plan.digest
+    assert job_units.is_split(units) and units.digest == plan.digest
     for job in plan.jobs:
         mine = [u for u in units.jobs if u.source == job.index]
         family = np.asarray(dict(job.assignments)["friction.family"])
@@ -89,9 +89,9 @@ def test_split_plan_makes_one_unit_per_family_present(tmp_path):
             np.testing.assert_array_equal(u.coords["friction.scale"], job.coords["friction.scale"][u.source_rows])
     assert [u.index for u in units.jobs] == list(range(len(units.jobs)))
     # small jobs and jobs without a family axis stay whole
-    assert not chunks.is_split(sweep.split_plan(sweepdef.resolve("monte_carlo", quick=True)))
+    assert not job_units.is_split(sweep.split_plan(sweepdef.resolve("monte_carlo", quick=True)))
     grid = sweepdef.resolve("friction_grid")
-    assert not chunks.is_split(sweep.split_plan(grid)) and chunks.rows_per_device(sweep.split_plan(grid)) == 1024 // 8
+    assert not job_units.is_split(sweep.split_plan(grid)) and chunks.rows_per_device(sweep.split_plan(grid)) == 1024 // 8
 
 
 def test_validation_refuses_rows_of_another_family(tmp_path):

@@ -15,7 +15,7 @@ import tempfile
 from pathlib import Path
 
 from tabjax.definitions import sweep as sweepdef
-from tabjax.studies import chunks
+from tabjax.studies import job_units
 from tabjax.studies import sweep
 
 
@@ -36,7 +36,7 @@ def single_family_plan(plan):
         assignments = [((prefix + leaf[len(own):]) if leaf.startswith(own) else leaf, values)
                        for leaf, values in unit.assignments
                        if leaf.startswith(own) or not leaf.startswith(prefix)]
-        jobs.append(chunks.job_of(
+        jobs.append(job_units.job_of(
             unit, index=len(jobs), part=family, cfg=dataclasses.replace(unit.cfg, friction=family, friction_family=""),
             params=unit.params._replace(friction=getattr(unit.params.friction, family)),
             assignments=assignments))

@@ -18,17 +18,17 @@ import shutil
 import sys
 import time
 from pathlib import Path
-from typing import Optional, Protocol
+from typing import Protocol
 
 import numpy as np
 
 from tabjax import cli
-from tabjax.definitions.sweep import Job
 from tabjax.model.controllers import switch
 from tabjax.report import progress as report_progress
 from tabjax.report import sweep_tables
 from tabjax.sim import batch
 from tabjax.studies import run_state
+from tabjax.studies.job_units import layout, source_of
 from tabjax.studies.run_state import STATE_DIR
 
 WORKER_TIMEOUT_S = 300.0   # s without a finished chunk before a cluster run stops (resumably)
@@ -36,37 +36,6 @@ MIN_ROWS_PER_DEVICE = 8
 DEVICE_ROWS = 1024     # the most rows of one device's program
 DEVICE_BLOCKS = 8      # the largest job spans 8 per-device programs: up to 8 devices all busy
 EFFICIENT_ROWS = 32    # fewer rows per device run several times slower per row (docs/performance.md)
-
-
-@dataclasses.dataclass
-class Unit(Job):
-    """What a run executes of a job: the job's rows ``source_rows`` (None: all of them) of the
-    job whose index is ``source``, as a Job of its own (:func:`tabjax.studies.sweep.split_plan`)."""
-
-    source: int = 0
-    source_rows: Optional[np.ndarray] = None
-
-
-def unit_of(job: Job, source: int, source_rows: Optional[np.ndarray] = None, **changes) -> Unit:
-    """``job`` (with ``changes``) as the unit of job ``source``'s rows ``source_rows``."""
-    values = {f.name: getattr(job, f.name) for f in dataclasses.fields(Job)}
-    return Unit(**{**values, **changes}, source=source, source_rows=source_rows)
-
-
-def job_of(unit: Job, **changes) -> Job:
-    """A unit (with ``changes``) as a job of its own."""
-    values = {f.name: getattr(unit, f.name) for f in dataclasses.fields(Job)}
-    return Job(**{**values, **changes})
-
-
-def source_of(job: Job) -> tuple[int, Optional[np.ndarray]]:
-    """(the index of the job whose rows ``job`` computes, those rows or None for all)."""
-    return (job.source, job.source_rows) if isinstance(job, Unit) else (job.index, None)
-
-
-def is_split(plan) -> bool:
-    """True when some job of ``plan`` runs as units of one friction family each."""
-    return any(source_of(job)[1] is not None for job in plan.jobs)
 
 
 class Executor(Protocol):
@@ -90,17 +59,6 @@ class Local:
     def run_chunks(self, plan, state: Path, chunk: int, n_devices, progress: bool = True, share: bool = True,
                    bar: bool | None = None) -> tuple[RunTiming, None]:
         return run_chunks(plan, state, chunk, n_devices, progress, share, bar), None
-
-
-def layout(plan) -> str | None:
-    """A split plan's units (job, family, rows) as a short hash, kept in the run's state so that
-    chunks of another split are never reused; None for a plan that is not split."""
-    if not is_split(plan):
-        return None
-    import hashlib
-
-    text = ";".join(f"{source_of(j)[0]}:{j.cfg.friction_family}:{j.size}" for j in plan.jobs)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def rows_per_device(plan) -> int:

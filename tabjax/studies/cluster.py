@@ -29,7 +29,7 @@ from tabjax.errors import UsageError
 from tabjax.report import progress as report_progress
 from tabjax.studies import run_state
 from tabjax.sim import batch
-from tabjax.studies import chunks
+from tabjax.studies import chunks, job_units
 
 INSTALL_HINT = "pip install 'tabjax[dask]'"
 DEFAULT_WORKERS = 2
@@ -114,7 +114,7 @@ def worker_chunk(shipped: bytes, digest: str, expected: dict, chunk: int, job_in
     mesh = batch.mesh_of(devices) if devices > 1 else None
     plan = _plan(shipped, digest)
     job = plan.jobs[job_index]
-    key = (plan.digest, chunks.layout(plan), share, devices, job_index)
+    key = (plan.digest, job_units.layout(plan), share, devices, job_index)
     compile_s = 0.0
     if key not in _COMPILED:
         compiled, timing = chunks.compile_jobs(plan, mesh, {job_index}, share=share)

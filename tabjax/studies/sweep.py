@@ -28,7 +28,7 @@ from tabjax.report import files, results, sweep_report, sweep_tables
 from tabjax.report import progress as report_progress
 from tabjax.definitions import reading
 from tabjax.definitions import sweep as sweepdef
-from tabjax.studies import chunks, run_state
+from tabjax.studies import chunks, job_units, run_state
 from tabjax.model.frictions import mixture
 
 DEFAULT_SWEEP = "friction_grid"
@@ -42,7 +42,7 @@ def split_plan(plan, split: bool = True, min_rows: int = SPLIT_MIN_ROWS):
     program per family costs more than evaluating every family) becomes one unit per family
     present, on a program that computes only that family's force
     (``LoopConfig.friction_family``); other jobs stay whole. Each is a
-    :class:`tabjax.studies.chunks.Unit`: a Job with ``source`` (the job's index) and
+    :class:`tabjax.studies.job_units.Unit`: a Job with ``source`` (the job's index) and
     ``source_rows`` (its rows in it, None for all); :func:`tabjax.studies.chunks.collect` puts
     the rows back in the job's order. The split depends on the plan alone."""
 
@@ -50,7 +50,7 @@ def split_plan(plan, split: bool = True, min_rows: int = SPLIT_MIN_ROWS):
     for job in plan.jobs:
         family = dict(job.assignments).get("friction.family")
         if not split or job.cfg.friction != "mixture" or family is None or job.size < min_rows:
-            units.append(chunks.unit_of(job, job.index, index=len(units)))
+            units.append(job_units.unit_of(job, job.index, index=len(units)))
             continue
         family = np.asarray(family)
         for name in mixture.FAMILIES:
@@ -63,7 +63,7 @@ def split_plan(plan, split: bool = True, min_rows: int = SPLIT_MIN_ROWS):
 def _unit(job, rows: np.ndarray, family: str, index: int):
     import jax
 
-    return chunks.unit_of(
+    return job_units.unit_of(
         job, job.index, rows, index=index, cfg=dataclasses.replace(job.cfg, friction_family=family), size=int(rows.size),
         coords={c: np.asarray(v)[rows] for c, v in job.coords.items()},
         assignments=[(leaf, jax.tree_util.tree_map(lambda a: np.asarray(a)[rows], values)) for leaf, values in job.assignments])
@@ -111,7 +111,7 @@ def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None =
 
 
 def _header(plan, chunk, executor) -> None:
-    split = f" ({len(plan.jobs)} programs' units, split by friction family)" if chunks.is_split(plan) else ""
+    split = f" ({len(plan.jobs)} programs' units, split by friction family)" if job_units.is_split(plan) else ""
     where = f"on {executor.describe()}"
     print(f"{plan.name}: {plan.total} rollouts in {len(plan.jobs)} jobs{split}, chunks of {chunk} {where}",
           file=sys.stderr, flush=True)
