@@ -136,8 +136,8 @@ def test_no_private_name_is_imported_across_modules():
 # aside), each at most as long as it is: the list only shrinks (issue 37: no module over 400
 # lines, no function over 80)
 MODULE_LINES, FUNCTION_LINES = 400, 80
-LONG_MODULES = {"tabjax.studies.margins": 507, "tabjax.studies.chunks": 415}
-LONG_FUNCTIONS = {"tabjax.studies.margins.search": 82}
+LONG_MODULES = {}
+LONG_FUNCTIONS = {}
 
 
 def test_no_module_is_a_grab_bag():
@@ -206,9 +206,7 @@ def test_a_study_run_as_a_module_starts_as_its_command():
 
 
 # import cycles left (issue 37: none); the list only shrinks
-KNOWN_CYCLES = [
-    {"tabjax.studies.margins", "tabjax.studies.margins_check"},
-]
+KNOWN_CYCLES: list = []
 
 
 def _import_graph() -> dict:
@@ -287,11 +285,6 @@ LAZY_IMPORTS = {
     "tabjax.cli": {"jax", "tabjax.sim"},
     # configure_cpu runs before JAX is imported, and backend_started must not import it
     "tabjax.sim.runtime": {"jax", "jax._src", "sys", "importlib.metadata"},
-    # not yet moved
-    "tabjax.studies.chunks": {"jax", "hashlib", "concurrent.futures"},
-    "tabjax.studies.margins": {"jax", "tabjax.sim.metrics", "tabjax.report", "tabjax.definitions.margins",
-                               "tabjax.studies.margins_check"},
-    "tabjax.studies.margins_check": {"jax"},
 }
 
 

@@ -11,6 +11,7 @@ Either way this process then gathers them (:func:`collect`) and writes the same 
 """
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import math
 import os
@@ -18,17 +19,18 @@ import shutil
 import sys
 import time
 from pathlib import Path
-from typing import Optional, Protocol
+from typing import Protocol
 
+import jax
 import numpy as np
 
 from tabjax import cli
-from tabjax.definitions.sweep import Job
 from tabjax.model.controllers import switch
 from tabjax.report import progress as report_progress
 from tabjax.report import sweep_tables
 from tabjax.sim import batch
 from tabjax.studies import run_state
+from tabjax.studies.job_units import layout, source_of
 from tabjax.studies.run_state import STATE_DIR
 
 WORKER_TIMEOUT_S = 300.0   # s without a finished chunk before a cluster run stops (resumably)
@@ -36,37 +38,6 @@ MIN_ROWS_PER_DEVICE = 8
 DEVICE_ROWS = 1024     # the most rows of one device's program
 DEVICE_BLOCKS = 8      # the largest job spans 8 per-device programs: up to 8 devices all busy
 EFFICIENT_ROWS = 32    # fewer rows per device run several times slower per row (docs/performance.md)
-
-
-@dataclasses.dataclass
-class Unit(Job):
-    """What a run executes of a job: the job's rows ``source_rows`` (None: all of them) of the
-    job whose index is ``source``, as a Job of its own (:func:`tabjax.studies.sweep.split_plan`)."""
-
-    source: int = 0
-    source_rows: Optional[np.ndarray] = None
-
-
-def unit_of(job: Job, source: int, source_rows: Optional[np.ndarray] = None, **changes) -> Unit:
-    """``job`` (with ``changes``) as the unit of job ``source``'s rows ``source_rows``."""
-    values = {f.name: getattr(job, f.name) for f in dataclasses.fields(Job)}
-    return Unit(**{**values, **changes}, source=source, source_rows=source_rows)
-
-
-def job_of(unit: Job, **changes) -> Job:
-    """A unit (with ``changes``) as a job of its own."""
-    values = {f.name: getattr(unit, f.name) for f in dataclasses.fields(Job)}
-    return Job(**{**values, **changes})
-
-
-def source_of(job: Job) -> tuple[int, Optional[np.ndarray]]:
-    """(the index of the job whose rows ``job`` computes, those rows or None for all)."""
-    return (job.source, job.source_rows) if isinstance(job, Unit) else (job.index, None)
-
-
-def is_split(plan) -> bool:
-    """True when some job of ``plan`` runs as units of one friction family each."""
-    return any(source_of(job)[1] is not None for job in plan.jobs)
 
 
 class Executor(Protocol):
@@ -90,17 +61,6 @@ class Local:
     def run_chunks(self, plan, state: Path, chunk: int, n_devices, progress: bool = True, share: bool = True,
                    bar: bool | None = None) -> tuple[RunTiming, None]:
         return run_chunks(plan, state, chunk, n_devices, progress, share, bar), None
-
-
-def layout(plan) -> str | None:
-    """A split plan's units (job, family, rows) as a short hash, kept in the run's state so that
-    chunks of another split are never reused; None for a plan that is not split."""
-    if not is_split(plan):
-        return None
-    import hashlib
-
-    text = ";".join(f"{source_of(j)[0]}:{j.cfg.friction_family}:{j.size}" for j in plan.jobs)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def rows_per_device(plan) -> int:
@@ -138,8 +98,6 @@ def shareable(a, b) -> bool:
     """True when jobs a and b can run on one compiled program: continuous-loop laws that a switch
     can join (see tabjax.model.controllers.switch), the same loop structure otherwise, the same swept
     leaves (none of them a gain) and the same parameters except the gains."""
-    import jax
-
     if a.cfg.loop != "continuous" or b.cfg.loop != "continuous" or a.controller == b.controller:
         return False
     if dataclasses.replace(a.cfg, controller=b.cfg.controller) != b.cfg:
@@ -188,8 +146,6 @@ def _program_gains(group, job):
     """The gains ``job`` passes to its group's program when laws share one (None otherwise): NumPy
     leaves of fixed dtypes, with the law's index, so that every job of the group calls it with
     the same argument types (see tabjax.model.controllers.switch)."""
-    import jax
-
     if len(group) == 1:
         return ()
     gains = switch.gains(_controller_name(group), job.controller, job.params.gains)
@@ -206,8 +162,6 @@ def _chunk_values(job, lo: int, hi: int, chunk: int):
     """The swept leaves' values of rollouts lo..hi, padded to ``chunk`` by repeating the last; a
     job without swept leaves (a sweep without axes) gets one placeholder column, which the
     program's rows then count (its per-row function sets only the leaves it has paths for)."""
-    import jax
-
     idx = np.arange(lo, lo + chunk)
     idx = np.minimum(idx, hi - 1)
     if not job.assignments:
@@ -286,9 +240,6 @@ def compile_jobs(plan, mesh, indices=None, progress: bool = False, share: bool =
     the next is traced and lowered (on this thread). Returns ({job index: callable(values) ->
     (metrics, status)}, {"per_program_s": {label: s}, "wall_s", "programs": [label, ...]}).
     ``bar``: a progress bar over the programs while they compile (then the one line)."""
-    import concurrent.futures
-
-    import jax
 
     groups = [g for g in programs(plan, share) if indices is None or any(job.index in indices for job in g)]
     start = time.perf_counter()
@@ -347,8 +298,6 @@ def compute_chunk(run, job, lo: int, hi: int, rows: int, shown=None, label: str 
     per ``rows`` rows (the per-device program's rows on each device), the last padded; returns
     its metrics and status (columns -> arrays of hi - lo rows). ``shown``: a progress bar told
     of each call (``label``: the program, ``where``: the chunk's words)."""
-    import jax
-
     values = _chunk_values(job, lo, hi, rows * math.ceil((hi - lo) / rows))
     pieces, calls = [], math.ceil((hi - lo) / rows)
     for first in range(0, hi - lo, rows):
