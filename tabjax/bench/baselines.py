@@ -41,7 +41,7 @@ def vmap_scan_program(cfg: LoopConfig, params: Params, leaf: str = ROW_LEAF):
 # diffrax: an L-stable implicit Runge-Kutta method with its adaptive step (the comparators'
 # loop is stiff: the PID's fast pole M / Kd is a few microseconds). The tolerances are the ones diffrax's documentation
 # suggests by default, ten times tighter than the 1 % the convergence tests accept for a metric
-# (tests/test_convergence.py, tests/test_sweep_convergence.py); tests/test_bench.py checks that
+# (tests/sim/test_convergence.py, tests/studies/test_sweep_convergence.py); tests/bench/test_bench.py checks that
 # the IAE then agrees with tabjax's converged one within 1 %. Of the Kvaerno methods the
 # third-order one took the least time at these tolerances (docs/performance.md).
 SOLVER = "Kvaerno3"

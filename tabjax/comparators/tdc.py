@@ -26,7 +26,7 @@ alpha_d_ddot + K_D e_dot + K_P e + (H_hat - H) / M, so the error obeys the desig
     e_ddot + K_D e_dot + K_P e = (H - H_hat) / M
 
 whose right-hand side, the estimation error, is O(n T dH/dt): the error dynamics are the
-designed ones up to O(T) (tests/test_comparator_tdc.py checks both).
+designed ones up to O(T) (tests/comparators/test_comparator_tdc.py checks both).
 
 ``friction_estimate`` (the step's third output) is the friction part of H_hat at the present
 state, F_hat = H_hat - C_bar(alpha_k, alpha_dot_k) alpha_dot_k - G_bar(alpha_k): the friction the

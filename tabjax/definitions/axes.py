@@ -247,7 +247,7 @@ def sample(ax: Axis, rng: np.random.Generator, n: int):
 
 # The samplers' exponentials and powers are the C library's scalar functions, not NumPy's: on a
 # CPU with AVX-512 NumPy computes them with vector code of its own that rounds some values
-# differently, and a sweep's values must not depend on the machine (tests/test_sweep_definitions.py).
+# differently, and a sweep's values must not depend on the machine (tests/definitions/test_sweep_definitions.py).
 def _or_infinite(fn, *args) -> float:
     try:
         return fn(*args)

@@ -75,7 +75,7 @@ def basis_factor_lists(sets: FuzzySets, alpha_rad, alpha_dot_rad_s):
     # The shifts are constants to AD everywhere, also in r / S below: S = sum_mu sum_nu
     # exp(top_mu + top_nu) with the shift in both factors is exact, and its derivative is
     # exact only if the shift is constant in both (a differentiable top in the exponent alone
-    # added a spurious term; tests/test_fuzzy.py checks against finite differences).
+    # added a spurious term; tests/model/test_fuzzy.py checks against finite differences).
     # Computed once (materialize), not inside each of the ten exponentials.
     top_mu, top_nu = materialize(jax.lax.stop_gradient(
         (functools.reduce(jnp.maximum, log_mu), functools.reduce(jnp.maximum, log_nu))))

@@ -78,7 +78,7 @@ EXPERIMENTS: dict[str, Experiment] = {
     )
 }
 
-# Converged settings (tests/test_convergence.py halves T and the plant step and compares every
+# Converged settings (tests/sim/test_convergence.py halves T and the plant step and compares every
 # metric): the proposed controller is sampled-data; the comparators, continuous-time laws whose
 # fast poles (M/Kd ~ 3e-6 s for PID) make sampled versions unstable at realistic rates, are
 # integrated with the plant by the L-stable ROS2 method, with a graded start that resolves the

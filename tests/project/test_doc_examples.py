@@ -28,7 +28,7 @@ from sybil.parsers.markdown import CodeBlockParser, PythonCodeBlockParser, SkipP
 from cli_helpers import run_console_script
 from tabjax import registry
 
-ROOT = Path(__file__).resolve().parent.parent
+from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 RUN_LANGUAGES = {"python", "bash"}
 # fences that are shown, not run: a file's contents (toml), an error's text, a tree of files

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from cli_helpers import run_command
 
-ROOT = Path(__file__).resolve().parents[1]
+from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)
 
 SET = """
 description = "a small uncertainty set for the comparison test"

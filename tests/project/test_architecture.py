@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)
 PACKAGE = ROOT / "tabjax"
 # bottom up; a module may import its own layer and the ones before it. cli holds the flags the
 # commands share (the studies' mains use them; it starts a study by name, never by import);
@@ -348,3 +348,14 @@ def test_public_functions_that_document_their_arguments_use_the_google_style():
         if absent:
             missing[name] = absent
     assert not missing, f"arguments not under Args: {missing}"
+
+
+def test_the_tests_are_laid_out_like_the_package():
+    """Every test file sits in a folder named after a layer it tests (or project/, for what spans
+    them); tests/ itself holds only the shared helpers and references."""
+    tests = ROOT / "tests"
+    assert not sorted(p.name for p in tests.glob("test_*.py")), "test files directly under tests/"
+    folders = {p.name for p in tests.iterdir() if p.is_dir() and any(p.glob("test_*.py"))}
+    assert folders <= set(LAYERS) | {"project"}, folders - set(LAYERS) - {"project"}
+    for folder in folders:
+        assert not list((tests / folder).glob("*/test_*.py")), f"tests/{folder}: nested folders"

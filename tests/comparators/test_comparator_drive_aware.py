@@ -159,7 +159,7 @@ def test_at_no_lag_and_no_delay_rollouts_are_the_proposed_controllers():
     # the same law on the same values through the actuator stage at tau_a = 0, d = 0 (and the
     # model at tau_hat = 0): the angle identical at every sample; mu and F_hat within 8 eps of
     # |mu| (separate XLA programs may contract multiply-adds differently in the copies they
-    # record: tests/test_comparator_delay_aware.py); the metrics to 1e-9 relative
+    # record: tests/comparators/test_comparator_delay_aware.py); the metrics to 1e-9 relative
     gains = tdf.ForceTDEGains()
     runs = [tj.simulate(*_build(name, ("actuator",), 0.1, gains=g))
             for name, g in (("afsmc", tdf.afsmc_gains(gains)), ("tde_force", gains),

@@ -1,13 +1,13 @@
 """The notebooks under notebooks/ are committed with their outputs stripped. They are executed
 once in the suite, in their quick mode (TABJAX_QUICK=1), by the docs build: mkdocs-jupyter runs
-each from notebooks/ while building the site, and tests/test_docs.py checks each built page for
+each from notebooks/ while building the site, and tests/project/test_docs.py checks each built page for
 its figures, for error outputs, and that nothing was written under results/ or notebooks/."""
 import json
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 
 

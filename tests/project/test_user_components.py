@@ -21,7 +21,7 @@ import pytest
 import tabjax
 from cli_helpers import run_command
 
-ROOT = Path(__file__).resolve().parents[1]
+from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)
 
 LAWS = '''
 """A user's law: PD on the tracking error with the nominal model's feedforward and the

@@ -8,7 +8,7 @@ from tabjax.sim import experiments, metrics
 
 from cli_helpers import run_command
 
-ROOT = Path(__file__).resolve().parents[1]
+from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)
 SETTINGS_KEYS = {"control_period_s", "plant_step_s", "integrator", "dtype", "accel_measurement", "boundary_layer"}
 
 

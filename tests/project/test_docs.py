@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)
 SETUP_COMMANDS = [
     "python -m pip install -e . && python -m tabjax.sweep",
     'python -m pip install -e ".[test,docs]" && python -m pytest -q',

@@ -38,7 +38,7 @@ from tabjax.sim.experiments import Settings
 from tabjax.sim.metrics import STATUS_NAMES, UNREACHED
 from tabjax.studies import paper, sweep
 
-ROOT = Path(__file__).resolve().parents[1]
+from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)
 T = 2e-5  # s: the AFSMC period of the shipped channel sweeps
 ALL_STAGES = '["actuator", "capstan", "play", "sensing"]'
 
@@ -367,7 +367,7 @@ BATCHED = [
     ("a leaf of another stage", ["play"], {"channel.transmission.A": [1.0, 2.0]}, ["A"]),
 ]
 # (a latency beyond the config's line is not refused: simulate_batch lengthens the line to the
-# batch's largest value, tests/test_validation.py)
+# batch's largest value, tests/sim/test_validation.py)
 
 
 @pytest.mark.parametrize("stages,batched,expected", [c[1:] for c in BATCHED], ids=[c[0] for c in BATCHED])

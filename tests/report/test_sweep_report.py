@@ -15,7 +15,7 @@ from scipy.stats import norm
 
 from tabjax.report import sweep_report
 
-ROOT = Path(__file__).resolve().parents[1]
+from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)
 SWEEPS = ["friction_grid", "hardware_monte_carlo", "actuator_grid", "sensing_grid", "transmission_grid"]
 DEFAULT_HEADLINE = ["itae", "settling_time_s", "final_error_deg", "tv_u"]
 VALID_HEADER = ["controller", "rollouts", "valid", "valid [95 % CI]"]

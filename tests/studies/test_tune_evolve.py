@@ -60,7 +60,7 @@ def stable(tmp_path, tf=2.0, count=2, m_lo=0.9, m_hi=1.1, method="cmaes", popula
 
 
 def test_the_tangent_of_the_sliding_loop_decays_at_minus_c(tmp_path):
-    """On the sliding surface e decays as e^{-ct} (tests/test_analytic.py), so a perturbation of the
+    """On the sliding surface e decays as e^{-ct} (tests/model/test_analytic.py), so a perturbation of the
     initial angle does too: the loop's exponent is -c = -2 1/s."""
     problem = tune.resolve(stable(tmp_path, tf=0.5, count=1))
     t, norms, status = tune_diagnostics.tangent_program(problem)(tune.initial_theta(problem))

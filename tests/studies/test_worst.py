@@ -17,7 +17,7 @@ from tabjax.sim.loop import rollout
 import numpy_reference as nr
 from cli_helpers import run_command
 
-ROOT = Path(__file__).resolve().parent.parent
+from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)
 
 
 def _synthetic_set():

@@ -9,7 +9,7 @@ import pytest
 from tabjax.bench import profile
 from cli_helpers import run_command
 
-ROOT = Path(__file__).resolve().parents[1]
+from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)
 
 
 def _event(name, ts, dur, tid):

@@ -134,7 +134,7 @@ def test_a_worker_with_another_tabjax_is_refused_and_more_workers_than_chunks_wo
 
 @pytest.mark.slow
 def test_a_users_components_from_files_run_on_the_workers(tmp_path, local_cluster):
-    # the controller, friction family and channel stage of tests/test_user_components.py, named
+    # the controller, friction family and channel stage of tests/project/test_user_components.py, named
     # by file: the workers cannot import those files, the driver (a fresh process, as a user's)
     # ships them by value
     import test_user_components as user
