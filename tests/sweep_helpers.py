@@ -4,36 +4,21 @@ import subprocess
 import sys
 from pathlib import Path
 
+import definition_files
 from cli_helpers import ROOT, run_command
 
-TINY = """
-description = "tiny test sweep"
-controllers = ["afsmc", "pid"]
-seed = 3
-
-[base]
-experiment = "tracking_step"
-final_time_s = 0.4
-dtype = "float32"
-
-[base.settings.afsmc]
-control_period_s = 2e-5
-plant_step_s = 2e-5
-
-[[axis]]
-leaf = "friction.amplitude"
-linspace = [0.0, 3.0, 4]
-
-[[axis]]
-leaf = "friction.frequency_rad_s"
-logspace = [0.5, 50.0, 6]
-"""
+TINY = {
+    "description": "tiny test sweep", "controllers": ["afsmc", "pid"], "seed": 3,
+    "base": {"experiment": "tracking_step", "final_time_s": 0.4, "dtype": "float32",
+             "settings": {"afsmc": {"control_period_s": 2e-5, "plant_step_s": 2e-5}}},
+    "axis": [{"leaf": "friction.amplitude", "linspace": [0.0, 3.0, 4]},
+             {"leaf": "friction.frequency_rad_s", "logspace": [0.5, 50.0, 6]}],
+}
 
 
-def write(tmp_path, text=TINY, name="tiny.toml"):
-    path = Path(tmp_path) / name
-    path.write_text(text)
-    return path
+def write(tmp_path, definition=TINY, name="tiny.toml"):
+    """A definition (a dict, or TOML text) written as ``tmp_path/name``."""
+    return definition_files.write(tmp_path, definition, name)
 
 
 def run_cli(*args, env=None, timeout=600, process=False):

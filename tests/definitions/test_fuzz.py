@@ -64,64 +64,13 @@ from tabjax.sim.loop import DTYPES
 from tabjax.sim.validation import validate_params
 
 from cli_helpers import run_command
+from definition_files import toml_document, toml_value
 
 _DIR = Path(tempfile.mkdtemp(prefix="tabjax-fuzz-"))
 atexit.register(shutil.rmtree, _DIR, ignore_errors=True)
 set_hypothesis_home_dir(_DIR / "hypothesis")  # its caches too (not only the database) stay out of the repo
 FUZZ = settings(deadline=None, derandomize=True, database=None, print_blob=False,
                 suppress_health_check=list(HealthCheck))
-
-# ----------------------------------------------------------------------------- writing TOML
-
-_ESCAPES = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f", "\r": "\\r"}
-
-
-def toml_string(text: str) -> str:
-    """A TOML basic string (control characters escaped)."""
-    out = []
-    for ch in text:
-        if ch in _ESCAPES:
-            out.append(_ESCAPES[ch])
-        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
-            out.append(f"\\u{ord(ch):04x}")
-        else:
-            out.append(ch)
-    return '"' + "".join(out) + '"'
-
-
-def toml_value(value) -> str:
-    """A TOML value (tables inline, so that any nesting is one line)."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if math.isnan(value):
-            return "nan"
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return repr(value)
-    if isinstance(value, str):
-        return toml_string(value)
-    if isinstance(value, (datetime.date, datetime.time)):
-        return value.isoformat()
-    if isinstance(value, list):
-        return "[" + ", ".join(map(toml_value, value)) + "]"
-    if isinstance(value, dict):
-        return "{" + ", ".join(f"{toml_string(k)} = {toml_value(v)}" for k, v in value.items()) + "}"
-    raise TypeError(f"no TOML form for {value!r}")
-
-
-def toml_document(definition: dict) -> str:
-    """A TOML document holding ``definition`` exactly (checked by reading it back)."""
-    text = "\n".join(f"{toml_string(k)} = {toml_value(v)}" for k, v in definition.items()) + "\n"
-    canon = lambda x: json.dumps(x, default=str, sort_keys=True)  # noqa: E731  (NaN compares equal here)
-    try:
-        assert canon(tomllib.loads(text)) == canon(definition)
-    except RecursionError:  # nested deeper than the parser goes: the resolvers must say so
-        pass
-    return text
-
 
 # ----------------------------------------------------------------------------- the cases
 

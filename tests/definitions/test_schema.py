@@ -9,6 +9,7 @@ import pytest
 from tabjax.definitions import axes, margins, schema, sweep, tune, worst
 from tabjax.errors import DefinitionError
 from tabjax.sim import experiments
+from definition_files import DROP, edit
 from sweep_helpers import TINY, write
 
 SHIPPED = {"sweep": (sweep.resolve, "friction_grid"), "tune": (tune.resolve, "afsmc"),
@@ -55,7 +56,7 @@ def test_margins_takes_base_like_the_other_kinds():
 
 
 def test_fixed_leaves_for_every_controller_or_for_one(tmp_path):
-    text = TINY + '\n[base.set]\n"plant.m" = 0.011\nafsmc."gains.a" = 3.5\n'
+    text = edit(TINY, {"base.set": {"plant.m": 0.011, "afsmc": {"gains.a": 3.5}}})
     plan = sweep.resolve(str(write(tmp_path, text)))
     by = {job.controller: job.params for job in plan.jobs}
     assert float(by["afsmc"].plant.m) == float(by["pid"].plant.m) == 0.011
@@ -68,10 +69,10 @@ def test_fixed_leaves_for_every_controller_or_for_one(tmp_path):
 
 
 def test_errors_locate_the_axis_and_key(tmp_path):
-    bad = TINY.replace("logspace = [0.5, 50.0, 6]", "logspace = [0.5, 50.0]")
+    bad = edit(TINY, {"axis.1.logspace": [0.5, 50.0]})
     with pytest.raises(DefinitionError, match=r"axis\[1\]\.logspace: must be \[low, high, n\]"):
         sweep.resolve(str(write(tmp_path, bad)))
-    parted = TINY.split("[[axis]]")[0] + '[[part]]\nname = "p"\n[[part.axis]]\nleaf = "plant.m"\nuniformm = [0.01, 0.02]\n'
+    parted = edit(TINY, {"axis": DROP, "part": [{"name": "p", "axis": [{"leaf": "plant.m", "uniformm": [0.01, 0.02]}]}]})
     with pytest.raises(DefinitionError, match=r"part\[0\]\.axis\[0\]: unknown key 'uniformm' \(did you mean 'uniform'\?\)"):
         sweep.resolve(str(write(tmp_path, parted)))
 
@@ -92,12 +93,12 @@ def test_a_leaf_written_in_degrees_is_that_leaf_not_an_alias(tmp_path):
     assert schema.internal_path("gains.fuzzy.alpha_sigma_deg", params) == "gains.fuzzy.alpha_sigma_deg"
     assert schema.internal_path("initial.alpha_deg", params) == "initial.alpha_rad"
     assert schema.to_internal("gains.fuzzy.alpha_sigma_deg", np.array([7.0]), params)[0] == 7.0
-    afsmc = TINY.replace('controllers = ["afsmc", "pid"]', 'controllers = ["afsmc"]')
-    fixed = afsmc + '\n[base.set]\n"gains.fuzzy.alpha_sigma_deg" = 7.0\n'
+    afsmc = edit(TINY, {"controllers": ["afsmc"]})
+    fixed = edit(afsmc, {"base.set": {"gains.fuzzy.alpha_sigma_deg": 7.0}})
     plan = sweep.resolve(str(write(tmp_path, fixed, "fixed.toml")))
     job = plan.jobs[0]
     assert float(np.asarray(tabjax.get_leaf(job.params, "gains.fuzzy.alpha_sigma_deg"))) == 7.0
-    swept = afsmc.replace('leaf = "friction.amplitude"', 'leaf = "gains.fuzzy.alpha_sigma_deg"')
+    swept = edit(afsmc, {"axis.0.leaf": "gains.fuzzy.alpha_sigma_deg"})
     plan = sweep.resolve(str(write(tmp_path, swept, "swept.toml")))
     (leaf, values), = [(k, v) for k, v in plan.jobs[0].assignments if "fuzzy" in k]
     assert leaf == "gains.fuzzy.alpha_sigma_deg" and np.allclose(np.unique(values), np.linspace(0.0, 3.0, 4))

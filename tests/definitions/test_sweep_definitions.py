@@ -1,5 +1,7 @@
 """Sweep definitions: parsing, shipped sweeps, and every bad-input case of the CLI."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -7,6 +9,7 @@ from tabjax.definitions import reading
 from tabjax.definitions import sweep as sweepdef
 from tabjax.definitions.sweep import DefinitionError
 
+from definition_files import DROP, edit, toml_document
 from sweep_helpers import TINY, run_cli, write
 
 
@@ -85,41 +88,45 @@ def test_set_overrides_and_quick(tmp_path):
     assert quick.digest != sweepdef.resolve(str(path)).digest
 
 
+GAINS_KP = {"leaf": "gains.kp", "values": [1.0]}
+AXES = TINY["axis"]
 BAD = [
-    ("unknown key with a hint", TINY.replace('seed = 3', 'sed = 3'), "unknown key 'sed' (did you mean 'seed'?)"),
-    ("wrong type", TINY.replace('seed = 3', 'seed = "three"'), "seed: must be int"),
-    ("empty axis", TINY.replace('linspace = [0.0, 3.0, 4]', 'values = []'), "values: must be a non-empty list"),
-    ("non-positive mass", TINY.replace('leaf = "friction.amplitude"\nlinspace = [0.0, 3.0, 4]',
-                                       'leaf = "plant.m"\nlinspace = [-0.01, 0.02, 4]'), "plant.m: must be > 0"),
-    ("low > high", TINY.replace('linspace = [0.0, 3.0, 4]', 'linspace = [3.0, 0.0, 4]'), "low 3 > high 0"),
-    ("unknown leaf", TINY.replace('leaf = "friction.amplitude"', 'leaf = "friction.amplitud"'), "no field 'amplitud'"),
-    ("unknown controller", TINY.replace('["afsmc", "pid"]', '["afsmc", "pdi"]'), "did you mean 'pid'?"),
-    ("bad TOML", TINY + "\n[[axis\n", "not valid TOML"),
-    ("logspace exponents", TINY.replace('logspace = [0.5, 50.0, 6]', 'logspace = [-1.0, 2.0, 6]'), "values, not exponents"),
-    ("a leaf only some controllers have", TINY + '[[axis]]\nleaf = "gains.kp"\nvalues = [1.0, 2.0]\n',
+    ("unknown key with a hint", edit(TINY, {"seed": DROP, "sed": 3}), "unknown key 'sed' (did you mean 'seed'?)"),
+    ("wrong type", edit(TINY, {"seed": "three"}), "seed: must be int"),
+    ("empty axis", edit(TINY, {"axis.0": {"leaf": "friction.amplitude", "values": []}}), "values: must be a non-empty list"),
+    ("non-positive mass", edit(TINY, {"axis.0": {"leaf": "plant.m", "linspace": [-0.01, 0.02, 4]}}), "plant.m: must be > 0"),
+    ("low > high", edit(TINY, {"axis.0.linspace": [3.0, 0.0, 4]}), "low 3 > high 0"),
+    ("unknown leaf", edit(TINY, {"axis.0.leaf": "friction.amplitud"}), "no field 'amplitud'"),
+    ("unknown controller", edit(TINY, {"controllers": ["afsmc", "pdi"]}), "did you mean 'pid'?"),
+    ("bad TOML", toml_document(TINY) + "\n[[axis\n", "not valid TOML"),
+    ("logspace exponents", edit(TINY, {"axis.1.logspace": [-1.0, 2.0, 6]}), "values, not exponents"),
+    ("a leaf only some controllers have", edit(TINY, {"axis": AXES + [{"leaf": "gains.kp", "values": [1.0, 2.0]}]}),
      "axis[2].leaf: afsmc has no leaf 'gains.kp'; to sweep it for the controllers that have it, add "
      "controllers = [\"pid\"] to the axis"),
-    ("a listed controller without the leaf", TINY + '[[axis]]\nleaf = "gains.kp"\nvalues = [1.0]\ncontrollers = ["afsmc"]\n',
+    ("a listed controller without the leaf", edit(TINY, {"axis": AXES + [{**GAINS_KP, "controllers": ["afsmc"]}]}),
      "axis[2].controllers[0]: afsmc has no leaf 'gains.kp'; list only the controllers that have it"),
-    ("axis controllers not a list", TINY + '[[axis]]\nleaf = "gains.kp"\nvalues = [1.0]\ncontrollers = "pid"\n',
+    ("axis controllers not a list", edit(TINY, {"axis": AXES + [{**GAINS_KP, "controllers": "pid"}]}),
      "axis[2].controllers: must be a non-empty list of this sweep's controllers (afsmc, pid)"),
-    ("axis controller named twice", TINY + '[[axis]]\nleaf = "gains.kp"\nvalues = [1.0]\ncontrollers = ["pid", "pid"]\n',
+    ("axis controller named twice", edit(TINY, {"axis": AXES + [{**GAINS_KP, "controllers": ["pid", "pid"]}]}),
      "axis[2].controllers: 'pid' is named twice"),
-    ("axis controller unknown", TINY + '[[axis]]\nleaf = "gains.kp"\nvalues = [1.0]\ncontrollers = ["pdi"]\n',
+    ("axis controller unknown", edit(TINY, {"axis": AXES + [{**GAINS_KP, "controllers": ["pdi"]}]}),
      "axis[2].controllers[0]: "),
     # [spec]: a comparison's metrics, each bound a finite number > 0 (tabjax.definitions.schema.spec_table)
-    ("spec unknown metric", TINY + "[spec]\nsettling = 3.0\n",
+    ("spec unknown metric", edit(TINY, {"spec": {"settling": 3.0}}),
      "spec.settling: unknown metric (did you mean 'settling_time_s'?); allowed: settling_time_s, overshoot_deg, "
      "final_error_deg, itae, iae, max_error_after_3s_deg"),
-    ("spec metric no bound may take", TINY + "[spec]\ntv_u = 3.0\n", "spec.tv_u: unknown metric; allowed: settling_time_s"),
-    ("spec bound zero", TINY + "[spec]\niae = 0\n", "spec.iae: must be a finite number > 0 (the metric's upper bound), got 0"),
-    ("spec bound negative", TINY + "[spec]\nfinal_error_deg = -0.05\n",
+    ("spec metric no bound may take", edit(TINY, {"spec": {"tv_u": 3.0}}), "spec.tv_u: unknown metric; allowed: settling_time_s"),
+    ("spec bound zero", edit(TINY, {"spec": {"iae": 0}}), "spec.iae: must be a finite number > 0 (the metric's upper bound), got 0"),
+    ("spec bound negative", edit(TINY, {"spec": {"final_error_deg": -0.05}}),
      "spec.final_error_deg: must be a finite number > 0 (the metric's upper bound), got -0.05"),
-    ("spec bound a string", TINY + '[spec]\niae = "small"\n', "spec.iae: must be a finite number > 0 (the metric's upper bound), got 'small'"),
-    ("spec bound a boolean", TINY + "[spec]\niae = true\n", "spec.iae: must be a finite number > 0 (the metric's upper bound), got True"),
-    ("spec bound infinite", TINY + "[spec]\niae = inf\n", "spec.iae: must be a finite number > 0 (the metric's upper bound), got inf"),
-    ("spec not a table", TINY.replace("seed = 3", "seed = 3\nspec = 3"), "spec: must be dict"),
-    ("spec overshoot without a step", TINY.replace('"tracking_step"', '"tracking_sine"') + "[spec]\novershoot_deg = 0.5\n",
+    ("spec bound a string", edit(TINY, {"spec": {"iae": "small"}}),
+     "spec.iae: must be a finite number > 0 (the metric's upper bound), got 'small'"),
+    ("spec bound a boolean", edit(TINY, {"spec": {"iae": True}}),
+     "spec.iae: must be a finite number > 0 (the metric's upper bound), got True"),
+    ("spec bound infinite", edit(TINY, {"spec": {"iae": math.inf}}),
+     "spec.iae: must be a finite number > 0 (the metric's upper bound), got inf"),
+    ("spec not a table", edit(TINY, {"spec": 3}), "spec: must be dict"),
+    ("spec overshoot without a step", edit(TINY, {"base.experiment": "tracking_sine", "spec": {"overshoot_deg": 0.5}}),
      "spec.overshoot_deg: no rollout of this sweep has it (overshoot needs a step reference)"),
 ]
 
@@ -127,10 +134,11 @@ BAD = [
 def test_an_axis_for_some_controllers(tmp_path):
     """``controllers`` on an axis: its controllers' rows span it, the others' run their base
     once per point of the other axes, and every controller gets the same draws of the rest."""
-    text = TINY.replace('logspace = [0.5, 50.0, 6]', 'uniform = [0.5, 50.0]\ncount = 3').replace(
-        'seed = 3', 'seed = 3\ncombine = "product"')
-    plan = sweepdef.resolve(str(write(tmp_path, text + '[[axis]]\nleaf = "gains.kp"\nvalues = [1.0, 2.0]\n'
-                                                     'controllers = ["pid"]\n')))
+    kp = {"leaf": "gains.kp", "values": [1.0, 2.0], "controllers": ["pid"]}
+    text = edit(TINY, {"axis.1": {"leaf": "friction.frequency_rad_s", "uniform": [0.5, 50.0], "count": 3},
+                       "combine": "product"})
+    text = edit(text, {"axis": text["axis"] + [kp]})
+    plan = sweepdef.resolve(str(write(tmp_path, text)))
     jobs = {job.controller: job for job in plan.jobs}
     assert jobs["pid"].size == 4 * 3 * 2 and jobs["afsmc"].size == 4 * 3
     assert "gains.kp" in jobs["pid"].coords and "gains.kp" not in jobs["afsmc"].coords
@@ -140,8 +148,7 @@ def test_an_axis_for_some_controllers(tmp_path):
     assert set(afsmc) == pid and len(afsmc) == len(pid)   # the same random draws, each once
     assert sorted(jobs["pid"].coords["gains.kp"].tolist()) == [1.0] * 12 + [2.0] * 12
     # a listed controller the run drops (--set controllers=[...]) is passed over
-    dropped = sweepdef.resolve(str(write(tmp_path, text + '[[axis]]\nleaf = "gains.kp"\nvalues = [1.0, 2.0]\n'
-                                                       'controllers = ["pid"]\n')), overrides=[("controllers", ["afsmc"])])
+    dropped = sweepdef.resolve(str(write(tmp_path, text)), overrides=[("controllers", ["afsmc"])])
     assert [job.size for job in dropped.jobs] == [12]
     # the other kinds' axes apply to their one controller: the key is refused there
     from tabjax.definitions import axes
@@ -161,8 +168,8 @@ def test_bad_definitions_are_one_line_errors(tmp_path, label, text, message):
 
 def test_cli_bad_spec_exit_2_one_line_nothing_written(tmp_path):
     out = tmp_path / "out"
-    for i, table in enumerate(["[spec]\nitae = -1.0\n", "[spec]\nwobble = 1.0\n"]):
-        proc = run_cli(write(tmp_path, TINY + table, f"bad{i}.toml"), "--out", out)
+    for i, spec in enumerate([{"itae": -1.0}, {"wobble": 1.0}]):
+        proc = run_cli(write(tmp_path, edit(TINY, {"spec": spec}), f"bad{i}.toml"), "--out", out)
         assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr, proc.stderr
         assert f"bad{i}.toml" in proc.stderr and ("spec.itae: must be a finite number > 0" if i == 0 else
                                                   "spec.wobble: unknown metric; allowed: ") in proc.stderr, proc.stderr
@@ -170,7 +177,7 @@ def test_cli_bad_spec_exit_2_one_line_nothing_written(tmp_path):
 
 
 def test_a_sweeps_spec_is_resolved_and_shipped_with_the_papers_bounds(tmp_path):
-    plan = sweepdef.resolve(str(write(tmp_path, TINY + "[spec]\nsettling_time_s = 3\niae = 0.5\n")))
+    plan = sweepdef.resolve(str(write(tmp_path, edit(TINY, {"spec": {"settling_time_s": 3, "iae": 0.5}}))))
     assert plan.spec == {"settling_time_s": 3.0, "iae": 0.5} and isinstance(plan.spec["settling_time_s"], float)
     assert sweepdef.resolve(str(write(tmp_path))).spec == {}
     paper = {"settling_time_s": 3.0, "overshoot_deg": 0.5, "final_error_deg": 0.05}
@@ -181,7 +188,7 @@ def test_a_sweeps_spec_is_resolved_and_shipped_with_the_papers_bounds(tmp_path):
 @pytest.mark.slow
 def test_cli_bad_input_exit_2_one_line_nothing_written(tmp_path):
     out = tmp_path / "out"
-    bad = write(tmp_path, TINY.replace('seed = 3', 'sed = 3'), "bad.toml")
+    bad = write(tmp_path, edit(TINY, {"seed": DROP, "sed": 3}), "bad.toml")
     cases = [
         (bad, "--out", out),
         ("no_such_sweep", "--out", out),

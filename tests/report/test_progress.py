@@ -12,12 +12,13 @@ import pytest
 from tabjax import cli
 from tabjax.report import progress
 from tabjax.studies import compare, margins, run_state, sweep, tune, worst
+from definition_files import edit
 from sweep_helpers import TINY, write
 
 # pid only, a short horizon: 24 rollouts that compile and run in seconds
-FAST = TINY.replace('["afsmc", "pid"]', '["pid"]').replace("final_time_s = 0.4", "final_time_s = 0.05")
+FAST = edit(TINY, {"controllers": ["pid"], "base.final_time_s": 0.05})
 # one job of 2048 rollouts on one device: two compiled calls of 1024 rows in its one chunk
-TWO_CALLS = (FAST.split("[[axis]]")[0] + '[[axis]]\nleaf = "friction.amplitude"\nlinspace = [0.0, 3.0, 2048]\n')
+TWO_CALLS = edit(FAST, {"axis": [{"leaf": "friction.amplitude", "linspace": [0.0, 3.0, 2048]}]})
 
 
 class Stream(io.StringIO):

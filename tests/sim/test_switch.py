@@ -14,7 +14,8 @@ from tabjax.studies import chunks, sweep
 from tabjax.definitions import sweep as sweepdef
 from tabjax.model.controllers import switch
 
-from sweep_helpers import write
+from definition_files import DROP, edit
+from sweep_helpers import TINY, write
 
 NAME = "pid|smpi|lqr"
 COMPARATORS = ("pid", "smpi", "lqr")
@@ -127,10 +128,7 @@ def test_a_sweep_on_shared_programs_equals_one_program_per_job(tmp_path):
 
 def test_parts_mixing_sampled_and_continuous_laws_group_without_error(tmp_path):
     # a continuous comparator's job followed by the next part's sampled AFSMC job: not shareable
-    from sweep_helpers import TINY
-
-    parts = "".join(f'[[part]]\nname = "p{j}"\n[[part.axis]]\nleaf = "friction.amplitude"\nvalues = [0.5, 1.5]\n'
-                    for j in range(2))
-    plan = sweepdef.resolve(str(write(tmp_path, TINY.split("[[axis]]")[0] + parts)))
+    parts = [{"name": f"p{j}", "axis": [{"leaf": "friction.amplitude", "values": [0.5, 1.5]}]} for j in range(2)]
+    plan = sweepdef.resolve(str(write(tmp_path, edit(TINY, {"axis": DROP, "part": parts}))))
     groups = chunks.programs(plan)
     assert [[job.controller for job in g] for g in groups] == [["afsmc"], ["pid"], ["afsmc"], ["pid"]]

@@ -18,14 +18,15 @@ distributed = extras.require("distributed", "dask")  # fails under CI=true where
 from tabjax import cli  # noqa: E402
 from tabjax.definitions import sweep as sweepdef  # noqa: E402
 from tabjax.studies import cluster, run_state, sweep  # noqa: E402
+from definition_files import DROP, edit  # noqa: E402
 from sweep_helpers import ROOT, TINY, files, run_cli, write  # noqa: E402
 
 # the AFSMC (its 20 us loop makes a chunk last long enough to kill a worker inside it), 6 parts
 # of 16 rollouts: 6 chunks of one job each
-PARTS = "".join(f'[[part]]\nname = "p{j}"\n[[part.axis]]\nleaf = "friction.amplitude"\nlinspace = [0.0, 3.0, 16]\n'
-                f'[[part.axis]]\nleaf = "friction.frequency_rad_s"\nvalues = [{0.5 + j}]\n' for j in range(6))
-SIX_CHUNKS = (TINY.split("[[axis]]")[0].replace('["afsmc", "pid"]', '["afsmc"]').replace("final_time_s = 0.4", "final_time_s = 2.0")
-              + PARTS + '[figures]\nmetrics = ["iae"]\n')
+PARTS = [{"name": f"p{j}", "axis": [{"leaf": "friction.amplitude", "linspace": [0.0, 3.0, 16]},
+                                   {"leaf": "friction.frequency_rad_s", "values": [0.5 + j]}]} for j in range(6)]
+SIX_CHUNKS = edit(TINY, {"controllers": ["afsmc"], "base.final_time_s": 2.0, "axis": DROP, "part": PARTS,
+                         "figures": {"metrics": ["iae"]}})
 ONE_WORKER_DEVICE = {"XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
 
 
@@ -119,7 +120,7 @@ def test_a_killed_driver_resumes_from_its_chunks(tmp_path, local_cluster, six_ch
 @pytest.mark.slow
 def test_a_worker_with_another_tabjax_is_refused_and_more_workers_than_chunks_work(tmp_path, local_cluster,
                                                                                  monkeypatch):
-    path = write(tmp_path, TINY.replace('["afsmc", "pid"]', '["pid"]'))   # one chunk for two workers
+    path = write(tmp_path, edit(TINY, {"controllers": ["pid"]}))   # one chunk for two workers
     cluster.fingerprint()
     monkeypatch.setitem(cluster._FINGERPRINT, "tabjax", "0" * 16)   # the driver's code differs from the workers'
     with pytest.raises(cli.UsageError, match=r"a worker runs tabjax [0-9a-f]{16}, the driver 0{16}: install"):
@@ -137,9 +138,9 @@ def test_a_users_components_from_files_run_on_the_workers(tmp_path, local_cluste
     # the controller, friction family and channel stage of tests/project/test_user_components.py, named
     # by file: the workers cannot import those files, the driver (a fresh process, as a user's)
     # ships them by value
-    import test_user_components as user
+    import user_components as user
 
-    user._write_components(tmp_path / "components")
+    user.write_components(tmp_path / "components")
     definition = tmp_path / "mine.toml"
     definition.write_text(user.SWEEP.format(controller="components/my_laws.py:PD_TDE"))
     remote = run_cli(definition, "--out", tmp_path / "dask", "--executor", "dask", "--address",

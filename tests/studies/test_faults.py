@@ -14,13 +14,14 @@ import pytest
 from tabjax import cli
 from tabjax.report import files as report_files
 from tabjax.studies import run_state, sweep
+from definition_files import DROP, edit
 from sweep_helpers import ROOT, TINY, files, run_cli, write
 
 # pid only (its continuous loop runs fast), 6 parts of 16 rollouts: 6 chunks
-PARTS = "".join(f'[[part]]\nname = "p{j}"\n[[part.axis]]\nleaf = "friction.amplitude"\nlinspace = [0.0, 3.0, 16]\n'
-                f'[[part.axis]]\nleaf = "friction.frequency_rad_s"\nvalues = [{0.5 + j}]\n' for j in range(6))
-SIX_CHUNKS = (TINY.split("[[axis]]")[0].replace('["afsmc", "pid"]', '["pid"]').replace("final_time_s = 0.4", "final_time_s = 10.0")
-              + PARTS + '[figures]\nmetrics = ["iae"]\n')
+PARTS = [{"name": f"p{j}", "axis": [{"leaf": "friction.amplitude", "linspace": [0.0, 3.0, 16]},
+                                   {"leaf": "friction.frequency_rad_s", "values": [0.5 + j]}]} for j in range(6)]
+SIX_CHUNKS = edit(TINY, {"controllers": ["pid"], "base.final_time_s": 10.0, "axis": DROP, "part": PARTS,
+                         "figures": {"metrics": ["iae"]}})
 
 
 def _main(*args):

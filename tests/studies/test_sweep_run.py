@@ -16,6 +16,7 @@ from tabjax.studies import chunks, sweep
 from tabjax.definitions import sweep as sweepdef
 from tabjax.sim.metrics import METRIC_NAMES
 
+from definition_files import DROP, edit
 from sweep_helpers import ROOT, TINY, files, run_cli, write
 
 TWO_DEVICES = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
@@ -105,9 +106,9 @@ def test_one_and_two_devices_give_identical_files_where_rollouts_chatter(tmp_pat
 def test_resume_after_kill_equals_an_uninterrupted_run(tmp_path):
     # three parts of 16 rollouts: 6 jobs of one chunk each (a chunk holds at least one
     # per-device program's rows, here 16)
-    parts = "".join(f'[[part]]\nname = "p{j}"\n[[part.axis]]\nleaf = "friction.amplitude"\nlinspace = [0.0, 3.0, 16]\n'
-                    f'[[part.axis]]\nleaf = "friction.frequency_rad_s"\nvalues = [{0.5 + 2 * j}]\n' for j in range(3))
-    text = TINY.split("[[axis]]")[0].replace("final_time_s = 0.4", "final_time_s = 1.5") + parts
+    parts = [{"name": f"p{j}", "axis": [{"leaf": "friction.amplitude", "linspace": [0.0, 3.0, 16]},
+                                        {"leaf": "friction.frequency_rad_s", "values": [0.5 + 2 * j]}]} for j in range(3)]
+    text = edit(TINY, {"base.final_time_s": 1.5, "axis": DROP, "part": parts})
     path = write(tmp_path, text)
     reference = run_cli(path, "--out", tmp_path / "ref", "--chunk-size", "8")
     assert reference.returncode == 0, reference.stderr
@@ -125,7 +126,7 @@ def test_resume_after_kill_equals_an_uninterrupted_run(tmp_path):
     total = 6 * -(-16 // chunk)
     assert chunk == 16 and 2 <= done < total and not (out / "metrics.csv").exists()
     # a changed definition is refused (exit 2), and nothing is lost
-    changed = write(tmp_path, text.replace("seed = 3", "seed = 4"), "changed.toml")
+    changed = write(tmp_path, edit(text, {"seed": 4}), "changed.toml")
     refused = run_cli(changed, "--out", out, "--chunk-size", "8")
     assert refused.returncode == 2 and "--fresh" in refused.stderr
     assert len(list(state.glob("job*_chunk*.npz"))) == done
@@ -272,7 +273,7 @@ def test_a_sweep_without_axes_runs_the_base_once_per_controller(tmp_path):
     import tabjax
     from tabjax.sim.experiments import Settings
 
-    text = TINY.split("[[axis]]")[0]
+    text = edit(TINY, {"axis": DROP})
     done = run_cli(write(tmp_path, text), "--out", tmp_path / "out", "--no-progress")
     assert done.returncode == 0, done.stderr
     frame = results.load(tmp_path / "out").to_pandas()
