@@ -28,7 +28,6 @@ compiled program (tabjax.studies.tune_rows).
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
@@ -36,14 +35,13 @@ from pathlib import Path
 
 import numpy as np
 
-from tabjax import cli, registry
-from tabjax.definitions import reading
+from tabjax import registry
 from tabjax.definitions.compare import ComparisonStudy, resolve  # noqa: F401  (the study's public names)
 from tabjax.report import files, stats
 from tabjax.report import progress as report_progress
 from tabjax.sim.metrics import STATUS_NAMES
 from tabjax.report import compare_report
-from tabjax.studies import tune, tune_evolve, tune_rows, tune_select
+from tabjax.studies import definition_command, tune, tune_evolve, tune_rows, tune_select
 
 DEFAULT_OUT = Path("results") / "compare"
 REPORTED = ("itae", "settling_time_s", "overshoot_deg", "final_error_deg", "tv_u", "chattering_power", "effort")
@@ -249,18 +247,14 @@ def _cell(value) -> str:
 
 def main(argv=None):
     """Entry point of ``python -m tabjax.compare``."""
-    parser = argparse.ArgumentParser(prog=cli.prog("compare"), description=__doc__.splitlines()[0])
-    cli.add_definition(parser, "comparison", "results/compare", "seed of the training draws")
+    parser = definition_command.parser("compare", "comparison", "results/compare", "seed of the training draws",
+                                       __doc__.splitlines()[0])
     parser.add_argument("--resume", action="store_true", help="reuse the tuning runs already written for this definition")
-    cli.add_progress(parser)
-    args = parser.parse_args(argv)
-    if args.list:
-        print(reading.listing("compare"))
+    started = definition_command.start(parser, argv, "compare", "comparison", default_name="hardware")
+    if started is None:
         return
-    if not args.name:
-        args.name = "hardware"
-    cli.check_definition_args(args, "comparison")
-    study = resolve(args.name, quick=args.quick or cli.quick_from_env(), overrides=reading.parse_set(args.set), seed=args.seed)
+    args = started.args
+    study = resolve(args.name, quick=started.quick, overrides=started.overrides, seed=args.seed)
     out_dir = Path(args.out or DEFAULT_OUT)
     payload = run(study, out_dir, resume=args.resume, bar=args.progress)
     print(f"wrote {out_dir}/summary.md, compare.json, heldout.csv and {len(study.controllers)} controller tables "

@@ -21,7 +21,6 @@ reuses the batches it finished and ends with the same estimate.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import sys
@@ -33,12 +32,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from tabjax import cli, registry
-from tabjax.definitions import reading
 from tabjax.definitions.rare import TAIL, RareStudy, resolve  # noqa: F401  (the study's public names)
 from tabjax.definitions.worst import SURROGATE
 from tabjax.report import files, rare_report
 from tabjax.report import progress as report_progress
 from tabjax.sim import batch, runtime
+from tabjax.studies import definition_command
 from tabjax.studies import rare_estimators as estimators
 from tabjax.studies import run_state
 from tabjax.studies.worst import projected_ascent
@@ -286,18 +285,14 @@ def summary(plan: RareStudy, result: dict, wall: float, at_mpp=None) -> dict:
 
 def main(argv=None):
     """Entry point of ``python -m tabjax.rare``."""
-    parser = argparse.ArgumentParser(prog=cli.prog("rare"), description=__doc__.splitlines()[0])
-    cli.add_definition(parser, "rare-event study", "results/rare/<NAME>", "seed of every draw")
-    cli.add_progress(parser)
-    args = parser.parse_args(argv)
-    if args.list:
-        print(reading.listing("rare"))
+    kind = "rare-event study"
+    started = definition_command.start(definition_command.parser(
+        "rare", kind, "results/rare/<NAME>", "seed of every draw", __doc__.splitlines()[0]), argv, "rare", kind)
+    if started is None:
         return
-    cli.check_definition_args(args, "rare-event study")
-    quick = args.quick or cli.quick_from_env()
-    plan = resolve(args.name, quick=quick, overrides=reading.parse_set(args.set), seed=args.seed)
-    out_dir = Path(args.out or DEFAULT_OUT / plan.name)
-    files.check_writable(out_dir)
+    args = started.args
+    plan = resolve(args.name, quick=started.quick, overrides=started.overrides, seed=args.seed)
+    out_dir = definition_command.output_directory(args.out, DEFAULT_OUT / plan.name)
     result = run(plan, out_dir, bar=args.progress)
     for row in result["payload"]["estimates"]:
         print(rare_report.one_line(row))

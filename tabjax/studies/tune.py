@@ -27,7 +27,6 @@ is any gains leaf, so the comparators' gains are tuned by the same machinery.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import sys
@@ -39,12 +38,11 @@ import numpy as np
 from tabjax import cli, registry
 from tabjax.report import figures, files, stats
 from tabjax.report import progress as report_progress
-from tabjax.definitions import reading
 from tabjax.definitions.tune import TuningProblem, resolve  # noqa: F401  (the study's public names)
 from tabjax.model.units import RAD_TO_DEG
 from tabjax.report.tune_report import METHOD_LABELS, report_markdown, write_history  # noqa: F401
 from tabjax.sim.loop import rollout
-from tabjax.studies import tune_diagnostics, tune_evolve, tune_rows, tune_select
+from tabjax.studies import definition_command, tune_diagnostics, tune_evolve, tune_rows, tune_select
 from tabjax.studies.tune_adam import diagnose, gradient_programs, optimizer, refine  # noqa: F401  (re-exported)
 from tabjax.studies.tune_objective import (STATE_FILE, history_row, initial_theta, make_loss, member_terms,  # noqa: F401
                                            per_member, physical, physical_numpy, robust_loss, set_size,
@@ -252,28 +250,24 @@ def run(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: b
 
 def main(argv=None):
     """Entry point of ``python -m tabjax.tune``."""
-    parser = argparse.ArgumentParser(prog=cli.prog("tune"), description=__doc__.splitlines()[0])
-    cli.add_definition(parser, "tuning problem", "results/tune/<NAME>", "seed of the training draws")
+    parser = definition_command.parser("tune", "tuning problem", "results/tune/<NAME>", "seed of the training draws",
+                                       __doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=None, metavar="N", help="optimizer steps (overrides the file)")
     parser.add_argument("--lr", type=float, default=None, metavar="X", help="learning rate (overrides the file)")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")
-    cli.add_progress(parser)
-    args = parser.parse_args(argv)
-    if args.list:
-        print(reading.listing("tune"))
+    started = definition_command.start(parser, argv, "tune", "tuning problem")
+    if started is None:
         return
-    cli.check_definition_args(args, "tuning problem")
+    args = started.args
     if args.steps is not None and args.steps < 1:
         raise cli.UsageError(f"--steps: must be an integer >= 1, got {args.steps}")
     if args.lr is not None and not (math.isfinite(args.lr) and args.lr > 0):
         raise cli.UsageError(f"--lr: must be a positive number, got {args.lr}")
-    quick = args.quick or cli.quick_from_env()
-    problem = resolve(args.name, quick=quick, overrides=reading.parse_set(args.set), steps=args.steps,
+    problem = resolve(args.name, quick=started.quick, overrides=started.overrides, steps=args.steps,
                       lr=args.lr, seed=args.seed)
     if problem.optimizer["method"] in ("cmaes", "es"):  # before anything is written
         tune_evolve._evosax()
-    out_dir = Path(args.out or DEFAULT_OUT / problem.name)
-    files.check_writable(out_dir)
+    out_dir = definition_command.output_directory(args.out, DEFAULT_OUT / problem.name)
     if args.resume and not (out_dir / STATE_FILE).exists():
         print(f"{out_dir}: no interrupted run to resume; starting from the beginning", file=sys.stderr)
     result = run(problem, out_dir, resume=args.resume, bar=args.progress)

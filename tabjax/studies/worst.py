@@ -25,7 +25,6 @@ projected gradient ascent instead, from many starts in one vmapped program:
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import sys
@@ -40,7 +39,6 @@ import optax
 from tabjax import cli, registry
 from tabjax.report import figures, files
 from tabjax.report import progress as report_progress
-from tabjax.definitions import reading
 from tabjax.definitions.worst import (  # noqa: F401  (the study's public names)
     BoxAxis, FunctionSpace, WorstCaseStudy, WorstCaseProblem, UncertaintySet, resolve,
 )
@@ -50,6 +48,7 @@ from tabjax.sim import batch
 from tabjax.sim.loop import rollout
 from tabjax.model.units import RAD_TO_DEG
 from tabjax.sim.loop import STATUS_CODES
+from tabjax.studies import definition_command
 
 DEFAULT_OUT = Path("results") / "worst"
 
@@ -344,18 +343,15 @@ def run(plan: WorstCaseStudy, out_dir: Path, progress: bool = True, bar: bool | 
 
 def main(argv=None):
     """Entry point of ``python -m tabjax.worst``."""
-    parser = argparse.ArgumentParser(prog=cli.prog("worst"), description=__doc__.splitlines()[0])
-    cli.add_definition(parser, "uncertainty set", "results/worst/<NAME>", "seed of the starts and Monte Carlo draws")
-    cli.add_progress(parser)
-    args = parser.parse_args(argv)
-    if args.list:
-        print(reading.listing("worst"))
+    kind = "uncertainty set"
+    started = definition_command.start(definition_command.parser(
+        "worst", kind, "results/worst/<NAME>", "seed of the starts and Monte Carlo draws", __doc__.splitlines()[0]),
+        argv, "worst", kind)
+    if started is None:
         return
-    cli.check_definition_args(args, "uncertainty set")
-    quick = args.quick or cli.quick_from_env()
-    plan = resolve(args.name, quick=quick, overrides=reading.parse_set(args.set), seed=args.seed)
-    out_dir = Path(args.out or DEFAULT_OUT / plan.name)
-    files.check_writable(out_dir)
+    args = started.args
+    plan = resolve(args.name, quick=started.quick, overrides=started.overrides, seed=args.seed)
+    out_dir = definition_command.output_directory(args.out, DEFAULT_OUT / plan.name)
     result = run(plan, out_dir, bar=args.progress)
     for r in result["results"]:
         sw, mw = r["search"]["worst"], r["monte_carlo"]["worst"]
