@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 
+from definition_files import edit, write
 from extras import require
 from tabjax import cli
 from tabjax.studies import rare
@@ -24,68 +25,30 @@ MEANS = np.array([1.0, -2.0, 0.5, 3.0])
 SDS = np.array([0.5, 2.0, 1.5, 0.1])
 DIRECTION = np.array([0.5, 0.5, 0.5, 0.5])   # a unit vector
 
-ANALYTIC = """
-description = "analytic limit states through the study's path"
-controller = "afsmc"
-[base]
-experiment = "tracking_step"
-final_time_s = 0.01
-[[input]]
-leaf = "friction.amplitude"
-normal = [1.0, 0.5]
-[[input]]
-leaf = "friction.offset"
-normal = [-2.0, 2.0]
-[[input]]
-leaf = "friction.phase_rad"
-normal = [0.5, 1.5]
-[[input]]
-leaf = "reference.target_rad"
-normal = [3.0, 0.1]
-[estimator]
-methods = ["subset", "cross_entropy"]
-samples_per_level = 1000
-ce_samples = 500
-ce_final_samples = 500
-search_steps = 0
-"""
+ANALYTIC = {
+    "description": "analytic limit states through the study's path", "controller": "afsmc",
+    "base": {"experiment": "tracking_step", "final_time_s": 0.01},
+    "input": [{"leaf": "friction.amplitude", "normal": [1.0, 0.5]}, {"leaf": "friction.offset", "normal": [-2.0, 2.0]},
+              {"leaf": "friction.phase_rad", "normal": [0.5, 1.5]}, {"leaf": "reference.target_rad", "normal": [3.0, 0.1]}],
+    "estimator": {"methods": ["subset", "cross_entropy"], "samples_per_level": 1000, "ce_samples": 500,
+                  "ce_final_samples": 500, "search_steps": 0},
+}
 
-TINY = """
-description = "AFSMC at 1e-4 s on a 1 s step: the IAE beyond its 99th percentile under mass and friction spreads"
-controller = "afsmc"
-seed = 1
-[base]
-experiment = "tracking_step"
-final_time_s = 1.0
-dtype = "float64"
-[base.settings.afsmc]
-control_period_s = 1e-4
-plant_step_s = 1e-4
-[[input]]
-leaf = "plant.m"
-relative = true
-lognormal = [1.0, 0.2]
-[[input]]
-leaf = "friction.amplitude"
-relative = true
-lognormal = [1.0, 0.3]
-[limit_state]
-metric = "iae"
-threshold = 7.1
-[estimator]
-methods = ["subset", "cross_entropy", "monte_carlo"]
-samples_per_level = 500
-ce_samples = 200
-ce_final_samples = 1000
-mc_samples = 4000
-batch = 1000
-search_steps = 2
-"""
+TINY = {
+    "description": "AFSMC at 1e-4 s on a 1 s step: the IAE beyond its 99th percentile under mass and friction spreads",
+    "controller": "afsmc", "seed": 1,
+    "base": {"experiment": "tracking_step", "final_time_s": 1.0, "dtype": "float64",
+             "settings": {"afsmc": {"control_period_s": 1e-4, "plant_step_s": 1e-4}}},
+    "input": [{"leaf": "plant.m", "relative": True, "lognormal": [1.0, 0.2]},
+              {"leaf": "friction.amplitude", "relative": True, "lognormal": [1.0, 0.3]}],
+    "limit_state": {"metric": "iae", "threshold": 7.1},
+    "estimator": {"methods": ["subset", "cross_entropy", "monte_carlo"], "samples_per_level": 500, "ce_samples": 200,
+                  "ce_final_samples": 1000, "mc_samples": 4000, "batch": 1000, "search_steps": 2},
+}
 
 
-def _plan(tmp_path, text=ANALYTIC, **estimator):
-    path = tmp_path / "rare_case.toml"
-    path.write_text(text)
+def _plan(tmp_path, definition=ANALYTIC, **estimator):
+    path = write(tmp_path, definition, "rare_case.toml")
     plan = rare.resolve(str(path))
     return dataclasses.replace(plan, estimator={**plan.estimator, **estimator})
 
@@ -181,8 +144,7 @@ def _files(out):
 
 
 def test_a_killed_run_resumes_to_the_same_estimate(tmp_path):
-    path = tmp_path / "rare_tiny.toml"
-    path.write_text(TINY.replace("final_time_s = 1.0", "final_time_s = 0.2").replace("threshold = 7.1", "threshold = 1.3"))
+    path = write(tmp_path, edit(TINY, {"base.final_time_s": 0.2, "limit_state.threshold": 1.3}), "rare_tiny.toml")
     args = ["--quick"]
     plan = rare.resolve(str(path), quick=True)
     ref = tmp_path / "ref"
@@ -197,8 +159,7 @@ def test_a_killed_run_resumes_to_the_same_estimate(tmp_path):
 
 @pytest.mark.slow
 def test_subset_and_cross_entropy_agree_with_plain_monte_carlo_near_1e_2(tmp_path):
-    path = tmp_path / "rare_tiny.toml"
-    path.write_text(TINY)
+    path = write(tmp_path, TINY, "rare_tiny.toml")
     out = tmp_path / "out"
     assert cli.main_wrapper(rare.main, [str(path), "--out", str(out)]) == 0
     rows = {r["method"]: r for r in json.loads((out / "estimate.json").read_text())["estimates"]}
@@ -209,26 +170,24 @@ def test_subset_and_cross_entropy_agree_with_plain_monte_carlo_near_1e_2(tmp_pat
         assert a <= hi and lo <= b, (method, rows[method]["interval_95"], (lo, hi))
 
 
+MASS = {"leaf": "plant.m", "lognormal": [0.01, 0.1]}
 BAD = [
-    ("[[input]]\nleaf = \"plant.m\"\nweibull = [1.0, 2.0]\n", "input[0]"),
-    ("[[input]]\nleaf = \"plant.m\"\nnormal = [0.01, 0.0]\n", "standard deviation must be > 0"),
-    ("[[input]]\nleaf = \"plant.m\"\nlognormal = [0.01, -0.1]\n", "must be > 0"),
-    ("[[input]]\nleaf = \"plant.m\"\ntruncnormal = [0.01, 0.001, 0.5, 0.6]\n", "excludes all the mass"),
-    ("[[input]]\nleaf = \"reference.kind\"\nnormal = [1.0, 0.1]\n", "not a numeric parameter"),
-    ("[[input]]\nleaf = \"plant\"\nnormal = [1.0, 0.1]\n", "not a leaf"),
-    ("[[input]]\nleaf = \"plant.m\"\nlognormal = [0.01, 0.1]\n[limit_state]\nmetric = \"wobble\"\nthreshold = 1.0\n",
-     "limit_state.metric"),
-    ("[[input]]\nleaf = \"plant.m\"\nlognormal = [0.01, 0.1]\n[estimator]\nlevel_probability = 1.5\n",
-     "estimator.level_probability"),
-    ("[[input]]\nleaf = \"plant.m\"\nlognormal = [0.01, 0.1]\n[estimator]\nlevel_probability = 0.0\n",
-     "estimator.level_probability"),
+    ({"input": [{"leaf": "plant.m", "weibull": [1.0, 2.0]}]}, "input[0]"),
+    ({"input": [{"leaf": "plant.m", "normal": [0.01, 0.0]}]}, "standard deviation must be > 0"),
+    ({"input": [{"leaf": "plant.m", "lognormal": [0.01, -0.1]}]}, "must be > 0"),
+    ({"input": [{"leaf": "plant.m", "truncnormal": [0.01, 0.001, 0.5, 0.6]}]}, "excludes all the mass"),
+    ({"input": [{"leaf": "reference.kind", "normal": [1.0, 0.1]}]}, "not a numeric parameter"),
+    ({"input": [{"leaf": "plant", "normal": [1.0, 0.1]}]}, "not a leaf"),
+    ({"input": [MASS], "limit_state": {"metric": "wobble", "threshold": 1.0}}, "limit_state.metric"),
+    ({"input": [MASS], "estimator": {"level_probability": 1.5}}, "estimator.level_probability"),
+    ({"input": [MASS], "estimator": {"level_probability": 0.0}}, "estimator.level_probability"),
 ]
 
 
-@pytest.mark.parametrize("tail,expected", BAD)
-def test_bad_definitions_are_one_line_exit_2(tmp_path, capsys, tail, expected):
-    path = tmp_path / "rare_bad.toml"
-    path.write_text('description = "bad"\n[base]\nexperiment = "tracking_step"\nfinal_time_s = 0.1\n' + tail)
+@pytest.mark.parametrize("tables,expected", BAD)
+def test_bad_definitions_are_one_line_exit_2(tmp_path, capsys, tables, expected):
+    bad = {"description": "bad", "base": {"experiment": "tracking_step", "final_time_s": 0.1}, **tables}
+    path = write(tmp_path, bad, "rare_bad.toml")
     assert cli.main_wrapper(rare.main, [str(path), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and expected in err and "Traceback" not in err, err
