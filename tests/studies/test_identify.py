@@ -27,7 +27,7 @@ TRUE_VALUES = {"plant.m": TRUTH["m"], "channel.actuator.time_constant_s": TRUTH[
 
 
 def _identify(log_path, out, *extra):
-    # the delay profiled over its neighbours (the truth is 2 samples): 3 delays x 4 starts side by side
+    # the delay profiled over its neighbours (the truth is 2 samples), the starts side by side
     return run_command("identify", str(log_path), "--fit", *FIT, "actuator.delay_steps=1:3", "--channel", "actuator,play",
                        *KNOWN, *STARTS, "--out", str(out), *extra)
 
@@ -101,7 +101,8 @@ def test_a_log_made_outside_tabjax_is_identified(tmp_path):
     log = closed_loop_logs([3], duration_s=10.0)
     write_csv(tmp_path / "robot.csv", log)
     start = time.perf_counter()
-    done = _identify(tmp_path / "robot.csv", tmp_path / "out", "--bootstrap", "8")
+    # two starts at each delay, as the coverage test's 60 seeds (the delay found in each)
+    done = _identify(tmp_path / "robot.csv", tmp_path / "out", "--bootstrap", "8", "--starts", "2")
     wall = time.perf_counter() - start
     assert done.returncode == 0, done.stderr
     record = json.loads((tmp_path / "out" / "identified.json").read_text())
