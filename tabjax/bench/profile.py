@@ -136,29 +136,3 @@ def profile(controller: str, dtype: str, batch: int, steps: int, devices: int | 
             "achieved_kernel_gb_s": per_step["bytes"] * rate / 1e9 if moved else None,
             "flops_per_byte": flops / moved if flops and moved else None, "trace": breakdown,
             "devices_named": [str(d) for d in jax.local_devices()[:devices]]}
-
-
-def markdown(result: dict, top: int = 12) -> str:
-    """profile.md: the breakdown as a person reads it."""
-    t = result["trace"]
-    lines = [f"# Where a step goes: {result['controller']}, {result['dtype']}, {result['batch']} rollouts x "
-             f"{result['steps']} steps on {result['devices']} device(s)", "",
-             f"- {result['rollout_steps_per_s']:.3g} rollout-steps/s; per rollout-step XLA's cost analysis counts "
-             f"{result['per_rollout_step']['flops']:.0f} flops and {result['per_rollout_step']['bytes']:.0f} bytes "
-             f"read and written by kernels ({result['flops_per_byte']:.2f} flops per byte): "
-             f"{result['achieved_gflops']:.1f} GFLOP/s and {result['achieved_kernel_gb_s']:.0f} GB/s of kernel traffic."]
-    if "unavailable" in t:
-        return "\n".join(lines + [f"- trace: {t['unavailable']}", ""])
-    lines += [f"- Per step and device ({result['rows_per_device']} rows): {t['kernels_per_step']:.0f} kernels, "
-              f"{t['us_per_step']:.0f} us, {t['in_kernels_share']:.0%} of it inside kernels "
-              f"({t['us_per_kernel']:.2f} us per kernel, the rest between them).", "",
-              "| kernel kind | share of kernel time | per step | us per step | JAX operation (most common) |",
-              "|---|---|---|---|---|"]
-    for row in t["by_kind"][:top]:
-        lines.append(f"| `{row['kind']}` | {row['share']:.1%} | {row['per_step']:.0f} | {row['us_per_step']:.1f} | "
-                     f"`{row['operation'] or '-'}` |")
-    rest = t["by_kind"][top:]
-    if rest:
-        lines.append(f"| {len(rest)} other kinds | {sum(r['share'] for r in rest):.1%} | "
-                     f"{sum(r['per_step'] for r in rest):.0f} | {sum(r['us_per_step'] for r in rest):.1f} | |")
-    return "\n".join(lines + [""])

@@ -481,8 +481,8 @@ def main(argv=None):
         found = profile.profile(**(profile.QUICK if quick else profile.DEFAULT))
         with files.staged_output(out_dir) as stage:
             files.write_json(stage / "profile.json", found)
-            files.write_text(stage / "profile.md", profile.markdown(found))
-        print(profile.markdown(found))
+            files.write_text(stage / "profile.md", bench_report.profile_markdown(found))
+        print(bench_report.profile_markdown(found))
         print(f"wrote {out_dir}/profile.json, profile.md")
         return
     result = run(quick, bar=args.progress)

@@ -20,7 +20,7 @@ def _g(x) -> str:
     return "n/a" if x is None else f"{x:.3g}"
 
 
-def one_line(row: dict) -> str:
+def estimate_line(row: dict) -> str:
     """One line per estimate: the probability with its interval, or the rule-of-three bound."""
     name = LABELS[row["method"]]
     if row["probability"] is None:

@@ -295,7 +295,7 @@ def main(argv=None):
     out_dir = definition_command.output_directory(args.out, DEFAULT_OUT / plan.name)
     result = run(plan, out_dir, bar=args.progress)
     for row in result["payload"]["estimates"]:
-        print(rare_report.one_line(row))
+        print(rare_report.estimate_line(row))
     print(f"wrote {out_dir}/estimate.json, report.md and figures in {result['wall_s']:.0f} s")
 
 
