@@ -178,12 +178,14 @@ def steps_for(final_time_s: float, control_period_s: float, startup_steps: int =
     return max(1, startup_steps + math.ceil(rest / control_period_s - 1e-9))
 
 
-def build(experiment: str | Experiment, controller, settings: Optional[Settings] = None, *,
-          plant: Optional[PlantParams] = None, nominal: Optional[PlantParams] = None, gains=None,
-          friction_params=None, sensor: SensorParams = SensorParams(), sensor_noise: bool = False,
+def build(experiment: str | Experiment, controller: str | controllers.Controller,
+          settings: Optional[Settings] = None, *,
+          plant: Optional[PlantParams] = None, nominal: Optional[PlantParams] = None, gains: Any = None,
+          friction_params: Any = None, sensor: SensorParams = SensorParams(), sensor_noise: bool = False,
           limits: Limits = Limits(), metric_settings: MetricSettings = MetricSettings(),
           initial: Optional[InitialState] = None, final_time_s: Optional[float] = None,
-          record_every: int = 0, channel=None, max_delay_steps: Optional[int] = None,
+          record_every: int = 0, channel: str | channel_presets.ChannelPreset | tuple | list | None = None,
+          max_delay_steps: Optional[int] = None,
           max_latency_steps: Optional[int] = None) -> tuple[LoopConfig, Params]:
     """The static configuration and the parameters of one closed loop; every default is the
     paper's (eq. 33-35 and the converged PAPER_SETTINGS).

@@ -228,7 +228,7 @@ def _check_choice(field, value, allowed):
         raise ValueError(f"{field}: must be one of {', '.join(allowed)}; got {value!r}")
 
 
-def get_leaf(tree, path: str):
+def get_leaf(tree: Any, path: str) -> Any:
     """The leaf (or sub-tree) of ``tree`` at a dotted ``path`` such as ``"gains.a"`` or ``"plant.m"``.
 
     Args:
@@ -247,7 +247,7 @@ def get_leaf(tree, path: str):
     return node
 
 
-def set_leaf(tree, path: str, value):
+def set_leaf(tree: Any, path: str, value: Any) -> Any:
     """A copy of ``tree`` with the leaf at dotted ``path`` replaced by ``value``.
 
     Args:

@@ -90,7 +90,7 @@ CONTROLLERS = registry.Registry("controller", "tabjax.controllers", Controller,
                                 registry.discover(__name__, "CONTROLLER", Controller), check)
 
 
-def get(name) -> Controller:
+def get(name: str | Controller) -> Controller:
     """The controller ``name`` refers to.
 
     Args:
