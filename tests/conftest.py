@@ -25,6 +25,23 @@ from tabjax.cli import configure_process  # noqa: E402
 configure_process()
 
 
+def _file_times() -> dict:
+    """Each test file's time [s] in the latest dated record of the suite (results/suite/)."""
+    import json
+    from pathlib import Path
+
+    records = sorted((Path(__file__).resolve().parents[1] / "results" / "suite").glob("*.json"))
+    return {name: row["wall_s"] for name, row in json.loads(records[-1].read_text())["by_file"].items()} if records else {}
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """The longest files first, by the latest record: the two workers take files in this order
+    (--dist loadfile), so they finish together instead of one waiting on a long file started
+    last. A file's tests keep their order; a file not in the record runs after those that are."""
+    times = _file_times()
+    items.sort(key=lambda item: -times.get(item.nodeid.split("::")[0], 0.0))
+
+
 def pytest_configure(config):
     config.addinivalue_line("markers", "slow: long-running test (runs in CI; deselect with -m 'not slow')")
 
