@@ -1,5 +1,7 @@
+import json
 import os
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -27,9 +29,6 @@ configure_process()
 
 def _file_times() -> dict:
     """Each test file's time [s] in the latest dated record of the suite (results/suite/)."""
-    import json
-    from pathlib import Path
-
     records = sorted((Path(__file__).resolve().parents[1] / "results" / "suite").glob("*.json"))
     return {name: row["wall_s"] for name, row in json.loads(records[-1].read_text())["by_file"].items()} if records else {}
 

@@ -9,8 +9,7 @@ import math
 import tomllib
 from pathlib import Path
 
-_DROP = object()
-DROP = _DROP   # edit(definition, {"seed": DROP}): the key goes
+DROP = object()   # edit(definition, {"seed": DROP}): the key goes
 
 _ESCAPES = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f", "\r": "\\r"}
 

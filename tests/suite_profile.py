@@ -19,7 +19,6 @@ import hashlib
 import json
 import os
 import re
-import sys
 import time
 
 import pytest

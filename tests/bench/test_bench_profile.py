@@ -2,14 +2,12 @@
 records against their own definitions."""
 import json
 import math
-from pathlib import Path
 
 import pytest
 
 from tabjax.bench import profile
 from cli_helpers import run_command
 
-from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)
 
 
 def _event(name, ts, dur, tid):

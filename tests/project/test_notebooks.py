@@ -3,7 +3,6 @@ once in the suite, in their quick mode (TABJAX_QUICK=1), by the docs build: mkdo
 each from notebooks/ while building the site, and tests/project/test_docs.py checks each built page for
 its figures, for error outputs, and that nothing was written under results/ or notebooks/."""
 import json
-from pathlib import Path
 
 import pytest
 

@@ -7,13 +7,11 @@ with tabjax.simulate, and --resume reuses the tuning."""
 import csv
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 from cli_helpers import run_command
 
-from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)
 
 SET = """
 description = "a small uncertainty set for the comparison test"

@@ -5,7 +5,6 @@ import json
 import sys
 import time
 import tomllib
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -1,6 +1,5 @@
 """``python -m tabjax.paper``: output schema, figures, claims, bad input."""
 import json
-from pathlib import Path
 
 import pytest
 
@@ -8,7 +7,6 @@ from tabjax.sim import experiments, metrics
 
 from cli_helpers import run_command
 
-from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)
 SETTINGS_KEYS = {"control_period_s", "plant_step_s", "integrator", "dtype", "accel_measurement", "boundary_layer"}
 
 

@@ -4,7 +4,6 @@ differences, and spec-breaking worst cases re-simulated by the NumPy reference
 (tests/numpy_reference.py)."""
 import json
 import math
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
