@@ -30,9 +30,9 @@ def main(out: Path = HERE / "example_log.csv", duration_s: float = 10.0) -> Path
     import jax
     import jax.numpy as jnp
     import tabjax as tj
-    from tabjax.model import sensors
-    from tabjax.sim import runtime
-    from tabjax.sim.params import InitialState
+    from tabjax.model import _sensors as sensors
+    from tabjax.sim import _runtime as runtime
+    from tabjax.sim._params import InitialState
 
     class Gains(NamedTuple):
         kp: float = 4.0

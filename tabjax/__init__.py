@@ -2,7 +2,7 @@
 sliding-mode control (Ren, Wang, Yu, Han, Front. Neurosci. 18:1330634, 2024) and comparators.
 
 Importing tabjax changes no global state (no XLA flags, no 64-bit mode): see
-:mod:`tabjax.sim.runtime` and :func:`configure_cpu` for the CPU options the command-line tools
+:func:`configure_cpu` for the CPU options the command-line tools
 use. The layers, bottom up (docs/architecture.md): ``errors`` -> ``registry`` (where components
 come from) -> ``model`` (plant, sensors, references, fuzzy basis, frictions, controllers,
 input-channel stages) -> ``sim`` (integrators, loop, metrics, batch runner, experiments,
@@ -10,20 +10,15 @@ validation) -> ``definitions`` (definition files) -> ``report`` (files, statisti
 figures) -> ``cli`` -> ``studies`` (what each command computes) -> ``bench``; the
 ``comparators`` use this module's public names only.
 """
-from tabjax.sim.experiments import EXPERIMENTS, PAPER_SETTINGS, Experiment, Settings, build
-from tabjax.model.plant import PlantParams
-from tabjax.sim.loop import LoopConfig, Params, RolloutResult, get_leaf, rollout, set_leaf, simulate
-from tabjax.sim.batch import simulate_batch
-from tabjax.sim.runtime import configure_cpu
+from tabjax.sim import (CHANNEL_PRESETS, EXPERIMENTS, PAPER_SETTINGS, STATUS_NAMES, ChannelPreset, Experiment,
+                        LoopConfig, Params, RolloutResult, Settings, build, configure_cpu, get_leaf, rollout, set_leaf,
+                        simulate, simulate_batch)
+from tabjax.model import PlantParams, ReferenceSample, plant
 from tabjax.model.channel import ChannelParams, ChannelStage, StageContext
-from tabjax.sim.channel_presets import PRESETS as CHANNEL_PRESETS, ChannelPreset
 # the extension API: the component types, what a controller sees, and the nominal model's terms
-from tabjax.model import plant
 from tabjax.model.controllers import (Controller, Measurement, get as get_controller, identity_prepare,
                                       sampled_from_continuous, tracking_errors)
 from tabjax.model.frictions import FrictionModel, no_rate, no_state
-from tabjax.model.references import ReferenceSample
-from tabjax.sim.metrics import STATUS_NAMES
 from tabjax.report.results import load as load_results
 
 __version__ = "0.1.0"

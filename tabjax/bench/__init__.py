@@ -1,2 +1,5 @@
-"""The bench: tabjax's batch runner timed against a NumPy loop of the same step (``run``,
-``numpy_loop``). ``python -m tabjax.bench`` runs it."""
+"""The bench: tabjax's batch runner timed against a NumPy loop of the same step.
+``python -m tabjax.bench`` (``tabjax bench``) runs it; its modules are private."""
+from tabjax.bench._run import main, run
+
+__all__ = ["main", "run"]

@@ -1,4 +1,4 @@
-"""``python -m tabjax.bench`` (the same as ``tabjax bench``): see :mod:`tabjax.bench.run`."""
+"""``python -m tabjax.bench`` (the same as ``tabjax bench``): see :mod:`tabjax.bench`."""
 import sys
 
 from tabjax.cli import run_command

@@ -1,10 +1,10 @@
 """The command line: ``tabjax <command>`` and ``python -m tabjax.<command>`` (the same flags):
 the table of commands, the process configured before a command runs, and the console script.
 The arguments every command shares and the wrapper that turns errors into exit statuses are in
-:mod:`tabjax.cli.flags`, re-exported here (a study's main reads them as ``cli.add_definition``).
+:mod:`tabjax.cli._flags`, re-exported here (a study's main reads them as ``cli.add_definition``).
 
 A command configures the process before JAX starts: the CPU's XLA options
-(:func:`tabjax.sim.runtime.configure_cpu`) and JAX's 64-bit mode, in which the studies compute
+(:func:`tabjax.sim._runtime.configure_cpu`) and JAX's 64-bit mode, in which the studies compute
 their float64 references. Importing tabjax does neither.
 """
 from __future__ import annotations
@@ -12,10 +12,16 @@ from __future__ import annotations
 import importlib
 import sys
 
-from tabjax.cli.flags import (  # noqa: F401  (re-exported: the flags every command shares)
+from tabjax.cli._flags import (  # noqa: F401  (re-exported: the flags every command shares)
     Terminated, add_common, add_definition, add_progress, check_definition_args, main_wrapper, prog, quick_from_env,
 )
 from tabjax.errors import DefinitionError, OutputError, UsageError  # noqa: F401  (re-exported)
+
+__all__ = [
+    "COMMANDS", "configure_process", "run_command", "usage", "main", "Terminated", "add_common", "add_definition",
+    "add_progress", "check_definition_args", "main_wrapper", "prog", "quick_from_env", "DefinitionError",
+    "OutputError", "UsageError",
+]
 
 COMMANDS = {
     "sweep": ("tabjax.studies.sweep", "thousands of rollouts of a named sweep, with statistics (the main job)"),
@@ -26,13 +32,13 @@ COMMANDS = {
     "compare": ("tabjax.studies.compare", "every controller tuned alike, compared on held-out draws"),
     "identify": ("tabjax.studies.identify", "the model that explains a robot's log, with its uncertainty"),
     "rare": ("tabjax.studies.rare", "failure probabilities too small for Monte Carlo (subset simulation, CE-IS)"),
-    "bench": ("tabjax.bench.run", "throughput against a NumPy loop of the same step"),
+    "bench": ("tabjax.bench", "throughput against a NumPy loop of the same step"),
 }
 
 
 def configure_process() -> None:
     """What every command does before JAX starts: the CPU's XLA options and 64-bit mode."""
-    from tabjax.sim import runtime
+    from tabjax.sim import _runtime as runtime
 
     runtime.configure_cpu()
     import jax

@@ -66,7 +66,7 @@ def _failed(row: dict) -> str:
 
 def evaluate(metrics: dict, trajectories: dict, final_time_s: float = 20.0) -> list[Claim]:
     """Judge the five claims. metrics[experiment][controller] holds the metrics of
-    :mod:`tabjax.sim.metrics` (and ``status``, "ok" if absent); trajectories[experiment][controller]
+    :mod:`tabjax.sim._metrics` (and ``status``, "ok" if absent); trajectories[experiment][controller]
     holds arrays t, error_deg (decimated)."""
     m, tr = metrics, trajectories
     claims = []

@@ -16,11 +16,11 @@ from typing import Optional
 
 import numpy as np
 
-from tabjax.definitions.axes import GRID_SAMPLERS
-from tabjax.definitions.schema import leaf_unit
+from tabjax.definitions._axes import GRID_SAMPLERS
+from tabjax.definitions._schema import leaf_unit
 from tabjax.errors import ResultsError
-from tabjax.report import files, stats
-from tabjax.sim.metrics import METRIC_NAMES, METRIC_UNITS, STATUS_NAMES, UNREACHED
+from tabjax.report import _files as files, stats
+from tabjax.sim._metrics import METRIC_NAMES, METRIC_UNITS, STATUS_NAMES, UNREACHED
 
 RESULTS_DIR = Path("results")
 FORMATS = ("csv", "parquet")

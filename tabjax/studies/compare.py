@@ -4,7 +4,7 @@ Every controller in the definition (the paper's four, the literature's comparato
 tuned by :mod:`tabjax.studies.tune` with the same objective, method, budget and training draws;
 beside it runs the grid baseline (a log grid over the law's two most important gains,
 ``[grid]``) on the same draws. Each one's gains replace the defaults only if they beat them on a
-validation set of their own by a paired test (tabjax.studies.tune_select); otherwise the
+validation set of their own by a paired test (tabjax.studies._tune_select); otherwise the
 defaults are kept. The defaults, the grid's and the tuned gains are then evaluated on a held-out
 set drawn from the same uncertainty set with another seed. One table per controller, and a
 summary across them, give on the held-out draws:
@@ -24,7 +24,7 @@ rollout that failed stopped at its failure. Writes ``summary.md``, ``<controller
 (or ``--out DIR``). Each controller's tuning (gains.json with its tests, history.csv, grid.csv)
 goes to ``tuning/<controller>/``. ``--resume`` reuses the tuning runs already written for this
 definition. Every rollout of one controller (search, grid, validation, held-out) runs through one
-compiled program (tabjax.studies.tune_rows).
+compiled program (tabjax.studies._tune_rows).
 """
 from __future__ import annotations
 
@@ -35,13 +35,13 @@ from pathlib import Path
 
 import numpy as np
 
-from tabjax import registry
-from tabjax.definitions.compare import ComparisonStudy, resolve  # noqa: F401  (the study's public names)
-from tabjax.report import files, stats
-from tabjax.report import progress as report_progress
-from tabjax.sim.metrics import STATUS_NAMES
-from tabjax.report import compare_report
-from tabjax.studies import definition_command, tune, tune_evolve, tune_rows, tune_select
+from tabjax import _registry as registry
+from tabjax.definitions._compare import ComparisonStudy, resolve  # noqa: F401  (the study's public names)
+from tabjax.report import _files as files, stats
+from tabjax.report import _progress as report_progress
+from tabjax.sim._metrics import STATUS_NAMES
+from tabjax.report import _compare_report as compare_report
+from tabjax.studies import _definition_command as definition_command, tune, _tune_evolve as tune_evolve, _tune_rows as tune_rows, _tune_select as tune_select
 
 DEFAULT_OUT = Path("results") / "compare"
 REPORTED = ("itae", "settling_time_s", "overshoot_deg", "final_error_deg", "tv_u", "chattering_power", "effort")
@@ -142,7 +142,7 @@ def _differences(good: dict) -> dict:
 def run(study: ComparisonStudy, out_dir: Path, resume: bool = False, progress: bool = True,
         bar: bool | None = None) -> dict:
     """Tune every controller, evaluate on the held-out set, write the tables; returns them.
-    ``bar``: progress bars (True, False, or None: tabjax.report.progress.enabled decides) over the
+    ``bar``: progress bars (True, False, or None: tabjax.report._progress.enabled decides) over the
     controllers, each one's tuning and its held-out rollouts, instead of a line per controller."""
     start = time.perf_counter()
     files.check_writable(out_dir)

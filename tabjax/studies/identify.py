@@ -6,7 +6,7 @@ held over each sampling period (the control period, inferred from ``t_s``); the 
 the measured minus the predicted angle. Multiple shooting cuts the log into segments, each
 started from its own fitted state, with continuity terms between them; optimistix's
 Levenberg-Marquardt fits the leaves (positive ones in log space), the delay is profiled over
-its integer range, several starts run as one vmapped batch (tabjax.studies.identify_run).
+its integer range, several starts run as one vmapped batch (tabjax.studies._identify_run).
 
 Writes into ``results/identify/<log name>/`` (or ``--out DIR``): ``identified.json`` (each
 leaf's value, standard error and 95 % interval, the residual RMS, the starts, the log),
@@ -22,14 +22,14 @@ from pathlib import Path
 import numpy as np
 
 from tabjax import cli
-from tabjax.definitions import identify as spec_mod
-from tabjax.definitions import reading
+from tabjax.definitions import _identify as spec_mod
+from tabjax.definitions import _reading as reading
 from tabjax.errors import DefinitionError
-from tabjax.report import files
-from tabjax.report import progress as report_progress
-from tabjax.report import identify_report
-from tabjax.studies import identify_fit, identify_log, identify_run
-from tabjax.sim import replay
+from tabjax.report import _files as files
+from tabjax.report import _progress as report_progress
+from tabjax.report import _identify_report as identify_report
+from tabjax.studies import _identify_fit as identify_fit, _identify_log as identify_log, _identify_run as identify_run
+from tabjax.sim import _replay as replay
 
 DEFAULT_OUT = Path("results") / "identify"
 QUICK_DURATION_S = 3.0   # --quick fits the log's first seconds, from two starts

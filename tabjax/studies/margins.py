@@ -22,10 +22,10 @@ sampled form's period). Every leaf fixed in ``[base.set]`` applies to every marg
 or channel leaf runs on its line or stage (docs/margins.md, "Margins given fixed leaves").
 
 ``--check`` reruns the committed baseline's deciding points instead of searching again
-(:mod:`tabjax.studies.margins_check`); ``--check --full`` searches and compares
-(:func:`tabjax.studies.margins_check.check`). The candidates are evaluated in
-:mod:`tabjax.studies.margins_eval` and searched in :mod:`tabjax.studies.margins_search`; report.md
-is :mod:`tabjax.report.margins_report`'s.
+(:mod:`tabjax.studies._margins_check`); ``--check --full`` searches and compares
+(:func:`tabjax.studies._margins_check.check`). The candidates are evaluated in
+:mod:`tabjax.studies._margins_eval` and searched in :mod:`tabjax.studies._margins_search`; report.md
+is :mod:`tabjax.report._margins_report`'s.
 """
 from __future__ import annotations
 
@@ -37,25 +37,25 @@ from pathlib import Path
 
 import numpy as np
 
-from tabjax import cli, registry
-from tabjax.report import figures, files
-from tabjax.report import progress as report_progress
-from tabjax.sim import experiments
-from tabjax.model import linear
-from tabjax.definitions import reading, schema
-from tabjax.definitions.margins import (  # noqa: F401  (the study's public names)
+from tabjax import cli, _registry as registry
+from tabjax.report import figures, _files as files
+from tabjax.report import _progress as report_progress
+from tabjax.sim import _experiments as experiments
+from tabjax.model import _linear as linear
+from tabjax.definitions import _reading as reading, _schema as schema
+from tabjax.definitions._margins import (  # noqa: F401  (the study's public names)
     BY_NAME, CHANNEL, CHANNEL_NEUTRAL, DEFINITION, MARGINS, PROBE_DEFAULTS, STAGES, Margin, MarginsPlan, applies,
     fixed_stages, resolve, stages_for, swept_fixed,
 )
-from tabjax.report.margins_report import (  # noqa: F401  (the study's public names)
+from tabjax.report._margins_report import (  # noqa: F401  (the study's public names)
     RUN_ENDS, decided_text, non_monotone_markdown, report_markdown,
 )
-from tabjax.studies.margins_check import baseline_from, check, check_points, stable_to  # noqa: F401
-from tabjax.studies.margins_eval import (  # noqa: F401  (the study's public names)
+from tabjax.studies._margins_check import baseline_from, check, check_points, stable_to  # noqa: F401
+from tabjax.studies._margins_eval import (  # noqa: F401  (the study's public names)
     BINDING, PERTURBED, batched_evaluate, candidate_rows, decisions, passes, prepare, problem, run_rows,
 )
-from tabjax.studies.margins_search import PROBE_ROUNDS, along_axis, search  # noqa: F401
-from tabjax.definitions.margins import check_baseline
+from tabjax.studies._margins_search import PROBE_ROUNDS, along_axis, search  # noqa: F401
+from tabjax.definitions._margins import check_baseline
 
 DEFAULT_OUT = Path("results") / "margins"
 BASELINE = DEFAULT_OUT / "baseline.json"

@@ -1,9 +1,9 @@
 """``python -m tabjax.paper``: the paper's section-5 experiments for the four controllers.
 
 Writes metrics.json, the figures fig4..fig8 and claims.md into results/paper/ (or --out DIR).
-Each controller runs at its converged settings (tabjax.sim.experiments.PAPER_SETTINGS). With
+Each controller runs at its converged settings (tabjax.sim._experiments.PAPER_SETTINGS). With
 ``--channel hardware`` the same experiments run through a named input channel
-(tabjax.sim.channel_presets; ``--list`` names them) at its control rate, and the claims are
+(tabjax.sim._channel_presets; ``--list`` names them) at its control rate, and the claims are
 judged again (results/paper_hardware/ by default).
 """
 from __future__ import annotations
@@ -17,15 +17,15 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from tabjax.report import claims as claims_mod, files
+from tabjax.report import claims as claims_mod, _files as files
 from tabjax import cli
-from tabjax.sim import channel_presets, experiments, metrics
+from tabjax.sim import _channel_presets as channel_presets, _experiments as experiments, _metrics as metrics
 from tabjax.report import figures
-from tabjax.report import progress as report_progress
+from tabjax.report import _progress as report_progress
 from tabjax.model import channel as channel_models
 from tabjax.model.controllers import PAPER_ORDER
-from tabjax.sim import batch
-from tabjax.model.units import RAD_TO_DEG
+from tabjax.sim import _batch as batch
+from tabjax.model._units import RAD_TO_DEG
 
 TRAJECTORY_POINTS = 2000
 QUICK_FINAL_TIME_S = 4.0

@@ -6,8 +6,8 @@ or one outside the specification (``[spec]``, default that of sweeps/margins.tom
 ``[limit_state]`` metric's threshold. The limit state of a draw u (standard normal, one
 coordinate per input) is g = min over the bounds of (1 - metric / bound), -inf for an invalid
 rollout (ties on a plateau broken without changing its sign: :func:`limit_state_of`): failure
-is g <= 0. Its estimators (tabjax.studies.rare_estimators) run the rollouts of
-each batch through the batch runner (tabjax.sim.batch):
+is g <= 0. Its estimators (tabjax.studies._rare_estimators) run the rollouts of
+each batch through the batch runner (tabjax.sim._batch):
 
 - subset simulation (Au & Beck 2001), the chains of a level stepping in one batch;
 - cross-entropy importance sampling with a Gaussian proposal, its mean started at the failing
@@ -15,7 +15,7 @@ each batch through the batch runner (tabjax.sim.batch):
   nominal point, where the search finds one;
 - plain Monte Carlo, the reference.
 
-Every batch's values are kept in OUT/.chunks (tabjax.studies.run_state): every draw comes from a
+Every batch's values are kept in OUT/.chunks (tabjax.studies._run_state): every draw comes from a
 generator seeded by the definition's seed and the batch's name, so a killed run, run again,
 reuses the batches it finished and ends with the same estimate.
 """
@@ -31,17 +31,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tabjax import cli, registry
-from tabjax.definitions.rare import TAIL, RareStudy, resolve  # noqa: F401  (the study's public names)
-from tabjax.definitions.worst import SURROGATE
-from tabjax.report import files, rare_report
-from tabjax.report import progress as report_progress
-from tabjax.sim import batch, runtime
-from tabjax.studies import definition_command
-from tabjax.studies import rare_estimators as estimators
-from tabjax.studies import run_state
+from tabjax import cli, _registry as registry
+from tabjax.definitions._rare import TAIL, RareStudy, resolve  # noqa: F401  (the study's public names)
+from tabjax.definitions._worst import SURROGATE
+from tabjax.report import _files as files, _rare_report as rare_report
+from tabjax.report import _progress as report_progress
+from tabjax.sim import _batch as batch, _runtime as runtime
+from tabjax.studies import _definition_command as definition_command
+from tabjax.studies import _rare_estimators as estimators
+from tabjax.studies import _run_state as run_state
 from tabjax.studies.worst import projected_ascent
-from tabjax.sim.loop import rollout, set_leaf
+from tabjax.sim._loop import rollout, set_leaf
 
 DEFAULT_OUT = Path("results") / "rare"
 SEARCH_FILE = "search.npz"

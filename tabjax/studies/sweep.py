@@ -6,11 +6,11 @@ report.md into results/<NAME>/ (or --out DIR).
 
 This module holds the plan (a mixture job split into one unit per friction family:
 :func:`split_plan`), :func:`run` and the command line. The chunk engine is
-:mod:`tabjax.studies.chunks`: one compiled program per (part, controller), except that
+:mod:`tabjax.studies._chunks`: one compiled program per (part, controller), except that
 continuous-time comparators with the same structure share one whose law is a leaf, vmapped over
 a chunk of rollouts on every local device, the chunks persisted as they finish (a killed run
 resumes); ``--executor dask`` runs the chunks on the workers of a Dask cluster instead
-(:mod:`tabjax.studies.cluster`) and this process writes the same files.
+(:mod:`tabjax.studies._cluster`) and this process writes the same files.
 """
 from __future__ import annotations
 
@@ -25,13 +25,14 @@ import jax
 import numpy as np
 
 from tabjax import cli
-from tabjax.report import files, results, sweep_report, sweep_tables
-from tabjax.report import progress as report_progress
-from tabjax.definitions import reading
-from tabjax.definitions import sweep as sweepdef
-from tabjax.studies import chunks, job_units, run_state
+from tabjax.report import _files as files, results, _sweep_report as sweep_report, _sweep_tables as sweep_tables
+from tabjax.report import _progress as report_progress
+from tabjax.definitions import _reading as reading
+from tabjax.definitions import _sweep as sweepdef
+from tabjax.definitions._sweep import resolve  # noqa: F401  (the study's public names: a sweep's plan)
+from tabjax.studies import _chunks as chunks, _job_units as job_units, _run_state as run_state
 from tabjax.model.frictions import mixture
-from tabjax.studies import cluster
+from tabjax.studies import _cluster as cluster
 
 DEFAULT_SWEEP = "friction_grid"
 DEFAULT_CHUNK = 2048
@@ -44,8 +45,8 @@ def split_plan(plan, split: bool = True, min_rows: int = SPLIT_MIN_ROWS):
     program per family costs more than evaluating every family) becomes one unit per family
     present, on a program that computes only that family's force
     (``LoopConfig.friction_family``); other jobs stay whole. Each is a
-    :class:`tabjax.studies.job_units.Unit`: a Job with ``source`` (the job's index) and
-    ``source_rows`` (its rows in it, None for all); :func:`tabjax.studies.chunks.collect` puts
+    :class:`tabjax.studies._job_units.Unit`: a Job with ``source`` (the job's index) and
+    ``source_rows`` (its rows in it, None for all); :func:`tabjax.studies._chunks.collect` puts
     the rows back in the job's order. The split depends on the plan alone."""
 
     units = []
@@ -73,12 +74,12 @@ def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None =
         progress: bool = True, share: bool = True, fmt: str = "csv", split: bool = True,
         split_min_rows: int = SPLIT_MIN_ROWS, bar: bool | None = None, executor=None) -> dict:
     """Run a resolved plan end to end; returns the manifest.
-    share=False compiles one program per job (see :func:`tabjax.studies.chunks.programs`); split=False runs a mixture
+    share=False compiles one program per job (see :func:`tabjax.studies._chunks.programs`); split=False runs a mixture
     job on one program that evaluates every friction family (see :func:`split_plan`); ``fmt``:
     the metrics file's format, "csv", "parquet" or "both"; ``bar``: draw a progress bar (True,
-    False, or None: tabjax.report.progress.enabled decides) in place of the lines per chunk.
-    ``executor``: None computes the chunks here (:class:`tabjax.studies.chunks.Local`); a
-    :class:`tabjax.studies.cluster.Cluster` computes them on a Dask cluster's workers (this
+    False, or None: tabjax.report._progress.enabled decides) in place of the lines per chunk.
+    ``executor``: None computes the chunks here (:class:`tabjax.studies._chunks.Local`); a
+    :class:`tabjax.studies._cluster.Cluster` computes them on a Dask cluster's workers (this
     process writes the same files)."""
     start = time.perf_counter()
     source_plan, plan = plan, split_plan(plan, split, split_min_rows)

@@ -1,8 +1,8 @@
 """``python -m tabjax.tune NAME``: gain refinement by gradient through the differentiable loop.
 
 ``[optimizer] method``: ``adam`` (below), ``cmaes`` or ``es`` (derivative-free, evosax:
-tabjax.studies.tune_evolve), or ``auto``, which picks Adam or CMA-ES from the gradient
-diagnostics at the initial gains (tabjax.studies.tune_diagnostics).
+tabjax.studies._tune_evolve), or ``auto``, which picks Adam or CMA-ES from the gradient
+diagnostics at the initial gains (tabjax.studies._tune_diagnostics).
 
 The paper tunes its gains "by trial and error" and names that as its open problem (Remark 2).
 Here a robust loss over a training set of plants and friction profiles (drawn like a sweep's
@@ -35,16 +35,16 @@ from pathlib import Path
 
 import numpy as np
 
-from tabjax import cli, registry
-from tabjax.report import figures, files, stats
-from tabjax.report import progress as report_progress
-from tabjax.definitions.tune import TuningProblem, resolve  # noqa: F401  (the study's public names)
-from tabjax.model.units import RAD_TO_DEG
-from tabjax.report.tune_report import METHOD_LABELS, report_markdown, write_history  # noqa: F401
-from tabjax.sim.loop import rollout
-from tabjax.studies import definition_command, tune_diagnostics, tune_evolve, tune_rows, tune_select
-from tabjax.studies.tune_adam import diagnose, gradient_programs, optimizer, refine  # noqa: F401  (re-exported)
-from tabjax.studies.tune_objective import (STATE_FILE, history_row, initial_theta, make_loss, member_terms,  # noqa: F401
+from tabjax import cli, _registry as registry
+from tabjax.report import figures, _files as files, stats
+from tabjax.report import _progress as report_progress
+from tabjax.definitions._tune import TuningProblem, resolve  # noqa: F401  (the study's public names)
+from tabjax.model._units import RAD_TO_DEG
+from tabjax.report._tune_report import METHOD_LABELS, report_markdown, write_history  # noqa: F401
+from tabjax.sim._loop import rollout
+from tabjax.studies import _definition_command as definition_command, _tune_diagnostics as tune_diagnostics, _tune_evolve as tune_evolve, _tune_rows as tune_rows, _tune_select as tune_select
+from tabjax.studies._tune_adam import diagnose, gradient_programs, optimizer, refine  # noqa: F401  (re-exported)
+from tabjax.studies._tune_objective import (STATE_FILE, history_row, initial_theta, make_loss, member_terms,  # noqa: F401
                                            per_member, physical, physical_numpy, robust_loss, set_size,
                                            value_and_grad, with_gains)
 
@@ -56,7 +56,7 @@ def random_search(problem: TuningProblem, budget_sets: int, progress: bool = Tru
     random_search.log_range), each evaluated on the whole training set: the same number of
     training-set rollouts as the gradient run. Returns (theta, best training loss, curve).
     ``bar``: a progress bar over the candidates instead of five lines. ``rows``: the
-    tabjax.studies.tune_rows.Rows to run on (as many gain sets per call as it holds)."""
+    tabjax.studies._tune_rows.Rows to run on (as many gain sets per call as it holds)."""
     rng = np.random.default_rng([problem.seed, 77])
     lo, hi = problem.random_log_range
     base = initial_theta(problem)
@@ -186,7 +186,7 @@ def method_record(problem: TuningProblem, result: dict) -> dict:
 def run(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: bool = True,
         bar: bool | None = None) -> dict:
     """Refine, run the random-search baseline, evaluate on held-out data, write the outputs.
-    ``bar``: progress bars (True, False, or None: tabjax.report.progress.enabled decides)."""
+    ``bar``: progress bars (True, False, or None: tabjax.report._progress.enabled decides)."""
     start = time.perf_counter()
     files.check_writable(out_dir)
     if not resume and (out_dir / STATE_FILE).exists():

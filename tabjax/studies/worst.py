@@ -13,7 +13,7 @@ projected gradient ascent instead, from many starts in one vmapped program:
   box axis, linear or logarithmic; z = c / radius in the unit L1 ball), projecting every iterate
   back onto the set (clip; optax.projections.projection_l1_ball). A start whose rollout fails
   (diverged, left the model) is frozen: it has found a failure, the worst outcome there is.
-  Settling time is climbed through its smooth surrogate (tabjax.sim.metrics); every ranking uses
+  Settling time is climbed through its smooth surrogate (tabjax.sim._metrics); every ranking uses
   the true metric, and failures rank above every valid rollout;
 - Monte Carlo draws the same number of rollouts from the same set (the axes' samplers; uniform
   in the L1 ball), and the report states both worst values;
@@ -36,19 +36,19 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from tabjax import cli, registry
-from tabjax.report import figures, files
-from tabjax.report import progress as report_progress
-from tabjax.definitions.worst import (  # noqa: F401  (the study's public names)
+from tabjax import cli, _registry as registry
+from tabjax.report import figures, _files as files
+from tabjax.report import _progress as report_progress
+from tabjax.definitions._worst import (  # noqa: F401  (the study's public names)
     BoxAxis, FunctionSpace, WorstCaseStudy, WorstCaseProblem, UncertaintySet, resolve,
 )
-from tabjax.definitions.worst import SURROGATE
-from tabjax.report.worst_report import report_markdown, sensitivity_rows  # noqa: F401  (re-exported)
-from tabjax.sim import batch
-from tabjax.sim.loop import rollout
-from tabjax.model.units import RAD_TO_DEG
-from tabjax.sim.loop import STATUS_CODES
-from tabjax.studies import definition_command
+from tabjax.definitions._worst import SURROGATE
+from tabjax.report._worst_report import report_markdown, sensitivity_rows  # noqa: F401  (re-exported)
+from tabjax.sim import _batch as batch
+from tabjax.sim._loop import rollout
+from tabjax.model._units import RAD_TO_DEG
+from tabjax.sim._loop import STATUS_CODES
+from tabjax.studies import _definition_command as definition_command
 
 DEFAULT_OUT = Path("results") / "worst"
 
@@ -108,7 +108,7 @@ def _member_fn(plan: WorstCaseStudy, problem: WorstCaseProblem):
 
 
 def _members(fn):
-    """``fn`` of one member, over a batch of members (tabjax.sim.batch: vmapped, blocked)."""
+    """``fn`` of one member, over a batch of members (tabjax.sim._batch: vmapped, blocked)."""
     run = batch.batch(lambda _, member: fn(member))
     return lambda members: run((), members)
 
@@ -122,7 +122,7 @@ def _rank(metric_values, status) -> np.ndarray:
 
 def search_worst(plan: WorstCaseStudy, problem: WorstCaseProblem, progress: bool = True, bar: bool = False) -> dict:
     """Projected gradient ascent from ``starts`` members (the nominal point and random draws).
-    ``bar``: a progress bar over the evaluations (tabjax.report.progress) instead of a line each."""
+    ``bar``: a progress bar over the evaluations (tabjax.report._progress) instead of a line each."""
     one = _member_fn(plan, problem)
     objective = SURROGATE.get(plan.metric, plan.metric)
 
@@ -275,7 +275,7 @@ def _response(plan: WorstCaseStudy, problem: WorstCaseProblem, x, points: int = 
 
 def study(plan: WorstCaseStudy, problem: WorstCaseProblem, progress: bool = True, bar: bool | None = None) -> dict:
     """Search, the Monte Carlo comparison at the same budget, the spec checks and sensitivities.
-    ``bar``: progress bars (True, False, or None: tabjax.report.progress.enabled decides)."""
+    ``bar``: progress bars (True, False, or None: tabjax.report._progress.enabled decides)."""
     on = progress and report_progress.enabled(bar)
     s = search_worst(plan, problem, progress, on)
     pick = lambda tree, i, k: {key: np.asarray(v)[i, k] for key, v in tree.items()}

@@ -10,7 +10,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from tabjax.bench import run as bench, baselines, harness, numpy_loop
+from tabjax.bench import _run as bench, _baselines as baselines, _harness as harness, _numpy_loop as numpy_loop
 
 import extras
 from cli_helpers import run_command
@@ -365,8 +365,8 @@ def test_quick_benchmark_writes_its_records(tmp_path):
 def test_the_single_family_plan_runs_the_split_rows_on_each_plain_family():
     """The mixture section's "each family alone": every unit of the split monte_carlo becomes a
     job of its plain friction family with the unit's rows of every other leaf."""
-    from tabjax.bench import mixture
-    from tabjax.definitions import sweep as sweepdef
+    from tabjax.bench import _mixture as mixture
+    from tabjax.definitions import _sweep as sweepdef
     from tabjax.studies import sweep
 
     units = sweep.split_plan(sweepdef.resolve("monte_carlo", overrides=[("count", 64)]), min_rows=1)

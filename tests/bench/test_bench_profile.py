@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from tabjax.bench import profile
+from tabjax.bench import _profile as profile
 from cli_helpers import run_command
 
 

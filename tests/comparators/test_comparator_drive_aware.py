@@ -18,8 +18,8 @@ import tabjax as tj
 from tabjax.comparators import tde_drive_model as tdm
 from tabjax.comparators import tde_force as tdf
 from tabjax.model.frictions.sinusoid import SinusoidParams
-from tabjax.sim.channel import lines_for
-from tabjax.sim.validation import validate_params
+from tabjax.sim._channel import lines_for
+from tabjax.sim._validation import validate_params
 
 import numpy_drive_reference as ndr
 from sweep_helpers import run_cli, write
@@ -299,8 +299,8 @@ def test_predicted_lag_boundary_is_where_the_margins_search_finds_it():
     # r* T = 3.8e-5 s; near g = 0.75 the bound is flat in r and a 2 % change of g moves r* by 25 %).
     # Bound 15 %: that remaining half step, the search's bracket after two rounds of 12 log points
     # and a 10 % probe lattice
-    from tabjax.definitions import reading
-    from tabjax.definitions.margins import DEFINITION, resolve
+    from tabjax.definitions import _reading as reading
+    from tabjax.definitions._margins import DEFINITION, resolve
     from tabjax.studies import margins
 
     import numpy_reference as nr

@@ -11,14 +11,14 @@ in-process, from
 - small files generated from the schema's own keys (mostly plausible values, some junk);
 - any text at all;
 
-each with generated ``--set`` overrides read by :func:`tabjax.definitions.reading.parse_set`,
+each with generated ``--set`` overrides read by :func:`tabjax.definitions._reading.parse_set`,
 and with and without ``--quick``. Resolving validates, builds parameters and draws coordinates
 but compiles nothing, so thousands of cases take seconds.
 
 The property: every outcome is a successful resolve or a :class:`~tabjax.errors.UsageError`
 (what ``tabjax.cli.main_wrapper`` prints as ``tabjax: error: ...``, exit status 2) whose message
 is one line naming the file (or ``--set``); never another exception, and never a draw of more
-coordinates than the caps of :mod:`tabjax.definitions.schema` allow (every draw is checked).
+coordinates than the caps of :mod:`tabjax.definitions._schema` allow (every draw is checked).
 
 A successful resolve is not a pass by itself: the resolved definition's echo (the definition as
 the manifests write it, with the overrides applied) must give the same digest, as JSON and as a
@@ -52,16 +52,16 @@ from hypothesis import strategies as st
 from hypothesis.configuration import set_hypothesis_home_dir
 
 import tabjax as tj
-from tabjax.definitions import axes, reading, schema
-from tabjax.definitions import margins as margins_def
-from tabjax.definitions import sweep as sweep_def
-from tabjax.definitions import tune as tune_def
-from tabjax.definitions import worst as worst_def
+from tabjax.definitions import _axes as axes, _reading as reading, _schema as schema
+from tabjax.definitions import _margins as margins_def
+from tabjax.definitions import _sweep as sweep_def
+from tabjax.definitions import _tune as tune_def
+from tabjax.definitions import _worst as worst_def
 from tabjax.errors import UsageError
-from tabjax.model import controllers, frictions, references
-from tabjax.sim import experiments, integrators
-from tabjax.sim.loop import DTYPES
-from tabjax.sim.validation import validate_params
+from tabjax.model import controllers, frictions, _references as references
+from tabjax.sim import _experiments as experiments, _integrators as integrators
+from tabjax.sim._loop import DTYPES
+from tabjax.sim._validation import validate_params
 
 from cli_helpers import run_command
 from definition_files import toml_document, toml_value
@@ -163,7 +163,7 @@ def programs(kind: str, plan):
                 for p in plan.problems for params in (p.params, p.params64)]
     # margins: every candidate starts from the base with [base.set]'s leaves on it, through the
     # stages those leaves turn on (a drive-aware TDE's fixed drive)
-    from tabjax.definitions import margins as margins_def, schema
+    from tabjax.definitions import _margins as margins_def, _schema as schema
 
     return [(c, schema.apply_fixed("base.set", tj.build(plan.experiments[0], c, plan.settings[c],
                                                         channel=margins_def.fixed_stages(plan.fixed.get(c, {})) or None)[1],

@@ -6,9 +6,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from tabjax.definitions import axes, margins, schema, sweep, tune, worst
+from tabjax.definitions import _axes as axes, _margins as margins, _schema as schema, _sweep as sweep, _tune as tune, _worst as worst
 from tabjax.errors import DefinitionError
-from tabjax.sim import experiments
+from tabjax.sim import _experiments as experiments
 from definition_files import DROP, edit
 from sweep_helpers import TINY, write
 
@@ -36,7 +36,7 @@ def test_allowed_keys_come_from_the_dataclasses():
 def test_one_parser_for_base_in_every_file_kind(kind, override, message):
     resolve, name = SHIPPED[kind]
     key, _, value = override.partition("=")
-    from tabjax.definitions import reading
+    from tabjax.definitions import _reading as reading
 
     with pytest.raises(DefinitionError) as info:
         resolve(name, overrides=reading.parse_set([override]))
@@ -45,7 +45,7 @@ def test_one_parser_for_base_in_every_file_kind(kind, override, message):
 
 
 def test_margins_takes_base_like_the_other_kinds():
-    from tabjax.definitions import reading
+    from tabjax.definitions import _reading as reading
 
     with pytest.raises(DefinitionError, match=r"top level: unknown key 'dtype'"):
         margins.resolve(overrides=reading.parse_set(["dtype=\"float32\""]))
@@ -62,7 +62,7 @@ def test_fixed_leaves_for_every_controller_or_for_one(tmp_path):
     assert float(by["afsmc"].plant.m) == float(by["pid"].plant.m) == 0.011
     assert float(by["afsmc"].gains.a) == 3.5 and not hasattr(by["pid"].gains, "a")
     # nested keys from --set land in the same place as quoted dotted keys
-    from tabjax.definitions import reading
+    from tabjax.definitions import _reading as reading
 
     again = sweep.resolve(str(write(tmp_path, TINY)), overrides=reading.parse_set(["base.set.plant.m=0.011"]))
     assert all(float(job.params.plant.m) == 0.011 for job in again.jobs)

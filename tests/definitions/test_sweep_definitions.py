@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from tabjax.definitions import reading
-from tabjax.definitions import sweep as sweepdef
-from tabjax.definitions.sweep import DefinitionError
+from tabjax.definitions import _reading as reading
+from tabjax.definitions import _sweep as sweepdef
+from tabjax.definitions._sweep import DefinitionError
 
 from definition_files import DROP, edit, toml_document
 from sweep_helpers import TINY, run_cli, write
@@ -111,7 +111,7 @@ BAD = [
      "axis[2].controllers: 'pid' is named twice"),
     ("axis controller unknown", edit(TINY, {"axis": AXES + [{**GAINS_KP, "controllers": ["pdi"]}]}),
      "axis[2].controllers[0]: "),
-    # [spec]: a comparison's metrics, each bound a finite number > 0 (tabjax.definitions.schema.spec_table)
+    # [spec]: a comparison's metrics, each bound a finite number > 0 (tabjax.definitions._schema.spec_table)
     ("spec unknown metric", edit(TINY, {"spec": {"settling": 3.0}}),
      "spec.settling: unknown metric (did you mean 'settling_time_s'?); allowed: settling_time_s, overshoot_deg, "
      "final_error_deg, itae, iae, max_error_after_3s_deg"),
@@ -151,7 +151,7 @@ def test_an_axis_for_some_controllers(tmp_path):
     dropped = sweepdef.resolve(str(write(tmp_path, text)), overrides=[("controllers", ["afsmc"])])
     assert [job.size for job in dropped.jobs] == [12]
     # the other kinds' axes apply to their one controller: the key is refused there
-    from tabjax.definitions import axes
+    from tabjax.definitions import _axes as axes
 
     with pytest.raises(DefinitionError, match=r"^axis\[0\]\.controllers: only a sweep's axes take 'controllers'"):
         axes.parse_axis("axis[0]", {"leaf": "plant.m", "values": [1.0], "controllers": ["pid"]},

@@ -17,8 +17,8 @@ from tabjax.model import channel as channel_models
 from tabjax.model.channel import StageContext, actuator, backlash_like, bouc_wen, capstan, play
 from tabjax.model.channel.sensing import SensingParams
 from tabjax.model.frictions.sinusoid import SinusoidParams
-from tabjax.sim.channel_presets import ChannelPreset
-from tabjax.sim.experiments import Settings
+from tabjax.sim._channel_presets import ChannelPreset
+from tabjax.sim._experiments import Settings
 
 import numpy_channel_reference as ncr
 

@@ -141,7 +141,7 @@ def _rollouts(friction, family_params, controller="afsmc", final_time_s=0.1, con
 def _assert_same_metrics(got, want):
     """Equal to the rounding of float64 on each metric's scale: its own value, and for forces
     (the TDE error is rounding, 1e-15 N, where the estimate cancels the friction) 1 N."""
-    from tabjax.sim.metrics import METRIC_UNITS
+    from tabjax.sim._metrics import METRIC_UNITS
 
     assert set(got) == set(want)
     for name in want:
@@ -165,13 +165,13 @@ BROKEN = dict(lugre=mixture.MixtureParams().lugre._replace(coulomb_N=0.0, static
 @pytest.mark.parametrize("others", [STIFF, BROKEN], ids=["stiff", "nan"])
 @pytest.mark.parametrize("family", ["sinusoid", "stribeck"])
 def test_an_inactive_family_cannot_fail_the_mixtures_rollout(family, others):
-    from tabjax.sim import loop, runtime
+    from tabjax.sim import _loop as loop, _runtime as runtime
 
     own_cfg, own_params = _rollouts(family, frictions.get(family).params_type())
     mix_cfg, mix_params = _rollouts("mixture", mixture.MixtureParams(family=mixture.family_index(family),
                                                                      **{family: own_params.friction}, **others))
     if others is STIFF:
-        from tabjax.sim.validation import validate_params
+        from tabjax.sim._validation import validate_params
 
         validate_params(mix_params, mix_cfg)   # valid parameters: a Monte Carlo may draw them
     with runtime.float64_scope("float64"):
@@ -184,7 +184,7 @@ def test_an_inactive_family_cannot_fail_the_mixtures_rollout(family, others):
 def test_each_family_under_the_mixture_is_its_own_rollout(family):
     # on a normal loop (the paper's 1e-5 s step): the mixture's rollout of the active family is
     # the family's own program's, whatever the other families' parameters
-    from tabjax.sim import loop, runtime
+    from tabjax.sim import _loop as loop, _runtime as runtime
 
     component = frictions.get(family)
     defaults = component.params_type()

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tabjax.model.fuzzy import FuzzySets, basis
+from tabjax.model._fuzzy import FuzzySets, basis
 
 SETS = FuzzySets()
 DEG = np.pi / 180
@@ -71,7 +71,7 @@ def test_afsmc_step_weights_and_input_match_eq_18_20():
     5 x 5 matrix of afsmc.weights)."""
     from tabjax.model.controllers import Measurement, afsmc
     from tabjax.model.plant import PlantParams, inverse_dynamics
-    from tabjax.model.references import ReferenceSample
+    from tabjax.model._references import ReferenceSample
 
     gains, nominal, T = afsmc.AFSMCGains(), PlantParams(), 1e-3
     ref = ReferenceSample(*map(jnp.asarray, (20 * DEG, 0.0, 0.0)))

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import tabjax as tj
-from tabjax.model import frictions, references
+from tabjax.model import frictions, _references as references
 
 DEG = math.pi / 180
 

@@ -1,4 +1,4 @@
-"""The sensors' noise: tabjax.model.threefry's hash and tabjax.model.sensors.standard_normals
+"""The sensors' noise: tabjax.model._threefry's hash and tabjax.model._sensors.standard_normals
 against the Threefry-2x32 known answers (Random123's kat_vectors), a NumPy Threefry written
 here, and jax.random itself, bit for bit; under vmap with every combination of batched
 arguments (the unrolled rounds) and without (JAX's own hash)."""
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import special
 
-from tabjax.model import sensors, threefry
+from tabjax.model import _sensors as sensors, _threefry as threefry
 
 # (key, counter) -> words: Random123's known answers for Threefry-2x32, 20 rounds
 KNOWN = [((0x00000000, 0x00000000), (0x00000000, 0x00000000), (0x6B200159, 0x99BA4EFE)),

@@ -26,7 +26,7 @@ def _layer(module: str) -> str | None:
     if parts[0] != "tabjax" or len(parts) < 2:
         return None
     head = parts[1]
-    return "entry" if head in COMMANDS or head == "__main__" else head
+    return "entry" if head in COMMANDS or head == "__main__" else head.lstrip("_")
 
 
 def _modules():
@@ -124,11 +124,15 @@ def test_comparators_use_only_the_public_api():
 
 
 def test_no_private_name_is_imported_across_modules():
+    """A private module (``from tabjax.sim import _loop as loop``) is imported inside the package;
+    a private name of a module (``_helper``) never leaves it."""
+    modules = {name for name, _ in _modules()}
     offences = []
     for name, tree in _modules():
         for target, names in _imports(tree, name):
             if target.startswith("tabjax"):
-                offences += [f"{name}: from {target} import {n}" for n in names if n.startswith("_") and n != "__version__"]
+                offences += [f"{name}: from {target} import {n}" for n in names
+                             if n.startswith("_") and n != "__version__" and f"{target}.{n}" not in modules]
     assert not offences, "\n".join(offences)
 
 
@@ -163,7 +167,7 @@ def test_no_function_is_a_grab_bag():
 SNAPSHOT = """
 import json, os, jax
 before = (jax.config.jax_enable_x64, os.environ.get("XLA_FLAGS"))
-import tabjax, tabjax.sim.batch, tabjax.studies.sweep, tabjax.report.figures
+import tabjax, tabjax.sim._batch, tabjax.studies.sweep, tabjax.report.figures
 after = (jax.config.jax_enable_x64, os.environ.get("XLA_FLAGS"))
 print(json.dumps({"before": before, "after": after}))
 """
@@ -195,7 +199,7 @@ def test_configure_cpu_is_opt_in_and_keeps_the_users_flags():
 
 
 def test_a_study_run_as_a_module_starts_as_its_command():
-    """``python -m tabjax.studies.<x>`` (or tabjax.bench.run) configures the process as
+    """``python -m tabjax.studies.<x>`` (or tabjax.bench._run) configures the process as
     ``tabjax <x>`` does: its ``__main__`` block goes through cli.run_command, not straight to main."""
     for name, tree in _modules():
         for node in tree.body:
@@ -216,7 +220,11 @@ def _import_graph() -> dict:
     for name, tree in modules.items():
         deps = set()
         for module, names in _imports(tree, name):
-            for target in [module] + [f"{module}.{n}" for n in names]:
+            # "from tabjax.sim import _loop" runs the package's __init__ before it, but only a
+            # name the __init__ defines (not a module of it) makes the module depend on the __init__
+            submodules = [f"{module}.{n}" for n in names if f"{module}.{n}" in modules]
+            whole = not names or len(submodules) < len(names)
+            for target in ([module] if whole else []) + submodules:
                 if target in modules and target != name:
                     deps.add(target)
         graph[name] = deps
@@ -284,7 +292,7 @@ LAZY_IMPORTS = {
     # the console script answers --help and a usage error without starting JAX
     "tabjax.cli": {"jax", "tabjax.sim"},
     # configure_cpu runs before JAX is imported, and backend_started must not import it
-    "tabjax.sim.runtime": {"jax", "jax._src", "sys", "importlib.metadata"},
+    "tabjax.sim._runtime": {"jax", "jax._src", "sys", "importlib.metadata"},
 }
 
 
@@ -359,3 +367,66 @@ def test_the_tests_are_laid_out_like_the_package():
     assert folders <= set(LAYERS) | {"project"}, folders - set(LAYERS) - {"project"}
     for folder in folders:
         assert not list((tests / folder).glob("*/test_*.py")), f"tests/{folder}: nested folders"
+
+
+# the public modules beside the packages' __init__s (docs/architecture.md, "The public line"):
+# each command's entry and study module, the exceptions, the nominal model's terms, the
+# component packages' components, the comparators and the report modules users call; every
+# other module is private (_name.py), its public names re-exported by its package's __init__
+PUBLIC_REPORTS = {"tabjax.report.results", "tabjax.report.figures", "tabjax.report.claims", "tabjax.report.stats"}
+# the components chosen per rollout among the others (a friction mixture, a switch between laws)
+COMPOSITES = {"tabjax.model.frictions.mixture", "tabjax.model.controllers.switch"}
+COMPONENT_ATTRIBUTES = {"tabjax.model.controllers": "CONTROLLER", "tabjax.model.frictions": "MODEL",
+                        "tabjax.model.channel": "STAGE", "tabjax.comparators": "CONTROLLER"}
+
+
+def _public_by_rule(name: str, tree) -> bool:
+    package, _, leaf = name.rpartition(".")
+    defined = {t.id for node in tree.body if isinstance(node, ast.Assign) for t in node.targets if isinstance(t, ast.Name)}
+    return (name == "tabjax" or (ROOT / Path(*name.split("."))).is_dir()          # a package's __init__
+            or _layer(name) == "entry" or name.endswith(".__main__")
+            or name in {"tabjax.errors", "tabjax.model.plant"} | PUBLIC_REPORTS | COMPOSITES
+            or (package == "tabjax.studies" and leaf in COMMANDS)
+            or (package in COMPONENT_ATTRIBUTES and COMPONENT_ATTRIBUTES[package] in defined))
+
+
+def test_internal_modules_are_private():
+    """A module is named without an underscore only when users import or run it by name (the rule
+    above); every other is private, and a private module defines no component."""
+    wrong = []
+    for name, tree in _modules():
+        private = any(part.startswith("_") and not part.startswith("__") for part in name.split("."))
+        if private == _public_by_rule(name, tree):
+            wrong.append(f"{name}: {'private but public by rule' if private else 'public but internal: make it _' + name.rpartition('.')[2] + '.py'}")
+    assert not wrong, "\n".join(wrong)
+
+
+def test_each_package_says_what_it_exports():
+    """Every package's __init__ has an __all__ naming only what it has or holds as a module."""
+    import importlib
+
+    for path in sorted(PACKAGE.rglob("__init__.py")):
+        name = ".".join(path.parent.relative_to(ROOT).parts)
+        if name == "tabjax.comparators":
+            continue   # plugins, reached through their entry points
+        module = importlib.import_module(name)
+        assert hasattr(module, "__all__"), f"{name}: no __all__"
+        for item in module.__all__:
+            assert hasattr(module, item) or (path.parent / f"{item}.py").is_file(), f"{name}.__all__: {item} is not there"
+
+
+PRIVATE_DOTTED = __import__("re").compile(r"tabjax(?:\.\w+)*\._[a-z]\w*")
+
+
+def test_users_are_shown_only_public_modules():
+    """The README, the docs, the notebooks and the shipped definitions name no private module as
+    something to import (``tabjax.sim._loop``); they point at its file (``tabjax/sim/_loop.py``)
+    when they explain the inside. docs/architecture.md, the contributors' page, is the exception:
+    a module added inside the package imports the private ones."""
+    found = []
+    docs = [p for p in sorted((ROOT / "docs").glob("*.md")) if p.name != "architecture.md"]
+    for path in [ROOT / "README.md", *docs, *sorted((ROOT / "notebooks").glob("*.ipynb")),
+                 *sorted((ROOT / "sweeps").glob("*.toml"))]:
+        for match in PRIVATE_DOTTED.finditer(path.read_text(encoding="utf-8")):
+            found.append(f"{path.relative_to(ROOT)}: {match.group(0)}")
+    assert not found, "\n".join(found)

@@ -26,7 +26,7 @@ from sybil import Sybil
 from sybil.parsers.markdown import CodeBlockParser, PythonCodeBlockParser, SkipParser
 
 from cli_helpers import run_console_script
-from tabjax import registry
+from tabjax import _registry as registry
 
 from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -164,7 +164,7 @@ def _help(module) -> str:
 
 
 def _resolvers():
-    from tabjax.definitions import margins, sweep
+    from tabjax.definitions import _margins as margins, _sweep as sweep
     from tabjax.studies import margins as margins_study, sweep as sweep_study
     return {"sweep": (sweep_study, lambda o: sweep.resolve("friction_grid", overrides=o)),
             "margins": (margins_study, lambda o: margins.resolve(overrides=o))}
@@ -172,7 +172,7 @@ def _resolvers():
 
 @pytest.mark.parametrize("command", ["sweep", "margins"])
 def test_help_set_examples_are_accepted(command, monkeypatch):
-    from tabjax.definitions import reading
+    from tabjax.definitions import _reading as reading
 
     monkeypatch.setenv("COLUMNS", "200")   # one line per option in argparse's help
     module, resolve = _resolvers()[command]
@@ -187,7 +187,7 @@ def test_help_set_examples_are_accepted(command, monkeypatch):
 def test_sweeps_page_example_definition_resolves(tmp_path):
     """The sweep file shown on docs/sweeps.md (a toml block, shown rather than run) is a valid
     definition: the sweep's own reader accepts it as written."""
-    from tabjax.definitions import sweep
+    from tabjax.definitions import _sweep as sweep
 
     text = (ROOT / "docs" / "sweeps.md").read_text(encoding="utf-8")
     blocks = [b for b in re.findall(r"^```toml\n(.*?)^```", text, re.MULTILINE | re.DOTALL) if "[[axis]]" in b]

@@ -107,7 +107,7 @@ def test_each_built_page_has_the_lists_its_source_has(site, page):
 
 def test_the_api_page_documents_the_public_names_and_only_them():
     """docs/api.md renders every name of tabjax.__all__ (``::: tabjax.NAME``) and no internal
-    module (``::: tabjax.sim.loop`` and the like)."""
+    module (``::: tabjax.sim._loop`` and the like)."""
     import tabjax
 
     page = (ROOT / "docs" / "api.md").read_text(encoding="utf-8")

@@ -111,8 +111,8 @@ def test_a_law_without_settings_runs_sampled_at_the_proposed_controllers_period(
 
 def test_a_users_gains_are_leaves_one_program_serves_any_value():
     import my_laws_for_test
-    from tabjax.sim import batch
-    from tabjax.sim.loop import rollout
+    from tabjax.sim import _batch as batch
+    from tabjax.sim._loop import rollout
 
     cfg, params = tabjax.build("tracking_step", my_laws_for_test.PLAIN, final_time_s=0.05)
     first = tabjax.simulate_batch(cfg, params, {"gains.kp": np.array([1.0, 3.0, 9.0])})

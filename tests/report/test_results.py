@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from tabjax import cli
-from tabjax.definitions import sweep as sweepdef
+from tabjax.definitions import _sweep as sweepdef
 from tabjax.errors import ResultsError
 from tabjax.report import results
-from tabjax.sim.metrics import METRIC_NAMES, METRIC_UNITS, STATUS_NAMES
+from tabjax.sim._metrics import METRIC_NAMES, METRIC_UNITS, STATUS_NAMES
 from tabjax.studies import sweep
 
 import extras

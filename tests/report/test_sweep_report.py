@@ -1,4 +1,4 @@
-"""report.md of a sweep (tabjax.report.sweep_report) against the committed results: the counts,
+"""report.md of a sweep (tabjax.report._sweep_report) against the committed results: the counts,
 valid and meets-spec intervals, medians and p95 it prints are recomputed here from metrics.csv with
 plain NumPy and an independently written Wilson interval, not copied from summary.json."""
 import copy
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from tabjax.report import sweep_report
+from tabjax.report import _sweep_report as sweep_report
 
 from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)
 SWEEPS = ["friction_grid", "hardware_monte_carlo", "actuator_grid", "sensing_grid", "transmission_grid"]

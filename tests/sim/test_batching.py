@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 import tabjax as tj
-from tabjax.sim.experiments import Settings
-from tabjax.sim.loop import rollout
+from tabjax.sim._experiments import Settings
+from tabjax.sim._loop import rollout
 
 SETTINGS = Settings(2e-5, 2e-5)
 
@@ -77,7 +77,7 @@ def test_blocked_batches_equal_one_vmap_and_do_not_recompile():
     for name, v in whole.metrics.items():
         np.testing.assert_allclose(np.asarray(blocked.metrics[name]), np.asarray(v), rtol=1e-12, atol=1e-12, err_msg=name)
     np.testing.assert_array_equal(np.asarray(blocked.status), np.asarray(whole.status))
-    from tabjax.sim import batch
+    from tabjax.sim import _batch as batch
     size = batch.run_batch._cache_size()
     again = tj.simulate_batch(cfg, tj.set_leaf(p, "plant.m", 0.011), {"gains.a": values + 1.0}, block_rows=4)
     assert batch.run_batch._cache_size() == size
@@ -93,7 +93,7 @@ def test_blocks_of_rows_compute_one_vmaps_bits(controller, dtype):
     sweep-built program (the base folded in), bit for bit against one vmap over every row."""
     import dataclasses
 
-    from tabjax.sim import batch
+    from tabjax.sim import _batch as batch
 
     settings = dataclasses.replace(tj.PAPER_SETTINGS[controller], dtype=dtype)
     cfg, params = tj.build("tracking_step", controller, settings, final_time_s=0.1)

@@ -36,7 +36,7 @@ import dataclasses
 import pytest
 
 import tabjax as tj
-from tabjax.sim.experiments import Settings
+from tabjax.sim._experiments import Settings
 
 REL = 0.01
 TF = 3.5

@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 
 import tabjax as tj
-from tabjax.sim.experiments import Settings
+from tabjax.sim._experiments import Settings
 
 from cli_helpers import run_command
 

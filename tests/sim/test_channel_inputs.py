@@ -32,10 +32,10 @@ from tabjax.model.channel.capstan import CapstanParams
 from tabjax.model.channel.play import PlayParams
 from tabjax.model.channel.sensing import SensingParams
 from tabjax.report import stats
-from tabjax.sim import channel_presets
-from tabjax.sim.channel_presets import ChannelPreset
-from tabjax.sim.experiments import Settings
-from tabjax.sim.metrics import STATUS_NAMES, UNREACHED
+from tabjax.sim import _channel_presets as channel_presets
+from tabjax.sim._channel_presets import ChannelPreset
+from tabjax.sim._experiments import Settings
+from tabjax.sim._metrics import STATUS_NAMES, UNREACHED
 from tabjax.studies import paper, sweep
 
 from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)

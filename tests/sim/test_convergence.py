@@ -22,7 +22,7 @@ import dataclasses
 import pytest
 
 import tabjax as tj
-from tabjax.sim.experiments import PAPER_SETTINGS
+from tabjax.sim._experiments import PAPER_SETTINGS
 
 REL = 0.01
 CORNER_REL = 0.025

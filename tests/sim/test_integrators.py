@@ -6,9 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tabjax.model import arrays
-from tabjax.sim import integrators
-from tabjax.sim.integrators import Flow
+from tabjax.model import _arrays as arrays
+from tabjax.sim import _integrators as integrators
+from tabjax.sim._integrators import Flow
 
 
 def oscillator(t, y):

@@ -3,7 +3,7 @@ import pytest
 import numpy as np
 
 import tabjax as tj
-from tabjax.sim.experiments import Settings
+from tabjax.sim._experiments import Settings
 
 from numpy_reference import afsmc_step_response, pid_step_response
 

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 import tabjax as tj
-from tabjax.model import sensors
+from tabjax.model import _sensors as sensors
 from tabjax.model.plant import PlantParams
-from tabjax.model.sensors import SensorParams
-from tabjax.sim.experiments import Settings
-from tabjax.sim.params import Pulse
+from tabjax.model._sensors import SensorParams
+from tabjax.sim._experiments import Settings
+from tabjax.sim._params import Pulse
 
 import numpy_reference as ref
 

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 import tabjax as tj
-from tabjax.sim.experiments import PAPER_SETTINGS
+from tabjax.sim._experiments import PAPER_SETTINGS
 
 REL = 1e-3
 REL_BY_METRIC = {"tv_u": 0.02}

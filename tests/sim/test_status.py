@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 import tabjax as tj
-from tabjax.sim.experiments import Settings
-from tabjax.sim.metrics import STATUS_NAMES, UNREACHED
-from tabjax.model.references import StepParams
+from tabjax.sim._experiments import Settings
+from tabjax.sim._metrics import STATUS_NAMES, UNREACHED
+from tabjax.model._references import StepParams
 
 import numpy_reference as ref
 
@@ -106,7 +106,7 @@ def test_diverging_members_do_not_poison_the_batch():
     import io
     import json
 
-    from tabjax.report import files, results, sweep_tables
+    from tabjax.report import _files as files, results, _sweep_tables as sweep_tables
 
     metrics = {k: np.asarray(v) for k, v in batch.metrics.items()}
     text = json.loads(json.dumps(files.jsonable(metrics), allow_nan=False))
@@ -131,7 +131,7 @@ def test_a_failed_members_nan_does_not_reach_the_valid_members_gradient():
     import jax
     import jax.numpy as jnp
 
-    from tabjax.sim import runtime
+    from tabjax.sim import _runtime as runtime
 
     cfg, p = tj.build("tracking_step", "afsmc", Settings(2e-5, 2e-5), final_time_s=0.02)
 

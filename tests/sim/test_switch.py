@@ -8,10 +8,10 @@ import pytest
 
 import tabjax
 from tabjax.model import controllers, frictions
-from tabjax.sim import loop
+from tabjax.sim import _loop as loop
 from tabjax.report import results
-from tabjax.studies import chunks, sweep
-from tabjax.definitions import sweep as sweepdef
+from tabjax.studies import _chunks as chunks, sweep
+from tabjax.definitions import _sweep as sweepdef
 from tabjax.model.controllers import switch
 
 from definition_files import DROP, edit

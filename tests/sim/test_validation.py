@@ -4,10 +4,10 @@ import math
 import pytest
 
 import tabjax as tj
-from tabjax.sim import experiments
-from tabjax.sim.experiments import Settings
+from tabjax.sim import _experiments as experiments
+from tabjax.sim._experiments import Settings
 from tabjax.model.plant import PlantParams
-from tabjax.sim.loop import InitialState, LoopConfig
+from tabjax.sim._loop import InitialState, LoopConfig
 
 DEG = math.pi / 180
 
@@ -101,7 +101,7 @@ def test_a_member_driven_nonfinite_leaves_the_others_statistics_unchanged():
     import numpy as np
 
     from tabjax.report import stats
-    from tabjax.sim.metrics import STATUS_NAMES
+    from tabjax.sim._metrics import STATUS_NAMES
 
     cfg, p = tj.build("tracking_step", "afsmc", Settings(2e-5, 2e-5), final_time_s=0.3)
     # a finite friction offset of 1.5e308 N: the plant's acceleration F / M (M ~ 6e-3 kg) overflows
@@ -109,8 +109,8 @@ def test_a_member_driven_nonfinite_leaves_the_others_statistics_unchanged():
     batch = tj.simulate_batch(cfg, p, {"friction.offset": amplitudes})
     status = np.array([STATUS_NAMES[int(s)] for s in batch.status])
     assert status.tolist() == ["ok", "nonfinite", "ok", "ok"]
-    # frozen: NaN only where the failed member never reached a metric (tabjax.sim.metrics.UNREACHED)
-    from tabjax.sim.metrics import UNREACHED
+    # frozen: NaN only where the failed member never reached a metric (tabjax.sim._metrics.UNREACHED)
+    from tabjax.sim._metrics import UNREACHED
 
     for name, v in batch.metrics.items():
         v = np.asarray(v)
@@ -134,8 +134,8 @@ def test_simulate_sizes_the_delay_and_latency_lines_from_the_values():
 
     import numpy as np
 
-    from tabjax.sim import runtime
-    from tabjax.sim.validation import validate_params
+    from tabjax.sim import _runtime as runtime
+    from tabjax.sim._validation import validate_params
 
     cfg, p = tj.build("tracking_step", "afsmc", Settings(2e-5, 2e-5), channel=["actuator", "sensing"],
                       final_time_s=0.05)

@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 
 from tabjax import errors
-from tabjax.definitions import sweep as sweepdef
+from tabjax.definitions import _sweep as sweepdef
 from tabjax.model.frictions import mixture
 from tabjax.report import results
-from tabjax.sim.metrics import METRIC_NAMES, METRIC_UNITS
-from tabjax.sim.validation import validate_params
-from tabjax.studies import chunks, job_units, run_state, sweep
+from tabjax.sim._metrics import METRIC_NAMES, METRIC_UNITS
+from tabjax.sim._validation import validate_params
+from tabjax.studies import _chunks as chunks, _job_units as job_units, _run_state as run_state, sweep
 
 from sweep_helpers import write
 

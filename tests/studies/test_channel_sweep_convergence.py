@@ -27,8 +27,8 @@ import math
 import pytest
 
 import tabjax as tj
-from tabjax.definitions import sweep as sweepdef
-from tabjax.sim.metrics import UNREACHED
+from tabjax.definitions import _sweep as sweepdef
+from tabjax.sim._metrics import UNREACHED
 
 REL = 0.01
 CHATTER_TV_N = 1e3

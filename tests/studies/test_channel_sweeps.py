@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import tabjax
-from tabjax.definitions import sweep as sweepdef
-from tabjax.sim import channel_presets
+from tabjax.definitions import _sweep as sweepdef
+from tabjax.sim import _channel_presets as channel_presets
 
 from sweep_helpers import run_cli
 

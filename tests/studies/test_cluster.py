@@ -16,8 +16,8 @@ import extras
 distributed = extras.require("distributed", "dask")  # fails under CI=true where missing
 
 from tabjax import cli  # noqa: E402
-from tabjax.definitions import sweep as sweepdef  # noqa: E402
-from tabjax.studies import cluster, run_state, sweep  # noqa: E402
+from tabjax.definitions import _sweep as sweepdef  # noqa: E402
+from tabjax.studies import _cluster as cluster, _run_state as run_state, sweep  # noqa: E402
 from definition_files import DROP, edit  # noqa: E402
 from sweep_helpers import ROOT, TINY, files, run_cli, write  # noqa: E402
 

@@ -153,7 +153,7 @@ def test_the_paired_differences_and_the_keep_rule(compared):
 
 def test_same_budget_and_the_tuned_gains_rerun_to_the_same_numbers(compared):
     import tabjax
-    from tabjax.definitions import compare
+    from tabjax.definitions import _compare as compare
 
     payload = json.loads((compared / "out" / "compare.json").read_text())
     budgets = [payload["controllers"][c]["budget"] for c in ("tde_sta", "tdc")]
@@ -202,7 +202,7 @@ BAD = [
     (lambda t: t.replace('tdc = ["gains.kp", "gains.kd"]\n', ""), "tune.tdc: missing"),
     (lambda t: t.replace('tdc = ["gains.kp", "gains.kd"]', 'tdc = ["gains.nope"]'), "tune.tdc"),
     (lambda t: t.replace("[spec]\n", "[spec]\nwobble = 1.0\n"), "spec.wobble: unknown metric; allowed: settling_time_s"),
-    # the table a sweep's [spec] is (tabjax.definitions.schema.spec_table): bounds > 0
+    # the table a sweep's [spec] is (tabjax.definitions._schema.spec_table): bounds > 0
     (lambda t: t.replace("overshoot_deg = 0.5", "overshoot_deg = 0"), "spec.overshoot_deg: must be a finite number > 0"),
     (lambda t: t.replace('controllers = ["tde_sta", "tdc"]', 'controllers = ["tde_sta", "tdc", "nope.py:X"]'),
      "controllers[2]: controller 'nope.py:X': no such file"),

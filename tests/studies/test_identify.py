@@ -35,7 +35,7 @@ def test_the_replay_is_the_loop():
     """The loop's own rollout (a PID of the test's at 1 kHz through a drive, play and two samples
     of delay) replayed from its logged command: the same angle, also cut into segments."""
     import tabjax as tj
-    from tabjax.sim import replay, runtime
+    from tabjax.sim import _replay as replay, _runtime as runtime
 
     from typing import Any, NamedTuple
 
@@ -77,8 +77,8 @@ def test_the_replay_is_the_loop():
 def test_the_rate_estimate_is_the_least_squares_slope():
     """The segments' initial rates and the capstan's context: at every sample the slope of
     numpy.polyfit's line through the 11 samples around it (one-sided at the ends)."""
-    from tabjax.sim import runtime
-    from tabjax.studies.identify_fit import rate_estimate
+    from tabjax.sim import _runtime as runtime
+    from tabjax.studies._identify_fit import rate_estimate
 
     rng = np.random.default_rng(3)
     with runtime.float64_scope("float64"):
@@ -241,7 +241,7 @@ def test_a_study_includes_the_identified_model(tmp_path):
     """identified.toml is included by any definition (``include = "..."`` or ``--set
     include="..."``): its [base.set] wins over the file's, and the file's axis over a leaf it
     fixes is dropped."""
-    from tabjax.definitions import reading
+    from tabjax.definitions import _reading as reading
 
     (tmp_path / "identified.toml").write_text('[base.set]\n"plant.m" = 0.012\n"actuator.delay_steps" = 2\n'
                                               '\n[[axis]]\nleaf = "plant.m"\nloguniform = [0.0119, 0.0121]\n')

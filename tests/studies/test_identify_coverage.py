@@ -36,7 +36,7 @@ def _problem(log, row=0, delays=(0, 1, 2, 3), segment=250, plant_step_s=1e-4, ch
 
     jax.config.update("jax_enable_x64", True)
     import tabjax as tj
-    from tabjax.studies import identify_fit as fit
+    from tabjax.studies import _identify_fit as fit
 
     exp = dataclasses.replace(tj.EXPERIMENTS["tracking_step"], friction="stribeck", friction_params=None)
     cfg, p = tj.build(exp, "afsmc", settings=tj.Settings(control_period_s=1e-3, plant_step_s=plant_step_s),
@@ -51,8 +51,8 @@ def _problem(log, row=0, delays=(0, 1, 2, 3), segment=250, plant_step_s=1e-4, ch
 
 @pytest.mark.slow
 def test_intervals_cover_the_truth_over_noise_seeds():
-    from tabjax.studies import identify_fit as fit
-    from tabjax.studies import identify_run as run
+    from tabjax.studies import _identify_fit as fit
+    from tabjax.studies import _identify_run as run
 
     seeds = list(range(100, 160))
     log = closed_loop_logs(seeds, duration_s=2.0, substeps=SUBSTEPS)
@@ -60,7 +60,7 @@ def test_intervals_cover_the_truth_over_noise_seeds():
     logs = [dataclasses.replace(problem, command=log["command_N"][i], angle_deg=log["angle_deg"][i])
             for i in range(len(seeds))]
     start = time.perf_counter()
-    # the command's own search (tabjax.studies.identify_run.search): STARTS starts at every delay,
+    # the command's own search (tabjax.studies._identify_run.search): STARTS starts at every delay,
     # then every delay again from each log's best, all logs side by side
     found = run.search(fit.make_solver(problem), problem, log["angle_deg"], log["command_N"],
                        np.stack([fit.initial_starts(each) for each in logs]),
@@ -94,7 +94,7 @@ def test_scipy_least_squares_agrees():
     import jax.numpy as jnp
     from scipy.optimize import least_squares
 
-    from tabjax.studies import identify_fit as fit
+    from tabjax.studies import _identify_fit as fit
 
     log = closed_loop_logs([5], duration_s=1.5)
     problem = _problem(log, delays=(2,))
@@ -123,7 +123,7 @@ def test_scipy_least_squares_agrees():
 def test_a_log_without_motion_reversal_flags_play():
     """A slow monotone ramp never reverses the motion: the play's width and the Coulomb level
     then shift the force alike, and the report names the pair instead of a confident value."""
-    from tabjax.studies import identify_run as run
+    from tabjax.studies import _identify_run as run
 
     log = closed_loop_logs([9], duration_s=3.0, reversals=False)
     problem = dataclasses.replace(_problem(log, delays=(2,)), leaves=("plant.m", "friction.coulomb_N",
@@ -145,7 +145,7 @@ def test_a_sheath_between_the_drive_and_the_play_is_identified():
     five 95 % intervals misses it. The memory of the play behind the capstan is fitted per
     segment (it reads the tip's rate; from the log's rate alone the fit is biased beyond its
     intervals)."""
-    from tabjax.studies import identify_run as run
+    from tabjax.studies import _identify_run as run
 
     log = closed_loop_logs([7], duration_s=2.0, truth={"mu_s": 0.1}, substeps=SUBSTEPS)
     leaves = ("plant.m", "channel.actuator.time_constant_s", "channel.sheath.friction_coefficient",

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import tabjax as tj
-from tabjax.model import linear
-from tabjax.studies import margins, margins_check
+from tabjax.model import _linear as linear
+from tabjax.studies import margins, _margins_check as margins_check
 from tabjax.model.controllers.lqr import LQRGains, riccati_gain
 from tabjax.model.controllers.pid import PIDGains
 from tabjax.model.controllers.smpi import SMPIGains
@@ -125,7 +125,7 @@ def test_non_monotone_upper_margin_is_stable_when_grids_find_different_first_fai
 
 
 def test_probe_settings():
-    from tabjax.definitions import reading
+    from tabjax.definitions import _reading as reading
     from tabjax.errors import DefinitionError
 
     plan = margins.resolve()
@@ -328,7 +328,7 @@ def _diagnosed(cfg, p):
 def test_lyapunov_diagnostics_against_the_recorded_trajectory():
     import dataclasses
 
-    from tabjax.model import plant, references
+    from tabjax.model import plant, _references as references
 
     cfg, p = tj.build("tracking_step", "afsmc", tj.Settings(2e-5, 2e-5), final_time_s=3.0)
     cfg = dataclasses.replace(cfg, lyapunov=True, record_every=1)  # every sample recorded
@@ -438,7 +438,7 @@ def test_fixed_leaves_under_the_experiment_rows_apply():
 def test_the_help_example_of_set_resolves():
     import re
 
-    from tabjax.definitions import reading
+    from tabjax.definitions import _reading as reading
 
     text = " ".join(run_command("margins", "--help").stdout.split())
     example = re.search(r"override a key of the definition, e\.g\. (\S+)", text).group(1)

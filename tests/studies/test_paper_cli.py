@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from tabjax.sim import experiments, metrics
+from tabjax.sim import _experiments as experiments, _metrics as metrics
 
 from cli_helpers import run_command
 

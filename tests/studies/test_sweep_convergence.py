@@ -8,7 +8,7 @@ import dataclasses
 import pytest
 
 import tabjax as tj
-from tabjax.definitions import sweep as sweepdef
+from tabjax.definitions import _sweep as sweepdef
 
 REL, ABS = 0.01, 1e-3
 

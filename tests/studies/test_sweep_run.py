@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from tabjax.report import results, stats
-from tabjax.studies import chunks, sweep
-from tabjax.definitions import sweep as sweepdef
-from tabjax.sim.metrics import METRIC_NAMES
+from tabjax.studies import _chunks as chunks, sweep
+from tabjax.definitions import _sweep as sweepdef
+from tabjax.sim._metrics import METRIC_NAMES
 
 from definition_files import DROP, edit
 from sweep_helpers import ROOT, TINY, files, run_cli, write
@@ -271,7 +271,7 @@ def test_a_sweep_without_axes_runs_the_base_once_per_controller(tmp_path):
     float32 ulps (the sweep folds its base into the program, simulate takes it as an argument,
     and XLA fuses the two into different multiply-adds: docs/performance.md)."""
     import tabjax
-    from tabjax.sim.experiments import Settings
+    from tabjax.sim._experiments import Settings
 
     text = edit(TINY, {"axis": DROP})
     done = run_cli(write(tmp_path, text), "--out", tmp_path / "out", "--no-progress")

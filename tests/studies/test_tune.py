@@ -199,7 +199,7 @@ def test_cli_bad_input(tmp_path):
 def test_the_draws_size_the_delay_and_latency_lines(tmp_path):
     """A training or held-out axis over the computation delay or the sensing latency gets a line
     as long as its largest draw (a shorter one would clamp the delay), as a sweep's axes do."""
-    from tabjax.definitions import tune as tune_defs
+    from tabjax.definitions import _tune as tune_defs
 
     text = """
 description = "delays in the draws"

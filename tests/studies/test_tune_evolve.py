@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tabjax.studies import tune, tune_diagnostics, tune_evolve
+from tabjax.studies import tune, _tune_diagnostics as tune_diagnostics, _tune_evolve as tune_evolve
 
 from sweep_helpers import ROOT, write
 from cli_helpers import run_command

@@ -11,7 +11,7 @@ import pytest
 import scipy.stats
 
 from tabjax.report import stats
-from tabjax.studies import tune, tune_evolve, tune_objective, tune_rows, tune_select
+from tabjax.studies import tune, _tune_evolve as tune_evolve, _tune_objective as tune_objective, _tune_rows as tune_rows, _tune_select as tune_select
 
 from sweep_helpers import write
 from cli_helpers import run_command
@@ -195,7 +195,7 @@ def test_the_keep_rule_on_the_loss_is_a_paired_bootstrap(tmp_path):
 def test_a_tuning_problem_draws_from_a_sweeps_set():
     """``set = "hardware_monte_carlo"``: the sweep's [base] (its channel, friction mixture, dtype)
     and its random axes for the training, validation and held-out draws, each with its own seed."""
-    from tabjax.definitions import reading
+    from tabjax.definitions import _reading as reading
 
     problem = tune.resolve("afsmc_hardware", quick=True)
     _, sweep_d = reading.read(reading.locate("hardware_monte_carlo", "sweep")[1], ())

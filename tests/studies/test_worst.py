@@ -10,9 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tabjax.sim import experiments
+from tabjax.sim import _experiments as experiments
 from tabjax.studies import worst
-from tabjax.sim.loop import rollout
+from tabjax.sim._loop import rollout
 import numpy_reference as nr
 from cli_helpers import run_command
 

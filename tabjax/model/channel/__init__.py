@@ -32,7 +32,7 @@ integrator step in both loops. ``positive`` / ``nonnegative`` name the params fi
 Adding a stage is one new module in this package that defines ``STAGE = ChannelStage(...)``;
 it is found by name; outside the package, a file or module defining one is named by reference
 (``my_stage.py:DEADZONE``) or installed as a ``tabjax.transmissions`` entry point
-(:mod:`tabjax.registry`). The sensing stage (kind ``sensing``) has parameters only: sampling and
+(:mod:`tabjax._registry`). The sensing stage (kind ``sensing``) has parameters only: sampling and
 latency are applied by the loop to the measured state (:mod:`tabjax.model.channel.sensing`), and
 so is the force-sensing stage (kind ``force_sensing``) to the drive's force.
 """
@@ -40,9 +40,9 @@ from __future__ import annotations
 
 import jax
 
-import tabjax.registry as registry
+import tabjax._registry as registry
 from tabjax.model.channel import actuator, capstan, sensing
-from tabjax.model.channel.base import (  # noqa: F401  (re-exported: the channel's types)
+from tabjax.model.channel._base import (  # noqa: F401  (re-exported: the channel's types)
     FORCE_KINDS, KINDS, ChannelParams, ChannelStage, StageContext, slope_one)
 
 
@@ -79,7 +79,7 @@ STAGES = registry.Registry("channel", "tabjax.transmissions", ChannelStage,
 
 def get(name) -> ChannelStage:
     """The stage ``name`` refers to (a name, ``file.py:ATTR``, ``module:ATTR`` or a ChannelStage:
-    :mod:`tabjax.registry`); one-line ValueError otherwise."""
+    :mod:`tabjax._registry`); one-line ValueError otherwise."""
     return STAGES.get(name)
 
 
@@ -113,3 +113,6 @@ def with_stage_params(params: ChannelParams, names) -> ChannelParams:
         if not isinstance(getattr(params, stage.kind), stage.params_type):
             params = params._replace(**{stage.kind: stage.params_type()})
     return params
+
+
+__all__ = ["FORCE_KINDS", "KINDS", "ChannelParams", "ChannelStage", "StageContext", "slope_one", "check", "STAGES", "get", "resolve", "default_params", "ordered", "with_stage_params"]

@@ -16,7 +16,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from tabjax.model.channel.base import ChannelStage
+from tabjax.model.channel._base import ChannelStage
 
 
 class BacklashLikeParams(NamedTuple):

@@ -19,7 +19,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from tabjax.model.channel.base import ChannelStage
+from tabjax.model.channel._base import ChannelStage
 
 
 class CapstanParams(NamedTuple):

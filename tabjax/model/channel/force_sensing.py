@@ -12,7 +12,7 @@ to each new sample; the noise is a stream of its own, drawn from ``sensor.key``.
 drive is at rest: 0 N.
 
 Like the tip sensing, the stage has parameters only; the loop applies them
-(:mod:`tabjax.sim.loop`).
+(:mod:`tabjax.sim._loop`).
 """
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from tabjax.model.channel.base import ChannelStage
+from tabjax.model.channel._base import ChannelStage
 
 #: the value of ``period_samples`` / ``latency_samples`` that means "the tip sensing's"
 FOLLOW_TIP = -1

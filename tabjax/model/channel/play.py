@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from tabjax.model.channel.base import ChannelStage, slope_one
+from tabjax.model.channel._base import ChannelStage, slope_one
 
 
 class PlayParams(NamedTuple):

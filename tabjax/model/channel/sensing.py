@@ -1,6 +1,6 @@
 """Sensing of the tip: the state is sampled every ``period_samples`` control periods and held
 between samples, with a latency of ``latency_samples`` control periods; noise and quantisation
-(:mod:`tabjax.model.sensors`) are then applied to each new sample. The acceleration of the
+(:mod:`tabjax.model._sensors`) are then applied to each new sample. The acceleration of the
 time-delay estimate comes from the configured measurement: ``ideal``, the plant's acceleration
 at the sensed instant, or ``backward_difference``, the difference of the last two sensed rates
 over the time between them (period_samples T). Before t = 0 the sensor reads the initial state.
@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from tabjax.model.channel.base import ChannelStage
+from tabjax.model.channel._base import ChannelStage
 
 
 class SensingParams(NamedTuple):

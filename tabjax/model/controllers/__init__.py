@@ -22,19 +22,19 @@ so that the rollout can integrate them together with the plant (``loop="continuo
 for the Lyapunov diagnostics of the rollout (LoopConfig.lyapunov). Adding a controller is one new
 module in this package that defines ``CONTROLLER = Controller(...)``, or, outside the package, a
 file or module that defines one, named by reference (``my_laws.py:PD_TDE``, ``mypkg.laws:STA``)
-or installed as a ``tabjax.controllers`` entry point (:mod:`tabjax.registry`).
+or installed as a ``tabjax.controllers`` entry point (:mod:`tabjax._registry`).
 """
 from __future__ import annotations
 
 import jax
 
-import tabjax.registry as registry
+import tabjax._registry as registry
 from tabjax.model import channel
 from tabjax.model.controllers import switch
-from tabjax.model.controllers.base import (  # noqa: F401  (re-exported: the laws' types)
+from tabjax.model.controllers._base import (  # noqa: F401  (re-exported: the laws' types)
     Controller, Measurement, identity_prepare, sampled_from_continuous, tracking_errors)
 from tabjax.model.plant import PlantParams
-from tabjax.model.references import ReferenceSample
+from tabjax.model._references import ReferenceSample
 
 
 DIAGNOSTIC_KEYS = ("sliding_surface", "boundary_layer", "fuzzy_term", "alpha_dot_a", "alpha_ddot_a", "robust_gain")
@@ -95,7 +95,7 @@ def get(name: str | Controller) -> Controller:
 
     Args:
         name: a registered name, a reference ``file.py:ATTR`` or ``module:ATTR``
-            (:mod:`tabjax.registry`), a Controller object, or the switch between laws
+            (:mod:`tabjax._registry`), a Controller object, or the switch between laws
             ``"pid|smpi|lqr"`` (:mod:`tabjax.model.controllers.switch`).
 
     Raises:
@@ -113,3 +113,6 @@ def resolve(ref) -> str:
         switch_ctrl = get(ref)
         return switch_ctrl.name
     return CONTROLLERS.resolve(ref)
+
+
+__all__ = ["Controller", "Measurement", "identity_prepare", "sampled_from_continuous", "tracking_errors", "DIAGNOSTIC_KEYS", "check", "PAPER_ORDER", "CONTROLLERS", "get", "resolve"]

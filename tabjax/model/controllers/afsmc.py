@@ -24,9 +24,9 @@ import jax.numpy as jnp
 from jax import lax
 
 from tabjax.model import plant
-from tabjax.model.controllers.base import Controller, identity_prepare, tracking_errors
-from tabjax.model.fuzzy import FuzzySets, basis_factor_lists
-from tabjax.model.arrays import materialize
+from tabjax.model.controllers._base import Controller, identity_prepare, tracking_errors
+from tabjax.model._fuzzy import FuzzySets, basis_factor_lists
+from tabjax.model._arrays import materialize
 
 
 class AFSMCGains(NamedTuple):

@@ -20,7 +20,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from tabjax.model import plant
-from tabjax.model.controllers.base import Controller, tracking_errors
+from tabjax.model.controllers._base import Controller, tracking_errors
 
 
 class LQRGains(NamedTuple):

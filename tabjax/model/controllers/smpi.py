@@ -5,7 +5,7 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-from tabjax.model.controllers.base import Controller, identity_prepare, sampled_from_continuous, tracking_errors
+from tabjax.model.controllers._base import Controller, identity_prepare, sampled_from_continuous, tracking_errors
 
 
 class SMPIGains(NamedTuple):

@@ -23,9 +23,9 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-import tabjax.registry as registry
-from tabjax.model.controllers.base import Controller, sampled_from_continuous
-from tabjax.model.arrays import select_by_index
+import tabjax._registry as registry
+from tabjax.model.controllers._base import Controller, sampled_from_continuous
+from tabjax.model._arrays import select_by_index
 
 SEPARATOR = "|"
 

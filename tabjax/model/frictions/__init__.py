@@ -13,7 +13,7 @@ divides by. Dynamic models (LuGre, Dahl) keep their internal
 state in the rollout carry and integrate it with the plant. Adding a model is one new module in
 this package that defines ``MODEL = FrictionModel(...)``; it is found by name automatically. Outside
 the package, a file or module defining one is named by reference (``my_friction.py:COULOMB``) or
-installed as a ``tabjax.frictions`` entry point (:mod:`tabjax.registry`).
+installed as a ``tabjax.frictions`` entry point (:mod:`tabjax._registry`).
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 
-import tabjax.registry as registry
+import tabjax._registry as registry
 
 
 class FrictionModel(NamedTuple):
@@ -71,10 +71,13 @@ MODELS = registry.Registry("friction", "tabjax.frictions", FrictionModel,
 
 def get(name) -> FrictionModel:
     """The friction model ``name`` refers to (a name, ``file.py:ATTR``, ``module:ATTR`` or a
-    FrictionModel: :mod:`tabjax.registry`); one-line ValueError otherwise."""
+    FrictionModel: :mod:`tabjax._registry`); one-line ValueError otherwise."""
     return MODELS.get(name)
 
 
 def resolve(ref) -> str:
     """The name under which the friction model ``ref`` refers to is registered."""
     return MODELS.resolve(ref)
+
+
+__all__ = ["FrictionModel", "no_state", "no_rate", "check", "MODELS", "get", "resolve"]

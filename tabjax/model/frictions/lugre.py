@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from tabjax.model.arrays import exp_once
+from tabjax.model._arrays import exp_once
 from tabjax.model.frictions import FrictionModel
 
 

@@ -14,9 +14,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-import tabjax.registry as registry
+import tabjax._registry as registry
 from tabjax.model.frictions import FrictionModel
-from tabjax.model.arrays import select_by_index
+from tabjax.model._arrays import select_by_index
 
 COMPONENTS = registry.discover(__package__, "MODEL", FrictionModel, skip=(__name__.rpartition(".")[2],))  # all but itself
 FAMILIES = tuple(COMPONENTS)

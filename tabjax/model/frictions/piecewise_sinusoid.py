@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from tabjax.model.arrays import select_by_index, sin_once
+from tabjax.model._arrays import select_by_index, sin_once
 from tabjax.model.frictions import FrictionModel, no_rate, no_state
 
 

@@ -14,7 +14,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from tabjax.model.arrays import sin_once
+from tabjax.model._arrays import sin_once
 from tabjax.model.frictions import FrictionModel, no_rate, no_state
 
 TERMS = 8

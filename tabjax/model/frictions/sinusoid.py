@@ -7,7 +7,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 
-from tabjax.model.arrays import sin_once
+from tabjax.model._arrays import sin_once
 from tabjax.model.frictions import FrictionModel, no_rate, no_state
 
 

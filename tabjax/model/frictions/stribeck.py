@@ -12,7 +12,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 
-from tabjax.model.arrays import exp_once, tanh_once
+from tabjax.model._arrays import exp_once, tanh_once
 from tabjax.model.frictions import FrictionModel, no_rate, no_state
 
 
