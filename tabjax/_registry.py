@@ -41,6 +41,8 @@ from typing import Any, Callable, Optional
 
 import jax
 
+from tabjax._util.text import one_line
+
 NAME_PATTERN = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 _BASE_DIR: contextvars.ContextVar = contextvars.ContextVar("tabjax_reference_base_dir", default=None)
 
@@ -56,10 +58,6 @@ def relative_to(directory):
         yield
     finally:
         _BASE_DIR.reset(token)
-
-
-def _one_line(text) -> str:
-    return " ".join(str(text).split())
 
 
 def _load_file(ref: str, file_part: str) -> Any:
@@ -84,7 +82,7 @@ def _load_file(ref: str, file_part: str) -> Any:
             spec.loader.exec_module(module)
         except Exception as exc:  # the user's file failed to run: say so on one line
             del sys.modules[module_name]
-            raise ValueError(f"{path} failed to import: {type(exc).__name__}: {_one_line(exc)}") from None
+            raise ValueError(f"{path} failed to import: {type(exc).__name__}: {one_line(exc)}") from None
     return module, str(path)
 
 
@@ -94,7 +92,7 @@ def _load_module(module_part: str):
     except ModuleNotFoundError as exc:
         raise ValueError(f"no module named {exc.name!r} (on sys.path)") from None
     except Exception as exc:
-        raise ValueError(f"module {module_part!r} failed to import: {type(exc).__name__}: {_one_line(exc)}") from None
+        raise ValueError(f"module {module_part!r} failed to import: {type(exc).__name__}: {one_line(exc)}") from None
 
 
 def _attribute(module, attr: str, where: str):
@@ -229,7 +227,7 @@ class Registry(Mapping):
         try:
             obj = ep.load()
         except Exception as exc:
-            raise ValueError(f"{self.what}: {where} failed to load: {type(exc).__name__}: {_one_line(exc)}") from None
+            raise ValueError(f"{self.what}: {where} failed to load: {type(exc).__name__}: {one_line(exc)}") from None
         dist = getattr(ep, "dist", None)
         origin = f"plugin {ep.value}" + (f" ({dist.name} {dist.version})" if dist is not None else "")
         self._admit(obj, where, origin, expected_name=name)
@@ -307,10 +305,10 @@ class Registry(Mapping):
             try:
                 self._check(obj)
             except ValueError as exc:
-                raise ValueError(f"{where}: {_one_line(exc)}") from None
+                raise ValueError(f"{where}: {one_line(exc)}") from None
             except Exception as exc:  # a function that fails when traced once
                 raise ValueError(f"{where}: failed when traced once with its default parameters: "
-                                 f"{type(exc).__name__}: {_one_line(exc)}") from None
+                                 f"{type(exc).__name__}: {one_line(exc)}") from None
         self._registered[name] = obj
         self._origins[name] = origin
         if replaces:  # compiled programs are keyed by the name: drop those traced with the old one

@@ -31,8 +31,9 @@ import numpy as np
 
 import tabjax
 from tabjax import cli
-from tabjax.report import _bench_report as bench_report, _files as files
-from tabjax.report import _progress as report_progress
+from tabjax.report import _bench_report as bench_report
+from tabjax._util import files
+from tabjax._util import progress as report_progress
 from tabjax.bench import _baselines as baselines, _harness as harness
 from tabjax.bench._mixture import mixture_split
 from tabjax.definitions import _sweep as sweepdef

@@ -35,7 +35,7 @@ def add_definition(parser: argparse.ArgumentParser, kind: str, default_out: str,
 
 
 def add_progress(parser: argparse.ArgumentParser) -> None:
-    """--progress / --no-progress: draw the progress bars (tabjax.report._progress) or not; by
+    """--progress / --no-progress: draw the progress bars (tabjax._util.progress) or not; by
     default (None) TABJAX_PROGRESS=1/0 decides, else whether stderr is a terminal."""
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                         help="show progress bars (rollouts done, rate, ETA) on stderr; default: when stderr is a "

@@ -8,7 +8,7 @@ from tabjax.definitions._validators import choice, finite, shown
 from tabjax.errors import DefinitionError
 from tabjax.model import _references as references, _sensors as sensors
 from tabjax.model.frictions import mixture as friction_mixture
-from tabjax.model._units import DEG
+from tabjax._util.units import DEG
 from tabjax.sim import _experiments as experiments
 from tabjax.sim._loop import Params, get_leaf, set_leaf
 

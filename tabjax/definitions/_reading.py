@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from tabjax.errors import DefinitionError
+from tabjax._util.text import one_line  # noqa: F401  (reading.one_line: the message helper of the readers)
 import tabjax._registry as registry
 from tabjax.model import controllers
 
@@ -75,12 +76,6 @@ def too_deep(value) -> bool:
                 return True
             stack += [(child, depth + 1) for child in (node.values() if isinstance(node, dict) else node)]
     return False
-
-
-def one_line(text: str) -> str:
-    """``text`` with every character that is not printable (line breaks, controls) escaped, so
-    that a message that quotes the user's keys or values stays one line."""
-    return "".join(ch if ch.isprintable() else ch.encode("unicode_escape").decode("ascii") for ch in str(text))
 
 
 def describe(path: Path) -> str:

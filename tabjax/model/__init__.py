@@ -7,7 +7,7 @@ model's terms a law uses) and the component packages ``controllers``, ``friction
 ``CONTROLLER``, ``MODEL`` or ``STAGE``). What a user needs is re-exported here."""
 from tabjax.model import plant
 from tabjax.model._references import ReferenceSample
-from tabjax.model._units import DEG, RAD_TO_DEG
+from tabjax._util.units import DEG, RAD_TO_DEG
 from tabjax.model.plant import PlantParams
 
 __all__ = ["plant", "PlantParams", "ReferenceSample", "DEG", "RAD_TO_DEG"]

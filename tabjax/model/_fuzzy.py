@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from tabjax.model._arrays import materialize
-from tabjax.model._units import RAD_TO_DEG
+from tabjax._util.units import RAD_TO_DEG
 
 
 PAPER_ALPHA_CENTRES_DEG = (

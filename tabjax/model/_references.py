@@ -11,7 +11,7 @@ from typing import Any, Callable, NamedTuple
 import jax.numpy as jnp
 
 from tabjax.model._arrays import select_by_index
-from tabjax.model._units import DEG
+from tabjax._util.units import DEG
 
 
 

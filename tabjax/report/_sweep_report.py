@@ -10,7 +10,8 @@ from pathlib import Path
 from tabjax.definitions._axes import GRID_SAMPLERS, RANDOM_SAMPLERS, quick_length
 from tabjax.definitions._schema import leaf_unit
 from tabjax.definitions._sweep import QUICK_DEFAULTS
-from tabjax.report import _files as files, stats
+from tabjax.report import stats
+from tabjax._util import files
 from tabjax.report.figures import METRIC_LABELS
 from tabjax.sim import _experiments as experiments
 from tabjax.sim._metrics import METRIC_UNITS, STATUS_NAMES

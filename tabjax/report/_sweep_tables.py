@@ -18,7 +18,8 @@ import numpy as np
 import tabjax
 from tabjax import _registry as registry
 from tabjax.model import _references as references
-from tabjax.report import figures, _files as files, results, stats, _sweep_report as sweep_report
+from tabjax.report import figures, results, stats, _sweep_report as sweep_report
+from tabjax._util import files
 from tabjax.sim import _metrics as metrics
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from tabjax.definitions._tune import TuningProblem
-from tabjax.report import _files as files
+from tabjax._util import files
 
 METHOD_LABELS = {"adam": "Adam (gradient)", "cmaes": "CMA-ES", "es": "OpenAI-ES", "grid": "log grid"}
 SHORT_LABELS = {"adam": "gradient", "cmaes": "CMA-ES", "es": "OpenAI-ES", "grid": "grid"}

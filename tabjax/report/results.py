@@ -19,7 +19,8 @@ import numpy as np
 from tabjax.definitions._axes import GRID_SAMPLERS
 from tabjax.definitions._schema import leaf_unit
 from tabjax.errors import ResultsError
-from tabjax.report import _files as files, stats
+from tabjax.report import stats
+from tabjax._util import files
 from tabjax.sim._metrics import METRIC_NAMES, METRIC_UNITS, STATUS_NAMES, UNREACHED
 
 RESULTS_DIR = Path("results")

@@ -36,7 +36,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from tabjax.model._units import DEG, RAD_TO_DEG
+from tabjax._util.units import DEG, RAD_TO_DEG
 
 
 METRIC_NAMES = (

@@ -16,7 +16,7 @@ from tabjax.model.plant import PlantParams
 from tabjax.model._sensors import SensorParams
 from tabjax.sim import _integrators as integrators, _metrics as metrics
 from tabjax.sim._metrics import MetricSettings
-from tabjax.model._units import DEG
+from tabjax._util.units import DEG
 
 
 

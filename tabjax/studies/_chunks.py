@@ -26,7 +26,8 @@ import numpy as np
 
 from tabjax import cli
 from tabjax.model.controllers import switch
-from tabjax.report import _progress as report_progress
+from tabjax._util import progress as report_progress
+from tabjax._util import text
 from tabjax.report import _sweep_tables as sweep_tables
 from tabjax.sim import _batch as batch
 from tabjax.studies import _run_state as run_state
@@ -198,7 +199,7 @@ def prepare_state(plan, out_dir: Path, chunk: int, fresh: bool) -> Path:
     if marker.exists():
         previous = run_state.read_state(marker)
         if previous is None:
-            report_progress.say(f"{marker}: corrupt (checksum mismatch or unreadable); discarding its chunks")
+            text.say(f"{marker}: corrupt (checksum mismatch or unreadable); discarding its chunks")
             shutil.rmtree(state)
         else:
             _check_state(plan, out_dir, previous, chunk)
@@ -227,7 +228,7 @@ def _finished(plan, state: Path, job, c: int, lo: int, hi: int) -> bool:
         return False
     data, why = run_state.read_chunk(path, hi - lo, keys=("status",))
     if data is None:
-        report_progress.say(f"{path.name}: {why}; recomputing it")
+        text.say(f"{path.name}: {why}; recomputing it")
         path.unlink(missing_ok=True)
         return False
     return True
@@ -358,7 +359,7 @@ def missing_chunks(plan, state: Path, chunk: int) -> tuple[list, int]:
 def run_chunks(plan, state: Path, chunk: int, n_devices: int, progress: bool = True, share: bool = True,
                bar: bool | None = None) -> RunTiming:
     """Compute the missing chunks on this process; returns what it measured.
-    With ``progress``, a progress bar (``bar``: tabjax.report._progress.enabled) counts the rollouts
+    With ``progress``, a progress bar (``bar``: tabjax._util.progress.enabled) counts the rollouts
     after every compiled call; without a bar, one line per chunk."""
     mesh = device_mesh(n_devices) if n_devices > 1 else None
     timing = RunTiming()

@@ -29,7 +29,7 @@ import jaxlib
 import numpy as np
 
 from tabjax.errors import UsageError
-from tabjax.report import _progress as report_progress
+from tabjax._util import progress as report_progress
 from tabjax.studies import _run_state as run_state
 from tabjax.sim import _batch as batch
 from tabjax.studies import _chunks as chunks, _job_units as job_units

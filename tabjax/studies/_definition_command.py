@@ -9,7 +9,7 @@ from typing import Any, NamedTuple, Optional
 
 from tabjax import cli
 from tabjax.definitions import _reading as reading
-from tabjax.report import _files as files
+from tabjax._util import files
 
 
 class Start(NamedTuple):

@@ -26,7 +26,7 @@ import numpy as np
 
 from tabjax.sim import _replay as replay_mod
 from tabjax.sim._params import LoopConfig, Params, set_leaf
-from tabjax.model._units import DEG
+from tabjax._util.units import DEG
 from tabjax.sim import _channel as channel
 
 RATE_SCALE = 100.0   # a segment's initial rate is fitted in units of 100 deg/s

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from tabjax.errors import DefinitionError
-from tabjax.model._units import RAD_TO_DEG
+from tabjax._util.units import RAD_TO_DEG
 
 REQUIRED = ("t_s", "command_N")
 ANGLES = {"angle_deg": 1.0, "angle_rad": RAD_TO_DEG}

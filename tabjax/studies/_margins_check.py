@@ -11,7 +11,7 @@ import jax
 import numpy as np
 
 from tabjax.definitions._margins import BY_NAME, Margin, MarginsPlan, swept_fixed
-from tabjax.report import _progress as report_progress
+from tabjax._util import progress as report_progress
 from tabjax.studies._margins_eval import decisions, passes, prepare, run_rows
 from tabjax.report._margins_report import decided_text
 

@@ -12,7 +12,7 @@ import numpy as np
 from tabjax.definitions import _schema as schema
 from tabjax.definitions._margins import BY_NAME, CHANNEL_NEUTRAL, STAGES, Margin, MarginsPlan, fixed_stages, stages_for
 from tabjax.model import channel as channel_models
-from tabjax.report import _progress as report_progress
+from tabjax._util import progress as report_progress
 from tabjax.sim import _batch as batch, _experiments as experiments
 from tabjax.sim._channel import lines_for
 from tabjax.sim._loop import get_leaf, set_leaf
@@ -161,7 +161,7 @@ def batched_evaluate(plan: MarginsPlan, controller: str, margin: Margin, meter=N
     (the last padded) so that every call reuses one compiled program; on the control-period axis
     the step count is its smallest period's, or beyond the first failure found that failure's
     (a candidate of period T runs n T >= tf: metrics over [0, tf], validity over the whole run);
-    ``meter``, a tabjax.report._progress.Progress, shows each batch."""
+    ``meter``, a tabjax._util.progress.Progress, shows each batch."""
     first_fail, meter = [], meter or report_progress.Progress(0, enabled=False)
 
     def evaluate(v, to_axis):

@@ -6,7 +6,7 @@ same files, and keeps two runs out of one directory.
 - ``state.json``: the definition's digest and the chunk size, with a checksum of its content.
 - One ``.npz`` file per finished chunk, carrying the SHA-256 of its arrays. A rerun verifies
   every chunk it reuses: a truncated or corrupted one is recomputed, and the run says so.
-- Every file is written to a temporary name, fsynced, then renamed (tabjax.report._files); the
+- Every file is written to a temporary name, fsynced, then renamed (tabjax._util.files); the
   temporary files and staging directories a killed run leaves are removed by the next run.
 """
 from __future__ import annotations
@@ -25,8 +25,8 @@ from typing import Optional
 import numpy as np
 
 from tabjax.errors import UsageError
-from tabjax.report import _files as files
-from tabjax.report._progress import say
+from tabjax._util import files
+from tabjax._util.text import say
 
 STATE_DIR = files.STATE_DIR
 STATE_FILE = "state.json"

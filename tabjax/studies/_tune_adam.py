@@ -15,8 +15,8 @@ import optax
 
 from tabjax import cli
 from tabjax.definitions._tune import TuningProblem
-from tabjax.report import _files as files
-from tabjax.report import _progress as report_progress
+from tabjax._util import files
+from tabjax._util import progress as report_progress
 from tabjax.studies import _tune_diagnostics as tune_diagnostics
 from tabjax.studies._tune_objective import STATE_FILE, history_row, initial_theta, value_and_grad
 
@@ -80,7 +80,7 @@ def refine(problem: TuningProblem, out_dir: Path, resume: bool = False, progress
     """Adam through the simulator; checkpoints after every step. Returns (theta, history, timing).
     Every step also records its diagnostics (:func:`diagnose`). ``programs``: those of
     :func:`gradient_programs`, when already compiled. ``bar``: a progress bar over the steps
-    (tabjax.report._progress) instead of a line per step."""
+    (tabjax._util.progress) instead of a line per step."""
     opt = optimizer(problem)
     theta = {k: np.asarray(v) for k, v in initial_theta(problem).items()}
     opt_state = opt.init(theta)

@@ -24,8 +24,8 @@ import numpy as np
 import optax
 
 from tabjax import cli
-from tabjax.report import _files as files
-from tabjax.report import _progress as report_progress
+from tabjax._util import files
+from tabjax._util import progress as report_progress
 from tabjax.studies import _tune_objective as tune_objective, _tune_rows as tune_rows
 
 NAMES = {"cmaes": "CMA-ES", "es": "OpenAI-ES", "grid": "grid"}

@@ -37,8 +37,9 @@ import numpy as np
 
 from tabjax import _registry as registry
 from tabjax.definitions._compare import ComparisonStudy, resolve  # noqa: F401  (the study's public names)
-from tabjax.report import _files as files, stats
-from tabjax.report import _progress as report_progress
+from tabjax.report import stats
+from tabjax._util import files
+from tabjax._util import progress as report_progress
 from tabjax.sim._metrics import STATUS_NAMES
 from tabjax.report import _compare_report as compare_report
 from tabjax.studies import _definition_command as definition_command, tune, _tune_evolve as tune_evolve, _tune_rows as tune_rows, _tune_select as tune_select
@@ -142,7 +143,7 @@ def _differences(good: dict) -> dict:
 def run(study: ComparisonStudy, out_dir: Path, resume: bool = False, progress: bool = True,
         bar: bool | None = None) -> dict:
     """Tune every controller, evaluate on the held-out set, write the tables; returns them.
-    ``bar``: progress bars (True, False, or None: tabjax.report._progress.enabled decides) over the
+    ``bar``: progress bars (True, False, or None: tabjax._util.progress.enabled decides) over the
     controllers, each one's tuning and its held-out rollouts, instead of a line per controller."""
     start = time.perf_counter()
     files.check_writable(out_dir)

@@ -25,8 +25,9 @@ from tabjax import cli
 from tabjax.definitions import _identify as spec_mod
 from tabjax.definitions import _reading as reading
 from tabjax.errors import DefinitionError
-from tabjax.report import _files as files
-from tabjax.report import _progress as report_progress
+from tabjax._util import files
+from tabjax._util import progress as report_progress
+from tabjax._util import text
 from tabjax.report import _identify_report as identify_report
 from tabjax.studies import _identify_fit as identify_fit, _identify_log as identify_log, _identify_run as identify_run
 from tabjax.sim import _replay as replay
@@ -98,7 +99,7 @@ def run(spec: spec_mod.Spec, out_dir: Path | None, bar=None, quick: bool = False
     out_dir = Path(out_dir) if out_dir else DEFAULT_OUT / Path(log.path).stem
     files.check_writable(out_dir)
     on = report_progress.enabled(bar)
-    say = report_progress.say if on else (lambda text: None)
+    say = text.say if on else (lambda text: None)
     result = identify_run.run(problem, starts=int(spec.options["starts"]), bootstrap=int(spec.options["bootstrap"]),
                               seed=int(spec.options["seed"]), say=say)
     record = payload(spec, log, result)

@@ -38,8 +38,10 @@ from pathlib import Path
 import numpy as np
 
 from tabjax import cli, _registry as registry
-from tabjax.report import figures, _files as files
-from tabjax.report import _progress as report_progress
+from tabjax._util import text
+from tabjax.report import figures
+from tabjax._util import files
+from tabjax._util import progress as report_progress
 from tabjax.sim import _experiments as experiments
 from tabjax.model import _linear as linear
 from tabjax.definitions import _reading as reading, _schema as schema
@@ -205,7 +207,7 @@ def main(argv=None):
         try:
             baseline = json.loads(Path(args.baseline).read_text(encoding="utf-8"))
         except (OSError, ValueError) as exc:  # (a JSONDecodeError or UnicodeDecodeError is a ValueError)
-            raise cli.UsageError(f"--baseline: cannot read {args.baseline}: {reading.one_line(exc)}") from None
+            raise cli.UsageError(f"--baseline: cannot read {args.baseline}: {text.one_line(exc)}") from None
 
         check_baseline(f"--baseline: {args.baseline}", baseline, points=points_check)
     if points_check:

@@ -17,15 +17,16 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from tabjax.report import claims as claims_mod, _files as files
+from tabjax.report import claims as claims_mod
+from tabjax._util import files
 from tabjax import cli
 from tabjax.sim import _channel_presets as channel_presets, _experiments as experiments, _metrics as metrics
 from tabjax.report import figures
-from tabjax.report import _progress as report_progress
+from tabjax._util import progress as report_progress
 from tabjax.model import channel as channel_models
 from tabjax.model.controllers import PAPER_ORDER
 from tabjax.sim import _batch as batch
-from tabjax.model._units import RAD_TO_DEG
+from tabjax._util.units import RAD_TO_DEG
 
 TRAJECTORY_POINTS = 2000
 QUICK_FINAL_TIME_S = 4.0

@@ -34,8 +34,10 @@ import numpy as np
 from tabjax import cli, _registry as registry
 from tabjax.definitions._rare import TAIL, RareStudy, resolve  # noqa: F401  (the study's public names)
 from tabjax.definitions._worst import SURROGATE
-from tabjax.report import _files as files, _rare_report as rare_report
-from tabjax.report import _progress as report_progress
+from tabjax.report import _rare_report as rare_report
+from tabjax._util import files
+from tabjax._util import progress as report_progress
+from tabjax._util.text import say
 from tabjax.sim import _batch as batch, _runtime as runtime
 from tabjax.studies import _definition_command as definition_command
 from tabjax.studies import _rare_estimators as estimators
@@ -194,7 +196,7 @@ def estimate(plan: RareStudy, limit_state, bar: bool = False, progress: bool = T
                     shown.set_postfix_str(text)
                     shown.update(n)
                 elif progress:
-                    report_progress.say(f"{plan.name}: {method}: {text}")
+                    say(f"{plan.name}: {method}: {text}")
 
             if method == "subset":
                 e = estimators.subset_simulation(limit_state, d, n_ss, est["level_probability"], plan.seed,
@@ -202,8 +204,8 @@ def estimate(plan: RareStudy, limit_state, bar: bool = False, progress: bool = T
             elif method == "cross_entropy":
                 if search is None and est["search_steps"] > 0:
                     if progress:
-                        report_progress.say(f"{plan.name}: the gradient search for a failing point "
-                                            f"({est['search_starts']} start(s), {est['search_steps']} steps)")
+                        say(f"{plan.name}: the gradient search for a failing point "
+                            f"({est['search_starts']} start(s), {est['search_steps']} steps)")
                     search = search_seed(plan, getattr(limit_state, "state_dir", None))
                 start = None if search is None else search["point"]
                 e = estimators.cross_entropy(limit_state, d, est["ce_samples"], est["ce_quantile"], plan.seed,
@@ -232,10 +234,10 @@ def run(plan: RareStudy, out_dir: Path, bar: bool | None = None, progress: bool 
                     old.unlink()
             state_dir.mkdir(parents=True, exist_ok=True)
             run_state.write_state(state_file, content)
-        g = RolloutLimitState(plan, state_dir, report_progress.say if progress else None, stop_after)
+        g = RolloutLimitState(plan, state_dir, say if progress else None, stop_after)
         result = estimate(plan, g, on, progress)
         if progress and g.reused:
-            report_progress.say(f"{plan.name}: reused {g.reused} finished batch(es) from {state_dir}")
+            say(f"{plan.name}: reused {g.reused} finished batch(es) from {state_dir}")
         mpp = estimators.most_probable_point(result["estimates"])
         at_mpp = None
         if mpp is not None:  # every metric of the most probable failure, not only the failure's

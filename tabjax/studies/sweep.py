@@ -25,8 +25,10 @@ import jax
 import numpy as np
 
 from tabjax import cli
-from tabjax.report import _files as files, results, _sweep_report as sweep_report, _sweep_tables as sweep_tables
-from tabjax.report import _progress as report_progress
+from tabjax.report import results, _sweep_report as sweep_report, _sweep_tables as sweep_tables
+from tabjax._util import files
+from tabjax._util import progress as report_progress
+from tabjax._util import text
 from tabjax.definitions import _reading as reading
 from tabjax.definitions import _sweep as sweepdef
 from tabjax.definitions._sweep import resolve  # noqa: F401  (the study's public names: a sweep's plan)
@@ -77,7 +79,7 @@ def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None =
     share=False compiles one program per job (see :func:`tabjax.studies._chunks.programs`); split=False runs a mixture
     job on one program that evaluates every friction family (see :func:`split_plan`); ``fmt``:
     the metrics file's format, "csv", "parquet" or "both"; ``bar``: draw a progress bar (True,
-    False, or None: tabjax.report._progress.enabled decides) in place of the lines per chunk.
+    False, or None: tabjax._util.progress.enabled decides) in place of the lines per chunk.
     ``executor``: None computes the chunks here (:class:`tabjax.studies._chunks.Local`); a
     :class:`tabjax.studies._cluster.Cluster` computes them on a Dask cluster's workers (this
     process writes the same files)."""
@@ -94,7 +96,7 @@ def run(plan, out_dir: Path, chunk: int = DEFAULT_CHUNK, n_devices: int | None =
     with run_state.lock(out_dir):
         removed = run_state.remove_temporaries(out_dir)
         if removed and progress:
-            report_progress.say(f"{out_dir}: removed {removed} temporary file(s) of an interrupted run")
+            text.say(f"{out_dir}: removed {removed} temporary file(s) of an interrupted run")
         state = chunks.prepare_state(plan, out_dir, chunk, fresh)
         executor = executor or chunks.Local(n_devices)
         if progress:

@@ -36,10 +36,11 @@ from pathlib import Path
 import numpy as np
 
 from tabjax import cli, _registry as registry
-from tabjax.report import figures, _files as files, stats
-from tabjax.report import _progress as report_progress
+from tabjax.report import figures, stats
+from tabjax._util import files
+from tabjax._util import progress as report_progress
 from tabjax.definitions._tune import TuningProblem, resolve  # noqa: F401  (the study's public names)
-from tabjax.model._units import RAD_TO_DEG
+from tabjax._util.units import RAD_TO_DEG
 from tabjax.report._tune_report import METHOD_LABELS, report_markdown, write_history  # noqa: F401
 from tabjax.sim._loop import rollout
 from tabjax.studies import _definition_command as definition_command, _tune_diagnostics as tune_diagnostics, _tune_evolve as tune_evolve, _tune_rows as tune_rows, _tune_select as tune_select
@@ -186,7 +187,7 @@ def method_record(problem: TuningProblem, result: dict) -> dict:
 def run(problem: TuningProblem, out_dir: Path, resume: bool = False, progress: bool = True,
         bar: bool | None = None) -> dict:
     """Refine, run the random-search baseline, evaluate on held-out data, write the outputs.
-    ``bar``: progress bars (True, False, or None: tabjax.report._progress.enabled decides)."""
+    ``bar``: progress bars (True, False, or None: tabjax._util.progress.enabled decides)."""
     start = time.perf_counter()
     files.check_writable(out_dir)
     if not resume and (out_dir / STATE_FILE).exists():

@@ -37,8 +37,9 @@ import numpy as np
 import optax
 
 from tabjax import cli, _registry as registry
-from tabjax.report import figures, _files as files
-from tabjax.report import _progress as report_progress
+from tabjax.report import figures
+from tabjax._util import files
+from tabjax._util import progress as report_progress
 from tabjax.definitions._worst import (  # noqa: F401  (the study's public names)
     BoxAxis, FunctionSpace, WorstCaseStudy, WorstCaseProblem, UncertaintySet, resolve,
 )
@@ -46,7 +47,7 @@ from tabjax.definitions._worst import SURROGATE
 from tabjax.report._worst_report import report_markdown, sensitivity_rows  # noqa: F401  (re-exported)
 from tabjax.sim import _batch as batch
 from tabjax.sim._loop import rollout
-from tabjax.model._units import RAD_TO_DEG
+from tabjax._util.units import RAD_TO_DEG
 from tabjax.sim._loop import STATUS_CODES
 from tabjax.studies import _definition_command as definition_command
 
@@ -122,7 +123,7 @@ def _rank(metric_values, status) -> np.ndarray:
 
 def search_worst(plan: WorstCaseStudy, problem: WorstCaseProblem, progress: bool = True, bar: bool = False) -> dict:
     """Projected gradient ascent from ``starts`` members (the nominal point and random draws).
-    ``bar``: a progress bar over the evaluations (tabjax.report._progress) instead of a line each."""
+    ``bar``: a progress bar over the evaluations (tabjax._util.progress) instead of a line each."""
     one = _member_fn(plan, problem)
     objective = SURROGATE.get(plan.metric, plan.metric)
 
@@ -275,7 +276,7 @@ def _response(plan: WorstCaseStudy, problem: WorstCaseProblem, x, points: int = 
 
 def study(plan: WorstCaseStudy, problem: WorstCaseProblem, progress: bool = True, bar: bool | None = None) -> dict:
     """Search, the Monte Carlo comparison at the same budget, the spec checks and sensitivities.
-    ``bar``: progress bars (True, False, or None: tabjax.report._progress.enabled decides)."""
+    ``bar``: progress bars (True, False, or None: tabjax._util.progress.enabled decides)."""
     on = progress and report_progress.enabled(bar)
     s = search_worst(plan, problem, progress, on)
     pick = lambda tree, i, k: {key: np.asarray(v)[i, k] for key, v in tree.items()}

@@ -14,10 +14,10 @@ from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)
 PACKAGE = ROOT / "tabjax"
 # bottom up; a module may import its own layer and the ones before it. cli holds the flags the
 # commands share (the studies' mains use them; it starts a study by name, never by import);
-# "registry" is where components come from (under the component packages of model); "entry" is
+# "util" is the ground floor (the general helpers, each defined once); "registry" is where components come from (under the component packages of model); "entry" is
 # the `python -m tabjax.<command>` modules; "comparators" are plugins built on the
 # public API alone (see test_comparators_use_only_the_public_api)
-LAYERS = ["errors", "registry", "model", "sim", "definitions", "report", "cli", "studies", "bench", "comparators", "entry"]
+LAYERS = ["errors", "util", "registry", "model", "sim", "definitions", "report", "cli", "studies", "bench", "comparators", "entry"]
 COMMANDS = ("sweep", "paper", "tune", "worst", "margins", "compare", "identify", "rare")
 
 
@@ -383,7 +383,7 @@ COMPONENT_ATTRIBUTES = {"tabjax.model.controllers": "CONTROLLER", "tabjax.model.
 def _public_by_rule(name: str, tree) -> bool:
     package, _, leaf = name.rpartition(".")
     defined = {t.id for node in tree.body if isinstance(node, ast.Assign) for t in node.targets if isinstance(t, ast.Name)}
-    return (name == "tabjax" or (ROOT / Path(*name.split("."))).is_dir()          # a package's __init__
+    return (name == "tabjax" or ((ROOT / Path(*name.split("."))).is_dir() and not leaf.startswith("_"))   # a package
             or _layer(name) == "entry" or name.endswith(".__main__")
             or name in {"tabjax.errors", "tabjax.model.plant"} | PUBLIC_REPORTS | COMPOSITES
             or (package == "tabjax.studies" and leaf in COMMANDS)

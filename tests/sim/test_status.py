@@ -106,7 +106,8 @@ def test_diverging_members_do_not_poison_the_batch():
     import io
     import json
 
-    from tabjax.report import _files as files, results, _sweep_tables as sweep_tables
+    from tabjax.report import results, _sweep_tables as sweep_tables
+    from tabjax._util import files
 
     metrics = {k: np.asarray(v) for k, v in batch.metrics.items()}
     text = json.loads(json.dumps(files.jsonable(metrics), allow_nan=False))

@@ -12,7 +12,7 @@ import sys
 import pytest
 
 from tabjax import cli
-from tabjax.report import _files as report_files
+from tabjax._util import files as report_files
 from tabjax.studies import _run_state as run_state, sweep
 from definition_files import DROP, edit
 from sweep_helpers import ROOT, TINY, files, run_cli, write

@@ -23,6 +23,8 @@ import time
 
 from tqdm import tqdm
 
+from tabjax._util.text import say
+
 ENV = "TABJAX_PROGRESS"
 REFRESH_S = 2.0          # the bar is redrawn at least this often
 THREAD_NAME = "tabjax-progress"
@@ -46,11 +48,6 @@ def enabled(flag: bool | None = None) -> bool:
         return bool(sys.stderr is not None and sys.stderr.isatty())
     except (AttributeError, ValueError):   # no stream, or a closed one
         return False
-
-
-def say(line: str) -> None:
-    """One line on stderr (what a command prints where no bar is drawn)."""
-    print(line, file=sys.stderr, flush=True)
 
 
 class Lines:

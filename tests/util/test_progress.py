@@ -1,4 +1,4 @@
-"""Progress a person can read (tabjax.report._progress): a tqdm bar with the rollouts done, the
+"""Progress a person can read (tabjax._util.progress): a tqdm bar with the rollouts done, the
 rate and an ETA, redrawn while a long call runs, on only where stderr is a terminal unless
 --progress (or TABJAX_PROGRESS) asks; without a bar the commands print the lines they always
 printed. The bar is closed, and its thread stopped, however a run ends."""
@@ -10,7 +10,7 @@ import time
 import pytest
 
 from tabjax import cli
-from tabjax.report import _progress as progress
+from tabjax._util import progress
 from tabjax.studies import compare, margins, _run_state as run_state, sweep, tune, worst
 from definition_files import edit
 from sweep_helpers import TINY, write
