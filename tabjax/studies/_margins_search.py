@@ -3,9 +3,26 @@ refinement from a passing start towards a limit, then a probe beyond the first f
 lattice that does not depend on the grid (:mod:`tabjax.studies.margins` explains why)."""
 from __future__ import annotations
 
+from typing import NamedTuple, Optional
+
 import numpy as np
 
 from tabjax.definitions._margins import PROBE_DEFAULTS
+
+
+class Bracket(NamedTuple):
+    """What :func:`search` found along one axis, in the search's coordinate until
+    :func:`along_axis` maps it to the margin's units."""
+    margin: Optional[float]          # the largest passing value (None: fails at the nominal value)
+    first_fail: Optional[float]      # the first failure beyond it (None: passes up to the limit)
+    earliest_fail: Optional[float]   # the first failure anywhere (below ``margin``: not monotone)
+    fails_at_nominal: bool
+    beyond_limit: bool               # passes up to the limit searched
+    non_monotone: bool               # a failure below the margin, a recovery after it
+    probed_to: Optional[float]       # how far beyond the first failure the probe looked
+    limit: float
+    tested: list                     # (value, passes) in the order tested
+    points: list                     # {value, passes, phase, decided_by}, in order along the axis
 
 
 def _grid(lo: float, hi: float, points: int, integer: bool, log: bool):
@@ -54,25 +71,25 @@ def _untested(tested: list, cands) -> np.ndarray:
     return np.array([c for c in cands if not np.any(np.abs(seen - c) <= 1e-12 * max(abs(c), 1e-300))])
 
 
-def _result(tested: list, start: float, limit: float, probed_to=None) -> dict:
+def _result(tested: list, start: float, limit: float, probed_to=None) -> Bracket:
     """:func:`search`'s answer from the (value, passes, decided_by, phase) tested."""
     ok_any = any(ok for _, ok, *_ in tested)
     lo, hi = _bracket(tested) if ok_any else (None, float(start))
     fails = [x for x, ok, *_ in tested if not ok]
     earliest = min(fails) if fails else None
     pts = sorted(tested, key=lambda t: t[0])
-    return {"margin": lo, "first_fail": hi, "earliest_fail": earliest, "fails_at_nominal": not ok_any,
-            "beyond_limit": ok_any and hi is None,
-            "non_monotone": bool(ok_any and earliest is not None and earliest < lo),
-            "probed_to": probed_to, "limit": float(limit), "tested": [(x, ok) for x, ok, *_ in tested],
-            "points": [{"value": x, "passes": ok, "phase": ph, "decided_by": info} for x, ok, info, ph in pts]}
+    return Bracket(margin=lo, first_fail=hi, earliest_fail=earliest, fails_at_nominal=not ok_any,
+                   beyond_limit=ok_any and hi is None,
+                   non_monotone=bool(ok_any and earliest is not None and earliest < lo),
+                   probed_to=probed_to, limit=float(limit), tested=[(x, ok) for x, ok, *_ in tested],
+                   points=[{"value": x, "passes": ok, "phase": ph, "decided_by": info} for x, ok, info, ph in pts])
 
 
 PROBE_ROUNDS = 64  # at most this many probes (each moves the bracket outwards, so a few suffice)
 
 
 def search(evaluate, start: float, limit: float, points: int, rounds: int, integer: bool = False,
-           probe_span: float = PROBE_DEFAULTS["probe_span"], probe_step: float = PROBE_DEFAULTS["probe_step"]) -> dict:
+           probe_span: float = PROBE_DEFAULTS["probe_span"], probe_step: float = PROBE_DEFAULTS["probe_step"]) -> Bracket:
     """Grid refinement from ``start`` (must pass) towards ``limit``: ``rounds`` grids of ``points``
     candidates between the largest pass and the first failure beyond it, then (``probe_span`` > 1)
     the :func:`_lattice` beyond that failure up to ``probe_span`` times it; a pass there moves the
@@ -147,11 +164,11 @@ def search(evaluate, start: float, limit: float, points: int, rounds: int, integ
     return _result(tested, start, limit, probed_to)
 
 
-def along_axis(res: dict, f) -> dict:
+def along_axis(res: Bracket, f) -> Bracket:
     """``res`` with every value mapped by ``f`` (search coordinate -> the margin's units; the
     points stay in order from the nominal value outwards)."""
     g = lambda v: None if v is None else f(v)
-    points = [{**p, "value": f(p["value"])} for p in res["points"]]
-    return {**res, "margin": g(res["margin"]), "first_fail": g(res["first_fail"]),
-            "earliest_fail": g(res["earliest_fail"]), "probed_to": g(res["probed_to"]), "limit": g(res["limit"]),
-            "tested": [(f(v), ok) for v, ok in res["tested"]], "points": points}
+    points = [{**p, "value": f(p["value"])} for p in res.points]
+    return res._replace(margin=g(res.margin), first_fail=g(res.first_fail), earliest_fail=g(res.earliest_fail),
+                        probed_to=g(res.probed_to), limit=g(res.limit),
+                        tested=[(f(v), ok) for v, ok in res.tested], points=points)

@@ -56,7 +56,7 @@ from tabjax.studies._margins_check import baseline_from, check, check_points, st
 from tabjax.studies._margins_eval import (  # noqa: F401  (the study's public names)
     BINDING, PERTURBED, batched_evaluate, candidate_rows, decisions, passes, prepare, problem, run_rows,
 )
-from tabjax.studies._margins_search import PROBE_ROUNDS, along_axis, search  # noqa: F401
+from tabjax.studies._margins_search import PROBE_ROUNDS, Bracket, along_axis, search  # noqa: F401
 from tabjax.definitions._margins import check_baseline
 
 DEFAULT_OUT = Path("results") / "margins"
@@ -96,7 +96,9 @@ def empirical(plan: MarginsPlan, progress: bool = True, bar: bool | None = None)
                              margin.integer, **probe)
                 res = along_axis(res, float)
             if margin.integer:  # report seconds
-                res = {**along_axis(res, lambda x: x * period), "samples": res["margin"], "period_s": period}
+                res = {**along_axis(res, lambda x: x * period)._asdict(), "samples": res.margin, "period_s": period}
+            else:
+                res = res._asdict()   # the record written to margins.json
             res["unit"], res["description"], res["direction"] = margin.unit, margin.description, margin.direction
             res["seconds"] = time.perf_counter() - t0
             out[c][margin.name] = res

@@ -27,24 +27,24 @@ def test_search_brackets_a_known_boundary():
     r = margins.search(evaluate, 1.0, 100.0, points=12, rounds=3)
     # monotone: exactly the plain grid refinement's bracket (these values are the search's before
     # the probe existed); the probe only adds failures, on the lattice 1.02^j up to 2x the failure
-    assert (r["margin"], r["first_fail"]) == (3.6908774864213836, 3.7007269007743058)
-    assert r["margin"] < 3.7 <= r["first_fail"] == r["earliest_fail"]
-    assert r["first_fail"] / r["margin"] < 100 ** (1 / 12 ** 3) * 1.0001  # the bracket shrank points^rounds-fold
-    assert calls == [1, 12, 12, 12, 35] and r["probed_to"] == pytest.approx(2 * r["first_fail"])
-    assert not r["non_monotone"] and not any(p["passes"] for p in r["points"] if p["phase"] == "probe")
-    assert [p["value"] for p in r["points"]] == sorted(v for v, _ in r["tested"])
+    assert (r.margin, r.first_fail) == (3.6908774864213836, 3.7007269007743058)
+    assert r.margin < 3.7 <= r.first_fail == r.earliest_fail
+    assert r.first_fail / r.margin < 100 ** (1 / 12 ** 3) * 1.0001  # the bracket shrank points^rounds-fold
+    assert calls == [1, 12, 12, 12, 35] and r.probed_to == pytest.approx(2 * r.first_fail)
+    assert not r.non_monotone and not any(p["passes"] for p in r.points if p["phase"] == "probe")
+    assert [p["value"] for p in r.points] == sorted(v for v, _ in r.tested)
     beyond = margins.search(lambda v: np.ones(len(v), bool), 1.0, 50.0, points=4, rounds=3)
-    assert beyond["margin"] == 50.0 and beyond["beyond_limit"] and not beyond["non_monotone"]
+    assert beyond.margin == 50.0 and beyond.beyond_limit and not beyond.non_monotone
     nominal_fail = margins.search(lambda v: np.zeros(len(v), bool), 1.0, 50.0, points=4, rounds=3)
-    assert nominal_fail["fails_at_nominal"] and nominal_fail["margin"] is None
+    assert nominal_fail.fails_at_nominal and nominal_fail.margin is None
     integer = margins.search(lambda v: np.asarray(v) <= 13, 0, 64, points=8, rounds=3, integer=True)
-    assert integer["margin"] == 13 and integer["first_fail"] == 14 and not integer["non_monotone"]
-    assert set(range(15, 29)) <= {v for v, _ in integer["tested"]} and integer["probed_to"] == 28  # every sample to 2 x 14
+    assert integer.margin == 13 and integer.first_fail == 14 and not integer.non_monotone
+    assert set(range(15, 29)) <= {v for v, _ in integer.tested} and integer.probed_to == 28  # every sample to 2 x 14
     # not monotone: a recovery beyond the first failure counts, up to the limit
     bumpy = margins.search(lambda v: (np.asarray(v) < 2) | (np.asarray(v) > 10), 1.0, 100.0, points=12, rounds=2)
-    assert bumpy["margin"] == 100.0 and bumpy["beyond_limit"] and bumpy["non_monotone"] and 2 <= bumpy["earliest_fail"] <= 10
+    assert bumpy.margin == 100.0 and bumpy.beyond_limit and bumpy.non_monotone and 2 <= bumpy.earliest_fail <= 10
     gap = margins.search(lambda v: (np.asarray(v) <= 13) | np.isin(v, [17, 18]), 0, 64, points=8, rounds=3, integer=True)
-    assert (gap["margin"], gap["first_fail"], gap["earliest_fail"], gap["non_monotone"]) == (18, 19, 14, True)
+    assert (gap.margin, gap.first_fail, gap.earliest_fail, gap.non_monotone) == (18, 19, 14, True)
 
 
 # The AFSMC's lower mass ratio at T = 2e-5 s (results/margins): the step's final error crosses
@@ -62,31 +62,31 @@ GRIDS = [(12, 2), (10, 2), (12, 3), (10, 3), (8, 2), (16, 2)]
 
 
 def _lower(res):
-    return {"afsmc": {"mass_ratio_lower": {**margins.along_axis(res, lambda x: 1.0 / x), "direction": -1}}}
+    return {"afsmc": {"mass_ratio_lower": {**margins.along_axis(res, lambda x: 1.0 / x)._asdict(), "direction": -1}}}
 
 
 def test_non_monotone_margin_is_stable_across_grids():
     runs = {g: margins.search(_island, 1.0, 1000.0, *g) for g in GRIDS}
     for (points, rounds), r in runs.items():
-        m = 1.0 / r["margin"]
-        assert 0.593 <= m < 0.625 and 1.0 / r["first_fail"] < 0.593, (points, rounds, m)  # the island's
-        ok, _ = _island([p["value"] for p in r["points"]])
-        assert [p["passes"] for p in r["points"]] == list(ok)  # every tested point, in order along the axis
-        assert all(not p["passes"] for p in r["points"] if p["value"] > r["margin"])  # all fail beyond it
-        assert r["probed_to"] >= min(1000.0, 2 * r["first_fail"]) * (1 - 1e-12)  # 2x beyond the bracket
+        m = 1.0 / r.margin
+        assert 0.593 <= m < 0.625 and 1.0 / r.first_fail < 0.593, (points, rounds, m)  # the island's
+        ok, _ = _island([p["value"] for p in r.points])
+        assert [p["passes"] for p in r.points] == list(ok)  # every tested point, in order along the axis
+        assert all(not p["passes"] for p in r.points if p["value"] > r.margin)  # all fail beyond it
+        assert r.probed_to >= min(1000.0, 2 * r.first_fail) * (1 - 1e-12)  # 2x beyond the bracket
         # flagged where the search tested the failing gap (a grid that skipped it saw no failure there)
-        assert r["non_monotone"] == any(0.625 <= 1.0 / p["value"] < 0.655 for p in r["points"])
-    assert runs[(12, 2)]["non_monotone"] and runs[(12, 3)]["non_monotone"]
-    assert 1.0 / runs[(12, 2)]["earliest_fail"] == pytest.approx(0.6494, abs=1e-4)  # the first failure stays listed
-    decided = {p["decided_by"]["value"] for p in runs[(12, 2)]["points"] if p["phase"] != "nominal"}
+        assert r.non_monotone == any(0.625 <= 1.0 / p["value"] < 0.655 for p in r.points)
+    assert runs[(12, 2)].non_monotone and runs[(12, 3)].non_monotone
+    assert 1.0 / runs[(12, 2)].earliest_fail == pytest.approx(0.6494, abs=1e-4)  # the first failure stays listed
+    decided = {p["decided_by"]["value"] for p in runs[(12, 2)].points if p["phase"] != "nominal"}
     assert decided == {0.04, 0.06}  # what decided each point comes from the evaluation
     # --check does not flip from one grid to the next; without the probe it does (the bracket alone
     # lands on either side of the gap, or in the island)
     for base in runs:
         baseline = margins.baseline_from({"empirical": _lower(runs[base])}, 0.1)
-        if runs[base]["non_monotone"]:  # a lower margin: the last pass above the first failure
+        if runs[base].non_monotone:  # a lower margin: the last pass above the first failure
             stable = baseline["points"]["afsmc"]["mass_ratio_lower"]["stable_to"]
-            assert stable >= 0.655 and stable > 1.0 / runs[base]["earliest_fail"] and _island([1.0 / stable])[0][0]
+            assert stable >= 0.655 and stable > 1.0 / runs[base].earliest_fail and _island([1.0 / stable])[0][0]
         for g in runs:
             assert margins.check({"empirical": _lower(runs[g])}, baseline) == [], (base, g)
     plain = {g: margins.search(_island, 1.0, 1000.0, *g, probe_span=1.0) for g in GRIDS}  # no probe
@@ -98,7 +98,7 @@ def test_non_monotone_margin_is_stable_across_grids():
     assert "`afsmc` smallest true/nominal mass ratio" in text and "First failure at 0.6494" in text
     assert "| 0.68129 | pass | final_error_deg 0.04 <= 0.05 (tracking_step) | bracket |" in text
     assert "| 0.64938 | FAIL | final_error_deg 0.06 > 0.05 (tracking_step) | bracket |" in text
-    assert margins.non_monotone_markdown({"empirical": _lower(runs[(12, 2)] | {"non_monotone": False})}) == []
+    assert margins.non_monotone_markdown({"empirical": _lower(runs[(12, 2)]._replace(non_monotone=False))}) == []
 
 
 def _period(values):
@@ -110,14 +110,14 @@ def _period(values):
 
 def test_non_monotone_upper_margin_is_stable_when_grids_find_different_first_failures():
     runs = {g: margins.search(_period, 1.0, 500.0, *g) for g in GRIDS}
-    assert len({round(r["earliest_fail"], 1) for r in runs.values()}) > 2  # the grids disagree on it
-    upper = lambda r: {"empirical": {"afsmc": {"control_period_s": r}}}
+    assert len({round(r.earliest_fail, 1) for r in runs.values()}) > 2  # the grids disagree on it
+    upper = lambda r: {"empirical": {"afsmc": {"control_period_s": r._asdict()}}}
     for g, r in runs.items():
-        assert 8.3 <= r["margin"] < 8.8 <= r["first_fail"] and r["non_monotone"], g
+        assert 8.3 <= r.margin < 8.8 <= r.first_fail and r.non_monotone, g
         # the baseline keeps the last pass before the first failure: --check reruns it too
         stable = margins.baseline_from(upper(r), 0.1)["points"]["afsmc"]["control_period_s"]["stable_to"]
-        assert stable < r["earliest_fail"] and _period([stable])[0] and not _period([r["earliest_fail"]])[0], g
-        assert all(not p["passes"] for p in r["points"] if p["value"] > r["margin"])
+        assert stable < r.earliest_fail and _period([stable])[0] and not _period([r.earliest_fail])[0], g
+        assert all(not p["passes"] for p in r.points if p["value"] > r.margin)
         for b in runs:
             assert margins.check(upper(r), margins.baseline_from(upper(runs[b]), 0.1)) == [], (b, g)
     plain = {g: margins.search(_period, 1.0, 500.0, *g, probe_span=1.0) for g in GRIDS}
