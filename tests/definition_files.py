@@ -11,6 +11,15 @@ from pathlib import Path
 
 DROP = object()   # edit(definition, {"seed": DROP}): the key goes
 
+# the sliding loop's sampling in most small sweeps and tuning problems: 2e-5 s
+AFSMC_SETTINGS = {"afsmc": {"control_period_s": 2e-5, "plant_step_s": 2e-5}}
+
+
+def tiny_base(final_time_s: float, dtype: str = "float64", **more) -> dict:
+    """The [base] most small definitions share: a tracking step of ``final_time_s`` in ``dtype``,
+    then ``more`` keys (``settings``, ``channel``, ``set``...)."""
+    return {"experiment": "tracking_step", "final_time_s": final_time_s, "dtype": dtype, **copy.deepcopy(more)}
+
 _ESCAPES = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f", "\r": "\\r"}
 
 

@@ -1,7 +1,7 @@
 """Sweep results in pandas, xarray and Parquet (tabjax.report.results): the Dataset's
 coordinates are the definition's grid, a metric is the same number in the CSV, the Parquet file
 and the Dataset, and unreadable results give one line naming the problem. The expected values
-come from the definition text and from the files read with the csv module and pyarrow."""
+come from the definition and from the files read with the csv module and pyarrow."""
 import csv
 import json
 import shutil
@@ -19,6 +19,7 @@ from tabjax.sim.metrics import METRIC_NAMES, METRIC_UNITS, STATUS_NAMES
 from tabjax.studies import sweep
 
 import extras
+from definition_files import AFSMC_SETTINGS, tiny_base
 from sweep_helpers import ROOT, write
 
 # the analysis extra; under CI=true a missing one fails this file instead of skipping it
@@ -27,77 +28,27 @@ xr = extras.require("xarray", "analysis")
 pq = extras.require("pyarrow.parquet", "analysis")
 
 # an amplitude grid given out of order, so that "the definition's order" is not sorted order
-GRID = """
-description = "a 3 x 4 grid"
-controllers = ["afsmc", "pid"]
-seed = 3
+GRID = {
+    "description": "a 3 x 4 grid", "controllers": ["afsmc", "pid"], "seed": 3,
+    "base": tiny_base(0.2, "float32", settings=AFSMC_SETTINGS),
+    "axis": [{"leaf": "friction.amplitude", "values": [3.0, 1.0, 2.0]},
+             {"leaf": "friction.frequency_rad_s", "linspace": [0.5, 50.0, 4]}],
+}
 
-[base]
-experiment = "tracking_step"
-final_time_s = 0.2
-dtype = "float32"
+RANDOM = {
+    "description": "random draws", "controllers": ["pid", "lqr"], "seed": 11, "combine": "zip", "count": 6,
+    "base": tiny_base(0.2),
+    "axis": [{"leaf": "friction.amplitude", "uniform": [0.0, 3.0]},
+             {"leaf": "plant.m", "relative": True, "loguniform": [0.5, 2.0]},
+             {"leaf": "sensor.key", "keys": True}],
+}
 
-[base.settings.afsmc]
-control_period_s = 2e-5
-plant_step_s = 2e-5
-
-[[axis]]
-leaf = "friction.amplitude"
-values = [3.0, 1.0, 2.0]
-
-[[axis]]
-leaf = "friction.frequency_rad_s"
-linspace = [0.5, 50.0, 4]
-"""
-
-RANDOM = """
-description = "random draws"
-controllers = ["pid", "lqr"]
-seed = 11
-combine = "zip"
-count = 6
-
-[base]
-experiment = "tracking_step"
-final_time_s = 0.2
-dtype = "float64"
-
-[[axis]]
-leaf = "friction.amplitude"
-uniform = [0.0, 3.0]
-
-[[axis]]
-leaf = "plant.m"
-relative = true
-loguniform = [0.5, 2.0]
-
-[[axis]]
-leaf = "sensor.key"
-keys = true
-"""
-
-PARTS = """
-description = "two parts"
-controllers = ["pid"]
-seed = 0
-
-[base]
-experiment = "tracking_step"
-final_time_s = 0.2
-dtype = "float64"
-
-[[part]]
-name = "amplitude"
-[[part.axis]]
-leaf = "friction.amplitude"
-values = [0.0, 1.0]
-
-[[part]]
-name = "gain"
-[[part.axis]]
-leaf = "actuator.gain"
-values = [0.5, 1.0, 2.0]
-"""
+PARTS = {
+    "description": "two parts", "controllers": ["pid"], "seed": 0,
+    "base": tiny_base(0.2),
+    "part": [{"name": "amplitude", "axis": [{"leaf": "friction.amplitude", "values": [0.0, 1.0]}]},
+             {"name": "gain", "axis": [{"leaf": "actuator.gain", "values": [0.5, 1.0, 2.0]}]}],
+}
 
 
 def _csv_rows(directory):
