@@ -41,27 +41,17 @@ def test_grid_product_and_units(tmp_path):
 
 
 def test_random_axes_are_seeded_and_zipped(tmp_path):
-    text = """
-description = "random"
-controllers = ["afsmc"]
-seed = 11
-combine = "zip"
-count = 50
-[base]
-final_time_s = 0.1
-[[axis]]
-leaf = "plant.m"
-relative = true
-lhs = [0.5, 1.5]
-[[axis]]
-leaf = "nominal.E"
-loguniform = [100.0, 1e6]
-[[axis]]
-name = "measurement"
-choice = [{ "sensor.accel_measurement" = "ideal" }, { "sensor.accel_measurement" = "backward_difference", "sensor.rate_noise_std_rad_s" = 0.01 }]
-labels = ["ideal", "bd"]
-"""
-    path = write(tmp_path, text, "r.toml")
+    definition = {
+        "description": "random", "controllers": ["afsmc"], "seed": 11, "combine": "zip", "count": 50,
+        "base": {"final_time_s": 0.1},
+        "axis": [{"leaf": "plant.m", "relative": True, "lhs": [0.5, 1.5]},
+                 {"leaf": "nominal.E", "loguniform": [100.0, 1e6]},
+                 {"name": "measurement",
+                  "choice": [{"sensor.accel_measurement": "ideal"},
+                             {"sensor.accel_measurement": "backward_difference", "sensor.rate_noise_std_rad_s": 0.01}],
+                  "labels": ["ideal", "bd"]}],
+    }
+    path = write(tmp_path, definition, "r.toml")
     a, b = sweepdef.resolve(str(path)), sweepdef.resolve(str(path))
     np.testing.assert_array_equal(a.jobs[0].coords["plant.m_ratio"], b.jobs[0].coords["plant.m_ratio"])
     other = sweepdef.resolve(str(path), overrides=[("seed", 12)])

@@ -14,7 +14,7 @@ from tabjax.studies import chunks, sweep
 from tabjax.definitions import sweep as sweepdef
 from tabjax.model.controllers import switch
 
-from definition_files import DROP, edit
+from definition_files import DROP, edit, tiny_base
 from sweep_helpers import TINY, write
 
 NAME = "pid|smpi|lqr"
@@ -80,32 +80,14 @@ def test_shipped_sweeps_share_the_comparators_program():
         "all/afsmc", "all/pid", "all/smpi", "all/lqr"]
 
 
-COMPARATOR_SWEEP = """
-description = "comparators on LuGre friction (a friction with its own state)"
-controllers = ["pid", "smpi", "lqr"]
-seed = 5
-combine = "zip"
-count = 6
-
-[base]
-experiment = "tracking_step"
-final_time_s = 0.3
-dtype = "float64"
-friction = "lugre"
-
-[[axis]]
-leaf = "friction.coulomb_N"
-uniform = [0.1, 1.0]
-
-[[axis]]
-leaf = "friction.static_N"
-uniform = [1.0, 3.0]
-
-[[axis]]
-leaf = "plant.m"
-relative = true
-lognormal = [1.0, 0.25]
-"""
+COMPARATOR_SWEEP = {
+    "description": "comparators on LuGre friction (a friction with its own state)",
+    "controllers": ["pid", "smpi", "lqr"], "seed": 5, "combine": "zip", "count": 6,
+    "base": tiny_base(0.3, friction="lugre"),
+    "axis": [{"leaf": "friction.coulomb_N", "uniform": [0.1, 1.0]},
+             {"leaf": "friction.static_N", "uniform": [1.0, 3.0]},
+             {"leaf": "plant.m", "relative": True, "lognormal": [1.0, 0.25]}],
+}
 
 
 @pytest.mark.slow
