@@ -22,6 +22,7 @@ from tabjax.sim.channel import lines_for
 from tabjax.sim.validation import validate_params
 
 import numpy_drive_reference as ndr
+from definition_files import DROP, edit
 from sweep_helpers import run_cli, write
 
 DEG = math.pi / 180.0
@@ -213,18 +214,21 @@ def test_force_sensing_stage_samples_delays_adds_its_noise_and_quantises():
 
 def test_bad_input_is_one_line_exit_2(tmp_path):
     # each through the sweep command (tabjax sweep): one line on stderr, exit 2, nothing written
-    base = ('description = "drive-aware"\ncontrollers = ["{law}"]\nseed = 0\n[base]\nexperiment = "tracking_step"\n'
-            'final_time_s = 0.01\n{channel}[base.set]\n{leaf}\n[[axis]]\nleaf = "friction.amplitude"\nvalues = [1.0]\n')
+    base = {"description": "drive-aware", "controllers": [], "seed": 0,
+            "base": {"experiment": "tracking_step", "final_time_s": 0.01},
+            "axis": [{"leaf": "friction.amplitude", "values": [1.0]}]}
     out = tmp_path / "out"
     cases = [
-        ("tde_drive_model", 'channel = ["actuator"]\n', "gains.drive_time_constant_s = -1e-3",
+        ("tde_drive_model", ["actuator"], "gains.drive_time_constant_s", -1e-3,
          "gains.drive_time_constant_s: must be >= 0"),
-        ("tde_force", 'channel = ["actuator", "force_sensing"]\n', "channel.force_sensing.noise_std_N = -0.1",
+        ("tde_force", ["actuator", "force_sensing"], "channel.force_sensing.noise_std_N", -0.1,
          "channel.force_sensing.noise_std_N: must be >= 0"),
-        ("tde_force", "", "friction.offset = 0.0", "controller tde_force: reads the actuator stage's measurement"),
+        ("tde_force", DROP, "friction.offset", 0.0, "controller tde_force: reads the actuator stage's measurement"),
     ]
-    for i, (law, channel, leaf, message) in enumerate(cases):
-        proc = run_cli(write(tmp_path, base.format(law=law, channel=channel, leaf=leaf), f"bad{i}.toml"), "--out", out)
+    for i, (law, channel, leaf, value, message) in enumerate(cases):
+        # a dotted leaf under [base.set] is nested tables, as the TOML key `gains.kp = 1.0` reads
+        definition = edit(base, {"controllers": [law], "base.channel": channel, f"base.set.{leaf}": value})
+        proc = run_cli(write(tmp_path, definition, f"bad{i}.toml"), "--out", out)
         assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr, proc.stderr
         assert message in proc.stderr, proc.stderr
         assert not out.exists()
