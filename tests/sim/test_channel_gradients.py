@@ -32,6 +32,7 @@ import tabjax as tj
 from tabjax.sim.experiments import Settings
 
 from cli_helpers import run_command
+from definition_files import AFSMC_SETTINGS, tiny_base, write
 
 SETTINGS = Settings(control_period_s=1e-5, plant_step_s=1e-5)  # afsmc's paper settings: valid, 30000 steps
 TF = 0.3
@@ -218,99 +219,30 @@ def test_directional_derivative_through_the_whole_force_path_by_jvp():
 
 # ----------------------------------------------------------------------------- the command lines
 
-TUNE = """
-description = "refine a and b over a drawn actuator lag, through play (test)"
-controller = "afsmc"
-seed = 2
+TUNE = {
+    "description": "refine a and b over a drawn actuator lag, through play (test)", "controller": "afsmc", "seed": 2,
+    "base": tiny_base(0.3, channel=["actuator", "play"], settings=AFSMC_SETTINGS,
+                      set={"channel.transmission.half_width_N": 0.02}),
+    "train": {"count": 3, "axis": [{"leaf": "channel.actuator.time_constant_s", "uniform": [1e-6, 1e-5]}]},
+    "heldout": {"count": 3, "seed": 9},
+    "objective": {"metric": "itae", "cvar_weight": 0.5, "cvar_level": 0.6, "overshoot_weight": 0.0,
+                  "invalid_weight": 10.0},
+    "params": {"tune": ["gains.a", "gains.b"]},
+    "optimizer": {"steps": 2, "learning_rate": 0.05},
+    "quick": {"final_time_s": 0.2, "train_count": 2, "heldout_count": 2, "steps": 1},
+}
 
-[base]
-experiment = "tracking_step"
-final_time_s = 0.3
-dtype = "float64"
-channel = ["actuator", "play"]
-
-[base.settings.afsmc]
-control_period_s = 2e-5
-plant_step_s = 2e-5
-
-[base.set]
-"channel.transmission.half_width_N" = 0.02
-
-[train]
-count = 3
-[[train.axis]]
-leaf = "channel.actuator.time_constant_s"
-uniform = [1e-6, 1e-5]
-
-[heldout]
-count = 3
-seed = 9
-
-[objective]
-metric = "itae"
-cvar_weight = 0.5
-cvar_level = 0.6
-overshoot_weight = 0.0
-invalid_weight = 10.0
-
-[params]
-tune = ["gains.a", "gains.b"]
-
-[optimizer]
-steps = 2
-learning_rate = 0.05
-
-[quick]
-final_time_s = 0.2
-train_count = 2
-heldout_count = 2
-steps = 1
-"""
-
-WORST = """
-description = "worst ITAE over the actuator lag and the backlash (test)"
-controllers = ["afsmc"]
-seed = 3
-
-[base]
-experiment = "tracking_step"
-final_time_s = 0.3
-dtype = "float64"
-channel = ["actuator", "play"]
-
-[base.settings.afsmc]
-control_period_s = 2e-5
-plant_step_s = 2e-5
-
-[base.set]
-"channel.actuator.time_constant_s" = 5e-6
-"channel.transmission.half_width_N" = 0.02
-
-[objective]
-metric = "itae"
-
-[[axis]]
-leaf = "channel.actuator.time_constant_s"
-uniform = [1e-6, 1e-5]
-[[axis]]
-leaf = "channel.transmission.half_width_N"
-uniform = [0.0, 0.04]
-
-[search]
-starts = 2
-steps = 2
-learning_rate = 0.1
-
-[sensitivity]
-count = 2
-metrics = ["itae"]
-
-[quick]
-final_time_s = 0.2
-starts = 1
-steps = 1
-count = 1
-"""
+WORST = {
+    "description": "worst ITAE over the actuator lag and the backlash (test)", "controllers": ["afsmc"], "seed": 3,
+    "base": tiny_base(0.3, channel=["actuator", "play"], settings=AFSMC_SETTINGS,
+                      set={"channel.actuator.time_constant_s": 5e-6, "channel.transmission.half_width_N": 0.02}),
+    "objective": {"metric": "itae"},
+    "axis": [{"leaf": "channel.actuator.time_constant_s", "uniform": [1e-6, 1e-5]},
+             {"leaf": "channel.transmission.half_width_N", "uniform": [0.0, 0.04]}],
+    "search": {"starts": 2, "steps": 2, "learning_rate": 0.1},
+    "sensitivity": {"count": 2, "metrics": ["itae"]},
+    "quick": {"final_time_s": 0.2, "starts": 1, "steps": 1, "count": 1},
+}
 BOUNDS = {"channel.actuator.time_constant_s": (1e-6, 1e-5), "channel.transmission.half_width_N": (0.0, 0.04)}
 
 
@@ -321,8 +253,7 @@ def _cli(command, path, out):
 @pytest.fixture(scope="module")
 def tune_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("tune_channel")
-    path = d / "tune_channel.toml"
-    path.write_text(TUNE)
+    path = write(d, TUNE, "tune_channel.toml")
     out = d / "out"
     return _cli("tune", path, out), out
 
@@ -356,8 +287,7 @@ def test_tune_outputs_name_the_drawn_channel_leaf(tune_run):
 
 @pytest.mark.slow
 def test_worst_cli_searches_and_ranks_channel_leaves(tmp_path):
-    path = tmp_path / "worst_channel.toml"
-    path.write_text(WORST)
+    path = write(tmp_path, WORST, "worst_channel.toml")
     out = tmp_path / "out"
     proc = _cli("worst", path, out)
     assert proc.returncode == 0, proc.stderr[-3000:]
