@@ -39,38 +39,21 @@ from tabjax.sim.metrics import STATUS_NAMES, UNREACHED
 from tabjax.studies import paper, sweep
 
 from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)
+from definition_files import tiny_base, write
 T = 2e-5  # s: the AFSMC period of the shipped channel sweeps
-ALL_STAGES = '["actuator", "capstan", "play", "sensing"]'
+ALL_STAGES = ["actuator", "capstan", "play", "sensing"]
 
 
-def definition(tmp_path, channel_spec=ALL_STAGES, leaf="friction.amplitude", values="[0.0, 1.0]", fixed=""):
-    """A sweep of two AFSMC rollouts of 0.05 s through ``channel_spec`` (a TOML value; None: no
-    channel key), one axis ``leaf`` over ``values``, and ``fixed`` lines under [base.set]."""
-    text = f"""
-description = "two rollouts through the input channel"
-controllers = ["afsmc"]
-seed = 0
-
-[base]
-experiment = "tracking_step"
-final_time_s = 0.05
-dtype = "float32"
-{"" if channel_spec is None else f"channel = {channel_spec}"}
-
-[base.settings.afsmc]
-control_period_s = {T}
-plant_step_s = {T}
-
-[base.set]
-{fixed}
-
-[[axis]]
-leaf = "{leaf}"
-values = {values}
-"""
-    path = tmp_path / "channel.toml"
-    path.write_text(text)
-    return path
+def definition(tmp_path, channel_spec=ALL_STAGES, leaf="friction.amplitude", values=(0.0, 1.0), fixed=None):
+    """A sweep of two AFSMC rollouts of 0.05 s through ``channel_spec`` ([base] channel: a preset
+    name or a list of stages; None: no channel key), one axis ``leaf`` over ``values``, and the
+    ``fixed`` leaves under [base.set]."""
+    base = tiny_base(0.05, "float32", channel=channel_spec,
+                     settings={"afsmc": {"control_period_s": T, "plant_step_s": T}}, set=fixed or {})
+    if channel_spec is None:
+        del base["channel"]
+    return write(tmp_path, {"description": "two rollouts through the input channel", "controllers": ["afsmc"],
+                            "seed": 0, "base": base, "axis": [{"leaf": leaf, "values": list(values)}]}, "channel.toml")
 
 
 def _files(root: Path) -> dict:
@@ -118,58 +101,58 @@ def S(key, value):
 
 # (id, [base] channel, --set arguments, texts the error line must hold)
 FIXED = [
-    ("negative time constant", '["actuator"]', S("actuator.time_constant_s", -1e-3),
+    ("negative time constant", ["actuator"], S("actuator.time_constant_s", -1e-3),
      ["channel.actuator.time_constant_s: must be >= 0", "got -0.001"]),
-    ("negative force limit", '["actuator"]', S("actuator.force_limit_N", -1.0),
+    ("negative force limit", ["actuator"], S("actuator.force_limit_N", -1.0),
      ["channel.actuator.force_limit_N: must be >= 0", "got -1"]),
-    ("negative rate limit", '["actuator"]', S("actuator.rate_limit_N_s", -5.0),
+    ("negative rate limit", ["actuator"], S("actuator.rate_limit_N_s", -5.0),
      ["channel.actuator.rate_limit_N_s: must be >= 0", "got -5"]),
-    ("rate limit without lag", '["actuator"]', S("actuator.rate_limit_N_s", 50.0) + S("actuator.time_constant_s", 0.0),
+    ("rate limit without lag", ["actuator"], S("actuator.rate_limit_N_s", 50.0) + S("actuator.time_constant_s", 0.0),
      ["channel.actuator.rate_limit_N_s:", "channel.actuator.time_constant_s > 0"]),
-    ("non-finite time constant", '["actuator"]', S("actuator.time_constant_s", "nan"),
+    ("non-finite time constant", ["actuator"], S("actuator.time_constant_s", "nan"),
      ["channel.actuator.time_constant_s", "finite"]),
-    ("negative half-width", '["play"]', S("transmission.half_width_N", -0.1),
+    ("negative half-width", ["play"], S("transmission.half_width_N", -0.1),
      ["channel.transmission.half_width_N: must be >= 0", "got -0.1"]),
-    ("negative wrap", '["capstan"]', S("sheath.wrap_rad", -1.0), ["channel.sheath.wrap_rad: must be >= 0", "got -1"]),
-    ("negative sheath friction", '["capstan"]', S("sheath.friction_coefficient", -0.1),
+    ("negative wrap", ["capstan"], S("sheath.wrap_rad", -1.0), ["channel.sheath.wrap_rad: must be >= 0", "got -1"]),
+    ("negative sheath friction", ["capstan"], S("sheath.friction_coefficient", -0.1),
      ["channel.sheath.friction_coefficient: must be >= 0"]),
-    ("zero smoothing rate", '["capstan"]', S("sheath.smoothing_rate_rad_s", 0.0),
+    ("zero smoothing rate", ["capstan"], S("sheath.smoothing_rate_rad_s", 0.0),
      ["channel.sheath.smoothing_rate_rad_s: must be > 0", "got 0"]),
-    ("non-integer latency", '["sensing"]', S("sensing.latency_samples", 1.5),
+    ("non-integer latency", ["sensing"], S("sensing.latency_samples", 1.5),
      ["channel.sensing.latency_samples: must be a whole number >= 0", "got 1.5"]),
-    ("negative latency", '["sensing"]', S("sensing.latency_samples", -1),
+    ("negative latency", ["sensing"], S("sensing.latency_samples", -1),
      ["channel.sensing.latency_samples: must be a whole number >= 0", "got -1"]),
-    ("sensing period 0", '["sensing"]', S("sensing.period_samples", 0),
+    ("sensing period 0", ["sensing"], S("sensing.period_samples", 0),
      ["channel.sensing.period_samples: must be a whole number >= 1", "got 0"]),
-    ("sensing period 1.5", '["sensing"]', S("sensing.period_samples", 1.5),
+    ("sensing period 1.5", ["sensing"], S("sensing.period_samples", 1.5),
      ["channel.sensing.period_samples: must be a whole number >= 1", "got 1.5"]),
-    ("backlash-like c_h = b_h", '["backlash_like"]', S("transmission.c_h", 0.5) + S("transmission.b_h", 0.5),
+    ("backlash-like c_h = b_h", ["backlash_like"], S("transmission.c_h", 0.5) + S("transmission.b_h", 0.5),
      ["channel.transmission.c_h: must be > b_h", "c_h > b_h > 0"]),
-    ("backlash-like c_h < b_h", '["backlash_like"]', S("transmission.c_h", 0.4) + S("transmission.b_h", 0.5),
+    ("backlash-like c_h < b_h", ["backlash_like"], S("transmission.c_h", 0.4) + S("transmission.b_h", 0.5),
      ["channel.transmission.c_h: must be > b_h", "c_h = 0.4, b_h = 0.5"]),
-    ("backlash-like a_h = 0", '["backlash_like"]', S("transmission.a_h", 0.0), ["channel.transmission.a_h: must be > 0"]),
-    ("Bouc-Wen n < 1", '["bouc_wen"]', S("transmission.n", 0.5), ["channel.transmission.n: must be >= 1", "got 0.5"]),
-    ("Bouc-Wen alpha_bw > 1", '["bouc_wen"]', S("transmission.alpha_bw", 1.5),
+    ("backlash-like a_h = 0", ["backlash_like"], S("transmission.a_h", 0.0), ["channel.transmission.a_h: must be > 0"]),
+    ("Bouc-Wen n < 1", ["bouc_wen"], S("transmission.n", 0.5), ["channel.transmission.n: must be >= 1", "got 0.5"]),
+    ("Bouc-Wen alpha_bw > 1", ["bouc_wen"], S("transmission.alpha_bw", 1.5),
      ["channel.transmission.alpha_bw: must be in [0, 1]", "got 1.5"]),
-    ("Bouc-Wen A = 0", '["bouc_wen"]', S("transmission.A", 0.0), ["channel.transmission.A: must be > 0"]),
-    ("hardware preset, negative force limit", '"hardware"', S("actuator.force_limit_N", -1.0),
+    ("Bouc-Wen A = 0", ["bouc_wen"], S("transmission.A", 0.0), ["channel.transmission.A: must be > 0"]),
+    ("hardware preset, negative force limit", "hardware", S("actuator.force_limit_N", -1.0),
      ["channel.actuator.force_limit_N: must be >= 0"]),
-    ("hardware preset, fractional latency", '"hardware"', S("sensing.latency_samples", 0.5),
+    ("hardware preset, fractional latency", "hardware", S("sensing.latency_samples", 0.5),
      ["channel.sensing.latency_samples: must be a whole number >= 0"]),
     # the stages themselves
-    ("unknown stage", '["actuator", "nope"]', [], ["base.channel", "unknown stage 'nope'", "bouc_wen"]),
-    ("unknown preset", '"nope"', [], ["base.channel", "unknown preset or stage 'nope'", "hardware"]),
-    ("two transmission stages", '["play", "bouc_wen"]', [], ["base.channel", "at most one transmission stage", "play, bouc_wen"]),
-    ("one stage twice", '["play", "play"]', [], ["base.channel", "at most one transmission stage"]),
-    ("not a list of names", '["play", 3]', [], ["base.channel", "preset name or a list of stage names"]),
+    ("unknown stage", ["actuator", "nope"], [], ["base.channel", "unknown stage 'nope'", "bouc_wen"]),
+    ("unknown preset", "nope", [], ["base.channel", "unknown preset or stage 'nope'", "hardware"]),
+    ("two transmission stages", ["play", "bouc_wen"], [], ["base.channel", "at most one transmission stage", "play, bouc_wen"]),
+    ("one stage twice", ["play", "play"], [], ["base.channel", "at most one transmission stage"]),
+    ("not a list of names", ["play", 3], [], ["base.channel", "preset name or a list of stage names"]),
     # a leaf of a stage the channel does not run
-    ("transmission leaf set without a transmission", '["actuator", "capstan"]', S("transmission.half_width_N", 0.1),
+    ("transmission leaf set without a transmission", ["actuator", "capstan"], S("transmission.half_width_N", 0.1),
      ["base.set", "'channel.transmission.half_width_N'", "does not run", "stages: actuator, capstan"]),
-    ("sheath leaf set without a sheath", '["actuator"]', S("sheath.wrap_rad", 1.0),
+    ("sheath leaf set without a sheath", ["actuator"], S("sheath.wrap_rad", 1.0),
      ["'channel.sheath.wrap_rad'", "does not run"]),
     ("sensing leaf set without a channel", None, S("sensing.latency_samples", 1),
      ["'channel.sensing.latency_samples'", "does not run", "stages: none"]),
-    ("transmission leaf set on the ideal preset", '"ideal"', S("transmission.half_width_N", 0.1),
+    ("transmission leaf set on the ideal preset", "ideal", S("transmission.half_width_N", 0.1),
      ["'channel.transmission.half_width_N'", "does not run"]),
 ]
 
@@ -179,27 +162,27 @@ def test_sweep_refuses_bad_fixed_channel_values(tmp_path, capsys, no_run, spec, 
     refused(tmp_path, capsys, sweep.main, [definition(tmp_path, spec), *sets], *expected)
 
 
-# (id, [base] channel, axis leaf, axis values, [base.set] lines, texts)
+# (id, [base] channel, axis leaf, axis values, [base.set] leaves, texts)
 SWEPT = [
-    ("negative half-width", '["play"]', "channel.transmission.half_width_N", "[-0.1, 0.1]", "",
+    ("negative half-width", ["play"], "channel.transmission.half_width_N", [-0.1, 0.1], {},
      ["channel.transmission.half_width_N: must be >= 0", "values from -0.1 to 0.1"]),
-    ("negative time constant", '["actuator"]', "channel.actuator.time_constant_s", "[1e-3, -1e-3]", "",
+    ("negative time constant", ["actuator"], "channel.actuator.time_constant_s", [1e-3, -1e-3], {},
      ["channel.actuator.time_constant_s: must be >= 0"]),
-    ("rate limit with one zero time constant", '["actuator"]', "channel.actuator.time_constant_s", "[0.0, 1e-3]",
-     '"channel.actuator.rate_limit_N_s" = 50.0', ["channel.actuator.rate_limit_N_s:", "time_constant_s > 0"]),
-    ("negative wrap", '["capstan"]', "channel.sheath.wrap_rad", "[3.0, -3.0]", "", ["channel.sheath.wrap_rad: must be >= 0"]),
-    ("backlash-like c_h <= b_h", '["backlash_like"]', "channel.transmission.c_h", "[2.0, 0.3]", "",
+    ("rate limit with one zero time constant", ["actuator"], "channel.actuator.time_constant_s", [0.0, 1e-3],
+     {"channel.actuator.rate_limit_N_s": 50.0}, ["channel.actuator.rate_limit_N_s:", "time_constant_s > 0"]),
+    ("negative wrap", ["capstan"], "channel.sheath.wrap_rad", [3.0, -3.0], {}, ["channel.sheath.wrap_rad: must be >= 0"]),
+    ("backlash-like c_h <= b_h", ["backlash_like"], "channel.transmission.c_h", [2.0, 0.3], {},
      ["channel.transmission.c_h: must be > b_h"]),
-    ("Bouc-Wen alpha_bw > 1", '["bouc_wen"]', "channel.transmission.alpha_bw", "[0.5, 1.5]", "",
+    ("Bouc-Wen alpha_bw > 1", ["bouc_wen"], "channel.transmission.alpha_bw", [0.5, 1.5], {},
      ["channel.transmission.alpha_bw: must be in [0, 1]"]),
-    ("Bouc-Wen n < 1", '["bouc_wen"]', "channel.transmission.n", "[1.0, 0.5]", "", ["channel.transmission.n: must be >= 1"]),
-    ("sheath leaf swept without a sheath", '["actuator"]', "channel.sheath.wrap_rad", "[0.0, 1.0]", "",
+    ("Bouc-Wen n < 1", ["bouc_wen"], "channel.transmission.n", [1.0, 0.5], {}, ["channel.transmission.n: must be >= 1"]),
+    ("sheath leaf swept without a sheath", ["actuator"], "channel.sheath.wrap_rad", [0.0, 1.0], {},
      ["axis", "'channel.sheath.wrap_rad'", "does not run"]),
-    ("transmission leaf swept without a transmission", '["actuator", "capstan"]', "channel.transmission.half_width_N",
-     "[0.0, 0.1]", "", ["channel.transmission.half_width_N"]),
-    ("transmission leaf swept without a channel", None, "channel.transmission.half_width_N", "[0.0, 0.1]", "",
+    ("transmission leaf swept without a transmission", ["actuator", "capstan"], "channel.transmission.half_width_N",
+     [0.0, 0.1], {}, ["channel.transmission.half_width_N"]),
+    ("transmission leaf swept without a channel", None, "channel.transmission.half_width_N", [0.0, 0.1], {},
      ["channel.transmission.half_width_N"]),
-    ("a leaf of another transmission", '["bouc_wen"]', "channel.transmission.half_width_N", "[0.0, 0.1]", "",
+    ("a leaf of another transmission", ["bouc_wen"], "channel.transmission.half_width_N", [0.0, 0.1], {},
      ["channel.transmission.half_width_N", "alpha_bw"]),
 ]
 
@@ -210,15 +193,15 @@ def test_sweep_refuses_bad_swept_channel_values(tmp_path, capsys, no_run, spec, 
 
 
 def test_sweep_says_the_swept_transmission_stage_is_not_run(tmp_path, capsys, no_run):
-    refused(tmp_path, capsys, sweep.main, [definition(tmp_path, '["actuator"]', "channel.transmission.half_width_N")],
+    refused(tmp_path, capsys, sweep.main, [definition(tmp_path, ["actuator"], "channel.transmission.half_width_N")],
             "'channel.transmission.half_width_N'", "does not run")
 
 
-@pytest.mark.parametrize("leaf,values", [("channel.sensing.period_samples", "[0, 1]"),
-                                         ("channel.sensing.latency_samples", "[0.5, 1]"),
-                                         ("channel.sensing.latency_samples", "[-1, 1]")])
+@pytest.mark.parametrize("leaf,values", [("channel.sensing.period_samples", [0, 1]),
+                                         ("channel.sensing.latency_samples", [0.5, 1]),
+                                         ("channel.sensing.latency_samples", [-1, 1])], ids=str)
 def test_sweep_refuses_bad_swept_sensing_values(tmp_path, capsys, no_run, leaf, values):
-    refused(tmp_path, capsys, sweep.main, [definition(tmp_path, '["sensing"]', leaf, values)], leaf, "whole number")
+    refused(tmp_path, capsys, sweep.main, [definition(tmp_path, ["sensing"], leaf, values)], leaf, "whole number")
 
 
 # Overrides of the shipped channel sweeps; every one is invalid (the trap catches one that is not).
@@ -260,7 +243,7 @@ def test_paper_lists_the_channels(capsys):
 @pytest.mark.slow
 def test_the_command_lines_as_subprocesses(tmp_path):
     """The same refusals through ``python -m``: what a user sees (both at once)."""
-    path = definition(tmp_path, '["actuator"]')
+    path = definition(tmp_path, ["actuator"])
     procs = [subprocess.Popen([sys.executable, "-m", f"tabjax.{module}", *args, "--out", str(tmp_path / "out")],
                               cwd=ROOT, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
              for module, args in [("sweep", [str(path), *S("actuator.time_constant_s", -1)]),
