@@ -13,47 +13,28 @@ import scipy.stats
 from tabjax.report import stats
 from tabjax.studies import tune, tune_evolve, tune_objective, tune_rows, tune_select
 
+from definition_files import edit, tiny_base
 from sweep_helpers import write
 from cli_helpers import run_command
 
-SPEC_PROBLEM = """
-description = "the sliding loop with a spec its default slope cannot meet"
-controller = "afsmc"
-seed = 2
-[base]
-experiment = "tracking_step"
-final_time_s = 1.5
-dtype = "float64"
-[train]
-count = 3
-[[train.axis]]
-leaf = "friction.amplitude"
-uniform = [0.0, 2.0]
-[[train.axis]]
-leaf = "plant.m"
-relative = true
-uniform = [0.9, 1.1]
-[validation]
-count = {validation}
-[heldout]
-count = 4
-seed = 9
-[spec]
-settling_time_s = {settling}
-[objective]
-kind = "success"
-[params]
-tune = ["gains.c", "gains.L"]
-[optimizer]
-method = "grid"
-[grid]
-leaves = ["gains.c"]
-points = {points}
-"""
+SPEC_PROBLEM = {
+    "description": "the sliding loop with a spec its default slope cannot meet", "controller": "afsmc", "seed": 2,
+    "base": tiny_base(1.5),
+    "train": {"count": 3, "axis": [{"leaf": "friction.amplitude", "uniform": [0.0, 2.0]},
+                                   {"leaf": "plant.m", "relative": True, "uniform": [0.9, 1.1]}]},
+    "validation": {"count": 8},
+    "heldout": {"count": 4, "seed": 9},
+    "spec": {"settling_time_s": 1.0},
+    "objective": {"kind": "success"},
+    "params": {"tune": ["gains.c", "gains.L"]},
+    "optimizer": {"method": "grid"},
+    "grid": {"leaves": ["gains.c"], "points": 3},
+}
 
 
 def spec_problem(tmp_path, validation=8, settling=1.0, points=3, name="spec.toml"):
-    return str(write(tmp_path, SPEC_PROBLEM.format(validation=validation, settling=settling, points=points), name))
+    changes = {"validation.count": validation, "spec.settling_time_s": settling, "grid.points": points}
+    return str(write(tmp_path, edit(SPEC_PROBLEM, changes), name))
 
 
 @pytest.mark.parametrize("improved,worsened", [(0, 0), (6, 0), (9, 3), (3, 9), (40, 25), (700, 640)])
