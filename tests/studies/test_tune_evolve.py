@@ -17,46 +17,30 @@ import pytest
 
 from tabjax.studies import tune, tune_diagnostics, tune_evolve
 
+from definition_files import edit, tiny_base
 from sweep_helpers import ROOT, write
 from cli_helpers import run_command
 
 pytest.importorskip("evosax")
 
-STABLE = """
-description = "the sliding loop at its defaults"
-controller = "afsmc"
-seed = 2
-[base]
-experiment = "tracking_step"
-final_time_s = {tf}
-dtype = "float64"
-[train]
-count = {count}
-[[train.axis]]
-leaf = "friction.amplitude"
-uniform = [0.0, 2.0]
-[[train.axis]]
-leaf = "plant.m"
-relative = true
-uniform = [{m_lo}, {m_hi}]
-[heldout]
-count = 4
-seed = 9
-[params]
-tune = ["gains.a", "gains.c", "gains.boundary_layer"]
-[optimizer]
-method = "{method}"
-population = {population}
-generations = {generations}
-step_size = {step_size}
-"""
+STABLE = {
+    "description": "the sliding loop at its defaults", "controller": "afsmc", "seed": 2,
+    "base": tiny_base(2.0),
+    "train": {"count": 2, "axis": [{"leaf": "friction.amplitude", "uniform": [0.0, 2.0]},
+                                   {"leaf": "plant.m", "relative": True, "uniform": [0.9, 1.1]}]},
+    "heldout": {"count": 4, "seed": 9},
+    "params": {"tune": ["gains.a", "gains.c", "gains.boundary_layer"]},
+    "optimizer": {"method": "cmaes", "population": 4, "generations": 2, "step_size": 0.5},
+}
 
 
 def stable(tmp_path, tf=2.0, count=2, m_lo=0.9, m_hi=1.1, method="cmaes", population=4, generations=2,
-           step_size=0.5, name="stable.toml"):
-    return str(write(tmp_path, STABLE.format(tf=tf, count=count, m_lo=m_lo, m_hi=m_hi, method=method,
-                                             population=population, generations=generations, step_size=step_size),
-                     name))
+           step_size=0.5, name="stable.toml", changes=None):
+    definition = edit(STABLE, {"base.final_time_s": tf, "train.count": count, "train.axis.1.uniform": [m_lo, m_hi],
+                               "optimizer.method": method, "optimizer.population": population,
+                               "optimizer.generations": generations, "optimizer.step_size": step_size,
+                               **(changes or {})})
+    return str(write(tmp_path, definition, name))
 
 
 def test_the_tangent_of_the_sliding_loop_decays_at_minus_c(tmp_path):
@@ -106,9 +90,8 @@ def test_a_generation_is_one_batch_of_the_members_losses(tmp_path, fuzzy):
     (their centres searched in units of their spread)."""
     path = stable(tmp_path, tf=0.1, count=3)
     if fuzzy:
-        text = open(path).read().replace('tune = ["gains.a", "gains.c", "gains.boundary_layer"]',
-                                         'tune = ["gains.a"]\nfuzzy = true')
-        path = str(write(tmp_path, text, "fuzzy.toml"))
+        path = stable(tmp_path, tf=0.1, count=3, name="fuzzy.toml",
+                      changes={"params.tune": ["gains.a"], "params.fuzzy": True})
     problem = tune.resolve(path)
     theta0, scale, unflatten = tune_evolve.coordinates(problem)
     z = 0.3 * np.random.default_rng(1).standard_normal((4, theta0.size))
