@@ -11,66 +11,33 @@ import math
 import numpy as np
 import pytest
 from cli_helpers import run_command
+from definition_files import DROP, edit, tiny_base, write
 
 
-SET = """
-description = "a small uncertainty set for the comparison test"
-controllers = ["afsmc"]
-seed = 0
-combine = "zip"
-count = 4
-[base]
-experiment = "tracking_step"
-final_time_s = 0.3
-dtype = "float64"
-[[axis]]
-leaf = "friction.amplitude"
-uniform = [0.0, 2.0]
-[[axis]]
-leaf = "plant.m"
-relative = true
-uniform = [0.8, 1.2]
-[[axis]]
-leaf = "actuator.delay_steps"
-choice = [0, 1]
-"""
+SET = {
+    "description": "a small uncertainty set for the comparison test", "controllers": ["afsmc"], "seed": 0,
+    "combine": "zip", "count": 4,
+    "base": tiny_base(0.3),
+    "axis": [{"leaf": "friction.amplitude", "uniform": [0.0, 2.0]},
+             {"leaf": "plant.m", "relative": True, "uniform": [0.8, 1.2]},
+             {"leaf": "actuator.delay_steps", "choice": [0, 1]}],
+}
 
-COMPARE = """
-description = "two laws tuned alike on a small set"
-controllers = ["tde_sta", "tdc"]
-seed = 3
-set = "small_set.toml"
-groups = ["actuator.delay_steps"]
-[base.settings.tde_sta]
-control_period_s = 2e-5
-plant_step_s = 2e-5
-[base.settings.tdc]
-control_period_s = 2e-5
-plant_step_s = 2e-5
-[train]
-count = 3
-[validation]
-count = 4
-[heldout]
-count = 6
-seed = 99
-[objective]
-kind = "success"
-[optimizer]
-method = "cmaes"
-start = "grid"
-population = 4
-generations = 2
-[grid]
-points = 3
-tdc = ["gains.kp", "gains.kd"]
-[spec]
-settling_time_s = 0.25
-overshoot_deg = 0.5
-[tune]
-tde_sta = ["gains.k1", "gains.k2"]
-tdc = ["gains.kp", "gains.kd"]
-"""
+COMPARE = {
+    "description": "two laws tuned alike on a small set", "controllers": ["tde_sta", "tdc"], "seed": 3,
+    "set": "small_set.toml",   # relative to this file: both are written in one directory
+    "groups": ["actuator.delay_steps"],
+    "base": {"settings": {"tde_sta": {"control_period_s": 2e-5, "plant_step_s": 2e-5},
+                          "tdc": {"control_period_s": 2e-5, "plant_step_s": 2e-5}}},
+    "train": {"count": 3},
+    "validation": {"count": 4},
+    "heldout": {"count": 6, "seed": 99},
+    "objective": {"kind": "success"},
+    "optimizer": {"method": "cmaes", "start": "grid", "population": 4, "generations": 2},
+    "grid": {"points": 3, "tdc": ["gains.kp", "gains.kd"]},
+    "spec": {"settling_time_s": 0.25, "overshoot_deg": 0.5},
+    "tune": {"tde_sta": ["gains.k1", "gains.k2"], "tdc": ["gains.kp", "gains.kd"]},
+}
 
 
 def _run(*args, cwd):
@@ -80,8 +47,8 @@ def _run(*args, cwd):
 @pytest.fixture(scope="module")
 def compared(tmp_path_factory):
     root = tmp_path_factory.mktemp("compare")
-    (root / "small_set.toml").write_text(SET)
-    (root / "mine.toml").write_text(COMPARE)
+    write(root, SET, "small_set.toml")
+    write(root, COMPARE, "mine.toml")
     proc = _run(root / "mine.toml", "--out", root / "out", cwd=root)
     assert proc.returncode == 0, proc.stderr
     assert "ETA" in proc.stderr  # progress with an estimate
@@ -198,26 +165,24 @@ def test_resume_reuses_the_tuning_and_gives_the_same_tables(compared):
 
 
 BAD = [
-    (lambda t: t.replace('set = "small_set.toml"', 'set = "nope.toml"'), "set: "),
-    (lambda t: t.replace('tdc = ["gains.kp", "gains.kd"]\n', ""), "tune.tdc: missing"),
-    (lambda t: t.replace('tdc = ["gains.kp", "gains.kd"]', 'tdc = ["gains.nope"]'), "tune.tdc"),
-    (lambda t: t.replace("[spec]\n", "[spec]\nwobble = 1.0\n"), "spec.wobble: unknown metric; allowed: settling_time_s"),
+    ({"set": "nope.toml"}, "set: "),
+    ({"grid.tdc": DROP, "tune.tdc": DROP}, "tune.tdc: missing"),
+    ({"grid.tdc": ["gains.nope"], "tune.tdc": ["gains.nope"]}, "tune.tdc"),
+    ({"spec.wobble": 1.0}, "spec.wobble: unknown metric; allowed: settling_time_s"),
     # the table a sweep's [spec] is (tabjax.definitions.schema.spec_table): bounds > 0
-    (lambda t: t.replace("overshoot_deg = 0.5", "overshoot_deg = 0"), "spec.overshoot_deg: must be a finite number > 0"),
-    (lambda t: t.replace('controllers = ["tde_sta", "tdc"]', 'controllers = ["tde_sta", "tdc", "nope.py:X"]'),
-     "controllers[2]: controller 'nope.py:X': no such file"),
-    (lambda t: t.replace('tdc = ["gains.kp", "gains.kd"]\n[spec]', 'tdc = ["gains.kp", "gains.nope"]\n[spec]'),
-     "grid.tdc"),
-    (lambda t: t.replace("[validation]\ncount = 4", "[validation]\ncount = 0"), "validation.count"),
-    (lambda t: t.replace("[spec]\nsettling_time_s = 0.25\novershoot_deg = 0.5\n", ""), "objective.kind"),
+    ({"spec.overshoot_deg": 0}, "spec.overshoot_deg: must be a finite number > 0"),
+    ({"controllers": ["tde_sta", "tdc", "nope.py:X"]}, "controllers[2]: controller 'nope.py:X': no such file"),
+    ({"grid.tdc": ["gains.kp", "gains.nope"]}, "grid.tdc"),
+    ({"validation.count": 0}, "validation.count"),
+    ({"spec": DROP}, "objective.kind"),
 ]
 
 
 def test_bad_comparisons_are_one_line_and_write_nothing(tmp_path):
     """Each bad definition: exit 2, one line naming the file and the key, nothing written."""
-    (tmp_path / "small_set.toml").write_text(SET)
-    for i, (edit, message) in enumerate(BAD):
-        (tmp_path / f"bad{i}.toml").write_text(edit(COMPARE))
+    write(tmp_path, SET, "small_set.toml")
+    for i, (changes, message) in enumerate(BAD):
+        write(tmp_path, edit(COMPARE, changes), f"bad{i}.toml")
         proc = _run(tmp_path / f"bad{i}.toml", "--out", tmp_path / f"out{i}", cwd=tmp_path)
         stderr = proc.stderr
         assert proc.returncode == 2 and len(stderr.strip().splitlines()) == 1, (i, stderr)
