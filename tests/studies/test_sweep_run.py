@@ -16,7 +16,7 @@ from tabjax.studies import chunks, sweep
 from tabjax.definitions import sweep as sweepdef
 from tabjax.sim.metrics import METRIC_NAMES
 
-from definition_files import DROP, edit
+from definition_files import AFSMC_SETTINGS, DROP, edit
 from sweep_helpers import ROOT, TINY, files, run_cli, write
 
 TWO_DEVICES = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
@@ -143,20 +143,10 @@ def test_resume_after_kill_equals_an_uninterrupted_run(tmp_path):
 
 
 def test_diverging_members_are_counted_and_do_not_poison_statistics(tmp_path):
-    text = """
-description = "some members diverge"
-controllers = ["afsmc"]
-[base]
-final_time_s = 0.5
-dtype = "float64"
-[base.settings.afsmc]
-control_period_s = 2e-5
-plant_step_s = 2e-5
-[[axis]]
-leaf = "gains.a"
-values = [3.0, 5.0, 300.0, 8.0, 2000.0]
-"""
-    _run(write(tmp_path, text, "div.toml"), tmp_path / "out")
+    definition = {"description": "some members diverge", "controllers": ["afsmc"],
+                  "base": {"final_time_s": 0.5, "dtype": "float64", "settings": AFSMC_SETTINGS},
+                  "axis": [{"leaf": "gains.a", "values": [3.0, 5.0, 300.0, 8.0, 2000.0]}]}
+    _run(write(tmp_path, definition, "div.toml"), tmp_path / "out")
     loaded = results.load(tmp_path / "out")
     frame = loaded.to_pandas()
     status = frame["status"]
@@ -171,29 +161,16 @@ values = [3.0, 5.0, 300.0, 8.0, 2000.0]
     assert summary["valid_rate_ci95"] == pytest.approx([lo, hi])
 
 
-SPEC_SWEEP = """
-description = "some members diverge, some meet the spec"
-controllers = ["afsmc", "pid"]
-groups = ["friction.amplitude"]
-[base]
-final_time_s = 0.5
-dtype = "float64"
-[base.settings.afsmc]
-control_period_s = 2e-5
-plant_step_s = 2e-5
-[[axis]]
-leaf = "gains.a"
-values = [3.0, 5.0, 300.0, 8.0, 2000.0]
-controllers = ["afsmc"]
-[[axis]]
-leaf = "friction.amplitude"
-linspace = [0.0, 3.0, 3]
-# iae splits the afsmc's valid rows (4.7472 / 4.7460 / 4.7448) and is small on its diverged ones
-# (0.0018, 2.08: a failure stops accumulating it), overshoot splits the PID's (3.22 / 3.20 / 3.18)
-[spec]
-iae = 4.7462
-overshoot_deg = 3.2
-"""
+SPEC_SWEEP = {
+    "description": "some members diverge, some meet the spec", "controllers": ["afsmc", "pid"],
+    "groups": ["friction.amplitude"],
+    "base": {"final_time_s": 0.5, "dtype": "float64", "settings": AFSMC_SETTINGS},
+    "axis": [{"leaf": "gains.a", "values": [3.0, 5.0, 300.0, 8.0, 2000.0], "controllers": ["afsmc"]},
+             {"leaf": "friction.amplitude", "linspace": [0.0, 3.0, 3]}],
+    # iae splits the afsmc's valid rows (4.7472 / 4.7460 / 4.7448) and is small on its diverged ones
+    # (0.0018, 2.08: a failure stops accumulating it), overshoot splits the PID's (3.22 / 3.20 / 3.18)
+    "spec": {"iae": 4.7462, "overshoot_deg": 3.2},
+}
 
 
 def test_a_spec_counts_the_valid_rows_within_every_bound(tmp_path):
@@ -228,7 +205,7 @@ def test_a_spec_counts_the_valid_rows_within_every_bound(tmp_path):
     assert "success" not in text.lower()
     # without a [spec]: valid only, and no meets-spec keys
     plain = tmp_path / "plain"
-    _run(write(tmp_path, SPEC_SWEEP.split("# iae splits")[0], "plain.toml"), plain)
+    _run(write(tmp_path, edit(SPEC_SWEEP, {"spec": DROP}), "plain.toml"), plain)
     summary = json.loads((plain / "summary.json").read_text())
     assert "spec" not in summary and all("meets_spec" not in b for b in summary["by_controller"].values())
     text = (plain / "report.md").read_text()
