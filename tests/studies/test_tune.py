@@ -13,54 +13,31 @@ import pytest
 
 from tabjax.studies import tune
 
+from definition_files import AFSMC_SETTINGS, DROP, edit, tiny_base
 from sweep_helpers import ROOT, write
 from cli_helpers import run_command
 
-SMALL = """
-description = "small smooth tuning problem"
-controller = "{controller}"
-seed = 2
-[base]
-experiment = "tracking_step"
-final_time_s = {tf}
-dtype = "float64"
-{settings}
-[train]
-count = 3
-[[train.axis]]
-leaf = "friction.amplitude"
-uniform = [0.0, 2.0]
-[[train.axis]]
-leaf = "plant.m"
-relative = true
-uniform = [{m_lo}, 1.3]
-[heldout]
-count = 8
-seed = 9
-[objective]
-metric = "itae"
-cvar_weight = 0.5
-cvar_level = 0.6
-overshoot_weight = {overshoot}
-chattering_weight = 1e-3
-effort_weight = 1e-3
-invalid_weight = 10.0
-[params]
-tune = {tune}
-fuzzy = {fuzzy}
-[optimizer]
-steps = 3
-learning_rate = 0.05
-"""
-AFSMC_SETTINGS = "[base.settings.afsmc]\ncontrol_period_s = 2e-5\nplant_step_s = 2e-5\n"
+SMALL = {
+    "description": "small smooth tuning problem", "controller": "afsmc", "seed": 2,
+    "base": tiny_base(0.3, settings=AFSMC_SETTINGS),
+    "train": {"count": 3, "axis": [{"leaf": "friction.amplitude", "uniform": [0.0, 2.0]},
+                                   {"leaf": "plant.m", "relative": True, "uniform": [0.8, 1.3]}]},
+    "heldout": {"count": 8, "seed": 9},
+    "objective": {"metric": "itae", "cvar_weight": 0.5, "cvar_level": 0.6, "overshoot_weight": 1.0,
+                  "chattering_weight": 1e-3, "effort_weight": 1e-3, "invalid_weight": 10.0},
+    "params": {"tune": ["gains.a", "gains.b", "gains.c", "gains.L", "gains.boundary_layer"], "fuzzy": False},
+    "optimizer": {"steps": 3, "learning_rate": 0.05},
+}
 
 
-def small(tmp_path, controller="afsmc", tune_leaves='["gains.a", "gains.b", "gains.c", "gains.L", "gains.boundary_layer"]',
-          fuzzy="false", tf=0.3, m_lo=0.8, overshoot=1.0, name="small.toml"):
-    settings = AFSMC_SETTINGS if controller == "afsmc" else ""
-    text = SMALL.format(controller=controller, tf=tf, settings=settings, tune=tune_leaves, fuzzy=fuzzy, m_lo=m_lo,
-                        overshoot=overshoot)
-    return write(tmp_path, text, name)
+def small(tmp_path, controller="afsmc", tune_leaves=("gains.a", "gains.b", "gains.c", "gains.L", "gains.boundary_layer"),
+          fuzzy=False, tf=0.3, m_lo=0.8, overshoot=1.0, name="small.toml"):
+    definition = edit(SMALL, {"controller": controller, "base.final_time_s": tf, "train.axis.1.uniform": [m_lo, 1.3],
+                              "objective.overshoot_weight": overshoot, "params.tune": list(tune_leaves),
+                              "params.fuzzy": fuzzy})
+    if controller != "afsmc":  # the sampling settings are the AFSMC's
+        definition = edit(definition, {"base.settings": DROP})
+    return write(tmp_path, definition, name)
 
 
 def _fd_check(problem, rel_tol):
@@ -93,7 +70,7 @@ def test_gradient_matches_central_differences_for_every_afsmc_gain(tmp_path):
 
 @pytest.mark.slow
 def test_gradient_matches_central_differences_for_the_fuzzy_sets(tmp_path):
-    path = str(small(tmp_path, tune_leaves='["gains.a"]', fuzzy="true"))
+    path = str(small(tmp_path, tune_leaves=["gains.a"], fuzzy=True))
     assert tune.resolve(path).optimizer["gradient"] == "forward"  # auto: 13 scalars
     # reverse mode through jax.checkpoint against the same differences
     problem = tune.resolve(path, overrides=[("optimizer.gradient", "reverse")])
@@ -104,7 +81,7 @@ def test_gradient_matches_central_differences_for_the_fuzzy_sets(tmp_path):
 
 @pytest.mark.slow
 def test_gradient_matches_central_differences_for_a_comparator(tmp_path):
-    problem = tune.resolve(str(small(tmp_path, controller="pid", tune_leaves='["gains.kp", "gains.ki", "gains.kd"]')))
+    problem = tune.resolve(str(small(tmp_path, controller="pid", tune_leaves=["gains.kp", "gains.ki", "gains.kd"])))
     _fd_check(problem, rel_tol=1e-4)
 
 
@@ -201,29 +178,14 @@ def test_the_draws_size_the_delay_and_latency_lines(tmp_path):
     as long as its largest draw (a shorter one would clamp the delay), as a sweep's axes do."""
     from tabjax.definitions import tune as tune_defs
 
-    text = """
-description = "delays in the draws"
-controller = "afsmc"
-[base]
-experiment = "tracking_step"
-final_time_s = 0.1
-channel = ["sensing"]
-[train]
-count = 4
-[[train.axis]]
-leaf = "actuator.delay_steps"
-choice = [0, 3]
-[heldout]
-count = 6
-seed = 5
-[[heldout.axis]]
-leaf = "channel.sensing.latency_samples"
-choice = [0, 7]
-[params]
-tune = ["gains.a"]
-"""
-    path = tmp_path / "delays.toml"
-    path.write_text(text)
+    definition = {
+        "description": "delays in the draws", "controller": "afsmc",
+        "base": {"experiment": "tracking_step", "final_time_s": 0.1, "channel": ["sensing"]},
+        "train": {"count": 4, "axis": [{"leaf": "actuator.delay_steps", "choice": [0, 3]}]},
+        "heldout": {"count": 6, "seed": 5, "axis": [{"leaf": "channel.sensing.latency_samples", "choice": [0, 7]}]},
+        "params": {"tune": ["gains.a"]},
+    }
+    path = write(tmp_path, definition, "delays.toml")
     problem = tune_defs.resolve(str(path))
     delays = np.concatenate([v for leaf, v in problem.train if leaf == "actuator.delay_steps"])
     latencies = np.concatenate([v for leaf, v in problem.heldout if leaf == "channel.sensing.latency_samples"])
