@@ -15,6 +15,7 @@ from tabjax.studies import worst
 from tabjax.sim.loop import rollout
 import numpy_reference as nr
 from cli_helpers import run_command
+from definition_files import edit, tiny_base, write
 
 from cli_helpers import ROOT  # noqa: E402  (the repository, one definition)
 
@@ -97,61 +98,31 @@ def test_projection_is_the_nearest_point_of_the_set():
     assert np.all(np.abs(draws["z"]).sum(axis=1) <= 1.0) and np.all((draws["u"] >= 0) & (draws["u"] <= 1))
 
 
-SMALL = """
-description = "test set"
-controllers = {controllers}
-seed = 3
-[base]
-experiment = "tracking_step"
-final_time_s = {tf}
-dtype = "float64"
-friction = "fourier"
-[base.settings.afsmc]
-control_period_s = 1e-4
-plant_step_s = 1e-4
-[base.settings.pid]
-control_period_s = 2e-4
-plant_step_s = 2e-4
-startup_steps = 400
-startup_growth = 1.01
-[objective]
-metric = "{metric}"
-[[axis]]
-leaf = "plant.m"
-relative = true
-uniform = [{m_low}, 1.3]
-[[axis]]
-leaf = "friction.offset"
-uniform = [-0.5, 0.5]
-[function]
-radius_N = 2.0
-bandwidth_rad_s = 3.0
-terms = 3
-[search]
-starts = 4
-steps = 4
-learning_rate = 0.1
-[sensitivity]
-count = 2
-metrics = ["itae", "final_error_deg", "settling_time_s"]
-[spec]
-settling_time_s = 1e9
-final_error_deg = 1e9
-overshoot_deg = 0.5
-"""
+SMALL = {
+    "description": "test set", "controllers": ["pid"], "seed": 3,
+    "base": tiny_base(0.5, friction="fourier",
+                      settings={"afsmc": {"control_period_s": 1e-4, "plant_step_s": 1e-4},
+                                "pid": {"control_period_s": 2e-4, "plant_step_s": 2e-4, "startup_steps": 400,
+                                        "startup_growth": 1.01}}),
+    "objective": {"metric": "itae"},
+    "axis": [{"leaf": "plant.m", "relative": True, "uniform": [0.7, 1.3]},
+             {"leaf": "friction.offset", "uniform": [-0.5, 0.5]}],
+    "function": {"radius_N": 2.0, "bandwidth_rad_s": 3.0, "terms": 3},
+    "search": {"starts": 4, "steps": 4, "learning_rate": 0.1},
+    "sensitivity": {"count": 2, "metrics": ["itae", "final_error_deg", "settling_time_s"]},
+    "spec": {"settling_time_s": 1e9, "final_error_deg": 1e9, "overshoot_deg": 0.5},
+}
 
 
 # AFSMC loses stability below half the nominal mass (TDE: m/m_nom > 1/2), so a set reaching
 # m/m_nom = 0.4 holds failing members; the PID overshoots more than 0.5 deg everywhere
-CLI_SET = dict(controllers='["afsmc", "pid"]', tf=0.4, m_low=0.4)
+CLI_SET = dict(controllers=["afsmc", "pid"], tf=0.4, m_low=0.4)
 
 
-def _write(tmp_path, **kw):
-    args = dict(controllers='["pid"]', tf=0.5, metric="itae", m_low=0.7)
-    args.update(kw)
-    path = tmp_path / "worst_small.toml"
-    path.write_text(SMALL.format(**args))
-    return path
+def _write(tmp_path, controllers=("pid",), tf=0.5, metric="itae", m_low=0.7):
+    definition = edit(SMALL, {"controllers": list(controllers), "base.final_time_s": tf, "objective.metric": metric,
+                              "axis.0.uniform": [m_low, 1.3]})
+    return write(tmp_path, definition, "worst_small.toml")
 
 
 @pytest.mark.slow
