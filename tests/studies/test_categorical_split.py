@@ -18,37 +18,17 @@ from tabjax.sim.metrics import METRIC_NAMES, METRIC_UNITS
 from tabjax.sim.validation import validate_params
 from tabjax.studies import chunks, job_units, run_state, sweep
 
+from definition_files import AFSMC_SETTINGS, tiny_base
 from sweep_helpers import write
 
-FAMILIES = """
-description = "four friction families (stateless, two with state, one keyed), two controllers"
-controllers = ["afsmc", "pid"]
-seed = 5
-combine = "zip"
-count = 24
-
-[base]
-experiment = "tracking_step"
-dtype = "float64"
-friction = "mixture"
-final_time_s = 0.3
-
-[base.settings.afsmc]
-control_period_s = 2e-5
-plant_step_s = 2e-5
-
-[[axis]]
-leaf = "friction.family"
-choice = ["stribeck", "lugre", "dahl", "random_smooth"]
-
-[[axis]]
-leaf = "friction.scale"
-loguniform = [0.1, 1.0]
-
-[[axis]]
-leaf = "friction.random_smooth.key"
-keys = true
-"""
+FAMILIES = {
+    "description": "four friction families (stateless, two with state, one keyed), two controllers",
+    "controllers": ["afsmc", "pid"], "seed": 5, "combine": "zip", "count": 24,
+    "base": tiny_base(0.3, friction="mixture", settings=AFSMC_SETTINGS),
+    "axis": [{"leaf": "friction.family", "choice": ["stribeck", "lugre", "dahl", "random_smooth"]},
+             {"leaf": "friction.scale", "loguniform": [0.1, 1.0]},
+             {"leaf": "friction.random_smooth.key", "keys": True}],
+}
 
 
 def test_the_restricted_mixture_computes_the_mixtures_force_and_carries_one_state():
