@@ -14,6 +14,7 @@ from tests.extras import require
 require("optimistix")
 
 from tests.cli_helpers import run_command  # noqa: E402
+from tests.definition_files import write  # noqa: E402
 from tests.numpy_identify_reference import TRUTH, closed_loop_logs, write_csv  # noqa: E402
 
 FIT = ["plant.m", "channel.actuator.time_constant_s", "friction.coulomb_N", "friction.static_N",
@@ -214,9 +215,9 @@ def test_a_definition_file_names_its_file_and_key(tmp_path):
     """A definition file: [log] with a renamed column, [fit] with bounds; a bound that excludes
     the initial value is one line naming the file, and nothing is written."""
     _bad(tmp_path, rows=600, header="t_s,command_N,theta_deg")
-    (tmp_path / "id.toml").write_text('[log]\npath = "log.csv"\ncolumns = { angle_deg = "theta_deg" }\n'
-                                      '[base]\nchannel = ["actuator"]\n'
-                                      '[fit]\n"plant.m" = { initial = 0.01, bounds = [0.02, 0.05] }\n')
+    write(tmp_path, {"log": {"path": "log.csv", "columns": {"angle_deg": "theta_deg"}},   # beside the log
+                     "base": {"channel": ["actuator"]},
+                     "fit": {"plant.m": {"initial": 0.01, "bounds": [0.02, 0.05]}}}, "id.toml")
     done = run_command("identify", str(tmp_path / "id.toml"), "--out", str(tmp_path / "out"))
     assert done.returncode == 2, done.stderr
     lines = done.stderr.strip().splitlines()
@@ -243,11 +244,11 @@ def test_a_study_includes_the_identified_model(tmp_path):
     fixes is dropped."""
     from tabjax.definitions import reading
 
-    (tmp_path / "identified.toml").write_text('[base.set]\n"plant.m" = 0.012\n"actuator.delay_steps" = 2\n'
-                                              '\n[[axis]]\nleaf = "plant.m"\nloguniform = [0.0119, 0.0121]\n')
-    (tmp_path / "study.toml").write_text('description = "d"\n[base.set]\n"plant.m" = 0.01\n"plant.E" = 600.0\n'
-                                         '[[axis]]\nleaf = "plant.m"\nuniform = [0.005, 0.02]\n'
-                                         '[[axis]]\nleaf = "channel.actuator.force_limit_N"\nuniform = [5.0, 20.0]\n')
+    write(tmp_path, {"base": {"set": {"plant.m": 0.012, "actuator.delay_steps": 2}},
+                     "axis": [{"leaf": "plant.m", "loguniform": [0.0119, 0.0121]}]}, "identified.toml")
+    write(tmp_path, {"description": "d", "base": {"set": {"plant.m": 0.01, "plant.E": 600.0}},
+                     "axis": [{"leaf": "plant.m", "uniform": [0.005, 0.02]},
+                              {"leaf": "channel.actuator.force_limit_N", "uniform": [5.0, 20.0]}]}, "study.toml")
     for overrides in ([("include", "identified.toml")], [("include", str(tmp_path / "identified.toml"))]):
         _, d = reading.read(tmp_path / "study.toml", overrides)
         assert d["base"]["set"] == {"plant.m": 0.012, "plant.E": 600.0, "actuator.delay_steps": 2}
