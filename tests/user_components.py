@@ -2,6 +2,8 @@
 (tests/project/test_user_components.py and tests/studies/test_cluster.py write them)."""
 from pathlib import Path
 
+from definition_files import tiny_base
+
 LAWS = '''
 """A user's law: PD on the tracking error with the nominal model's feedforward and the
 one-sample time-delay estimate of everything else."""
@@ -117,22 +119,12 @@ def write_components(directory: Path) -> Path:
     return directory
 
 
-SWEEP = """
-description = "a user's controller, friction family and channel stage, by file reference"
-controllers = ["{controller}"]
-seed = 0
-[base]
-experiment = "tracking_step"
-final_time_s = 0.6
-dtype = "float64"
-friction = "components/my_friction.py:COULOMB"
-channel = ["actuator", "components/my_stage.py:DEADZONE"]
-[base.set]
-"channel.actuator.time_constant_s" = 1e-4
-[[axis]]
-leaf = "gains.kp"
-linspace = [2.0, 6.0, 3]
-[[axis]]
-leaf = "channel.transmission.half_width_N"
-values = [0.0, 0.05]
-"""
+SWEEP = {   # the user's law, friction family and stage named by file, relative to the definition's directory
+    "description": "a user's controller, friction family and channel stage, by file reference",
+    "controllers": ["components/my_laws.py:PD_TDE"], "seed": 0,
+    "base": tiny_base(0.6, friction="components/my_friction.py:COULOMB",
+                      channel=["actuator", "components/my_stage.py:DEADZONE"],
+                      set={"channel.actuator.time_constant_s": 1e-4}),
+    "axis": [{"leaf": "gains.kp", "linspace": [2.0, 6.0, 3]},
+             {"leaf": "channel.transmission.half_width_N", "values": [0.0, 0.05]}],
+}

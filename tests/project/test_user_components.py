@@ -12,13 +12,13 @@ import json
 import os
 import subprocess
 import sys
-import textwrap
 
 import numpy as np
 import pytest
 
 import tabjax
 from cli_helpers import run_command
+from definition_files import DROP, edit, tiny_base, write
 from user_components import SWEEP, write_components
 
 def _run(command, *args, cwd, env=None, timeout=600):
@@ -41,8 +41,7 @@ def user_sweep(user_dir):
     """The user's sweep run from the command line (a subprocess, from another working directory):
     (its process, its output directory). Every test that reads the sweep's output asks for this
     fixture, so that each runs alone too (the sweep runs once per module)."""
-    definition = user_dir / "mine.toml"
-    definition.write_text(SWEEP.format(controller="components/my_laws.py:PD_TDE"))
+    definition = write(user_dir, SWEEP, "mine.toml")
     out = user_dir / "out_sweep"
     return _run("sweep", definition, "--out", out, cwd=user_dir.parent), out
 
@@ -126,31 +125,15 @@ def test_a_users_gains_are_leaves_one_program_serves_any_value():
 
 @pytest.mark.slow
 def test_tune_worst_and_margins_run_a_users_controller(user_dir):
-    (user_dir / "tune_mine.toml").write_text(textwrap.dedent("""
-        description = "tune the user's PD gains"
-        controller = "components/my_laws.py:PD_TDE"
-        [base]
-        experiment = "tracking_step"
-        final_time_s = 0.4
-        dtype = "float64"
-        [train]
-        count = 2
-        [[train.axis]]
-        leaf = "plant.m"
-        relative = true
-        uniform = [0.8, 1.2]
-        [heldout]
-        count = 3
-        seed = 7
-        [objective]
-        metric = "itae"
-        overshoot_weight = 0.0
-        [params]
-        tune = ["gains.kp", "gains.kd"]
-        [optimizer]
-        steps = 3
-        learning_rate = 0.1
-        """))
+    write(user_dir, {
+        "description": "tune the user's PD gains", "controller": "components/my_laws.py:PD_TDE",
+        "base": tiny_base(0.4),
+        "train": {"count": 2, "axis": [{"leaf": "plant.m", "relative": True, "uniform": [0.8, 1.2]}]},
+        "heldout": {"count": 3, "seed": 7},
+        "objective": {"metric": "itae", "overshoot_weight": 0.0},
+        "params": {"tune": ["gains.kp", "gains.kd"]},
+        "optimizer": {"steps": 3, "learning_rate": 0.1},
+    }, "tune_mine.toml")
     out = user_dir / "out_tune"
     proc = run_command("tune", user_dir / "tune_mine.toml", "--out", out, cwd=user_dir)
     assert proc.returncode == 0, proc.stderr
@@ -160,20 +143,12 @@ def test_tune_worst_and_margins_run_a_users_controller(user_dir):
     assert len(history) == 4 and float(history[-1]["loss"]) < float(history[0]["loss"])  # initial + 3 steps
     assert "pd_tde" in (out / "report.md").read_text()
 
-    (user_dir / "worst_mine.toml").write_text(textwrap.dedent("""
-        description = "worst ITAE of the user's law over the mass"
-        controllers = ["components/my_laws.py:PD_TDE"]
-        [base]
-        experiment = "tracking_step"
-        final_time_s = 0.4
-        dtype = "float64"
-        [objective]
-        metric = "itae"
-        [[axis]]
-        leaf = "plant.m"
-        relative = true
-        uniform = [0.7, 1.3]
-        """))
+    write(user_dir, {
+        "description": "worst ITAE of the user's law over the mass", "controllers": ["components/my_laws.py:PD_TDE"],
+        "base": tiny_base(0.4),
+        "objective": {"metric": "itae"},
+        "axis": [{"leaf": "plant.m", "relative": True, "uniform": [0.7, 1.3]}],
+    }, "worst_mine.toml")
     out = user_dir / "out_worst"
     proc = run_command("worst", user_dir / "worst_mine.toml", "--out", out, "--quick", cwd=user_dir)
     assert proc.returncode == 0, proc.stderr
@@ -182,21 +157,13 @@ def test_tune_worst_and_margins_run_a_users_controller(user_dir):
     assert report is not None, listing
     assert "pd_tde" in json.dumps(report)
 
-    (user_dir / "margins_mine.toml").write_text(textwrap.dedent("""
-        description = "margins of the user's law"
-        controllers = ["components/my_laws.py:PD_TDE"]
-        experiments = ["tracking_step"]
-        [spec]
-        settling_time_s = 1e9
-        overshoot_deg = 1e9
-        final_error_deg = 1e9
-        [base]
-        final_time_s = 0.4
-        dtype = "float64"
-        [search]
-        points = 4
-        rounds = 1
-        """))
+    write(user_dir, {
+        "description": "margins of the user's law", "controllers": ["components/my_laws.py:PD_TDE"],
+        "experiments": ["tracking_step"],
+        "spec": {"settling_time_s": 1e9, "overshoot_deg": 1e9, "final_error_deg": 1e9},
+        "base": {"final_time_s": 0.4, "dtype": "float64"},
+        "search": {"points": 4, "rounds": 1},
+    }, "margins_mine.toml")
     out = user_dir / "out_margins"
     proc = run_command("margins", "--definition", user_dir / "margins_mine.toml", "--out", out, "--quick", cwd=user_dir)
     assert proc.returncode == 0, proc.stderr
@@ -221,8 +188,7 @@ def test_a_bad_reference_is_one_line_naming_what_and_where_and_exit_2(user_dir):
     what was looked for, and nothing written."""
     running = []
     for label, ref, needles in BAD:
-        definition = user_dir / f"bad_{label.replace(' ', '_')}.toml"
-        definition.write_text(SWEEP.format(controller=ref))
+        definition = write(user_dir, edit(SWEEP, {"controllers": [ref]}), f"bad_{label.replace(' ', '_')}.toml")
         out = user_dir / f"out_bad_{label.replace(' ', '_')}"
         proc = subprocess.Popen([sys.executable, "-m", "tabjax.sweep", str(definition), "--out", str(out)], cwd=user_dir,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -239,12 +205,12 @@ def test_a_bad_reference_is_one_line_naming_what_and_where_and_exit_2(user_dir):
 
 @pytest.mark.slow
 def test_bad_friction_and_stage_references_are_one_line(user_dir):
-    text = SWEEP.format(controller="afsmc").replace("my_friction.py:COULOMB", "my_friction.py:MISSING")
-    (user_dir / "bad_friction.toml").write_text(text)
+    write(user_dir, edit(SWEEP, {"controllers": ["afsmc"], "base.friction": "components/my_friction.py:MISSING"}),
+          "bad_friction.toml")
     proc = _run("sweep", user_dir / "bad_friction.toml", "--out", user_dir / "x", cwd=user_dir)
     assert proc.returncode == 2 and "base.friction" in proc.stderr and "no attribute 'MISSING'" in proc.stderr
-    text = SWEEP.format(controller="afsmc").replace("my_stage.py:DEADZONE", "my_laws.py:PD_TDE")
-    (user_dir / "bad_stage.toml").write_text(text)
+    write(user_dir, edit(SWEEP, {"controllers": ["afsmc"], "base.channel": ["actuator", "components/my_laws.py:PD_TDE"]}),
+          "bad_stage.toml")
     proc = _run("sweep", user_dir / "bad_stage.toml", "--out", user_dir / "x", cwd=user_dir)
     assert proc.returncode == 2 and "base.channel" in proc.stderr and "not a tabjax.ChannelStage" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and not (user_dir / "x").exists()
@@ -275,8 +241,8 @@ def test_an_installed_plugin_is_found_by_its_entry_point_name(tmp_path):
     (info / "entry_points.txt").write_text("[tabjax.controllers]\nplugged_pd = my_plugin:PLUGGED\n"
                                            "[tabjax.frictions]\nplugged_coulomb = my_plugin:PLUGGED_FRICTION\n"
                                            "[tabjax.transmissions]\nplugged_dead_zone = my_plugin:PLUGGED_STAGE\n")
-    text = SWEEP.format(controller="plugged_pd").replace('"components/my_friction.py:COULOMB"', '"plugged_coulomb"')
-    (tmp_path / "p.toml").write_text(text.replace('"components/my_stage.py:DEADZONE"', '"plugged_dead_zone"'))
+    write(tmp_path, edit(SWEEP, {"controllers": ["plugged_pd"], "base.friction": "plugged_coulomb",
+                                 "base.channel": ["actuator", "plugged_dead_zone"]}), "p.toml")
     env = {"PYTHONPATH": os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")])}
     proc = _run("sweep", tmp_path / "p.toml", "--out", tmp_path / "out", cwd=tmp_path, env=env)
     assert proc.returncode == 0, proc.stderr
@@ -287,26 +253,14 @@ def test_an_installed_plugin_is_found_by_its_entry_point_name(tmp_path):
         assert f"plugin my_plugin:{attr} (my-plugin 0.1)" in manifest
 
 
-BOTH = """
-description = "the paper's controller and a user's PD + TDE over the actuator lag"
-controllers = ["afsmc", "components/my_laws.py:PD_TDE"]
-[base]
-experiment = "tracking_step"
-final_time_s = 0.3
-dtype = "float64"
-channel = ["actuator"]
-[base.settings.pd_tde]
-control_period_s = 2e-5
-[base.set.pd_tde]
-"gains.kd" = 0.5
-[[axis]]
-leaf = "channel.actuator.time_constant_s"
-values = [1e-5, 1e-3]
-[[axis]]
-leaf = "gains.kp"
-values = [2.0, 6.0]
-{controllers}
-"""
+BOTH = {
+    "description": "the paper's controller and a user's PD + TDE over the actuator lag",
+    "controllers": ["afsmc", "components/my_laws.py:PD_TDE"],
+    "base": tiny_base(0.3, channel=["actuator"], settings={"pd_tde": {"control_period_s": 2e-5}},
+                      set={"pd_tde": {"gains.kd": 0.5}}),
+    "axis": [{"leaf": "channel.actuator.time_constant_s", "values": [1e-5, 1e-3]},
+             {"leaf": "gains.kp", "values": [2.0, 6.0], "controllers": ["components/my_laws.py:PD_TDE"]}],
+}
 
 
 @pytest.mark.slow  # (subprocesses: a fresh registry, as a user's run has)
@@ -315,8 +269,7 @@ def test_an_axis_of_the_users_gain_beside_the_papers_controller(user_dir):
     their base value once per point of the other axes, the column empty. Without the key the
     file is refused with the line that names it; with the user's law dropped by --set, its
     per-controller tables are ignored."""
-    definition = user_dir / "both.toml"
-    definition.write_text(BOTH.format(controllers='controllers = ["components/my_laws.py:PD_TDE"]'))
+    definition = write(user_dir, BOTH, "both.toml")
     out = user_dir / "out_both"
     proc = _run("sweep", definition, "--out", out, cwd=user_dir)
     assert proc.returncode == 0, proc.stderr
@@ -340,7 +293,7 @@ def test_an_axis_of_the_users_gain_beside_the_papers_controller(user_dir):
     report = (out / "report.md").read_text()
     assert "varies the rows of `components/my_laws.py:PD_TDE` only" in report
 
-    definition.write_text(BOTH.format(controllers=""))
+    write(user_dir, edit(BOTH, {"axis.1.controllers": DROP}), "both.toml")
     proc = _run("sweep", definition, "--out", user_dir / "out_refused", cwd=user_dir)
     assert proc.returncode == 2 and not (user_dir / "out_refused").exists()
     assert proc.stderr.strip().splitlines() == [
@@ -349,7 +302,7 @@ def test_an_axis_of_the_users_gain_beside_the_papers_controller(user_dir):
 
     # --set controllers=[...] drops the law: its settings and fixed-leaf tables are ignored, and
     # its axis varies nothing
-    definition.write_text(BOTH.format(controllers='controllers = ["components/my_laws.py:PD_TDE"]'))
+    write(user_dir, BOTH, "both.toml")
     out = user_dir / "out_dropped"
     proc = _run("sweep", definition, "--out", out, "--set", 'controllers=["afsmc"]', cwd=user_dir)
     assert proc.returncode == 0, proc.stderr
@@ -361,28 +314,15 @@ def test_an_axis_of_the_users_gain_beside_the_papers_controller(user_dir):
 
 @pytest.mark.slow  # (subprocesses: a fresh registry, as a user's run has)
 def test_margins_ignore_the_tables_of_a_controller_dropped_by_set(user_dir):
-    (user_dir / "margins_both.toml").write_text(textwrap.dedent("""
-        description = "margins of PID and the user's law"
-        controllers = ["pid", "components/my_laws.py:PD_TDE"]
-        experiments = ["tracking_step"]
-        [spec]
-        settling_time_s = 1e9
-        overshoot_deg = 1e9
-        final_error_deg = 1e9
-        [spec.pd_tde]
-        settling_time_s = 1.0
-        [base]
-        final_time_s = 0.2
-        dtype = "float64"
-        [base.settings.pd_tde]
-        control_period_s = 2e-5
-        [only]
-        pid = ["gain_scale_upper"]
-        pd_tde = ["gain_scale_upper"]
-        [search]
-        points = 4
-        rounds = 1
-        """))
+    write(user_dir, {
+        "description": "margins of PID and the user's law", "controllers": ["pid", "components/my_laws.py:PD_TDE"],
+        "experiments": ["tracking_step"],
+        "spec": {"settling_time_s": 1e9, "overshoot_deg": 1e9, "final_error_deg": 1e9,
+                 "pd_tde": {"settling_time_s": 1.0}},
+        "base": {"final_time_s": 0.2, "dtype": "float64", "settings": {"pd_tde": {"control_period_s": 2e-5}}},
+        "only": {"pid": ["gain_scale_upper"], "pd_tde": ["gain_scale_upper"]},
+        "search": {"points": 4, "rounds": 1},
+    }, "margins_both.toml")
     out = user_dir / "out_margins_dropped"
     proc = _run("margins", "--definition", user_dir / "margins_both.toml", "--out", out, "--quick",
                 "--set", 'controllers=["pid"]', cwd=user_dir)

@@ -141,8 +141,7 @@ def test_a_users_components_from_files_run_on_the_workers(tmp_path, local_cluste
     import user_components as user
 
     user.write_components(tmp_path / "components")
-    definition = tmp_path / "mine.toml"
-    definition.write_text(user.SWEEP.format(controller="components/my_laws.py:PD_TDE"))
+    definition = write(tmp_path, user.SWEEP, "mine.toml")
     remote = run_cli(definition, "--out", tmp_path / "dask", "--executor", "dask", "--address",
                      local_cluster.scheduler_address, process=True)
     local = run_cli(definition, "--out", tmp_path / "local", process=True)
