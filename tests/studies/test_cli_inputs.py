@@ -41,7 +41,7 @@ def blocker(tmp_path):
 def test_margins_bad_input(tmp_path, blocker):
     out = tmp_path / "out"
     not_toml = tmp_path / "not_toml.toml"
-    not_toml.write_text("description = [unclosed\n")
+    not_toml.write_text("description = [unclosed\n")   # text: a file that is not TOML
     binary = tmp_path / "binary.toml"
     binary.write_bytes(b"\xff\xfe\x00 not text")
     bad_baseline = tmp_path / "baseline.json"
