@@ -209,8 +209,8 @@ def test_bad_friction_and_stage_references_are_one_line(user_dir):
           "bad_friction.toml")
     proc = _run("sweep", user_dir / "bad_friction.toml", "--out", user_dir / "x", cwd=user_dir)
     assert proc.returncode == 2 and "base.friction" in proc.stderr and "no attribute 'MISSING'" in proc.stderr
-    write(user_dir, edit(SWEEP, {"controllers": ["afsmc"], "base.channel": ["actuator", "components/my_laws.py:PD_TDE"]}),
-          "bad_stage.toml")
+    stage = ["actuator", "components/my_laws.py:PD_TDE"]   # a law where a stage belongs
+    write(user_dir, edit(SWEEP, {"controllers": ["afsmc"], "base.channel": stage}), "bad_stage.toml")
     proc = _run("sweep", user_dir / "bad_stage.toml", "--out", user_dir / "x", cwd=user_dir)
     assert proc.returncode == 2 and "base.channel" in proc.stderr and "not a tabjax.ChannelStage" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and not (user_dir / "x").exists()

@@ -30,8 +30,8 @@ SMALL = {
 }
 
 
-def small(tmp_path, controller="afsmc", tune_leaves=("gains.a", "gains.b", "gains.c", "gains.L", "gains.boundary_layer"),
-          fuzzy=False, tf=0.3, m_lo=0.8, overshoot=1.0, name="small.toml"):
+def small(tmp_path, controller="afsmc", tune_leaves=SMALL["params"]["tune"], fuzzy=False, tf=0.3, m_lo=0.8,
+          overshoot=1.0, name="small.toml"):
     definition = edit(SMALL, {"controller": controller, "base.final_time_s": tf, "train.axis.1.uniform": [m_lo, 1.3],
                               "objective.overshoot_weight": overshoot, "params.tune": list(tune_leaves),
                               "params.fuzzy": fuzzy})
