@@ -215,7 +215,7 @@ def test_a_definition_file_names_its_file_and_key(tmp_path):
     """A definition file: [log] with a renamed column, [fit] with bounds; a bound that excludes
     the initial value is one line naming the file, and nothing is written."""
     _bad(tmp_path, rows=600, header="t_s,command_N,theta_deg")
-    write(tmp_path, {"log": {"path": "log.csv", "columns": {"angle_deg": "theta_deg"}},   # beside the log
+    write(tmp_path, {"log": {"path": "log.csv", "columns": {"angle_deg": "theta_deg"}},   # relative to this file
                      "base": {"channel": ["actuator"]},
                      "fit": {"plant.m": {"initial": 0.01, "bounds": [0.02, 0.05]}}}, "id.toml")
     done = run_command("identify", str(tmp_path / "id.toml"), "--out", str(tmp_path / "out"))
