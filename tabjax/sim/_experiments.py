@@ -208,7 +208,7 @@ def build(experiment: str | Experiment, controller: str | controllers.Controller
         final_time_s: the horizon [s] (default: the experiment's).
         record_every: keep every N-th sample as a trajectory (0: metrics only).
         channel: the input channel: a preset name (``"ideal"``, ``"hardware"``:
-            :mod:`tabjax.sim._channel_presets`), a ChannelPreset, or stage names
+            :data:`tabjax.CHANNEL_PRESETS`), a ChannelPreset, or stage names
             (:mod:`tabjax.model.channel`); a preset with a control rate sets the control period
             (the plant step stays where it divides it).
         max_delay_steps: lengthen the computation delay's line for larger values set later

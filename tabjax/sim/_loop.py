@@ -29,7 +29,7 @@ Each rollout carries a status (ok, diverged, left_model, nonfinite). A rollout w
 leaves the valid range (alpha <= alpha_min or >= alpha_max), whose rate exceeds max_rate or
 whose state is non-finite is flagged at the first sample where that happens and frozen there:
 its metrics stop accumulating; those it never reached (the final error, settling time,
-overshoot, ...: tabjax.sim._metrics.UNREACHED) are NaN, the others count up to the failure.
+overshoot, ...: tabjax.sim.UNREACHED) are NaN, the others count up to the failure.
 """
 from __future__ import annotations
 
@@ -310,7 +310,7 @@ def rollout(cfg: LoopConfig, params: Params) -> RolloutResult:
 
     Raises:
         ValueError: a concrete delay or latency longer than its line, or a float64 config
-            traced in 32-bit mode (see tabjax.sim._runtime; :func:`simulate` enables it).
+            traced in 32-bit mode (see tabjax/sim/_runtime.py; :func:`simulate` enables it).
     """
     _check_lines(cfg, params)
     return _jitted_rollout(cfg, params)
@@ -341,7 +341,7 @@ def _check_lines(cfg: LoopConfig, params: Params) -> None:
 
 def simulate(cfg: LoopConfig, params: Params) -> RolloutResult:
     """One rollout, its input validated first; a float64 config runs in 64-bit mode whatever
-    the global setting (see tabjax.sim._runtime). The delay and latency lines are sized from
+    the global setting (see tabjax/sim/_runtime.py). The delay and latency lines are sized from
     ``params`` (``actuator.delay_steps``, ``channel.sensing.latency_samples``): lengthened where
     the values ask for more than ``cfg`` holds, never shortened.
 

@@ -94,7 +94,7 @@ class LoopConfig:
     this); lyapunov: also accumulate the Lyapunov diagnostics of controllers that
     expose them (reaching condition, fuzzy residual, the sufficient condition's slack);
     smooth_settling: also accumulate settling_time_smooth_s, a differentiable surrogate of the
-    settling time (see tabjax.sim._metrics), for gradient search.
+    settling time (see tabjax/sim/_metrics.py), for gradient search.
     checkpoint_every: for gradients, rematerialise the scan in chunks of this many steps
     (jax.checkpoint): reverse mode then stores one carry per chunk and recomputes inside it, so
     memory grows like n / C + C (sqrt(n) at C ~ sqrt(n)) instead of n; 0 = off.
@@ -184,7 +184,7 @@ class LoopConfig:
 
     @property
     def metric_names(self) -> tuple:
-        """The metrics (:mod:`tabjax.sim._metrics`) that apply to this structure."""
+        """The metrics (tabjax/sim/_metrics.py) that apply to this structure."""
         skip = set()
         if not references.get(self.reference).is_step:
             skip.add("overshoot_deg")

@@ -419,9 +419,9 @@ PRIVATE_DOTTED = __import__("re").compile(r"tabjax(?:\.\w+)*\._[a-z]\w*")
 
 
 def test_users_are_shown_only_public_modules():
-    """The README, the docs, the notebooks and the shipped definitions name no private module as
-    something to import (``tabjax.sim._loop``); they point at its file (``tabjax/sim/_loop.py``)
-    when they explain the inside. docs/architecture.md, the contributors' page, is the exception:
+    """The README, the docs, the notebooks, the shipped definitions and the docstrings of the public
+    API name no private module as something to import (``tabjax.sim._loop``); they point at its
+    file (``tabjax/sim/_loop.py``) when they explain the inside. docs/architecture.md, the contributors' page, is the exception:
     a module added inside the package imports the private ones."""
     found = []
     docs = [p for p in sorted((ROOT / "docs").glob("*.md")) if p.name != "architecture.md"]
@@ -429,4 +429,11 @@ def test_users_are_shown_only_public_modules():
                  *sorted((ROOT / "sweeps").glob("*.toml"))]:
         for match in PRIVATE_DOTTED.finditer(path.read_text(encoding="utf-8")):
             found.append(f"{path.relative_to(ROOT)}: {match.group(0)}")
+    import inspect
+
+    import tabjax
+
+    for name in tabjax.__all__:   # the API page renders these docstrings
+        for match in PRIVATE_DOTTED.finditer(inspect.getdoc(getattr(tabjax, name)) or ""):
+            found.append(f"the docstring of tabjax.{name}: {match.group(0)}")
     assert not found, "\n".join(found)

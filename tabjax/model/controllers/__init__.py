@@ -95,7 +95,7 @@ def get(name: str | Controller) -> Controller:
 
     Args:
         name: a registered name, a reference ``file.py:ATTR`` or ``module:ATTR``
-            (:mod:`tabjax._registry`), a Controller object, or the switch between laws
+            (tabjax/_registry.py), a Controller object, or the switch between laws
             ``"pid|smpi|lqr"`` (:mod:`tabjax.model.controllers.switch`).
 
     Raises:
