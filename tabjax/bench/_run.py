@@ -217,7 +217,7 @@ def sweep_compile_times(quick: bool) -> dict:
     out = {}
     for name in (["friction_grid"] if quick else sweepdef.shipped()):
         code = ("import json; from tabjax.cli import configure_process; configure_process(); "  # as a command starts
-                f"from tabjax.bench import run; print(json.dumps(run.compile_sweep({name!r}, {quick!r})))")
+                f"from tabjax.bench import _run as run; print(json.dumps(run.compile_sweep({name!r}, {quick!r})))")
         proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
         if proc.returncode != 0:
             raise RuntimeError(f"compiling sweep {name} in a fresh process failed:\n{proc.stderr[-2000:]}")

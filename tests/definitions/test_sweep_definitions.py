@@ -213,7 +213,7 @@ def test_cli_list_and_help():
 DIGEST = """
 import hashlib, json, sys
 import numpy as np
-from tabjax.definitions import sweep as sweepdef
+from tabjax.definitions import _sweep as sweepdef
 out = {}
 for name in json.loads(sys.argv[1]):
     h = hashlib.sha256()

@@ -437,3 +437,43 @@ def test_users_are_shown_only_public_modules():
         for match in PRIVATE_DOTTED.finditer(inspect.getdoc(getattr(tabjax, name)) or ""):
             found.append(f"the docstring of tabjax.{name}: {match.group(0)}")
     assert not found, "\n".join(found)
+
+
+def _embedded_code(tree):
+    """The string constants of a module that are Python code importing tabjax (what a test or a
+    command runs in a fresh process with ``python -c``), parsed."""
+    for node in ast.walk(tree):
+        if isinstance(node, ast.JoinedStr):   # an f-string: its values as a placeholder name
+            text = "".join(v.value if isinstance(v, ast.Constant) else "_value" for v in node.values)
+        elif isinstance(node, ast.Constant) and isinstance(node.value, str):
+            text = node.value
+        else:
+            continue
+        if "tabjax" in text and "import" in text:
+            try:
+                yield ast.parse(text)
+            except SyntaxError:
+                continue   # prose, or a part of an f-string
+
+
+def test_code_run_in_fresh_processes_imports_what_exists():
+    """Every ``from tabjax... import name`` inside a string of the package or the tests (code for
+    ``python -c``) names a module or an attribute that exists: an import the AST of the file itself
+    does not show."""
+    import importlib
+
+    missing = []
+    files = sorted(PACKAGE.rglob("*.py")) + sorted((ROOT / "tests").rglob("*.py"))
+    for path in files:
+        for code in _embedded_code(ast.parse(path.read_text(), str(path))):
+            for node in ast.walk(code):
+                if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("tabjax") and not node.level:
+                    module = importlib.import_module(node.module)
+                    for alias in node.names:
+                        if not hasattr(module, alias.name) and importlib.util.find_spec(f"{node.module}.{alias.name}") is None:
+                            missing.append(f"{path.relative_to(ROOT)}: from {node.module} import {alias.name}")
+                elif isinstance(node, ast.Import):
+                    for alias in node.names:
+                        if alias.name.startswith("tabjax") and importlib.util.find_spec(alias.name) is None:
+                            missing.append(f"{path.relative_to(ROOT)}: import {alias.name}")
+    assert not missing, "\n".join(missing)

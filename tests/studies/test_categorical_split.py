@@ -152,7 +152,7 @@ import sys
 from pathlib import Path
 from tabjax.cli import configure_process
 configure_process()
-from tabjax.definitions import sweep as sweepdef
+from tabjax.definitions import _sweep as sweepdef
 from tabjax.studies import sweep
 plan = sweepdef.resolve(sys.argv[1])
 sweep.run(plan, Path(sys.argv[2]), chunk=8, progress=False, split_min_rows=1)
