@@ -2,13 +2,14 @@
 sliding-mode control (Ren, Wang, Yu, Han, Front. Neurosci. 18:1330634, 2024) and comparators.
 
 Importing tabjax changes no global state (no XLA flags, no 64-bit mode): see
-:func:`configure_cpu` for the CPU options the command-line tools
-use. The layers, bottom up (docs/architecture.md): ``errors`` -> ``registry`` (where components
-come from) -> ``model`` (plant, sensors, references, fuzzy basis, frictions, controllers,
-input-channel stages) -> ``sim`` (integrators, loop, metrics, batch runner, experiments,
-validation) -> ``definitions`` (definition files) -> ``report`` (files, statistics, claims,
-figures) -> ``cli`` -> ``studies`` (what each command computes) -> ``bench``; the
-``comparators`` use this module's public names only.
+:func:`configure_cpu` for the CPU options the command-line tools use. The layers, bottom up
+(docs/architecture.md): ``errors`` -> ``util`` (the general helpers) -> ``registry`` (where
+components come from) -> ``model`` (plant, sensors, references, fuzzy basis, frictions,
+controllers, input-channel stages) -> ``sim`` (integrators, loop, metrics, batch runner,
+experiments, validation) -> ``definitions`` (definition files) -> ``report`` (statistics, claims,
+figures, reports) -> ``cli`` -> ``studies`` (what each command computes) -> ``bench``; the
+``comparators`` use this module's public names only. Modules named ``_name`` are internal; each
+package re-exports what of them is public.
 """
 from tabjax.sim import (CHANNEL_PRESETS, EXPERIMENTS, PAPER_SETTINGS, STATUS_NAMES, ChannelPreset, Experiment,
                         LoopConfig, Params, RolloutResult, Settings, build, configure_cpu, get_leaf, rollout, set_leaf,
