@@ -27,17 +27,21 @@ from tabjax.cli import configure_process  # noqa: E402
 configure_process()
 
 
-def _file_times() -> dict:
-    """Each test file's time [s] in the latest dated record of the suite (results/suite/)."""
+def _file_times(key: str = "wall_s") -> dict:
+    """Each test file's time [s] in the latest dated record of the suite (results/suite/): all its
+    tests (``wall_s``) or those not marked slow (``not_slow_s``, where the record has it)."""
     records = sorted((Path(__file__).resolve().parents[1] / "results" / "suite").glob("*.json"))
-    return {name: row["wall_s"] for name, row in json.loads(records[-1].read_text())["by_file"].items()} if records else {}
+    rows = json.loads(records[-1].read_text())["by_file"] if records else {}
+    return {name: row.get(key, row["wall_s"]) for name, row in rows.items()}
 
 
 def pytest_collection_modifyitems(session, config, items):
-    """The longest files first, by the latest record: the two workers take files in this order
-    (--dist loadfile), so they finish together instead of one waiting on a long file started
-    last. A file's tests keep their order; a file not in the record runs after those that are."""
-    times = _file_times()
+    """The longest files first, by the latest record (for ``-m "not slow"``, by the time of their
+    fast tests): the two workers take files in this order (--dist loadfile), so they finish
+    together instead of one waiting on a long file started last. A file's tests keep their order;
+    a file not in the record runs after those that are."""
+    fast_only = (config.getoption("markexpr", "") or "").strip() == "not slow"
+    times = _file_times("not_slow_s" if fast_only else "wall_s")
     items.sort(key=lambda item: -times.get(item.nodeid.split("::")[0], 0.0))
 
 

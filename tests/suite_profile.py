@@ -69,6 +69,7 @@ def pytest_runtest_protocol(item, nextitem):
     start = time.perf_counter()
     yield
     _events[item.nodeid]["wall_s"] += time.perf_counter() - start
+    _events[item.nodeid]["slow"] = int(item.get_closest_marker("slow") is not None)
     _current["test"] = "<between tests>"
 
 
@@ -136,8 +137,8 @@ def _read(directory: str) -> dict:
 
 def record(directory: str, suite_wall_s: float, ci_run_s: float | None = None, slowest: int = 15) -> dict:
     """The dated record of one suite run: the machine, the wall times (the suite, and the whole
-    `.ci/run` where given), the tests' own time per file (wall and XLA backend) and the slowest
-    tests, from the profile's JSON files."""
+    `.ci/run` where given), the tests' own time per file (wall, XLA backend, and the wall of its
+    tests not marked slow) and the slowest tests, from the profile's JSON files."""
     import datetime
     import platform
     import subprocess
@@ -145,7 +146,9 @@ def record(directory: str, suite_wall_s: float, ci_run_s: float | None = None, s
     tests = _read(directory)
     files = collections.defaultdict(collections.Counter)
     for test, events in tests.items():
-        files[test.split("::")[0]].update({"wall_s": events.get("wall_s", 0.0), "backend_s": events.get(BACKEND, 0.0)})
+        wall = events.get("wall_s", 0.0)
+        files[test.split("::")[0]].update({"wall_s": wall, "backend_s": events.get(BACKEND, 0.0),
+                                           "not_slow_s": 0.0 if events.get("slow") else wall})
     cpu = ""
     try:
         with open("/proc/cpuinfo") as f:

@@ -34,13 +34,14 @@ def test_the_summary_counts_repeats_per_device_and_structures(tmp_path):
 
 def test_the_record_sums_each_file_and_lists_the_slowest_tests(tmp_path):
     backend = suite_profile.BACKEND
-    tests = {"tests/test_a.py::test_one": {"wall_s": 10.0, backend: 7.0},
-             "tests/test_a.py::test_two": {"wall_s": 2.5},
+    tests = {"tests/test_a.py::test_one": {"wall_s": 10.0, backend: 7.0, "slow": 1},
+             "tests/test_a.py::test_two": {"wall_s": 2.5, "slow": 0},
              "tests/test_b.py::test_three": {"wall_s": 4.0, backend: 1.0}}
     (tmp_path / "gw0.json").write_text(json.dumps({"tests": tests, "compilations": []}))
     rec = suite_profile.record(str(tmp_path), suite_wall_s=20.0, ci_run_s=30.0, slowest=2)
     assert rec["tests"] == 3 and rec["test_time_s"] == 16.5 and rec["suite_wall_s"] == 20.0 and rec["ci_run_s"] == 30.0
     assert list(rec["by_file"]) == ["tests/test_a.py", "tests/test_b.py"]
-    assert rec["by_file"]["tests/test_a.py"] == {"wall_s": 12.5, "backend_s": 7.0}
+    assert rec["by_file"]["tests/test_a.py"] == {"wall_s": 12.5, "backend_s": 7.0, "not_slow_s": 2.5}
+    assert rec["by_file"]["tests/test_b.py"]["not_slow_s"] == 4.0   # not marked: counted as fast
     assert [t["test"] for t in rec["slowest_tests"]] == ["tests/test_a.py::test_one", "tests/test_b.py::test_three"]
     assert rec["machine"]["cores"] >= 1 and len(rec["date"]) == 10
