@@ -32,7 +32,7 @@ def main(out: Path = HERE / "example_log.csv", duration_s: float = 10.0) -> Path
     import tabjax as tj
     from tabjax.model import _sensors as sensors
     from tabjax.sim import _runtime as runtime
-    from tabjax.sim._params import InitialState
+    from tabjax.sim import InitialState
 
     class Gains(NamedTuple):
         kp: float = 4.0

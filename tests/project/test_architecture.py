@@ -415,7 +415,8 @@ def test_each_package_says_what_it_exports():
             assert hasattr(module, item) or (path.parent / f"{item}.py").is_file(), f"{name}.__all__: {item} is not there"
 
 
-PRIVATE_DOTTED = __import__("re").compile(r"tabjax(?:\.\w+)*\._[a-z]\w*")
+# tabjax.sim._loop, or from tabjax.sim import _loop
+PRIVATE_DOTTED = __import__("re").compile(r"tabjax(?:\.\w+)*\._[a-z]\w*|from tabjax(?:\.\w+)* import [\w, ]*\b_[a-z]\w*")
 
 
 def test_users_are_shown_only_public_modules():
