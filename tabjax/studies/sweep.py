@@ -27,7 +27,6 @@ import numpy as np
 from tabjax import cli
 from tabjax.report import results, _sweep_report as sweep_report, _sweep_tables as sweep_tables
 from tabjax._util import files
-from tabjax._util import progress as report_progress
 from tabjax._util import text
 from tabjax.definitions import _reading as reading
 from tabjax.definitions import _sweep as sweepdef
